@@ -58,3 +58,23 @@ pub fn report_error(program: &str, error: &anyhow::Error) -> ExitCode {
 #[derive(Debug, thiserror::Error)]
 #[error("{0}")]
 pub struct BadInput(pub String);
+
+/// Options every loop process takes besides the configuration.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ProcessArgs {
+    #[command(flatten)]
+    pub config: ConfigArgs,
+    /// Run id shared by the three processes of one run: it names the iceoryx2 domain and
+    /// services, so runs with different ids never meet.
+    #[arg(long, value_name = "ID", default_value = "manual")]
+    pub run_id: String,
+    /// Directory for this process's JSON summary (the launcher reads it).
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+}
+
+impl ProcessArgs {
+    pub fn names(&self) -> Result<crate::ipc::RunNames, BadInput> {
+        crate::ipc::RunNames::new(&self.run_id).map_err(|e| BadInput(e.to_string()))
+    }
+}

@@ -709,7 +709,7 @@ pub fn parse_loadavg(text: &str) -> Option<[f64; 3]> {
 }
 
 /// Host noise during a measurement, to be reported beside every latency histogram.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct MachineInfo {
     /// CPU time stolen by the hypervisor over the interval, summed over all CPUs, in ms; NaN
     /// (JSON `null`) when the kernel does not report steal.

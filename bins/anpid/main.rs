@@ -1,6 +1,13 @@
 //! `anpid`: the command-line front end. Subcommands wire the library to files and terminals;
 //! none of them holds control logic.
 
+mod baseline_cmd;
+mod log_input;
+mod plot;
+mod recover_cmd;
+mod replay_cmd;
+mod report_cmd;
+mod run_cmd;
 mod sim_cmd;
 mod table1_cmd;
 
@@ -15,8 +22,9 @@ use clap::{Parser, Subcommand};
     about = "Real-time control-loop testbed for the neural flexible PID (Nguyet & Ba)"
 )]
 struct Cli {
+    /// Without a subcommand: `run` on the built-in config/default.toml (the main job).
     #[command(subcommand)]
-    command: Command,
+    command: Option<Command>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -25,13 +33,35 @@ enum Command {
     Sim(sim_cmd::SimArgs),
     /// Reproduce the paper's Table 1: 4 scenarios x 3 controllers.
     Table1(table1_cmd::Table1Args),
+    /// Check a logged run bit for bit against this build (--resim: the whole loop), or re-run it
+    /// with changes (--what-if).
+    Replay(replay_cmd::ReplayArgs),
+    /// Tracking, lost records, deadline misses and latency of a logged run.
+    Report(report_cmd::ReportArgs),
+    /// Salvage an MCAP log whose writer was killed.
+    Recover(recover_cmd::RecoverArgs),
+    /// Run the loop as three processes (plant, controller, logger) over iceoryx2.
+    Run(run_cmd::RunArgs),
+    /// Measure the machine's floor: timer wake lateness and raw iceoryx2 ping-pong.
+    Baseline(baseline_cmd::BaselineArgs),
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let result = match cli.command {
+    let command = cli
+        .command
+        .unwrap_or_else(|| match Cli::parse_from(["anpid", "run"]).command {
+            Some(run) => run,
+            None => unreachable!("`anpid run` parses to the run command"),
+        });
+    let result = match command {
         Command::Sim(args) => sim_cmd::run(&args),
         Command::Table1(args) => table1_cmd::run(&args),
+        Command::Replay(args) => replay_cmd::run(&args),
+        Command::Report(args) => report_cmd::run(&args),
+        Command::Recover(args) => recover_cmd::run(&args),
+        Command::Run(args) => run_cmd::run(&args),
+        Command::Baseline(args) => baseline_cmd::run(&args),
     };
     match result {
         Ok(code) => code,

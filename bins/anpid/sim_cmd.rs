@@ -10,6 +10,8 @@ use anyhow::Context;
 use serde_json::json;
 
 use anpid::cli::ConfigArgs;
+use anpid::latency::{CycleStamps, LatencyHistograms};
+use anpid::log::{LoggedCycle, McapLogWriter, RunMetadata, RunSummary};
 use anpid::sim::{self, CycleRecord};
 
 #[derive(Debug, clap::Args)]
@@ -22,6 +24,9 @@ pub struct SimArgs {
     /// Write the per-sample series (t, q, dq, x, x_d, e, tau, k0, u_NN) to this CSV file.
     #[arg(long, value_name = "FILE")]
     pub csv: Option<PathBuf>,
+    /// Write every cycle to this MCAP log (zero timing stamps: the run reads no clock).
+    #[arg(long, value_name = "FILE")]
+    pub mcap: Option<PathBuf>,
 }
 
 const CSV_HEADER: &str = "cycle,t,q1,q2,dq1,dq2,x,y,x_d,y_d,e_x,e_y,tau1,tau2,tau_applied1,tau_applied2,k0_x,k0_y,u_nn_x,u_nn_y";
@@ -54,6 +59,18 @@ fn write_csv_row(out: &mut impl Write, record: &CycleRecord<'_>) -> std::io::Res
     )
 }
 
+/// An in-process cycle as the log records it: every torque on time, no clock read.
+pub fn logged_cycle(record: &CycleRecord<'_>) -> LoggedCycle {
+    LoggedCycle {
+        sample: *record.sample,
+        actuation: *record.actuation,
+        command: Some(*record.output),
+        stamps: CycleStamps::default(),
+        deadline_missed: false,
+        late_discarded: 0,
+    }
+}
+
 pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
     let config = args.config.load(&[])?;
     let mut csv = match &args.csv {
@@ -66,18 +83,42 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
         }
         None => None,
     };
+    let mut log = match &args.mcap {
+        Some(path) => Some(
+            McapLogWriter::create(path, &RunMetadata::new(&config))
+                .with_context(|| format!("cannot start MCAP log {}", path.display()))?,
+        ),
+        None => None,
+    };
     let started = Instant::now();
     let outcome = sim::run_with(
         &config,
         |_| true,
-        |record| match csv.as_mut() {
-            Some(out) => write_csv_row(out, record).map_err(|e| e.to_string()),
-            None => Ok(()),
+        |record| {
+            if let Some(out) = csv.as_mut() {
+                write_csv_row(out, record).map_err(|e| e.to_string())?;
+            }
+            if let Some(log) = log.as_mut() {
+                log.write_cycle(&logged_cycle(record))
+                    .map_err(|e| e.to_string())?;
+            }
+            Ok(())
         },
     )?;
     let wall = started.elapsed().as_secs_f64();
     if let Some(mut out) = csv {
         out.flush().context("cannot write the CSV file")?;
+    }
+    if let Some(log) = log {
+        let summary = RunSummary {
+            cycles: outcome.cycles,
+            tracking: outcome.tracking,
+            final_q: outcome.final_state.q.into(),
+            final_dq: outcome.final_state.dq.into(),
+            ..RunSummary::default()
+        };
+        log.finish(&summary, &LatencyHistograms::new())
+            .context("cannot finish the MCAP log")?;
     }
     let simulated = outcome.cycles as f64 * config.run.ts_s;
     let realtime_factor = simulated / wall;

@@ -1,0 +1,163 @@
+//! `anpid report LOG`: tracking, lost records, deadline misses and latency of a logged run.
+
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+
+use anpid::latency::percentile_table;
+use anpid::log::LogContents;
+use anpid::log::report::{LogReport, analyse};
+
+use crate::log_input::read_log_input;
+
+#[derive(Debug, clap::Args)]
+pub struct ReportArgs {
+    /// The MCAP log of the run.
+    #[arg(value_name = "LOG")]
+    pub log: PathBuf,
+    /// Write PNG plots (paper Fig. 2 style, latency) into this directory.
+    #[arg(long, value_name = "DIR")]
+    pub plot: Option<PathBuf>,
+    /// Write the per-cycle series to this CSV file.
+    #[arg(long, value_name = "FILE")]
+    pub csv: Option<PathBuf>,
+    /// Print the report as one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+const CSV_HEADER: &str = "cycle,t,q1,q2,dq1,dq2,x,y,x_d,y_d,e_x,e_y,tau1,tau2,tau_applied1,tau_applied2,torque_source,k0_x,k0_y,u_nn_x,u_nn_y,state_published_ns,torque_received_ns,deadline_missed";
+
+fn write_csv(log: &LogContents, out: &mut impl Write) -> std::io::Result<()> {
+    writeln!(out, "{CSV_HEADER}")?;
+    for cycle in log.cycles() {
+        let (s, a) = (&cycle.sample, &cycle.actuation);
+        write!(
+            out,
+            "{},{},{},{},{},{},",
+            s.cycle, s.t, s.q[0], s.q[1], s.dq[0], s.dq[1]
+        )?;
+        match &cycle.command {
+            Some(o) => write!(
+                out,
+                "{},{},{},{},{},{},",
+                o.x.x, o.x.y, o.x_d.x, o.x_d.y, o.e.x, o.e.y
+            )?,
+            None => write!(out, ",,,,,,")?,
+        }
+        write!(
+            out,
+            "{},{},{},{},{:?},",
+            a.tau[0], a.tau[1], a.applied[0], a.applied[1], a.source
+        )?;
+        match &cycle.command {
+            Some(o) => write!(out, "{},{},{},{},", o.k0.x, o.k0.y, o.u_nn.x, o.u_nn.y)?,
+            None => write!(out, ",,,,")?,
+        }
+        writeln!(
+            out,
+            "{},{},{}",
+            cycle.stamps.state_published_ns, cycle.stamps.torque_received_ns, cycle.deadline_missed
+        )?;
+    }
+    Ok(())
+}
+
+fn print_text(log: &LogContents, report: &LogReport) {
+    println!(
+        "{}: {} with {}, {} cycles expected, {} messages",
+        log.path.display(),
+        report.scenario,
+        report.controller,
+        report.expected_cycles,
+        log.messages
+    );
+    if let Some(build) = log.metadata.get("build") {
+        let field = |key: &str| build.get(key).map_or("?", String::as_str);
+        println!(
+            "written by anpid {} ({}, {})",
+            field("version"),
+            field("git_revision"),
+            field("profile")
+        );
+    }
+    match &report.tracking {
+        Some(m) => {
+            println!(
+                "tracking over samples {}..={} ({} samples):",
+                m.first_sample, m.last_sample, m.samples
+            );
+            println!("  x: MA {:.6e} m  RMS {:.6e} m", m.x.ma, m.x.rms);
+            println!("  y: MA {:.6e} m  RMS {:.6e} m", m.y.ma, m.y.rms);
+        }
+        None => println!("tracking: no logged command inside the metric window"),
+    }
+    println!(
+        "deadline misses: {} (hold {}, zero {}), late torques discarded: {}",
+        report.deadline_misses, report.fallback_hold, report.fallback_zero, report.late_discarded
+    );
+    println!("records per channel:");
+    for channel in &report.channels {
+        print!(
+            "  {:<22} {:>10} present, {:>8} missing, {:>6} duplicated",
+            channel.topic, channel.present, channel.missing, channel.duplicates
+        );
+        if channel.first_gaps.is_empty() {
+            println!();
+        } else {
+            let gaps: Vec<String> = channel
+                .first_gaps
+                .iter()
+                .map(|(a, b)| {
+                    if a == b {
+                        a.to_string()
+                    } else {
+                        format!("{a}-{b}")
+                    }
+                })
+                .collect();
+            println!("  (gaps: {})", gaps.join(", "));
+        }
+    }
+    println!("latency recomputed from the per-cycle stamps (µs):");
+    print!("{}", percentile_table(&report.recomputed_latency));
+    if report.latency_consistent {
+        println!("stored latency histograms agree with the stamps");
+    } else {
+        for check in report.latency.iter().filter(|c| !c.consistent) {
+            println!(
+                "MISMATCH {}: recomputed {:?}, stored {:?}, stored .hgrm count {:?}",
+                check.stage, check.recomputed, check.stored, check.stored_hgrm_count
+            );
+        }
+    }
+}
+
+pub fn run(args: &ReportArgs) -> anyhow::Result<ExitCode> {
+    let log = read_log_input(&args.log)?;
+    let report = analyse(&log).with_context(|| format!("cannot analyse {}", log.path.display()))?;
+    if let Some(path) = &args.csv {
+        let file = File::create(path)
+            .with_context(|| format!("cannot create CSV file {}", path.display()))?;
+        let mut out = BufWriter::new(file);
+        write_csv(&log, &mut out)
+            .and_then(|()| out.flush())
+            .with_context(|| format!("cannot write CSV file {}", path.display()))?;
+    }
+    if let Some(dir) = &args.plot {
+        crate::plot::write_plots(&log, &report, dir)?;
+    }
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print_text(&log, &report);
+    }
+    Ok(if report.latency_consistent {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(anpid::cli::EXIT_FAILURE)
+    })
+}

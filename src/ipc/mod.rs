@@ -1,0 +1,360 @@
+//! iceoryx2 wiring: the messages, the per-run service names, the QoS (fixed here, created by the
+//! plant, opened by everyone else), and the wait strategies.
+
+pub mod messages;
+
+use std::time::Duration;
+
+use iceoryx2::node::Node;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::PortFactory as _;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
+
+use crate::config::WaitStrategy;
+use messages::{CommandMsg, CycleMsg, StateMsg};
+
+/// The iceoryx2 service flavour: single-threaded inter-process ports.
+pub type Ipc = ipc::Service;
+
+/// Everything that names one run's shared-memory objects. Two runs with different ids never
+/// meet: the id is both the iceoryx2 file prefix (the isolation domain) and part of every
+/// service name.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RunNames {
+    pub run_id: String,
+}
+
+/// A run id that is not usable as a file-name prefix.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error(
+    "run id `{0}` must be 1-40 characters of letters, digits, '-' and '_' (it names shared-memory files)"
+)]
+pub struct BadRunIdError(pub String);
+
+impl RunNames {
+    pub fn new(run_id: &str) -> Result<Self, BadRunIdError> {
+        let valid = !run_id.is_empty()
+            && run_id.len() <= 40
+            && run_id
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+        if valid {
+            Ok(Self {
+                run_id: run_id.to_owned(),
+            })
+        } else {
+            Err(BadRunIdError(run_id.to_owned()))
+        }
+    }
+
+    /// A fresh id from the process id and the clock: unique per run and per test.
+    pub fn unique() -> Self {
+        let nanos = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos());
+        Self {
+            run_id: format!("{}-{:x}", std::process::id(), nanos & 0xffff_ffff_ffff),
+        }
+    }
+
+    fn service(&self, leaf: &str) -> String {
+        format!("anpid/{}/{leaf}", self.run_id)
+    }
+
+    pub fn state(&self) -> String {
+        self.service("state")
+    }
+
+    pub fn command(&self) -> String {
+        self.service("command")
+    }
+
+    pub fn cycle(&self) -> String {
+        self.service("cycle")
+    }
+}
+
+/// Why the iceoryx2 side could not be set up. One variant per step, each naming the object.
+#[derive(Debug, thiserror::Error)]
+pub enum IpcSetupError {
+    #[error("iceoryx2 configuration for run `{run_id}`: {reason}")]
+    Config { run_id: String, reason: String },
+    #[error("cannot create iceoryx2 node `{node}`: {reason}")]
+    Node { node: String, reason: String },
+    #[error("cannot create service `{service}`: {reason}")]
+    CreateService { service: String, reason: String },
+    #[error(
+        "cannot open service `{service}` within {timeout_ms} ms (is the plant of run `{run_id}` running?): {reason}"
+    )]
+    OpenService {
+        service: String,
+        run_id: String,
+        timeout_ms: u64,
+        reason: String,
+    },
+    #[error("cannot create a {port} port on `{service}`: {reason}")]
+    Port {
+        service: String,
+        port: &'static str,
+        reason: String,
+    },
+}
+
+/// Creates this process's node in the run's isolation domain. Signal handling stays with the
+/// process (`crate::process::termination_requested`), not with iceoryx2.
+pub fn create_node(names: &RunNames, node_name: &str) -> Result<Node<Ipc>, IpcSetupError> {
+    iceoryx2::prelude::set_log_level(LogLevel::Error);
+    let mut config = iceoryx2::config::Config::default();
+    let prefix = format!("anpid_{}_", names.run_id.replace('-', "_"));
+    config.global.prefix = FileName::new(prefix.as_bytes()).map_err(|e| IpcSetupError::Config {
+        run_id: names.run_id.clone(),
+        reason: format!("prefix `{prefix}`: {e:?}"),
+    })?;
+    let name = NodeName::new(node_name).map_err(|e| IpcSetupError::Node {
+        node: node_name.to_owned(),
+        reason: format!("{e:?}"),
+    })?;
+    NodeBuilder::new()
+        .name(&name)
+        .config(&config)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Ipc>()
+        .map_err(|e| IpcSetupError::Node {
+            node: node_name.to_owned(),
+            reason: format!("{e:?}"),
+        })
+}
+
+/// The QoS of the three channels, in one place.
+#[derive(Debug, Clone, Copy)]
+pub struct Qos {
+    /// Buffer depth a subscriber may ask for (the logger's).
+    pub max_buffer: usize,
+}
+
+/// Depth of the plant's and the controller's subscriber buffers: deep enough that a controller
+/// that falls behind processes every state in order instead of skipping one.
+pub const PEER_BUFFER: usize = 64;
+
+/// The three pub-sub services plus their wake-up events.
+pub struct Services {
+    pub state: PortFactory<Ipc, StateMsg, ()>,
+    pub command: PortFactory<Ipc, CommandMsg, ()>,
+    pub cycle: PortFactory<Ipc, CycleMsg, ()>,
+    pub state_event: iceoryx2::service::port_factory::event::PortFactory<Ipc>,
+    pub command_event: iceoryx2::service::port_factory::event::PortFactory<Ipc>,
+}
+
+fn service_name(name: &str) -> Result<ServiceName, IpcSetupError> {
+    ServiceName::new(name).map_err(|e| IpcSetupError::CreateService {
+        service: name.to_owned(),
+        reason: format!("{e:?}"),
+    })
+}
+
+macro_rules! pubsub_builder {
+    ($node:expr, $name:expr, $ty:ty, $qos:expr, $subscribers:expr) => {
+        $node
+            .service_builder(&service_name(&$name)?)
+            .publish_subscribe::<$ty>()
+            .max_publishers(1)
+            .max_subscribers($subscribers)
+            .max_nodes(8)
+            .history_size(0)
+            .subscriber_max_buffer_size($qos.max_buffer.max(PEER_BUFFER))
+            .subscriber_max_borrowed_samples(4)
+            .enable_safe_overflow(true)
+    };
+}
+
+impl Services {
+    /// Creates every service with the full QoS. Only the plant calls this.
+    pub fn create(node: &Node<Ipc>, names: &RunNames, qos: Qos) -> Result<Self, IpcSetupError> {
+        let fail = |service: String| {
+            move |e: &dyn std::fmt::Debug| IpcSetupError::CreateService {
+                service,
+                reason: format!("{e:?}"),
+            }
+        };
+        let state = pubsub_builder!(node, names.state(), StateMsg, qos, 3)
+            .create()
+            .map_err(|e| fail(names.state())(&e))?;
+        let command = pubsub_builder!(node, names.command(), CommandMsg, qos, 3)
+            .create()
+            .map_err(|e| fail(names.command())(&e))?;
+        let cycle = pubsub_builder!(node, names.cycle(), CycleMsg, qos, 3)
+            .create()
+            .map_err(|e| fail(names.cycle())(&e))?;
+        let state_event = node
+            .service_builder(&service_name(&names.state())?)
+            .event()
+            .max_notifiers(2)
+            .max_listeners(3)
+            .create()
+            .map_err(|e| fail(names.state())(&e))?;
+        let command_event = node
+            .service_builder(&service_name(&names.command())?)
+            .event()
+            .max_notifiers(2)
+            .max_listeners(3)
+            .create()
+            .map_err(|e| fail(names.command())(&e))?;
+        Ok(Self {
+            state,
+            command,
+            cycle,
+            state_event,
+            command_event,
+        })
+    }
+
+    /// Opens the services the plant created, retrying until `timeout`.
+    pub fn open(
+        node: &Node<Ipc>,
+        names: &RunNames,
+        timeout: Duration,
+    ) -> Result<Self, IpcSetupError> {
+        let started = std::time::Instant::now();
+        loop {
+            match Self::try_open(node, names) {
+                Ok(services) => return Ok(services),
+                Err((service, reason)) => {
+                    if started.elapsed() >= timeout {
+                        return Err(IpcSetupError::OpenService {
+                            service,
+                            run_id: names.run_id.clone(),
+                            timeout_ms: timeout.as_millis() as u64,
+                            reason,
+                        });
+                    }
+                    std::thread::sleep(Duration::from_millis(5));
+                }
+            }
+        }
+    }
+
+    fn try_open(node: &Node<Ipc>, names: &RunNames) -> Result<Self, (String, String)> {
+        let err = |service: String| move |e: &dyn std::fmt::Debug| (service, format!("{e:?}"));
+        let name = |n: String| ServiceName::new(&n).map_err(|e| (n.clone(), format!("{e:?}")));
+        let state = node
+            .service_builder(&name(names.state())?)
+            .publish_subscribe::<StateMsg>()
+            .open()
+            .map_err(|e| err(names.state())(&e))?;
+        let command = node
+            .service_builder(&name(names.command())?)
+            .publish_subscribe::<CommandMsg>()
+            .open()
+            .map_err(|e| err(names.command())(&e))?;
+        let cycle = node
+            .service_builder(&name(names.cycle())?)
+            .publish_subscribe::<CycleMsg>()
+            .open()
+            .map_err(|e| err(names.cycle())(&e))?;
+        let state_event = node
+            .service_builder(&name(names.state())?)
+            .event()
+            .open()
+            .map_err(|e| err(names.state())(&e))?;
+        let command_event = node
+            .service_builder(&name(names.command())?)
+            .event()
+            .open()
+            .map_err(|e| err(names.command())(&e))?;
+        Ok(Self {
+            state,
+            command,
+            cycle,
+            state_event,
+            command_event,
+        })
+    }
+}
+
+fn port_error(
+    service: &str,
+    port: &'static str,
+) -> impl FnOnce(&dyn std::fmt::Debug) -> IpcSetupError {
+    let service = service.to_owned();
+    move |e| IpcSetupError::Port {
+        service,
+        port,
+        reason: format!("{e:?}"),
+    }
+}
+
+pub fn publisher<T: std::fmt::Debug + ZeroCopySend>(
+    factory: &PortFactory<Ipc, T, ()>,
+) -> Result<Publisher<Ipc, T, ()>, IpcSetupError> {
+    factory
+        .publisher_builder()
+        .max_loaned_samples(2)
+        .create()
+        .map_err(|e| port_error(&factory.name().to_string(), "publisher")(&e))
+}
+
+pub fn subscriber<T: std::fmt::Debug + ZeroCopySend>(
+    factory: &PortFactory<Ipc, T, ()>,
+    buffer: usize,
+) -> Result<Subscriber<Ipc, T, ()>, IpcSetupError> {
+    factory
+        .subscriber_builder()
+        .buffer_size(buffer)
+        .create()
+        .map_err(|e| port_error(&factory.name().to_string(), "subscriber")(&e))
+}
+
+pub fn notifier(
+    factory: &iceoryx2::service::port_factory::event::PortFactory<Ipc>,
+) -> Result<Notifier<Ipc>, IpcSetupError> {
+    factory
+        .notifier_builder()
+        .create()
+        .map_err(|e| port_error(&factory.name().to_string(), "notifier")(&e))
+}
+
+pub fn listener(
+    factory: &iceoryx2::service::port_factory::event::PortFactory<Ipc>,
+) -> Result<Listener<Ipc>, IpcSetupError> {
+    factory
+        .listener_builder()
+        .create()
+        .map_err(|e| port_error(&factory.name().to_string(), "listener")(&e))
+}
+
+/// Waits for the next sample on `subscriber` until `deadline_ns` (CLOCK_MONOTONIC), with the
+/// configured strategy. Returns the sample's value, or None at the deadline.
+///
+/// Real-time path: no allocation; syscalls are the clock, `sched_yield` and the event wait.
+pub fn receive_until<T: std::fmt::Debug + ZeroCopySend + Copy>(
+    subscriber: &Subscriber<Ipc, T, ()>,
+    listener: &Listener<Ipc>,
+    strategy: WaitStrategy,
+    deadline_ns: u64,
+) -> Result<Option<T>, iceoryx2::port::ReceiveError> {
+    loop {
+        if let Some(sample) = subscriber.receive()? {
+            return Ok(Some(*sample));
+        }
+        let now = crate::rt::now_ns();
+        if now >= deadline_ns {
+            return Ok(None);
+        }
+        match strategy {
+            WaitStrategy::Spin => std::hint::spin_loop(),
+            WaitStrategy::Yield => {
+                // SAFETY: sched_yield has no preconditions.
+                unsafe { libc::sched_yield() };
+            }
+            WaitStrategy::Event => {
+                let remaining = Duration::from_nanos(deadline_ns - now);
+                // A failed wait is retried by the loop; the deadline still bounds it.
+                let _ = listener.timed_wait(|_| {}, remaining);
+            }
+        }
+    }
+}

@@ -1,0 +1,230 @@
+//! The MCAP run log: one file per run, readable by Foxglove, the stock Python `mcap` +
+//! `mcap-protobuf-support` readers, and this crate's offline tools (`anpid replay`, `report`,
+//! `recover`).
+//!
+//! # Layout
+//!
+//! | topic | schema | rate |
+//! |---|---|---|
+//! | `/plant/state` | `anpid.PlantState` | every cycle |
+//! | `/controller/command` | `anpid.ControllerCommand` | every cycle whose command reached the logger |
+//! | `/cycle/timing` | `anpid.CycleTiming` | every cycle |
+//! | `/latency/summary` | `anpid.LatencySummary` | every `log.summary_interval_s` (IPC runs) |
+//! | `/arm/scene` | `foxglove.SceneUpdate` | `log.scene_rate_hz`, decimated by cycle |
+//!
+//! Every schema is protobuf, described by one self-contained FileDescriptorSet compiled from
+//! `proto/` at build time ([`FILE_DESCRIPTOR_SET`]); every per-cycle message carries the 64-bit
+//! cycle number k. Metadata records: `config` (the resolved TOML), `build`, `machine`, `rt`,
+//! and at the end `summary`. Attachments written by [`McapLogWriter::finish`]:
+//! `latency/<stage>.hlog` (HdrHistogram interval log) and `latency/<stage>.hgrm` (percentile
+//! table) per stage.
+//!
+//! # Timestamps
+//!
+//! * `log_time` = the simulated time of the cycle, t_k = k · period in ns since the run start,
+//!   so Foxglove plays the log at simulated speed and a paced and an unpaced run of the same
+//!   configuration share one time axis.
+//! * `publish_time` = the `CLOCK_MONOTONIC` stamp when the sample was published (the state's
+//!   publish stamp for the plant and timing channels, the torque's for the command channel); 0
+//!   for in-process runs (`anpid sim`), which read no clock.
+//!
+//! # Durability
+//!
+//! The writer closes a chunk (and flushes the file) whenever the log time has advanced by
+//! `log.flush_interval_ms` since the last flush, and once right after the schemas, channels
+//! and metadata: a killed logger loses about one interval, and [`recover`] rebuilds a valid file
+//! from what survived.
+
+mod reader;
+mod recover;
+pub mod replay;
+pub mod report;
+mod scan;
+mod scene;
+mod writer;
+
+use std::collections::BTreeMap;
+
+use crate::control::ControllerOutput;
+use crate::cycle::{Actuation, PlantSample};
+use crate::latency::CycleStamps;
+use crate::metrics::TrackingMetrics;
+
+pub use reader::{
+    LogContents, LogReadError, LoggedAttachment, LoggedCommand, LoggedState, LoggedTiming, read_log,
+};
+pub use recover::{RecoverError, RecoverReport, recover};
+pub use writer::{FinishedLog, LogCreateError, LogFinishError, LogWriteError, McapLogWriter};
+
+/// The generated protobuf types of `proto/` (prost).
+#[allow(clippy::all, missing_docs)]
+pub mod proto {
+    pub mod anpid {
+        include!(concat!(env!("OUT_DIR"), "/anpid.rs"));
+    }
+    pub mod foxglove {
+        include!(concat!(env!("OUT_DIR"), "/foxglove.rs"));
+    }
+}
+
+/// The FileDescriptorSet of every schema in the log (imports included), as stored in MCAP
+/// schema records with encoding `protobuf`.
+pub const FILE_DESCRIPTOR_SET: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/anpid.fds.bin"));
+
+/// Topic names.
+pub mod topic {
+    pub const PLANT_STATE: &str = "/plant/state";
+    pub const CONTROLLER_COMMAND: &str = "/controller/command";
+    pub const CYCLE_TIMING: &str = "/cycle/timing";
+    pub const LATENCY_SUMMARY: &str = "/latency/summary";
+    pub const ARM_SCENE: &str = "/arm/scene";
+}
+
+/// Metadata record names.
+pub mod metadata {
+    pub const CONFIG: &str = "config";
+    pub const BUILD: &str = "build";
+    pub const MACHINE: &str = "machine";
+    pub const RT: &str = "rt";
+    pub const SUMMARY: &str = "summary";
+    /// The key of the resolved TOML in the `config` record.
+    pub const CONFIG_TOML_KEY: &str = "toml";
+}
+
+/// Everything logged about one cycle k: produced alike by the in-process runner and the logger
+/// process.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LoggedCycle {
+    pub sample: PlantSample,
+    pub actuation: Actuation,
+    /// The controller's output for this sample; None when it never reached the logger.
+    pub command: Option<ControllerOutput>,
+    /// All zero for in-process runs.
+    pub stamps: CycleStamps,
+    pub deadline_missed: bool,
+    /// Late torques discarded by the plant so far.
+    pub late_discarded: u32,
+}
+
+/// What the log records about the run before it starts.
+#[derive(Debug, Clone)]
+pub struct RunMetadata {
+    /// The resolved configuration; its TOML goes into the `config` record and its period,
+    /// arm and log settings drive the writer.
+    pub config: crate::config::Config,
+    /// Free-form machine description (`machine` record); see [`machine_description`].
+    pub machine: BTreeMap<String, String>,
+    /// Per-process real-time outcome, free-form (`rt` record), e.g. `plant.sched_fifo = "ok 80"`.
+    pub rt: BTreeMap<String, String>,
+    /// Wall-clock start of the run in seconds since the Unix epoch (the interval logs' base
+    /// time).
+    pub start_unix_s: f64,
+}
+
+impl RunMetadata {
+    /// Metadata for `config` started now, with this machine's description and no RT outcome.
+    pub fn new(config: &crate::config::Config) -> Self {
+        let start_unix_s = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0.0, |elapsed| elapsed.as_secs_f64());
+        Self {
+            config: config.clone(),
+            machine: machine_description(),
+            rt: BTreeMap::new(),
+            start_unix_s,
+        }
+    }
+}
+
+/// The `build` record: crate version, git revision (from build.rs) and cargo profile.
+pub fn build_description() -> BTreeMap<String, String> {
+    BTreeMap::from([
+        ("version".to_owned(), env!("CARGO_PKG_VERSION").to_owned()),
+        (
+            "git_revision".to_owned(),
+            env!("ANPID_GIT_REVISION").to_owned(),
+        ),
+        ("profile".to_owned(), env!("ANPID_BUILD_PROFILE").to_owned()),
+    ])
+}
+
+/// Host name, kernel, architecture, CPU model and count, as far as they can be read.
+pub fn machine_description() -> BTreeMap<String, String> {
+    let mut machine = BTreeMap::new();
+    machine.insert("arch".to_owned(), std::env::consts::ARCH.to_owned());
+    machine.insert("os".to_owned(), std::env::consts::OS.to_owned());
+    if let Ok(cpus) = std::thread::available_parallelism() {
+        machine.insert("cpus".to_owned(), cpus.to_string());
+    }
+    let read_trimmed = |path: &str| {
+        std::fs::read_to_string(path)
+            .ok()
+            .map(|text| text.trim().to_owned())
+    };
+    if let Some(hostname) = read_trimmed("/proc/sys/kernel/hostname") {
+        machine.insert("hostname".to_owned(), hostname);
+    }
+    if let Some(kernel) = read_trimmed("/proc/sys/kernel/osrelease") {
+        machine.insert("kernel".to_owned(), kernel);
+    }
+    if let Some(model) = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|info| {
+            info.lines()
+                .find(|line| line.starts_with("model name"))
+                .and_then(|line| line.split_once(':'))
+                .map(|(_, model)| model.trim().to_owned())
+        })
+    {
+        machine.insert("cpu_model".to_owned(), model);
+    }
+    machine
+}
+
+/// What the log records about the run at its end (`summary` metadata record). Numbers are
+/// stored with Rust's shortest round-trip formatting, so they read back bit for bit.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct RunSummary {
+    pub cycles: u64,
+    /// Cycles whose torque missed its deadline (a fallback ran).
+    pub deadline_misses: u64,
+    /// Late torques that the plant discarded.
+    pub late_discarded: u64,
+    /// Cycles whose command never reached the logger.
+    pub lost_commands: u64,
+    pub tracking: Option<TrackingMetrics>,
+    /// Plant state after the last cycle's integration.
+    pub final_q: [f64; 2],
+    pub final_dq: [f64; 2],
+    /// Anything else the runner wants on record.
+    pub extra: BTreeMap<String, String>,
+}
+
+impl RunSummary {
+    /// The `summary` record's key-value pairs.
+    pub fn to_metadata(&self) -> BTreeMap<String, String> {
+        let mut map = self.extra.clone();
+        map.insert("cycles".into(), self.cycles.to_string());
+        map.insert("deadline_misses".into(), self.deadline_misses.to_string());
+        map.insert("late_discarded".into(), self.late_discarded.to_string());
+        map.insert("lost_commands".into(), self.lost_commands.to_string());
+        map.insert("final_q".into(), format!("{:?}", self.final_q));
+        map.insert("final_dq".into(), format!("{:?}", self.final_dq));
+        if let Some(tracking) = &self.tracking {
+            map.insert("ma_x".into(), format!("{:?}", tracking.x.ma));
+            map.insert("ma_y".into(), format!("{:?}", tracking.y.ma));
+            map.insert("rms_x".into(), format!("{:?}", tracking.x.rms));
+            map.insert("rms_y".into(), format!("{:?}", tracking.y.rms));
+            map.insert(
+                "window_first_sample".into(),
+                tracking.first_sample.to_string(),
+            );
+            map.insert(
+                "window_last_sample".into(),
+                tracking.last_sample.to_string(),
+            );
+            map.insert("window_samples".into(), tracking.samples.to_string());
+        }
+        map
+    }
+}

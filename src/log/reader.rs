@@ -1,0 +1,496 @@
+//! [`read_log`]: the whole log in memory, CRC-checked, per-cycle channels in cycle order.
+
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::path::{Path, PathBuf};
+
+use mcap::records::Record;
+use nalgebra::Vector2;
+use prost::Message as _;
+
+use super::proto::anpid as pb;
+use super::scan::{self, FileShape, ScanError};
+use super::{LoggedCycle, metadata, topic};
+use crate::config::{Config, ConfigError};
+use crate::control::ControllerOutput;
+use crate::control::gain_law::PidGains;
+use crate::cycle::{Actuation, PlantSample, TorqueSource};
+use crate::latency::CycleStamps;
+
+/// Why a log could not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum LogReadError {
+    #[error("cannot read {path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path} is empty, not an MCAP log")]
+    Empty { path: PathBuf },
+    #[error("{path} is not an MCAP file (no MCAP magic at its start)")]
+    NotMcap { path: PathBuf },
+    #[error(
+        "{path} is truncated: it has no footer, so the writer never finished (killed?); \
+         `anpid recover {path} OUT.mcap` salvages the complete chunks"
+    )]
+    Truncated { path: PathBuf },
+    #[error("{path} is corrupt: {detail}")]
+    Corrupt { path: PathBuf, detail: String },
+    #[error("{path} has no channel {topic}: not an anpid log?")]
+    MissingChannel { path: PathBuf, topic: &'static str },
+    #[error("{path} has no `{name}` metadata record: not an anpid log?")]
+    MissingMetadata { path: PathBuf, name: &'static str },
+    #[error("{path}: cannot decode message {index} on {topic}: {detail}")]
+    Decode {
+        path: PathBuf,
+        topic: &'static str,
+        index: u64,
+        detail: String,
+    },
+    #[error("{path}: the logged configuration is not valid: {source}")]
+    BadConfig {
+        path: PathBuf,
+        #[source]
+        source: ConfigError,
+    },
+}
+
+/// One `/plant/state` message.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LoggedState {
+    pub sample: PlantSample,
+    pub actuation: Actuation,
+    pub publish_time_ns: u64,
+}
+
+/// One `/controller/command` message.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LoggedCommand {
+    pub cycle: u64,
+    pub output: ControllerOutput,
+    /// Whether the plant applied it.
+    pub used: bool,
+}
+
+/// One `/cycle/timing` message.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LoggedTiming {
+    pub cycle: u64,
+    pub stamps: CycleStamps,
+    pub deadline_missed: bool,
+    pub late_discarded: u32,
+}
+
+/// One attachment.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LoggedAttachment {
+    pub name: String,
+    pub media_type: String,
+    pub log_time: u64,
+    pub data: Vec<u8>,
+}
+
+/// Everything in a log. Per-cycle vectors are sorted by cycle (a stable sort: duplicates keep
+/// file order).
+#[derive(Debug, Clone)]
+pub struct LogContents {
+    pub path: PathBuf,
+    /// The resolved configuration as logged, and parsed.
+    pub config_toml: String,
+    pub config: Config,
+    /// Every metadata record by name (`config`, `build`, `machine`, `rt`, `summary`).
+    pub metadata: BTreeMap<String, BTreeMap<String, String>>,
+    pub states: Vec<LoggedState>,
+    pub commands: Vec<LoggedCommand>,
+    pub timing: Vec<LoggedTiming>,
+    pub latency_summaries: Vec<pb::LatencySummary>,
+    pub scene_messages: u64,
+    pub attachments: Vec<LoggedAttachment>,
+    /// Messages on every channel.
+    pub messages: u64,
+}
+
+impl LogContents {
+    /// The `summary` record, absent when the run did not finish normally.
+    pub fn summary(&self) -> Option<&BTreeMap<String, String>> {
+        self.metadata.get(metadata::SUMMARY)
+    }
+
+    pub fn attachment(&self, name: &str) -> Option<&LoggedAttachment> {
+        self.attachments.iter().find(|a| a.name == name)
+    }
+
+    /// The cycles that have a plant state, joined with their command (None: not logged) and
+    /// timing (zero stamps when not logged), in cycle order.
+    pub fn cycles(&self) -> Vec<LoggedCycle> {
+        let mut commands = self.commands.iter().peekable();
+        let mut timing = self.timing.iter().peekable();
+        self.states
+            .iter()
+            .map(|state| {
+                let k = state.sample.cycle;
+                while commands.next_if(|c| c.cycle < k).is_some() {}
+                while timing.next_if(|t| t.cycle < k).is_some() {}
+                let command = commands.next_if(|c| c.cycle == k).map(|c| c.output);
+                let stamps = timing.next_if(|t| t.cycle == k).copied();
+                LoggedCycle {
+                    sample: state.sample,
+                    actuation: state.actuation,
+                    command,
+                    stamps: stamps.map_or_else(CycleStamps::default, |t| t.stamps),
+                    deadline_missed: stamps.is_some_and(|t| t.deadline_missed),
+                    late_discarded: stamps.map_or(0, |t| t.late_discarded),
+                }
+            })
+            .collect()
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Topic {
+    PlantState,
+    ControllerCommand,
+    CycleTiming,
+    LatencySummary,
+    ArmScene,
+    Other,
+}
+
+impl Topic {
+    fn of(name: &str) -> Self {
+        match name {
+            topic::PLANT_STATE => Self::PlantState,
+            topic::CONTROLLER_COMMAND => Self::ControllerCommand,
+            topic::CYCLE_TIMING => Self::CycleTiming,
+            topic::LATENCY_SUMMARY => Self::LatencySummary,
+            topic::ARM_SCENE => Self::ArmScene,
+            _ => Self::Other,
+        }
+    }
+
+    fn name(self) -> &'static str {
+        match self {
+            Self::PlantState => topic::PLANT_STATE,
+            Self::ControllerCommand => topic::CONTROLLER_COMMAND,
+            Self::CycleTiming => topic::CYCLE_TIMING,
+            Self::LatencySummary => topic::LATENCY_SUMMARY,
+            Self::ArmScene => topic::ARM_SCENE,
+            Self::Other => "(other)",
+        }
+    }
+}
+
+/// A message that decoded as protobuf but does not have the shape anpid writes.
+struct ShapeError(String);
+
+fn pair(field: &'static str, values: &[f64]) -> Result<[f64; 2], ShapeError> {
+    <[f64; 2]>::try_from(values).map_err(|_| {
+        ShapeError(format!(
+            "field {field} has {} values, expected 2",
+            values.len()
+        ))
+    })
+}
+
+fn vector(field: &'static str, values: &[f64]) -> Result<Vector2<f64>, ShapeError> {
+    pair(field, values).map(Vector2::from)
+}
+
+fn state_from_proto(m: &pb::PlantState, publish_time_ns: u64) -> Result<LoggedState, ShapeError> {
+    let source = match pb::TorqueSource::try_from(m.torque_source) {
+        Ok(pb::TorqueSource::Controller) => TorqueSource::Controller,
+        Ok(pb::TorqueSource::Hold) => TorqueSource::Hold,
+        Ok(pb::TorqueSource::Zero) => TorqueSource::Zero,
+        Err(_) => {
+            return Err(ShapeError(format!(
+                "unknown torque source {}",
+                m.torque_source
+            )));
+        }
+    };
+    Ok(LoggedState {
+        sample: PlantSample {
+            cycle: m.cycle,
+            t: m.t,
+            q: pair("q", &m.q)?,
+            dq: pair("dq", &m.dq)?,
+        },
+        actuation: Actuation {
+            cycle: m.cycle,
+            source,
+            tau: pair("tau", &m.tau)?,
+            noise: pair("noise", &m.noise)?,
+            applied: pair("applied_torque", &m.applied_torque)?,
+        },
+        publish_time_ns,
+    })
+}
+
+fn command_from_proto(m: &pb::ControllerCommand) -> Result<LoggedCommand, ShapeError> {
+    let kp = pair("kp", &m.kp)?;
+    let kd = pair("kd", &m.kd)?;
+    let ki = pair("ki", &m.ki)?;
+    Ok(LoggedCommand {
+        cycle: m.cycle,
+        output: ControllerOutput {
+            t: m.t,
+            tau: vector("tau", &m.tau)?,
+            x: vector("x", &m.x)?,
+            dx: vector("dx", &m.dx)?,
+            x_d: vector("x_d", &m.x_d)?,
+            dx_d: vector("dx_d", &m.dx_d)?,
+            e: vector("e", &m.e)?,
+            de: vector("de", &m.de)?,
+            ev: vector("ev", &m.ev)?,
+            k0: vector("k0", &m.k0)?,
+            gains: std::array::from_fn(|i| PidGains {
+                kp: kp[i],
+                kd: kd[i],
+                ki: ki[i],
+            }),
+            u_pid: vector("u_pid", &m.u_pid)?,
+            u_nn: vector("u_nn", &m.u_nn)?,
+        },
+        used: m.used,
+    })
+}
+
+fn timing_from_proto(m: &pb::CycleTiming) -> LoggedTiming {
+    LoggedTiming {
+        cycle: m.cycle,
+        stamps: CycleStamps {
+            scheduled_ns: m.scheduled_ns,
+            wake_ns: m.wake_ns,
+            state_published_ns: m.state_published_ns,
+            state_received_ns: m.state_received_ns,
+            torque_published_ns: m.torque_published_ns,
+            torque_received_ns: m.torque_received_ns,
+        },
+        deadline_missed: m.deadline_missed,
+        late_discarded: m.late_discarded,
+    }
+}
+
+/// Decoded messages, reused: prost's `clear` keeps the vectors' capacity, so decoding a
+/// message allocates nothing after the first.
+#[derive(Default)]
+struct Decoders {
+    state: pb::PlantState,
+    command: pb::ControllerCommand,
+    timing: pb::CycleTiming,
+}
+
+struct Collected {
+    channels: HashMap<u16, Topic>,
+    topics_seen: Vec<Topic>,
+    metadata: BTreeMap<String, BTreeMap<String, String>>,
+    states: Vec<LoggedState>,
+    commands: Vec<LoggedCommand>,
+    timing: Vec<LoggedTiming>,
+    latency_summaries: Vec<pb::LatencySummary>,
+    scene_messages: u64,
+    attachments: Vec<LoggedAttachment>,
+    messages: u64,
+    claimed_messages: Option<u64>,
+}
+
+struct DecodeFailure {
+    topic: Topic,
+    index: u64,
+    detail: String,
+}
+
+impl Collected {
+    fn visit(&mut self, record: Record<'_>, decoders: &mut Decoders) -> Result<(), DecodeFailure> {
+        match record {
+            Record::Channel(channel) => {
+                let topic = Topic::of(&channel.topic);
+                self.channels.insert(channel.id, topic);
+                if !self.topics_seen.contains(&topic) {
+                    self.topics_seen.push(topic);
+                }
+            }
+            Record::Message { header, data } => {
+                let topic = self
+                    .channels
+                    .get(&header.channel_id)
+                    .copied()
+                    .unwrap_or(Topic::Other);
+                let index = self.messages;
+                self.messages += 1;
+                let fail = |detail: String| DecodeFailure {
+                    topic,
+                    index,
+                    detail,
+                };
+                match topic {
+                    Topic::PlantState => {
+                        decoders.state.clear();
+                        decoders
+                            .state
+                            .merge(&data[..])
+                            .map_err(|e| fail(e.to_string()))?;
+                        let state = state_from_proto(&decoders.state, header.publish_time)
+                            .map_err(|ShapeError(detail)| fail(detail))?;
+                        self.states.push(state);
+                    }
+                    Topic::ControllerCommand => {
+                        decoders.command.clear();
+                        decoders
+                            .command
+                            .merge(&data[..])
+                            .map_err(|e| fail(e.to_string()))?;
+                        let command = command_from_proto(&decoders.command)
+                            .map_err(|ShapeError(detail)| fail(detail))?;
+                        self.commands.push(command);
+                    }
+                    Topic::CycleTiming => {
+                        decoders.timing.clear();
+                        decoders
+                            .timing
+                            .merge(&data[..])
+                            .map_err(|e| fail(e.to_string()))?;
+                        self.timing.push(timing_from_proto(&decoders.timing));
+                    }
+                    Topic::LatencySummary => {
+                        let summary = pb::LatencySummary::decode(&data[..])
+                            .map_err(|e| fail(e.to_string()))?;
+                        self.latency_summaries.push(summary);
+                    }
+                    Topic::ArmScene => self.scene_messages += 1,
+                    Topic::Other => {}
+                }
+            }
+            Record::Metadata(record) => {
+                self.metadata.insert(record.name, record.metadata);
+            }
+            Record::Attachment { header, data, .. } => {
+                self.attachments.push(LoggedAttachment {
+                    name: header.name,
+                    media_type: header.media_type,
+                    log_time: header.log_time,
+                    data: data.into_owned(),
+                });
+            }
+            Record::Statistics(statistics) => {
+                self.claimed_messages = Some(statistics.message_count);
+            }
+            _ => {}
+        }
+        Ok(())
+    }
+}
+
+/// Reads a complete anpid log, validating every CRC. A file without a footer is reported as
+/// [`LogReadError::Truncated`]: run [`super::recover`] on it first.
+pub fn read_log(path: &Path) -> Result<LogContents, LogReadError> {
+    let io_error = |source| LogReadError::Io {
+        path: path.to_owned(),
+        source,
+    };
+    let mut file = File::open(path).map_err(io_error)?;
+    match scan::shape(&mut file).map_err(io_error)? {
+        FileShape::Empty => {
+            return Err(LogReadError::Empty {
+                path: path.to_owned(),
+            });
+        }
+        FileShape::NotMcap => {
+            return Err(LogReadError::NotMcap {
+                path: path.to_owned(),
+            });
+        }
+        FileShape::Unfinished => {
+            return Err(LogReadError::Truncated {
+                path: path.to_owned(),
+            });
+        }
+        FileShape::Complete => {}
+    }
+    let mut collected = Collected {
+        channels: HashMap::new(),
+        topics_seen: Vec::new(),
+        metadata: BTreeMap::new(),
+        states: Vec::new(),
+        commands: Vec::new(),
+        timing: Vec::new(),
+        latency_summaries: Vec::new(),
+        scene_messages: 0,
+        attachments: Vec::new(),
+        messages: 0,
+        claimed_messages: None,
+    };
+    let mut decoders = Decoders::default();
+    scan::for_each_record(file, scan::options(false), |record| {
+        collected.visit(record, &mut decoders)
+    })
+    .map_err(|error| match error {
+        ScanError::Io(source) => io_error(source),
+        ScanError::Mcap(error) => LogReadError::Corrupt {
+            path: path.to_owned(),
+            detail: error.to_string(),
+        },
+        ScanError::Visit(failure) => LogReadError::Decode {
+            path: path.to_owned(),
+            topic: failure.topic.name(),
+            index: failure.index,
+            detail: failure.detail,
+        },
+    })?;
+
+    if let Some(claimed) = collected.claimed_messages
+        && claimed != collected.messages
+    {
+        return Err(LogReadError::Corrupt {
+            path: path.to_owned(),
+            detail: format!(
+                "the statistics record counts {claimed} messages, the file holds {}",
+                collected.messages
+            ),
+        });
+    }
+    for (required, topic) in [
+        (Topic::PlantState, topic::PLANT_STATE),
+        (Topic::ControllerCommand, topic::CONTROLLER_COMMAND),
+        (Topic::CycleTiming, topic::CYCLE_TIMING),
+    ] {
+        if !collected.topics_seen.contains(&required) {
+            return Err(LogReadError::MissingChannel {
+                path: path.to_owned(),
+                topic,
+            });
+        }
+    }
+    let config_toml = collected
+        .metadata
+        .get(metadata::CONFIG)
+        .and_then(|record| record.get(metadata::CONFIG_TOML_KEY))
+        .cloned()
+        .ok_or_else(|| LogReadError::MissingMetadata {
+            path: path.to_owned(),
+            name: metadata::CONFIG,
+        })?;
+    let origin = format!("{} (config metadata)", path.display());
+    let config = Config::from_text(&origin, &config_toml, &[]).map_err(|source| {
+        LogReadError::BadConfig {
+            path: path.to_owned(),
+            source,
+        }
+    })?;
+    collected.states.sort_by_key(|s| s.sample.cycle);
+    collected.commands.sort_by_key(|c| c.cycle);
+    collected.timing.sort_by_key(|t| t.cycle);
+    Ok(LogContents {
+        path: path.to_owned(),
+        config_toml,
+        config,
+        metadata: collected.metadata,
+        states: collected.states,
+        commands: collected.commands,
+        timing: collected.timing,
+        latency_summaries: collected.latency_summaries,
+        scene_messages: collected.scene_messages,
+        attachments: collected.attachments,
+        messages: collected.messages,
+    })
+}

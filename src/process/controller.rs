@@ -1,0 +1,166 @@
+//! The controller process: waits for state_k, runs [`ControllerSide::step`], publishes τ_k.
+//! It processes every state in order, late or not, so that its adaptive state follows exactly
+//! the sequence of states it was given — which is what makes a replay bit-exact.
+
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::Config;
+use crate::cycle::ControllerSide;
+use crate::ipc::messages::{CommandMsg, kind};
+use crate::ipc::{self, IpcSetupError, RunNames, Services};
+use crate::process::{ProcessInfo, termination_requested};
+use crate::rt::{self, RtSetupError};
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ControllerSummary {
+    pub process: ProcessInfo,
+    pub cycles_processed: u64,
+    /// States that never reached the controller (cycle gaps): each one breaks replay there.
+    pub states_skipped: u64,
+    pub interrupted: bool,
+    pub error: Option<String>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ControllerError {
+    #[error("real-time setup: {0}")]
+    Rt(#[from] RtSetupError),
+    #[error(transparent)]
+    Ipc(#[from] IpcSetupError),
+    #[error(
+        "the plant sent no state for {waited_ms} ms after cycle {last_cycle:?} (the plant is gone)"
+    )]
+    PlantSilent {
+        last_cycle: Option<u64>,
+        waited_ms: u64,
+    },
+    #[error("the plant aborted the run at cycle {cycle}")]
+    PlantAborted { cycle: u64 },
+    #[error("state of cycle {cycle} is not finite (q or dq is NaN or infinite)")]
+    NonFiniteState { cycle: u64 },
+    #[error("iceoryx2 {operation} failed at cycle {cycle}: {reason}")]
+    Transfer {
+        operation: &'static str,
+        cycle: u64,
+        reason: String,
+    },
+}
+
+pub struct ControllerRun {
+    pub summary: ControllerSummary,
+    pub error: Option<ControllerError>,
+}
+
+pub fn run(config: &Config, names: &RunNames) -> ControllerRun {
+    let mut processed = 0u64;
+    let mut skipped = 0u64;
+    let (info, result) = match rt::apply_rt_settings(&config.rt.controller) {
+        Ok(report) => {
+            let info = ProcessInfo::new(&report);
+            (info, run_loop(config, names, &mut processed, &mut skipped))
+        }
+        Err(error) => (
+            ProcessInfo {
+                pid: std::process::id(),
+                cpu: rt::current_cpu(),
+                sched: rt::current_sched(),
+                mlockall: false,
+                rt_steps: Vec::new(),
+                rt_warnings: Vec::new(),
+            },
+            Err(error.into()),
+        ),
+    };
+    ControllerRun {
+        summary: ControllerSummary {
+            process: info,
+            cycles_processed: processed,
+            states_skipped: skipped,
+            interrupted: termination_requested(),
+            error: result.as_ref().err().map(|e| e.to_string()),
+        },
+        error: result.err(),
+    }
+}
+
+fn run_loop(
+    config: &Config,
+    names: &RunNames,
+    processed: &mut u64,
+    skipped: &mut u64,
+) -> Result<(), ControllerError> {
+    let node = ipc::create_node(names, "controller")?;
+    let services = Services::open(
+        &node,
+        names,
+        Duration::from_millis(config.loop_.connect_timeout_ms),
+    )?;
+    let state_subscriber = ipc::subscriber(&services.state, ipc::PEER_BUFFER)?;
+    let state_listener = ipc::listener(&services.state_event)?;
+    let command_publisher = ipc::publisher(&services.command)?;
+    let command_notifier = ipc::notifier(&services.command_event)?;
+    let mut controller = ControllerSide::new(config);
+    let strategy = config.loop_.controller_wait;
+    // The first state may take the whole start-up; later ones come every period.
+    let first_wait = config.loop_.connect_timeout_ms * 1_000_000;
+    let later_wait = config.loop_.watchdog_ms.max(100) * 1_000_000;
+    let mut expected = 0u64;
+    let mut last_cycle = None;
+
+    // RT path begins: from the first state to the end marker.
+    loop {
+        if termination_requested() {
+            return Ok(());
+        }
+        let wait = if last_cycle.is_none() {
+            first_wait
+        } else {
+            later_wait
+        };
+        let deadline = rt::now_ns() + wait;
+        let received = ipc::receive_until(&state_subscriber, &state_listener, strategy, deadline)
+            .map_err(|e| ControllerError::Transfer {
+            operation: "receive(state)",
+            cycle: expected,
+            reason: format!("{e:?}"),
+        })?;
+        let Some(state) = received else {
+            return Err(ControllerError::PlantSilent {
+                last_cycle,
+                waited_ms: wait / 1_000_000,
+            });
+        };
+        let state_received_ns = rt::now_ns();
+        match state.kind {
+            kind::END => return Ok(()),
+            kind::ABORT => return Err(ControllerError::PlantAborted { cycle: state.cycle }),
+            _ => {}
+        }
+        let sample = state.sample();
+        if !sample.is_finite() {
+            return Err(ControllerError::NonFiniteState { cycle: state.cycle });
+        }
+        if state.cycle > expected {
+            *skipped += state.cycle - expected;
+        }
+        expected = state.cycle + 1;
+        last_cycle = Some(state.cycle);
+        let output = controller.step(&sample);
+        let mut command = CommandMsg::from_output(state.cycle, &output);
+        command.state_published_ns = state.published_ns;
+        command.state_received_ns = state_received_ns;
+        command.published_ns = rt::now_ns();
+        command_publisher
+            .send_copy(command)
+            .map_err(|e| ControllerError::Transfer {
+                operation: "send(command)",
+                cycle: state.cycle,
+                reason: format!("{e:?}"),
+            })?;
+        let _ = command_notifier.notify();
+        *processed += 1;
+    }
+    // RT path ends.
+}

@@ -1,0 +1,234 @@
+//! The log subcommands through the real `anpid` binary: sim → replay/resim, recovery of a
+//! truncated file, and clear errors (never a panic) on unusable input.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+const ANPID: &str = env!("CARGO_BIN_EXE_anpid");
+
+fn anpid(args: &[&str]) -> Output {
+    Command::new(ANPID)
+        .args(args)
+        .output()
+        .expect("the anpid binary runs")
+}
+
+fn text(bytes: &[u8]) -> String {
+    String::from_utf8_lossy(bytes).into_owned()
+}
+
+fn sim_log(path: &Path) {
+    let out = anpid(&[
+        "sim",
+        "--set",
+        "run.duration_s=2",
+        "--mcap",
+        path.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "sim failed: {}", text(&out.stderr));
+}
+
+#[test]
+fn a_sim_log_replays_and_resimulates_bit_exact() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("sim.mcap");
+    sim_log(&path);
+    let log = path.to_str().unwrap();
+
+    let replay = anpid(&["replay", log, "--json"]);
+    assert!(
+        replay.status.success(),
+        "{}{}",
+        text(&replay.stdout),
+        text(&replay.stderr)
+    );
+    let result: serde_json::Value = serde_json::from_slice(&replay.stdout).unwrap();
+    assert_eq!(result["exact"], true);
+    assert_eq!(result["compared"], 2001);
+
+    let resim = anpid(&["replay", log, "--resim", "--json"]);
+    assert!(
+        resim.status.success(),
+        "{}{}",
+        text(&resim.stdout),
+        text(&resim.stderr)
+    );
+    let result: serde_json::Value = serde_json::from_slice(&resim.stdout).unwrap();
+    assert_eq!(result["exact"], true);
+    assert_eq!(result["compared"], 2001);
+
+    let what_if = anpid(&["replay", log, "--what-if", "--controller", "cpid", "--json"]);
+    assert!(what_if.status.success(), "{}", text(&what_if.stderr));
+    let result: serde_json::Value = serde_json::from_slice(&what_if.stdout).unwrap();
+    assert_eq!(result["what_if"]["controller"], "cpid");
+
+    let csv = dir.path().join("run.csv");
+    let report = anpid(&["report", log, "--json", "--csv", csv.to_str().unwrap()]);
+    assert!(report.status.success(), "{}", text(&report.stderr));
+    let result: serde_json::Value = serde_json::from_slice(&report.stdout).unwrap();
+    assert_eq!(result["expected_cycles"], 2001);
+    assert_eq!(result["latency_consistent"], true);
+    for channel in result["channels"].as_array().unwrap() {
+        assert_eq!(channel["missing"], 0, "{channel}");
+    }
+    let rows = std::fs::read_to_string(&csv).unwrap().lines().count();
+    assert_eq!(rows, 2001 + 1);
+}
+
+#[test]
+fn a_replay_of_an_altered_log_names_the_cycle_and_exits_1() {
+    use anpid::config::Config;
+    use anpid::latency::LatencyHistograms;
+    use anpid::log::{LoggedCycle, McapLogWriter, RunMetadata, RunSummary};
+
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("altered.mcap");
+    let config = Config::load(None, &["run.duration_s=1".to_owned()]).unwrap();
+    let mut writer = McapLogWriter::create(&path, &RunMetadata::new(&config)).unwrap();
+    let outcome = anpid::sim::run_with(
+        &config,
+        |_| true,
+        |record| {
+            let mut output = *record.output;
+            if record.sample.cycle == 321 {
+                output.tau.x = f64::from_bits(output.tau.x.to_bits() - 1);
+            }
+            let cycle = LoggedCycle {
+                sample: *record.sample,
+                actuation: *record.actuation,
+                command: Some(output),
+                stamps: Default::default(),
+                deadline_missed: false,
+                late_discarded: 0,
+            };
+            writer.write_cycle(&cycle).map_err(|e| e.to_string())
+        },
+    )
+    .unwrap();
+    let summary = RunSummary {
+        cycles: outcome.cycles,
+        ..RunSummary::default()
+    };
+    writer.finish(&summary, &LatencyHistograms::new()).unwrap();
+
+    let out = anpid(&["replay", path.to_str().unwrap()]);
+    let stdout = text(&out.stdout);
+    assert_eq!(out.status.code(), Some(1), "{stdout}{}", text(&out.stderr));
+    assert!(stdout.contains("1 mismatched"), "{stdout}");
+    assert!(
+        stdout.contains("first mismatch: cycle 321 tau[0]"),
+        "{stdout}"
+    );
+}
+
+#[test]
+fn set_without_what_if_is_rejected() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("sim.mcap");
+    sim_log(&path);
+    // Overrides change the run: only --what-if takes them, a check must not.
+    let out = anpid(&[
+        "replay",
+        path.to_str().unwrap(),
+        "--set",
+        "controller.lambda=0",
+    ]);
+    assert_eq!(out.status.code(), Some(2), "{}", text(&out.stderr));
+}
+
+#[test]
+fn a_log_cut_at_60_percent_is_recovered() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("sim.mcap");
+    sim_log(&path);
+    let bytes = std::fs::read(&path).unwrap();
+    let cut = dir.path().join("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() * 6 / 10]).unwrap();
+
+    let read = anpid(&["replay", cut.to_str().unwrap()]);
+    assert_eq!(read.status.code(), Some(2));
+    let stderr = text(&read.stderr);
+    assert!(
+        stderr.contains("truncated") && stderr.contains("anpid recover"),
+        "{stderr}"
+    );
+    assert!(stderr.contains("cut.mcap"), "{stderr}");
+
+    let recovered = dir.path().join("recovered.mcap");
+    let out = anpid(&[
+        "recover",
+        cut.to_str().unwrap(),
+        recovered.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let stdout = text(&out.stdout);
+    let messages: u64 = stdout
+        .split_whitespace()
+        .nth(1)
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no message count in {stdout:?}"));
+    assert!(messages > 0, "{stdout}");
+
+    let replay = anpid(&["replay", recovered.to_str().unwrap(), "--json"]);
+    assert!(replay.status.success(), "{}", text(&replay.stderr));
+    let result: serde_json::Value = serde_json::from_slice(&replay.stdout).unwrap();
+    assert_eq!(result["exact"], true);
+    assert!(result["compared"].as_u64().unwrap() > 0);
+}
+
+#[test]
+fn garbage_empty_and_missing_files_give_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let garbage = dir.path().join("garbage.mcap");
+    std::fs::write(
+        &garbage,
+        b"this is not an MCAP file at all, just text\n".repeat(50),
+    )
+    .unwrap();
+    let empty = dir.path().join("empty.mcap");
+    std::fs::write(&empty, b"").unwrap();
+    let magic_only = dir.path().join("magic.mcap");
+    std::fs::write(&magic_only, b"\x89MCAP0\r\n").unwrap();
+    // A valid log with a flipped byte in the middle: a chunk CRC catches it.
+    let corrupt = dir.path().join("corrupt.mcap");
+    let good = dir.path().join("good.mcap");
+    sim_log(&good);
+    let mut bytes = std::fs::read(&good).unwrap();
+    let middle = bytes.len() / 2;
+    bytes[middle] ^= 0x40;
+    std::fs::write(&corrupt, &bytes).unwrap();
+
+    for (file, expected, code) in [
+        (&garbage, "not an MCAP file", 2),
+        (&empty, "empty", 2),
+        (&magic_only, "truncated", 2),
+        (&corrupt, "corrupt", 2),
+    ] {
+        for command in ["replay", "report"] {
+            let out = anpid(&[command, file.to_str().unwrap()]);
+            let stderr = text(&out.stderr);
+            assert_eq!(
+                out.status.code(),
+                Some(code),
+                "{command} {file:?}: {stderr}"
+            );
+            assert!(stderr.contains(expected), "{command} {file:?}: {stderr}");
+            assert!(
+                stderr.contains(file.file_name().unwrap().to_str().unwrap()),
+                "{stderr}"
+            );
+            assert!(!stderr.contains("panicked"), "{stderr}");
+        }
+    }
+    for file in [&garbage, &empty] {
+        let out = anpid(&[
+            "recover",
+            file.to_str().unwrap(),
+            dir.path().join("o.mcap").to_str().unwrap(),
+        ]);
+        assert_eq!(out.status.code(), Some(2), "{}", text(&out.stderr));
+    }
+    let missing = anpid(&["replay", dir.path().join("nope.mcap").to_str().unwrap()]);
+    assert_eq!(missing.status.code(), Some(1));
+    assert!(text(&missing.stderr).contains("nope.mcap"));
+}

@@ -1,0 +1,246 @@
+//! The MCAP log through the library: every channel round-trips bit for bit, and the offline
+//! checks (replay, re-simulation, report) catch what they must.
+
+use std::path::Path;
+
+use anpid::config::Config;
+use anpid::latency::{CycleStamps, LatencyHistograms};
+use anpid::log::replay::{replay_commands, resimulate};
+use anpid::log::report::analyse;
+use anpid::log::{LoggedCycle, McapLogWriter, RunMetadata, RunSummary, read_log, topic};
+use anpid::sim;
+
+fn short_config(extra: &[&str]) -> Config {
+    let mut overrides: Vec<String> = [
+        "run.duration_s=2",
+        "metrics.window_start_s=0.5",
+        "metrics.window_end_s=1.5",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    overrides.extend(extra.iter().map(|s| s.to_string()));
+    Config::load(None, &overrides).expect("test configuration is valid")
+}
+
+/// Plausible IPC stamps for cycle k (a deterministic pattern, all non-zero).
+fn stamps_of(k: u64, period_ns: u64) -> CycleStamps {
+    let scheduled = 1_000_000_000 + k * period_ns;
+    let wake = scheduled + 2_000 + (k % 13) * 100;
+    CycleStamps {
+        scheduled_ns: scheduled,
+        wake_ns: wake,
+        state_published_ns: wake + 500,
+        state_received_ns: wake + 1_500 + (k % 7) * 10,
+        torque_published_ns: wake + 9_000,
+        torque_received_ns: wake + 10_000 + (k % 5) * 50,
+    }
+}
+
+/// Runs `config` in-process, missing the deadline where `miss` says so, and logs every cycle
+/// through `edit` (which may alter what is logged); returns what was logged.
+fn write_log(
+    path: &Path,
+    config: &Config,
+    miss: impl Fn(u64) -> bool,
+    with_stamps: bool,
+    mut edit: impl FnMut(&mut LoggedCycle),
+) -> Vec<LoggedCycle> {
+    let mut writer = McapLogWriter::create(path, &RunMetadata::new(config)).expect("create log");
+    let period_ns = config.period_ns();
+    let summary_every = 500;
+    let mut interval = LatencyHistograms::new();
+    let mut whole_run = LatencyHistograms::new();
+    let mut logged = Vec::new();
+    let outcome = sim::run_with(
+        config,
+        |k| !miss(k),
+        |record| {
+            let k = record.sample.cycle;
+            let mut cycle = LoggedCycle {
+                sample: *record.sample,
+                actuation: *record.actuation,
+                command: Some(*record.output),
+                stamps: if with_stamps {
+                    stamps_of(k, period_ns)
+                } else {
+                    CycleStamps::default()
+                },
+                deadline_missed: miss(k),
+                late_discarded: 0,
+            };
+            edit(&mut cycle);
+            interval.record_cycle(&cycle.stamps);
+            writer.write_cycle(&cycle).map_err(|e| e.to_string())?;
+            if with_stamps && (k + 1) % summary_every == 0 {
+                writer
+                    .write_latency_summary(writer.log_time_ns(k + 1), &interval)
+                    .map_err(|e| e.to_string())?;
+                whole_run.add(&interval);
+                interval.reset();
+            }
+            logged.push(cycle);
+            Ok(())
+        },
+    )
+    .expect("simulation runs");
+    if with_stamps {
+        writer
+            .write_latency_summary(writer.log_time_ns(outcome.cycles), &interval)
+            .expect("last latency summary");
+        whole_run.add(&interval);
+    }
+    let summary = RunSummary {
+        cycles: outcome.cycles,
+        deadline_misses: logged.iter().filter(|c| c.deadline_missed).count() as u64,
+        tracking: outcome.tracking,
+        final_q: outcome.final_state.q.into(),
+        final_dq: outcome.final_state.dq.into(),
+        ..RunSummary::default()
+    };
+    let finished = writer.finish(&summary, &whole_run).expect("finish log");
+    assert!(finished.messages >= 3 * outcome.cycles - 100);
+    logged
+}
+
+#[test]
+fn every_channel_round_trips_bit_for_bit() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("run.mcap");
+    let config = short_config(&["loop.fallback=\"hold\""]);
+    let lost = |k: u64| k % 97 == 50;
+    let written = write_log(
+        &path,
+        &config,
+        |k| k % 11 == 3,
+        true,
+        |cycle| {
+            if lost(cycle.sample.cycle) {
+                cycle.command = None;
+            }
+            cycle.late_discarded = (cycle.sample.cycle / 100) as u32;
+        },
+    );
+
+    let log = read_log(&path).expect("read back");
+    assert_eq!(log.config_toml, config.to_toml());
+    assert_eq!(log.config, config);
+    let read = log.cycles();
+    assert_eq!(read.len(), written.len());
+    for (read, written) in read.iter().zip(&written) {
+        // f64 equality accepts -0.0 == 0.0: check the bits of the applied torque too.
+        assert_eq!(read, written, "cycle {}", written.sample.cycle);
+        for (a, b) in read
+            .actuation
+            .applied
+            .iter()
+            .zip(&written.actuation.applied)
+        {
+            assert_eq!(a.to_bits(), b.to_bits());
+        }
+    }
+    assert_eq!(
+        log.commands.len(),
+        written.iter().filter(|c| c.command.is_some()).count()
+    );
+    assert!(log.commands.iter().all(|c| c.used == (c.cycle % 11 != 3)));
+    assert_eq!(log.latency_summaries.len(), 5);
+    assert!(log.scene_messages >= 100);
+    for stage in anpid::latency::Stage::ALL {
+        for ext in ["hlog", "hgrm"] {
+            let name = format!("latency/{}.{ext}", stage.name());
+            assert!(log.attachment(&name).is_some(), "attachment {name}");
+        }
+    }
+    for name in ["config", "build", "machine", "rt", "summary"] {
+        assert!(log.metadata.contains_key(name), "metadata {name}");
+    }
+    let summary = log.summary().unwrap();
+    assert_eq!(summary["cycles"], config.cycles().to_string());
+
+    let report = analyse(&log).expect("analyse");
+    assert!(report.latency_consistent, "{:#?}", report.latency);
+    let commands = report
+        .channels
+        .iter()
+        .find(|c| c.topic == topic::CONTROLLER_COMMAND)
+        .unwrap();
+    let expected_lost = (0..config.cycles()).filter(|&k| lost(k)).count() as u64;
+    assert_eq!(commands.missing, expected_lost);
+    assert_eq!(commands.first_gaps[0], (50, 50));
+    assert_eq!(
+        report.deadline_misses,
+        (0..config.cycles()).filter(|k| k % 11 == 3).count() as u64
+    );
+    assert!(report.tracking.is_some());
+}
+
+#[test]
+fn a_torque_altered_by_one_ulp_is_caught_at_its_cycle() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("altered.mcap");
+    let config = short_config(&[]);
+    write_log(
+        &path,
+        &config,
+        |_| false,
+        false,
+        |cycle| {
+            if cycle.sample.cycle == 1234
+                && let Some(command) = cycle.command.as_mut()
+            {
+                command.tau.y = f64::from_bits(command.tau.y.to_bits() + 1);
+            }
+        },
+    );
+    let report = replay_commands(&read_log(&path).unwrap());
+    assert_eq!(report.compared, config.cycles());
+    assert_eq!(report.mismatched_cycles, 1);
+    let mismatch = report.first_mismatch.unwrap();
+    assert_eq!((mismatch.cycle, mismatch.field), (1234, "tau[1]"));
+    assert_eq!(mismatch.logged.to_bits(), mismatch.recomputed.to_bits() + 1);
+}
+
+#[test]
+fn a_deadline_run_with_misses_replays_and_resimulates_bit_exact() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("deadline.mcap");
+    for fallback in ["hold", "zero"] {
+        let config = short_config(&[&format!("loop.fallback=\"{fallback}\"")]);
+        write_log(&path, &config, |k| k % 7 == 6, true, |_| {});
+        let log = read_log(&path).unwrap();
+        assert!(log.states.iter().any(|s| s.actuation.source.is_fallback()));
+        let replay = replay_commands(&log);
+        assert!(
+            replay.is_exact() && replay.compared == config.cycles(),
+            "{fallback}: {replay:?}"
+        );
+        let resim = resimulate(&log).unwrap();
+        assert!(
+            resim.is_exact() && resim.compared == config.cycles(),
+            "{fallback}: {resim:?}"
+        );
+    }
+}
+
+#[test]
+fn an_altered_plant_state_is_caught_by_the_resimulation() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("state.mcap");
+    let config = short_config(&[]);
+    write_log(
+        &path,
+        &config,
+        |_| false,
+        false,
+        |cycle| {
+            if cycle.sample.cycle == 700 {
+                cycle.sample.dq[0] = f64::from_bits(cycle.sample.dq[0].to_bits() ^ 1);
+            }
+        },
+    );
+    let log = read_log(&path).unwrap();
+    let resim = resimulate(&log).unwrap();
+    let mismatch = resim.first_mismatch.unwrap();
+    assert_eq!((mismatch.cycle, mismatch.field), (700, "dq[0]"));
+}
