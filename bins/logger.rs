@@ -1,4 +1,5 @@
-//! `anpid-logger`: drains every channel, counts every lost record, builds the histograms.
+//! `anpid-logger`: drains every channel, counts every lost record, builds the histograms, and
+//! (with `--out DIR`) writes every cycle to `DIR/run.mcap`.
 
 use std::process::ExitCode;
 
@@ -31,8 +32,25 @@ fn run(args: &Args) -> anyhow::Result<ExitCode> {
     let config = args.process.config.load(&[])?;
     let names = args.process.names()?;
     process::install_termination_handler();
-    let mut sink = logger::NoSink;
-    let run = logger::run(&config, &names, &mut sink);
+    let run = match &args.process.out {
+        Some(dir) => {
+            let path = dir.join("run.mcap");
+            let mut sink = logger::McapSink::create(&path, &config)
+                .with_context(|| format!("cannot create the log {}", path.display()))?;
+            let run = logger::run(&config, &names, &mut sink);
+            let final_state = run.summary.final_q.zip(run.summary.final_dq);
+            let finished = sink.finish(&run, final_state);
+            if let Err(error) = finished {
+                eprintln!(
+                    "anpid-logger: error: cannot finish {}: {error}",
+                    path.display()
+                );
+                return Ok(ExitCode::from(anpid::cli::EXIT_FAILURE));
+            }
+            run
+        }
+        None => logger::run(&config, &names, &mut logger::NoSink),
+    };
     let s = &run.summary;
     if let Some(dir) = &args.process.out {
         process::write_summary(dir, "logger", s)

@@ -244,3 +244,41 @@ fn an_altered_plant_state_is_caught_by_the_resimulation() {
     let mismatch = resim.first_mismatch.unwrap();
     assert_eq!((mismatch.cycle, mismatch.field), (700, "dq[0]"));
 }
+
+#[test]
+fn every_figure_is_written_for_a_log_with_stamps() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("stamped.mcap");
+    let config = short_config(&[]);
+    write_log(&path, &config, |_| false, true, |_| {});
+    let log = read_log(&path).unwrap();
+    let report = analyse(&log).unwrap();
+    let plots = dir.path().join("plots");
+    let written = anpid::log::plot::write_plots(&log, &report, &plots).unwrap();
+    let names: Vec<String> = written
+        .iter()
+        .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+        .collect();
+    for expected in [
+        "tracking.png",
+        "errors.png",
+        "torques.png",
+        "k0.png",
+        "u_nn.png",
+        "latency_percentiles.png",
+        "wake_lateness.png",
+    ] {
+        assert!(
+            names.iter().any(|n| n == expected),
+            "{expected} in {names:?}"
+        );
+        let bytes = std::fs::read(plots.join(expected)).unwrap();
+        assert_eq!(&bytes[1..4], b"PNG", "{expected}");
+    }
+    // Keep a copy for eyeballing when asked to.
+    if let Ok(keep) = std::env::var("ANPID_KEEP_PLOTS") {
+        for name in &names {
+            std::fs::copy(plots.join(name), Path::new(&keep).join(name)).unwrap();
+        }
+    }
+}

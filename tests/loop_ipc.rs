@@ -235,3 +235,47 @@ fn a_controller_that_dies_ends_a_lockstep_run_with_an_error() {
     );
     assert!(summary["cycles_completed"].as_u64().unwrap() > 0);
 }
+
+#[test]
+fn the_logger_writes_every_cycle_and_replay_reproduces_it_bit_for_bit() {
+    let report = run_json(
+        "mcap",
+        &[
+            "--mode",
+            "deadline",
+            "--duration",
+            "1",
+            "--set",
+            "loop.max_consecutive_misses=1000000",
+        ],
+    );
+    assert_eq!(report["lost_records"], 0);
+    let dir = out_dir("mcap");
+    let run_dir = std::fs::read_dir(&dir)
+        .unwrap()
+        .filter_map(Result::ok)
+        .map(|entry| entry.path())
+        .find(|path| {
+            path.to_string_lossy()
+                .contains(report["run_id"].as_str().unwrap())
+        })
+        .expect("the run directory");
+    let log = run_dir.join("run.mcap");
+    for extra in [&[][..], &["--resim"][..]] {
+        let mut args = vec!["replay", log.to_str().unwrap(), "--json"];
+        args.extend_from_slice(extra);
+        let output = anpid(&args);
+        assert!(
+            output.status.success(),
+            "replay {extra:?}: {}{}",
+            String::from_utf8_lossy(&output.stdout),
+            String::from_utf8_lossy(&output.stderr)
+        );
+    }
+    let output = anpid(&["report", log.to_str().unwrap(), "--json"]);
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+}

@@ -156,7 +156,6 @@ fn pong(config: &Config, names: &RunNames) -> anyhow::Result<()> {
 
 /// Measures the floor with `config`'s plant RT setup (ping) and controller RT setup (pong).
 pub fn measure_in_process(config: &Config, rate: f64, duration: f64) -> anyhow::Result<Floor> {
-    let report = rt::apply_rt_settings(&config.rt.plant)?;
     let period_ns = if rate > 0.0 {
         (1e9 / rate).round() as u64
     } else {
@@ -167,22 +166,26 @@ pub fn measure_in_process(config: &Config, rate: f64, duration: f64) -> anyhow::
     } else {
         (duration * 50_000.0) as u64
     };
-    let timer = timer_floor(
-        period_ns.max(1000),
-        config.loop_.spin_us * 1000,
-        cycles.min((duration * 1e6) as u64),
-    );
     let names = RunNames::unique();
-    let exe = std::env::current_exe()?;
     let config_file = std::env::temp_dir().join(format!("anpid-baseline-{}.toml", names.run_id));
     std::fs::write(&config_file, config.to_toml())?;
-    let child = Command::new(exe)
+    // The pong starts before this process takes its RT setup: a child would inherit the
+    // pinning and the FIFO priority and could be starved by a spinning parent.
+    let child = Command::new(std::env::current_exe()?)
         .args(["baseline", "--pong", "--run-id", &names.run_id, "--config"])
         .arg(&config_file)
         .stdin(Stdio::null())
         .stdout(Stdio::piped())
         .spawn()
         .context("cannot start the pong process")?;
+    let report = rt::apply_rt_settings(&config.rt.plant)?;
+    // Free-running has no grid: its timer floor is taken at 10 kHz.
+    let (timer_period, timer_cycles) = if period_ns == 0 {
+        (100_000, (duration * 1e4) as u64)
+    } else {
+        (period_ns, cycles)
+    };
+    let timer = timer_floor(timer_period, config.loop_.spin_us * 1000, timer_cycles);
     let result = ping(config, &names, period_ns, cycles);
     let output = child.wait_with_output()?;
     let _ = std::fs::remove_file(&config_file);

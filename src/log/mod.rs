@@ -35,6 +35,7 @@
 //! and metadata: a killed logger loses about one interval, and [`recover`] rebuilds a valid file
 //! from what survived.
 
+pub mod plot;
 mod reader;
 mod recover;
 pub mod replay;

@@ -17,6 +17,100 @@ use crate::process::{ProcessInfo, termination_requested};
 use crate::rt::{self, RtSetupError};
 use crate::sim::tracking_window;
 
+/// The log of one IPC run: every joined cycle, a latency summary every
+/// `log.summary_interval_s` of run time, and the whole-run histograms at the end.
+pub struct McapSink {
+    writer: crate::log::McapLogWriter,
+    interval: LatencyHistograms,
+    summary_every: u64,
+    next_summary_cycle: u64,
+}
+
+impl McapSink {
+    pub fn create(
+        path: &std::path::Path,
+        config: &Config,
+    ) -> Result<Self, crate::log::LogCreateError> {
+        let writer =
+            crate::log::McapLogWriter::create(path, &crate::log::RunMetadata::new(config))?;
+        let summary_every =
+            ((config.log.summary_interval_s / config.run.ts_s).round() as u64).max(1);
+        Ok(Self {
+            writer,
+            interval: LatencyHistograms::new(),
+            summary_every,
+            next_summary_cycle: summary_every,
+        })
+    }
+
+    /// Closes the file: summary record, latency attachments, index, footer.
+    pub fn finish(
+        mut self,
+        run: &LoggerRun,
+        final_state: Option<([f64; 2], [f64; 2])>,
+    ) -> Result<crate::log::FinishedLog, String> {
+        let cycles = run.summary.cycles_logged;
+        if !self
+            .interval
+            .histogram(crate::latency::Stage::WakeLate)
+            .is_empty()
+        {
+            let log_time = self.writer.log_time_ns(cycles);
+            self.writer
+                .write_latency_summary(log_time, &self.interval)
+                .map_err(|e| e.to_string())?;
+        }
+        let (final_q, final_dq) = final_state.unwrap_or(([f64::NAN; 2], [f64::NAN; 2]));
+        let summary = crate::log::RunSummary {
+            cycles,
+            deadline_misses: run.summary.deadline_misses,
+            late_discarded: run.summary.late_torques,
+            lost_commands: run.summary.cycles_without_command,
+            tracking: run.summary.tracking,
+            final_q,
+            final_dq,
+            extra: BTreeMap::from([(
+                "lost_records".to_owned(),
+                run.summary.lost_records.total.to_string(),
+            )]),
+        };
+        self.writer
+            .finish(&summary, &run.histograms)
+            .map_err(|e| e.to_string())
+    }
+}
+
+impl CycleSink for McapSink {
+    fn write(
+        &mut self,
+        cycle: &CycleMsg,
+        command: Option<&CommandMsg>,
+        _: &LatencyHistograms,
+    ) -> Result<(), String> {
+        self.interval.record_cycle(&cycle.stamps);
+        let logged = crate::log::LoggedCycle {
+            sample: cycle.sample(),
+            actuation: cycle.actuation(),
+            command: command.map(CommandMsg::output),
+            stamps: cycle.stamps,
+            deadline_missed: cycle.deadline_missed != 0,
+            late_discarded: cycle.late_discarded,
+        };
+        self.writer
+            .write_cycle(&logged)
+            .map_err(|e| e.to_string())?;
+        if cycle.cycle + 1 >= self.next_summary_cycle {
+            let log_time = self.writer.log_time_ns(cycle.cycle + 1);
+            self.writer
+                .write_latency_summary(log_time, &self.interval)
+                .map_err(|e| e.to_string())?;
+            self.interval.reset();
+            self.next_summary_cycle += self.summary_every;
+        }
+        Ok(())
+    }
+}
+
 /// Receives every cycle, joined with its command (None if the command never reached the
 /// logger), in cycle order.
 pub trait CycleSink {
@@ -65,6 +159,9 @@ pub struct LoggerSummary {
     pub tracking: Option<TrackingMetrics>,
     pub run_ended: bool,
     pub interrupted: bool,
+    /// The plant's state after the last cycle, from its end marker.
+    pub final_q: Option<[f64; 2]>,
+    pub final_dq: Option<[f64; 2]>,
     pub error: Option<String>,
 }
 
@@ -238,7 +335,15 @@ pub fn run<S: CycleSink>(config: &Config, names: &RunNames, sink: &mut S) -> Log
     };
     let mut continuity = [Continuity::default(); 3];
     let mut run_ended = false;
-    let result = drain_loop(config, names, &mut joiner, &mut continuity, &mut run_ended);
+    let mut final_state = None;
+    let result = drain_loop(
+        config,
+        names,
+        &mut joiner,
+        &mut continuity,
+        &mut run_ended,
+        &mut final_state,
+    );
     let finish = joiner.emit_ready(true);
     let error = result.err().or(finish.err());
     let lost = LostRecords {
@@ -266,6 +371,8 @@ pub fn run<S: CycleSink>(config: &Config, names: &RunNames, sink: &mut S) -> Log
             tracking: joiner.window.result(),
             run_ended,
             interrupted: termination_requested(),
+            final_q: final_state.map(|(q, _)| q),
+            final_dq: final_state.map(|(_, dq)| dq),
             error: error.as_ref().map(|e| e.to_string()),
         },
         histograms: joiner.histograms,
@@ -286,6 +393,8 @@ fn empty_summary(process: ProcessInfo, error: String) -> LoggerSummary {
         tracking: None,
         run_ended: false,
         interrupted: false,
+        final_q: None,
+        final_dq: None,
         error: Some(error),
     }
 }
@@ -303,6 +412,7 @@ fn drain_loop<S: CycleSink>(
     joiner: &mut Joiner<'_, S>,
     continuity: &mut [Continuity; 3],
     run_ended: &mut bool,
+    final_state: &mut Option<([f64; 2], [f64; 2])>,
 ) -> Result<(), LoggerError> {
     let node = ipc::create_node(names, "logger")?;
     let services = Services::open(
@@ -350,6 +460,7 @@ fn drain_loop<S: CycleSink>(
                 joiner.pending_cycles.insert(cycle.cycle, cycle);
             } else {
                 *run_ended = cycle.kind == kind::END;
+                *final_state = Some((cycle.q, cycle.dq));
                 completed_cycles = Some(cycle.cycle);
                 end_seen_at.get_or_insert_with(Instant::now);
             }

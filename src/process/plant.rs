@@ -193,27 +193,31 @@ fn run_loop(
     let cycles = config.cycles();
     // Leave the peers a few periods to settle before the first tick.
     let t0 = rt::now_ns() + (10 * period).max(2_000_000);
-    let end = |kind_code: u32, cycle: u64| -> Result<(), PlantError> {
-        let end_state = StateMsg {
-            cycle,
-            kind: kind_code,
-            ..StateMsg::default()
+    let end =
+        |kind_code: u32, cycle: u64, final_state: crate::arm::ArmState| -> Result<(), PlantError> {
+            let end_state = StateMsg {
+                cycle,
+                kind: kind_code,
+                ..StateMsg::default()
+            };
+            // The end marker carries the final state, which no per-cycle record holds.
+            let end_cycle = CycleMsg {
+                cycle,
+                kind: kind_code,
+                q: final_state.q.into(),
+                dq: final_state.dq.into(),
+                ..CycleMsg::default()
+            };
+            state_publisher
+                .send_copy(end_state)
+                .map_err(|e| transfer("send(end state)", cycle)(&e))?;
+            // The notification is best effort: the controller also notices the end on its timeout.
+            let _ = state_notifier.notify();
+            cycle_publisher
+                .send_copy(end_cycle)
+                .map_err(|e| transfer("send(end cycle)", cycle)(&e))?;
+            Ok(())
         };
-        let end_cycle = CycleMsg {
-            cycle,
-            kind: kind_code,
-            ..CycleMsg::default()
-        };
-        state_publisher
-            .send_copy(end_state)
-            .map_err(|e| transfer("send(end state)", cycle)(&e))?;
-        // The notification is best effort: the controller also notices the end on its timeout.
-        let _ = state_notifier.notify();
-        cycle_publisher
-            .send_copy(end_cycle)
-            .map_err(|e| transfer("send(end cycle)", cycle)(&e))?;
-        Ok(())
-    };
 
     // RT path begins: from the first tick to the last cycle record.
     let outcome = (|| -> Result<(), PlantError> {
@@ -322,10 +326,11 @@ fn run_loop(
     })();
     // RT path ends.
 
+    let final_state = *plant.state();
     match &outcome {
-        Ok(()) => end(kind::END, counters.completed)?,
+        Ok(()) => end(kind::END, counters.completed, final_state)?,
         Err(_) => {
-            let _ = end(kind::ABORT, counters.completed);
+            let _ = end(kind::ABORT, counters.completed, final_state);
         }
     }
     // Give the subscribers a moment to take the end markers before the node goes away.
