@@ -2,10 +2,9 @@
 
 use std::process::ExitCode;
 
-use anyhow::Context;
 use clap::Parser;
 
-use anpid::cli::{ProcessArgs, report_error};
+use anpid::cli::{ProcessArgs, exit_code};
 use anpid::process::{self, controller};
 
 #[derive(Debug, Parser)]
@@ -20,11 +19,8 @@ struct Args {
 }
 
 fn main() -> ExitCode {
-    let args = Args::parse();
-    match run(&args) {
-        Ok(code) => code,
-        Err(error) => report_error("anpid-controller", &error),
-    }
+    anpid::cli::default_sigpipe();
+    exit_code("anpid-controller", run(&Args::parse()))
 }
 
 fn run(args: &Args) -> anyhow::Result<ExitCode> {
@@ -33,13 +29,7 @@ fn run(args: &Args) -> anyhow::Result<ExitCode> {
     process::install_termination_handler();
     let run = controller::run(&config, &names);
     let s = &run.summary;
-    for warning in &s.process.rt_warnings {
-        eprintln!("anpid-controller: RT warning: {warning}");
-    }
-    if let Some(dir) = &args.process.out {
-        process::write_summary(dir, "controller", s)
-            .with_context(|| format!("cannot write the controller summary to {}", dir.display()))?;
-    }
+    args.process.publish_summary("controller", &s.process, s)?;
     println!(
         "anpid-controller: {} ({}) processed {} states, {} skipped",
         config.run.controller, s.process.sched, s.cycles_processed, s.states_skipped

@@ -6,7 +6,7 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::Parser;
 
-use anpid::cli::{ProcessArgs, report_error};
+use anpid::cli::{ProcessArgs, exit_code};
 use anpid::process::{self, logger};
 
 #[derive(Debug, Parser)]
@@ -21,11 +21,8 @@ struct Args {
 }
 
 fn main() -> ExitCode {
-    let args = Args::parse();
-    match run(&args) {
-        Ok(code) => code,
-        Err(error) => report_error("anpid-logger", &error),
-    }
+    anpid::cli::default_sigpipe();
+    exit_code("anpid-logger", run(&Args::parse()))
 }
 
 fn run(args: &Args) -> anyhow::Result<ExitCode> {
@@ -52,10 +49,7 @@ fn run(args: &Args) -> anyhow::Result<ExitCode> {
         None => logger::run(&config, &names, &mut logger::NoSink),
     };
     let s = &run.summary;
-    if let Some(dir) = &args.process.out {
-        process::write_summary(dir, "logger", s)
-            .with_context(|| format!("cannot write the logger summary to {}", dir.display()))?;
-    }
+    args.process.publish_summary("logger", &s.process, s)?;
     let round_trip = s.latency_us.get("round_trip");
     println!(
         "anpid-logger: {} cycles logged, {} lost records, {} deadline misses, round trip p50 {:.1} us, p99 {:.1} us",

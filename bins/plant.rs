@@ -2,10 +2,9 @@
 
 use std::process::ExitCode;
 
-use anyhow::Context;
 use clap::Parser;
 
-use anpid::cli::{ProcessArgs, report_error};
+use anpid::cli::{ProcessArgs, exit_code};
 use anpid::process::{self, plant};
 
 #[derive(Debug, Parser)]
@@ -23,11 +22,8 @@ struct Args {
 }
 
 fn main() -> ExitCode {
-    let args = Args::parse();
-    match run(&args) {
-        Ok(code) => code,
-        Err(error) => report_error("anpid-plant", &error),
-    }
+    anpid::cli::default_sigpipe();
+    exit_code("anpid-plant", run(&Args::parse()))
 }
 
 fn run(args: &Args) -> anyhow::Result<ExitCode> {
@@ -36,13 +32,7 @@ fn run(args: &Args) -> anyhow::Result<ExitCode> {
     process::install_termination_handler();
     let run = plant::run(&config, &names, !args.no_logger);
     let s = &run.summary;
-    for warning in &s.process.rt_warnings {
-        eprintln!("anpid-plant: RT warning: {warning}");
-    }
-    if let Some(dir) = &args.process.out {
-        process::write_summary(dir, "plant", s)
-            .with_context(|| format!("cannot write the plant summary to {}", dir.display()))?;
-    }
+    args.process.publish_summary("plant", &s.process, s)?;
     println!(
         "anpid-plant: {}/{} cycles, {} deadline misses, {} late torques, {:.1} Hz achieved, final q = ({:.6}, {:.6})",
         s.cycles_completed,

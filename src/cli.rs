@@ -54,6 +54,19 @@ pub fn report_error(program: &str, error: &anyhow::Error) -> ExitCode {
     })
 }
 
+/// The exit code of a binary's body: its own on success, else the error reported by
+/// [`report_error`].
+pub fn exit_code(program: &str, result: anyhow::Result<ExitCode>) -> ExitCode {
+    result.unwrap_or_else(|error| report_error(program, &error))
+}
+
+/// Lets a closed output pipe (`anpid report LOG | head`) end the process quietly, as it does
+/// for other command-line tools, instead of panicking inside `println!`.
+pub fn default_sigpipe() {
+    // SAFETY: resetting a signal disposition to its default has no preconditions.
+    unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
+}
+
 /// A command-line value rejected before anything ran (exit code 2).
 #[derive(Debug, thiserror::Error)]
 #[error("{0}")]
@@ -74,6 +87,27 @@ pub struct ProcessArgs {
 }
 
 impl ProcessArgs {
+    /// Prints the process's RT warnings and, with `--out DIR`, writes `DIR/<process>.json`.
+    pub fn publish_summary<T: serde::Serialize>(
+        &self,
+        process: &str,
+        info: &crate::process::ProcessInfo,
+        summary: &T,
+    ) -> anyhow::Result<()> {
+        for warning in &info.rt_warnings {
+            eprintln!("anpid-{process}: RT warning: {warning}");
+        }
+        if let Some(dir) = &self.out {
+            crate::process::write_summary(dir, process, summary).map_err(|error| {
+                anyhow::anyhow!(
+                    "cannot write the {process} summary to {}: {error}",
+                    dir.display()
+                )
+            })?;
+        }
+        Ok(())
+    }
+
     pub fn names(&self) -> Result<crate::ipc::RunNames, BadInput> {
         crate::ipc::RunNames::new(&self.run_id).map_err(|e| BadInput(e.to_string()))
     }

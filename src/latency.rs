@@ -321,31 +321,36 @@ impl PercentileSummary {
     }
 }
 
-/// A text table of all stages: p50 … max in µs and the sample count, plus the skipped-cycle
-/// counters when any cycle was skipped.
-pub fn percentile_table(hists: &LatencyHistograms) -> String {
+/// Header and rows of a percentile table (µs), one row per named summary: the one format of
+/// every latency table the tools print.
+pub fn summary_rows<'a>(
+    rows: impl IntoIterator<Item = (&'a str, &'a PercentileSummary)>,
+) -> String {
     let mut table = String::new();
     // Writing into a String cannot fail, so the fmt::Results below carry no information.
     let _ = writeln!(
         table,
-        "{:<16} {:>11} {:>11} {:>11} {:>11} {:>11} {:>11} {:>10}",
-        "stage (µs)", "p50", "p90", "p99", "p99.9", "p99.99", "max", "count"
+        "{:<20} {:>11} {:>11} {:>11} {:>11} {:>11} {:>11} {:>10}",
+        "latency (µs)", "p50", "p90", "p99", "p99.9", "p99.99", "max", "count"
     );
-    for stage in Stage::ALL {
-        let s = hists.summary(stage);
+    for (name, s) in rows {
         let _ = writeln!(
             table,
-            "{:<16} {:>11.3} {:>11.3} {:>11.3} {:>11.3} {:>11.3} {:>11.3} {:>10}",
-            stage.name(),
-            s.p50,
-            s.p90,
-            s.p99,
-            s.p999,
-            s.p9999,
-            s.max,
-            s.count
+            "{:<20} {:>11.3} {:>11.3} {:>11.3} {:>11.3} {:>11.3} {:>11.3} {:>10}",
+            name, s.p50, s.p90, s.p99, s.p999, s.p9999, s.max, s.count
         );
     }
+    table
+}
+
+/// A text table of all stages: p50 … max in µs and the sample count, plus the skipped-cycle
+/// counters when any cycle was skipped.
+pub fn percentile_table(hists: &LatencyHistograms) -> String {
+    let summaries: Vec<(&str, PercentileSummary)> = Stage::ALL
+        .iter()
+        .map(|stage| (stage.name(), hists.summary(*stage)))
+        .collect();
+    let mut table = summary_rows(summaries.iter().map(|(name, s)| (*name, s)));
     for stage in Stage::ALL {
         let missing = hists.missing(stage);
         let out_of_order = hists.clock_order_violations(stage);

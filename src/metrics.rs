@@ -80,6 +80,19 @@ impl TrackingWindow {
     }
 }
 
+impl std::fmt::Display for TrackingMetrics {
+    /// Three lines: the window, then MA and RMS per axis.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(
+            f,
+            "tracking over samples {}..={} ({} samples):",
+            self.first_sample, self.last_sample, self.samples
+        )?;
+        writeln!(f, "  x: MA {:.6e} m  RMS {:.6e} m", self.x.ma, self.x.rms)?;
+        write!(f, "  y: MA {:.6e} m  RMS {:.6e} m", self.y.ma, self.y.rms)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

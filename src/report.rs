@@ -6,7 +6,7 @@ use std::fmt::Write as _;
 
 use serde::{Deserialize, Serialize};
 
-use crate::latency::{PercentileSummary, Stage};
+use crate::latency::{PercentileSummary, Stage, summary_rows};
 use crate::metrics::AxisMetrics;
 use crate::process::ProcessInfo;
 use crate::process::controller::ControllerSummary;
@@ -158,27 +158,12 @@ impl RunReport {
             self.late_torques,
             self.lost_records
         );
-        let _ = writeln!(
-            out,
-            "\n{:<16} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10}",
-            "latency (us)", "p50", "p90", "p99", "p99.9", "p99.99", "max", "count"
-        );
-        for stage in Stage::ALL {
-            if let Some(s) = self.latency_us.get(stage.name()) {
-                let _ = writeln!(
-                    out,
-                    "{:<16} {:>10.2} {:>10.2} {:>10.2} {:>10.2} {:>10.2} {:>10.2} {:>10}",
-                    stage.name(),
-                    s.p50,
-                    s.p90,
-                    s.p99,
-                    s.p999,
-                    s.p9999,
-                    s.max,
-                    s.count
-                );
-            }
-        }
+        out.push('\n');
+        out.push_str(&summary_rows(Stage::ALL.iter().filter_map(|stage| {
+            self.latency_us
+                .get(stage.name())
+                .map(|summary| (stage.name(), summary))
+        })));
         if let Some(t) = &self.tracking {
             let _ = writeln!(
                 out,

@@ -100,7 +100,8 @@ fn a_deadline_mode_run_completes_and_accounts_for_every_cycle() {
         .unwrap();
     // Every cycle either had its torque on time (a round trip) or missed its deadline.
     assert_eq!(round_trips + misses, 1001);
-    assert!(report["tracking"].is_null() || report["tracking"]["samples"].as_u64().is_some());
+    // The default metric window (5-10 s) lies beyond this 1 s run.
+    assert!(report["tracking"].is_null(), "{report:#}");
 }
 
 #[test]

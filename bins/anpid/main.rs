@@ -47,6 +47,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    anpid::cli::default_sigpipe();
     let cli = Cli::parse();
     let command = cli
         .command
@@ -63,8 +64,5 @@ fn main() -> ExitCode {
         Command::Run(args) => run_cmd::run(&args),
         Command::Baseline(args) => baseline_cmd::run(&args),
     };
-    match result {
-        Ok(code) => code,
-        Err(error) => anpid::cli::report_error("anpid", &error),
-    }
+    anpid::cli::exit_code("anpid", result)
 }

@@ -85,14 +85,7 @@ fn print_text(log: &LogContents, report: &LogReport) {
         );
     }
     match &report.tracking {
-        Some(m) => {
-            println!(
-                "tracking over samples {}..={} ({} samples):",
-                m.first_sample, m.last_sample, m.samples
-            );
-            println!("  x: MA {:.6e} m  RMS {:.6e} m", m.x.ma, m.x.rms);
-            println!("  y: MA {:.6e} m  RMS {:.6e} m", m.y.ma, m.y.rms);
-        }
+        Some(m) => println!("{m}"),
         None => println!("tracking: no logged command inside the metric window"),
     }
     println!(

@@ -150,14 +150,7 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
             config.run.scenario, config.run.controller, outcome.cycles, config.run.ts_s, simulated
         );
         match outcome.tracking {
-            Some(m) => {
-                println!(
-                    "tracking over samples {}..={} ({} samples):",
-                    m.first_sample, m.last_sample, m.samples
-                );
-                println!("  x: MA {:.6e} m  RMS {:.6e} m", m.x.ma, m.x.rms);
-                println!("  y: MA {:.6e} m  RMS {:.6e} m", m.y.ma, m.y.rms);
-            }
+            Some(m) => println!("{m}"),
             None => println!("tracking: the run ends before the metric window starts"),
         }
         println!(

@@ -61,17 +61,7 @@ pub fn run(config: &Config, names: &RunNames) -> ControllerRun {
             let info = ProcessInfo::new(&report);
             (info, run_loop(config, names, &mut processed, &mut skipped))
         }
-        Err(error) => (
-            ProcessInfo {
-                pid: std::process::id(),
-                cpu: rt::current_cpu(),
-                sched: rt::current_sched(),
-                mlockall: false,
-                rt_steps: Vec::new(),
-                rt_warnings: Vec::new(),
-            },
-            Err(error.into()),
-        ),
+        Err(error) => (ProcessInfo::without_rt(), Err(error.into())),
     };
     ControllerRun {
         summary: ControllerSummary {

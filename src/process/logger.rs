@@ -303,17 +303,7 @@ pub fn run<S: CycleSink>(config: &Config, names: &RunNames, sink: &mut S) -> Log
         Ok(report) => ProcessInfo::new(&report),
         Err(error) => {
             return LoggerRun {
-                summary: empty_summary(
-                    ProcessInfo {
-                        pid: std::process::id(),
-                        cpu: rt::current_cpu(),
-                        sched: rt::current_sched(),
-                        mlockall: false,
-                        rt_steps: Vec::new(),
-                        rt_warnings: Vec::new(),
-                    },
-                    error.to_string(),
-                ),
+                summary: empty_summary(ProcessInfo::without_rt(), error.to_string()),
                 histograms: LatencyHistograms::new(),
                 error: Some(error.into()),
             };

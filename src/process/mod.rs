@@ -49,6 +49,18 @@ pub struct ProcessInfo {
 }
 
 impl ProcessInfo {
+    /// This process as it is, for a process whose RT setup failed before it ran.
+    pub fn without_rt() -> Self {
+        Self {
+            pid: std::process::id(),
+            cpu: crate::rt::current_cpu(),
+            sched: crate::rt::current_sched(),
+            mlockall: false,
+            rt_steps: Vec::new(),
+            rt_warnings: Vec::new(),
+        }
+    }
+
     pub fn new(rt: &RtReport) -> Self {
         Self {
             pid: std::process::id(),

@@ -136,14 +136,7 @@ pub fn run(config: &Config, names: &RunNames, expect_logger: bool) -> PlantRun {
 }
 
 fn failed_before_start(config: &Config, info: Option<ProcessInfo>, error: PlantError) -> PlantRun {
-    let info = info.unwrap_or_else(|| ProcessInfo {
-        pid: std::process::id(),
-        cpu: rt::current_cpu(),
-        sched: rt::current_sched(),
-        mlockall: false,
-        rt_steps: Vec::new(),
-        rt_warnings: Vec::new(),
-    });
+    let info = info.unwrap_or_else(ProcessInfo::without_rt);
     PlantRun {
         summary: PlantSummary {
             process: info,
