@@ -185,18 +185,15 @@ fn bad_loop_options_are_rejected_with_exit_code_2() {
 
 #[test]
 fn a_plant_without_a_controller_gives_up_with_a_clear_error() {
+    let run_id = format!("lonely-{}", std::process::id());
     let output = Command::new(env!("CARGO_BIN_EXE_anpid-plant"))
-        .args([
-            "--run-id",
-            &format!("lonely-{}", std::process::id()),
-            "--set",
-            "loop.connect_timeout_ms=300",
-        ])
+        .args(["--run-id", &run_id, "--set", "loop.connect_timeout_ms=300"])
         .output()
         .unwrap();
     assert_eq!(output.status.code(), Some(1));
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(stderr.contains("did not connect"), "{stderr}");
+    anpid::ipc::remove_run_leftovers(&anpid::ipc::RunNames::new(&run_id).unwrap()).unwrap();
 }
 
 #[test]
@@ -235,6 +232,20 @@ fn a_controller_that_dies_ends_a_lockstep_run_with_an_error() {
         "{summary:#}"
     );
     assert!(summary["cycles_completed"].as_u64().unwrap() > 0);
+    // Whatever the SIGKILLed controller left in shared memory can be removed.
+    let names = anpid::ipc::RunNames::new(&run_id).unwrap();
+    anpid::ipc::remove_run_leftovers(&names).unwrap();
+    let left: Vec<_> = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .filter_map(Result::ok)
+        .filter(|entry| {
+            entry
+                .file_name()
+                .to_string_lossy()
+                .starts_with(&names.prefix())
+        })
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
 }
 
 #[test]

@@ -72,6 +72,7 @@ fn ping(
         names,
         Qos {
             max_buffer: ipc::PEER_BUFFER,
+            lossless: false,
         },
     )?;
     let publisher = ipc::publisher(&services.state)?;

@@ -260,11 +260,17 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
         }
         if show_progress && last_draw.elapsed() >= Duration::from_millis(200) {
             last_draw = Instant::now();
-            if progress.is_none() {
-                progress = Progress::open(&names, config.cycles());
-            }
-            if let Some(progress) = progress.as_mut() {
-                progress.show();
+            if !config.loop_.paced {
+                // A lossless (free-running) loop would wait for a sampling subscriber.
+                print!("\rfree-running: {:.1} s ", started.elapsed().as_secs_f64());
+                let _ = std::io::stdout().flush();
+            } else {
+                if progress.is_none() {
+                    progress = Progress::open(&names, config.cycles());
+                }
+                if let Some(progress) = progress.as_mut() {
+                    progress.show();
+                }
             }
         }
         std::thread::sleep(Duration::from_millis(10));
@@ -272,6 +278,10 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     drop(progress);
     if show_progress {
         println!();
+    }
+    // Every process is reaped: nothing of this run's domain is alive any more.
+    if let Err(error) = ipc::remove_run_leftovers(&names) {
+        errors.push(format!("cleaning up shared memory: {error}"));
     }
     let summaries = Summaries {
         plant: read_summary(&dir, "plant"),

@@ -6,6 +6,7 @@ pub mod messages;
 use std::time::Duration;
 
 use iceoryx2::node::Node;
+use iceoryx2::port::backpressure_strategy::BackpressureStrategy;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -104,16 +105,30 @@ pub enum IpcSetupError {
     },
 }
 
+impl RunNames {
+    /// The iceoryx2 file prefix of this run: its isolation domain.
+    pub fn prefix(&self) -> String {
+        format!("anpid_{}_", self.run_id.replace('-', "_"))
+    }
+
+    /// The iceoryx2 configuration of this run's domain.
+    pub fn iceoryx_config(&self) -> Result<iceoryx2::config::Config, IpcSetupError> {
+        let mut config = iceoryx2::config::Config::default();
+        let prefix = self.prefix();
+        config.global.prefix =
+            FileName::new(prefix.as_bytes()).map_err(|e| IpcSetupError::Config {
+                run_id: self.run_id.clone(),
+                reason: format!("prefix `{prefix}`: {e:?}"),
+            })?;
+        Ok(config)
+    }
+}
+
 /// Creates this process's node in the run's isolation domain. Signal handling stays with the
 /// process (`crate::process::termination_requested`), not with iceoryx2.
 pub fn create_node(names: &RunNames, node_name: &str) -> Result<Node<Ipc>, IpcSetupError> {
     iceoryx2::prelude::set_log_level(LogLevel::Error);
-    let mut config = iceoryx2::config::Config::default();
-    let prefix = format!("anpid_{}_", names.run_id.replace('-', "_"));
-    config.global.prefix = FileName::new(prefix.as_bytes()).map_err(|e| IpcSetupError::Config {
-        run_id: names.run_id.clone(),
-        reason: format!("prefix `{prefix}`: {e:?}"),
-    })?;
+    let config = names.iceoryx_config()?;
     let name = NodeName::new(node_name).map_err(|e| IpcSetupError::Node {
         node: node_name.to_owned(),
         reason: format!("{e:?}"),
@@ -129,11 +144,61 @@ pub fn create_node(names: &RunNames, node_name: &str) -> Result<Node<Ipc>, IpcSe
         })
 }
 
+/// Removes what a finished run left in shared memory: the resources of nodes that died
+/// (SIGKILL leaves them), then the domain's node counter, which iceoryx2 keeps per prefix and
+/// which would otherwise accumulate one file per run. Call it only once every process of the
+/// run has been reaped. Returns the number of dead nodes cleaned up.
+pub fn remove_run_leftovers(names: &RunNames) -> Result<usize, IpcSetupError> {
+    let config = names.iceoryx_config()?;
+    let mut cleaned = 0;
+    let listed = Node::<Ipc>::list(&config, |state| {
+        if let NodeState::Dead(view) = state
+            && view.try_remove_stale_resources().is_ok()
+        {
+            cleaned += 1;
+        }
+        CallbackProgression::Continue
+    });
+    if let Err(e) = listed {
+        return Err(IpcSetupError::Config {
+            run_id: names.run_id.clone(),
+            reason: format!("listing the run's nodes: {e:?}"),
+        });
+    }
+    let prefix = names.prefix();
+    if let Ok(entries) = std::fs::read_dir("/dev/shm") {
+        for entry in entries.flatten() {
+            let name = entry.file_name();
+            let name = name.to_string_lossy();
+            if name.starts_with(&prefix) && name.ends_with(".global_mgmt") {
+                let _ = std::fs::remove_file(entry.path());
+            }
+        }
+    }
+    Ok(cleaned)
+}
+
 /// The QoS of the three channels, in one place.
+///
+/// A paced run must never block the plant: a full subscriber buffer drops its oldest sample
+/// (safe overflow) and the logger counts the gap. A free-running run has no deadline to keep,
+/// so it is lossless instead: a full buffer makes the publisher wait (backpressure), and the loop
+/// runs as fast as its slowest member, the logger included.
 #[derive(Debug, Clone, Copy)]
 pub struct Qos {
     /// Buffer depth a subscriber may ask for (the logger's).
     pub max_buffer: usize,
+    /// Backpressure instead of overflow.
+    pub lossless: bool,
+}
+
+impl Qos {
+    pub fn for_config(config: &crate::config::Config) -> Self {
+        Self {
+            max_buffer: config.loop_.logger_buffer,
+            lossless: !config.loop_.paced,
+        }
+    }
 }
 
 /// Depth of the plant's and the controller's subscriber buffers: deep enough that a controller
@@ -167,7 +232,7 @@ macro_rules! pubsub_builder {
             .history_size(0)
             .subscriber_max_buffer_size($qos.max_buffer.max(PEER_BUFFER))
             .subscriber_max_borrowed_samples(4)
-            .enable_safe_overflow(true)
+            .enable_safe_overflow(!$qos.lossless)
     };
 }
 
@@ -290,9 +355,16 @@ fn port_error(
 pub fn publisher<T: std::fmt::Debug + ZeroCopySend>(
     factory: &PortFactory<Ipc, T, ()>,
 ) -> Result<Publisher<Ipc, T, ()>, IpcSetupError> {
+    // The service's creator chose overflow or backpressure (see `Qos`); publishers follow it.
+    let strategy = if factory.static_config().has_safe_overflow() {
+        BackpressureStrategy::DiscardData
+    } else {
+        BackpressureStrategy::RetryUntilDelivered
+    };
     factory
         .publisher_builder()
         .max_loaned_samples(2)
+        .backpressure_strategy(strategy)
         .create()
         .map_err(|e| port_error(&factory.name().to_string(), "publisher")(&e))
 }

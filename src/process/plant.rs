@@ -164,13 +164,7 @@ fn run_loop(
     counters: &mut Counters,
 ) -> Result<(), PlantError> {
     let node = ipc::create_node(names, "plant")?;
-    let services = Services::create(
-        &node,
-        names,
-        Qos {
-            max_buffer: config.loop_.logger_buffer,
-        },
-    )?;
+    let services = Services::create(&node, names, Qos::for_config(config))?;
     let state_publisher = ipc::publisher(&services.state)?;
     let cycle_publisher = ipc::publisher(&services.cycle)?;
     let command_subscriber = ipc::subscriber(&services.command, ipc::PEER_BUFFER)?;
