@@ -52,6 +52,10 @@ pub fn output_and_learn(
     ts: f64,
 ) -> f64 {
     const LANES: usize = 8;
+    // W + Ts (decay W + drive ξ) = W (1 + Ts decay) + (Ts drive) ξ: the same Euler step with
+    // two multiplications and one addition per weight instead of three and two.
+    let keep = 1.0 + ts * decay;
+    let learn = ts * drive;
     let mut lanes = [0.0f64; LANES];
     for (w, x) in weights
         .as_mut_slice()
@@ -61,7 +65,7 @@ pub fn output_and_learn(
         for lane in 0..LANES {
             let weight = w[lane];
             lanes[lane] += weight * x[lane];
-            w[lane] = weight + ts * (decay * weight + drive * x[lane]);
+            w[lane] = weight * keep + learn * x[lane];
         }
     }
     let quads = [
@@ -79,10 +83,13 @@ pub fn neuron_index(j: [usize; RBF_INPUTS]) -> usize {
 }
 
 impl RbfParams {
+    /// `exp(−(z − c)² / (2 b²))`, with the division folded into a per-input factor that the
+    /// factorised loop computes once per input.
     fn gaussian(&self, input: usize, centre: usize, value: f64) -> f64 {
         let offset = value - self.centers[input][centre];
         let width = self.widths[input];
-        (-(offset * offset) / (2.0 * width * width)).exp()
+        let scale = -0.5 / (width * width);
+        (offset * offset * scale).exp()
     }
 
     /// ξ(z) from the 16 per-input Gaussians.
@@ -157,7 +164,7 @@ mod tests {
             output_and_learn(&mut weights, &xi, -0.5, 2.0, 0.1),
             expected
         );
-        assert_eq!(weights[3], 3.0 + 0.1 * (-0.5 * 3.0 + 2.0 * 0.5));
+        assert_eq!(weights[3], 3.0 * (1.0 + 0.1 * -0.5) + (0.1 * 2.0) * 0.5);
     }
 
     #[test]
