@@ -42,6 +42,12 @@ pub fn now_ns() -> u64 {
 /// Never returns before the deadline: a signal interrupting the sleep just re-arms the same
 /// absolute deadline.
 pub fn sleep_until_ns(deadline_ns: u64) {
+    // A loop running behind schedule must not enter the kernel for a deadline already past:
+    // measured on the project VM, `clock_nanosleep` on a past deadline still cost ~25 µs per
+    // call, which capped a paced 30 kHz loop at 26 kHz while it ran free at 119 kHz.
+    if now_ns() >= deadline_ns {
+        return;
+    }
     let deadline = timespec_from_ns(deadline_ns);
     loop {
         // SAFETY: `deadline` is a valid timespec (tv_nsec < 1e9); the remaining-time pointer may

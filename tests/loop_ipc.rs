@@ -218,6 +218,8 @@ fn a_controller_that_dies_ends_a_lockstep_run_with_an_error() {
         .unwrap();
     let mut controller = Command::new(env!("CARGO_BIN_EXE_anpid-controller"))
         .args(["--run-id", &run_id])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
         .spawn()
         .unwrap();
     std::thread::sleep(std::time::Duration::from_millis(700));
@@ -290,4 +292,49 @@ fn the_logger_writes_every_cycle_and_replay_reproduces_it_bit_for_bit() {
         "{}",
         String::from_utf8_lossy(&output.stderr)
     );
+}
+
+#[test]
+fn sigint_to_the_launcher_stops_the_run_and_finishes_the_log() {
+    let dir = out_dir("sigint");
+    let child = Command::new(env!("CARGO_BIN_EXE_anpid"))
+        .args([
+            "run",
+            "--json",
+            "--duration",
+            "30",
+            "--out",
+            dir.to_str().unwrap(),
+        ])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(1500));
+    // SAFETY: kill has no memory-safety preconditions; the pid is our unreaped child.
+    unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
+    let output = child.wait_with_output().unwrap();
+    let report: Value = serde_json::from_slice(&output.stdout).expect("a report despite SIGINT");
+    let completed = report["cycles_completed"].as_u64().unwrap();
+    assert!(completed > 0 && completed < 30_001, "{report:#}");
+    assert_eq!(report["lost_records"], 0);
+    let run_dir = std::fs::read_dir(&dir)
+        .unwrap()
+        .filter_map(Result::ok)
+        .map(|entry| entry.path())
+        .find(|path| {
+            path.to_string_lossy()
+                .contains(report["run_id"].as_str().unwrap())
+        })
+        .expect("the run directory");
+    // A finished file has its summary and footer: report reads it without recovery, and
+    // replay finds every logged command bit-exact.
+    let log = run_dir.join("run.mcap");
+    let replay = anpid(&["replay", log.to_str().unwrap(), "--json"]);
+    assert!(
+        replay.status.success(),
+        "{}",
+        String::from_utf8_lossy(&replay.stderr)
+    );
+    let replayed: Value = serde_json::from_slice(&replay.stdout).unwrap();
+    assert_eq!(replayed["compared"], completed, "{replayed:#}");
 }
