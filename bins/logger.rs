@@ -31,6 +31,8 @@ fn run(args: &Args) -> anyhow::Result<ExitCode> {
     process::install_termination_handler();
     let run = match &args.process.out {
         Some(dir) => {
+            std::fs::create_dir_all(dir)
+                .with_context(|| format!("cannot create the directory {}", dir.display()))?;
             let path = dir.join("run.mcap");
             let mut sink = logger::McapSink::create(&path, &config)
                 .with_context(|| format!("cannot create the log {}", path.display()))?;

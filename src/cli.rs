@@ -98,12 +98,14 @@ impl ProcessArgs {
             eprintln!("anpid-{process}: RT warning: {warning}");
         }
         if let Some(dir) = &self.out {
-            crate::process::write_summary(dir, process, summary).map_err(|error| {
-                anyhow::anyhow!(
-                    "cannot write the {process} summary to {}: {error}",
-                    dir.display()
-                )
-            })?;
+            std::fs::create_dir_all(dir)
+                .and_then(|()| crate::process::write_summary(dir, process, summary))
+                .map_err(|error| {
+                    anyhow::anyhow!(
+                        "cannot write the {process} summary to {}: {error}",
+                        dir.display()
+                    )
+                })?;
         }
         Ok(())
     }

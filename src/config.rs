@@ -108,6 +108,17 @@ pub enum Fallback {
     Zero,
 }
 
+/// What the plant does after waking more than a period late (a host stall).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Overrun {
+    /// Drop the ticks that passed and continue on the grid from now: one late cycle, then on
+    /// time again. The simulated time still advances by Ts per cycle.
+    Skip,
+    /// Keep every tick of the original grid: run the missed cycles back to back until caught up.
+    CatchUp,
+}
+
 /// How a process waits for the next sample of its peer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -136,6 +147,8 @@ pub struct LoopSettings {
     pub watchdog_ms: u64,
     /// Sleep to tick − spin_us, then spin to the tick (0 = sleep only).
     pub spin_us: u64,
+    /// After a wake-up more than a period late: skip the passed ticks or catch up.
+    pub overrun: Overrun,
     pub plant_wait: WaitStrategy,
     pub controller_wait: WaitStrategy,
     /// How long the processes wait for each other to connect.
@@ -154,6 +167,7 @@ impl Default for LoopSettings {
             max_consecutive_misses: 50,
             watchdog_ms: 2000,
             spin_us: 0,
+            overrun: Overrun::Skip,
             plant_wait: WaitStrategy::Event,
             controller_wait: WaitStrategy::Event,
             connect_timeout_ms: 10_000,

@@ -46,6 +46,8 @@ pub struct RunReport {
     pub cycles_completed: u64,
     pub deadline_misses: u64,
     pub late_torques: u64,
+    /// Grid ticks the plant dropped after waking more than a period late (host stalls).
+    pub skipped_ticks: u64,
     pub lost_records: u64,
     pub rate_hz: RateReport,
     pub latency_us: BTreeMap<String, PercentileSummary>,
@@ -112,6 +114,7 @@ impl RunReport {
             cycles_completed: plant.map_or(0, |p| p.cycles_completed),
             deadline_misses: plant.map_or(0, |p| p.deadline_misses),
             late_torques: plant.map_or(0, |p| p.late_torques),
+            skipped_ticks: plant.map_or(0, |p| p.skipped_ticks),
             lost_records: logger.map_or(0, |l| l.lost_records.total),
             rate_hz: RateReport {
                 target: config.loop_.paced.then(|| 1.0 / config.run.ts_s),
@@ -147,7 +150,7 @@ impl RunReport {
         );
         let _ = writeln!(
             out,
-            "cycles {}/{}  rate {} Hz target, {:.1} Hz achieved  deadline misses {}  late torques {}  lost log records {}",
+            "cycles {}/{}  rate {} Hz target, {:.1} Hz achieved  deadline misses {}  late torques {}  skipped ticks {}  lost log records {}",
             self.cycles_completed,
             self.cycles_planned,
             self.rate_hz
@@ -156,6 +159,7 @@ impl RunReport {
             self.rate_hz.achieved,
             self.deadline_misses,
             self.late_torques,
+            self.skipped_ticks,
             self.lost_records
         );
         out.push('\n');

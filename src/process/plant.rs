@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{Config, LoopMode};
+use crate::config::{Config, LoopMode, Overrun};
 use crate::cycle::{NonFiniteTorqueError, PlantSide};
 use crate::ipc::messages::{CommandMsg, CycleMsg, StateMsg, kind};
 use crate::ipc::{self, IpcSetupError, Qos, RunNames, Services};
@@ -24,6 +24,8 @@ pub struct PlantSummary {
     pub deadline_misses: u64,
     pub late_torques: u64,
     pub longest_miss_streak: u64,
+    /// Ticks of the grid dropped after wake-ups more than a period late (`loop.overrun = skip`).
+    pub skipped_ticks: u64,
     pub interrupted: bool,
     /// Cycles per second of wall time between the first and the last tick.
     pub achieved_rate_hz: f64,
@@ -94,6 +96,8 @@ struct Counters {
     longest_streak: u64,
     first_wake: u64,
     last_wake: u64,
+    /// Grid ticks dropped after late wake-ups (overrun = skip).
+    skipped_ticks: u64,
 }
 
 /// Runs the plant side of the loop. `expect_logger` makes the start wait for the logger too.
@@ -118,6 +122,7 @@ pub fn run(config: &Config, names: &RunNames, expect_logger: bool) -> PlantRun {
         deadline_misses: counters.misses,
         late_torques: counters.late,
         longest_miss_streak: counters.longest_streak,
+        skipped_ticks: counters.skipped_ticks,
         interrupted: termination_requested(),
         achieved_rate_hz: if counters.completed > 1 && elapsed_s > 0.0 {
             (counters.completed - 1) as f64 / elapsed_s
@@ -145,6 +150,7 @@ fn failed_before_start(config: &Config, info: Option<ProcessInfo>, error: PlantE
             deadline_misses: 0,
             late_torques: 0,
             longest_miss_streak: 0,
+            skipped_ticks: 0,
             interrupted: false,
             achieved_rate_hz: 0.0,
             target_rate_hz: None,
@@ -213,8 +219,13 @@ fn run_loop(
                 break;
             }
             let (scheduled, wake) = if config.loop_.paced {
-                let scheduled = t0 + k * period;
-                (scheduled, rt::wait_until_ns(scheduled, spin))
+                let scheduled = t0 + (k + counters.skipped_ticks) * period;
+                let wake = rt::wait_until_ns(scheduled, spin);
+                let behind = (wake - scheduled) / period;
+                if behind > 0 && config.loop_.overrun == Overrun::Skip {
+                    counters.skipped_ticks += behind;
+                }
+                (scheduled, wake)
             } else {
                 let now = rt::now_ns();
                 (now, now)
