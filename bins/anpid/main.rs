@@ -44,6 +44,15 @@ enum Command {
     Run(run_cmd::RunArgs),
     /// Measure the machine's floor: timer wake lateness and raw iceoryx2 ping-pong.
     Baseline(baseline_cmd::BaselineArgs),
+    /// The plant process (as `anpid-plant`); `anpid run` starts it this way.
+    #[command(hide = true)]
+    Plant(anpid::process::entry::PlantArgs),
+    /// The controller process (as `anpid-controller`).
+    #[command(hide = true)]
+    Controller(anpid::cli::ProcessArgs),
+    /// The logger process (as `anpid-logger`).
+    #[command(hide = true)]
+    Logger(anpid::cli::ProcessArgs),
 }
 
 fn main() -> ExitCode {
@@ -63,6 +72,9 @@ fn main() -> ExitCode {
         Command::Recover(args) => recover_cmd::run(&args),
         Command::Run(args) => run_cmd::run(&args),
         Command::Baseline(args) => baseline_cmd::run(&args),
+        Command::Plant(args) => anpid::process::entry::plant(&args),
+        Command::Controller(args) => anpid::process::entry::controller(&args),
+        Command::Logger(args) => anpid::process::entry::logger(&args),
     };
     anpid::cli::exit_code("anpid", result)
 }

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitCode, Stdio};
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, bail};
+use anyhow::Context;
 
 use anpid::cli::{BadInput, ConfigArgs};
 use anpid::config::LoopMode;
@@ -80,33 +80,20 @@ fn loop_overrides(args: &RunArgs) -> Result<Vec<String>, BadInput> {
     Ok(overrides)
 }
 
-/// The sibling binaries of this executable.
-pub fn sibling_binary(name: &str) -> anyhow::Result<PathBuf> {
-    let exe = std::env::current_exe().context("cannot locate the anpid executable")?;
-    let path = exe
-        .parent()
-        .map(|dir| dir.join(name))
-        .context("the anpid executable has no directory")?;
-    if !path.exists() {
-        bail!(
-            "{} not found next to {}: build all binaries (cargo build --release)",
-            name,
-            exe.display()
-        );
-    }
-    Ok(path)
-}
-
 struct Peer {
     name: &'static str,
     child: Child,
     status: Option<std::process::ExitStatus>,
 }
 
-fn spawn(name: &'static str, binary: &str, dir: &Path, run_id: &str) -> anyhow::Result<Peer> {
+/// Starts `anpid <name>`: the same executable, so the three processes are always of this very
+/// build (the `anpid-<name>` binaries are the same code, for starting by hand).
+fn spawn(name: &'static str, dir: &Path, run_id: &str) -> anyhow::Result<Peer> {
     let log = File::create(dir.join(format!("{name}.log")))
         .with_context(|| format!("cannot create {name}.log in {}", dir.display()))?;
-    let child = Command::new(sibling_binary(binary)?)
+    let exe = std::env::current_exe().context("cannot locate the anpid executable")?;
+    let child = Command::new(exe)
+        .arg(name)
         .arg("--config")
         .arg(dir.join("config.toml"))
         .args(["--run-id", run_id, "--out"])
@@ -115,7 +102,7 @@ fn spawn(name: &'static str, binary: &str, dir: &Path, run_id: &str) -> anyhow::
         .stdout(log.try_clone()?)
         .stderr(log)
         .spawn()
-        .with_context(|| format!("cannot start {binary}"))?;
+        .with_context(|| format!("cannot start the {name} process"))?;
     Ok(Peer {
         name,
         child,
@@ -206,14 +193,9 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     process::install_termination_handler();
     let machine = MachineSampler::start();
     let show_progress = !args.json && std::io::stdout().is_terminal();
-    let mut peers = vec![spawn("plant", "anpid-plant", &dir, &names.run_id)?];
-    peers.push(spawn(
-        "controller",
-        "anpid-controller",
-        &dir,
-        &names.run_id,
-    )?);
-    peers.push(spawn("logger", "anpid-logger", &dir, &names.run_id)?);
+    let mut peers = vec![spawn("plant", &dir, &names.run_id)?];
+    peers.push(spawn("controller", &dir, &names.run_id)?);
+    peers.push(spawn("logger", &dir, &names.run_id)?);
 
     let paced_s = if config.loop_.paced {
         config.cycles() as f64 * config.run.ts_s
