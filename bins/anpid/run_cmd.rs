@@ -122,51 +122,56 @@ fn read_summary<T: serde::de::DeserializeOwned>(dir: &Path, name: &str) -> Optio
     serde_json::from_str(&text).ok()
 }
 
-/// Shows cycles, achieved rate and misses from the latest cycle record, sampled from the
-/// cycle channel (a fourth subscriber with a one-sample buffer: it never slows the loop).
+/// Shows cycles, achieved rate and misses from the plant's progress channel, which drops what a
+/// slow reader does not take, so the display never slows the loop.
 struct Progress {
     _node: iceoryx2::node::Node<ipc::Ipc>,
     _services: Services,
-    cycles: iceoryx2::port::subscriber::Subscriber<ipc::Ipc, ipc::messages::CycleMsg, ()>,
+    progress: iceoryx2::port::subscriber::Subscriber<ipc::Ipc, ipc::messages::ProgressMsg, ()>,
     planned: u64,
-    started: Instant,
-    last_cycle: u64,
+    last_draw: Instant,
+    last_done: u64,
+    latest: ipc::messages::ProgressMsg,
 }
 
 impl Progress {
     fn open(names: &RunNames, planned: u64) -> Option<Self> {
         let node = ipc::create_node(names, "launcher").ok()?;
         let services = Services::open(&node, names, Duration::from_millis(20)).ok()?;
-        let cycles = ipc::subscriber(&services.cycle, 1).ok()?;
+        let progress = ipc::subscriber(&services.progress, 1).ok()?;
         Some(Self {
             _node: node,
             _services: services,
-            cycles,
+            progress,
             planned,
-            started: Instant::now(),
-            last_cycle: 0,
+            last_draw: Instant::now(),
+            last_done: 0,
+            latest: ipc::messages::ProgressMsg::default(),
         })
     }
 
     fn show(&mut self) {
-        let mut misses = None;
-        while let Ok(Some(sample)) = self.cycles.receive() {
-            if sample.kind == ipc::messages::kind::SAMPLE {
-                self.last_cycle = sample.cycle + 1;
-                misses = Some(sample.misses_total);
-            }
+        while let Ok(Some(sample)) = self.progress.receive() {
+            self.latest = *sample;
         }
-        let elapsed = self.started.elapsed().as_secs_f64().max(1e-9);
+        let done = self.latest.cycles_completed;
+        // The rate over the last redraw interval: what the loop achieves now.
+        let elapsed = self.last_draw.elapsed().as_secs_f64().max(1e-9);
+        let rate = done.saturating_sub(self.last_done) as f64 / elapsed;
+        self.last_draw = Instant::now();
+        self.last_done = done;
         let width = 30usize;
-        let filled = (self.last_cycle as f64 / self.planned.max(1) as f64 * width as f64) as usize;
+        let filled = ((done as f64 / self.planned.max(1) as f64) * width as f64) as usize;
+        let filled = filled.min(width);
         print!(
-            "\r[{}{}] {}/{} cycles  {:.0} Hz  {} misses ",
-            "#".repeat(filled.min(width)),
-            " ".repeat(width - filled.min(width)),
-            self.last_cycle,
+            "\r[{}{}] {}/{} cycles  {:.0} Hz  {} misses  {} skipped ticks ",
+            "#".repeat(filled),
+            " ".repeat(width - filled),
+            done,
             self.planned,
-            self.last_cycle as f64 / elapsed,
-            misses.map_or_else(|| "-".to_owned(), |m| m.to_string())
+            rate,
+            self.latest.deadline_misses,
+            self.latest.skipped_ticks
         );
         let _ = std::io::stdout().flush();
     }
@@ -242,17 +247,11 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
         }
         if show_progress && last_draw.elapsed() >= Duration::from_millis(200) {
             last_draw = Instant::now();
-            if !config.loop_.paced {
-                // A lossless (free-running) loop would wait for a sampling subscriber.
-                print!("\rfree-running: {:.1} s ", started.elapsed().as_secs_f64());
-                let _ = std::io::stdout().flush();
-            } else {
-                if progress.is_none() {
-                    progress = Progress::open(&names, config.cycles());
-                }
-                if let Some(progress) = progress.as_mut() {
-                    progress.show();
-                }
+            if progress.is_none() {
+                progress = Progress::open(&names, config.cycles());
+            }
+            if let Some(progress) = progress.as_mut() {
+                progress.show();
             }
         }
         std::thread::sleep(Duration::from_millis(10));

@@ -6,7 +6,9 @@
 //! - the plant publishes [`StateMsg`] k (to the controller and the logger);
 //! - the controller publishes [`CommandMsg`] k (to the plant and the logger);
 //! - the plant publishes [`CycleMsg`] k once it has integrated cycle k (to the logger): what it
-//!   applied and every stamp of the cycle, including the torque-received stamp it learns last.
+//!   applied and every stamp of the cycle, including the torque-received stamp it learns last;
+//! - now and then the plant publishes a [`ProgressMsg`] for progress displays, on a channel of
+//!   its own that may drop samples, so that no display can slow the loop.
 
 use iceoryx2::prelude::ZeroCopySend;
 
@@ -165,7 +167,7 @@ fn source_code(source: TorqueSource) -> u32 {
 /// Plant → logger: cycle k, complete — the state, what was applied, every stamp.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("anpid::CycleMsg.v1")]
+#[type_name("anpid::CycleMsg.v2")]
 pub struct CycleMsg {
     pub cycle: u64,
     pub kind: u32,
@@ -182,8 +184,6 @@ pub struct CycleMsg {
     pub deadline_missed: u32,
     /// Late torques (of earlier cycles) discarded while waiting in this cycle.
     pub late_discarded: u32,
-    /// Deadline misses of the run so far, for progress displays that sample the channel.
-    pub misses_total: u64,
 }
 
 impl CycleMsg {
@@ -201,7 +201,6 @@ impl CycleMsg {
             stamps,
             deadline_missed: u32::from(actuation.source.is_fallback()),
             late_discarded: 0,
-            misses_total: 0,
         }
     }
 
@@ -231,6 +230,17 @@ impl CycleMsg {
             applied: self.applied,
         }
     }
+}
+
+/// Plant → anyone watching: the run so far, about 20 times per second.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("anpid::ProgressMsg.v1")]
+pub struct ProgressMsg {
+    pub cycles_completed: u64,
+    pub deadline_misses: u64,
+    pub late_torques: u64,
+    pub skipped_ticks: u64,
 }
 
 #[cfg(test)]
@@ -271,7 +281,7 @@ mod tests {
     #[test]
     fn cycle_layout() {
         assert_eq!(size_of::<CycleStamps>(), 48);
-        assert_eq!(size_of::<CycleMsg>(), 168);
+        assert_eq!(size_of::<CycleMsg>(), 160);
         assert_eq!(align_of::<CycleMsg>(), 8);
         assert_eq!(offset_of!(CycleMsg, cycle), 0);
         assert_eq!(offset_of!(CycleMsg, kind), 8);
@@ -282,7 +292,16 @@ mod tests {
         assert_eq!(offset_of!(CycleMsg, stamps), 104);
         assert_eq!(offset_of!(CycleMsg, deadline_missed), 152);
         assert_eq!(offset_of!(CycleMsg, late_discarded), 156);
-        assert_eq!(offset_of!(CycleMsg, misses_total), 160);
+    }
+
+    #[test]
+    fn progress_layout() {
+        assert_eq!(size_of::<ProgressMsg>(), 32);
+        assert_eq!(align_of::<ProgressMsg>(), 8);
+        assert_eq!(offset_of!(ProgressMsg, cycles_completed), 0);
+        assert_eq!(offset_of!(ProgressMsg, deadline_misses), 8);
+        assert_eq!(offset_of!(ProgressMsg, late_torques), 16);
+        assert_eq!(offset_of!(ProgressMsg, skipped_ticks), 24);
     }
 
     #[test]
@@ -290,7 +309,8 @@ mod tests {
         use iceoryx2::prelude::ZeroCopySend;
         assert_eq!(unsafe { StateMsg::type_name() }, "anpid::StateMsg.v1");
         assert_eq!(unsafe { CommandMsg::type_name() }, "anpid::CommandMsg.v1");
-        assert_eq!(unsafe { CycleMsg::type_name() }, "anpid::CycleMsg.v1");
+        assert_eq!(unsafe { CycleMsg::type_name() }, "anpid::CycleMsg.v2");
+        assert_eq!(unsafe { ProgressMsg::type_name() }, "anpid::ProgressMsg.v1");
     }
 
     #[test]

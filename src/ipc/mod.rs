@@ -16,7 +16,7 @@ use iceoryx2::service::port_factory::PortFactory as _;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 
 use crate::config::WaitStrategy;
-use messages::{CommandMsg, CycleMsg, StateMsg};
+use messages::{CommandMsg, CycleMsg, ProgressMsg, StateMsg};
 
 /// The iceoryx2 service flavour: single-threaded inter-process ports.
 pub type Ipc = ipc::Service;
@@ -76,6 +76,10 @@ impl RunNames {
 
     pub fn cycle(&self) -> String {
         self.service("cycle")
+    }
+
+    pub fn progress(&self) -> String {
+        self.service("progress")
     }
 }
 
@@ -210,6 +214,8 @@ pub struct Services {
     pub state: PortFactory<Ipc, StateMsg, ()>,
     pub command: PortFactory<Ipc, CommandMsg, ()>,
     pub cycle: PortFactory<Ipc, CycleMsg, ()>,
+    /// Always overflowing: a display must never hold the plant back.
+    pub progress: PortFactory<Ipc, ProgressMsg, ()>,
     pub state_event: iceoryx2::service::port_factory::event::PortFactory<Ipc>,
     pub command_event: iceoryx2::service::port_factory::event::PortFactory<Ipc>,
 }
@@ -254,6 +260,16 @@ impl Services {
         let cycle = pubsub_builder!(node, names.cycle(), CycleMsg, qos, 3)
             .create()
             .map_err(|e| fail(names.cycle())(&e))?;
+        let progress = node
+            .service_builder(&service_name(&names.progress())?)
+            .publish_subscribe::<ProgressMsg>()
+            .max_publishers(1)
+            .max_subscribers(4)
+            .history_size(1)
+            .subscriber_max_buffer_size(2)
+            .enable_safe_overflow(true)
+            .create()
+            .map_err(|e| fail(names.progress())(&e))?;
         let state_event = node
             .service_builder(&service_name(&names.state())?)
             .event()
@@ -272,6 +288,7 @@ impl Services {
             state,
             command,
             cycle,
+            progress,
             state_event,
             command_event,
         })
@@ -320,6 +337,11 @@ impl Services {
             .publish_subscribe::<CycleMsg>()
             .open()
             .map_err(|e| err(names.cycle())(&e))?;
+        let progress = node
+            .service_builder(&name(names.progress())?)
+            .publish_subscribe::<ProgressMsg>()
+            .open()
+            .map_err(|e| err(names.progress())(&e))?;
         let state_event = node
             .service_builder(&name(names.state())?)
             .event()
@@ -334,6 +356,7 @@ impl Services {
             state,
             command,
             cycle,
+            progress,
             state_event,
             command_event,
         })

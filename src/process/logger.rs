@@ -423,6 +423,7 @@ fn drain_loop<S: CycleSink>(
     let mut last_record = Instant::now();
     let mut last_cycle = None;
     let mut end_seen_at: Option<Instant> = None;
+    let mut final_pass_done = false;
     let mut completed_cycles = None;
     loop {
         let mut received_any = false;
@@ -463,6 +464,12 @@ fn drain_loop<S: CycleSink>(
             // Late commands may trail the end marker; give them a moment.
             let all_joined = joiner.pending_cycles.is_empty();
             if all_joined || seen.elapsed() >= Duration::from_millis(200) {
+                // The end marker came on the cycle channel, after this pass had drained the
+                // others: drain them all once more, since the plant has published its last.
+                if !final_pass_done {
+                    final_pass_done = true;
+                    continue;
+                }
                 if let Some(total) = completed_cycles {
                     for channel in continuity.iter_mut() {
                         channel.close(total);

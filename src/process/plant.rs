@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::{Config, LoopMode, Overrun};
 use crate::cycle::{NonFiniteTorqueError, PlantSide};
-use crate::ipc::messages::{CommandMsg, CycleMsg, StateMsg, kind};
+use crate::ipc::messages::{CommandMsg, CycleMsg, ProgressMsg, StateMsg, kind};
 use crate::ipc::{self, IpcSetupError, Qos, RunNames, Services};
 use crate::latency::CycleStamps;
 use crate::process::{ProcessInfo, termination_requested};
@@ -173,6 +173,7 @@ fn run_loop(
     let services = Services::create(&node, names, Qos::for_config(config))?;
     let state_publisher = ipc::publisher(&services.state)?;
     let cycle_publisher = ipc::publisher(&services.cycle)?;
+    let progress_publisher = ipc::publisher(&services.progress)?;
     let command_subscriber = ipc::subscriber(&services.command, ipc::PEER_BUFFER)?;
     let state_notifier = ipc::notifier(&services.state_event)?;
     let command_listener = ipc::listener(&services.command_event)?;
@@ -184,6 +185,12 @@ fn run_loop(
     let deadline_mode = config.loop_.mode == LoopMode::Deadline && config.loop_.paced;
     let strategy = config.loop_.plant_wait;
     let cycles = config.cycles();
+    // About 20 progress reports per second of run time (every 4096 cycles when free-running).
+    let progress_every = if config.loop_.paced {
+        ((0.05 / config.run.ts_s) as u64).max(1)
+    } else {
+        4096
+    };
     // Leave the peers a few periods to settle before the first tick.
     let t0 = rt::now_ns() + (10 * period).max(2_000_000);
     let end =
@@ -314,11 +321,19 @@ fn run_loop(
             };
             let mut record = CycleMsg::new(&sample, &actuation, stamps);
             record.late_discarded = late_here;
-            record.misses_total = counters.misses;
             cycle_publisher
                 .send_copy(record)
                 .map_err(|e| transfer("send(cycle)", k)(&e))?;
             counters.completed = k + 1;
+            if counters.completed.is_multiple_of(progress_every) {
+                // Best effort: the progress channel drops what nobody reads.
+                let _ = progress_publisher.send_copy(ProgressMsg {
+                    cycles_completed: counters.completed,
+                    deadline_misses: counters.misses,
+                    late_torques: counters.late,
+                    skipped_ticks: counters.skipped_ticks,
+                });
+            }
         }
         Ok(())
     })();
