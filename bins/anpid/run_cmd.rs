@@ -3,6 +3,7 @@
 
 use std::fs::File;
 use std::io::{IsTerminal, Write};
+use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitCode, Stdio};
 use std::time::{Duration, Instant};
@@ -99,6 +100,9 @@ fn spawn(name: &'static str, dir: &Path, run_id: &str) -> anyhow::Result<Peer> {
         .args(["--run-id", run_id, "--out"])
         .arg(dir)
         .stdin(Stdio::null())
+        // Their own process group: a Ctrl-C reaches only the launcher, which stops the run in
+        // order (plant first) instead of every process at once.
+        .process_group(0)
         .stdout(log.try_clone()?)
         .stderr(log)
         .spawn()
@@ -234,13 +238,18 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
                     give_up.as_secs_f64()
                 ));
             }
-            // The plant first: it ends the run cleanly and the others follow its end marker.
+            // The plant alone first: it ends the run with its end marker, which the controller
+            // and the logger follow, so the log gets every cycle the plant completed.
+            signal(&peers[0], libc::SIGTERM);
+            stopping_since = Some(Instant::now());
+        }
+        let stopping_for = stopping_since.map(|since| since.elapsed());
+        if stopping_for.is_some_and(|t| t >= Duration::from_secs(2)) {
             for peer in &peers {
                 signal(peer, libc::SIGTERM);
             }
-            stopping_since = Some(Instant::now());
         }
-        if stopping_since.is_some_and(|since| since.elapsed() >= Duration::from_secs(3)) {
+        if stopping_for.is_some_and(|t| t >= Duration::from_secs(5)) {
             for peer in &peers {
                 signal(peer, libc::SIGKILL);
             }

@@ -478,6 +478,11 @@ fn drain_loop<S: CycleSink>(
                 return Ok(());
             }
         } else if termination_requested() {
+            // Take what is already in the buffers before stopping.
+            if !final_pass_done {
+                final_pass_done = true;
+                continue;
+            }
             return Ok(());
         } else if last_record.elapsed() >= silence_limit {
             return Err(LoggerError::PlantSilent {
