@@ -214,6 +214,8 @@ fn a_controller_that_dies_ends_a_lockstep_run_with_an_error() {
             "--out",
             dir.to_str().unwrap(),
         ])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
         .spawn()
         .unwrap();
     let mut controller = Command::new(env!("CARGO_BIN_EXE_anpid-controller"))
