@@ -75,6 +75,63 @@ pub fn run(config: &Config, names: &RunNames) -> ControllerRun {
     }
 }
 
+/// Runs a few steps on a copy before the loop, so that the first real cycle does not pay for
+/// the first calls into libm (lazy symbol binding) and cold caches. The copy is dropped: the
+/// real controller's state is untouched.
+fn warm_up(controller: &ControllerSide) {
+    let mut copy = controller.clone();
+    let mut sample = crate::cycle::PlantSample {
+        q: [0.1, 1.0],
+        ..Default::default()
+    };
+    for cycle in 0..8 {
+        sample.cycle = cycle;
+        std::hint::black_box(copy.step(&sample));
+    }
+}
+
+/// Makes every connection of the controller's ports while waiting for the first state, polling.
+/// The first transfer over a new connection maps the peer's segment (and, under `mlockall`,
+/// faults it in): measured ~1.1 ms, which made cycle 0 of every run miss its deadline. The logger
+/// may subscribe after the controller started, so the updates repeat until the first state.
+fn connect_before_first_state(
+    config: &Config,
+    state_subscriber: &iceoryx2::port::subscriber::Subscriber<
+        ipc::Ipc,
+        crate::ipc::messages::StateMsg,
+        (),
+    >,
+    command_publisher: &iceoryx2::port::publisher::Publisher<ipc::Ipc, CommandMsg, ()>,
+) -> Result<(), ControllerError> {
+    use iceoryx2::port::update_connections::UpdateConnections;
+    let transfer = |reason: String| ControllerError::Transfer {
+        operation: "connect",
+        cycle: 0,
+        reason,
+    };
+    let started = std::time::Instant::now();
+    let limit = Duration::from_millis(config.loop_.connect_timeout_ms);
+    loop {
+        command_publisher
+            .update_connections()
+            .map_err(|e| transfer(format!("{e:?}")))?;
+        if state_subscriber
+            .has_samples()
+            .map_err(|e| transfer(format!("{e:?}")))?
+            || termination_requested()
+        {
+            return Ok(());
+        }
+        if started.elapsed() >= limit {
+            return Err(ControllerError::PlantSilent {
+                last_cycle: None,
+                waited_ms: config.loop_.connect_timeout_ms,
+            });
+        }
+        std::thread::sleep(Duration::from_micros(200));
+    }
+}
+
 fn run_loop(
     config: &Config,
     names: &RunNames,
@@ -92,10 +149,12 @@ fn run_loop(
     let command_publisher = ipc::publisher(&services.command)?;
     let command_notifier = ipc::notifier(&services.command_event)?;
     let mut controller = ControllerSide::new(config);
+    warm_up(&controller);
     let strategy = config.loop_.controller_wait;
     // The first state may take the whole start-up; later ones come every period.
     let first_wait = config.loop_.connect_timeout_ms * 1_000_000;
     let later_wait = config.loop_.watchdog_ms.max(100) * 1_000_000;
+    connect_before_first_state(config, &state_subscriber, &command_publisher)?;
     let mut expected = 0u64;
     let mut last_cycle = None;
 

@@ -112,6 +112,12 @@ pub fn run(config: &Config, names: &RunNames, expect_logger: bool) -> PlantRun {
         Ok(plant) => plant,
         Err(error) => return failed_before_start(config, Some(info), error.into()),
     };
+    // A few samples on a copy, so that the first real cycle does not pay for the first calls
+    // into libm (lazy symbol binding) and cold caches; the copy is dropped.
+    let mut copy = plant.clone();
+    for _ in 0..8 {
+        let _ = std::hint::black_box(copy.actuate(Some([0.0; 2])));
+    }
     let result = run_loop(config, names, expect_logger, &mut plant, &mut counters);
     let state = plant.state();
     let elapsed_s = (counters.last_wake.saturating_sub(counters.first_wake)) as f64 / 1e9;
@@ -179,6 +185,23 @@ fn run_loop(
     let command_listener = ipc::listener(&services.command_event)?;
 
     wait_for_peers(config, &services, expect_logger)?;
+    // Connect now, not on the first transfer of the loop: mapping a peer's segment costs ~1 ms.
+    {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        let connect = |e: &dyn std::fmt::Debug| transfer("connect", 0)(e);
+        state_publisher
+            .update_connections()
+            .map_err(|e| connect(&e))?;
+        cycle_publisher
+            .update_connections()
+            .map_err(|e| connect(&e))?;
+        progress_publisher
+            .update_connections()
+            .map_err(|e| connect(&e))?;
+        command_subscriber
+            .update_connections()
+            .map_err(|e| connect(&e))?;
+    }
     let period = config.period_ns();
     let spin = config.loop_.spin_us * 1000;
     let watchdog = config.loop_.watchdog_ms * 1_000_000;
