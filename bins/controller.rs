@@ -5,7 +5,10 @@ use std::process::ExitCode;
 use clap::Parser;
 
 use anpid::cli::ProcessArgs;
-use anpid::process::entry;
+// Each binary runs one of the three process bodies.
+#[allow(dead_code)]
+#[path = "process_entry.rs"]
+mod entry;
 
 #[derive(Debug, Parser)]
 #[command(

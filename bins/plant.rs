@@ -4,7 +4,12 @@ use std::process::ExitCode;
 
 use clap::Parser;
 
-use anpid::process::entry::{self, PlantArgs};
+// Each binary runs one of the three process bodies.
+#[allow(dead_code)]
+#[path = "process_entry.rs"]
+mod entry;
+
+use entry::PlantArgs;
 
 #[derive(Debug, Parser)]
 #[command(

@@ -41,6 +41,19 @@ impl Default for ArmParams {
     }
 }
 
+/// Identifies the plant's arithmetic (1 = before torque switches within a sample; bump whenever
+/// the plant's floating-point results change), logged with every run so that a re-simulation
+/// of an older log can say it cannot be bit-exact.
+pub const PHYSICS_VERSION: u32 = 2;
+
+/// The applied torque (τ + noise, N·m) that acts from `offset_ns` into the sample until the
+/// next switch.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TorqueSwitch {
+    pub offset_ns: u64,
+    pub applied: Vector2<f64>,
+}
+
 /// Joint positions and velocities.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct ArmState {
@@ -217,6 +230,47 @@ impl ArmParams {
             q: state.q + (k1.q + (k2.q + k3.q) * 2.0 + k4.q) * sixth,
             dq: state.dq + (k1.dq + (k2.dq + k3.dq) * 2.0 + k4.dq) * sixth,
         }
+    }
+
+    /// PROVISIONAL (replaced by the integrator work): one sample with a piecewise-constant
+    /// torque, see [`TorqueSwitch`].
+    pub fn integrate_switched(
+        &self,
+        state: &ArmState,
+        switches: &[TorqueSwitch],
+        dt: f64,
+        period_ns: u64,
+        substeps: u32,
+    ) -> ArmState {
+        let Some(first) = switches.first() else {
+            return self.integrate(state, &Vector2::zeros(), dt, substeps);
+        };
+        if switches.len() == 1 {
+            return self.integrate(state, &first.applied, dt, substeps);
+        }
+        let h = dt / f64::from(substeps);
+        let at = |offset_ns: u64| dt * (offset_ns as f64 / period_ns as f64);
+        let mut next = *state;
+        let mut index = 0;
+        for j in 0..substeps {
+            let start = f64::from(j) * h;
+            let end_units = u64::from(j + 1) * period_ns;
+            let mut from = start;
+            while index + 1 < switches.len()
+                && switches[index + 1].offset_ns * u64::from(substeps) < end_units
+            {
+                let instant = switches[index + 1].offset_ns;
+                if instant * u64::from(substeps) > u64::from(j) * period_ns {
+                    let split = at(instant);
+                    next = self.rk4_step(&next, &switches[index].applied, split - from);
+                    from = split;
+                }
+                index += 1;
+            }
+            let step = if from == start { h } else { start + h - from };
+            next = self.rk4_step(&next, &switches[index].applied, step);
+        }
+        next
     }
 
     /// Integrates over one sample of length `dt` in `substeps` RK4 steps, with the torque held

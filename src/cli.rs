@@ -87,29 +87,6 @@ pub struct ProcessArgs {
 }
 
 impl ProcessArgs {
-    /// Prints the process's RT warnings and, with `--out DIR`, writes `DIR/<process>.json`.
-    pub fn publish_summary<T: serde::Serialize>(
-        &self,
-        process: &str,
-        info: &crate::process::ProcessInfo,
-        summary: &T,
-    ) -> anyhow::Result<()> {
-        for warning in &info.rt_warnings {
-            eprintln!("anpid-{process}: RT warning: {warning}");
-        }
-        if let Some(dir) = &self.out {
-            std::fs::create_dir_all(dir)
-                .and_then(|()| crate::process::write_summary(dir, process, summary))
-                .map_err(|error| {
-                    anyhow::anyhow!(
-                        "cannot write the {process} summary to {}: {error}",
-                        dir.display()
-                    )
-                })?;
-        }
-        Ok(())
-    }
-
     pub fn names(&self) -> Result<crate::ipc::RunNames, BadInput> {
         crate::ipc::RunNames::new(&self.run_id).map_err(|e| BadInput(e.to_string()))
     }

@@ -119,6 +119,27 @@ pub enum Overrun {
     CatchUp,
 }
 
+/// When, within its sample, a command starts to act on the arm (see [`crate::timing`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ActuationMode {
+    /// From its arrival (`received − scheduled` into the sample); the torque in force before.
+    AtArrival,
+    /// Over the whole sample, however late within the deadline it arrived (zero-order hold).
+    WholeSample,
+}
+
+/// What happens to a torque that missed its deadline.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LatePolicy {
+    /// Counted and dropped.
+    Discard,
+    /// Transport delay: it still acts from its arrival unless a newer command already did
+    /// (simulated time only).
+    Apply,
+}
+
 /// How a process waits for the next sample of its peer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -155,6 +176,27 @@ pub struct LoopSettings {
     pub connect_timeout_ms: u64,
     /// Depth of the logger's subscriber buffers, in samples.
     pub logger_buffer: usize,
+    /// When a command starts to act within its sample; absent: `at_arrival` in deadline mode,
+    /// `whole_sample` in lockstep (the resolved value is what a run records).
+    pub actuation: Option<ActuationMode>,
+    /// What happens to a late torque.
+    pub late: LatePolicy,
+}
+
+impl LoopSettings {
+    /// Deadline mode and paced: the only mode with deadlines.
+    pub fn deadline_mode(&self) -> bool {
+        self.mode == LoopMode::Deadline && self.paced
+    }
+
+    /// `actuation`, or the mode's default when it is absent.
+    pub fn resolved_actuation(&self) -> ActuationMode {
+        self.actuation.unwrap_or(if self.deadline_mode() {
+            ActuationMode::AtArrival
+        } else {
+            ActuationMode::WholeSample
+        })
+    }
 }
 
 impl Default for LoopSettings {
@@ -172,6 +214,8 @@ impl Default for LoopSettings {
             controller_wait: WaitStrategy::Event,
             connect_timeout_ms: 10_000,
             logger_buffer: 16_384,
+            actuation: None,
+            late: LatePolicy::Discard,
         }
     }
 }
@@ -467,6 +511,29 @@ impl Config {
         (self.run.ts_s * self.loop_.deadline_fraction * 1e9).round() as u64
     }
 
+    /// The real-time loop's own limits, beyond what [`Self::validate`] checks for every
+    /// runner: `late = "apply"` lives in simulated time only (the real-time plant would have
+    /// to integrate sample k only at tick k+1 to apply a late torque from its arrival).
+    pub fn check_real_time(&self) -> Result<(), ConfigError> {
+        if self.loop_.late == LatePolicy::Apply {
+            return Err(ConfigError::Invalid {
+                key: "loop.late".into(),
+                reason: "\"apply\" exists in simulated time only (`anpid sim --latency`, \
+                         `anpid budget`); the real-time plant discards late torques"
+                    .into(),
+                location: "the configuration of this run".into(),
+            });
+        }
+        Ok(())
+    }
+
+    /// The configuration with every default that depends on another key made explicit (what
+    /// a run records, so a re-simulation needs no rule to resolve it).
+    pub fn resolved(mut self) -> Self {
+        self.loop_.actuation = Some(self.loop_.resolved_actuation());
+        self
+    }
+
     /// Checks every value that the schema cannot: finiteness, signs, ranges, reachability.
     pub fn validate(&self) -> Result<(), Invalid> {
         let run = &self.run;
@@ -549,11 +616,8 @@ impl Config {
                 ),
             ));
         }
+        // loop.max_consecutive_misses = 0 is valid: no controller-lost stop.
         for (key, value) in [
-            (
-                "loop.max_consecutive_misses",
-                u64::from(l.max_consecutive_misses),
-            ),
             ("loop.watchdog_ms", l.watchdog_ms),
             ("loop.connect_timeout_ms", l.connect_timeout_ms),
             ("loop.logger_buffer", l.logger_buffer as u64),
@@ -561,6 +625,20 @@ impl Config {
             if value == 0 {
                 return Err(invalid(key, "must be at least 1 (got 0)"));
             }
+        }
+        if l.actuation == Some(ActuationMode::AtArrival) && !l.deadline_mode() {
+            return Err(invalid(
+                "loop.actuation",
+                "at_arrival needs deadline mode with pacing (lockstep applies every torque over \
+                 its whole sample, which is what makes it equal to `anpid sim`)",
+            ));
+        }
+        if l.late == LatePolicy::Apply && l.resolved_actuation() != ActuationMode::AtArrival {
+            return Err(invalid(
+                "loop.late",
+                "apply needs loop.actuation = \"at_arrival\" in deadline mode (a late torque acts \
+                 from its arrival instant)",
+            ));
         }
         if l.spin_us.saturating_mul(1000) >= self.period_ns() && l.paced {
             return Err(invalid(

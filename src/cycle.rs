@@ -3,21 +3,25 @@
 //! lockstep IPC run and `anpid sim` compute the same numbers.
 //!
 //! ```text
-//! tick k:  plant.sample()  ──state_k──►  controller.step(state_k)  ──τ_k──►  plant.actuate(τ_k)
-//!          (q, dq at t_k)                 (reference, gain law, NN)           (τ_k + w_k held over
-//!                                                                               [t_k, t_k+1], RK4)
+//! tick k:  plant.sample() ─state_k─► controller.step(state_k) ─τ_k─► timing machine ─switches─►
+//!          (q, dq at t_k)            (reference, gain law, NN)        (deadline, fallback)
+//!                                                                    plant.actuate(switches)
+//!                                                                    (+ w_k, RK4 over the sample)
 //! ```
 //!
-//! The plant owns the noise `w_k` (the actuator's disturbance) and the fallback policy; the
-//! controller owns the reference and its adaptive state.
+//! The plant owns the noise `w_k` (the actuator's disturbance); the timing rules (which torque
+//! acts from when) are [`crate::timing`]'s; the controller owns the reference and its adaptive
+//! state.
 
 use nalgebra::Vector2;
 
-use crate::arm::{ArmParams, ArmState, UnreachableError};
-use crate::config::{Config, Fallback};
+use crate::arm::{ArmParams, ArmState, TorqueSwitch, UnreachableError};
+use crate::config::Config;
 use crate::control::{ControllerOutput, FlexiblePid, SensorSample};
 use crate::noise::NoiseParams;
 use crate::reference::ReferenceSpec;
+pub use crate::timing::TorqueSource;
+use crate::timing::{CycleVerdict, MAX_SWITCHES, Switches};
 
 /// What the plant publishes at tick k.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -35,56 +39,67 @@ impl PlantSample {
     }
 }
 
-/// Where the torque that the plant integrated came from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum TorqueSource {
-    /// The controller's τ_k, on time.
-    #[default]
-    Controller,
-    /// τ_k missed its deadline; the last applied torque was held.
-    Hold,
-    /// τ_k missed its deadline; zero torque was applied.
-    Zero,
-}
-
-impl TorqueSource {
-    pub fn is_fallback(self) -> bool {
-        self != Self::Controller
-    }
-}
-
-/// What the plant did in cycle k.
+/// What the plant did in cycle k: the torque switches of the sample (from the timing machine)
+/// plus its own noise.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Actuation {
     pub cycle: u64,
+    /// What the cycle resolved to: the controller's command on time, else the fallback.
     pub source: TorqueSource,
-    /// The torque before noise: τ_k, or the fallback.
-    pub tau: [f64; 2],
-    /// The noise pair w_k.
+    /// The noise pair w_k, the same over the whole sample.
     pub noise: [f64; 2],
-    /// τ + w_k, held over [t_k, t_k+1].
-    pub applied: [f64; 2],
+    /// The torques (before noise) that acted, from which instant of the sample.
+    pub switches: Switches,
 }
 
-/// A torque that the plant refuses to integrate.
+impl Actuation {
+    /// The torque before noise in force at the end of the sample.
+    pub fn tau(&self) -> [f64; 2] {
+        self.switches.last().tau
+    }
+
+    /// τ + w_k in force at the end of the sample.
+    pub fn applied(&self) -> [f64; 2] {
+        let tau = self.tau();
+        [tau[0] + self.noise[0], tau[1] + self.noise[1]]
+    }
+}
+
+/// Why the plant cannot go on.
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
-#[error("cycle {cycle}: torque ({}, {}) is not finite", tau[0], tau[1])]
-pub struct NonFiniteTorqueError {
-    pub cycle: u64,
-    pub tau: [f64; 2],
+pub enum PlantFault {
+    #[error("cycle {cycle}: torque ({}, {}) is not finite", tau[0], tau[1])]
+    NonFiniteTorque { cycle: u64, tau: [f64; 2] },
+    #[error("cycle {cycle}: the arm diverged ({quantity} = {value} after the sample)")]
+    Diverged {
+        cycle: u64,
+        quantity: &'static str,
+        value: f64,
+    },
 }
 
-/// The plant's side of the cycle: the arm, its state, the noise, the fallback policy.
+/// The first non-finite quantity of a state, by name.
+fn first_non_finite(state: &ArmState) -> Option<(&'static str, f64)> {
+    [
+        ("q[0]", state.q.x),
+        ("q[1]", state.q.y),
+        ("dq[0]", state.dq.x),
+        ("dq[1]", state.dq.y),
+    ]
+    .into_iter()
+    .find(|(_, value)| !value.is_finite())
+}
+
+/// The plant's side of the cycle: the arm, its state and the noise.
 #[derive(Debug, Clone)]
 pub struct PlantSide {
     arm: ArmParams,
     noise: NoiseParams,
-    fallback: Fallback,
     ts: f64,
+    period_ns: u64,
     substeps: u32,
     state: ArmState,
     cycle: u64,
-    last_tau: [f64; 2],
 }
 
 impl PlantSide {
@@ -95,15 +110,14 @@ impl PlantSide {
         Ok(Self {
             arm: config.arm,
             noise: config.noise,
-            fallback: config.loop_.fallback,
             ts: config.run.ts_s,
+            period_ns: config.period_ns(),
             substeps: config.run.substeps,
             state: ArmState {
                 q,
                 dq: Vector2::zeros(),
             },
             cycle: 0,
-            last_tau: [0.0; 2],
         })
     }
 
@@ -125,36 +139,56 @@ impl PlantSide {
         }
     }
 
-    /// Integrates over [t_k, t_k+1] with `commanded` (None: the deadline was missed and the
-    /// fallback applies), plus the noise w_k, and advances to cycle k+1.
-    pub fn actuate(
-        &mut self,
-        commanded: Option<[f64; 2]>,
-    ) -> Result<Actuation, NonFiniteTorqueError> {
-        let (source, tau) = match (commanded, self.fallback) {
-            (Some(tau), _) => (TorqueSource::Controller, tau),
-            (None, Fallback::Hold) => (TorqueSource::Hold, self.last_tau),
-            (None, Fallback::Zero) => (TorqueSource::Zero, [0.0; 2]),
-        };
-        if !tau.iter().all(|v| v.is_finite()) {
-            return Err(NonFiniteTorqueError {
+    /// Fault injection for tests (`ANPID_TEST_FAULT`): makes the arm's state non-finite, as a
+    /// diverging integration would. Never called outside that hook.
+    #[doc(hidden)]
+    pub fn inject_non_finite_state(&mut self) {
+        self.state.q.x = f64::NAN;
+    }
+
+    /// Integrates over [t_k, t_k+1] with the verdict's switches plus the noise w_k (the same
+    /// over the whole sample), and advances to cycle k+1. A non-finite torque or a non-finite
+    /// state after the sample is a fault: the state is not advanced past it.
+    pub fn actuate(&mut self, verdict: &CycleVerdict) -> Result<Actuation, PlantFault> {
+        let noise = self.noise.torque_noise(self.cycle);
+        let mut applied = [TorqueSwitch {
+            offset_ns: 0,
+            applied: Vector2::zeros(),
+        }; MAX_SWITCHES];
+        let switches = verdict.switches.as_slice();
+        for (out, switch) in applied.iter_mut().zip(switches) {
+            if !switch.tau.iter().all(|v| v.is_finite()) {
+                return Err(PlantFault::NonFiniteTorque {
+                    cycle: self.cycle,
+                    tau: switch.tau,
+                });
+            }
+            *out = TorqueSwitch {
+                offset_ns: switch.offset_ns,
+                applied: Vector2::new(switch.tau[0] + noise[0], switch.tau[1] + noise[1]),
+            };
+        }
+        let next = self.arm.integrate_switched(
+            &self.state,
+            &applied[..switches.len()],
+            self.ts,
+            self.period_ns,
+            self.substeps,
+        );
+        if let Some((quantity, value)) = first_non_finite(&next) {
+            return Err(PlantFault::Diverged {
                 cycle: self.cycle,
-                tau,
+                quantity,
+                value,
             });
         }
-        let noise = self.noise.torque_noise(self.cycle);
-        let applied = [tau[0] + noise[0], tau[1] + noise[1]];
-        self.state =
-            self.arm
-                .integrate(&self.state, &Vector2::from(applied), self.ts, self.substeps);
+        self.state = next;
         let actuation = Actuation {
             cycle: self.cycle,
-            source,
-            tau,
+            source: verdict.source,
             noise,
-            applied,
+            switches: verdict.switches,
         };
-        self.last_tau = tau;
         self.cycle += 1;
         Ok(actuation)
     }

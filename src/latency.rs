@@ -110,12 +110,40 @@ pub fn new_latency_histogram() -> Histogram<u64> {
     }
 }
 
-enum StageSample {
+/// One stage of one cycle, from its stamps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StageSample {
     Value(u64),
     /// A stamp needed by the stage is 0.
     Missing,
     /// The later stamp is before the earlier one.
     ClockOrderViolation,
+}
+
+impl StageSample {
+    /// The value in µs, 0 when missing or out of order (for plots; the histograms count those
+    /// cases).
+    pub fn micros_or_zero(self) -> f64 {
+        match self {
+            Self::Value(ns) => ns as f64 / NANOS_PER_MICRO,
+            Self::Missing | Self::ClockOrderViolation => 0.0,
+        }
+    }
+}
+
+impl CycleStamps {
+    /// The stage's value for this cycle. The period needs the previous cycle and is `Missing`
+    /// here: [`LatencyHistograms::record_cycle`] computes it.
+    pub fn stage(&self, stage: Stage) -> StageSample {
+        match stage {
+            Stage::WakeLate => difference(self.scheduled_ns, self.wake_ns),
+            Stage::Period => StageSample::Missing,
+            Stage::StateTransfer => difference(self.state_published_ns, self.state_received_ns),
+            Stage::Compute => difference(self.state_received_ns, self.torque_published_ns),
+            Stage::TorqueTransfer => difference(self.torque_published_ns, self.torque_received_ns),
+            Stage::RoundTrip => difference(self.state_published_ns, self.torque_received_ns),
+        }
+    }
 }
 
 fn difference(earlier_ns: u64, later_ns: u64) -> StageSample {
@@ -194,29 +222,16 @@ impl LatencyHistograms {
             .map(|previous_wake_ns| difference(previous_wake_ns, stamps.wake_ns));
         self.previous_wake_ns = Some(stamps.wake_ns);
 
-        self.record_sample(
-            Stage::WakeLate,
-            difference(stamps.scheduled_ns, stamps.wake_ns),
-        );
-        if let Some(period) = period {
-            self.record_sample(Stage::Period, period);
+        for stage in Stage::ALL {
+            let sample = match stage {
+                Stage::Period => match period {
+                    Some(period) => period,
+                    None => continue,
+                },
+                _ => stamps.stage(stage),
+            };
+            self.record_sample(stage, sample);
         }
-        self.record_sample(
-            Stage::StateTransfer,
-            difference(stamps.state_published_ns, stamps.state_received_ns),
-        );
-        self.record_sample(
-            Stage::Compute,
-            difference(stamps.state_received_ns, stamps.torque_published_ns),
-        );
-        self.record_sample(
-            Stage::TorqueTransfer,
-            difference(stamps.torque_published_ns, stamps.torque_received_ns),
-        );
-        self.record_sample(
-            Stage::RoundTrip,
-            difference(stamps.state_published_ns, stamps.torque_received_ns),
-        );
     }
 
     fn record_sample(&mut self, stage: Stage, sample: StageSample) {

@@ -6,7 +6,9 @@ use serde::{Deserialize, Serialize};
 /// MA and RMS of one axis.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct AxisMetrics {
+    #[serde(with = "crate::lossless::f64")]
     pub ma: f64,
+    #[serde(with = "crate::lossless::f64")]
     pub rms: f64,
 }
 

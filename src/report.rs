@@ -1,5 +1,6 @@
 //! The run report: what `anpid run` prints and writes to `report.json`, assembled from the
-//! three processes' summaries and the machine's steal time over the run.
+//! three processes' summaries, how each process ended, the re-check of the log, and the
+//! machine's steal time over the run — and the run's [`RunStatus`], the one verdict on the run.
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -7,17 +8,81 @@ use std::fmt::Write as _;
 use serde::{Deserialize, Serialize};
 
 use crate::latency::{PercentileSummary, Stage, summary_rows};
+use crate::log::verify::VerdictDisagreement;
 use crate::metrics::AxisMetrics;
 use crate::process::ProcessInfo;
 use crate::process::controller::ControllerSummary;
 use crate::process::logger::LoggerSummary;
-use crate::process::plant::PlantSummary;
+use crate::process::plant::{PlantEnd, PlantSummary};
 use crate::rt::MachineInfo;
+
+/// How a run ended. When several apply, the first in this order wins (the order of the
+/// variants, documented in the README): the cause nearest the user first, the log last.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RunStatus {
+    /// A termination signal (SIGINT, SIGTERM, SIGHUP) reached the launcher, or the plant from
+    /// outside the launcher. Exit code 128 + the signal (130, 143, 129).
+    Interrupted,
+    /// A process's real-time setup failed while `require_rt = true`.
+    RtRequiredFailed,
+    /// The plant or the controller crashed (killed by a signal, or exited without a summary),
+    /// could not start or connect, or the run overran its time limit.
+    ProcessFailed,
+    /// The arm's state became non-finite, or a lockstep torque was not finite.
+    Diverged,
+    /// The controller sent its abort marker (it stopped on a signal, or gave up).
+    ControllerAborted,
+    /// `loop.max_consecutive_misses` deadline misses in a row.
+    ControllerLost,
+    /// Lockstep: no torque within `loop.watchdog_ms`.
+    Watchdog,
+    /// The logger could not write the log (a full disk, say) from some cycle on.
+    LogWriteFailed,
+    /// The log lacks cycles the plant completed (the logger died, or records were lost).
+    LogIncomplete,
+    /// A logged verdict is not what its stamps say, or the run's counters disagree with them.
+    VerdictsDisagree,
+    /// Every planned cycle ran, the log holds every one, every verdict checks out, and every
+    /// process exited normally.
+    Ok,
+}
+
+impl RunStatus {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Interrupted => "interrupted",
+            Self::RtRequiredFailed => "rt_required_failed",
+            Self::ProcessFailed => "process_failed",
+            Self::Diverged => "diverged",
+            Self::ControllerAborted => "controller_aborted",
+            Self::ControllerLost => "controller_lost",
+            Self::Watchdog => "watchdog",
+            Self::LogWriteFailed => "log_write_failed",
+            Self::LogIncomplete => "log_incomplete",
+            Self::VerdictsDisagree => "verdicts_disagree",
+            Self::Ok => "ok",
+        }
+    }
+}
+
+/// The exit codes of the tool, documented once (README: "Exit codes").
+pub mod exit_code {
+    /// Ok.
+    pub const OK: u8 = 0;
+    /// A run or a check that failed.
+    pub const FAILED: u8 = 1;
+    /// Bad input, rejected before anything ran.
+    pub const BAD_INPUT: u8 = 2;
+    /// A CI gate failed.
+    pub const GATE_FAILED: u8 = 3;
+}
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct RateReport {
     /// None when free-running.
     pub target: Option<f64>,
+    #[serde(with = "crate::lossless::f64")]
     pub achieved: f64,
 }
 
@@ -30,8 +95,68 @@ pub struct TrackingReport {
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct FinalState {
+    #[serde(with = "crate::lossless::array")]
     pub q: [f64; 2],
+    #[serde(with = "crate::lossless::array")]
     pub dq: [f64; 2],
+}
+
+/// How one process ended, as the launcher saw it.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ProcessExit {
+    /// Its exit code, if it exited.
+    pub code: Option<i32>,
+    /// The signal that killed it, if one did.
+    pub signal: Option<i32>,
+    /// The launcher had already asked it to stop.
+    pub stopped_by_launcher: bool,
+}
+
+impl ProcessExit {
+    pub fn success(&self) -> bool {
+        self.code == Some(0)
+    }
+
+    /// It exited on a termination signal it caught (exit code 128 + the signal).
+    pub fn caught_signal(&self) -> Option<i32> {
+        self.code
+            .filter(|code| (129..=159).contains(code))
+            .map(|code| code - 128)
+    }
+
+    /// Killed outright, or exited on an unexplained failure: not an end the process itself
+    /// reported.
+    pub fn crashed(&self, wrote_summary: bool) -> bool {
+        self.signal.is_some() || (!self.success() && !wrote_summary)
+    }
+}
+
+/// The re-check of the run's log, done by the launcher once the logger finished it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LogCheck {
+    /// Cycle records in the log.
+    pub cycles_logged: u64,
+    /// Records missing from the log (per-cycle channels, late torques).
+    pub lost_records: u64,
+    /// Verdict records recomputed from the stamps.
+    pub verdicts_checked: u64,
+    pub verdict_disagreements: u64,
+    pub first_disagreement: Option<VerdictDisagreement>,
+    /// The run's counters (the plant's) equal those recomputed from the log's stamps; None when
+    /// not comparable (a record was lost).
+    pub counters_agree: Option<bool>,
+    /// Where the counters differ, e.g. "deadline misses: plant 4, stamps 465".
+    pub counter_difference: Option<String>,
+    /// Why the log could not be checked at all.
+    pub unreadable: Option<String>,
+}
+
+impl LogCheck {
+    pub fn passed(&self) -> bool {
+        self.unreadable.is_none()
+            && self.verdict_disagreements == 0
+            && self.counters_agree != Some(false)
+    }
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -40,7 +165,11 @@ pub struct RunReport {
     pub scenario: String,
     pub controller: String,
     pub mode: String,
+    pub status: RunStatus,
+    /// True only for `status: ok`.
     pub succeeded: bool,
+    /// The exit code `anpid run` ends with.
+    pub exit_code: u8,
     pub errors: Vec<String>,
     pub cycles_planned: u64,
     pub cycles_completed: u64,
@@ -49,9 +178,13 @@ pub struct RunReport {
     /// Grid ticks the plant dropped after waking more than a period late (host stalls).
     pub skipped_ticks: u64,
     pub lost_records: u64,
+    /// Every logged verdict was recomputed from the logged stamps and agreed.
+    pub verdicts_checked: bool,
+    pub log_check: Option<LogCheck>,
     pub rate_hz: RateReport,
     pub latency_us: BTreeMap<String, PercentileSummary>,
     pub processes: BTreeMap<String, ProcessInfo>,
+    pub exits: BTreeMap<String, ProcessExit>,
     pub machine: MachineInfo,
     pub tracking: Option<TrackingReport>,
     #[serde(rename = "final")]
@@ -61,46 +194,157 @@ pub struct RunReport {
     pub baseline: Option<serde_json::Value>,
 }
 
-/// The three summaries as read back from the run directory (any may be missing if a process
-/// died before writing it).
+/// The three summaries as read back from the run directory: each may be missing (the process
+/// died before writing it) or unreadable (the reason is kept).
 pub struct Summaries {
-    pub plant: Option<PlantSummary>,
-    pub controller: Option<ControllerSummary>,
-    pub logger: Option<LoggerSummary>,
+    pub plant: Result<PlantSummary, String>,
+    pub controller: Result<ControllerSummary, String>,
+    pub logger: Result<LoggerSummary, String>,
+}
+
+/// Everything the launcher knows at the end of a run.
+pub struct RunEnd<'a> {
+    pub run_id: &'a str,
+    pub config: &'a crate::config::Config,
+    pub summaries: &'a Summaries,
+    pub exits: BTreeMap<String, ProcessExit>,
+    /// The termination signal the launcher itself received.
+    pub launcher_signal: Option<i32>,
+    pub log_check: Option<LogCheck>,
+    pub machine: MachineInfo,
+    /// The launcher's own findings (a process that did not start, a time limit…).
+    pub errors: Vec<String>,
+    /// The run overran its time limit or a process could not start.
+    pub launcher_failed: bool,
+}
+
+/// The status and the exit code of a run, by the documented precedence.
+fn decide_status(end: &RunEnd<'_>, errors: &[String]) -> (RunStatus, u8) {
+    let plant = end.summaries.plant.as_ref().ok();
+    let logger = end.summaries.logger.as_ref().ok();
+    let exit = |name: &str| end.exits.get(name);
+    let wrote = |name: &str| match name {
+        "plant" => end.summaries.plant.is_ok(),
+        "controller" => end.summaries.controller.is_ok(),
+        _ => end.summaries.logger.is_ok(),
+    };
+    // A signal from outside: to the launcher, or to the plant before the launcher stopped it.
+    let plant_signal = exit("plant")
+        .filter(|e| !e.stopped_by_launcher)
+        .and_then(|e| e.caught_signal().or(e.signal))
+        .filter(|signal| crate::process::TERMINATION_SIGNALS.contains(signal));
+    if let Some(signal) = end.launcher_signal.or(plant_signal) {
+        return (
+            RunStatus::Interrupted,
+            crate::process::interrupted_exit_code(signal),
+        );
+    }
+    let failed = |status| (status, exit_code::FAILED);
+    let plant_end = plant.and_then(|p| p.end);
+    let rt_failed = plant_end == Some(PlantEnd::RtRequiredFailed)
+        || errors.iter().any(|e| e.contains("require_rt"));
+    if rt_failed {
+        return failed(RunStatus::RtRequiredFailed);
+    }
+    let crashed = ["plant", "controller"]
+        .iter()
+        .any(|name| exit(name).is_some_and(|e| !e.stopped_by_launcher && e.crashed(wrote(name))));
+    if end.launcher_failed
+        || crashed
+        || matches!(
+            plant_end,
+            Some(PlantEnd::SetupFailed | PlantEnd::ProtocolError)
+        )
+        || plant.is_none()
+    {
+        return failed(RunStatus::ProcessFailed);
+    }
+    match plant_end {
+        Some(PlantEnd::Diverged) => return failed(RunStatus::Diverged),
+        Some(PlantEnd::ControllerAborted) => return failed(RunStatus::ControllerAborted),
+        Some(PlantEnd::ControllerLost) => return failed(RunStatus::ControllerLost),
+        Some(PlantEnd::Watchdog) => return failed(RunStatus::Watchdog),
+        _ => {}
+    }
+    if logger.is_some_and(|l| l.log_write_failed_at.is_some()) {
+        return failed(RunStatus::LogWriteFailed);
+    }
+    let completed = plant.map_or(0, |p| p.cycles_completed);
+    let log_complete = end.log_check.as_ref().is_some_and(|check| {
+        check.unreadable.is_none() && check.lost_records == 0 && check.cycles_logged == completed
+    });
+    let logger_ok = exit("logger").is_none_or(ProcessExit::success) && logger.is_some();
+    if !log_complete || !logger_ok {
+        return failed(RunStatus::LogIncomplete);
+    }
+    if !end.log_check.as_ref().is_some_and(LogCheck::passed) {
+        return failed(RunStatus::VerdictsDisagree);
+    }
+    let all_ran = plant.is_some_and(|p| p.cycles_completed == p.cycles_planned);
+    let all_exited = end.exits.values().all(ProcessExit::success);
+    if !all_ran || !all_exited || !errors.is_empty() {
+        return failed(RunStatus::ProcessFailed);
+    }
+    (RunStatus::Ok, exit_code::OK)
 }
 
 impl RunReport {
-    pub fn assemble(
-        run_id: &str,
-        config: &crate::config::Config,
-        summaries: &Summaries,
-        machine: MachineInfo,
-        mut errors: Vec<String>,
-    ) -> Self {
-        let plant = summaries.plant.as_ref();
-        let logger = summaries.logger.as_ref();
+    pub fn assemble(end: RunEnd<'_>) -> Self {
+        let summaries = end.summaries;
+        let config = end.config;
+        let plant = summaries.plant.as_ref().ok();
+        let logger = summaries.logger.as_ref().ok();
+        let mut errors = end.errors.clone();
         let mut processes = BTreeMap::new();
-        if let Some(p) = plant {
-            processes.insert("plant".to_owned(), p.process.clone());
-            errors.extend(p.error.iter().map(|e| format!("plant: {e}")));
-        } else {
-            errors.push("plant: wrote no summary".into());
+        let mut note =
+            |name: &str, info: Option<&ProcessInfo>, error: Result<Option<&String>, &String>| {
+                if let Some(info) = info {
+                    processes.insert(name.to_owned(), info.clone());
+                }
+                match error {
+                    Ok(Some(error)) => errors.push(format!("{name}: {error}")),
+                    Ok(None) => {}
+                    Err(why) => errors.push(format!("{name}: {why}")),
+                }
+            };
+        note(
+            "plant",
+            plant.map(|p| &p.process),
+            summaries.plant.as_ref().map(|p| p.error.as_ref()),
+        );
+        note(
+            "controller",
+            summaries.controller.as_ref().ok().map(|c| &c.process),
+            summaries.controller.as_ref().map(|c| c.error.as_ref()),
+        );
+        note(
+            "logger",
+            logger.map(|l| &l.process),
+            summaries.logger.as_ref().map(|l| l.error.as_ref()),
+        );
+        for (name, exit) in &end.exits {
+            if let Some(signal) = exit.signal.filter(|_| !exit.stopped_by_launcher) {
+                errors.push(format!("{name}: killed by signal {signal}"));
+            }
         }
-        if let Some(c) = &summaries.controller {
-            processes.insert("controller".to_owned(), c.process.clone());
-            errors.extend(c.error.iter().map(|e| format!("controller: {e}")));
-        } else {
-            errors.push("controller: wrote no summary".into());
-        }
-        if let Some(l) = logger {
-            processes.insert("logger".to_owned(), l.process.clone());
-            errors.extend(l.error.iter().map(|e| format!("logger: {e}")));
-        } else {
-            errors.push("logger: wrote no summary".into());
+        if let Some(check) = &end.log_check {
+            if let Some(why) = &check.unreadable {
+                errors.push(format!("log: {why}"));
+            }
+            if let Some(first) = &check.first_disagreement {
+                errors.push(format!(
+                    "log: {} verdicts disagree with their stamps; the first at cycle {}: {} logged {}, recomputed {}",
+                    check.verdict_disagreements, first.cycle, first.field, first.logged, first.recomputed
+                ));
+            }
+            if let Some(difference) = &check.counter_difference {
+                errors.push(format!("log: {difference}"));
+            }
         }
         errors.dedup();
+        let (status, exit_code) = decide_status(&end, &errors);
         Self {
-            run_id: run_id.to_owned(),
+            run_id: end.run_id.to_owned(),
             scenario: config.run.scenario.clone(),
             controller: config.run.controller.to_string(),
             mode: if config.loop_.paced {
@@ -108,21 +352,31 @@ impl RunReport {
             } else {
                 "free-running lockstep".into()
             },
-            succeeded: errors.is_empty(),
+            status,
+            succeeded: status == RunStatus::Ok,
+            exit_code,
             errors,
             cycles_planned: config.cycles(),
             cycles_completed: plant.map_or(0, |p| p.cycles_completed),
             deadline_misses: plant.map_or(0, |p| p.deadline_misses),
             late_torques: plant.map_or(0, |p| p.late_torques),
             skipped_ticks: plant.map_or(0, |p| p.skipped_ticks),
-            lost_records: logger.map_or(0, |l| l.lost_records.total),
+            lost_records: end
+                .log_check
+                .as_ref()
+                .map(|c| c.lost_records)
+                .or(logger.map(|l| l.lost_records.total))
+                .unwrap_or(0),
+            verdicts_checked: end.log_check.as_ref().is_some_and(LogCheck::passed),
+            log_check: end.log_check.clone(),
             rate_hz: RateReport {
                 target: config.loop_.paced.then(|| 1.0 / config.run.ts_s),
                 achieved: plant.map_or(0.0, |p| p.achieved_rate_hz),
             },
             latency_us: logger.map(|l| l.latency_us.clone()).unwrap_or_default(),
             processes,
-            machine,
+            exits: end.exits.clone(),
+            machine: end.machine,
             tracking: logger.and_then(|l| l.tracking).map(|t| TrackingReport {
                 x: t.x,
                 y: t.y,
@@ -146,7 +400,7 @@ impl RunReport {
             self.scenario,
             self.controller,
             self.mode,
-            if self.succeeded { "OK" } else { "FAILED" }
+            self.status.name().to_uppercase()
         );
         let _ = writeln!(
             out,
@@ -162,6 +416,24 @@ impl RunReport {
             self.skipped_ticks,
             self.lost_records
         );
+        match &self.log_check {
+            Some(check) if check.unreadable.is_none() => {
+                let _ = writeln!(
+                    out,
+                    "log re-checked: {} verdicts recomputed from the stamps, {} disagree{}",
+                    check.verdicts_checked,
+                    check.verdict_disagreements,
+                    match check.counters_agree {
+                        Some(true) => "; the run's counters agree with the stamps",
+                        Some(false) => "; the run's counters DISAGREE with the stamps",
+                        None => "; counters not comparable (records lost)",
+                    }
+                );
+            }
+            _ => {
+                let _ = writeln!(out, "log not re-checked");
+            }
+        }
         out.push('\n');
         out.push_str(&summary_rows(Stage::ALL.iter().filter_map(|stage| {
             self.latency_us
@@ -209,6 +481,7 @@ impl RunReport {
         for error in &self.errors {
             let _ = writeln!(out, "error: {error}");
         }
+        let _ = writeln!(out, "status: {}", self.status.name());
         out
     }
 }

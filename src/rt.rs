@@ -718,9 +718,11 @@ pub fn parse_loadavg(text: &str) -> Option<[f64; 3]> {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct MachineInfo {
     /// CPU time stolen by the hypervisor over the interval, summed over all CPUs, in ms; NaN
-    /// (JSON `null`) when the kernel does not report steal.
+    /// (JSON `"NaN"`) when the kernel does not report steal.
+    #[serde(with = "crate::lossless::f64")]
     pub steal_ms: f64,
     /// Load averages at the end of the interval; NaN when unavailable.
+    #[serde(with = "crate::lossless::array")]
     pub loadavg: [f64; 3],
     /// Length of the measured interval in seconds.
     pub interval_s: f64,

@@ -1,38 +1,114 @@
-//! The in-process closed loop: plant and controller sides of [`crate::cycle`] called back to
-//! back, as fast as the CPU allows. No clock, no I/O: observers see every cycle.
+//! The in-process closed loop: the plant and controller sides of [`crate::cycle`] and the
+//! timing machine of [`crate::timing`], driven in simulated time as fast as the CPU allows.
+//! No clock, no I/O: observers see every cycle.
+//!
+//! Where the torques arrive is a [`Timeline`]: [`SimulatedTimeline`] draws them from a latency
+//! model (every torque at its tick for plain `anpid sim`), `replay --resim` replays the stamps a
+//! log recorded. Either way the same machine decides what acts when, so `sim`, the plant process
+//! and a re-simulation share one set of rules.
+
+use std::cmp::Reverse;
+use std::collections::BinaryHeap;
 
 use crate::arm::{ArmState, UnreachableError};
 use crate::config::Config;
 use crate::control::ControllerOutput;
-use crate::cycle::{Actuation, ControllerSide, NonFiniteTorqueError, PlantSample, PlantSide};
+use crate::cycle::{Actuation, ControllerSide, PlantFault, PlantSample, PlantSide};
 use crate::metrics::{TrackingMetrics, TrackingWindow};
+use crate::timing::{
+    Arrival, ArrivalOutcome, CycleVerdict, LateTorque, TimingCounters, TimingMachine, TimingRules,
+    Verdict,
+};
 
 /// Everything one cycle produced, for observers (CSV, MCAP, tests).
 #[derive(Debug, Clone, Copy)]
 pub struct CycleRecord<'a> {
     pub sample: &'a PlantSample,
     pub output: &'a ControllerOutput,
+    pub verdict: &'a CycleVerdict,
     pub actuation: &'a Actuation,
+}
+
+/// An observer's own error, kept whole.
+pub type ObserverError = Box<dyn std::error::Error + Send + Sync>;
+
+/// Sees every late torque (as it shows up) and every completed cycle, in order.
+pub trait SimObserver {
+    fn late_torque(&mut self, _late: &LateTorque) -> Result<(), ObserverError> {
+        Ok(())
+    }
+    fn cycle(&mut self, record: &CycleRecord<'_>) -> Result<(), ObserverError>;
+}
+
+impl<F> SimObserver for F
+where
+    F: FnMut(&CycleRecord<'_>) -> Result<(), ObserverError>,
+{
+    fn cycle(&mut self, record: &CycleRecord<'_>) -> Result<(), ObserverError> {
+        self(record)
+    }
+}
+
+/// Observes nothing.
+pub fn no_observer(_: &CycleRecord<'_>) -> Result<(), ObserverError> {
+    Ok(())
+}
+
+/// How the run ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SimEnd {
+    /// Every planned cycle ran.
+    Completed,
+    /// `loop.max_consecutive_misses` misses in a row at this cycle (it was still integrated).
+    ControllerLost { cycle: u64 },
+    /// The timeline had no cycle `cycle` (the end of a log, or a gap in it).
+    TimelineEnded { cycle: u64 },
 }
 
 /// The result of a whole run.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SimOutcome {
+    /// Cycles completed.
     pub cycles: u64,
     pub tracking: Option<TrackingMetrics>,
     /// The plant state after the last cycle's integration.
     pub final_state: ArmState,
+    pub timing: TimingCounters,
+    pub end: SimEnd,
+}
+
+/// Why a timeline cannot supply a cycle.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum TimelineError {
+    #[error(
+        "torque {cycle} arrives after the last {capacity} commands, which are all that are kept"
+    )]
+    TooLate { cycle: u64, capacity: usize },
+    #[error("cycle {cycle}: {reason}")]
+    Inconsistent { cycle: u64, reason: String },
 }
 
 /// Why an in-process run could not complete.
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
-    #[error("initial state: x_d(0) is unreachable: {0}")]
+    #[error("initial state: x_d(0) is unreachable")]
     Unreachable(#[from] UnreachableError),
-    #[error("the closed loop diverged: {0}")]
-    Diverged(#[from] NonFiniteTorqueError),
-    #[error("cycle {cycle}: observer failed: {message}")]
-    Observer { cycle: u64, message: String },
+    #[error("the closed loop diverged")]
+    Diverged(#[from] PlantFault),
+    #[error("cycle {cycle}: lockstep torque is not finite")]
+    InvalidTorque { cycle: u64 },
+    #[error("cycle {cycle}: lockstep torque never arrived")]
+    Watchdog { cycle: u64 },
+    #[error("cycle {cycle}: the controller sent a torque for cycle {got}")]
+    FutureTorque { cycle: u64, got: u64 },
+    #[error("the timeline of the run")]
+    Timeline(#[from] TimelineError),
+    #[error("cycle {cycle}: observer failed")]
+    Observer {
+        cycle: u64,
+        #[source]
+        source: ObserverError,
+    },
 }
 
 /// The tracking window of a configuration, in samples.
@@ -44,46 +120,249 @@ pub fn tracking_window(config: &Config) -> TrackingWindow {
     )
 }
 
-/// Runs the configured scenario in-process. `decide` picks, per cycle, whether the plant uses
-/// the controller's torque (true) or its fallback (false): always true for `anpid sim`, the
-/// logged decisions for a re-simulation of a deadline-mode run.
-pub fn run_with<F, D>(
+/// The wait of one cycle, as the machine defined it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Wait {
+    pub scheduled_ns: u64,
+    pub wake_ns: u64,
+    /// The deadline (deadline mode) or the watchdog limit (lockstep).
+    pub limit_ns: u64,
+    pub deadline_mode: bool,
+    /// The tick of the next cycle.
+    pub next_tick_ns: u64,
+}
+
+/// A torque the plant takes during a wait.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Taken {
+    pub cycle: u64,
+    pub received_ns: u64,
+    /// As the timeline recorded it; None: as the command itself is.
+    pub valid: Option<bool>,
+}
+
+/// Where and when the torques of a run reach the plant.
+pub trait Timeline {
+    /// Cycle k's tick and the plant's wake-up. `grid_ns` is the machine's tick for it. None:
+    /// the timeline ends before cycle k (a log's last record, or a gap in it).
+    fn start(&mut self, cycle: u64, grid_ns: u64) -> Result<Option<(u64, u64)>, TimelineError>;
+    /// Torque k has just been computed for the wait `wait`.
+    fn sent(&mut self, cycle: u64, wait: &Wait);
+    /// The next torque the plant takes during cycle k's wait.
+    fn next_arrival(&mut self, cycle: u64, wait: &Wait) -> Option<Taken>;
+    /// When the wait of cycle k ended; `taken` is the stamp of torque k if it was on time.
+    fn wait_end(&mut self, cycle: u64, wait: &Wait, taken: Option<u64>) -> u64;
+}
+
+/// A latency model of simulated time: the plant's wake lateness and each torque's arrival
+/// offset after its tick.
+pub trait LatencyModel {
+    fn wake_late_ns(&mut self, _cycle: u64) -> u64 {
+        0
+    }
+    /// ns after the tick of its cycle; None: the torque never arrives.
+    fn arrival_offset_ns(&mut self, cycle: u64) -> Option<u64>;
+}
+
+/// Every torque at its tick: plain `anpid sim`.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct NoLatency;
+
+impl LatencyModel for NoLatency {
+    fn arrival_offset_ns(&mut self, _cycle: u64) -> Option<u64> {
+        Some(0)
+    }
+}
+
+/// Simulated time: torques arrive where a latency model puts them, and the ideal simulated
+/// plant takes each one at the instant it arrives. Cycle k's wait takes every arrival before
+/// the next tick, and torque k up to its deadline even when that lies beyond the next tick; its
+/// wait ends when torque k arrives on time, else at the deadline.
+#[derive(Debug, Clone)]
+pub struct SimulatedTimeline<M> {
+    model: M,
+    /// Torques on their way: (arrival, cycle), earliest first.
+    in_flight: BinaryHeap<Reverse<(u64, u64)>>,
+}
+
+impl<M: LatencyModel> SimulatedTimeline<M> {
+    pub fn new(model: M) -> Self {
+        Self {
+            model,
+            in_flight: BinaryHeap::with_capacity(1024),
+        }
+    }
+}
+
+impl<M: LatencyModel> Timeline for SimulatedTimeline<M> {
+    fn start(&mut self, cycle: u64, grid_ns: u64) -> Result<Option<(u64, u64)>, TimelineError> {
+        Ok(Some((grid_ns, grid_ns + self.model.wake_late_ns(cycle))))
+    }
+
+    fn sent(&mut self, cycle: u64, wait: &Wait) {
+        if let Some(offset) = self.model.arrival_offset_ns(cycle) {
+            self.in_flight
+                .push(Reverse((wait.scheduled_ns.saturating_add(offset), cycle)));
+        }
+    }
+
+    fn next_arrival(&mut self, cycle: u64, wait: &Wait) -> Option<Taken> {
+        let &Reverse((arrival, of)) = self.in_flight.peek()?;
+        let before_next_tick = arrival < wait.next_tick_ns;
+        let own_in_time = of == cycle && wait.deadline_mode && arrival <= wait.limit_ns;
+        if before_next_tick || own_in_time || !wait.deadline_mode && of == cycle {
+            self.in_flight.pop();
+            Some(Taken {
+                cycle: of,
+                received_ns: arrival,
+                valid: None,
+            })
+        } else {
+            None
+        }
+    }
+
+    fn wait_end(&mut self, _cycle: u64, wait: &Wait, taken: Option<u64>) -> u64 {
+        taken.unwrap_or(wait.limit_ns)
+    }
+}
+
+/// The last commands, by cycle, for torques that arrive late.
+struct CommandRing {
+    slots: Vec<Option<(u64, [f64; 2], bool)>>,
+}
+
+const COMMAND_RING: usize = 1 << 16;
+
+impl CommandRing {
+    fn new() -> Self {
+        Self {
+            slots: vec![None; COMMAND_RING],
+        }
+    }
+
+    fn put(&mut self, cycle: u64, tau: [f64; 2], valid: bool) {
+        self.slots[(cycle as usize) % COMMAND_RING] = Some((cycle, tau, valid));
+    }
+
+    fn get(&self, cycle: u64) -> Result<([f64; 2], bool), TimelineError> {
+        match self.slots[(cycle as usize) % COMMAND_RING] {
+            Some((stored, tau, valid)) if stored == cycle => Ok((tau, valid)),
+            _ => Err(TimelineError::TooLate {
+                cycle,
+                capacity: COMMAND_RING,
+            }),
+        }
+    }
+}
+
+/// Runs `controller` against the configured plant on `timeline`, through the timing machine.
+pub fn run_controller(
     config: &Config,
-    mut decide: D,
-    mut observe: F,
-) -> Result<SimOutcome, SimError>
-where
-    D: FnMut(u64) -> bool,
-    F: FnMut(&CycleRecord<'_>) -> Result<(), String>,
-{
+    mut controller: ControllerSide,
+    timeline: &mut dyn Timeline,
+    observer: &mut dyn SimObserver,
+) -> Result<SimOutcome, SimError> {
     let mut plant = PlantSide::new(config)?;
-    let mut controller = ControllerSide::new(config);
+    let rules = TimingRules::from_config(config);
+    let mut machine = TimingMachine::new(rules, 0);
     let mut window = tracking_window(config);
+    let mut commands = CommandRing::new();
     let cycles = config.cycles();
-    for _ in 0..cycles {
+    let mut end = SimEnd::Completed;
+    for k in 0..cycles {
+        let Some((scheduled_ns, wake_ns)) = timeline.start(k, machine.next_scheduled_ns())? else {
+            end = SimEnd::TimelineEnded { cycle: k };
+            break;
+        };
+        let limit_ns = machine.begin_cycle(scheduled_ns, wake_ns, wake_ns);
+        let wait = Wait {
+            scheduled_ns,
+            wake_ns,
+            limit_ns,
+            deadline_mode: machine.rules().mode == crate::config::LoopMode::Deadline,
+            next_tick_ns: machine.following_tick_ns(),
+        };
         let sample = plant.sample();
         let output = controller.step(&sample);
         window.record(sample.cycle, output.e.into());
-        let commanded = decide(sample.cycle).then_some(output.tau.into());
-        let actuation = plant.actuate(commanded)?;
-        observe(&CycleRecord {
-            sample: &sample,
-            output: &output,
-            actuation: &actuation,
-        })
-        .map_err(|message| SimError::Observer {
-            cycle: sample.cycle,
-            message,
-        })?;
+        let tau: [f64; 2] = output.tau.into();
+        commands.put(k, tau, tau.iter().all(|v| v.is_finite()));
+        timeline.sent(k, &wait);
+        let mut taken = None;
+        while let Some(taken_torque) = timeline.next_arrival(k, &wait) {
+            let Taken {
+                cycle: of,
+                received_ns,
+                valid,
+            } = taken_torque;
+            let (tau, command_valid) = commands.get(of)?;
+            let arrival = Arrival {
+                cycle: of,
+                received_ns,
+                tau,
+                valid: valid.unwrap_or(command_valid),
+            };
+            match machine.arrival(&arrival) {
+                ArrivalOutcome::Current { on_time } => {
+                    if on_time {
+                        taken = Some(received_ns);
+                    }
+                }
+                ArrivalOutcome::Late(late) => {
+                    observer
+                        .late_torque(&late)
+                        .map_err(|source| SimError::Observer { cycle: k, source })?;
+                }
+                ArrivalOutcome::Future => {
+                    return Err(SimError::FutureTorque { cycle: k, got: of });
+                }
+            }
+        }
+        let verdict = machine.end_cycle(timeline.wait_end(k, &wait, taken));
+        match verdict.verdict {
+            Verdict::Invalid => return Err(SimError::InvalidTorque { cycle: k }),
+            Verdict::Watchdog => return Err(SimError::Watchdog { cycle: k }),
+            _ => {}
+        }
+        let actuation = plant.actuate(&verdict)?;
+        observer
+            .cycle(&CycleRecord {
+                sample: &sample,
+                output: &output,
+                verdict: &verdict,
+                actuation: &actuation,
+            })
+            .map_err(|source| SimError::Observer { cycle: k, source })?;
+        if verdict.controller_lost {
+            end = SimEnd::ControllerLost { cycle: k };
+            break;
+        }
     }
     Ok(SimOutcome {
-        cycles,
+        cycles: plant.cycle(),
         tracking: window.result(),
         final_state: *plant.state(),
+        timing: machine.counters(),
+        end,
     })
 }
 
-/// Runs the configured scenario in-process with every torque on time.
+/// Runs the configured scenario and controller in-process on `timeline`.
+pub fn run_on(
+    config: &Config,
+    timeline: &mut dyn Timeline,
+    observer: &mut dyn SimObserver,
+) -> Result<SimOutcome, SimError> {
+    run_controller(config, ControllerSide::new(config), timeline, observer)
+}
+
+/// Runs the configured scenario in-process with every torque at its tick, observing each cycle.
+pub fn run_with(config: &Config, observer: &mut dyn SimObserver) -> Result<SimOutcome, SimError> {
+    run_on(config, &mut SimulatedTimeline::new(NoLatency), observer)
+}
+
+/// Runs the configured scenario in-process with every torque at its tick.
 pub fn run(config: &Config) -> Result<SimOutcome, SimError> {
-    run_with(config, |_| true, |_| Ok(()))
+    run_with(config, &mut no_observer)
 }

@@ -1,6 +1,9 @@
 //! `anpid`: the command-line front end. Subcommands wire the library to files and terminals;
 //! none of them holds control logic.
 
+#[path = "../process_entry.rs"]
+mod entry;
+
 mod baseline_cmd;
 mod log_input;
 mod plot;
@@ -46,7 +49,7 @@ enum Command {
     Baseline(baseline_cmd::BaselineArgs),
     /// The plant process (as `anpid-plant`); `anpid run` starts it this way.
     #[command(hide = true)]
-    Plant(anpid::process::entry::PlantArgs),
+    Plant(entry::PlantArgs),
     /// The controller process (as `anpid-controller`).
     #[command(hide = true)]
     Controller(anpid::cli::ProcessArgs),
@@ -72,9 +75,9 @@ fn main() -> ExitCode {
         Command::Recover(args) => recover_cmd::run(&args),
         Command::Run(args) => run_cmd::run(&args),
         Command::Baseline(args) => baseline_cmd::run(&args),
-        Command::Plant(args) => anpid::process::entry::plant(&args),
-        Command::Controller(args) => anpid::process::entry::controller(&args),
-        Command::Logger(args) => anpid::process::entry::logger(&args),
+        Command::Plant(args) => entry::plant(&args),
+        Command::Controller(args) => entry::controller(&args),
+        Command::Logger(args) => entry::logger(&args),
     };
     anpid::cli::exit_code("anpid", result)
 }

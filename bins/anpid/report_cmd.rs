@@ -1,15 +1,14 @@
 //! `anpid report LOG`: tracking, lost records, deadline misses and latency of a logged run.
 
 use std::fs::File;
-use std::io::{BufWriter, Write};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::Context;
 
 use anpid::latency::percentile_table;
-use anpid::log::LogContents;
 use anpid::log::report::{LogReport, analyse};
+use anpid::log::{LogContents, columns};
 
 use crate::log_input::read_log_input;
 
@@ -29,40 +28,14 @@ pub struct ReportArgs {
     pub json: bool,
 }
 
-const CSV_HEADER: &str = "cycle,t,q1,q2,dq1,dq2,x,y,x_d,y_d,e_x,e_y,tau1,tau2,tau_applied1,tau_applied2,torque_source,k0_x,k0_y,u_nn_x,u_nn_y,state_published_ns,torque_received_ns,deadline_missed";
-
-fn write_csv(log: &LogContents, out: &mut impl Write) -> std::io::Result<()> {
-    writeln!(out, "{CSV_HEADER}")?;
+fn write_csv(log: &LogContents, out: &mut csv::Writer<File>) -> anyhow::Result<()> {
+    out.write_record(columns::header())?;
+    let mut row = Vec::new();
     for cycle in log.cycles() {
-        let (s, a) = (&cycle.sample, &cycle.actuation);
-        write!(
-            out,
-            "{},{},{},{},{},{},",
-            s.cycle, s.t, s.q[0], s.q[1], s.dq[0], s.dq[1]
-        )?;
-        match &cycle.command {
-            Some(o) => write!(
-                out,
-                "{},{},{},{},{},{},",
-                o.x.x, o.x.y, o.x_d.x, o.x_d.y, o.e.x, o.e.y
-            )?,
-            None => write!(out, ",,,,,,")?,
-        }
-        write!(
-            out,
-            "{},{},{},{},{:?},",
-            a.tau[0], a.tau[1], a.applied[0], a.applied[1], a.source
-        )?;
-        match &cycle.command {
-            Some(o) => write!(out, "{},{},{},{},", o.k0.x, o.k0.y, o.u_nn.x, o.u_nn.y)?,
-            None => write!(out, ",,,,")?,
-        }
-        writeln!(
-            out,
-            "{},{},{}",
-            cycle.stamps.state_published_ns, cycle.stamps.torque_received_ns, cycle.deadline_missed
-        )?;
+        columns::row(&cycle, &mut row);
+        out.write_record(&row)?;
     }
+    out.flush()?;
     Ok(())
 }
 
@@ -135,9 +108,7 @@ pub fn run(args: &ReportArgs) -> anyhow::Result<ExitCode> {
     if let Some(path) = &args.csv {
         let file = File::create(path)
             .with_context(|| format!("cannot create CSV file {}", path.display()))?;
-        let mut out = BufWriter::new(file);
-        write_csv(&log, &mut out)
-            .and_then(|()| out.flush())
+        write_csv(&log, &mut csv::Writer::from_writer(file))
             .with_context(|| format!("cannot write CSV file {}", path.display()))?;
     }
     if let Some(dir) = &args.plot {

@@ -1,11 +1,9 @@
-//! `anpid run`: starts the plant, the controller and the logger as three processes, shows
-//! progress, stops and reaps them, and writes the run report.
+//! `anpid run`: the three-process loop through the library's launcher, with a progress bar on a
+//! terminal and the report printed at the end.
 
-use std::fs::File;
 use std::io::{IsTerminal, Write};
-use std::os::unix::process::CommandExt;
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitCode, Stdio};
+use std::path::PathBuf;
+use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
@@ -13,9 +11,7 @@ use anyhow::Context;
 use anpid::cli::{BadInput, ConfigArgs};
 use anpid::config::LoopMode;
 use anpid::ipc::{self, RunNames, Services};
-use anpid::process;
-use anpid::report::{RunReport, Summaries};
-use anpid::rt::MachineSampler;
+use anpid::process::{self, launcher, launcher::LaunchObserver};
 
 #[derive(Debug, clap::Args)]
 pub struct RunArgs {
@@ -81,51 +77,6 @@ fn loop_overrides(args: &RunArgs) -> Result<Vec<String>, BadInput> {
     Ok(overrides)
 }
 
-struct Peer {
-    name: &'static str,
-    child: Child,
-    status: Option<std::process::ExitStatus>,
-}
-
-/// Starts `anpid <name>`: the same executable, so the three processes are always of this very
-/// build (the `anpid-<name>` binaries are the same code, for starting by hand).
-fn spawn(name: &'static str, dir: &Path, run_id: &str) -> anyhow::Result<Peer> {
-    let log = File::create(dir.join(format!("{name}.log")))
-        .with_context(|| format!("cannot create {name}.log in {}", dir.display()))?;
-    let exe = std::env::current_exe().context("cannot locate the anpid executable")?;
-    let child = Command::new(exe)
-        .arg(name)
-        .arg("--config")
-        .arg(dir.join("config.toml"))
-        .args(["--run-id", run_id, "--out"])
-        .arg(dir)
-        .stdin(Stdio::null())
-        // Their own process group: a Ctrl-C reaches only the launcher, which stops the run in
-        // order (plant first) instead of every process at once.
-        .process_group(0)
-        .stdout(log.try_clone()?)
-        .stderr(log)
-        .spawn()
-        .with_context(|| format!("cannot start the {name} process"))?;
-    Ok(Peer {
-        name,
-        child,
-        status: None,
-    })
-}
-
-fn signal(peer: &Peer, signal: libc::c_int) {
-    if peer.status.is_none() {
-        // SAFETY: kill has no memory-safety preconditions; the pid is our own unreaped child.
-        unsafe { libc::kill(peer.child.id() as libc::pid_t, signal) };
-    }
-}
-
-fn read_summary<T: serde::de::DeserializeOwned>(dir: &Path, name: &str) -> Option<T> {
-    let text = std::fs::read_to_string(dir.join(format!("{name}.json"))).ok()?;
-    serde_json::from_str(&text).ok()
-}
-
 /// Shows cycles, achieved rate and misses from the plant's progress channel, which drops what a
 /// slow reader does not take, so the display never slows the loop.
 struct Progress {
@@ -181,17 +132,32 @@ impl Progress {
     }
 }
 
+impl LaunchObserver for ProgressDisplay {
+    fn running(&mut self, names: &RunNames, planned_cycles: u64) {
+        if !self.enabled {
+            return;
+        }
+        if self.progress.is_none() {
+            self.progress = Progress::open(names, planned_cycles);
+        }
+        if let Some(progress) = self.progress.as_mut() {
+            progress.show();
+        }
+    }
+}
+
+/// The progress bar on a terminal, opened once the plant's services exist.
+struct ProgressDisplay {
+    enabled: bool,
+    progress: Option<Progress>,
+}
+
 pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
-    let config = args.config.load(&loop_overrides(args)?)?;
-    let names = RunNames::unique();
-    let dir = args.out.join(format!(
-        "{}-{}-{}",
-        config.run.scenario, config.run.controller, names.run_id
-    ));
-    std::fs::create_dir_all(&dir)
-        .with_context(|| format!("cannot create run directory {}", dir.display()))?;
-    std::fs::write(dir.join("config.toml"), config.to_toml())
-        .with_context(|| format!("cannot write {}", dir.join("config.toml").display()))?;
+    let config = args.config.load(&loop_overrides(args)?)?.resolved();
+    config
+        .check_real_time()
+        .map_err(|e| BadInput(e.to_string()))?;
+    let (names, dir) = launcher::prepare(&args.out, &config)?;
 
     let baseline = if args.baseline {
         Some(crate::baseline_cmd::measure(&config, &names)?)
@@ -200,94 +166,24 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     };
 
     process::install_termination_handler();
-    let machine = MachineSampler::start();
-    let show_progress = !args.json && std::io::stdout().is_terminal();
-    let mut peers = vec![spawn("plant", &dir, &names.run_id)?];
-    peers.push(spawn("controller", &dir, &names.run_id)?);
-    peers.push(spawn("logger", &dir, &names.run_id)?);
-
-    let paced_s = if config.loop_.paced {
-        config.cycles() as f64 * config.run.ts_s
-    } else {
-        config.cycles() as f64 * 1e-4
+    let mut display = ProgressDisplay {
+        enabled: !args.json && std::io::stdout().is_terminal(),
+        progress: None,
     };
-    let give_up = Duration::from_secs_f64(
-        paced_s * 2.0 + config.loop_.connect_timeout_ms as f64 / 1e3 + 30.0,
-    );
-    let started = Instant::now();
-    let mut progress: Option<Progress> = None;
-    let mut errors = Vec::new();
-    let mut stopping_since: Option<Instant> = None;
-    let mut last_draw = Instant::now();
-    while peers.iter().any(|p| p.status.is_none()) {
-        for peer in peers.iter_mut().filter(|p| p.status.is_none()) {
-            if let Some(status) = peer.child.try_wait()? {
-                peer.status = Some(status);
-                if !status.success() {
-                    errors.push(format!("{} exited with {status}", peer.name));
-                }
-            }
-        }
-        let failed = peers.iter().any(|p| p.status.is_some_and(|s| !s.success()));
-        let interrupted = process::termination_requested();
-        let overdue = started.elapsed() >= give_up;
-        if (failed || interrupted || overdue) && stopping_since.is_none() {
-            if overdue {
-                errors.push(format!(
-                    "the run did not finish within {:.0} s",
-                    give_up.as_secs_f64()
-                ));
-            }
-            // The plant alone first: it ends the run with its end marker, which the controller
-            // and the logger follow, so the log gets every cycle the plant completed.
-            signal(&peers[0], libc::SIGTERM);
-            stopping_since = Some(Instant::now());
-        }
-        let stopping_for = stopping_since.map(|since| since.elapsed());
-        if stopping_for.is_some_and(|t| t >= Duration::from_secs(2)) {
-            for peer in &peers {
-                signal(peer, libc::SIGTERM);
-            }
-        }
-        if stopping_for.is_some_and(|t| t >= Duration::from_secs(5)) {
-            for peer in &peers {
-                signal(peer, libc::SIGKILL);
-            }
-        }
-        if show_progress && last_draw.elapsed() >= Duration::from_millis(200) {
-            last_draw = Instant::now();
-            if progress.is_none() {
-                progress = Progress::open(&names, config.cycles());
-            }
-            if let Some(progress) = progress.as_mut() {
-                progress.show();
-            }
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    drop(progress);
-    if show_progress {
+    let mut report = launcher::run(&config, &names, &dir, &mut display)?;
+    let shown = display.progress.is_some();
+    drop(display);
+    if shown {
         println!();
     }
-    // Every process is reaped: nothing of this run's domain is alive any more.
-    if let Err(error) = ipc::remove_run_leftovers(&names) {
-        errors.push(format!("cleaning up shared memory: {error}"));
-    }
-    let summaries = Summaries {
-        plant: read_summary(&dir, "plant"),
-        controller: read_summary(&dir, "controller"),
-        logger: read_summary(&dir, "logger"),
-    };
-    let mut report =
-        RunReport::assemble(&names.run_id, &config, &summaries, machine.finish(), errors);
     if let Some(floor) = &baseline {
         report.baseline = Some(serde_json::to_value(floor)?);
+        std::fs::write(
+            dir.join("report.json"),
+            serde_json::to_string_pretty(&report)?,
+        )
+        .with_context(|| format!("cannot write {}", dir.join("report.json").display()))?;
     }
-    std::fs::write(
-        dir.join("report.json"),
-        serde_json::to_string_pretty(&report)?,
-    )
-    .with_context(|| format!("cannot write {}", dir.join("report.json").display()))?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
@@ -305,9 +201,5 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
             );
         }
     }
-    Ok(if report.succeeded {
-        ExitCode::SUCCESS
-    } else {
-        ExitCode::from(anpid::cli::EXIT_FAILURE)
-    })
+    Ok(ExitCode::from(report.exit_code))
 }

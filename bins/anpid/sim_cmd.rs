@@ -1,7 +1,6 @@
 //! `anpid sim`: one scenario in-process.
 
 use std::fs::File;
-use std::io::{BufWriter, Write};
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Instant;
@@ -10,9 +9,10 @@ use anyhow::Context;
 use serde_json::json;
 
 use anpid::cli::ConfigArgs;
-use anpid::latency::{CycleStamps, LatencyHistograms};
-use anpid::log::{LoggedCycle, McapLogWriter, RunMetadata, RunSummary};
-use anpid::sim::{self, CycleRecord};
+use anpid::latency::LatencyHistograms;
+use anpid::log::{LoggedCycle, McapLogWriter, RunMetadata, RunSummary, columns};
+use anpid::sim::{self, CycleRecord, ObserverError, SimObserver};
+use anpid::timing::LateTorque;
 
 #[derive(Debug, clap::Args)]
 pub struct SimArgs {
@@ -21,7 +21,8 @@ pub struct SimArgs {
     /// Print the result as one JSON object.
     #[arg(long)]
     pub json: bool,
-    /// Write the per-sample series (t, q, dq, x, x_d, e, tau, k0, u_NN) to this CSV file.
+    /// Write every cycle (state, every controller signal, the torques that acted, the timing)
+    /// to this CSV file.
     #[arg(long, value_name = "FILE")]
     pub csv: Option<PathBuf>,
     /// Write every cycle to this MCAP log (zero timing stamps: the run reads no clock).
@@ -29,93 +30,81 @@ pub struct SimArgs {
     pub mcap: Option<PathBuf>,
 }
 
-const CSV_HEADER: &str = "cycle,t,q1,q2,dq1,dq2,x,y,x_d,y_d,e_x,e_y,tau1,tau2,tau_applied1,tau_applied2,k0_x,k0_y,u_nn_x,u_nn_y";
-
-fn write_csv_row(out: &mut impl Write, record: &CycleRecord<'_>) -> std::io::Result<()> {
-    let (s, o, a) = (record.sample, record.output, record.actuation);
-    writeln!(
-        out,
-        "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
-        s.cycle,
-        s.t,
-        s.q[0],
-        s.q[1],
-        s.dq[0],
-        s.dq[1],
-        o.x.x,
-        o.x.y,
-        o.x_d.x,
-        o.x_d.y,
-        o.e.x,
-        o.e.y,
-        a.tau[0],
-        a.tau[1],
-        a.applied[0],
-        a.applied[1],
-        o.k0.x,
-        o.k0.y,
-        o.u_nn.x,
-        o.u_nn.y
-    )
+/// Writes every cycle to the CSV file and the MCAP log that were asked for.
+struct Outputs {
+    csv: Option<(csv::Writer<File>, Vec<String>)>,
+    log: Option<McapLogWriter>,
+    late_index: u64,
 }
 
-/// An in-process cycle as the log records it: every torque on time, no clock read.
-pub fn logged_cycle(record: &CycleRecord<'_>) -> LoggedCycle {
-    LoggedCycle {
-        sample: *record.sample,
-        actuation: *record.actuation,
-        command: Some(*record.output),
-        stamps: CycleStamps::default(),
-        deadline_missed: false,
-        late_discarded: 0,
+impl SimObserver for Outputs {
+    fn late_torque(&mut self, late: &LateTorque) -> Result<(), ObserverError> {
+        if let Some(log) = self.log.as_mut() {
+            log.write_late_torque(late, self.late_index)?;
+        }
+        self.late_index += 1;
+        Ok(())
+    }
+
+    fn cycle(&mut self, record: &CycleRecord<'_>) -> Result<(), ObserverError> {
+        let logged = LoggedCycle::in_process(record);
+        if let Some((out, row)) = self.csv.as_mut() {
+            columns::row(&logged, row);
+            out.write_record(row.iter())?;
+        }
+        if let Some(log) = self.log.as_mut() {
+            log.write_cycle(&logged)?;
+        }
+        Ok(())
     }
 }
 
 pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
     let config = args.config.load(&[])?;
-    let mut csv = match &args.csv {
+    let csv = match &args.csv {
         Some(path) => {
             let file = File::create(path)
                 .with_context(|| format!("cannot create CSV file {}", path.display()))?;
-            let mut out = BufWriter::new(file);
-            writeln!(out, "{CSV_HEADER}")?;
-            Some(out)
+            let mut out = csv::Writer::from_writer(file);
+            out.write_record(columns::header())
+                .with_context(|| format!("cannot write CSV file {}", path.display()))?;
+            Some((out, Vec::new()))
         }
         None => None,
     };
-    let mut log = match &args.mcap {
+    let log = match &args.mcap {
         Some(path) => Some(
             McapLogWriter::create(path, &RunMetadata::new(&config))
                 .with_context(|| format!("cannot start MCAP log {}", path.display()))?,
         ),
         None => None,
     };
+    let mut outputs = Outputs {
+        csv,
+        log,
+        late_index: 0,
+    };
     let started = Instant::now();
-    let outcome = sim::run_with(
-        &config,
-        |_| true,
-        |record| {
-            if let Some(out) = csv.as_mut() {
-                write_csv_row(out, record).map_err(|e| e.to_string())?;
-            }
-            if let Some(log) = log.as_mut() {
-                log.write_cycle(&logged_cycle(record))
-                    .map_err(|e| e.to_string())?;
-            }
-            Ok(())
-        },
-    )?;
+    let outcome = sim::run_with(&config, &mut outputs)?;
     let wall = started.elapsed().as_secs_f64();
-    if let Some(mut out) = csv {
+    if let Some((mut out, _)) = outputs.csv {
         out.flush().context("cannot write the CSV file")?;
     }
-    if let Some(log) = log {
+    if let Some(log) = outputs.log {
+        let timing = outcome.timing;
         let summary = RunSummary {
-            cycles: outcome.cycles,
+            cycles_planned: config.cycles(),
+            cycles_completed: Some(outcome.cycles),
+            cycles_logged: outcome.cycles,
+            deadline_misses: timing.deadline_misses,
+            late_discarded: timing.late_discarded,
+            late_applied: timing.late_applied,
+            skipped_ticks: timing.skipped_ticks,
+            lost_commands: 0,
             tracking: outcome.tracking,
             final_q: outcome.final_state.q.into(),
             final_dq: outcome.final_state.dq.into(),
-            ..RunSummary::default()
+            extra: Default::default(),
         };
         log.finish(&summary, &LatencyHistograms::new())
             .context("cannot finish the MCAP log")?;

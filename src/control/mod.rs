@@ -6,6 +6,7 @@
 pub mod gain_law;
 pub mod jacobian;
 pub mod rbf;
+pub mod signals;
 
 use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};

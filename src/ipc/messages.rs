@@ -6,16 +6,20 @@
 //! - the plant publishes [`StateMsg`] k (to the controller and the logger);
 //! - the controller publishes [`CommandMsg`] k (to the plant and the logger);
 //! - the plant publishes [`CycleMsg`] k once it has integrated cycle k (to the logger): what it
-//!   applied and every stamp of the cycle, including the torque-received stamp it learns last;
+//!   applied, every stamp of the cycle (including the torque-received stamp it learns last) and
+//!   the timing machine's verdict;
+//! - the plant publishes a [`LateTorqueMsg`] for every torque that was not on time, with its own
+//!   cycle and receive stamp, so that every miss can be re-checked from the log;
 //! - now and then the plant publishes a [`ProgressMsg`] for progress displays, on a channel of
 //!   its own that may drop samples, so that no display can slow the loop.
 
 use iceoryx2::prelude::ZeroCopySend;
 
 use crate::control::ControllerOutput;
-use crate::control::gain_law::PidGains;
-use crate::cycle::{Actuation, PlantSample, TorqueSource};
+use crate::control::signals::Signals;
+use crate::cycle::{Actuation, PlantSample};
 use crate::latency::CycleStamps;
+use crate::timing::{CycleVerdict, LateTorque, Switch, Switches, TorqueSource, Verdict};
 
 // SAFETY: CycleStamps is #[repr(C)] and holds only u64 fields: no pointers, no padding, valid
 // for every bit pattern, so it may be shared between processes.
@@ -69,29 +73,25 @@ impl StateMsg {
     }
 }
 
+/// [`CommandMsg::flags`] bits.
+pub mod command_flags {
+    /// The controller's output was not finite: `tau` holds the controller's fallback (zero) and
+    /// the plant treats the command as a miss (deadline mode) or a fault (lockstep).
+    pub const NOT_FINITE: u32 = 1;
+}
+
 /// Controller → plant, logger: τ_k and every internal signal that produced it.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("anpid::CommandMsg.v1")]
+#[type_name("anpid::CommandMsg.v2")]
 pub struct CommandMsg {
     pub cycle: u64,
     pub kind: u32,
-    pub _reserved: u32,
+    /// [`command_flags`] bits.
+    pub flags: u32,
     pub t: f64,
-    pub tau: [f64; 2],
-    pub x: [f64; 2],
-    pub dx: [f64; 2],
-    pub x_d: [f64; 2],
-    pub dx_d: [f64; 2],
-    pub e: [f64; 2],
-    pub de: [f64; 2],
-    pub ev: [f64; 2],
-    pub k0: [f64; 2],
-    pub kp: [f64; 2],
-    pub kd: [f64; 2],
-    pub ki: [f64; 2],
-    pub u_pid: [f64; 2],
-    pub u_nn: [f64; 2],
+    /// Every signal of the output, in [`crate::control::signals::SIGNALS`] order (τ first).
+    pub signals: Signals,
     /// The state's publish stamp, echoed so that the plant can match and time the round trip.
     pub state_published_ns: u64,
     pub state_received_ns: u64,
@@ -99,54 +99,50 @@ pub struct CommandMsg {
 }
 
 impl CommandMsg {
+    /// The command for `output`. A non-finite τ is never published: it becomes zero, flagged.
     pub fn from_output(cycle: u64, output: &ControllerOutput) -> Self {
+        let mut signals = output.signals();
+        let finite = signals[0].iter().all(|v| v.is_finite());
+        if !finite {
+            signals[0] = [0.0; 2];
+        }
         Self {
             cycle,
             kind: kind::SAMPLE,
-            _reserved: 0,
+            flags: if finite { 0 } else { command_flags::NOT_FINITE },
             t: output.t,
-            tau: output.tau.into(),
-            x: output.x.into(),
-            dx: output.dx.into(),
-            x_d: output.x_d.into(),
-            dx_d: output.dx_d.into(),
-            e: output.e.into(),
-            de: output.de.into(),
-            ev: output.ev.into(),
-            k0: output.k0.into(),
-            kp: [output.gains[0].kp, output.gains[1].kp],
-            kd: [output.gains[0].kd, output.gains[1].kd],
-            ki: [output.gains[0].ki, output.gains[1].ki],
-            u_pid: output.u_pid.into(),
-            u_nn: output.u_nn.into(),
+            signals,
             state_published_ns: 0,
             state_received_ns: 0,
             published_ns: 0,
         }
     }
 
-    pub fn output(&self) -> ControllerOutput {
-        let gains = |axis: usize| PidGains {
-            kp: self.kp[axis],
-            kd: self.kd[axis],
-            ki: self.ki[axis],
-        };
-        ControllerOutput {
-            t: self.t,
-            tau: self.tau.into(),
-            x: self.x.into(),
-            dx: self.dx.into(),
-            x_d: self.x_d.into(),
-            dx_d: self.dx_d.into(),
-            e: self.e.into(),
-            de: self.de.into(),
-            ev: self.ev.into(),
-            k0: self.k0.into(),
-            gains: [gains(0), gains(1)],
-            u_pid: self.u_pid.into(),
-            u_nn: self.u_nn.into(),
-        }
+    pub fn tau(&self) -> [f64; 2] {
+        self.signals[0]
     }
+
+    /// Finite and not flagged: a torque the plant may apply.
+    pub fn is_valid(&self) -> bool {
+        self.flags & command_flags::NOT_FINITE == 0 && self.tau().iter().all(|v| v.is_finite())
+    }
+
+    pub fn output(&self) -> ControllerOutput {
+        ControllerOutput::from_signals(self.t, &self.signals)
+    }
+}
+
+/// One torque switch on the wire (see [`Switch`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+pub struct SwitchMsg {
+    pub offset_ns: u64,
+    pub tau: [f64; 2],
+    /// [`source`] code.
+    pub source: u32,
+    /// 1 when `command_cycle` is set.
+    pub has_command: u32,
+    pub command_cycle: u64,
 }
 
 /// `TorqueSource` on the wire.
@@ -156,7 +152,7 @@ pub mod source {
     pub const ZERO: u32 = 2;
 }
 
-fn source_code(source: TorqueSource) -> u32 {
+pub fn source_code(source: TorqueSource) -> u32 {
     match source {
         TorqueSource::Controller => source::CONTROLLER,
         TorqueSource::Hold => source::HOLD,
@@ -164,44 +160,131 @@ fn source_code(source: TorqueSource) -> u32 {
     }
 }
 
-/// Plant → logger: cycle k, complete — the state, what was applied, every stamp.
+pub fn source_from_code(code: u32) -> Option<TorqueSource> {
+    match code {
+        source::CONTROLLER => Some(TorqueSource::Controller),
+        source::HOLD => Some(TorqueSource::Hold),
+        source::ZERO => Some(TorqueSource::Zero),
+        _ => None,
+    }
+}
+
+/// `Verdict` on the wire.
+pub fn verdict_code(verdict: Verdict) -> u32 {
+    match verdict {
+        Verdict::OnTime => 0,
+        Verdict::Missed => 1,
+        Verdict::MissedLate => 2,
+        Verdict::MissedInvalid => 3,
+        Verdict::Watchdog => 4,
+        Verdict::Invalid => 5,
+    }
+}
+
+pub fn verdict_from_code(code: u32) -> Option<Verdict> {
+    Some(match code {
+        0 => Verdict::OnTime,
+        1 => Verdict::Missed,
+        2 => Verdict::MissedLate,
+        3 => Verdict::MissedInvalid,
+        4 => Verdict::Watchdog,
+        5 => Verdict::Invalid,
+        _ => return None,
+    })
+}
+
+/// Switches a cycle record carries: the real-time plant never needs more than two (the torque
+/// in force, then the command or the zero fallback).
+pub const WIRE_SWITCHES: usize = 4;
+
+/// Plant → logger: cycle k, complete — the state, what acted when, every stamp, the verdict.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("anpid::CycleMsg.v2")]
+#[type_name("anpid::CycleMsg.v3")]
 pub struct CycleMsg {
     pub cycle: u64,
     pub kind: u32,
-    /// [`source`] code of the torque that was integrated.
+    /// [`source`] code of what the cycle resolved to.
     pub source: u32,
     pub t: f64,
     pub q: [f64; 2],
     pub dq: [f64; 2],
-    pub tau: [f64; 2],
     pub noise: [f64; 2],
-    pub applied: [f64; 2],
     pub stamps: CycleStamps,
-    /// 1 when torque_k missed its deadline.
-    pub deadline_missed: u32,
-    /// Late torques (of earlier cycles) discarded while waiting in this cycle.
+    /// 0 in lockstep.
+    pub deadline_ns: u64,
+    pub wait_end_ns: u64,
+    pub skipped_ticks: u64,
+    pub miss_streak: u64,
+    pub verdict: u32,
     pub late_discarded: u32,
+    pub late_applied: u32,
+    pub deferred_switches: u32,
+    pub controller_lost: u32,
+    pub switch_count: u32,
+    /// 1 when torque k, as received, was finite and not flagged (or none was received).
+    pub torque_valid: u32,
+    pub _reserved: u32,
+    pub switches: [SwitchMsg; WIRE_SWITCHES],
+}
+
+/// A verdict with more switches than a cycle record carries.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error(
+    "cycle {cycle}: {count} torque switches, more than the {WIRE_SWITCHES} a cycle record carries"
+)]
+pub struct TooManySwitchesError {
+    pub cycle: u64,
+    pub count: usize,
 }
 
 impl CycleMsg {
-    pub fn new(sample: &PlantSample, actuation: &Actuation, stamps: CycleStamps) -> Self {
-        Self {
+    pub fn new(
+        sample: &PlantSample,
+        actuation: &Actuation,
+        verdict: &CycleVerdict,
+        stamps: CycleStamps,
+    ) -> Result<Self, TooManySwitchesError> {
+        let switches = actuation.switches.as_slice();
+        if switches.len() > WIRE_SWITCHES {
+            return Err(TooManySwitchesError {
+                cycle: sample.cycle,
+                count: switches.len(),
+            });
+        }
+        let mut wire = [SwitchMsg::default(); WIRE_SWITCHES];
+        for (out, switch) in wire.iter_mut().zip(switches) {
+            *out = SwitchMsg {
+                offset_ns: switch.offset_ns,
+                tau: switch.tau,
+                source: source_code(switch.source),
+                has_command: u32::from(switch.command_cycle.is_some()),
+                command_cycle: switch.command_cycle.unwrap_or(0),
+            };
+        }
+        Ok(Self {
             cycle: sample.cycle,
             kind: kind::SAMPLE,
             source: source_code(actuation.source),
             t: sample.t,
             q: sample.q,
             dq: sample.dq,
-            tau: actuation.tau,
             noise: actuation.noise,
-            applied: actuation.applied,
             stamps,
-            deadline_missed: u32::from(actuation.source.is_fallback()),
-            late_discarded: 0,
-        }
+            deadline_ns: verdict.deadline_ns.unwrap_or(0),
+            wait_end_ns: verdict.wait_end_ns,
+            skipped_ticks: verdict.skipped_ticks,
+            miss_streak: verdict.miss_streak,
+            verdict: verdict_code(verdict.verdict),
+            late_discarded: verdict.late_discarded,
+            late_applied: verdict.late_applied,
+            deferred_switches: verdict.deferred_switches,
+            controller_lost: u32::from(verdict.controller_lost),
+            switch_count: switches.len() as u32,
+            torque_valid: u32::from(verdict.torque_valid),
+            _reserved: 0,
+            switches: wire,
+        })
     }
 
     pub fn sample(&self) -> PlantSample {
@@ -213,21 +296,88 @@ impl CycleMsg {
         }
     }
 
-    pub fn torque_source(&self) -> TorqueSource {
-        match self.source {
-            source::HOLD => TorqueSource::Hold,
-            source::ZERO => TorqueSource::Zero,
-            _ => TorqueSource::Controller,
+    fn switches(&self) -> Switches {
+        let mut switches = Switches::default();
+        let count = (self.switch_count as usize).min(WIRE_SWITCHES);
+        for wire in &self.switches[..count] {
+            switches.push_logged(Switch {
+                offset_ns: wire.offset_ns,
+                tau: wire.tau,
+                source: source_from_code(wire.source).unwrap_or_default(),
+                command_cycle: (wire.has_command != 0).then_some(wire.command_cycle),
+            });
         }
+        switches
     }
 
     pub fn actuation(&self) -> Actuation {
         Actuation {
             cycle: self.cycle,
-            source: self.torque_source(),
-            tau: self.tau,
+            source: source_from_code(self.source).unwrap_or_default(),
             noise: self.noise,
-            applied: self.applied,
+            switches: self.switches(),
+        }
+    }
+
+    /// The verdict record as the plant's machine produced it.
+    pub fn verdict(&self) -> CycleVerdict {
+        CycleVerdict {
+            cycle: self.cycle,
+            scheduled_ns: self.stamps.scheduled_ns,
+            wake_ns: self.stamps.wake_ns,
+            deadline_ns: (self.deadline_ns != 0).then_some(self.deadline_ns),
+            wait_end_ns: self.wait_end_ns,
+            torque_received_ns: (self.stamps.torque_received_ns != 0)
+                .then_some(self.stamps.torque_received_ns),
+            torque_valid: self.torque_valid != 0,
+            verdict: verdict_from_code(self.verdict).unwrap_or(Verdict::Missed),
+            source: source_from_code(self.source).unwrap_or_default(),
+            late_discarded: self.late_discarded,
+            late_applied: self.late_applied,
+            deferred_switches: self.deferred_switches,
+            skipped_ticks: self.skipped_ticks,
+            miss_streak: self.miss_streak,
+            controller_lost: self.controller_lost != 0,
+            switches: self.switches(),
+        }
+    }
+}
+
+/// Plant → logger: a torque that was not on time, received during another cycle's wait (or
+/// its own, after the deadline — then it is also in that cycle's stamps).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("anpid::LateTorqueMsg.v1")]
+pub struct LateTorqueMsg {
+    /// The cycle the torque was computed for.
+    pub cycle: u64,
+    pub received_ns: u64,
+    pub received_in_cycle: u64,
+    /// Counts the late torques of the run from 0, so that a lost record shows.
+    pub index: u64,
+    pub valid: u32,
+    pub applied: u32,
+}
+
+impl LateTorqueMsg {
+    pub fn new(late: &LateTorque, index: u64) -> Self {
+        Self {
+            cycle: late.cycle,
+            received_ns: late.received_ns,
+            received_in_cycle: late.received_in_cycle,
+            index,
+            valid: u32::from(late.valid),
+            applied: u32::from(late.applied),
+        }
+    }
+
+    pub fn late_torque(&self) -> LateTorque {
+        LateTorque {
+            cycle: self.cycle,
+            received_ns: self.received_ns,
+            received_in_cycle: self.received_in_cycle,
+            valid: self.valid != 0,
+            applied: self.applied != 0,
         }
     }
 }
@@ -248,6 +398,7 @@ mod tests {
     use std::mem::{align_of, offset_of, size_of};
 
     use super::*;
+    use crate::control::signals::SIGNAL_COUNT;
 
     #[test]
     fn state_layout() {
@@ -269,11 +420,13 @@ mod tests {
         assert_eq!(align_of::<CommandMsg>(), 8);
         assert_eq!(offset_of!(CommandMsg, cycle), 0);
         assert_eq!(offset_of!(CommandMsg, kind), 8);
+        assert_eq!(offset_of!(CommandMsg, flags), 12);
         assert_eq!(offset_of!(CommandMsg, t), 16);
-        assert_eq!(offset_of!(CommandMsg, tau), 24);
-        assert_eq!(offset_of!(CommandMsg, x), 40);
-        assert_eq!(offset_of!(CommandMsg, u_nn), 232);
-        assert_eq!(offset_of!(CommandMsg, state_published_ns), 248);
+        assert_eq!(offset_of!(CommandMsg, signals), 24);
+        assert_eq!(
+            offset_of!(CommandMsg, state_published_ns),
+            24 + 16 * SIGNAL_COUNT
+        );
         assert_eq!(offset_of!(CommandMsg, state_received_ns), 256);
         assert_eq!(offset_of!(CommandMsg, published_ns), 264);
     }
@@ -281,17 +434,28 @@ mod tests {
     #[test]
     fn cycle_layout() {
         assert_eq!(size_of::<CycleStamps>(), 48);
-        assert_eq!(size_of::<CycleMsg>(), 160);
+        assert_eq!(size_of::<SwitchMsg>(), 40);
         assert_eq!(align_of::<CycleMsg>(), 8);
         assert_eq!(offset_of!(CycleMsg, cycle), 0);
         assert_eq!(offset_of!(CycleMsg, kind), 8);
         assert_eq!(offset_of!(CycleMsg, source), 12);
         assert_eq!(offset_of!(CycleMsg, t), 16);
         assert_eq!(offset_of!(CycleMsg, q), 24);
-        assert_eq!(offset_of!(CycleMsg, applied), 88);
-        assert_eq!(offset_of!(CycleMsg, stamps), 104);
-        assert_eq!(offset_of!(CycleMsg, deadline_missed), 152);
-        assert_eq!(offset_of!(CycleMsg, late_discarded), 156);
+        assert_eq!(offset_of!(CycleMsg, noise), 56);
+        assert_eq!(offset_of!(CycleMsg, stamps), 72);
+        assert_eq!(offset_of!(CycleMsg, deadline_ns), 120);
+        assert_eq!(offset_of!(CycleMsg, verdict), 152);
+        assert_eq!(offset_of!(CycleMsg, switch_count), 172);
+        assert_eq!(offset_of!(CycleMsg, torque_valid), 176);
+        assert_eq!(offset_of!(CycleMsg, switches), 184);
+        assert_eq!(size_of::<CycleMsg>(), 184 + 4 * 40);
+    }
+
+    #[test]
+    fn late_torque_layout() {
+        assert_eq!(size_of::<LateTorqueMsg>(), 40);
+        assert_eq!(offset_of!(LateTorqueMsg, index), 24);
+        assert_eq!(offset_of!(LateTorqueMsg, applied), 36);
     }
 
     #[test]
@@ -307,10 +471,26 @@ mod tests {
     #[test]
     fn type_names_are_versioned() {
         use iceoryx2::prelude::ZeroCopySend;
-        assert_eq!(unsafe { StateMsg::type_name() }, "anpid::StateMsg.v1");
-        assert_eq!(unsafe { CommandMsg::type_name() }, "anpid::CommandMsg.v1");
-        assert_eq!(unsafe { CycleMsg::type_name() }, "anpid::CycleMsg.v2");
-        assert_eq!(unsafe { ProgressMsg::type_name() }, "anpid::ProgressMsg.v1");
+        // SAFETY: type_name only returns the static name the derive attached.
+        let names = unsafe {
+            [
+                StateMsg::type_name(),
+                CommandMsg::type_name(),
+                CycleMsg::type_name(),
+                LateTorqueMsg::type_name(),
+                ProgressMsg::type_name(),
+            ]
+        };
+        assert_eq!(
+            names,
+            [
+                "anpid::StateMsg.v1",
+                "anpid::CommandMsg.v2",
+                "anpid::CycleMsg.v3",
+                "anpid::LateTorqueMsg.v1",
+                "anpid::ProgressMsg.v1"
+            ]
+        );
     }
 
     #[test]
@@ -319,20 +499,22 @@ mod tests {
             t: 0.5,
             tau: nalgebra::Vector2::new(1.0, -2.0),
             k0: nalgebra::Vector2::new(3.0, 4.0),
-            gains: [
-                PidGains {
-                    kp: 1.0,
-                    kd: 2.0,
-                    ki: 3.0,
-                },
-                PidGains {
-                    kp: 4.0,
-                    kd: 5.0,
-                    ki: 6.0,
-                },
-            ],
             ..ControllerOutput::default()
         };
-        assert_eq!(CommandMsg::from_output(7, &output).output(), output);
+        let command = CommandMsg::from_output(7, &output);
+        assert_eq!(command.output(), output);
+        assert!(command.is_valid());
+    }
+
+    #[test]
+    fn a_non_finite_torque_is_never_published() {
+        let output = ControllerOutput {
+            tau: nalgebra::Vector2::new(f64::NAN, 1.0),
+            ..ControllerOutput::default()
+        };
+        let command = CommandMsg::from_output(3, &output);
+        assert_eq!(command.tau(), [0.0; 2]);
+        assert_eq!(command.flags, command_flags::NOT_FINITE);
+        assert!(!command.is_valid());
     }
 }

@@ -16,7 +16,7 @@ use iceoryx2::service::port_factory::PortFactory as _;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 
 use crate::config::WaitStrategy;
-use messages::{CommandMsg, CycleMsg, ProgressMsg, StateMsg};
+use messages::{CommandMsg, CycleMsg, LateTorqueMsg, ProgressMsg, StateMsg};
 
 /// The iceoryx2 service flavour: single-threaded inter-process ports.
 pub type Ipc = ipc::Service;
@@ -80,6 +80,10 @@ impl RunNames {
 
     pub fn progress(&self) -> String {
         self.service("progress")
+    }
+
+    pub fn late(&self) -> String {
+        self.service("late")
     }
 }
 
@@ -214,6 +218,8 @@ pub struct Services {
     pub state: PortFactory<Ipc, StateMsg, ()>,
     pub command: PortFactory<Ipc, CommandMsg, ()>,
     pub cycle: PortFactory<Ipc, CycleMsg, ()>,
+    /// Torques that were not on time (plant → logger).
+    pub late: PortFactory<Ipc, LateTorqueMsg, ()>,
     /// Always overflowing: a display must never hold the plant back.
     pub progress: PortFactory<Ipc, ProgressMsg, ()>,
     pub state_event: iceoryx2::service::port_factory::event::PortFactory<Ipc>,
@@ -260,6 +266,9 @@ impl Services {
         let cycle = pubsub_builder!(node, names.cycle(), CycleMsg, qos, 3)
             .create()
             .map_err(|e| fail(names.cycle())(&e))?;
+        let late = pubsub_builder!(node, names.late(), LateTorqueMsg, qos, 3)
+            .create()
+            .map_err(|e| fail(names.late())(&e))?;
         let progress = node
             .service_builder(&service_name(&names.progress())?)
             .publish_subscribe::<ProgressMsg>()
@@ -288,6 +297,7 @@ impl Services {
             state,
             command,
             cycle,
+            late,
             progress,
             state_event,
             command_event,
@@ -337,6 +347,11 @@ impl Services {
             .publish_subscribe::<CycleMsg>()
             .open()
             .map_err(|e| err(names.cycle())(&e))?;
+        let late = node
+            .service_builder(&name(names.late())?)
+            .publish_subscribe::<LateTorqueMsg>()
+            .open()
+            .map_err(|e| err(names.late())(&e))?;
         let progress = node
             .service_builder(&name(names.progress())?)
             .publish_subscribe::<ProgressMsg>()
@@ -356,6 +371,7 @@ impl Services {
             state,
             command,
             cycle,
+            late,
             progress,
             state_event,
             command_event,

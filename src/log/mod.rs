@@ -8,7 +8,8 @@
 //! |---|---|---|
 //! | `/plant/state` | `anpid.PlantState` | every cycle |
 //! | `/controller/command` | `anpid.ControllerCommand` | every cycle whose command reached the logger |
-//! | `/cycle/timing` | `anpid.CycleTiming` | every cycle |
+//! | `/cycle/timing` | `anpid.CycleTiming` | every cycle: stamps, verdict, torque switches |
+//! | `/cycle/late_torque` | `anpid.LateTorque` | every torque that was not on time |
 //! | `/latency/summary` | `anpid.LatencySummary` | every `log.summary_interval_s` (IPC runs) |
 //! | `/arm/scene` | `foxglove.SceneUpdate` | `log.scene_rate_hz`, decimated by cycle |
 //!
@@ -35,6 +36,8 @@
 //! and metadata: a killed logger loses about one interval, and [`recover`] rebuilds a valid file
 //! from what survived.
 
+mod codec;
+pub mod columns;
 pub mod plot;
 mod reader;
 mod recover;
@@ -42,6 +45,7 @@ pub mod replay;
 pub mod report;
 mod scan;
 mod scene;
+pub mod verify;
 mod writer;
 
 use std::collections::BTreeMap;
@@ -50,7 +54,9 @@ use crate::control::ControllerOutput;
 use crate::cycle::{Actuation, PlantSample};
 use crate::latency::CycleStamps;
 use crate::metrics::TrackingMetrics;
+use crate::timing::CycleVerdict;
 
+pub use codec::ShapeError;
 pub use reader::{
     LogContents, LogReadError, LoggedAttachment, LoggedCommand, LoggedState, LoggedTiming, read_log,
 };
@@ -77,6 +83,7 @@ pub mod topic {
     pub const PLANT_STATE: &str = "/plant/state";
     pub const CONTROLLER_COMMAND: &str = "/controller/command";
     pub const CYCLE_TIMING: &str = "/cycle/timing";
+    pub const LATE_TORQUE: &str = "/cycle/late_torque";
     pub const LATENCY_SUMMARY: &str = "/latency/summary";
     pub const ARM_SCENE: &str = "/arm/scene";
 }
@@ -99,12 +106,54 @@ pub struct LoggedCycle {
     pub sample: PlantSample,
     pub actuation: Actuation,
     /// The controller's output for this sample; None when it never reached the logger.
-    pub command: Option<ControllerOutput>,
-    /// All zero for in-process runs.
+    pub command: Option<LoggedCommandOutput>,
+    /// CLOCK_MONOTONIC stamps of the IPC loop; simulated-time stamps for in-process runs.
     pub stamps: CycleStamps,
-    pub deadline_missed: bool,
-    /// Late torques discarded by the plant so far.
-    pub late_discarded: u32,
+    /// The timing machine's verdict on the cycle.
+    pub verdict: CycleVerdict,
+}
+
+/// A command as logged: the output and the controller's flags.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LoggedCommandOutput {
+    pub output: ControllerOutput,
+    /// `ipc::messages::command_flags` bits.
+    pub flags: u32,
+}
+
+impl LoggedCycle {
+    /// An in-process cycle as the log records it: its stamps are simulated time (ns since the
+    /// run's start) — the tick, the plant's wake-up (= the state's publication) and the
+    /// arrival of torque k — so that `report` re-checks its verdicts like a loop's.
+    pub fn in_process(record: &crate::sim::CycleRecord<'_>) -> Self {
+        let verdict = *record.verdict;
+        Self {
+            sample: *record.sample,
+            actuation: *record.actuation,
+            command: Some(LoggedCommandOutput::published(record.output)),
+            stamps: CycleStamps {
+                scheduled_ns: verdict.scheduled_ns,
+                wake_ns: verdict.wake_ns,
+                state_published_ns: verdict.wake_ns,
+                state_received_ns: 0,
+                torque_published_ns: 0,
+                torque_received_ns: verdict.torque_received_ns.unwrap_or(0),
+            },
+            verdict,
+        }
+    }
+}
+
+impl LoggedCommandOutput {
+    /// The command as the controller process publishes it (a non-finite τ becomes a flagged
+    /// zero): the in-process runner logs exactly this, so its logs read like a loop's.
+    pub fn published(output: &ControllerOutput) -> Self {
+        let message = crate::ipc::messages::CommandMsg::from_output(0, output);
+        Self {
+            output: message.output(),
+            flags: message.flags,
+        }
+    }
 }
 
 /// What the log records about the run before it starts.
@@ -146,6 +195,10 @@ pub fn build_description() -> BTreeMap<String, String> {
             env!("ANPID_GIT_REVISION").to_owned(),
         ),
         ("profile".to_owned(), env!("ANPID_BUILD_PROFILE").to_owned()),
+        (
+            "physics_version".to_owned(),
+            crate::arm::PHYSICS_VERSION.to_string(),
+        ),
     ])
 }
 
@@ -186,11 +239,17 @@ pub fn machine_description() -> BTreeMap<String, String> {
 /// stored with Rust's shortest round-trip formatting, so they read back bit for bit.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct RunSummary {
-    pub cycles: u64,
-    /// Cycles whose torque missed its deadline (a fallback ran).
+    /// The plant's plan: the configuration's cycle count.
+    pub cycles_planned: u64,
+    /// Cycles the plant completed, from its end marker (None: no end marker reached the log).
+    pub cycles_completed: Option<u64>,
+    /// Cycle records in the log.
+    pub cycles_logged: u64,
+    /// Sums of the logged verdict records.
     pub deadline_misses: u64,
-    /// Late torques that the plant discarded.
     pub late_discarded: u64,
+    pub late_applied: u64,
+    pub skipped_ticks: u64,
     /// Cycles whose command never reached the logger.
     pub lost_commands: u64,
     pub tracking: Option<TrackingMetrics>,
@@ -205,9 +264,15 @@ impl RunSummary {
     /// The `summary` record's key-value pairs.
     pub fn to_metadata(&self) -> BTreeMap<String, String> {
         let mut map = self.extra.clone();
-        map.insert("cycles".into(), self.cycles.to_string());
+        map.insert("cycles_planned".into(), self.cycles_planned.to_string());
+        if let Some(completed) = self.cycles_completed {
+            map.insert("cycles_completed".into(), completed.to_string());
+        }
+        map.insert("cycles_logged".into(), self.cycles_logged.to_string());
         map.insert("deadline_misses".into(), self.deadline_misses.to_string());
         map.insert("late_discarded".into(), self.late_discarded.to_string());
+        map.insert("late_applied".into(), self.late_applied.to_string());
+        map.insert("skipped_ticks".into(), self.skipped_ticks.to_string());
         map.insert("lost_commands".into(), self.lost_commands.to_string());
         map.insert("final_q".into(), format!("{:?}", self.final_q));
         map.insert("final_dq".into(), format!("{:?}", self.final_dq));

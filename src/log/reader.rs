@@ -5,17 +5,17 @@ use std::fs::File;
 use std::path::{Path, PathBuf};
 
 use mcap::records::Record;
-use nalgebra::Vector2;
 use prost::Message as _;
 
+use super::codec::{self, ShapeError};
 use super::proto::anpid as pb;
 use super::scan::{self, FileShape, ScanError};
-use super::{LoggedCycle, metadata, topic};
+use super::{LoggedCommandOutput, LoggedCycle, metadata, topic};
 use crate::config::{Config, ConfigError};
 use crate::control::ControllerOutput;
-use crate::control::gain_law::PidGains;
-use crate::cycle::{Actuation, PlantSample, TorqueSource};
+use crate::cycle::{Actuation, PlantSample};
 use crate::latency::CycleStamps;
+use crate::timing::{CycleVerdict, LateTorque, Verdict};
 
 /// Why a log could not be read.
 #[derive(Debug, thiserror::Error)]
@@ -70,15 +70,16 @@ pub struct LoggedCommand {
     pub output: ControllerOutput,
     /// Whether the plant applied it.
     pub used: bool,
+    /// `ipc::messages::command_flags` bits.
+    pub flags: u32,
 }
 
-/// One `/cycle/timing` message.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// One `/cycle/timing` message: the stamps and the verdict record.
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LoggedTiming {
     pub cycle: u64,
     pub stamps: CycleStamps,
-    pub deadline_missed: bool,
-    pub late_discarded: u32,
+    pub verdict: CycleVerdict,
 }
 
 /// One attachment.
@@ -103,6 +104,8 @@ pub struct LogContents {
     pub states: Vec<LoggedState>,
     pub commands: Vec<LoggedCommand>,
     pub timing: Vec<LoggedTiming>,
+    /// `/cycle/late_torque` with each record's running index, sorted by index.
+    pub late_torques: Vec<(LateTorque, u64)>,
     pub latency_summaries: Vec<pb::LatencySummary>,
     pub scene_messages: u64,
     pub attachments: Vec<LoggedAttachment>,
@@ -121,7 +124,8 @@ impl LogContents {
     }
 
     /// The cycles that have a plant state, joined with their command (None: not logged) and
-    /// timing (zero stamps when not logged), in cycle order.
+    /// timing (its switches and verdict; zero stamps and an empty verdict when not logged), in
+    /// cycle order.
     pub fn cycles(&self) -> Vec<LoggedCycle> {
         let mut commands = self.commands.iter().peekable();
         let mut timing = self.timing.iter().peekable();
@@ -131,15 +135,47 @@ impl LogContents {
                 let k = state.sample.cycle;
                 while commands.next_if(|c| c.cycle < k).is_some() {}
                 while timing.next_if(|t| t.cycle < k).is_some() {}
-                let command = commands.next_if(|c| c.cycle == k).map(|c| c.output);
-                let stamps = timing.next_if(|t| t.cycle == k).copied();
+                let command = commands
+                    .next_if(|c| c.cycle == k)
+                    .map(|c| LoggedCommandOutput {
+                        output: c.output,
+                        flags: c.flags,
+                    });
+                let timing = timing.next_if(|t| t.cycle == k);
+                let mut actuation = state.actuation;
+                let verdict = match timing {
+                    Some(timing) => {
+                        actuation.switches = timing.verdict.switches;
+                        CycleVerdict {
+                            source: actuation.source,
+                            ..timing.verdict
+                        }
+                    }
+                    None => CycleVerdict {
+                        cycle: k,
+                        scheduled_ns: 0,
+                        wake_ns: 0,
+                        deadline_ns: None,
+                        wait_end_ns: 0,
+                        torque_received_ns: None,
+                        torque_valid: true,
+                        verdict: Verdict::Missed,
+                        source: actuation.source,
+                        late_discarded: 0,
+                        late_applied: 0,
+                        deferred_switches: 0,
+                        skipped_ticks: 0,
+                        miss_streak: 0,
+                        controller_lost: false,
+                        switches: actuation.switches,
+                    },
+                };
                 LoggedCycle {
                     sample: state.sample,
-                    actuation: state.actuation,
+                    actuation,
                     command,
-                    stamps: stamps.map_or_else(CycleStamps::default, |t| t.stamps),
-                    deadline_missed: stamps.is_some_and(|t| t.deadline_missed),
-                    late_discarded: stamps.map_or(0, |t| t.late_discarded),
+                    stamps: timing.map_or_else(CycleStamps::default, |t| t.stamps),
+                    verdict,
                 }
             })
             .collect()
@@ -151,6 +187,7 @@ enum Topic {
     PlantState,
     ControllerCommand,
     CycleTiming,
+    LateTorque,
     LatencySummary,
     ArmScene,
     Other,
@@ -162,6 +199,7 @@ impl Topic {
             topic::PLANT_STATE => Self::PlantState,
             topic::CONTROLLER_COMMAND => Self::ControllerCommand,
             topic::CYCLE_TIMING => Self::CycleTiming,
+            topic::LATE_TORQUE => Self::LateTorque,
             topic::LATENCY_SUMMARY => Self::LatencySummary,
             topic::ARM_SCENE => Self::ArmScene,
             _ => Self::Other,
@@ -173,101 +211,11 @@ impl Topic {
             Self::PlantState => topic::PLANT_STATE,
             Self::ControllerCommand => topic::CONTROLLER_COMMAND,
             Self::CycleTiming => topic::CYCLE_TIMING,
+            Self::LateTorque => topic::LATE_TORQUE,
             Self::LatencySummary => topic::LATENCY_SUMMARY,
             Self::ArmScene => topic::ARM_SCENE,
             Self::Other => "(other)",
         }
-    }
-}
-
-/// A message that decoded as protobuf but does not have the shape anpid writes.
-struct ShapeError(String);
-
-fn pair(field: &'static str, values: &[f64]) -> Result<[f64; 2], ShapeError> {
-    <[f64; 2]>::try_from(values).map_err(|_| {
-        ShapeError(format!(
-            "field {field} has {} values, expected 2",
-            values.len()
-        ))
-    })
-}
-
-fn vector(field: &'static str, values: &[f64]) -> Result<Vector2<f64>, ShapeError> {
-    pair(field, values).map(Vector2::from)
-}
-
-fn state_from_proto(m: &pb::PlantState, publish_time_ns: u64) -> Result<LoggedState, ShapeError> {
-    let source = match pb::TorqueSource::try_from(m.torque_source) {
-        Ok(pb::TorqueSource::Controller) => TorqueSource::Controller,
-        Ok(pb::TorqueSource::Hold) => TorqueSource::Hold,
-        Ok(pb::TorqueSource::Zero) => TorqueSource::Zero,
-        Err(_) => {
-            return Err(ShapeError(format!(
-                "unknown torque source {}",
-                m.torque_source
-            )));
-        }
-    };
-    Ok(LoggedState {
-        sample: PlantSample {
-            cycle: m.cycle,
-            t: m.t,
-            q: pair("q", &m.q)?,
-            dq: pair("dq", &m.dq)?,
-        },
-        actuation: Actuation {
-            cycle: m.cycle,
-            source,
-            tau: pair("tau", &m.tau)?,
-            noise: pair("noise", &m.noise)?,
-            applied: pair("applied_torque", &m.applied_torque)?,
-        },
-        publish_time_ns,
-    })
-}
-
-fn command_from_proto(m: &pb::ControllerCommand) -> Result<LoggedCommand, ShapeError> {
-    let kp = pair("kp", &m.kp)?;
-    let kd = pair("kd", &m.kd)?;
-    let ki = pair("ki", &m.ki)?;
-    Ok(LoggedCommand {
-        cycle: m.cycle,
-        output: ControllerOutput {
-            t: m.t,
-            tau: vector("tau", &m.tau)?,
-            x: vector("x", &m.x)?,
-            dx: vector("dx", &m.dx)?,
-            x_d: vector("x_d", &m.x_d)?,
-            dx_d: vector("dx_d", &m.dx_d)?,
-            e: vector("e", &m.e)?,
-            de: vector("de", &m.de)?,
-            ev: vector("ev", &m.ev)?,
-            k0: vector("k0", &m.k0)?,
-            gains: std::array::from_fn(|i| PidGains {
-                kp: kp[i],
-                kd: kd[i],
-                ki: ki[i],
-            }),
-            u_pid: vector("u_pid", &m.u_pid)?,
-            u_nn: vector("u_nn", &m.u_nn)?,
-        },
-        used: m.used,
-    })
-}
-
-fn timing_from_proto(m: &pb::CycleTiming) -> LoggedTiming {
-    LoggedTiming {
-        cycle: m.cycle,
-        stamps: CycleStamps {
-            scheduled_ns: m.scheduled_ns,
-            wake_ns: m.wake_ns,
-            state_published_ns: m.state_published_ns,
-            state_received_ns: m.state_received_ns,
-            torque_published_ns: m.torque_published_ns,
-            torque_received_ns: m.torque_received_ns,
-        },
-        deadline_missed: m.deadline_missed,
-        late_discarded: m.late_discarded,
     }
 }
 
@@ -287,6 +235,7 @@ struct Collected {
     states: Vec<LoggedState>,
     commands: Vec<LoggedCommand>,
     timing: Vec<LoggedTiming>,
+    late_torques: Vec<(LateTorque, u64)>,
     latency_summaries: Vec<pb::LatencySummary>,
     scene_messages: u64,
     attachments: Vec<LoggedAttachment>,
@@ -330,9 +279,13 @@ impl Collected {
                             .state
                             .merge(&data[..])
                             .map_err(|e| fail(e.to_string()))?;
-                        let state = state_from_proto(&decoders.state, header.publish_time)
+                        let (sample, actuation) = codec::decode_state(&decoders.state)
                             .map_err(|ShapeError(detail)| fail(detail))?;
-                        self.states.push(state);
+                        self.states.push(LoggedState {
+                            sample,
+                            actuation,
+                            publish_time_ns: header.publish_time,
+                        });
                     }
                     Topic::ControllerCommand => {
                         decoders.command.clear();
@@ -340,9 +293,14 @@ impl Collected {
                             .command
                             .merge(&data[..])
                             .map_err(|e| fail(e.to_string()))?;
-                        let command = command_from_proto(&decoders.command)
+                        let output = codec::decode_command(&mut decoders.command)
                             .map_err(|ShapeError(detail)| fail(detail))?;
-                        self.commands.push(command);
+                        self.commands.push(LoggedCommand {
+                            cycle: decoders.command.cycle,
+                            output,
+                            used: decoders.command.used,
+                            flags: decoders.command.flags,
+                        });
                     }
                     Topic::CycleTiming => {
                         decoders.timing.clear();
@@ -350,7 +308,18 @@ impl Collected {
                             .timing
                             .merge(&data[..])
                             .map_err(|e| fail(e.to_string()))?;
-                        self.timing.push(timing_from_proto(&decoders.timing));
+                        let (stamps, verdict) = codec::decode_timing(&decoders.timing)
+                            .map_err(|ShapeError(detail)| fail(detail))?;
+                        self.timing.push(LoggedTiming {
+                            cycle: verdict.cycle,
+                            stamps,
+                            verdict,
+                        });
+                    }
+                    Topic::LateTorque => {
+                        let late =
+                            pb::LateTorque::decode(&data[..]).map_err(|e| fail(e.to_string()))?;
+                        self.late_torques.push(codec::decode_late(&late));
                     }
                     Topic::LatencySummary => {
                         let summary = pb::LatencySummary::decode(&data[..])
@@ -414,6 +383,7 @@ pub fn read_log(path: &Path) -> Result<LogContents, LogReadError> {
         states: Vec::new(),
         commands: Vec::new(),
         timing: Vec::new(),
+        late_torques: Vec::new(),
         latency_summaries: Vec::new(),
         scene_messages: 0,
         attachments: Vec::new(),
@@ -480,6 +450,7 @@ pub fn read_log(path: &Path) -> Result<LogContents, LogReadError> {
     collected.states.sort_by_key(|s| s.sample.cycle);
     collected.commands.sort_by_key(|c| c.cycle);
     collected.timing.sort_by_key(|t| t.cycle);
+    collected.late_torques.sort_by_key(|(_, index)| *index);
     Ok(LogContents {
         path: path.to_owned(),
         config_toml,
@@ -488,6 +459,7 @@ pub fn read_log(path: &Path) -> Result<LogContents, LogReadError> {
         states: collected.states,
         commands: collected.commands,
         timing: collected.timing,
+        late_torques: collected.late_torques,
         latency_summaries: collected.latency_summaries,
         scene_messages: collected.scene_messages,
         attachments: collected.attachments,

@@ -1,25 +1,49 @@
 //! Offline checks of a log against the code: re-running the controller on the logged states
-//! ([`replay_commands`]), re-running the closed loop with the logged fallback decisions
-//! ([`resimulate`]), and the same loop with a changed configuration ([`what_if`]).
+//! ([`replay_commands`]), re-running the closed loop on the logged timeline through the timing
+//! machine ([`resimulate`]), and the same loop with a changed configuration ([`what_if`]).
 //!
 //! Both checks compare `f64::to_bits`: the core is deterministic, so any difference means the
 //! code, the configuration or the log changed.
 
 use serde::Serialize;
 
-use super::LogContents;
+use super::verify::LoggedTimeline;
+use super::{LogContents, LoggedCommandOutput};
 use crate::config::{Config, ConfigError};
-use crate::control::ControllerOutput;
-use crate::cycle::{ControllerSide, TorqueSource};
+use crate::control::signals::SIGNALS;
+use crate::cycle::ControllerSide;
 use crate::metrics::TrackingMetrics;
-use crate::sim::{self, SimError};
+use crate::sim::{self, CycleRecord, ObserverError, SimEnd, SimError};
+
+/// A compared value's name: `t`, or `tau[1]`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Field {
+    Named(&'static str),
+    /// A 2-vector's element.
+    Signal(&'static str, usize),
+}
+
+impl std::fmt::Display for Field {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Named(name) => f.write_str(name),
+            Self::Signal(name, axis) => write!(f, "{name}[{axis}]"),
+        }
+    }
+}
+
+impl Serialize for Field {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        serializer.collect_str(self)
+    }
+}
 
 /// The first value that differs.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Mismatch {
     pub cycle: u64,
     /// e.g. `tau[1]`.
-    pub field: &'static str,
+    pub field: Field,
     pub logged: f64,
     pub recomputed: f64,
 }
@@ -32,6 +56,8 @@ pub struct ComparisonReport {
     /// Cycles with at least one differing value.
     pub mismatched_cycles: u64,
     pub first_mismatch: Option<Mismatch>,
+    /// The comparison could not go past this cycle (a lost state or timing record).
+    pub stopped_at: Option<u64>,
 }
 
 impl ComparisonReport {
@@ -52,7 +78,7 @@ impl ComparisonReport {
 
 fn differing<'a>(
     cycle: u64,
-    pairs: impl IntoIterator<Item = (&'static str, f64, f64)> + 'a,
+    pairs: impl IntoIterator<Item = (Field, f64, f64)> + 'a,
 ) -> impl Iterator<Item = Mismatch> + 'a {
     pairs
         .into_iter()
@@ -65,69 +91,51 @@ fn differing<'a>(
         })
 }
 
-/// Every value of a controller output, named, τ first (it is what the plant consumed).
-fn output_fields(o: &ControllerOutput) -> [(&'static str, f64); 30] {
-    [
-        ("tau[0]", o.tau.x),
-        ("tau[1]", o.tau.y),
-        ("t", o.t),
-        ("x[0]", o.x.x),
-        ("x[1]", o.x.y),
-        ("dx[0]", o.dx.x),
-        ("dx[1]", o.dx.y),
-        ("x_d[0]", o.x_d.x),
-        ("x_d[1]", o.x_d.y),
-        ("dx_d[0]", o.dx_d.x),
-        ("dx_d[1]", o.dx_d.y),
-        ("e[0]", o.e.x),
-        ("e[1]", o.e.y),
-        ("de[0]", o.de.x),
-        ("de[1]", o.de.y),
-        ("ev[0]", o.ev.x),
-        ("ev[1]", o.ev.y),
-        ("k0[0]", o.k0.x),
-        ("k0[1]", o.k0.y),
-        ("kp[0]", o.gains[0].kp),
-        ("kp[1]", o.gains[1].kp),
-        ("kd[0]", o.gains[0].kd),
-        ("kd[1]", o.gains[1].kd),
-        ("ki[0]", o.gains[0].ki),
-        ("ki[1]", o.gains[1].ki),
-        ("u_pid[0]", o.u_pid.x),
-        ("u_pid[1]", o.u_pid.y),
-        ("u_nn[0]", o.u_nn.x),
-        ("u_nn[1]", o.u_nn.y),
-        // The last slot repeats τ so that the array length stays fixed and obvious.
-        ("tau[0]", o.tau.x),
-    ]
-}
-
-/// Rebuilds the controller from the logged configuration, feeds it every logged plant state
-/// that has a logged command, in cycle order, and compares each recomputed output (τ first)
-/// with the logged one bit for bit. The controller computes a command for every state it
-/// receives, so deadline misses do not break the comparison.
+/// Rebuilds the controller from the logged configuration and feeds it every logged plant state
+/// in cycle order, as the controller process saw them: every state, late or not, so a lost
+/// *command* record does not break the comparison after it. Each recomputed command, as the
+/// controller would have published it (a non-finite τ becomes a flagged zero), is compared
+/// with the logged one bit for bit, signal by signal (τ first), flags included. A lost *state*
+/// record ends the comparison there: the controller's state beyond it is unknown.
 pub fn replay_commands(log: &LogContents) -> ComparisonReport {
     let mut controller = ControllerSide::new(&log.config);
     let mut report = ComparisonReport {
         compared: 0,
         mismatched_cycles: 0,
         first_mismatch: None,
+        stopped_at: None,
     };
     let mut commands = log.commands.iter().peekable();
-    for state in &log.states {
+    for (expected, state) in (0u64..).zip(&log.states) {
         let k = state.sample.cycle;
+        if k != expected {
+            report.stopped_at = Some(expected);
+            break;
+        }
+        let published = LoggedCommandOutput::published(&controller.step(&state.sample));
         while commands.next_if(|c| c.cycle < k).is_some() {}
         let Some(logged) = commands.next_if(|c| c.cycle == k) else {
             continue;
         };
-        let recomputed = controller.step(&state.sample);
-        let logged_fields = output_fields(&logged.output);
-        let recomputed_fields = output_fields(&recomputed);
-        let pairs = logged_fields
-            .iter()
-            .zip(recomputed_fields.iter())
-            .map(|(&(name, a), &(_, b))| (name, a, b));
-        report.record(k, &mut differing(k, pairs));
+        let flags = [(
+            Field::Named("flags"),
+            f64::from(logged.flags),
+            f64::from(published.flags),
+        )];
+        let signals = logged
+            .output
+            .signals()
+            .into_iter()
+            .zip(published.output.signals())
+            .zip(SIGNALS)
+            .flat_map(|((a, b), name)| {
+                [
+                    (Field::Signal(name, 0), a[0], b[0]),
+                    (Field::Signal(name, 1), a[1], b[1]),
+                ]
+            });
+        let time = [(Field::Named("t"), logged.output.t, published.output.t)];
+        report.record(k, &mut differing(k, signals.chain(time).chain(flags)));
     }
     report
 }
@@ -135,53 +143,75 @@ pub fn replay_commands(log: &LogContents) -> ComparisonReport {
 /// Why a re-simulation could not run.
 #[derive(Debug, thiserror::Error)]
 pub enum ResimError {
-    #[error("the configuration with the what-if changes is not valid: {0}")]
+    #[error("the configuration with the what-if changes is not valid")]
     Config(#[from] ConfigError),
-    #[error("the re-simulation failed: {0}")]
+    #[error("the re-simulation failed")]
     Sim(#[from] SimError),
+    #[error(
+        "the log was written by physics version {logged} and this build is version {current}: \
+         a re-simulation cannot be bit-exact (command replay, `anpid replay LOG`, still is)"
+    )]
+    PhysicsVersion { logged: u32, current: u32 },
 }
 
-/// Re-runs the closed loop in-process with the logged configuration, applying the
-/// controller's torque exactly where the logged plant did (fallbacks elsewhere), and compares
-/// the logged plant trajectory (q, dq, applied torque per cycle) bit for bit.
+/// The physics version recorded in the log's `build` metadata (1 for logs from before it was
+/// recorded).
+pub fn logged_physics_version(log: &LogContents) -> u32 {
+    log.metadata
+        .get(super::metadata::BUILD)
+        .and_then(|build| build.get("physics_version"))
+        .and_then(|version| version.parse().ok())
+        .unwrap_or(1)
+}
+
+/// Re-runs the closed loop in-process with the logged configuration on the logged timeline:
+/// every tick, wake-up, receive stamp and end of wait as the plant recorded them, through the
+/// timing machine, which re-derives every verdict and fallback. Compares the logged plant
+/// trajectory (q, dq at every tick, and the torque in force at the end of every sample) bit
+/// for bit. It stops where the logged timeline does (the end of the log or a gap).
 pub fn resimulate(log: &LogContents) -> Result<ComparisonReport, ResimError> {
+    let logged = logged_physics_version(log);
+    if logged != crate::arm::PHYSICS_VERSION {
+        return Err(ResimError::PhysicsVersion {
+            logged,
+            current: crate::arm::PHYSICS_VERSION,
+        });
+    }
     let states = &log.states;
-    // Cycles without a logged state apply the controller's torque: the decision is unknown
-    // and the comparison skips them anyway.
-    let decision = |k: u64| {
-        states
-            .binary_search_by_key(&k, |s| s.sample.cycle)
-            .map_or(true, |i| {
-                states[i].actuation.source == TorqueSource::Controller
-            })
-    };
     let mut report = ComparisonReport {
         compared: 0,
         mismatched_cycles: 0,
         first_mismatch: None,
+        stopped_at: None,
     };
     let mut next_logged = 0usize;
-    sim::run_with(&log.config, decision, |record| {
+    let mut observer = |record: &CycleRecord<'_>| -> Result<(), ObserverError> {
         let k = record.sample.cycle;
         while next_logged < states.len() && states[next_logged].sample.cycle < k {
             next_logged += 1;
         }
         if let Some(logged) = states.get(next_logged).filter(|s| s.sample.cycle == k) {
-            let (ls, la) = (&logged.sample, &logged.actuation);
-            let (rs, ra) = (record.sample, record.actuation);
+            let (ls, rs) = (&logged.sample, record.sample);
+            let (la, ra) = (logged.actuation.applied(), record.actuation.applied());
             let pairs = [
-                ("q[0]", ls.q[0], rs.q[0]),
-                ("q[1]", ls.q[1], rs.q[1]),
-                ("dq[0]", ls.dq[0], rs.dq[0]),
-                ("dq[1]", ls.dq[1], rs.dq[1]),
-                ("t", ls.t, rs.t),
-                ("applied_torque[0]", la.applied[0], ra.applied[0]),
-                ("applied_torque[1]", la.applied[1], ra.applied[1]),
+                (Field::Signal("q", 0), ls.q[0], rs.q[0]),
+                (Field::Signal("q", 1), ls.q[1], rs.q[1]),
+                (Field::Signal("dq", 0), ls.dq[0], rs.dq[0]),
+                (Field::Signal("dq", 1), ls.dq[1], rs.dq[1]),
+                (Field::Named("t"), ls.t, rs.t),
+                (Field::Signal("applied_torque", 0), la[0], ra[0]),
+                (Field::Signal("applied_torque", 1), la[1], ra[1]),
             ];
             report.record(k, &mut differing(k, pairs));
         }
         Ok(())
-    })?;
+    };
+    let outcome = sim::run_on(&log.config, &mut LoggedTimeline::new(log), &mut observer)?;
+    if let SimEnd::TimelineEnded { cycle } = outcome.end
+        && cycle < log.config.cycles()
+    {
+        report.stopped_at = Some(cycle);
+    }
     Ok(report)
 }
 

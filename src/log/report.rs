@@ -5,6 +5,7 @@
 use serde::Serialize;
 
 use super::replay::logged_tracking;
+use super::verify::{VerdictCheck, VerdictTotals, check_verdicts};
 use super::{LogContents, topic};
 use crate::cycle::TorqueSource;
 use crate::latency::{
@@ -77,35 +78,71 @@ pub struct StageCheck {
     pub consistent: bool,
 }
 
+/// The run's counters as the log's summary states them, beside the same counters recomputed
+/// from the stamps; compared only when no record was lost.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct CounterCheck {
+    pub compared: bool,
+    pub agree: bool,
+    pub summary: Option<VerdictTotals>,
+    pub recomputed: VerdictTotals,
+}
+
 /// The analysis of one log.
 #[derive(Debug, Clone, Serialize)]
 pub struct LogReport {
     pub scenario: String,
     pub controller: String,
-    /// Cycles the run should have logged (the summary's count, else the last cycle + 1).
+    /// Cycles the run should have logged: the plant's count from its end marker when the log
+    /// has it, else the configuration's plan.
     pub expected_cycles: u64,
+    /// Where `expected_cycles` came from: `plant` or `plan`.
+    pub expected_from: &'static str,
     pub tracking: Option<TrackingMetrics>,
     pub deadline_misses: u64,
     pub fallback_hold: u64,
     pub fallback_zero: u64,
-    pub late_discarded: u32,
+    pub late_discarded: u64,
+    pub late_applied: u64,
+    pub skipped_ticks: u64,
     pub channels: Vec<ChannelGaps>,
+    /// Every logged record missing: a gap on a per-cycle channel or in the late torques.
+    pub lost_records: u64,
     pub latency: Vec<StageCheck>,
     pub latency_consistent: bool,
+    /// The stored latency summaries cover only the cycles before this one (a log cut short);
+    /// they were compared with the stamps of those cycles.
+    pub stored_summaries_cover: Option<u64>,
+    /// Every logged verdict recomputed from the stamps.
+    pub verdicts: VerdictCheck,
+    pub counters: CounterCheck,
     #[serde(skip)]
     pub recomputed_latency: LatencyHistograms,
+}
+
+impl LogReport {
+    /// Everything the log claims is supported by what it holds, and nothing is missing.
+    pub fn consistent(&self) -> bool {
+        self.latency_consistent && self.verdicts.agrees() && self.counters.agree
+    }
+
+    pub fn complete(&self) -> bool {
+        self.lost_records == 0
+    }
 }
 
 /// Why a log could not be analysed.
 #[derive(Debug, thiserror::Error)]
 pub enum ReportError {
-    #[error("latency summary at t = {t} s, stage {stage}: {source}")]
+    #[error("latency summary at t = {t} s, stage {stage}")]
     Histogram {
         t: f64,
         stage: String,
         #[source]
         source: crate::latency::DecodeError,
     },
+    #[error("{path} holds no cycle records: there is nothing to analyse")]
+    NoCycles { path: std::path::PathBuf },
 }
 
 /// The `Total count` of a `.hgrm` footer.
@@ -115,22 +152,34 @@ fn hgrm_total_count(text: &str) -> Option<u64> {
     value.trim().trim_end_matches(']').trim().parse().ok()
 }
 
+fn summary_number(log: &LogContents, key: &str) -> Option<u64> {
+    log.summary()
+        .and_then(|summary| summary.get(key))
+        .and_then(|value| value.parse().ok())
+}
+
 pub fn analyse(log: &LogContents) -> Result<LogReport, ReportError> {
-    let last_cycle = log.states.last().map(|s| s.sample.cycle);
-    let expected_cycles = log
-        .summary()
-        .and_then(|summary| summary.get("cycles"))
-        .and_then(|cycles| cycles.parse().ok())
-        .or(last_cycle.map(|k| k + 1))
-        .unwrap_or(0);
+    if log.timing.is_empty() && log.states.is_empty() {
+        return Err(ReportError::NoCycles {
+            path: log.path.clone(),
+        });
+    }
+    let (expected_cycles, expected_from) = match summary_number(log, "cycles_completed") {
+        Some(completed) => (completed, "plant"),
+        None => (log.config.cycles(), "plan"),
+    };
 
     let mut recomputed = LatencyHistograms::new();
     let mut deadline_misses = 0;
     let mut late_discarded = 0;
+    let mut late_applied = 0;
+    let mut skipped_ticks = 0;
     for timing in &log.timing {
         recomputed.record_cycle(&timing.stamps);
-        deadline_misses += u64::from(timing.deadline_missed);
-        late_discarded = late_discarded.max(timing.late_discarded);
+        deadline_misses += u64::from(timing.verdict.verdict.is_miss());
+        late_discarded += u64::from(timing.verdict.late_discarded);
+        late_applied += u64::from(timing.verdict.late_applied);
+        skipped_ticks += timing.verdict.skipped_ticks;
     }
     let count_source = |source| {
         log.states
@@ -138,6 +187,7 @@ pub fn analyse(log: &LogContents) -> Result<LogReport, ReportError> {
             .filter(|s| s.actuation.source == source)
             .count() as u64
     };
+    let verdicts = check_verdicts(log);
 
     let mut stored: Vec<Option<hdrhistogram::Histogram<u64>>> = vec![None; Stage::ALL.len()];
     for summary in &log.latency_summaries {
@@ -161,17 +211,35 @@ pub fn analyse(log: &LogContents) -> Result<LogReport, ReportError> {
             );
         }
     }
+    // The stored interval summaries cover the cycles before the last one's end; a log cut short
+    // (and recovered) has fewer than its stamps: compare only what they cover.
+    let covered = log
+        .latency_summaries
+        .last()
+        .map(|last| (last.t / log.config.run.ts_s).round() as u64);
+    let mut covered_recomputed = LatencyHistograms::new();
+    for timing in &log.timing {
+        if covered.is_some_and(|covered| timing.cycle < covered) {
+            covered_recomputed.record_cycle(&timing.stamps);
+        }
+    }
+    let stored_summaries_cover = covered.filter(|&covered| {
+        log.timing
+            .last()
+            .is_some_and(|last| last.cycle + 1 > covered)
+    });
     let latency: Vec<StageCheck> = Stage::ALL
         .iter()
         .zip(&stored)
         .map(|(&stage, stored)| {
             let recomputed_summary = recomputed.summary(stage);
+            let covered_summary = covered_recomputed.summary(stage);
             let stored_summary = stored.as_ref().map(PercentileSummary::of);
             let stored_hgrm_count = log
                 .attachment(&format!("latency/{}.hgrm", stage.name()))
                 .and_then(|a| std::str::from_utf8(&a.data).ok())
                 .and_then(hgrm_total_count);
-            let consistent = stored_summary.is_none_or(|s| s == recomputed_summary)
+            let consistent = stored_summary.is_none_or(|s| s == covered_summary)
                 && stored_hgrm_count.is_none_or(|count| count == recomputed_summary.count);
             StageCheck {
                 stage: stage.name(),
@@ -183,34 +251,68 @@ pub fn analyse(log: &LogContents) -> Result<LogReport, ReportError> {
         })
         .collect();
 
+    let channels = vec![
+        channel_gaps(
+            topic::PLANT_STATE,
+            log.states.iter().map(|s| s.sample.cycle),
+            expected_cycles,
+        ),
+        channel_gaps(
+            topic::CONTROLLER_COMMAND,
+            log.commands.iter().map(|c| c.cycle),
+            expected_cycles,
+        ),
+        channel_gaps(
+            topic::CYCLE_TIMING,
+            log.timing.iter().map(|t| t.cycle),
+            expected_cycles,
+        ),
+    ];
+    let lost_records =
+        channels.iter().map(|c| c.missing).sum::<u64>() + verdicts.late_records_missing;
+    let summary = match (
+        summary_number(log, "deadline_misses"),
+        summary_number(log, "late_discarded"),
+        summary_number(log, "late_applied"),
+        summary_number(log, "skipped_ticks"),
+    ) {
+        (Some(deadline_misses), Some(late_discarded), late_applied, Some(skipped_ticks)) => {
+            Some(VerdictTotals {
+                deadline_misses,
+                late_discarded,
+                late_applied: late_applied.unwrap_or(0),
+                skipped_ticks,
+            })
+        }
+        _ => None,
+    };
+    let compared = lost_records == 0 && summary.is_some();
+    let counters = CounterCheck {
+        compared,
+        agree: !compared || summary == Some(verdicts.recomputed),
+        summary,
+        recomputed: verdicts.recomputed,
+    };
+
     Ok(LogReport {
         scenario: log.config.run.scenario.clone(),
         controller: log.config.run.controller.to_string(),
         expected_cycles,
+        expected_from,
         tracking: logged_tracking(log),
         deadline_misses,
         fallback_hold: count_source(TorqueSource::Hold),
         fallback_zero: count_source(TorqueSource::Zero),
         late_discarded,
-        channels: vec![
-            channel_gaps(
-                topic::PLANT_STATE,
-                log.states.iter().map(|s| s.sample.cycle),
-                expected_cycles,
-            ),
-            channel_gaps(
-                topic::CONTROLLER_COMMAND,
-                log.commands.iter().map(|c| c.cycle),
-                expected_cycles,
-            ),
-            channel_gaps(
-                topic::CYCLE_TIMING,
-                log.timing.iter().map(|t| t.cycle),
-                expected_cycles,
-            ),
-        ],
+        late_applied,
+        skipped_ticks,
+        channels,
+        lost_records,
         latency_consistent: latency.iter().all(|check| check.consistent),
         latency,
+        stored_summaries_cover,
+        verdicts,
+        counters,
         recomputed_latency: recomputed,
     })
 }

@@ -13,12 +13,13 @@ use prost::Message as _;
 
 use super::proto::anpid as pb;
 use super::scene::ArmScene;
-use super::{LoggedCycle, RunMetadata, RunSummary, build_description, metadata, topic};
+use super::{LoggedCycle, RunMetadata, RunSummary, build_description, codec, metadata, topic};
 use crate::cycle::TorqueSource;
 use crate::latency::{
-    CycleStamps, IntervalLog, IntervalLogAppendError, IntervalLogStartError, LatencyHistograms,
-    Stage, encode_v2_deflate, hgrm,
+    IntervalLog, IntervalLogAppendError, IntervalLogStartError, LatencyHistograms, Stage,
+    encode_v2_deflate, hgrm,
 };
+use crate::timing::LateTorque;
 
 /// Uncompressed chunk size target; chunks also close on every time-based flush.
 const CHUNK_SIZE_BYTES: u64 = 1 << 20;
@@ -102,6 +103,7 @@ pub struct McapLogWriter {
     plant_state: Channel,
     controller_command: Channel,
     cycle_timing: Channel,
+    late_torque: Channel,
     latency_summary: Channel,
     arm_scene: Channel,
     period_ns: u64,
@@ -118,29 +120,6 @@ pub struct McapLogWriter {
     intervals_logged: u64,
     last_summary_log_time_ns: u64,
     start_unix_s: f64,
-}
-
-fn set_pair(field: &mut Vec<f64>, values: [f64; 2]) {
-    field.clear();
-    field.extend_from_slice(&values);
-}
-
-/// `later − earlier` in µs, 0 when a stamp is missing or out of order (for plots only; the
-/// histograms count those cases).
-fn micros_between(earlier_ns: u64, later_ns: u64) -> f64 {
-    if earlier_ns == 0 || later_ns == 0 || later_ns < earlier_ns {
-        0.0
-    } else {
-        (later_ns - earlier_ns) as f64 / 1e3
-    }
-}
-
-pub(super) fn torque_source_to_proto(source: TorqueSource) -> pb::TorqueSource {
-    match source {
-        TorqueSource::Controller => pb::TorqueSource::Controller,
-        TorqueSource::Hold => pb::TorqueSource::Hold,
-        TorqueSource::Zero => pb::TorqueSource::Zero,
-    }
 }
 
 impl McapLogWriter {
@@ -174,6 +153,7 @@ impl McapLogWriter {
         let controller_command =
             channel("anpid.ControllerCommand", topic::CONTROLLER_COMMAND).map_err(mcap_error)?;
         let cycle_timing = channel("anpid.CycleTiming", topic::CYCLE_TIMING).map_err(mcap_error)?;
+        let late_torque = channel("anpid.LateTorque", topic::LATE_TORQUE).map_err(mcap_error)?;
         let latency_summary =
             channel("anpid.LatencySummary", topic::LATENCY_SUMMARY).map_err(mcap_error)?;
         let arm_scene = channel("foxglove.SceneUpdate", topic::ARM_SCENE).map_err(mcap_error)?;
@@ -216,6 +196,7 @@ impl McapLogWriter {
             plant_state,
             controller_command,
             cycle_timing,
+            late_torque,
             latency_summary,
             arm_scene,
             period_ns,
@@ -258,17 +239,9 @@ impl McapLogWriter {
         let log_time = self.log_time_ns(k);
         let stamps = &cycle.stamps;
 
-        let state = &mut self.state_message;
-        state.cycle = k;
-        state.t = cycle.sample.t;
-        set_pair(&mut state.q, cycle.sample.q);
-        set_pair(&mut state.dq, cycle.sample.dq);
-        set_pair(&mut state.applied_torque, cycle.actuation.applied);
-        set_pair(&mut state.noise, cycle.actuation.noise);
-        set_pair(&mut state.tau, cycle.actuation.tau);
-        state.torque_source = torque_source_to_proto(cycle.actuation.source) as i32;
+        codec::encode_state(&cycle.sample, &cycle.actuation, &mut self.state_message);
         self.encoded.clear();
-        state.encode(&mut self.encoded)?;
+        self.state_message.encode(&mut self.encoded)?;
         let header = self
             .plant_state
             .next_header(log_time, stamps.state_published_ns);
@@ -276,27 +249,17 @@ impl McapLogWriter {
             .write_to_known_channel(&header, &self.encoded)
             .map_err(|e| self.write_error(e))?;
 
-        if let Some(output) = &cycle.command {
-            let command = &mut self.command_message;
-            command.cycle = k;
-            command.t = output.t;
-            set_pair(&mut command.tau, output.tau.into());
-            set_pair(&mut command.x, output.x.into());
-            set_pair(&mut command.x_d, output.x_d.into());
-            set_pair(&mut command.dx, output.dx.into());
-            set_pair(&mut command.dx_d, output.dx_d.into());
-            set_pair(&mut command.e, output.e.into());
-            set_pair(&mut command.de, output.de.into());
-            set_pair(&mut command.ev, output.ev.into());
-            set_pair(&mut command.k0, output.k0.into());
-            set_pair(&mut command.kp, output.gains.map(|g| g.kp));
-            set_pair(&mut command.kd, output.gains.map(|g| g.kd));
-            set_pair(&mut command.ki, output.gains.map(|g| g.ki));
-            set_pair(&mut command.u_pid, output.u_pid.into());
-            set_pair(&mut command.u_nn, output.u_nn.into());
-            command.used = cycle.actuation.source == TorqueSource::Controller;
+        if let Some(command) = &cycle.command {
+            let used = cycle.verdict.source == TorqueSource::Controller;
+            codec::encode_command(
+                k,
+                &command.output,
+                used,
+                command.flags,
+                &mut self.command_message,
+            );
             self.encoded.clear();
-            command.encode(&mut self.encoded)?;
+            self.command_message.encode(&mut self.encoded)?;
             let header = self
                 .controller_command
                 .next_header(log_time, stamps.torque_published_ns);
@@ -305,7 +268,7 @@ impl McapLogWriter {
                 .map_err(|e| self.write_error(e))?;
         }
 
-        fill_timing(&mut self.timing_message, k, cycle);
+        codec::encode_timing(stamps, &cycle.verdict, &mut self.timing_message);
         self.encoded.clear();
         self.timing_message.encode(&mut self.encoded)?;
         let header = self
@@ -316,7 +279,7 @@ impl McapLogWriter {
             .map_err(|e| self.write_error(e))?;
 
         if k.is_multiple_of(self.scene_every_cycles) {
-            let x_d = cycle.command.map(|output| output.x_d.into());
+            let x_d = cycle.command.map(|command| command.output.x_d.into());
             let scene = self.scene.update(log_time, cycle.sample.q, x_d);
             self.encoded.clear();
             scene.encode(&mut self.encoded)?;
@@ -329,6 +292,24 @@ impl McapLogWriter {
         }
 
         self.flush_if_due(log_time)
+    }
+
+    /// Writes one `/cycle/late_torque` message, at the log time of the cycle in which the
+    /// plant took the torque.
+    /// `index` counts the run's late torques from 0 (the plant's count), so a reader sees a
+    /// lost record as a gap.
+    pub fn write_late_torque(
+        &mut self,
+        late: &LateTorque,
+        index: u64,
+    ) -> Result<(), LogWriteError> {
+        let log_time = self.log_time_ns(late.received_in_cycle);
+        self.encoded.clear();
+        codec::encode_late(late, index).encode(&mut self.encoded)?;
+        let header = self.late_torque.next_header(log_time, late.received_ns);
+        self.writer
+            .write_to_known_channel(&header, &self.encoded)
+            .map_err(|e| self.write_error(e))
     }
 
     /// Closes the chunk and flushes the file when `log_time_ns` is a flush interval past the
@@ -384,7 +365,7 @@ impl McapLogWriter {
             path: path.clone(),
             source,
         };
-        let end_log_time = self.log_time_ns(summary.cycles);
+        let end_log_time = self.log_time_ns(summary.cycles_logged);
         if self.intervals_logged == 0 {
             let duration_s = end_log_time as f64 / 1e9;
             for (stage, log) in &mut self.interval_logs {
@@ -441,33 +422,6 @@ impl McapLogWriter {
             attachments,
         })
     }
-}
-
-fn fill_timing(timing: &mut pb::CycleTiming, k: u64, cycle: &LoggedCycle) {
-    let CycleStamps {
-        scheduled_ns,
-        wake_ns,
-        state_published_ns,
-        state_received_ns,
-        torque_published_ns,
-        torque_received_ns,
-    } = cycle.stamps;
-    *timing = pb::CycleTiming {
-        cycle: k,
-        scheduled_ns,
-        wake_ns,
-        state_published_ns,
-        state_received_ns,
-        torque_published_ns,
-        torque_received_ns,
-        wake_late_us: micros_between(scheduled_ns, wake_ns),
-        state_transfer_us: micros_between(state_published_ns, state_received_ns),
-        compute_us: micros_between(state_received_ns, torque_published_ns),
-        torque_transfer_us: micros_between(torque_published_ns, torque_received_ns),
-        round_trip_us: micros_between(state_published_ns, torque_received_ns),
-        deadline_missed: cycle.deadline_missed,
-        late_discarded: cycle.late_discarded,
-    };
 }
 
 fn stage_latency(

@@ -19,7 +19,10 @@ pub struct ControllerSummary {
     pub cycles_processed: u64,
     /// States that never reached the controller (cycle gaps): each one breaks replay there.
     pub states_skipped: u64,
+    /// Outputs that were not finite and went out as a flagged zero torque.
+    pub non_finite_commands: u64,
     pub interrupted: bool,
+    pub signal: Option<i32>,
     pub error: Option<String>,
 }
 
@@ -53,23 +56,35 @@ pub struct ControllerRun {
     pub error: Option<ControllerError>,
 }
 
+/// What the loop counts.
+#[derive(Debug, Default, Clone, Copy)]
+struct Counters {
+    processed: u64,
+    skipped: u64,
+    non_finite: u64,
+}
+
 pub fn run(config: &Config, names: &RunNames) -> ControllerRun {
-    let mut processed = 0u64;
-    let mut skipped = 0u64;
+    let mut counters = Counters::default();
     let (info, result) = match rt::apply_rt_settings(&config.rt.controller) {
         Ok(report) => {
             let info = ProcessInfo::new(&report);
-            (info, run_loop(config, names, &mut processed, &mut skipped))
+            (info, run_loop(config, names, &mut counters))
         }
         Err(error) => (ProcessInfo::without_rt(), Err(error.into())),
     };
     ControllerRun {
         summary: ControllerSummary {
             process: info,
-            cycles_processed: processed,
-            states_skipped: skipped,
+            cycles_processed: counters.processed,
+            states_skipped: counters.skipped,
+            non_finite_commands: counters.non_finite,
             interrupted: termination_requested(),
-            error: result.as_ref().err().map(|e| e.to_string()),
+            signal: crate::process::termination_signal(),
+            error: result
+                .as_ref()
+                .err()
+                .map(|e| crate::process::error_chain(e)),
         },
         error: result.err(),
     }
@@ -135,8 +150,7 @@ fn connect_before_first_state(
 fn run_loop(
     config: &Config,
     names: &RunNames,
-    processed: &mut u64,
-    skipped: &mut u64,
+    counters: &mut Counters,
 ) -> Result<(), ControllerError> {
     let node = ipc::create_node(names, "controller")?;
     let services = Services::open(
@@ -161,6 +175,15 @@ fn run_loop(
     // RT path begins: from the first state to the end marker.
     loop {
         if termination_requested() {
+            // Stopping cleanly: the abort marker ends the plant's run at once, instead of after
+            // `loop.max_consecutive_misses` misses or the watchdog.
+            let abort = CommandMsg {
+                cycle: expected,
+                kind: kind::ABORT,
+                ..CommandMsg::default()
+            };
+            let _ = command_publisher.send_copy(abort);
+            let _ = command_notifier.notify();
             return Ok(());
         }
         let wait = if last_cycle.is_none() {
@@ -192,12 +215,13 @@ fn run_loop(
             return Err(ControllerError::NonFiniteState { cycle: state.cycle });
         }
         if state.cycle > expected {
-            *skipped += state.cycle - expected;
+            counters.skipped += state.cycle - expected;
         }
         expected = state.cycle + 1;
         last_cycle = Some(state.cycle);
         let output = controller.step(&sample);
         let mut command = CommandMsg::from_output(state.cycle, &output);
+        counters.non_finite += u64::from(!command.is_valid());
         command.state_published_ns = state.published_ns;
         command.state_received_ns = state_received_ns;
         command.published_ns = rt::now_ns();
@@ -209,7 +233,7 @@ fn run_loop(
                 reason: format!("{e:?}"),
             })?;
         let _ = command_notifier.notify();
-        *processed += 1;
+        counters.processed += 1;
     }
     // RT path ends.
 }

@@ -1,7 +1,12 @@
-//! The logger process: drains the state, command and cycle channels off the real-time path,
-//! checks cycle continuity per channel (every lost record is counted, never silent), joins each
-//! cycle with its command, builds the latency histograms from the stamps, and hands every
-//! joined cycle, in cycle order, to a [`CycleSink`] (the MCAP writer).
+//! The logger process: drains the state, command, cycle and late-torque channels off the
+//! real-time path, checks continuity per channel (every lost record is counted, never silent),
+//! joins each cycle with its command, builds the latency histograms from the stamps, and hands
+//! every joined cycle, in cycle order, and every late torque to a [`CycleSink`] (the MCAP
+//! writer).
+//!
+//! A sink that fails (a full disk) does not end the run: the logger records the cycle at which
+//! logging failed, stops writing, and goes on draining and counting, so the plant keeps its
+//! timing and the run report still has every figure.
 
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
@@ -9,21 +14,31 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 
 use crate::config::Config;
-use crate::ipc::messages::{CommandMsg, CycleMsg, StateMsg, kind};
+use crate::ipc::messages::{CommandMsg, CycleMsg, LateTorqueMsg, StateMsg, kind};
 use crate::ipc::{self, IpcSetupError, RunNames, Services};
 use crate::latency::{CycleStamps, LatencyHistograms, PercentileSummary};
+use crate::log::{LogWriteError, LoggedCommandOutput, LoggedCycle};
 use crate::metrics::TrackingMetrics;
 use crate::process::{ProcessInfo, termination_requested};
 use crate::rt::{self, RtSetupError};
 use crate::sim::tracking_window;
 
-/// The log of one IPC run: every joined cycle, a latency summary every
+/// The log of one IPC run: every joined cycle, every late torque, a latency summary every
 /// `log.summary_interval_s` of run time, and the whole-run histograms at the end.
 pub struct McapSink {
     writer: crate::log::McapLogWriter,
     interval: LatencyHistograms,
     summary_every: u64,
     next_summary_cycle: u64,
+}
+
+/// Why the log could not be finished.
+#[derive(Debug, thiserror::Error)]
+pub enum LogCloseError {
+    #[error("cannot write the last latency summary")]
+    Write(#[from] LogWriteError),
+    #[error("cannot finish the log")]
+    Finish(#[from] crate::log::LogFinishError),
 }
 
 impl McapSink {
@@ -44,39 +59,35 @@ impl McapSink {
     }
 
     /// Closes the file: summary record, latency attachments, index, footer.
-    pub fn finish(
-        mut self,
-        run: &LoggerRun,
-        final_state: Option<([f64; 2], [f64; 2])>,
-    ) -> Result<crate::log::FinishedLog, String> {
-        let cycles = run.summary.cycles_logged;
+    pub fn finish(self, run: &LoggerRun) -> Result<crate::log::FinishedLog, LogCloseError> {
+        let mut writer = self.writer;
+        let s = &run.summary;
         if !self
             .interval
             .histogram(crate::latency::Stage::WakeLate)
             .is_empty()
         {
-            let log_time = self.writer.log_time_ns(cycles);
-            self.writer
-                .write_latency_summary(log_time, &self.interval)
-                .map_err(|e| e.to_string())?;
+            let log_time = writer.log_time_ns(s.cycles_logged);
+            writer.write_latency_summary(log_time, &self.interval)?;
         }
-        let (final_q, final_dq) = final_state.unwrap_or(([f64::NAN; 2], [f64::NAN; 2]));
         let summary = crate::log::RunSummary {
-            cycles,
-            deadline_misses: run.summary.deadline_misses,
-            late_discarded: run.summary.late_torques,
-            lost_commands: run.summary.cycles_without_command,
-            tracking: run.summary.tracking,
-            final_q,
-            final_dq,
-            extra: BTreeMap::from([(
-                "lost_records".to_owned(),
-                run.summary.lost_records.total.to_string(),
-            )]),
+            cycles_planned: s.cycles_planned,
+            cycles_completed: s.cycles_completed,
+            cycles_logged: s.cycles_logged,
+            deadline_misses: s.deadline_misses,
+            late_discarded: s.late_torques,
+            late_applied: s.late_applied,
+            skipped_ticks: s.skipped_ticks,
+            lost_commands: s.cycles_without_command,
+            tracking: s.tracking,
+            final_q: s.final_q.unwrap_or([f64::NAN; 2]),
+            final_dq: s.final_dq.unwrap_or([f64::NAN; 2]),
+            extra: BTreeMap::from([
+                ("lost_records".to_owned(), s.lost_records.total.to_string()),
+                ("run_ended".to_owned(), s.run_ended.to_string()),
+            ]),
         };
-        self.writer
-            .finish(&summary, &run.histograms)
-            .map_err(|e| e.to_string())
+        Ok(writer.finish(&summary, &run.histograms)?)
     }
 }
 
@@ -85,106 +96,129 @@ impl CycleSink for McapSink {
         &mut self,
         cycle: &CycleMsg,
         command: Option<&CommandMsg>,
-        _: &LatencyHistograms,
-    ) -> Result<(), String> {
+    ) -> Result<(), LogWriteError> {
         self.interval.record_cycle(&cycle.stamps);
-        let logged = crate::log::LoggedCycle {
+        let logged = LoggedCycle {
             sample: cycle.sample(),
             actuation: cycle.actuation(),
-            command: command.map(CommandMsg::output),
+            command: command.map(|c| LoggedCommandOutput {
+                output: c.output(),
+                flags: c.flags,
+            }),
             stamps: cycle.stamps,
-            deadline_missed: cycle.deadline_missed != 0,
-            late_discarded: cycle.late_discarded,
+            verdict: cycle.verdict(),
         };
-        self.writer
-            .write_cycle(&logged)
-            .map_err(|e| e.to_string())?;
+        self.writer.write_cycle(&logged)?;
         if cycle.cycle + 1 >= self.next_summary_cycle {
             let log_time = self.writer.log_time_ns(cycle.cycle + 1);
             self.writer
-                .write_latency_summary(log_time, &self.interval)
-                .map_err(|e| e.to_string())?;
+                .write_latency_summary(log_time, &self.interval)?;
             self.interval.reset();
             self.next_summary_cycle += self.summary_every;
         }
         Ok(())
     }
+
+    fn late_torque(&mut self, late: &LateTorqueMsg) -> Result<(), LogWriteError> {
+        self.writer
+            .write_late_torque(&late.late_torque(), late.index)
+    }
 }
 
 /// Receives every cycle, joined with its command (None if the command never reached the
-/// logger), in cycle order.
+/// logger), in cycle order, and every late torque as it comes.
 pub trait CycleSink {
     fn write(
         &mut self,
         cycle: &CycleMsg,
         command: Option<&CommandMsg>,
-        histograms_so_far: &LatencyHistograms,
-    ) -> Result<(), String>;
+    ) -> Result<(), LogWriteError>;
+    fn late_torque(&mut self, late: &LateTorqueMsg) -> Result<(), LogWriteError>;
 }
 
 /// A sink that keeps nothing (counting and histograms only).
 pub struct NoSink;
 
 impl CycleSink for NoSink {
-    fn write(
-        &mut self,
-        _: &CycleMsg,
-        _: Option<&CommandMsg>,
-        _: &LatencyHistograms,
-    ) -> Result<(), String> {
+    fn write(&mut self, _: &CycleMsg, _: Option<&CommandMsg>) -> Result<(), LogWriteError> {
+        Ok(())
+    }
+
+    fn late_torque(&mut self, _: &LateTorqueMsg) -> Result<(), LogWriteError> {
         Ok(())
     }
 }
 
-/// Records missing from each channel (cycle gaps), per publisher.
+/// Records missing from each channel (cycle gaps, or index gaps for late torques).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct LostRecords {
     pub state: u64,
     pub command: u64,
     pub cycle: u64,
+    pub late_torque: u64,
     pub total: u64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct LoggerSummary {
     pub process: ProcessInfo,
+    /// The configuration's plan.
+    pub cycles_planned: u64,
+    /// Cycles the plant completed, from its end marker (None: no end marker arrived).
+    pub cycles_completed: Option<u64>,
     pub cycles_logged: u64,
     pub commands_logged: u64,
     /// Cycles whose command never reached the logger.
     pub cycles_without_command: u64,
     pub lost_records: LostRecords,
+    /// Sums of the received verdict records.
     pub deadline_misses: u64,
     pub late_torques: u64,
+    pub late_applied: u64,
+    pub skipped_ticks: u64,
     pub latency_us: BTreeMap<String, PercentileSummary>,
     pub tracking: Option<TrackingMetrics>,
+    /// The plant's end marker arrived and said the run ended normally.
     pub run_ended: bool,
     pub interrupted: bool,
+    pub signal: Option<i32>,
+    /// The first cycle whose record could not be written (a full disk, say); logging stopped
+    /// there while the logger went on counting.
+    pub log_write_failed_at: Option<u64>,
     /// The plant's state after the last cycle, from its end marker.
+    #[serde(with = "crate::lossless::option_array")]
     pub final_q: Option<[f64; 2]>,
+    #[serde(with = "crate::lossless::option_array")]
     pub final_dq: Option<[f64; 2]>,
     pub error: Option<String>,
 }
 
 #[derive(Debug, thiserror::Error)]
 pub enum LoggerError {
-    #[error("real-time setup: {0}")]
+    #[error("real-time setup")]
     Rt(#[from] RtSetupError),
     #[error(transparent)]
     Ipc(#[from] IpcSetupError),
     #[error(
-        "no record from the plant for {waited_ms} ms after cycle {last_cycle:?} (the plant is gone)"
+        "no record from the plant for {waited_ms} ms after {} (the plant is gone)",
+        match last_cycle { Some(k) => format!("cycle {k}"), None => "the start".to_owned() }
     )]
     PlantSilent {
         last_cycle: Option<u64>,
         waited_ms: u64,
     },
-    #[error("iceoryx2 receive on {channel} failed: {reason}")]
+    #[error("iceoryx2 receive on {channel} failed")]
     Receive {
         channel: &'static str,
-        reason: String,
+        #[source]
+        source: iceoryx2::port::ReceiveError,
     },
-    #[error("writing cycle {cycle} failed: {reason}")]
-    Sink { cycle: u64, reason: String },
+    #[error("writing the log failed at cycle {cycle}")]
+    Sink {
+        cycle: u64,
+        #[source]
+        source: LogWriteError,
+    },
 }
 
 pub struct LoggerRun {
@@ -197,7 +231,7 @@ pub struct LoggerRun {
 /// command trails its cycle record by a few periods at most.
 const JOIN_LAG: u64 = 256;
 
-/// Cycle continuity of one channel.
+/// Continuity of one channel: records are numbered from 0 (by cycle, or by index).
 #[derive(Debug, Default, Clone, Copy)]
 struct Continuity {
     next: u64,
@@ -205,11 +239,11 @@ struct Continuity {
 }
 
 impl Continuity {
-    fn observe(&mut self, cycle: u64) {
-        if cycle > self.next {
-            self.lost += cycle - self.next;
+    fn observe(&mut self, number: u64) {
+        if number > self.next {
+            self.lost += number - self.next;
         }
-        self.next = self.next.max(cycle + 1);
+        self.next = self.next.max(number + 1);
     }
 
     fn close(&mut self, expected_total: u64) {
@@ -233,10 +267,14 @@ struct Joiner<'a, S: CycleSink> {
     without_command: u64,
     misses: u64,
     late: u64,
+    late_applied: u64,
+    skipped_ticks: u64,
+    /// The first write failure: the cycle and why. Nothing is written after it.
+    write_failed: Option<(u64, LogWriteError)>,
 }
 
 impl<S: CycleSink> Joiner<'_, S> {
-    fn emit_ready(&mut self, finished: bool) -> Result<(), LoggerError> {
+    fn emit_ready(&mut self, finished: bool) {
         loop {
             let Some(cycle) = self.pending_cycles.get(&self.next_emit).copied() else {
                 // A lost cycle record: skip it once later cycles have moved on.
@@ -251,25 +289,21 @@ impl<S: CycleSink> Joiner<'_, S> {
                         self.next_emit = first;
                         continue;
                     }
-                    _ => return Ok(()),
+                    _ => return,
                 }
             };
             let command = self.pending_commands.get(&cycle.cycle).copied();
             if command.is_none() && !finished && self.newest_cycle < cycle.cycle + JOIN_LAG {
-                return Ok(());
+                return;
             }
             self.pending_cycles.remove(&cycle.cycle);
             self.pending_commands.remove(&cycle.cycle);
-            self.record(&cycle, command.as_ref())?;
+            self.record(&cycle, command.as_ref());
             self.next_emit = cycle.cycle + 1;
         }
     }
 
-    fn record(
-        &mut self,
-        cycle: &CycleMsg,
-        command: Option<&CommandMsg>,
-    ) -> Result<(), LoggerError> {
+    fn record(&mut self, cycle: &CycleMsg, command: Option<&CommandMsg>) {
         let mut stamps: CycleStamps = cycle.stamps;
         if let Some(command) = command {
             // A late command's stamps reach only the logger; the plant never saw them.
@@ -277,37 +311,41 @@ impl<S: CycleSink> Joiner<'_, S> {
                 stamps.state_received_ns = command.state_received_ns;
                 stamps.torque_published_ns = command.published_ns;
             }
-            self.window.record(cycle.cycle, command.e);
+            self.window.record(cycle.cycle, command.output().e.into());
             self.commands_logged += 1;
         } else {
             self.without_command += 1;
         }
         self.histograms.record_cycle(&stamps);
-        self.misses += u64::from(cycle.deadline_missed);
-        self.late += u64::from(cycle.late_discarded);
+        let verdict = cycle.verdict();
+        self.misses += u64::from(verdict.verdict.is_miss());
+        self.late += u64::from(verdict.late_discarded);
+        self.late_applied += u64::from(verdict.late_applied);
+        self.skipped_ticks += verdict.skipped_ticks;
         self.cycles_logged += 1;
         let mut joined = *cycle;
         joined.stamps = stamps;
-        self.sink
-            .write(&joined, command, &self.histograms)
-            .map_err(|reason| LoggerError::Sink {
-                cycle: cycle.cycle,
-                reason,
-            })
+        if self.write_failed.is_none()
+            && let Err(error) = self.sink.write(&joined, command)
+        {
+            self.write_failed = Some((cycle.cycle, error));
+        }
+    }
+
+    fn late_torque(&mut self, late: &LateTorqueMsg) {
+        if self.write_failed.is_none()
+            && let Err(error) = self.sink.late_torque(late)
+        {
+            self.write_failed = Some((late.received_in_cycle, error));
+        }
     }
 }
 
 /// Runs the logger until the plant's end marker (or a signal), then drains and closes.
 pub fn run<S: CycleSink>(config: &Config, names: &RunNames, sink: &mut S) -> LoggerRun {
-    let info = match rt::apply_rt_settings(&config.rt.logger) {
-        Ok(report) => ProcessInfo::new(&report),
-        Err(error) => {
-            return LoggerRun {
-                summary: empty_summary(ProcessInfo::without_rt(), error.to_string()),
-                histograms: LatencyHistograms::new(),
-                error: Some(error.into()),
-            };
-        }
+    let (info, rt_error) = match rt::apply_rt_settings(&config.rt.logger) {
+        Ok(report) => (ProcessInfo::new(&report), None),
+        Err(error) => (ProcessInfo::without_rt(), Some(LoggerError::from(error))),
     };
     let mut joiner = Joiner {
         sink,
@@ -322,24 +360,27 @@ pub fn run<S: CycleSink>(config: &Config, names: &RunNames, sink: &mut S) -> Log
         without_command: 0,
         misses: 0,
         late: 0,
+        late_applied: 0,
+        skipped_ticks: 0,
+        write_failed: None,
     };
-    let mut continuity = [Continuity::default(); 3];
-    let mut run_ended = false;
-    let mut final_state = None;
-    let result = drain_loop(
-        config,
-        names,
-        &mut joiner,
-        &mut continuity,
-        &mut run_ended,
-        &mut final_state,
-    );
-    let finish = joiner.emit_ready(true);
-    let error = result.err().or(finish.err());
+    let mut continuity = [Continuity::default(); 4];
+    let mut end = EndMarker::default();
+    let result = match rt_error {
+        Some(error) => Err(error),
+        None => drain_loop(config, names, &mut joiner, &mut continuity, &mut end),
+    };
+    joiner.emit_ready(true);
+    let write_failed = joiner.write_failed.take();
+    let log_write_failed_at = write_failed.as_ref().map(|(cycle, _)| *cycle);
+    let error = result
+        .err()
+        .or(write_failed.map(|(cycle, source)| LoggerError::Sink { cycle, source }));
     let lost = LostRecords {
         state: continuity[0].lost,
         command: continuity[1].lost,
         cycle: continuity[2].lost,
+        late_torque: continuity[3].lost,
         total: continuity.iter().map(|c| c.lost).sum(),
     };
     let latency_us = joiner
@@ -351,58 +392,49 @@ pub fn run<S: CycleSink>(config: &Config, names: &RunNames, sink: &mut S) -> Log
     LoggerRun {
         summary: LoggerSummary {
             process: info,
+            cycles_planned: config.cycles(),
+            cycles_completed: end.completed,
             cycles_logged: joiner.cycles_logged,
             commands_logged: joiner.commands_logged,
             cycles_without_command: joiner.without_command,
             lost_records: lost,
             deadline_misses: joiner.misses,
             late_torques: joiner.late,
+            late_applied: joiner.late_applied,
+            skipped_ticks: joiner.skipped_ticks,
             latency_us,
             tracking: joiner.window.result(),
-            run_ended,
+            run_ended: end.ended,
             interrupted: termination_requested(),
-            final_q: final_state.map(|(q, _)| q),
-            final_dq: final_state.map(|(_, dq)| dq),
-            error: error.as_ref().map(|e| e.to_string()),
+            signal: crate::process::termination_signal(),
+            log_write_failed_at,
+            final_q: end.final_state.map(|(q, _)| q),
+            final_dq: end.final_state.map(|(_, dq)| dq),
+            error: error.as_ref().map(|e| crate::process::error_chain(e)),
         },
         histograms: joiner.histograms,
         error,
     }
 }
 
-fn empty_summary(process: ProcessInfo, error: String) -> LoggerSummary {
-    LoggerSummary {
-        process,
-        cycles_logged: 0,
-        commands_logged: 0,
-        cycles_without_command: 0,
-        lost_records: LostRecords::default(),
-        deadline_misses: 0,
-        late_torques: 0,
-        latency_us: BTreeMap::new(),
-        tracking: None,
-        run_ended: false,
-        interrupted: false,
-        final_q: None,
-        final_dq: None,
-        error: Some(error),
-    }
+/// What the plant's end marker said.
+#[derive(Debug, Default, Clone, Copy)]
+struct EndMarker {
+    ended: bool,
+    completed: Option<u64>,
+    final_state: Option<([f64; 2], [f64; 2])>,
 }
 
 fn receive_error(channel: &'static str) -> impl Fn(iceoryx2::port::ReceiveError) -> LoggerError {
-    move |e| LoggerError::Receive {
-        channel,
-        reason: format!("{e:?}"),
-    }
+    move |source| LoggerError::Receive { channel, source }
 }
 
 fn drain_loop<S: CycleSink>(
     config: &Config,
     names: &RunNames,
     joiner: &mut Joiner<'_, S>,
-    continuity: &mut [Continuity; 3],
-    run_ended: &mut bool,
-    final_state: &mut Option<([f64; 2], [f64; 2])>,
+    continuity: &mut [Continuity; 4],
+    end: &mut EndMarker,
 ) -> Result<(), LoggerError> {
     let node = ipc::create_node(names, "logger")?;
     let services = Services::open(
@@ -414,6 +446,7 @@ fn drain_loop<S: CycleSink>(
     let states = ipc::subscriber::<StateMsg>(&services.state, depth)?;
     let commands = ipc::subscriber::<CommandMsg>(&services.command, depth)?;
     let cycles = ipc::subscriber::<CycleMsg>(&services.cycle, depth)?;
+    let late_torques = ipc::subscriber::<LateTorqueMsg>(&services.late, depth)?;
     let silence_limit = Duration::from_millis(
         config
             .loop_
@@ -424,7 +457,6 @@ fn drain_loop<S: CycleSink>(
     let mut last_cycle = None;
     let mut end_seen_at: Option<Instant> = None;
     let mut final_pass_done = false;
-    let mut completed_cycles = None;
     loop {
         let mut received_any = false;
         while let Some(sample) = states.receive().map_err(receive_error("state"))? {
@@ -441,6 +473,14 @@ fn drain_loop<S: CycleSink>(
                 joiner.pending_commands.insert(command.cycle, command);
             }
         }
+        while let Some(sample) = late_torques
+            .receive()
+            .map_err(receive_error("late torque"))?
+        {
+            received_any = true;
+            continuity[3].observe(sample.index);
+            joiner.late_torque(&sample);
+        }
         while let Some(sample) = cycles.receive().map_err(receive_error("cycle"))? {
             received_any = true;
             let cycle = *sample;
@@ -450,13 +490,13 @@ fn drain_loop<S: CycleSink>(
                 last_cycle = Some(cycle.cycle);
                 joiner.pending_cycles.insert(cycle.cycle, cycle);
             } else {
-                *run_ended = cycle.kind == kind::END;
-                *final_state = Some((cycle.q, cycle.dq));
-                completed_cycles = Some(cycle.cycle);
+                end.ended = cycle.kind == kind::END;
+                end.final_state = Some((cycle.q, cycle.dq));
+                end.completed = Some(cycle.cycle);
                 end_seen_at.get_or_insert_with(Instant::now);
             }
         }
-        joiner.emit_ready(false)?;
+        joiner.emit_ready(false);
         if received_any {
             last_record = Instant::now();
         }
@@ -470,8 +510,8 @@ fn drain_loop<S: CycleSink>(
                     final_pass_done = true;
                     continue;
                 }
-                if let Some(total) = completed_cycles {
-                    for channel in continuity.iter_mut() {
+                if let Some(total) = end.completed {
+                    for channel in continuity.iter_mut().take(3) {
                         channel.close(total);
                     }
                 }

@@ -6,36 +6,73 @@
 //! iceoryx2 transfer, its event wake-up and the clock.
 
 pub mod controller;
-pub mod entry;
+pub mod launcher;
 pub mod logger;
 pub mod plant;
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicI32, Ordering};
 
 use serde::{Deserialize, Serialize};
 
 use crate::rt::RtReport;
 
-static TERMINATION_REQUESTED: AtomicBool = AtomicBool::new(false);
+/// The first termination signal received (0: none).
+static TERMINATION_SIGNAL: AtomicI32 = AtomicI32::new(0);
 
-extern "C" fn request_termination(_signal: libc::c_int) {
-    TERMINATION_REQUESTED.store(true, Ordering::Relaxed);
+extern "C" fn request_termination(signal: libc::c_int) {
+    // Keep the first signal: it is the one that decides the exit code.
+    let _ = TERMINATION_SIGNAL.compare_exchange(0, signal, Ordering::Relaxed, Ordering::Relaxed);
 }
 
-/// Turns SIGINT and SIGTERM into a flag that the loops poll, so that every process finishes
-/// its cycle, its files and its report instead of dying mid-write.
+/// The signals that ask a process to finish: SIGINT (Ctrl-C), SIGTERM, SIGHUP (its terminal
+/// closed).
+pub const TERMINATION_SIGNALS: [libc::c_int; 3] = [libc::SIGINT, libc::SIGTERM, libc::SIGHUP];
+
+/// Turns SIGINT, SIGTERM and SIGHUP into a flag that the loops poll, so that every process
+/// finishes its cycle, its files and its report instead of dying mid-write.
 pub fn install_termination_handler() {
     let handler = request_termination as extern "C" fn(libc::c_int) as libc::sighandler_t;
-    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
-    unsafe {
-        libc::signal(libc::SIGINT, handler);
-        libc::signal(libc::SIGTERM, handler);
+    for signal in TERMINATION_SIGNALS {
+        // SAFETY: the handler only does an atomic compare-exchange, which is async-signal-safe.
+        unsafe {
+            libc::signal(signal, handler);
+        }
     }
 }
 
-/// True once SIGINT or SIGTERM arrived. Real-time safe (one atomic load).
+/// True once a termination signal arrived. Real-time safe (one atomic load).
 pub fn termination_requested() -> bool {
-    TERMINATION_REQUESTED.load(Ordering::Relaxed)
+    TERMINATION_SIGNAL.load(Ordering::Relaxed) != 0
+}
+
+/// The termination signal received, if any.
+pub fn termination_signal() -> Option<i32> {
+    match TERMINATION_SIGNAL.load(Ordering::Relaxed) {
+        0 => None,
+        signal => Some(signal),
+    }
+}
+
+/// The exit code of a process ended by `signal`: 128 + the signal number (129 SIGHUP,
+/// 130 SIGINT, 143 SIGTERM), the shell convention.
+pub fn interrupted_exit_code(signal: i32) -> u8 {
+    u8::try_from(128 + signal).unwrap_or(u8::MAX)
+}
+
+/// An error and its causes as one line: "a: b: c".
+pub fn error_chain(error: &dyn std::error::Error) -> String {
+    let mut text = error.to_string();
+    let mut cause = error.source();
+    while let Some(inner) = cause {
+        let inner_text = inner.to_string();
+        // A cause whose text its wrapper already shows is not repeated.
+        if !text.ends_with(&inner_text) {
+            text.push_str(": ");
+            text.push_str(&inner_text);
+        }
+        cause = inner.source();
+    }
+    text
 }
 
 /// Who a process is and how it was set up, for the run report.
@@ -77,12 +114,35 @@ impl ProcessInfo {
     }
 }
 
-/// Writes a process's summary as JSON where the launcher expects it.
+/// The environment variable that names the file descriptor on which the launcher reads a
+/// process's summary: a pipe, so the summary reaches the report even when the disk is full.
+pub const SUMMARY_FD_VAR: &str = "ANPID_SUMMARY_FD";
+
+/// Writes a process's summary as JSON where the launcher expects it: to the launcher's pipe
+/// (when started by `anpid run`) and to `dir/<process>.json`. Both are attempted; the first
+/// error is returned.
 pub fn write_summary<T: Serialize>(
-    dir: &std::path::Path,
+    dir: Option<&std::path::Path>,
     process: &str,
     summary: &T,
 ) -> std::io::Result<()> {
+    use std::io::Write as _;
     let text = serde_json::to_string_pretty(summary).map_err(std::io::Error::other)?;
-    std::fs::write(dir.join(format!("{process}.json")), text)
+    let mut result = Ok(());
+    if let Some(fd) = std::env::var(SUMMARY_FD_VAR)
+        .ok()
+        .and_then(|fd| fd.parse::<i32>().ok())
+    {
+        // SAFETY: the launcher opened this descriptor for this process alone (a pipe's write
+        // end, dup2'd before exec) and nothing else in the process uses it; the File takes
+        // ownership and closes it once, here.
+        let mut pipe = unsafe { <std::fs::File as std::os::fd::FromRawFd>::from_raw_fd(fd) };
+        result = pipe.write_all(text.as_bytes());
+    }
+    if let Some(dir) = dir {
+        let written = std::fs::create_dir_all(dir)
+            .and_then(|()| std::fs::write(dir.join(format!("{process}.json")), &text));
+        result = result.and(written);
+    }
+    result
 }

@@ -1,18 +1,23 @@
-//! The plant process: the clock of the loop. It ticks on the absolute grid t0 + k·T, publishes
-//! state_k, waits for torque_k (lockstep: bounded by the watchdog; deadline: until t_k + D, then
-//! the fallback), integrates [`PlantSide`] over the sample, and reports cycle k to the logger.
+//! The plant process: the clock of the loop, a thin driver of the timing machine. Each cycle it
+//! sleeps until the machine's tick, publishes state_k, waits until the machine's limit (deadline
+//! or watchdog), stamps and hands every torque it takes to the machine, integrates
+//! [`PlantSide`] with the switches the machine decides, and reports the cycle, its verdict and
+//! every late torque to the logger. The rules themselves are [`crate::timing`]'s.
 
 use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{Config, LoopMode, Overrun};
-use crate::cycle::{NonFiniteTorqueError, PlantSide};
-use crate::ipc::messages::{CommandMsg, CycleMsg, ProgressMsg, StateMsg, kind};
+use crate::config::Config;
+use crate::cycle::{PlantFault, PlantSide};
+use crate::ipc::messages::{
+    CommandMsg, CycleMsg, LateTorqueMsg, ProgressMsg, StateMsg, TooManySwitchesError, kind,
+};
 use crate::ipc::{self, IpcSetupError, Qos, RunNames, Services};
 use crate::latency::CycleStamps;
 use crate::process::{ProcessInfo, termination_requested};
 use crate::rt::{self, RtSetupError};
+use crate::timing::{Arrival, ArrivalOutcome, TimingCounters, TimingMachine, TimingRules, Verdict};
 use iceoryx2::service::port_factory::PortFactory as _;
 
 /// What the plant did, for the run report.
@@ -27,13 +32,33 @@ pub struct PlantSummary {
     /// Ticks of the grid dropped after wake-ups more than a period late (`loop.overrun = skip`).
     pub skipped_ticks: u64,
     pub interrupted: bool,
+    /// The signal that interrupted the process, if one did.
+    pub signal: Option<i32>,
+    /// How the run ended when it ended in an error.
+    pub end: Option<PlantEnd>,
     /// Cycles per second of wall time between the first and the last tick.
+    #[serde(with = "crate::lossless::f64")]
     pub achieved_rate_hz: f64,
     pub target_rate_hz: Option<f64>,
+    #[serde(with = "crate::lossless::array")]
     pub final_q: [f64; 2],
+    #[serde(with = "crate::lossless::array")]
     pub final_dq: [f64; 2],
     /// Set when the run ended in an error; the summary is still written.
     pub error: Option<String>,
+}
+
+/// The kind of end of a plant run that did not complete, for the run's status.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PlantEnd {
+    RtRequiredFailed,
+    SetupFailed,
+    ControllerLost,
+    ControllerAborted,
+    Watchdog,
+    Diverged,
+    ProtocolError,
 }
 
 /// Why the plant ended the run.
@@ -59,14 +84,34 @@ pub enum PlantError {
     ControllerAborted { cycle: u64 },
     #[error("the controller sent torque for cycle {got} while the plant is at cycle {expected}")]
     CycleMismatch { expected: u64, got: u64 },
-    #[error("controller torque rejected: {0}")]
-    NonFinite(#[from] NonFiniteTorqueError),
+    #[error("lockstep: the controller's torque for cycle {cycle} is not finite or flagged")]
+    InvalidTorque { cycle: u64 },
+    #[error("the plant diverged")]
+    Diverged(#[from] PlantFault),
+    #[error("internal: a cycle record cannot carry the verdict")]
+    Record(#[from] TooManySwitchesError),
     #[error("iceoryx2 {operation} failed at cycle {cycle}: {reason}")]
     Transfer {
         operation: &'static str,
         cycle: u64,
         reason: String,
     },
+}
+
+impl PlantError {
+    pub fn end_kind(&self) -> PlantEnd {
+        match self {
+            Self::Rt(_) => PlantEnd::RtRequiredFailed,
+            Self::Ipc(_) | Self::Initial(_) | Self::ConnectTimeout { .. } => PlantEnd::SetupFailed,
+            Self::ControllerLost { .. } => PlantEnd::ControllerLost,
+            Self::ControllerAborted { .. } => PlantEnd::ControllerAborted,
+            Self::Watchdog { .. } => PlantEnd::Watchdog,
+            Self::InvalidTorque { .. } | Self::Diverged(_) => PlantEnd::Diverged,
+            Self::CycleMismatch { .. } | Self::Transfer { .. } | Self::Record(_) => {
+                PlantEnd::ProtocolError
+            }
+        }
+    }
 }
 
 /// The plant's run: the summary always, and the error that ended the run, if any.
@@ -86,18 +131,31 @@ fn transfer(
     }
 }
 
-/// Counters the loop keeps; plain integers so that the RT path stays allocation-free.
+/// What the loop keeps beside the machine's counters; plain integers so that the RT path stays
+/// allocation-free.
 #[derive(Debug, Default, Clone, Copy)]
 struct Counters {
+    timing: TimingCounters,
     completed: u64,
-    misses: u64,
-    late: u64,
-    streak: u64,
-    longest_streak: u64,
     first_wake: u64,
     last_wake: u64,
-    /// Grid ticks dropped after late wake-ups (overrun = skip).
-    skipped_ticks: u64,
+}
+
+/// A fault the plant injects on purpose, for tests of what a run reports (environment
+/// variable `ANPID_TEST_FAULT`): `nan_state_at=K` makes the arm's state non-finite before
+/// cycle K's integration, as a diverging plant would.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct TestFault {
+    nan_state_at: Option<u64>,
+}
+
+impl TestFault {
+    fn from_env() -> Self {
+        let nan_state_at = std::env::var("ANPID_TEST_FAULT")
+            .ok()
+            .and_then(|spec| spec.strip_prefix("nan_state_at=")?.parse().ok());
+        Self { nan_state_at }
+    }
 }
 
 /// Runs the plant side of the loop. `expect_logger` makes the start wait for the logger too.
@@ -112,24 +170,29 @@ pub fn run(config: &Config, names: &RunNames, expect_logger: bool) -> PlantRun {
         Ok(plant) => plant,
         Err(error) => return failed_before_start(config, Some(info), error.into()),
     };
-    // A few samples on a copy, so that the first real cycle does not pay for the first calls
-    // into libm (lazy symbol binding) and cold caches; the copy is dropped.
+    // A few samples on copies, so that the first real cycle does not pay for the first calls
+    // into libm (lazy symbol binding) and cold caches; the copies are dropped.
     let mut copy = plant.clone();
+    let mut machine = TimingMachine::new(TimingRules::from_config(config), 0);
     for _ in 0..8 {
-        let _ = std::hint::black_box(copy.actuate(Some([0.0; 2])));
+        let scheduled = machine.next_scheduled_ns();
+        machine.begin_cycle(scheduled, scheduled, scheduled);
+        let _ = std::hint::black_box(copy.actuate(&machine.end_cycle(scheduled)));
     }
     let result = run_loop(config, names, expect_logger, &mut plant, &mut counters);
     let state = plant.state();
     let elapsed_s = (counters.last_wake.saturating_sub(counters.first_wake)) as f64 / 1e9;
+    let timing = counters.timing;
     let summary = PlantSummary {
         process: info,
         cycles_planned: config.cycles(),
         cycles_completed: counters.completed,
-        deadline_misses: counters.misses,
-        late_torques: counters.late,
-        longest_miss_streak: counters.longest_streak,
-        skipped_ticks: counters.skipped_ticks,
+        deadline_misses: timing.deadline_misses,
+        late_torques: timing.late_discarded,
+        longest_miss_streak: timing.longest_miss_streak,
+        skipped_ticks: timing.skipped_ticks,
         interrupted: termination_requested(),
+        signal: crate::process::termination_signal(),
         achieved_rate_hz: if counters.completed > 1 && elapsed_s > 0.0 {
             (counters.completed - 1) as f64 / elapsed_s
         } else {
@@ -138,7 +201,11 @@ pub fn run(config: &Config, names: &RunNames, expect_logger: bool) -> PlantRun {
         target_rate_hz: config.loop_.paced.then(|| 1.0 / config.run.ts_s),
         final_q: state.q.into(),
         final_dq: state.dq.into(),
-        error: result.as_ref().err().map(|e| e.to_string()),
+        error: result
+            .as_ref()
+            .err()
+            .map(|e| crate::process::error_chain(e)),
+        end: result.as_ref().err().map(PlantError::end_kind),
     };
     PlantRun {
         summary,
@@ -157,12 +224,14 @@ fn failed_before_start(config: &Config, info: Option<ProcessInfo>, error: PlantE
             late_torques: 0,
             longest_miss_streak: 0,
             skipped_ticks: 0,
-            interrupted: false,
+            interrupted: termination_requested(),
+            signal: crate::process::termination_signal(),
             achieved_rate_hz: 0.0,
             target_rate_hz: None,
             final_q: [f64::NAN; 2],
             final_dq: [f64::NAN; 2],
-            error: Some(error.to_string()),
+            error: Some(crate::process::error_chain(&error)),
+            end: Some(error.end_kind()),
         },
         error: Some(error),
     }
@@ -179,6 +248,7 @@ fn run_loop(
     let services = Services::create(&node, names, Qos::for_config(config))?;
     let state_publisher = ipc::publisher(&services.state)?;
     let cycle_publisher = ipc::publisher(&services.cycle)?;
+    let late_publisher = ipc::publisher(&services.late)?;
     let progress_publisher = ipc::publisher(&services.progress)?;
     let command_subscriber = ipc::subscriber(&services.command, ipc::PEER_BUFFER)?;
     let state_notifier = ipc::notifier(&services.state_event)?;
@@ -195,6 +265,9 @@ fn run_loop(
         cycle_publisher
             .update_connections()
             .map_err(|e| connect(&e))?;
+        late_publisher
+            .update_connections()
+            .map_err(|e| connect(&e))?;
         progress_publisher
             .update_connections()
             .map_err(|e| connect(&e))?;
@@ -204,8 +277,6 @@ fn run_loop(
     }
     let period = config.period_ns();
     let spin = config.loop_.spin_us * 1000;
-    let watchdog = config.loop_.watchdog_ms * 1_000_000;
-    let deadline_mode = config.loop_.mode == LoopMode::Deadline && config.loop_.paced;
     let strategy = config.loop_.plant_wait;
     let cycles = config.cycles();
     // About 20 progress reports per second of run time (every 4096 cycles when free-running).
@@ -216,6 +287,9 @@ fn run_loop(
     };
     // Leave the peers a few periods to settle before the first tick.
     let t0 = rt::now_ns() + (10 * period).max(2_000_000);
+    let mut machine = TimingMachine::new(TimingRules::from_config(config), t0);
+    let mut late_index = 0u64;
+    let fault = TestFault::from_env();
     let end =
         |kind_code: u32, cycle: u64, final_state: crate::arm::ArmState| -> Result<(), PlantError> {
             let end_state = StateMsg {
@@ -249,13 +323,8 @@ fn run_loop(
                 break;
             }
             let (scheduled, wake) = if config.loop_.paced {
-                let scheduled = t0 + (k + counters.skipped_ticks) * period;
-                let wake = rt::wait_until_ns(scheduled, spin);
-                let behind = (wake - scheduled) / period;
-                if behind > 0 && config.loop_.overrun == Overrun::Skip {
-                    counters.skipped_ticks += behind;
-                }
-                (scheduled, wake)
+                let scheduled = machine.next_scheduled_ns();
+                (scheduled, rt::wait_until_ns(scheduled, spin))
             } else {
                 let now = rt::now_ns();
                 (now, now)
@@ -274,76 +343,72 @@ fn run_loop(
                 .map_err(|e| transfer("send(state)", k)(&e))?;
             let _ = state_notifier.notify();
 
-            // The controller's budget starts when its state was published: a tick the plant
-            // itself woke late for (a host stall) is the plant's lateness, shown in wake_late,
-            // not a miss of the controller's.
-            let deadline = if deadline_mode {
-                scheduled.max(wake) + config.deadline_ns()
-            } else {
-                state.published_ns + watchdog
-            };
-            let mut late_here = 0u32;
-            let mut on_time: Option<(CommandMsg, u64)> = None;
-            loop {
+            let limit = machine.begin_cycle(scheduled, wake, state.published_ns);
+            let mut taken: Option<CommandMsg> = None;
+            let wait_end = loop {
                 let received =
-                    ipc::receive_until(&command_subscriber, &command_listener, strategy, deadline)
+                    ipc::receive_until(&command_subscriber, &command_listener, strategy, limit)
                         .map_err(|e| transfer("receive(command)", k)(&e))?;
-                let Some(command) = received else { break };
+                // The stamp is taken when the plant looked: whatever the wait did before.
+                let received_ns = rt::now_ns();
+                let Some(command) = received else {
+                    break received_ns;
+                };
                 if command.kind != kind::SAMPLE {
                     return Err(PlantError::ControllerAborted {
                         cycle: command.cycle,
                     });
                 }
-                if command.cycle < k {
-                    late_here += 1;
-                    continue;
-                }
-                if command.cycle > k {
-                    return Err(PlantError::CycleMismatch {
-                        expected: k,
-                        got: command.cycle,
-                    });
-                }
-                on_time = Some((command, rt::now_ns()));
-                break;
-            }
-            counters.late += u64::from(late_here);
-
-            let mut stamps = CycleStamps {
-                scheduled_ns: scheduled,
-                wake_ns: wake,
-                state_published_ns: state.published_ns,
-                ..CycleStamps::default()
-            };
-            let actuation = match on_time {
-                Some((command, received_ns)) => {
-                    stamps.state_received_ns = command.state_received_ns;
-                    stamps.torque_published_ns = command.published_ns;
-                    stamps.torque_received_ns = received_ns;
-                    counters.streak = 0;
-                    plant.actuate(Some(command.tau))?
-                }
-                None if deadline_mode => {
-                    counters.misses += 1;
-                    counters.streak += 1;
-                    counters.longest_streak = counters.longest_streak.max(counters.streak);
-                    if counters.streak >= u64::from(config.loop_.max_consecutive_misses) {
-                        return Err(PlantError::ControllerLost {
-                            cycle: k,
-                            misses: counters.streak,
+                let arrival = Arrival {
+                    cycle: command.cycle,
+                    received_ns,
+                    tau: command.tau(),
+                    valid: command.is_valid(),
+                };
+                match machine.arrival(&arrival) {
+                    ArrivalOutcome::Current { .. } => {
+                        taken = Some(command);
+                        break received_ns;
+                    }
+                    ArrivalOutcome::Late(late) => {
+                        late_publisher
+                            .send_copy(LateTorqueMsg::new(&late, late_index))
+                            .map_err(|e| transfer("send(late torque)", k)(&e))?;
+                        late_index += 1;
+                    }
+                    ArrivalOutcome::Future => {
+                        return Err(PlantError::CycleMismatch {
+                            expected: k,
+                            got: command.cycle,
                         });
                     }
-                    plant.actuate(None)?
                 }
-                None => {
+            };
+            let verdict = machine.end_cycle(wait_end);
+            counters.timing = machine.counters();
+            match verdict.verdict {
+                Verdict::Watchdog => {
                     return Err(PlantError::Watchdog {
                         cycle: k,
                         watchdog_ms: config.loop_.watchdog_ms,
                     });
                 }
+                Verdict::Invalid => return Err(PlantError::InvalidTorque { cycle: k }),
+                _ => {}
+            }
+            if fault.nan_state_at == Some(k) {
+                plant.inject_non_finite_state();
+            }
+            let actuation = plant.actuate(&verdict)?;
+            let stamps = CycleStamps {
+                scheduled_ns: scheduled,
+                wake_ns: wake,
+                state_published_ns: state.published_ns,
+                state_received_ns: taken.map_or(0, |c| c.state_received_ns),
+                torque_published_ns: taken.map_or(0, |c| c.published_ns),
+                torque_received_ns: verdict.torque_received_ns.unwrap_or(0),
             };
-            let mut record = CycleMsg::new(&sample, &actuation, stamps);
-            record.late_discarded = late_here;
+            let record = CycleMsg::new(&sample, &actuation, &verdict, stamps)?;
             cycle_publisher
                 .send_copy(record)
                 .map_err(|e| transfer("send(cycle)", k)(&e))?;
@@ -352,9 +417,15 @@ fn run_loop(
                 // Best effort: the progress channel drops what nobody reads.
                 let _ = progress_publisher.send_copy(ProgressMsg {
                     cycles_completed: counters.completed,
-                    deadline_misses: counters.misses,
-                    late_torques: counters.late,
-                    skipped_ticks: counters.skipped_ticks,
+                    deadline_misses: counters.timing.deadline_misses,
+                    late_torques: counters.timing.late_discarded,
+                    skipped_ticks: counters.timing.skipped_ticks,
+                });
+            }
+            if verdict.controller_lost {
+                return Err(PlantError::ControllerLost {
+                    cycle: k,
+                    misses: verdict.miss_streak,
                 });
             }
         }

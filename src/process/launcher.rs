@@ -1,0 +1,443 @@
+//! The launcher of `anpid run`: starts the plant, the controller and the logger as three
+//! processes (the same executable, hidden subcommands), supervises them, stops them in order,
+//! reaps them, removes what the run left in shared memory, re-checks the log, and assembles
+//! the run report with its status.
+//!
+//! Stopping: the plant alone first (SIGTERM) — it ends the run with its end marker, which the
+//! controller and the logger follow, so the log gets every cycle the plant completed; SIGTERM to
+//! all after 2 s, SIGKILL after 5 s. Each child runs in its own process group (a Ctrl-C reaches
+//! only the launcher) and asks the kernel for SIGTERM when the launcher dies
+//! (`PR_SET_PDEATHSIG`), so a killed launcher never leaves them running.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{PipeReader, Read, Write};
+use std::os::fd::AsRawFd;
+use std::os::unix::process::{CommandExt, ExitStatusExt};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+use crate::config::Config;
+use crate::ipc::{self, RunNames};
+use crate::log::report::analyse;
+use crate::process::{self, termination_signal};
+use crate::report::{LogCheck, ProcessExit, RunEnd, RunReport, Summaries};
+use crate::rt::MachineSampler;
+
+/// The three processes of a run, in the order they start and stop.
+pub const PROCESSES: [&str; 3] = ["plant", "controller", "logger"];
+
+/// Why a run could not be started (nothing ran).
+#[derive(Debug, thiserror::Error)]
+pub enum LaunchError {
+    #[error("cannot create the run directory {path}")]
+    RunDirectory {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("cannot write {path}")]
+    Write {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("cannot locate the anpid executable")]
+    Executable(#[source] std::io::Error),
+}
+
+/// What the launcher reports while the run goes on (a progress display).
+pub trait LaunchObserver {
+    /// Called about every 200 ms while the processes run.
+    fn running(&mut self, _names: &RunNames, _planned_cycles: u64) {}
+}
+
+/// No progress display.
+pub struct Quiet;
+
+impl LaunchObserver for Quiet {}
+
+struct Peer {
+    name: &'static str,
+    child: Option<Spawned>,
+    status: Option<ExitStatus>,
+    /// The launcher had signalled it before it exited.
+    stopped_by_launcher: bool,
+}
+
+/// A started process and the two pipes the launcher reads: its output (copied to
+/// `<name>.log`) and its summary. Pipes rather than files, so that neither a full disk nor a
+/// dead launcher's files can stop a process from finishing.
+struct Spawned {
+    child: Child,
+    output: PipeReader,
+    log: Option<File>,
+    summary: PipeReader,
+    summary_bytes: Vec<u8>,
+}
+
+impl Spawned {
+    /// Copies whatever the pipes hold now (they are non-blocking); at the end, until EOF.
+    fn drain(&mut self) {
+        let mut buffer = [0u8; 8192];
+        loop {
+            match self.output.read(&mut buffer) {
+                Ok(0) | Err(_) => break,
+                Ok(n) => {
+                    // A full disk loses log lines, never the process.
+                    if let Some(log) = self.log.as_mut()
+                        && log.write_all(&buffer[..n]).is_err()
+                    {
+                        self.log = None;
+                    }
+                }
+            }
+        }
+        loop {
+            match self.summary.read(&mut buffer) {
+                Ok(0) | Err(_) => break,
+                Ok(n) => self.summary_bytes.extend_from_slice(&buffer[..n]),
+            }
+        }
+    }
+}
+
+/// The summary descriptor in the child: the first one after stdin, stdout and stderr.
+const SUMMARY_FD: i32 = 3;
+
+fn set_nonblocking(fd: i32) -> std::io::Result<()> {
+    // SAFETY: fcntl on a descriptor this process owns (a pipe's read end), with plain flags.
+    let flags = unsafe { libc::fcntl(fd, libc::F_GETFL) };
+    // SAFETY: as above.
+    if flags < 0 || unsafe { libc::fcntl(fd, libc::F_SETFL, flags | libc::O_NONBLOCK) } < 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    Ok(())
+}
+
+/// The run directory of `config` with id `names` under `out`.
+pub fn run_directory(out: &Path, config: &Config, names: &RunNames) -> PathBuf {
+    out.join(format!(
+        "{}-{}-{}",
+        config.run.scenario, config.run.controller, names.run_id
+    ))
+}
+
+/// Creates the run directory and writes the resolved configuration the processes read.
+pub fn prepare(out: &Path, config: &Config) -> Result<(RunNames, PathBuf), LaunchError> {
+    let names = RunNames::unique();
+    let dir = run_directory(out, config, &names);
+    std::fs::create_dir_all(&dir).map_err(|source| LaunchError::RunDirectory {
+        path: dir.clone(),
+        source,
+    })?;
+    let path = dir.join("config.toml");
+    std::fs::write(&path, config.to_toml())
+        .map_err(|source| LaunchError::Write { path, source })?;
+    Ok((names, dir))
+}
+
+/// Starts `anpid <name>`: the same executable, so the three processes are always of this very
+/// build (the `anpid-<name>` binaries are the same code, for starting by hand).
+fn spawn(name: &'static str, exe: &Path, dir: &Path, run_id: &str) -> Result<Spawned, String> {
+    let failed =
+        |what: &str, e: std::io::Error| format!("cannot start the {name} process: {what}: {e}");
+    let (output, output_writer) = std::io::pipe().map_err(|e| failed("output pipe", e))?;
+    let (summary, summary_writer) = std::io::pipe().map_err(|e| failed("summary pipe", e))?;
+    let stderr = output_writer
+        .try_clone()
+        .map_err(|e| failed("output pipe", e))?;
+    let summary_fd = summary_writer.as_raw_fd();
+    let launcher = std::process::id();
+    let mut command = Command::new(exe);
+    command
+        .arg(name)
+        .arg("--config")
+        .arg(dir.join("config.toml"))
+        .args(["--run-id", run_id, "--out"])
+        .arg(dir)
+        .env(process::SUMMARY_FD_VAR, SUMMARY_FD.to_string())
+        .stdin(Stdio::null())
+        // Their own process group: a Ctrl-C reaches only the launcher, which stops the run in
+        // order (plant first) instead of every process at once.
+        .process_group(0)
+        .stdout(output_writer)
+        .stderr(stderr);
+    // SAFETY: the closure runs in the child between fork and exec and only makes
+    // async-signal-safe calls (dup2, prctl, getppid, _exit); it takes no lock and allocates
+    // nothing.
+    unsafe {
+        command.pre_exec(move || {
+            // The summary pipe on a fixed descriptor (dup2 clears close-on-exec on it).
+            if libc::dup2(summary_fd, SUMMARY_FD) < 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            // The kernel sends SIGTERM to the child when the launcher dies...
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            // ...unless it died already, between fork and prctl.
+            if libc::getppid() as u32 != launcher {
+                libc::_exit(1);
+            }
+            Ok(())
+        });
+    }
+    let child = command.spawn().map_err(|e| failed("spawn", e))?;
+    // The parent's copies of the write ends must close, or the pipes never reach EOF.
+    drop(command);
+    drop(summary_writer);
+    set_nonblocking(output.as_raw_fd()).map_err(|e| failed("output pipe", e))?;
+    set_nonblocking(summary.as_raw_fd()).map_err(|e| failed("summary pipe", e))?;
+    Ok(Spawned {
+        child,
+        output,
+        log: File::create(dir.join(format!("{name}.log"))).ok(),
+        summary,
+        summary_bytes: Vec::new(),
+    })
+}
+
+fn signal(peer: &mut Peer, signal: libc::c_int) {
+    if let (None, Some(spawned)) = (peer.status, peer.child.as_ref()) {
+        peer.stopped_by_launcher = true;
+        // SAFETY: kill has no memory-safety preconditions; the pid is our own unreaped child.
+        unsafe { libc::kill(spawned.child.id() as libc::pid_t, signal) };
+    }
+}
+
+/// A process's summary — from its pipe, else from its file — or why there is none.
+fn read_summary<T: serde::de::DeserializeOwned>(
+    dir: &Path,
+    name: &str,
+    piped: &[u8],
+) -> Result<T, String> {
+    if !piped.is_empty() {
+        return serde_json::from_slice(piped)
+            .map_err(|e| format!("its summary is unreadable: {e}"));
+    }
+    let path = dir.join(format!("{name}.json"));
+    let text = std::fs::read_to_string(&path).map_err(|e| match e.kind() {
+        std::io::ErrorKind::NotFound => "wrote no summary".to_owned(),
+        _ => format!("cannot read its summary {}: {e}", path.display()),
+    })?;
+    serde_json::from_str(&text)
+        .map_err(|e| format!("its summary {} is unreadable: {e}", path.display()))
+}
+
+/// Re-checks the run's log with the same analysis as `anpid report`: every verdict from the
+/// stamps, every record accounted for, and the plant's counters against the stamps.
+pub fn check_log(path: &Path, plant: Option<&crate::process::plant::PlantSummary>) -> LogCheck {
+    let unreadable = |why: String| LogCheck {
+        cycles_logged: 0,
+        lost_records: 0,
+        verdicts_checked: 0,
+        verdict_disagreements: 0,
+        first_disagreement: None,
+        counters_agree: None,
+        counter_difference: None,
+        unreadable: Some(why),
+    };
+    let log = match crate::log::read_log(path) {
+        Ok(log) => log,
+        Err(error) => return unreadable(process::error_chain(&error)),
+    };
+    let report = match analyse(&log) {
+        Ok(report) => report,
+        Err(error) => return unreadable(process::error_chain(&error)),
+    };
+    let recomputed = report.verdicts.recomputed;
+    let (counters_agree, counter_difference) = match plant {
+        Some(plant) if report.complete() => {
+            let pairs = [
+                (
+                    "deadline misses",
+                    plant.deadline_misses,
+                    recomputed.deadline_misses,
+                ),
+                (
+                    "late torques",
+                    plant.late_torques,
+                    recomputed.late_discarded,
+                ),
+                (
+                    "skipped ticks",
+                    plant.skipped_ticks,
+                    recomputed.skipped_ticks,
+                ),
+            ];
+            let difference = pairs
+                .iter()
+                .find(|(_, a, b)| a != b)
+                .map(|(what, a, b)| format!("{what}: plant {a}, stamps {b}"))
+                .or_else(|| {
+                    (!report.counters.agree).then(|| {
+                        format!(
+                            "the log's summary counters {:?} differ from its stamps {:?}",
+                            report.counters.summary, report.counters.recomputed
+                        )
+                    })
+                });
+            (Some(difference.is_none()), difference)
+        }
+        _ => (None, None),
+    };
+    LogCheck {
+        cycles_logged: log.timing.len() as u64,
+        lost_records: report.lost_records,
+        verdicts_checked: report.verdicts.checked,
+        verdict_disagreements: report.verdicts.disagreements,
+        first_disagreement: report.verdicts.first_disagreement.clone(),
+        counters_agree,
+        counter_difference,
+        unreadable: None,
+    }
+}
+
+/// Runs `config` as three processes in `dir` (from [`prepare`]) and returns the report, also
+/// written to `dir/report.json`. The caller installs the termination handler first
+/// ([`process::install_termination_handler`]) so that a Ctrl-C stops the run in order.
+pub fn run(
+    config: &Config,
+    names: &RunNames,
+    dir: &Path,
+    observer: &mut dyn LaunchObserver,
+) -> Result<RunReport, LaunchError> {
+    let exe = std::env::current_exe().map_err(LaunchError::Executable)?;
+    let machine = MachineSampler::start();
+    let mut errors = Vec::new();
+    let mut launcher_failed = false;
+    let mut peers: Vec<Peer> = Vec::new();
+    for name in PROCESSES {
+        let child = match spawn(name, &exe, dir, &names.run_id) {
+            Ok(child) => Some(child),
+            Err(why) => {
+                errors.push(why);
+                launcher_failed = true;
+                None
+            }
+        };
+        peers.push(Peer {
+            name,
+            child,
+            status: None,
+            stopped_by_launcher: false,
+        });
+    }
+
+    let paced_s = if config.loop_.paced {
+        config.cycles() as f64 * config.run.ts_s
+    } else {
+        config.cycles() as f64 * 1e-4
+    };
+    let give_up = Duration::from_secs_f64(
+        paced_s * 2.0 + config.loop_.connect_timeout_ms as f64 / 1e3 + 30.0,
+    );
+    let started = Instant::now();
+    let mut stopping_since: Option<Instant> = None;
+    let mut last_progress = Instant::now();
+    while peers
+        .iter()
+        .any(|p| p.child.is_some() && p.status.is_none())
+    {
+        for peer in peers.iter_mut().filter(|p| p.status.is_none()) {
+            if let Some(spawned) = peer.child.as_mut() {
+                spawned.drain();
+                if let Ok(Some(status)) = spawned.child.try_wait() {
+                    peer.status = Some(status);
+                }
+            }
+        }
+        // A failed process, or a logger that ended before the plant, ends the run.
+        let one_ended_early = peers.iter().any(|p| {
+            p.status
+                .is_some_and(|status| !status.success() || p.name == "logger")
+        }) && peers[0].status.is_none();
+        let interrupted = process::termination_requested();
+        let overdue = started.elapsed() >= give_up;
+        if (one_ended_early || interrupted || overdue || launcher_failed)
+            && stopping_since.is_none()
+        {
+            if overdue {
+                errors.push(format!(
+                    "the run did not finish within {:.0} s",
+                    give_up.as_secs_f64()
+                ));
+                launcher_failed = true;
+            }
+            signal(&mut peers[0], libc::SIGTERM);
+            stopping_since = Some(Instant::now());
+        }
+        let stopping_for = stopping_since.map(|since| since.elapsed());
+        if stopping_for.is_some_and(|t| t >= Duration::from_secs(2)) {
+            for peer in &mut peers {
+                signal(peer, libc::SIGTERM);
+            }
+        }
+        if stopping_for.is_some_and(|t| t >= Duration::from_secs(5)) {
+            for peer in &mut peers {
+                signal(peer, libc::SIGKILL);
+            }
+        }
+        if last_progress.elapsed() >= Duration::from_millis(200) {
+            last_progress = Instant::now();
+            observer.running(names, config.cycles());
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    // Every process is reaped: nothing of this run's domain is alive any more.
+    if let Err(error) = ipc::remove_run_leftovers(names) {
+        errors.push(format!(
+            "cleaning up shared memory: {}",
+            process::error_chain(&error)
+        ));
+    }
+    let mut piped: BTreeMap<&str, Vec<u8>> = BTreeMap::new();
+    for peer in &mut peers {
+        if let Some(spawned) = peer.child.as_mut() {
+            spawned.drain();
+            piped.insert(peer.name, std::mem::take(&mut spawned.summary_bytes));
+        }
+    }
+    let summary_of = |name: &str| piped.get(name).map_or(&[][..], Vec::as_slice);
+    let summaries = Summaries {
+        plant: read_summary(dir, "plant", summary_of("plant")),
+        controller: read_summary(dir, "controller", summary_of("controller")),
+        logger: read_summary(dir, "logger", summary_of("logger")),
+    };
+    let exits: BTreeMap<String, ProcessExit> = peers
+        .iter()
+        .filter_map(|peer| {
+            peer.status.map(|status| {
+                (
+                    peer.name.to_owned(),
+                    ProcessExit {
+                        code: status.code(),
+                        signal: status.signal(),
+                        stopped_by_launcher: peer.stopped_by_launcher,
+                    },
+                )
+            })
+        })
+        .collect();
+    let log_check = check_log(&dir.join("run.mcap"), summaries.plant.as_ref().ok());
+    let report = RunReport::assemble(RunEnd {
+        run_id: &names.run_id,
+        config,
+        summaries: &summaries,
+        exits,
+        launcher_signal: termination_signal(),
+        log_check: Some(log_check),
+        machine: machine.finish(),
+        errors,
+        launcher_failed,
+    });
+    let path = dir.join("report.json");
+    let text = serde_json::to_string_pretty(&report).map_err(|e| LaunchError::Write {
+        path: path.clone(),
+        source: std::io::Error::other(e),
+    })?;
+    std::fs::write(&path, text).map_err(|source| LaunchError::Write { path, source })?;
+    Ok(report)
+}
