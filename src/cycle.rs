@@ -146,17 +146,40 @@ impl PlantSide {
         self.state.q.x = f64::NAN;
     }
 
+    /// Integrates the sample with one torque throughout (plus the noise): what a lockstep cycle
+    /// does, for drivers that need no timing rules (warm-ups, tests).
+    pub fn actuate_whole(&mut self, tau: [f64; 2]) -> Result<Actuation, PlantFault> {
+        let switch = crate::timing::Switch {
+            offset_ns: 0,
+            tau,
+            source: TorqueSource::Controller,
+            command_cycle: Some(self.cycle),
+        };
+        self.integrate(
+            crate::timing::TorqueSource::Controller,
+            &Switches::single(switch),
+        )
+    }
+
     /// Integrates over [t_k, t_k+1] with the verdict's switches plus the noise w_k (the same
     /// over the whole sample), and advances to cycle k+1. A non-finite torque or a non-finite
     /// state after the sample is a fault: the state is not advanced past it.
     pub fn actuate(&mut self, verdict: &CycleVerdict) -> Result<Actuation, PlantFault> {
+        self.integrate(verdict.source, &verdict.switches)
+    }
+
+    fn integrate(
+        &mut self,
+        source: TorqueSource,
+        switches: &Switches,
+    ) -> Result<Actuation, PlantFault> {
         let noise = self.noise.torque_noise(self.cycle);
         let mut applied = [TorqueSwitch {
             offset_ns: 0,
             applied: Vector2::zeros(),
         }; MAX_SWITCHES];
-        let switches = verdict.switches.as_slice();
-        for (out, switch) in applied.iter_mut().zip(switches) {
+        let list = switches.as_slice();
+        for (out, switch) in applied.iter_mut().zip(list) {
             if !switch.tau.iter().all(|v| v.is_finite()) {
                 return Err(PlantFault::NonFiniteTorque {
                     cycle: self.cycle,
@@ -170,7 +193,7 @@ impl PlantSide {
         }
         let next = self.arm.integrate_switched(
             &self.state,
-            &applied[..switches.len()],
+            &applied[..list.len()],
             self.ts,
             self.period_ns,
             self.substeps,
@@ -185,9 +208,9 @@ impl PlantSide {
         self.state = next;
         let actuation = Actuation {
             cycle: self.cycle,
-            source: verdict.source,
+            source,
             noise,
-            switches: verdict.switches,
+            switches: *switches,
         };
         self.cycle += 1;
         Ok(actuation)

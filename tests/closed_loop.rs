@@ -51,7 +51,7 @@ fn rms_error_under_constant_disturbance(kind: ControllerKind) -> f64 {
         let output = controller.step(&sample);
         window.record(sample.cycle, output.e.into());
         let disturbed = [output.tau.x + disturbance[0], output.tau.y + disturbance[1]];
-        plant.actuate(Some(disturbed)).unwrap();
+        plant.actuate_whole(disturbed).unwrap();
     }
     let metrics = window.result().unwrap();
     (metrics.x.rms * metrics.x.rms + metrics.y.rms * metrics.y.rms).sqrt()

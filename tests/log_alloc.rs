@@ -7,7 +7,7 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicU64, Ordering};
 
 use anpid::config::Config;
-use anpid::latency::{CycleStamps, LatencyHistograms};
+use anpid::latency::LatencyHistograms;
 use anpid::log::{LoggedCycle, McapLogWriter, RunMetadata, RunSummary};
 
 struct CountingAllocator;
@@ -50,19 +50,8 @@ fn write_cycle_allocates_far_less_than_once_per_cycle() {
     let mut cycles = Vec::new();
     let outcome = anpid::sim::run_with(
         &config,
-        |_| true,
-        |record| {
-            cycles.push(LoggedCycle {
-                sample: *record.sample,
-                actuation: *record.actuation,
-                command: Some(*record.output),
-                stamps: CycleStamps {
-                    state_published_ns: 1 + record.sample.cycle,
-                    ..CycleStamps::default()
-                },
-                deadline_missed: false,
-                late_discarded: 0,
-            });
+        &mut |record: &anpid::sim::CycleRecord<'_>| -> Result<(), anpid::sim::ObserverError> {
+            cycles.push(LoggedCycle::in_process(record));
             Ok(())
         },
     )
@@ -85,7 +74,7 @@ fn write_cycle_allocates_far_less_than_once_per_cycle() {
         measured.len()
     );
     let summary = RunSummary {
-        cycles: outcome.cycles,
+        cycles_logged: outcome.cycles,
         ..RunSummary::default()
     };
     writer.finish(&summary, &LatencyHistograms::new()).unwrap();

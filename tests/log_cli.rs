@@ -87,26 +87,23 @@ fn a_replay_of_an_altered_log_names_the_cycle_and_exits_1() {
     let mut writer = McapLogWriter::create(&path, &RunMetadata::new(&config)).unwrap();
     let outcome = anpid::sim::run_with(
         &config,
-        |_| true,
-        |record| {
-            let mut output = *record.output;
-            if record.sample.cycle == 321 {
-                output.tau.x = f64::from_bits(output.tau.x.to_bits() - 1);
+        &mut |record: &anpid::sim::CycleRecord<'_>| -> Result<(), anpid::sim::ObserverError> {
+            let mut cycle = LoggedCycle::in_process(record);
+            if let Some(command) = cycle.command.as_mut()
+                && record.sample.cycle == 321
+            {
+                command.output.tau.x = f64::from_bits(command.output.tau.x.to_bits() - 1);
             }
-            let cycle = LoggedCycle {
-                sample: *record.sample,
-                actuation: *record.actuation,
-                command: Some(output),
-                stamps: Default::default(),
-                deadline_missed: false,
-                late_discarded: 0,
-            };
-            writer.write_cycle(&cycle).map_err(|e| e.to_string())
+            writer.write_cycle(&cycle)?;
+            Ok(())
         },
     )
     .unwrap();
     let summary = RunSummary {
-        cycles: outcome.cycles,
+        cycles_planned: outcome.cycles,
+        cycles_completed: Some(outcome.cycles),
+        cycles_logged: outcome.cycles,
+        plant_end: Some("completed".to_owned()),
         ..RunSummary::default()
     };
     writer.finish(&summary, &LatencyHistograms::new()).unwrap();

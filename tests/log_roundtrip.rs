@@ -4,11 +4,12 @@
 use std::path::Path;
 
 use anpid::config::Config;
-use anpid::latency::{CycleStamps, LatencyHistograms};
+use anpid::latency::LatencyHistograms;
 use anpid::log::replay::{replay_commands, resimulate};
 use anpid::log::report::analyse;
 use anpid::log::{LoggedCycle, McapLogWriter, RunMetadata, RunSummary, read_log, topic};
-use anpid::sim;
+use anpid::sim::{self, CycleRecord, LatencyModel, ObserverError, SimObserver, SimulatedTimeline};
+use anpid::timing::LateTorque;
 
 fn short_config(extra: &[&str]) -> Config {
     let mut overrides: Vec<String> = [
@@ -23,76 +24,96 @@ fn short_config(extra: &[&str]) -> Config {
     Config::load(None, &overrides).expect("test configuration is valid")
 }
 
-/// Plausible IPC stamps for cycle k (a deterministic pattern, all non-zero).
-fn stamps_of(k: u64, period_ns: u64) -> CycleStamps {
-    let scheduled = 1_000_000_000 + k * period_ns;
-    let wake = scheduled + 2_000 + (k % 13) * 100;
-    CycleStamps {
-        scheduled_ns: scheduled,
-        wake_ns: wake,
-        state_published_ns: wake + 500,
-        state_received_ns: wake + 1_500 + (k % 7) * 10,
-        torque_published_ns: wake + 9_000,
-        torque_received_ns: wake + 10_000 + (k % 5) * 50,
+/// Torque k arrives at its tick, except where `miss` says: then three quarters of a period
+/// later, past the default deadline (half a period).
+struct Misses<F> {
+    miss: F,
+    period_ns: u64,
+}
+
+impl<F: Fn(u64) -> bool> LatencyModel for Misses<F> {
+    fn arrival_offset_ns(&mut self, cycle: u64) -> Option<u64> {
+        Some(if (self.miss)(cycle) {
+            3 * self.period_ns / 4
+        } else {
+            0
+        })
     }
 }
 
-/// Runs `config` in-process, missing the deadline where `miss` says so, and logs every cycle
-/// through `edit` (which may alter what is logged); returns what was logged.
+/// Runs `config` in-process (deadline mode), missing the deadline where `miss` says so, and
+/// logs every cycle and late torque through `edit` (which may alter what is logged); returns
+/// what was logged.
 fn write_log(
     path: &Path,
     config: &Config,
     miss: impl Fn(u64) -> bool,
-    with_stamps: bool,
     mut edit: impl FnMut(&mut LoggedCycle),
 ) -> Vec<LoggedCycle> {
-    let mut writer = McapLogWriter::create(path, &RunMetadata::new(config)).expect("create log");
-    let period_ns = config.period_ns();
-    let summary_every = 500;
-    let mut interval = LatencyHistograms::new();
-    let mut whole_run = LatencyHistograms::new();
-    let mut logged = Vec::new();
-    let outcome = sim::run_with(
-        config,
-        |k| !miss(k),
-        |record| {
-            let k = record.sample.cycle;
-            let mut cycle = LoggedCycle {
-                sample: *record.sample,
-                actuation: *record.actuation,
-                command: Some(*record.output),
-                stamps: if with_stamps {
-                    stamps_of(k, period_ns)
-                } else {
-                    CycleStamps::default()
-                },
-                deadline_missed: miss(k),
-                late_discarded: 0,
-            };
-            edit(&mut cycle);
-            interval.record_cycle(&cycle.stamps);
-            writer.write_cycle(&cycle).map_err(|e| e.to_string())?;
-            if with_stamps && (k + 1) % summary_every == 0 {
-                writer
-                    .write_latency_summary(writer.log_time_ns(k + 1), &interval)
-                    .map_err(|e| e.to_string())?;
-                whole_run.add(&interval);
-                interval.reset();
-            }
-            logged.push(cycle);
-            Ok(())
-        },
-    )
-    .expect("simulation runs");
-    if with_stamps {
-        writer
-            .write_latency_summary(writer.log_time_ns(outcome.cycles), &interval)
-            .expect("last latency summary");
-        whole_run.add(&interval);
+    struct Writer<'a, E> {
+        writer: McapLogWriter,
+        interval: LatencyHistograms,
+        whole_run: LatencyHistograms,
+        logged: Vec<LoggedCycle>,
+        late: u64,
+        edit: &'a mut E,
     }
+    impl<E: FnMut(&mut LoggedCycle)> SimObserver for Writer<'_, E> {
+        fn late_torque(&mut self, late: &LateTorque) -> Result<(), ObserverError> {
+            self.writer.write_late_torque(late, self.late)?;
+            self.late += 1;
+            Ok(())
+        }
+        fn cycle(&mut self, record: &CycleRecord<'_>) -> Result<(), ObserverError> {
+            let k = record.sample.cycle;
+            let mut cycle = LoggedCycle::in_process(record);
+            (self.edit)(&mut cycle);
+            self.interval.record_cycle(&cycle.stamps);
+            self.writer.write_cycle(&cycle)?;
+            if (k + 1) % 500 == 0 {
+                self.writer
+                    .write_latency_summary(self.writer.log_time_ns(k + 1), &self.interval)?;
+                self.whole_run.add(&self.interval);
+                self.interval.reset();
+            }
+            self.logged.push(cycle);
+            Ok(())
+        }
+    }
+    let mut observer = Writer {
+        writer: McapLogWriter::create(path, &RunMetadata::new(config)).expect("create log"),
+        interval: LatencyHistograms::new(),
+        whole_run: LatencyHistograms::new(),
+        logged: Vec::new(),
+        late: 0,
+        edit: &mut edit,
+    };
+    let mut timeline = SimulatedTimeline::new(Misses {
+        miss,
+        period_ns: config.period_ns(),
+    });
+    let outcome = sim::run_on(config, &mut timeline, &mut observer).expect("simulation runs");
+    let Writer {
+        mut writer,
+        interval,
+        mut whole_run,
+        logged,
+        ..
+    } = observer;
+    writer
+        .write_latency_summary(writer.log_time_ns(outcome.cycles), &interval)
+        .expect("last latency summary");
+    whole_run.add(&interval);
+    let timing = outcome.timing;
     let summary = RunSummary {
-        cycles: outcome.cycles,
-        deadline_misses: logged.iter().filter(|c| c.deadline_missed).count() as u64,
+        cycles_planned: config.cycles(),
+        cycles_completed: Some(outcome.cycles),
+        cycles_logged: outcome.cycles,
+        plant_end: Some("completed".to_owned()),
+        deadline_misses: timing.deadline_misses,
+        late_discarded: timing.late_discarded,
+        late_applied: timing.late_applied,
+        skipped_ticks: timing.skipped_ticks,
         tracking: outcome.tracking,
         final_q: outcome.final_state.q.into(),
         final_dq: outcome.final_state.dq.into(),
@@ -113,12 +134,10 @@ fn every_channel_round_trips_bit_for_bit() {
         &path,
         &config,
         |k| k % 11 == 3,
-        true,
         |cycle| {
             if lost(cycle.sample.cycle) {
                 cycle.command = None;
             }
-            cycle.late_discarded = (cycle.sample.cycle / 100) as u32;
         },
     );
 
@@ -132,9 +151,9 @@ fn every_channel_round_trips_bit_for_bit() {
         assert_eq!(read, written, "cycle {}", written.sample.cycle);
         for (a, b) in read
             .actuation
-            .applied
+            .applied()
             .iter()
-            .zip(&written.actuation.applied)
+            .zip(&written.actuation.applied())
         {
             assert_eq!(a.to_bits(), b.to_bits());
         }
@@ -156,7 +175,7 @@ fn every_channel_round_trips_bit_for_bit() {
         assert!(log.metadata.contains_key(name), "metadata {name}");
     }
     let summary = log.summary().unwrap();
-    assert_eq!(summary["cycles"], config.cycles().to_string());
+    assert_eq!(summary["cycles_logged"], config.cycles().to_string());
 
     let report = analyse(&log).expect("analyse");
     assert!(report.latency_consistent, "{:#?}", report.latency);
@@ -173,6 +192,39 @@ fn every_channel_round_trips_bit_for_bit() {
         (0..config.cycles()).filter(|k| k % 11 == 3).count() as u64
     );
     assert!(report.tracking.is_some());
+    // Every verdict checks out against the stamps, and so do the summary's counters.
+    assert!(report.verdicts.agrees(), "{:#?}", report.verdicts);
+    assert_eq!(report.verdicts.checked, config.cycles());
+    assert!(!report.complete(), "commands were dropped from the log");
+}
+
+#[test]
+fn an_altered_verdict_is_caught_at_its_cycle() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("verdict.mcap");
+    let config = short_config(&[]);
+    write_log(
+        &path,
+        &config,
+        |k| k == 900,
+        |cycle| {
+            // Cycle 321 was on time; the log claims it missed.
+            if cycle.sample.cycle == 321 {
+                cycle.verdict.verdict = anpid::timing::Verdict::Missed;
+            }
+        },
+    );
+    let report = analyse(&read_log(&path).unwrap()).unwrap();
+    assert_eq!(report.verdicts.disagreements, 1);
+    let first = report.verdicts.first_disagreement.unwrap();
+    assert_eq!(first.cycle, 321);
+    assert_eq!(first.field, "verdict");
+    assert_eq!(
+        (first.logged.as_str(), first.recomputed.as_str()),
+        ("missed", "on_time")
+    );
+    // The summary's miss count (the machine's) is one less than the log's records claim.
+    assert!(!report.consistent());
 }
 
 #[test]
@@ -184,12 +236,11 @@ fn a_torque_altered_by_one_ulp_is_caught_at_its_cycle() {
         &path,
         &config,
         |_| false,
-        false,
         |cycle| {
             if cycle.sample.cycle == 1234
                 && let Some(command) = cycle.command.as_mut()
             {
-                command.tau.y = f64::from_bits(command.tau.y.to_bits() + 1);
+                command.output.tau.y = f64::from_bits(command.output.tau.y.to_bits() + 1);
             }
         },
     );
@@ -197,7 +248,10 @@ fn a_torque_altered_by_one_ulp_is_caught_at_its_cycle() {
     assert_eq!(report.compared, config.cycles());
     assert_eq!(report.mismatched_cycles, 1);
     let mismatch = report.first_mismatch.unwrap();
-    assert_eq!((mismatch.cycle, mismatch.field), (1234, "tau[1]"));
+    assert_eq!(
+        (mismatch.cycle, mismatch.field.to_string().as_str()),
+        (1234, "tau[1]")
+    );
     assert_eq!(mismatch.logged.to_bits(), mismatch.recomputed.to_bits() + 1);
 }
 
@@ -207,7 +261,7 @@ fn a_deadline_run_with_misses_replays_and_resimulates_bit_exact() {
     let path = dir.path().join("deadline.mcap");
     for fallback in ["hold", "zero"] {
         let config = short_config(&[&format!("loop.fallback=\"{fallback}\"")]);
-        write_log(&path, &config, |k| k % 7 == 6, true, |_| {});
+        write_log(&path, &config, |k| k % 7 == 6, |_| {});
         let log = read_log(&path).unwrap();
         assert!(log.states.iter().any(|s| s.actuation.source.is_fallback()));
         let replay = replay_commands(&log);
@@ -232,7 +286,6 @@ fn an_altered_plant_state_is_caught_by_the_resimulation() {
         &path,
         &config,
         |_| false,
-        false,
         |cycle| {
             if cycle.sample.cycle == 700 {
                 cycle.sample.dq[0] = f64::from_bits(cycle.sample.dq[0].to_bits() ^ 1);
@@ -242,7 +295,10 @@ fn an_altered_plant_state_is_caught_by_the_resimulation() {
     let log = read_log(&path).unwrap();
     let resim = resimulate(&log).unwrap();
     let mismatch = resim.first_mismatch.unwrap();
-    assert_eq!((mismatch.cycle, mismatch.field), (700, "dq[0]"));
+    assert_eq!(
+        (mismatch.cycle, mismatch.field.to_string().as_str()),
+        (700, "dq[0]")
+    );
 }
 
 #[test]
@@ -250,7 +306,7 @@ fn every_figure_is_written_for_a_log_with_stamps() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("stamped.mcap");
     let config = short_config(&[]);
-    write_log(&path, &config, |_| false, true, |_| {});
+    write_log(&path, &config, |_| false, |_| {});
     let log = read_log(&path).unwrap();
     let report = analyse(&log).unwrap();
     let plots = dir.path().join("plots");

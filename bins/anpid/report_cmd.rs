@@ -90,6 +90,11 @@ fn print_text(log: &LogContents, report: &LogReport) {
     }
     println!("latency recomputed from the per-cycle stamps (µs):");
     print!("{}", percentile_table(&report.recomputed_latency));
+    if let Some(covered) = report.stored_summaries_cover {
+        println!(
+            "the stored latency summaries cover cycles 0..{covered} only (the log was cut short): compared over those"
+        );
+    }
     if report.latency_consistent {
         println!("stored latency histograms agree with the stamps");
     } else {
@@ -100,6 +105,68 @@ fn print_text(log: &LogContents, report: &LogReport) {
             );
         }
     }
+    let v = &report.verdicts;
+    println!(
+        "verdicts recomputed from the stamps: {} checked, {} disagree{}",
+        v.checked,
+        v.disagreements,
+        if v.resynchronised_at.is_empty() {
+            String::new()
+        } else {
+            format!(
+                " (records missing before cycles {:?}: the history there was taken as logged)",
+                v.resynchronised_at
+            )
+        }
+    );
+    if let Some(first) = &v.first_disagreement {
+        println!(
+            "VERDICT MISMATCH at cycle {}: {} logged {}, recomputed {} (scheduled {} ns, wake {} ns, deadline {:?} ns, torque received {:?} ns, wait ended {} ns)",
+            first.cycle,
+            first.field,
+            first.logged,
+            first.recomputed,
+            first.scheduled_ns,
+            first.wake_ns,
+            first.deadline_ns,
+            first.torque_received_ns,
+            first.wait_end_ns
+        );
+    }
+    if v.late_records_missing > 0 {
+        println!("late-torque records missing: {}", v.late_records_missing);
+    }
+    let c = &report.counters;
+    match (c.compared, c.agree) {
+        (true, true) => println!("the run's counters agree with the stamps"),
+        (true, false) => println!(
+            "COUNTER MISMATCH: the log's summary says {:?}, the stamps say {:?}",
+            c.summary, c.recomputed
+        ),
+        (false, _) => {
+            println!("the run's counters were not compared (records lost, or no summary)")
+        }
+    }
+    match report.plant_end.as_deref() {
+        Some("completed") if report.run_completed => println!("the run completed its plan"),
+        Some(end) => println!(
+            "the run did NOT complete its plan: it ended with `{end}` after {} cycles",
+            report.expected_cycles
+        ),
+        None => println!("the log has no summary: the run did not finish its log"),
+    }
+    println!(
+        "log: {}",
+        if report.ok() {
+            "ok"
+        } else if !report.complete() {
+            "INCOMPLETE"
+        } else if !report.consistent() {
+            "INCONSISTENT"
+        } else {
+            "the run failed"
+        }
+    );
 }
 
 pub fn run(args: &ReportArgs) -> anyhow::Result<ExitCode> {
@@ -119,7 +186,7 @@ pub fn run(args: &ReportArgs) -> anyhow::Result<ExitCode> {
     } else {
         print_text(&log, &report);
     }
-    Ok(if report.latency_consistent {
+    Ok(if report.ok() {
         ExitCode::SUCCESS
     } else {
         ExitCode::from(anpid::cli::EXIT_FAILURE)

@@ -96,6 +96,13 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
             cycles_planned: config.cycles(),
             cycles_completed: Some(outcome.cycles),
             cycles_logged: outcome.cycles,
+            plant_end: Some(
+                match outcome.end {
+                    sim::SimEnd::ControllerLost { .. } => "controller_lost",
+                    _ => "completed",
+                }
+                .to_owned(),
+            ),
             deadline_misses: timing.deadline_misses,
             late_discarded: timing.late_discarded,
             late_applied: timing.late_applied,

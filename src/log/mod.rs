@@ -245,6 +245,9 @@ pub struct RunSummary {
     pub cycles_completed: Option<u64>,
     /// Cycle records in the log.
     pub cycles_logged: u64,
+    /// How the run ended: `completed`, or why the plant stopped early (`diverged`,
+    /// `controller_lost`…); None when no end marker reached the log.
+    pub plant_end: Option<String>,
     /// Sums of the logged verdict records.
     pub deadline_misses: u64,
     pub late_discarded: u64,
@@ -269,6 +272,9 @@ impl RunSummary {
             map.insert("cycles_completed".into(), completed.to_string());
         }
         map.insert("cycles_logged".into(), self.cycles_logged.to_string());
+        if let Some(end) = &self.plant_end {
+            map.insert("plant_end".into(), end.clone());
+        }
         map.insert("deadline_misses".into(), self.deadline_misses.to_string());
         map.insert("late_discarded".into(), self.late_discarded.to_string());
         map.insert("late_applied".into(), self.late_applied.to_string());

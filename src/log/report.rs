@@ -113,6 +113,11 @@ pub struct LogReport {
     /// The stored latency summaries cover only the cycles before this one (a log cut short);
     /// they were compared with the stamps of those cycles.
     pub stored_summaries_cover: Option<u64>,
+    /// The run carried out its plan: the plant completed every planned cycle and said so.
+    pub run_completed: bool,
+    /// How the plant ended the run, as the log's summary says (`completed`, `diverged`,
+    /// `controller_lost`…; None when the log has no summary).
+    pub plant_end: Option<String>,
     /// Every logged verdict recomputed from the stamps.
     pub verdicts: VerdictCheck,
     pub counters: CounterCheck,
@@ -128,6 +133,11 @@ impl LogReport {
 
     pub fn complete(&self) -> bool {
         self.lost_records == 0
+    }
+
+    /// The log is complete, consistent, and the run it holds carried out its plan.
+    pub fn ok(&self) -> bool {
+        self.complete() && self.consistent() && self.run_completed
     }
 }
 
@@ -294,7 +304,15 @@ pub fn analyse(log: &LogContents) -> Result<LogReport, ReportError> {
         recomputed: verdicts.recomputed,
     };
 
+    let plant_end = log
+        .summary()
+        .and_then(|summary| summary.get("plant_end"))
+        .cloned();
+    let run_completed = summary_number(log, "cycles_completed") == Some(log.config.cycles())
+        && plant_end.as_deref().is_none_or(|end| end == "completed");
     Ok(LogReport {
+        run_completed,
+        plant_end,
         scenario: log.config.run.scenario.clone(),
         controller: log.config.run.controller.to_string(),
         expected_cycles,

@@ -74,6 +74,9 @@ impl McapSink {
             cycles_planned: s.cycles_planned,
             cycles_completed: s.cycles_completed,
             cycles_logged: s.cycles_logged,
+            plant_end: s
+                .cycles_completed
+                .map(|_| s.plant_end.map_or("completed", |end| end.name()).to_owned()),
             deadline_misses: s.deadline_misses,
             late_discarded: s.late_torques,
             late_applied: s.late_applied,
@@ -180,6 +183,8 @@ pub struct LoggerSummary {
     pub tracking: Option<TrackingMetrics>,
     /// The plant's end marker arrived and said the run ended normally.
     pub run_ended: bool,
+    /// Why the plant ended the run early, from its end marker.
+    pub plant_end: Option<crate::process::plant::PlantEnd>,
     pub interrupted: bool,
     pub signal: Option<i32>,
     /// The first cycle whose record could not be written (a full disk, say); logging stopped
@@ -405,6 +410,7 @@ pub fn run<S: CycleSink>(config: &Config, names: &RunNames, sink: &mut S) -> Log
             latency_us,
             tracking: joiner.window.result(),
             run_ended: end.ended,
+            plant_end: end.reason,
             interrupted: termination_requested(),
             signal: crate::process::termination_signal(),
             log_write_failed_at,
@@ -421,6 +427,7 @@ pub fn run<S: CycleSink>(config: &Config, names: &RunNames, sink: &mut S) -> Log
 #[derive(Debug, Default, Clone, Copy)]
 struct EndMarker {
     ended: bool,
+    reason: Option<crate::process::plant::PlantEnd>,
     completed: Option<u64>,
     final_state: Option<([f64; 2], [f64; 2])>,
 }
@@ -491,6 +498,7 @@ fn drain_loop<S: CycleSink>(
                 joiner.pending_cycles.insert(cycle.cycle, cycle);
             } else {
                 end.ended = cycle.kind == kind::END;
+                end.reason = crate::process::plant::PlantEnd::from_code(cycle.verdict);
                 end.final_state = Some((cycle.q, cycle.dq));
                 end.completed = Some(cycle.cycle);
                 end_seen_at.get_or_insert_with(Instant::now);

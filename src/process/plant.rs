@@ -98,6 +98,41 @@ pub enum PlantError {
     },
 }
 
+impl PlantEnd {
+    const ALL: [PlantEnd; 7] = [
+        Self::RtRequiredFailed,
+        Self::SetupFailed,
+        Self::ControllerLost,
+        Self::ControllerAborted,
+        Self::Watchdog,
+        Self::Diverged,
+        Self::ProtocolError,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::RtRequiredFailed => "rt_required_failed",
+            Self::SetupFailed => "setup_failed",
+            Self::ControllerLost => "controller_lost",
+            Self::ControllerAborted => "controller_aborted",
+            Self::Watchdog => "watchdog",
+            Self::Diverged => "diverged",
+            Self::ProtocolError => "protocol_error",
+        }
+    }
+
+    /// The code an end marker carries (0: the run completed).
+    pub fn code(end: Option<Self>) -> u32 {
+        end.and_then(|end| Self::ALL.iter().position(|e| *e == end))
+            .map_or(0, |index| index as u32 + 1)
+    }
+
+    pub fn from_code(code: u32) -> Option<Self> {
+        code.checked_sub(1)
+            .and_then(|index| Self::ALL.get(index as usize).copied())
+    }
+}
+
 impl PlantError {
     pub fn end_kind(&self) -> PlantEnd {
         match self {
@@ -173,11 +208,8 @@ pub fn run(config: &Config, names: &RunNames, expect_logger: bool) -> PlantRun {
     // A few samples on copies, so that the first real cycle does not pay for the first calls
     // into libm (lazy symbol binding) and cold caches; the copies are dropped.
     let mut copy = plant.clone();
-    let mut machine = TimingMachine::new(TimingRules::from_config(config), 0);
     for _ in 0..8 {
-        let scheduled = machine.next_scheduled_ns();
-        machine.begin_cycle(scheduled, scheduled, scheduled);
-        let _ = std::hint::black_box(copy.actuate(&machine.end_cycle(scheduled)));
+        let _ = std::hint::black_box(copy.actuate_whole([0.0; 2]));
     }
     let result = run_loop(config, names, expect_logger, &mut plant, &mut counters);
     let state = plant.state();
@@ -290,31 +322,36 @@ fn run_loop(
     let mut machine = TimingMachine::new(TimingRules::from_config(config), t0);
     let mut late_index = 0u64;
     let fault = TestFault::from_env();
-    let end =
-        |kind_code: u32, cycle: u64, final_state: crate::arm::ArmState| -> Result<(), PlantError> {
-            let end_state = StateMsg {
-                cycle,
-                kind: kind_code,
-                ..StateMsg::default()
-            };
-            // The end marker carries the final state, which no per-cycle record holds.
-            let end_cycle = CycleMsg {
-                cycle,
-                kind: kind_code,
-                q: final_state.q.into(),
-                dq: final_state.dq.into(),
-                ..CycleMsg::default()
-            };
-            state_publisher
-                .send_copy(end_state)
-                .map_err(|e| transfer("send(end state)", cycle)(&e))?;
-            // The notification is best effort: the controller also notices the end on its timeout.
-            let _ = state_notifier.notify();
-            cycle_publisher
-                .send_copy(end_cycle)
-                .map_err(|e| transfer("send(end cycle)", cycle)(&e))?;
-            Ok(())
+    let end = |kind_code: u32,
+               cycle: u64,
+               final_state: crate::arm::ArmState,
+               reason: Option<PlantEnd>|
+     -> Result<(), PlantError> {
+        let end_state = StateMsg {
+            cycle,
+            kind: kind_code,
+            ..StateMsg::default()
         };
+        // The end marker carries the final state, which no per-cycle record holds, and why
+        // the run ended (the `verdict` field holds a [`PlantEnd::code`]).
+        let end_cycle = CycleMsg {
+            cycle,
+            kind: kind_code,
+            verdict: PlantEnd::code(reason),
+            q: final_state.q.into(),
+            dq: final_state.dq.into(),
+            ..CycleMsg::default()
+        };
+        state_publisher
+            .send_copy(end_state)
+            .map_err(|e| transfer("send(end state)", cycle)(&e))?;
+        // The notification is best effort: the controller also notices the end on its timeout.
+        let _ = state_notifier.notify();
+        cycle_publisher
+            .send_copy(end_cycle)
+            .map_err(|e| transfer("send(end cycle)", cycle)(&e))?;
+        Ok(())
+    };
 
     // RT path begins: from the first tick to the last cycle record.
     let outcome = (|| -> Result<(), PlantError> {
@@ -435,9 +472,14 @@ fn run_loop(
 
     let final_state = *plant.state();
     match &outcome {
-        Ok(()) => end(kind::END, counters.completed, final_state)?,
-        Err(_) => {
-            let _ = end(kind::ABORT, counters.completed, final_state);
+        Ok(()) => end(kind::END, counters.completed, final_state, None)?,
+        Err(error) => {
+            let _ = end(
+                kind::ABORT,
+                counters.completed,
+                final_state,
+                Some(error.end_kind()),
+            );
         }
     }
     // Give the subscribers a moment to take the end markers before the node goes away.

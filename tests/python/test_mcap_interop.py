@@ -90,6 +90,13 @@ class McapInterop(unittest.TestCase):
             for axis in range(2):
                 self.assertEqual(state.applied_torque[axis], state.tau[axis] + state.noise[axis])
 
+    def test_every_verdict_is_on_time_with_one_switch_at_the_tick(self):
+        for _, timing in self.messages["/cycle/timing"]:
+            self.assertEqual(timing.verdict, 0)  # ON_TIME
+            self.assertEqual(len(timing.switches), 1)
+            self.assertEqual(timing.switches[0].offset_ns, 0)
+            self.assertEqual(timing.switches[0].command_cycle, timing.cycle)
+
     def test_every_command_of_an_in_process_run_was_used(self):
         self.assertTrue(all(decoded.used for _, decoded in self.messages["/controller/command"]))
 
@@ -104,7 +111,7 @@ class McapInterop(unittest.TestCase):
         for name in ["config", "build", "machine", "rt", "summary"]:
             self.assertIn(name, self.metadata)
         self.assertIn("[run]", self.metadata["config"]["toml"])
-        self.assertEqual(int(self.metadata["summary"]["cycles"]), self.sim["samples"])
+        self.assertEqual(int(self.metadata["summary"]["cycles_logged"]), self.sim["samples"])
         for stage in STAGES:
             for ext in ["hlog", "hgrm"]:
                 self.assertIn(f"latency/{stage}.{ext}", self.attachments)

@@ -1,0 +1,311 @@
+//! Verdicts you can trust, through real runs: every logged verdict agrees with the rule applied
+//! to its own logged stamps (recomputed here independently of the timing machine), the run's
+//! counters equal the recomputed ones, and a run that was interrupted or lost its logger never
+//! says ok. Real processes and real shared memory; counts and equality only, never latency.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+const ANPID: &str = env!("CARGO_BIN_EXE_anpid");
+
+fn out_dir(test: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("anpid-verdicts-{test}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn anpid(args: &[&str]) -> Output {
+    Command::new(ANPID).args(args).output().expect("anpid runs")
+}
+
+fn text(bytes: &[u8]) -> String {
+    String::from_utf8_lossy(bytes).into_owned()
+}
+
+/// The one run directory under `out`.
+fn run_dir(out: &Path) -> PathBuf {
+    std::fs::read_dir(out)
+        .unwrap()
+        .filter_map(Result::ok)
+        .map(|entry| entry.path())
+        .find(|path| path.is_dir())
+        .expect("a run directory")
+}
+
+fn run(test: &str, extra: &[&str]) -> (Output, Value, PathBuf) {
+    let out = out_dir(test);
+    let mut args = vec!["run", "--json", "--out", out.to_str().unwrap()];
+    args.extend_from_slice(extra);
+    let output = anpid(&args);
+    let report: Value = serde_json::from_slice(&output.stdout).unwrap_or_else(|e| {
+        panic!(
+            "anpid {args:?}: no JSON report ({e}):\nstdout: {}\nstderr: {}",
+            text(&output.stdout),
+            text(&output.stderr)
+        )
+    });
+    let dir = run_dir(&out);
+    (output, report, dir)
+}
+
+/// Applies the rule of the timing issue to every logged cycle, from its logged stamps alone:
+/// torque k is on time iff it was received during its own wait, no later than
+/// `max(scheduled, wake) + deadline_fraction·Ts`, and valid. Returns (cycles, misses) and
+/// asserts that every logged verdict says the same.
+fn recheck_by_hand(log_path: &Path) -> (u64, u64) {
+    let log = anpid::log::read_log(log_path).expect("the log reads");
+    let deadline_ns = log.config.deadline_ns();
+    let mut misses = 0;
+    for record in &log.timing {
+        let stamps = &record.stamps;
+        let deadline = stamps.scheduled_ns.max(stamps.wake_ns) + deadline_ns;
+        let on_time = stamps.torque_received_ns != 0
+            && stamps.torque_received_ns <= deadline
+            && record.verdict.torque_valid;
+        assert_eq!(
+            record.verdict.verdict.is_miss(),
+            !on_time,
+            "cycle {}: logged {:?}, but received {} vs deadline {deadline}",
+            record.cycle,
+            record.verdict.verdict,
+            stamps.torque_received_ns
+        );
+        assert_eq!(
+            record.verdict.deadline_ns,
+            Some(deadline),
+            "cycle {}",
+            record.cycle
+        );
+        misses += u64::from(!on_time);
+    }
+    // Every late torque of an earlier cycle was received after that cycle's deadline.
+    for (late, _) in &log.late_torques {
+        let own = log
+            .timing
+            .iter()
+            .find(|t| t.cycle == late.cycle)
+            .expect("the late torque's own cycle is logged");
+        let deadline = own.stamps.scheduled_ns.max(own.stamps.wake_ns) + deadline_ns;
+        assert!(
+            late.received_ns > deadline || !late.valid,
+            "late torque of cycle {} received at {} before its deadline {deadline}",
+            late.cycle,
+            late.received_ns
+        );
+    }
+    (log.timing.len() as u64, misses)
+}
+
+fn tight_deadline(test: &str, rate: &str, fraction: &str, duration: &str) {
+    let (output, report, dir) = run(
+        test,
+        &[
+            "--rate",
+            rate,
+            "--duration",
+            duration,
+            "--mode",
+            "deadline",
+            "--set",
+            &format!("loop.deadline_fraction={fraction}"),
+            "--set",
+            "loop.max_consecutive_misses=0",
+        ],
+    );
+    let (cycles, misses) = recheck_by_hand(&dir.join("run.mcap"));
+    assert_eq!(cycles, report["cycles_completed"].as_u64().unwrap());
+    if report["lost_records"] == 0 {
+        assert_eq!(
+            report["deadline_misses"].as_u64().unwrap(),
+            misses,
+            "{report:#}"
+        );
+    }
+    assert_eq!(report["verdicts_checked"], true, "{report:#}");
+    let expected_status = if report["lost_records"] == 0 {
+        "ok"
+    } else {
+        "log_incomplete"
+    };
+    assert_eq!(report["status"], expected_status, "{report:#}");
+    assert_eq!(output.status.code() == Some(0), expected_status == "ok");
+    // `anpid report` recomputes every verdict through the timing machine and agrees too.
+    let recheck = anpid(&["report", dir.join("run.mcap").to_str().unwrap(), "--json"]);
+    let analysis: Value = serde_json::from_slice(&recheck.stdout).unwrap();
+    assert_eq!(analysis["verdicts"]["disagreements"], 0, "{analysis:#}");
+    assert_eq!(analysis["verdicts"]["checked"], cycles);
+    assert_eq!(analysis["deadline_misses"], misses);
+}
+
+#[test]
+fn a_tight_1_khz_deadline_run_reports_the_misses_its_stamps_show() {
+    tight_deadline("1khz", "1000", "0.03", "2");
+}
+
+#[test]
+fn a_tight_10_khz_deadline_run_reports_the_misses_its_stamps_show() {
+    tight_deadline("10khz", "10000", "0.2", "1");
+}
+
+/// The pid of the run's `name` process (a child of the launcher, found by its command line).
+fn child_pid(dir: &Path, name: &str) -> Option<i32> {
+    let needle = format!("{name}\0--config\0{}", dir.join("config.toml").display());
+    std::fs::read_dir("/proc")
+        .ok()?
+        .filter_map(Result::ok)
+        .filter_map(|entry| entry.file_name().to_str()?.parse::<i32>().ok())
+        .find(|pid| {
+            std::fs::read(format!("/proc/{pid}/cmdline"))
+                .is_ok_and(|cmdline| String::from_utf8_lossy(&cmdline).contains(&needle))
+        })
+}
+
+/// Starts a long run and waits until its `name` process has logged some cycles.
+fn start_long_run(test: &str) -> (Child, PathBuf) {
+    let out = out_dir(test);
+    let child = Command::new(ANPID)
+        .args(["run", "--json", "--duration", "30", "--out"])
+        .arg(&out)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let started = Instant::now();
+    loop {
+        let dir = std::fs::read_dir(&out)
+            .ok()
+            .and_then(|mut entries| entries.next())
+            .and_then(Result::ok)
+            .map(|entry| entry.path());
+        if let Some(dir) = dir
+            && ["plant", "controller", "logger"]
+                .iter()
+                .all(|name| child_pid(&dir, name).is_some())
+        {
+            // Let the loop run for a while.
+            std::thread::sleep(Duration::from_millis(1500));
+            return (child, dir);
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(30),
+            "the run did not start"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn kill(pid: i32, signal: libc::c_int) {
+    // SAFETY: kill has no memory-safety preconditions.
+    unsafe { libc::kill(pid, signal) };
+}
+
+fn finish(child: Child) -> (Output, Value) {
+    let output = child.wait_with_output().unwrap();
+    let report: Value = serde_json::from_slice(&output.stdout).unwrap_or_else(|e| {
+        panic!(
+            "no JSON report ({e}):\nstdout: {}\nstderr: {}",
+            text(&output.stdout),
+            text(&output.stderr)
+        )
+    });
+    (output, report)
+}
+
+#[test]
+fn sigterm_to_the_logger_ends_the_run_as_log_incomplete() {
+    let (child, dir) = start_long_run("logger-term");
+    kill(child_pid(&dir, "logger").unwrap(), libc::SIGTERM);
+    let (output, report) = finish(child);
+    assert_ne!(output.status.code(), Some(0));
+    assert_eq!(report["status"], "log_incomplete", "{report:#}");
+    assert_eq!(report["succeeded"], false);
+    // The log the logger finished lacks the cycles after it stopped; report names them.
+    let log = dir.join("run.mcap");
+    let analysis = anpid(&["report", log.to_str().unwrap()]);
+    let stdout = text(&analysis.stdout);
+    assert_eq!(analysis.status.code(), Some(1), "{stdout}");
+    assert!(
+        stdout.contains("missing") && stdout.contains("gaps:"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("INCOMPLETE"), "{stdout}");
+}
+
+fn interrupted(test: &str, target: &str, signal: libc::c_int, code: i32) {
+    let (child, dir) = start_long_run(test);
+    let pid = match target {
+        "launcher" => child.id() as i32,
+        name => child_pid(&dir, name).unwrap(),
+    };
+    kill(pid, signal);
+    let (output, report) = finish(child);
+    assert_eq!(output.status.code(), Some(code), "{report:#}");
+    assert_eq!(report["status"], "interrupted", "{report:#}");
+    assert_eq!(report["succeeded"], false);
+    let completed = report["cycles_completed"].as_u64().unwrap();
+    assert!(completed > 0 && completed < 30_001, "{report:#}");
+    // The log is finished (it has its footer) and replays bit for bit.
+    let log = dir.join("run.mcap");
+    let replay = anpid(&["replay", log.to_str().unwrap(), "--json"]);
+    assert_eq!(replay.status.code(), Some(0), "{}", text(&replay.stderr));
+    let replayed: Value = serde_json::from_slice(&replay.stdout).unwrap();
+    assert_eq!(replayed["exact"], true);
+    assert_eq!(replayed["compared"], completed, "{replayed:#}");
+    let resim = anpid(&["replay", log.to_str().unwrap(), "--resim", "--json"]);
+    assert_eq!(resim.status.code(), Some(0), "{}", text(&resim.stdout));
+}
+
+#[test]
+fn sigint_to_the_launcher_is_interrupted_with_exit_130() {
+    interrupted("launcher-int", "launcher", libc::SIGINT, 130);
+}
+
+#[test]
+fn sigterm_to_the_launcher_is_interrupted_with_exit_143() {
+    interrupted("launcher-term", "launcher", libc::SIGTERM, 143);
+}
+
+#[test]
+fn sighup_to_the_launcher_is_interrupted_with_exit_129() {
+    interrupted("launcher-hup", "launcher", libc::SIGHUP, 129);
+}
+
+#[test]
+fn sigterm_to_the_plant_is_interrupted_with_exit_143() {
+    interrupted("plant-term", "plant", libc::SIGTERM, 143);
+}
+
+#[test]
+fn a_non_finite_state_reaches_the_report_as_the_real_error() {
+    let out = out_dir("nan");
+    let output = Command::new(ANPID)
+        .args(["run", "--json", "--duration", "2", "--out"])
+        .arg(&out)
+        .env("ANPID_TEST_FAULT", "nan_state_at=500")
+        .output()
+        .unwrap();
+    assert_eq!(output.status.code(), Some(1));
+    let report: Value = serde_json::from_slice(&output.stdout).unwrap();
+    assert_eq!(report["status"], "diverged", "{report:#}");
+    assert_eq!(report["cycles_completed"], 500, "{report:#}");
+    let errors = report["errors"].to_string();
+    assert!(
+        errors.contains("cycle 500") && errors.contains("q[0] = NaN"),
+        "{errors}"
+    );
+    // The non-finite final state is kept, not turned into null.
+    assert_eq!(report["final"]["q"][0], "NaN", "{report:#}");
+    let written: Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir(&out).join("report.json")).unwrap())
+            .unwrap();
+    assert_eq!(written["status"], "diverged");
+    // report on that log says the run did not complete and exits non-zero.
+    let analysis = anpid(&["report", run_dir(&out).join("run.mcap").to_str().unwrap()]);
+    let stdout = text(&analysis.stdout);
+    assert_eq!(analysis.status.code(), Some(1), "{stdout}");
+    assert!(stdout.contains("diverged"), "{stdout}");
+}
