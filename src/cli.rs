@@ -41,13 +41,49 @@ impl ConfigArgs {
     }
 }
 
-/// Prints an error with its causes and picks the exit code: 2 when the input was rejected.
-pub fn report_error(program: &str, error: &anyhow::Error) -> ExitCode {
-    eprintln!("{program}: error: {error:#}");
-    let bad_input = error.chain().any(|cause| {
+/// An error and its causes as one line: `what: why: root cause`. A cause whose text an outer
+/// message already contains (a Display that embeds its source) is not repeated, and line breaks
+/// inside a message are folded, so that every cause appears exactly once.
+pub fn error_sentence<'a>(
+    causes: impl IntoIterator<Item = &'a (dyn std::error::Error + 'static)>,
+) -> String {
+    let mut sentence = String::new();
+    for cause in causes {
+        let text = cause
+            .to_string()
+            .lines()
+            .map(str::trim)
+            .filter(|line| !line.is_empty())
+            .collect::<Vec<_>>()
+            .join(" ");
+        if text.is_empty() || sentence.contains(&text) {
+            continue;
+        }
+        if !sentence.is_empty() {
+            sentence.push_str(": ");
+        }
+        sentence.push_str(&text);
+    }
+    sentence
+}
+
+/// [`error_sentence`] of a plain error and its `source()` chain.
+pub fn error_chain_sentence(error: &(dyn std::error::Error + 'static)) -> String {
+    error_sentence(std::iter::successors(Some(error), |cause| cause.source()))
+}
+
+/// Whether the error rejects the input (exit code 2) rather than reporting a failed run.
+pub fn is_bad_input(error: &anyhow::Error) -> bool {
+    error.chain().any(|cause| {
         cause.downcast_ref::<ConfigError>().is_some() || cause.downcast_ref::<BadInput>().is_some()
-    });
-    ExitCode::from(if bad_input {
+    })
+}
+
+/// Prints an error with its causes, as one line, and picks the exit code: 2 when the input was
+/// rejected.
+pub fn report_error(program: &str, error: &anyhow::Error) -> ExitCode {
+    eprintln!("{program}: error: {}", error_sentence(error.chain()));
+    ExitCode::from(if is_bad_input(error) {
         EXIT_BAD_INPUT
     } else {
         EXIT_FAILURE
@@ -71,6 +107,35 @@ pub fn default_sigpipe() {
 #[derive(Debug, thiserror::Error)]
 #[error("{0}")]
 pub struct BadInput(pub String);
+
+/// Checks that `path`, named on the command line as `what` (e.g. "log"), is a file this process
+/// can open for reading: a missing file, a directory or a refused permission is bad input
+/// (exit code 2), unlike an I/O error while reading it later (exit code 1).
+pub fn check_input_file(path: &std::path::Path, what: &str) -> Result<(), BadInput> {
+    let shown = path.display();
+    let metadata = std::fs::metadata(path).map_err(|error| {
+        BadInput(match error.kind() {
+            std::io::ErrorKind::NotFound => format!("{what} {shown} does not exist"),
+            std::io::ErrorKind::PermissionDenied => {
+                format!("{what} {shown} is not accessible: permission denied")
+            }
+            _ => format!("cannot access {what} {shown}: {error}"),
+        })
+    })?;
+    if metadata.is_dir() {
+        return Err(BadInput(format!(
+            "{what} {shown} is a directory, not a file"
+        )));
+    }
+    std::fs::File::open(path).map(drop).map_err(|error| {
+        BadInput(match error.kind() {
+            std::io::ErrorKind::PermissionDenied => {
+                format!("{what} {shown} is not readable: permission denied")
+            }
+            _ => format!("cannot open {what} {shown}: {error}"),
+        })
+    })
+}
 
 /// Options every loop process takes besides the configuration.
 #[derive(Debug, Clone, clap::Args)]
@@ -112,5 +177,60 @@ impl ProcessArgs {
 
     pub fn names(&self) -> Result<crate::ipc::RunNames, BadInput> {
         crate::ipc::RunNames::new(&self.run_id).map_err(|e| BadInput(e.to_string()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(Debug, thiserror::Error)]
+    #[error("cannot open the log: {0}")]
+    struct Repeating(#[source] std::io::Error);
+
+    #[derive(Debug, thiserror::Error)]
+    #[error("cannot open the log")]
+    struct Clean(#[source] std::io::Error);
+
+    fn root() -> std::io::Error {
+        std::io::Error::from_raw_os_error(21)
+    }
+
+    #[test]
+    fn every_cause_appears_once_in_one_line() {
+        let expected = format!("while replaying: cannot open the log: {}", root());
+        for error in [
+            anyhow::Error::new(Repeating(root())).context("while replaying"),
+            anyhow::Error::new(Clean(root())).context("while replaying"),
+        ] {
+            assert_eq!(error_sentence(error.chain()), expected);
+        }
+        let multi_line = anyhow::anyhow!("first line\n  second line\n");
+        assert_eq!(error_sentence(multi_line.chain()), "first line second line");
+        assert_eq!(
+            error_chain_sentence(&Repeating(root())),
+            format!("cannot open the log: {}", root())
+        );
+    }
+
+    #[test]
+    fn input_errors_exit_2_and_run_errors_1() {
+        let config = Config::from_text("x.toml", "", &["arm.l1=-1".into()]).unwrap_err();
+        assert!(is_bad_input(&anyhow::Error::new(config).context("loading")));
+        assert!(is_bad_input(&anyhow::Error::new(BadInput("--rate".into()))));
+        assert!(!is_bad_input(&anyhow::Error::new(Clean(root()))));
+    }
+
+    #[test]
+    fn input_files_that_cannot_be_read_are_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let missing = dir.path().join("missing.mcap");
+        let error = check_input_file(&missing, "log").unwrap_err().to_string();
+        assert_eq!(error, format!("log {} does not exist", missing.display()));
+        let error = check_input_file(dir.path(), "log").unwrap_err().to_string();
+        assert!(error.ends_with("is a directory, not a file"), "{error}");
+        let file = dir.path().join("present");
+        std::fs::write(&file, b"x").unwrap();
+        check_input_file(&file, "log").unwrap();
     }
 }

@@ -3,6 +3,10 @@
 //!
 //! Every section's `Default` holds the values of `spec/controller.md`, so a file only needs the
 //! keys it changes; the shipped files in `config/` nevertheless list every key, commented.
+//!
+//! Every numeric key has a sane range ([`ranges`]); every configuration — a file, the built-in
+//! default, `--set` overrides, a log's embedded copy — goes through [`Config::from_text`], so
+//! each is bounded and validated the same way before anything runs.
 
 use std::path::{Path, PathBuf};
 
@@ -15,7 +19,9 @@ use crate::control::ControllerParams;
 use crate::control::rbf::RbfParams;
 use crate::noise::NoiseParams;
 use crate::reference::ReferenceSpec;
-use crate::rt::RtSettings;
+use crate::rt::{RtSettings, RtSettingsError};
+
+pub mod ranges;
 
 /// The scenario files shipped in `config/`, built into the binary so that `table1` and the
 /// defaults work from any directory.
@@ -244,16 +250,34 @@ impl Default for Config {
     }
 }
 
-/// Why a configuration could not be loaded. Every variant names where the problem is.
+/// Why a configuration could not be loaded. Every variant names where the problem is; none
+/// repeats the text of its source (the CLI prints the whole chain).
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    #[error("cannot read config file {path}: {reason}")]
+    #[error("cannot read config file {path}")]
     Read {
         path: PathBuf,
-        reason: std::io::Error,
+        #[source]
+        source: std::io::Error,
     },
-    #[error("{origin}: {message}")]
-    Parse { origin: String, message: String },
+    #[error("config file {path} is a directory, not a file")]
+    IsDirectory { path: PathBuf },
+    #[error(
+        "{origin} is larger than {limit} MiB: a configuration is a few KiB of TOML (is it the right file?)",
+        limit = ranges::MAX_CONFIG_BYTES >> 20
+    )]
+    TooLarge { origin: String },
+    #[error("{origin} is not UTF-8 text (invalid byte at offset {offset})")]
+    NotUtf8 { origin: String, offset: usize },
+    #[error("{origin}{}: {message}{}", at(.position), near(.excerpt.as_deref()))]
+    Parse {
+        origin: String,
+        /// Where the problem is, when the parser knows it.
+        position: Option<TextPosition>,
+        message: String,
+        /// The offending part of the line, at most [`ranges::MAX_EXCERPT_CHARS`] characters.
+        excerpt: Option<String>,
+    },
     #[error("--set {assignment}: {reason}")]
     Override { assignment: String, reason: String },
     #[error("{location}: {key}: {reason}")]
@@ -264,6 +288,23 @@ pub enum ConfigError {
     },
     #[error("unknown built-in scenario `{0}` (expected one of {names})", names = builtin_names())]
     UnknownBuiltin(String),
+}
+
+/// A 1-based line and column in a configuration text.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TextPosition {
+    pub line: u32,
+    pub column: u32,
+}
+
+fn at(position: &Option<TextPosition>) -> String {
+    position.map_or_else(String::new, |TextPosition { line, column }| {
+        format!(", line {line}, column {column}")
+    })
+}
+
+fn near(excerpt: Option<&str>) -> String {
+    excerpt.map_or_else(String::new, |excerpt| format!(" (at `{excerpt}`)"))
 }
 
 fn builtin_names() -> String {
@@ -288,6 +329,92 @@ fn invalid(key: &str, reason: impl Into<String>) -> Invalid {
     }
 }
 
+/// `text` cut to [`ranges::MAX_EXCERPT_CHARS`] characters, trimmed, control characters
+/// escaped, `…` where it was cut.
+pub fn excerpt(text: &str) -> String {
+    excerpt_around(text, 0)
+}
+
+/// A window of [`ranges::MAX_EXCERPT_CHARS`] characters of `line` around the character
+/// `column` (0-based), control characters escaped, `…` at each cut end.
+fn excerpt_around(line: &str, column: usize) -> String {
+    let limit = ranges::MAX_EXCERPT_CHARS;
+    let length = line.chars().count();
+    let start = if length <= limit {
+        0
+    } else {
+        column.saturating_sub(limit / 2).min(length - limit)
+    };
+    let window: String = line.chars().skip(start).take(limit).collect();
+    let mut out = String::new();
+    if start > 0 {
+        out.push('…');
+    }
+    for c in window.trim().chars() {
+        if c.is_control() {
+            out.extend(c.escape_debug());
+        } else {
+            out.push(c);
+        }
+    }
+    if start + limit < length {
+        out.push('…');
+    }
+    out
+}
+
+/// Error text (which may span lines and quote the input) as one line of bounded length.
+fn one_line(text: &str) -> String {
+    let joined = text
+        .lines()
+        .map(str::trim)
+        .filter(|line| !line.is_empty())
+        .collect::<Vec<_>>()
+        .join(" ");
+    // Messages of our own and of toml are short; only quoted input makes one long.
+    let limit = 4 * ranges::MAX_EXCERPT_CHARS;
+    if joined.chars().count() > limit {
+        let mut cut: String = joined.chars().take(limit).collect();
+        cut.push('…');
+        cut
+    } else {
+        joined
+    }
+}
+
+/// A TOML error with its position and a bounded excerpt of the offending line.
+fn parse_error(origin: &str, text: &str, error: &toml::de::Error) -> ConfigError {
+    let Some(span) = error.span() else {
+        return ConfigError::Parse {
+            origin: origin.to_owned(),
+            position: None,
+            message: one_line(&error.to_string()),
+            excerpt: None,
+        };
+    };
+    let mut offset = span.start.min(text.len());
+    while !text.is_char_boundary(offset) {
+        offset -= 1;
+    }
+    let before = &text[..offset];
+    let line_start = before.rfind('\n').map_or(0, |newline| newline + 1);
+    let line_end = text[offset..]
+        .find('\n')
+        .map_or(text.len(), |newline| offset + newline);
+    let column = text[line_start..offset].chars().count();
+    let line = text[line_start..line_end].trim_end_matches('\r');
+    ConfigError::Parse {
+        origin: origin.to_owned(),
+        // A configuration is at most 1 MiB, so both fit in a u32.
+        position: Some(TextPosition {
+            line: u32::try_from(before.matches('\n').count() + 1).unwrap_or(u32::MAX),
+            column: u32::try_from(column + 1).unwrap_or(u32::MAX),
+        }),
+        message: one_line(error.message()),
+        excerpt: (!line.trim().is_empty()).then(|| excerpt_around(line, column)),
+    }
+}
+
 /// Where a configuration came from, so that errors can point at it.
 #[derive(Debug, Clone, Default)]
 struct Source {
@@ -299,6 +426,8 @@ struct Source {
 impl Source {
     /// `file:line` of a key, `--set` if an override set it, or `default`.
     fn locate(&self, key: &str) -> String {
+        // `rbf.widths[2]` and `reference.lead_in[0][1]` live on the line of their array.
+        let key = key.split_once('[').map_or(key, |(base, _)| base);
         if self
             .overridden
             .iter()
@@ -351,7 +480,7 @@ fn parse_override_value(raw: &str) -> toml::Value {
 
 fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<String, ConfigError> {
     let fail = |reason: &str| ConfigError::Override {
-        assignment: assignment.to_owned(),
+        assignment: excerpt(assignment),
         reason: reason.to_owned(),
     };
     let (path, raw) = assignment
@@ -370,17 +499,83 @@ fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<String, C
             .or_insert_with(|| toml::Value::Table(toml::Table::new()));
         cursor = entry
             .as_table_mut()
-            .ok_or_else(|| fail(&format!("`{section}` is a value, not a section")))?;
+            .ok_or_else(|| fail(&format!("`{}` is a value, not a section", excerpt(section))))?;
     }
     cursor.insert(leaf.to_string(), parse_override_value(raw.trim()));
     Ok(path.to_owned())
 }
 
 fn decode(origin: &str, text: &str) -> Result<Config, ConfigError> {
-    toml::from_str::<Config>(text).map_err(|error| ConfigError::Parse {
-        origin: origin.to_owned(),
-        message: error.to_string().trim_end().to_owned(),
+    toml::from_str::<Config>(text).map_err(|error| parse_error(origin, text, &error))
+}
+
+/// Reads at most [`ranges::MAX_CONFIG_BYTES`] (+1, to tell a larger file) of a file that must
+/// be UTF-8: a device such as /dev/zero or a huge file is refused instead of filling memory.
+fn read_config_file(path: &Path) -> Result<String, ConfigError> {
+    use std::io::Read as _;
+    let read_error = |source| ConfigError::Read {
+        path: path.to_owned(),
+        source,
+    };
+    let file = std::fs::File::open(path).map_err(read_error)?;
+    if file.metadata().map_err(read_error)?.is_dir() {
+        return Err(ConfigError::IsDirectory {
+            path: path.to_owned(),
+        });
+    }
+    let mut bytes = Vec::new();
+    file.take(ranges::MAX_CONFIG_BYTES + 1)
+        .read_to_end(&mut bytes)
+        .map_err(read_error)?;
+    let origin = || path.display().to_string();
+    if bytes.len() as u64 > ranges::MAX_CONFIG_BYTES {
+        return Err(ConfigError::TooLarge { origin: origin() });
+    }
+    String::from_utf8(bytes).map_err(|error| ConfigError::NotUtf8 {
+        origin: origin(),
+        offset: error.utf8_error().valid_up_to(),
     })
+}
+
+/// `bytes` in binary units, e.g. `2.1 PiB`.
+fn human_bytes(bytes: u64) -> String {
+    const UNITS: [&str; 7] = ["B", "KiB", "MiB", "GiB", "TiB", "PiB", "EiB"];
+    let mut value = bytes as f64;
+    let mut unit = 0;
+    while value >= 1024.0 && unit + 1 < UNITS.len() {
+        value /= 1024.0;
+        unit += 1;
+    }
+    if unit == 0 {
+        format!("{bytes} B")
+    } else {
+        format!("{value:.1} {}", UNITS[unit])
+    }
+}
+
+/// A scenario names the run directory (`<out>/<scenario>-<controller>-<id>`): a plain word.
+fn check_scenario(name: &str) -> Result<(), Invalid> {
+    let length = name.chars().count();
+    let plain = name
+        .chars()
+        .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
+    if plain && (1..=ranges::MAX_SCENARIO_CHARS).contains(&length) {
+        return Ok(());
+    }
+    let rule = format!(
+        "must be 1–{} letters, digits, `_` or `-`, since it names the run directory",
+        ranges::MAX_SCENARIO_CHARS
+    );
+    Err(invalid(
+        "run.scenario",
+        if length == 0 {
+            format!("{rule} (got an empty name)")
+        } else if plain {
+            format!("{rule} (got {length} characters)")
+        } else {
+            format!("{rule} (got `{}`)", excerpt(name))
+        },
+    ))
 }
 
 impl Config {
@@ -389,18 +584,17 @@ impl Config {
         let (_, text) = BUILTIN_FILES
             .iter()
             .find(|(builtin, _)| *builtin == name)
-            .ok_or_else(|| ConfigError::UnknownBuiltin(name.to_owned()))?;
+            .ok_or_else(|| ConfigError::UnknownBuiltin(excerpt(name)))?;
         Self::from_text(&format!("built-in {name}.toml"), text, &[])
     }
 
     /// Reads `path` (or the built-in default), applies the overrides in order, and validates.
+    /// A file larger than [`ranges::MAX_CONFIG_BYTES`], a directory or text that is not UTF-8
+    /// is rejected without reading further.
     pub fn load(path: Option<&Path>, overrides: &[String]) -> Result<Self, ConfigError> {
         match path {
             Some(path) => {
-                let text = std::fs::read_to_string(path).map_err(|reason| ConfigError::Read {
-                    path: path.to_owned(),
-                    reason,
-                })?;
+                let text = read_config_file(path)?;
                 Self::from_text(&path.display().to_string(), &text, overrides)
             }
             None => {
@@ -410,8 +604,14 @@ impl Config {
         }
     }
 
-    /// Parses TOML text from `origin`, applies the overrides, and validates.
+    /// Parses TOML text from `origin`, applies the overrides, and validates. This is the one
+    /// entry point of every configuration, a logged one included.
     pub fn from_text(origin: &str, text: &str, overrides: &[String]) -> Result<Self, ConfigError> {
+        if text.len() as u64 > ranges::MAX_CONFIG_BYTES {
+            return Err(ConfigError::TooLarge {
+                origin: origin.to_owned(),
+            });
+        }
         let mut config = decode(origin, text)?;
         let mut source = Source {
             origin: origin.to_owned(),
@@ -423,7 +623,9 @@ impl Config {
             // in the file (or a whole missing section) can be set too.
             let mut table = toml::Table::try_from(&config).map_err(|error| ConfigError::Parse {
                 origin: origin.to_owned(),
-                message: error.to_string(),
+                position: None,
+                message: one_line(&error.to_string()),
+                excerpt: None,
             })?;
             for assignment in overrides {
                 source
@@ -431,8 +633,8 @@ impl Config {
                     .push(apply_override(&mut table, assignment)?);
                 config =
                     Config::deserialize(table.clone()).map_err(|error| ConfigError::Override {
-                        assignment: assignment.clone(),
-                        reason: error.to_string().trim_end().to_owned(),
+                        assignment: excerpt(assignment),
+                        reason: one_line(&error.to_string()),
                     })?;
             }
         }
@@ -467,67 +669,86 @@ impl Config {
         (self.run.ts_s * self.loop_.deadline_fraction * 1e9).round() as u64
     }
 
-    /// Checks every value that the schema cannot: finiteness, signs, ranges, reachability.
+    /// Checks every value that the schema cannot: each numeric key against its row of
+    /// [`ranges`], then the rules that tie keys together (sample count, windows, workspace…).
     pub fn validate(&self) -> Result<(), Invalid> {
+        use ranges::*;
         let run = &self.run;
-        positive("run.duration_s", run.duration_s)?;
-        positive("run.ts_s", run.ts_s)?;
-        if run.substeps == 0 {
-            return Err(invalid("run.substeps", "must be at least 1 (got 0)"));
-        }
-        if run.duration_s / run.ts_s > 1e10 {
+        check_scenario(&run.scenario)?;
+        RUN_DURATION_S.check(run.duration_s)?;
+        RUN_TS_S.check(run.ts_s)?;
+        RUN_SUBSTEPS.check_integer(run.substeps.into())?;
+        let samples = run.duration_s / run.ts_s;
+        if samples > MAX_SAMPLES {
             return Err(invalid(
                 "run.duration_s",
                 format!(
-                    "{} s at Ts = {} s is more than 1e10 samples",
-                    run.duration_s, run.ts_s
+                    "{} s at Ts = {} s is {} samples, more than the {} a run may have",
+                    number(run.duration_s),
+                    number(run.ts_s),
+                    number(samples.round()),
+                    number(MAX_SAMPLES)
+                ),
+            ));
+        }
+        let steps = (samples.round() + 1.0) * f64::from(run.substeps);
+        if steps > MAX_RK4_STEPS {
+            return Err(invalid(
+                "run.substeps",
+                format!(
+                    "{} substeps × {} samples is {} RK4 steps, more than the {} a run may take",
+                    run.substeps,
+                    number(samples.round() + 1.0),
+                    number(steps),
+                    number(MAX_RK4_STEPS)
                 ),
             ));
         }
 
         let arm = &self.arm;
-        for (key, value) in [
-            ("arm.l1", arm.l1),
-            ("arm.l2", arm.l2),
-            ("arm.m1", arm.m1),
-            ("arm.m2", arm.m2),
+        for (range, value) in [
+            (ARM_L1, arm.l1),
+            (ARM_L2, arm.l2),
+            (ARM_M1, arm.m1),
+            (ARM_M2, arm.m2),
+            (ARM_A1, arm.a1),
+            (ARM_A2, arm.a2),
+            (ARM_G, arm.g),
         ] {
-            positive(key, value)?;
+            range.check(value)?;
         }
-        non_negative("arm.a1", arm.a1)?;
-        non_negative("arm.a2", arm.a2)?;
-        finite("arm.g", arm.g)?;
 
         let c = &self.controller;
-        for (key, value) in [
-            ("controller.k1", c.k1),
-            ("controller.k2", c.k2),
-            ("controller.alpha0", c.alpha0),
-            ("controller.beta0", c.beta0),
-            ("controller.alpha_w", c.alpha_w),
-            ("controller.beta_w", c.beta_w),
-            ("controller.lambda", c.lambda),
+        for (range, value) in [
+            (CONTROLLER_K1, c.k1),
+            (CONTROLLER_K2, c.k2),
+            (CONTROLLER_ALPHA0, c.alpha0),
+            (CONTROLLER_BETA0, c.beta0),
+            (CONTROLLER_ALPHA_W, c.alpha_w),
+            (CONTROLLER_BETA_W, c.beta_w),
+            (CONTROLLER_MBAR, c.mbar),
+            (CONTROLLER_LAMBDA, c.lambda),
         ] {
-            non_negative(key, value)?;
+            range.check(value)?;
         }
-        positive("controller.mbar", c.mbar)?;
 
         for (input, row) in self.rbf.centers.iter().enumerate() {
-            for value in row {
-                finite(&format!("rbf.centers[{input}]"), *value)?;
+            for (index, value) in row.iter().enumerate() {
+                RBF_CENTERS.check_at(&format!("rbf.centers[{input}][{index}]"), *value)?;
             }
         }
-        for value in self.rbf.widths {
-            positive("rbf.widths", value)?;
+        for (input, value) in self.rbf.widths.iter().enumerate() {
+            RBF_WIDTHS.check_at(&format!("rbf.widths[{input}]"), *value)?;
         }
 
-        non_negative("noise.sigma", self.noise.sigma)?;
+        NOISE_SIGMA.check(self.noise.sigma)?;
+        NOISE_SEED.check_integer(self.noise.seed.into())?;
 
         self.validate_reference()?;
 
         let m = &self.metrics;
-        non_negative("metrics.window_start_s", m.window_start_s)?;
-        non_negative("metrics.window_end_s", m.window_end_s)?;
+        METRICS_WINDOW_START_S.check(m.window_start_s)?;
+        METRICS_WINDOW_END_S.check(m.window_end_s)?;
         if m.window_end_s < m.window_start_s {
             return Err(invalid(
                 "metrics.window_end_s",
@@ -539,30 +760,13 @@ impl Config {
         }
 
         let l = &self.loop_;
-        positive("loop.deadline_fraction", l.deadline_fraction)?;
-        if l.deadline_fraction > 1.0 {
-            return Err(invalid(
-                "loop.deadline_fraction",
-                format!(
-                    "must be in (0, 1]: the torque is due within its period (got {})",
-                    l.deadline_fraction
-                ),
-            ));
-        }
-        for (key, value) in [
-            (
-                "loop.max_consecutive_misses",
-                u64::from(l.max_consecutive_misses),
-            ),
-            ("loop.watchdog_ms", l.watchdog_ms),
-            ("loop.connect_timeout_ms", l.connect_timeout_ms),
-            ("loop.logger_buffer", l.logger_buffer as u64),
-        ] {
-            if value == 0 {
-                return Err(invalid(key, "must be at least 1 (got 0)"));
-            }
-        }
-        if l.spin_us.saturating_mul(1000) >= self.period_ns() && l.paced {
+        LOOP_DEADLINE_FRACTION.check(l.deadline_fraction)?;
+        LOOP_MAX_CONSECUTIVE_MISSES.check_integer(l.max_consecutive_misses.into())?;
+        LOOP_WATCHDOG_MS.check_integer(l.watchdog_ms.into())?;
+        LOOP_SPIN_US.check_integer(l.spin_us.into())?;
+        LOOP_CONNECT_TIMEOUT_MS.check_integer(l.connect_timeout_ms.into())?;
+        check_logger_buffer(l.logger_buffer)?;
+        if l.paced && l.spin_us.saturating_mul(1000) >= self.period_ns() {
             return Err(invalid(
                 "loop.spin_us",
                 format!(
@@ -573,40 +777,64 @@ impl Config {
             ));
         }
 
+        if l.paced && l.watchdog_ms.saturating_mul(1_000_000) <= self.period_ns() {
+            return Err(invalid(
+                "loop.watchdog_ms",
+                format!(
+                    "must be longer than the period when paced ({} ms ≤ {} ms): the controller \
+                     and the logger take a silence this long between two states for a dead plant",
+                    l.watchdog_ms,
+                    number(run.ts_s * 1e3)
+                ),
+            ));
+        }
+
         for (name, rt) in [
             ("plant", &self.rt.plant),
             ("controller", &self.rt.controller),
             ("logger", &self.rt.logger),
         ] {
-            if let Some(priority) = rt.fifo_priority
-                && !(1..=99).contains(&priority)
-            {
-                return Err(invalid(
-                    &format!("rt.{name}.fifo_priority"),
-                    format!("must be in 1..=99 (got {priority})"),
-                ));
+            rt.validate().map_err(|error| {
+                let field = match error {
+                    RtSettingsError::FifoPriorityOutOfRange(_) => "fifo_priority",
+                    RtSettingsError::ZeroTimerSlack | RtSettingsError::TimerSlackTooLarge(_) => {
+                        "timer_slack_ns"
+                    }
+                };
+                invalid(&format!("rt.{name}.{field}"), error.to_string())
+            })?;
+            let key = |field: &str| format!("rt.{name}.{field}");
+            if let Some(cpu) = rt.cpu {
+                RT_CPU.check_integer_at(&key("cpu"), cpu as i128)?;
+            }
+            if let Some(priority) = rt.fifo_priority {
+                RT_FIFO_PRIORITY.check_integer_at(&key("fifo_priority"), priority.into())?;
+            }
+            RT_PREFAULT_STACK_KIB
+                .check_integer_at(&key("prefault_stack_kib"), rt.prefault_stack_kib as i128)?;
+            RT_PREFAULT_HEAP_KIB
+                .check_integer_at(&key("prefault_heap_kib"), rt.prefault_heap_kib as i128)?;
+            if let Some(slack) = rt.timer_slack_ns {
+                RT_TIMER_SLACK_NS.check_integer_at(&key("timer_slack_ns"), slack.into())?;
             }
         }
 
         let log = &self.log;
-        positive("log.scene_rate_hz", log.scene_rate_hz)?;
-        positive("log.summary_interval_s", log.summary_interval_s)?;
-        if log.flush_interval_ms == 0 {
-            return Err(invalid(
-                "log.flush_interval_ms",
-                "must be at least 1 (got 0)",
-            ));
-        }
-        if log.zstd_level > 19 {
-            return Err(invalid(
-                "log.zstd_level",
-                format!("must be in 0..=19 (got {})", log.zstd_level),
-            ));
-        }
+        LOG_SCENE_RATE_HZ.check(log.scene_rate_hz)?;
+        LOG_FLUSH_INTERVAL_MS.check_integer(log.flush_interval_ms.into())?;
+        LOG_ZSTD_LEVEL.check_integer(log.zstd_level.into())?;
+        LOG_SUMMARY_INTERVAL_S.check(log.summary_interval_s)?;
         Ok(())
     }
 
     fn validate_reference(&self) -> Result<(), Invalid> {
+        use ranges::*;
+        let point = |name: &str, p: &[f64; 2]| -> Result<(), Invalid> {
+            for (axis, value) in p.iter().enumerate() {
+                REFERENCE_POINT.check_at(&format!("reference.{name}[{axis}]"), *value)?;
+            }
+            Ok(())
+        };
         match &self.reference {
             ReferenceSpec::Multistep {
                 lead_in,
@@ -614,25 +842,25 @@ impl Config {
                 hold_s,
                 move_s,
             } => {
-                if lead_in.is_empty() {
-                    return Err(invalid("reference.lead_in", "needs at least one point"));
+                REFERENCE_LEAD_IN.check_integer(lead_in.len() as i128)?;
+                REFERENCE_CYCLE.check_integer(cycle.len() as i128)?;
+                for (index, p) in lead_in.iter().enumerate() {
+                    point(&format!("lead_in[{index}]"), p)?;
                 }
-                for p in lead_in.iter().chain(cycle) {
-                    finite("reference.lead_in", p[0])?;
-                    finite("reference.lead_in", p[1])?;
+                for (index, p) in cycle.iter().enumerate() {
+                    point(&format!("cycle[{index}]"), p)?;
                 }
-                non_negative("reference.hold_s", *hold_s)?;
-                positive("reference.move_s", *move_s)?;
+                REFERENCE_HOLD_S.check(*hold_s)?;
+                REFERENCE_MOVE_S.check(*move_s)?;
             }
             ReferenceSpec::Circle {
                 center,
                 radius,
                 frequency_hz,
             } => {
-                finite("reference.center", center[0])?;
-                finite("reference.center", center[1])?;
-                positive("reference.radius", *radius)?;
-                finite("reference.frequency_hz", *frequency_hz)?;
+                point("center", center)?;
+                REFERENCE_RADIUS.check(*radius)?;
+                REFERENCE_FREQUENCY_HZ.check(*frequency_hz)?;
             }
             ReferenceSpec::Line {
                 from,
@@ -640,12 +868,10 @@ impl Config {
                 start_s,
                 duration_s,
             } => {
-                for p in [from, to] {
-                    finite("reference.from", p[0])?;
-                    finite("reference.to", p[1])?;
-                }
-                non_negative("reference.start_s", *start_s)?;
-                positive("reference.duration_s", *duration_s)?;
+                point("from", from)?;
+                point("to", to)?;
+                REFERENCE_START_S.check(*start_s)?;
+                REFERENCE_DURATION_S.check(*duration_s)?;
             }
             ReferenceSpec::ViaPoint {
                 from,
@@ -654,12 +880,11 @@ impl Config {
                 start_s,
                 duration_s,
             } => {
-                for p in [from, via, to] {
-                    finite("reference.via", p[0])?;
-                    finite("reference.via", p[1])?;
-                }
-                non_negative("reference.start_s", *start_s)?;
-                positive("reference.duration_s", *duration_s)?;
+                point("from", from)?;
+                point("via", via)?;
+                point("to", to)?;
+                REFERENCE_START_S.check(*start_s)?;
+                REFERENCE_DURATION_S.check(*duration_s)?;
             }
         }
         let (inner, outer) = self.arm.workspace();
@@ -702,33 +927,27 @@ impl Config {
     }
 }
 
-fn finite(key: &str, value: f64) -> Result<(), Invalid> {
-    if value.is_finite() {
-        Ok(())
-    } else {
-        Err(invalid(
-            key,
-            format!("must be a finite number (got {value})"),
-        ))
+/// The logger's buffer depth, bounded by the shared memory it makes the channels map.
+fn check_logger_buffer(depth: usize) -> Result<(), Invalid> {
+    use ranges::{LOGGER_SHM_LIMIT_BYTES, LOOP_LOGGER_BUFFER};
+    if depth == 0 {
+        return LOOP_LOGGER_BUFFER.check_integer(0);
     }
-}
-
-fn positive(key: &str, value: f64) -> Result<(), Invalid> {
-    finite(key, value)?;
-    if value > 0.0 {
-        Ok(())
-    } else {
-        Err(invalid(key, format!("must be positive (got {value})")))
+    let bytes = crate::ipc::channels_shm_bytes(depth);
+    if bytes <= LOGGER_SHM_LIMIT_BYTES {
+        return Ok(());
     }
-}
-
-fn non_negative(key: &str, value: f64) -> Result<(), Invalid> {
-    finite(key, value)?;
-    if value >= 0.0 {
-        Ok(())
-    } else {
-        Err(invalid(key, format!("must not be negative (got {value})")))
-    }
+    Err(invalid(
+        LOOP_LOGGER_BUFFER.key,
+        format!(
+            "must be in {}: {depth} samples would make the state, command and cycle channels map \
+             about {} ({bytes} bytes) of shared memory, more than the {} ({LOGGER_SHM_LIMIT_BYTES} \
+             bytes) allowed",
+            LOOP_LOGGER_BUFFER.describe(),
+            human_bytes(bytes),
+            human_bytes(LOGGER_SHM_LIMIT_BYTES)
+        ),
+    ))
 }
 
 #[cfg(test)]
@@ -824,5 +1043,189 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(error.contains("workspace"), "{error}");
+    }
+
+    fn rejection(text: &str, overrides: &[&str]) -> (String, String) {
+        let overrides: Vec<String> = overrides.iter().map(|s| s.to_string()).collect();
+        match Config::from_text("t.toml", text, &overrides) {
+            Err(ConfigError::Invalid { key, reason, .. }) => (key, reason),
+            other => panic!("{overrides:?} not rejected by validation: {other:?}"),
+        }
+    }
+
+    #[test]
+    fn a_scenario_is_a_plain_word() {
+        for bad in [
+            "\"../../escaped\"",
+            "\"/tmp/abs\"",
+            "\"\"",
+            "\"a b\"",
+            "\"x.y\"",
+            "\"caf\u{e9}\"",
+        ] {
+            let (key, _) = rejection("", &[&format!("run.scenario={bad}")]);
+            assert_eq!(key, "run.scenario", "{bad}");
+        }
+        let long = "a".repeat(300);
+        let (_, reason) = rejection("", &[&format!("run.scenario=\"{long}\"")]);
+        assert!(reason.contains("300 characters"), "{reason}");
+        let hostile = format!("{}/..", "b".repeat(300));
+        let (_, reason) = rejection("", &[&format!("run.scenario=\"{hostile}\"")]);
+        assert!(reason.chars().count() < 250, "{reason}");
+        for good in ["case2_circle", "A-1", &"z".repeat(64)] {
+            Config::from_text("t.toml", "", &[format!("run.scenario=\"{good}\"")]).unwrap();
+        }
+    }
+
+    #[test]
+    fn the_sample_and_step_counts_are_bounded() {
+        let (key, reason) = rejection("", &["run.duration_s=1e6", "run.ts_s=1e-6"]);
+        assert_eq!(key, "run.duration_s");
+        assert!(reason.contains("1e12 samples"), "{reason}");
+        let (key, reason) = rejection("", &["run.duration_s=1e5", "run.substeps=1000"]);
+        assert_eq!(key, "run.substeps");
+        assert!(reason.contains("1e11 RK4 steps"), "{reason}");
+        // The longest run at 1 kHz with the default substeps is allowed.
+        let longest = Config::from_text("t.toml", "", &["run.duration_s=999999".into()]).unwrap();
+        assert_eq!(longest.cycles(), 999_999_001);
+    }
+
+    #[test]
+    fn paced_loops_keep_spin_and_watchdog_consistent_with_the_period() {
+        let (key, _) = rejection("", &["run.ts_s=1e-4", "loop.spin_us=100"]);
+        assert_eq!(key, "loop.spin_us");
+        let (key, reason) = rejection("", &["run.ts_s=0.5", "loop.watchdog_ms=500"]);
+        assert_eq!(key, "loop.watchdog_ms");
+        assert!(reason.contains("500 ms ≤ 500 ms"), "{reason}");
+        // Free-running, neither applies.
+        Config::from_text(
+            "t.toml",
+            "",
+            &[
+                "loop.paced=false".into(),
+                "run.ts_s=0.5".into(),
+                "loop.watchdog_ms=500".into(),
+            ],
+        )
+        .unwrap();
+    }
+
+    #[test]
+    fn every_rt_table_goes_through_rt_settings_validate() {
+        for process in ["plant", "controller", "logger"] {
+            let (key, reason) = rejection("", &[&format!("rt.{process}.timer_slack_ns=0")]);
+            assert_eq!(key, format!("rt.{process}.timer_slack_ns"));
+            assert!(reason.contains("reset the slack"), "{reason}");
+            let (key, _) = rejection("", &[&format!("rt.{process}.fifo_priority=100")]);
+            assert_eq!(key, format!("rt.{process}.fifo_priority"));
+        }
+        let text = "[rt.controller]\ncpu = 0\ntimer_slack_ns = 0\n";
+        let error = Config::from_text("rt.toml", text, &[])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            error.starts_with("rt.toml:3: rt.controller.timer_slack_ns:"),
+            "{error}"
+        );
+    }
+
+    #[test]
+    fn the_logger_buffer_is_bounded_by_its_shared_memory() {
+        let (key, reason) = rejection("", &["loop.logger_buffer=1000000000000"]);
+        assert_eq!(key, "loop.logger_buffer");
+        assert!(
+            reason.contains("PiB") && reason.contains("1.0 GiB"),
+            "{reason}"
+        );
+        let (_, reason) = rejection("", &["loop.logger_buffer=0"]);
+        assert!(reason.contains("(got 0)"), "{reason}");
+    }
+
+    #[test]
+    fn array_entries_point_at_the_line_of_their_array() {
+        let text = "[rbf]\nwidths = [1.0, 0.0, 6.0, 6.0]\n";
+        let error = Config::from_text("w.toml", text, &[])
+            .unwrap_err()
+            .to_string();
+        assert!(error.starts_with("w.toml:2: rbf.widths[1]:"), "{error}");
+        let error = Config::from_text("w.toml", "", &["rbf.widths=[1.0, 0.0, 6.0, 6.0]".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(error.starts_with("--set: rbf.widths[1]:"), "{error}");
+    }
+
+    #[test]
+    fn parse_errors_quote_a_bounded_excerpt_of_the_line() {
+        let long_line = format!("[arm]\nl1 = [{}x]\n", "1.0, ".repeat(100_000));
+        let error = Config::from_text("long.toml", &long_line, &[]).unwrap_err();
+        let message = error.to_string();
+        assert!(message.len() < 600, "{} bytes: {message}", message.len());
+        assert!(message.contains("long.toml, line 2"), "{message}");
+        let ConfigError::Parse { excerpt, .. } = &error else {
+            panic!("{error:?}")
+        };
+        let excerpt = excerpt.as_deref().unwrap();
+        assert!(excerpt.starts_with('…'), "{excerpt}");
+        assert!(excerpt.chars().count() <= ranges::MAX_EXCERPT_CHARS + 2);
+
+        let error = Config::from_text("s.toml", "[run]\nscenario = 5\n", &[])
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            error,
+            "s.toml, line 2, column 12: invalid type: integer `5`, expected a string (at `scenario = 5`)"
+        );
+        // A huge value quoted inside the message itself is cut too.
+        let huge = format!("[run]\nsubsteps = \"{}\"\n", "t".repeat(100_000));
+        let message = Config::from_text("h.toml", &huge, &[])
+            .unwrap_err()
+            .to_string();
+        assert!(message.len() < 600, "{} bytes", message.len());
+        let set = format!("run.substeps=\"{}\"", "u".repeat(100_000));
+        let message = Config::from_text("h.toml", "", &[set])
+            .unwrap_err()
+            .to_string();
+        assert!(message.len() < 600, "{} bytes", message.len());
+    }
+
+    #[test]
+    fn oversized_unreadable_and_binary_inputs_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let big = dir.path().join("big.toml");
+        std::fs::write(&big, vec![b'#'; ranges::MAX_CONFIG_BYTES as usize + 1]).unwrap();
+        let error = Config::load(Some(&big), &[]).unwrap_err();
+        assert!(matches!(error, ConfigError::TooLarge { .. }), "{error}");
+        assert!(error.to_string().contains("larger than 1 MiB"), "{error}");
+        let exactly = dir.path().join("exactly.toml");
+        std::fs::write(&exactly, vec![b'#'; ranges::MAX_CONFIG_BYTES as usize]).unwrap();
+        Config::load(Some(&exactly), &[]).unwrap();
+
+        // A device that never ends stops at the limit.
+        let error = Config::load(Some(Path::new("/dev/zero")), &[]).unwrap_err();
+        assert!(matches!(error, ConfigError::TooLarge { .. }), "{error}");
+
+        let error = Config::load(Some(dir.path()), &[]).unwrap_err();
+        assert!(matches!(error, ConfigError::IsDirectory { .. }), "{error}");
+
+        let binary = dir.path().join("binary.toml");
+        std::fs::write(&binary, b"[run]\nscenario = \"\xff\"\n").unwrap();
+        let error = Config::load(Some(&binary), &[]).unwrap_err();
+        assert_eq!(
+            error.to_string(),
+            format!(
+                "{} is not UTF-8 text (invalid byte at offset 18)",
+                binary.display()
+            )
+        );
+
+        let missing = Config::load(Some(Path::new("/nonexistent/x.toml")), &[]).unwrap_err();
+        assert_eq!(
+            missing.to_string(),
+            "cannot read config file /nonexistent/x.toml"
+        );
+        assert!(std::error::Error::source(&missing).is_some());
+
+        let error = Config::from_text("log metadata", &"#".repeat(2 << 20), &[]).unwrap_err();
+        assert!(matches!(error, ConfigError::TooLarge { .. }), "{error}");
     }
 }

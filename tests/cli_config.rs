@@ -22,6 +22,9 @@ fn write_config(name: &str, text: &str) -> PathBuf {
 fn assert_rejected(output: &Output, expected: &[&str]) {
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert_eq!(output.status.code(), Some(2), "stderr: {stderr}");
+    if stderr.starts_with("anpid: error:") {
+        assert_eq!(stderr.lines().count(), 1, "one sentence: {stderr}");
+    }
     for needle in expected {
         assert!(stderr.contains(needle), "`{needle}` missing from: {stderr}");
     }
@@ -70,7 +73,7 @@ fn impossible_zero_or_negative_values_are_rejected() {
     }
     let path = write_config("negative.toml", "[run]\nts_s = -0.001\n");
     let output = anpid(&["sim", "--config", path.to_str().unwrap()]);
-    assert_rejected(&output, &["negative.toml:2", "run.ts_s", "positive"]);
+    assert_rejected(&output, &["negative.toml:2", "run.ts_s", "[1e-6, 1] s"]);
 }
 
 #[test]
@@ -180,4 +183,233 @@ fn table1_json_has_the_documented_shape() {
         }
     }
     assert_eq!(json["ranking"]["holds"], true);
+}
+
+/// Values that were accepted and then failed, hung or misbehaved (issue 8): each is rejected by
+/// `sim` and by `run` before anything runs, naming the key; `run` creates no run directory.
+#[test]
+fn absurd_values_are_rejected_before_anything_runs() {
+    let long_scenario = format!("run.scenario=\"{}\"", "s".repeat(300));
+    let cases: Vec<(String, &str, &str)> = vec![
+        (
+            "rt.plant.timer_slack_ns=0".into(),
+            "rt.plant.timer_slack_ns",
+            "slack",
+        ),
+        (
+            "rt.controller.timer_slack_ns=0".into(),
+            "rt.controller.timer_slack_ns",
+            "slack",
+        ),
+        (
+            "rt.logger.timer_slack_ns=0".into(),
+            "rt.logger.timer_slack_ns",
+            "slack",
+        ),
+        (
+            "rt.logger.fifo_priority=100".into(),
+            "rt.logger.fifo_priority",
+            "1..=99",
+        ),
+        ("rt.plant.cpu=5000".into(), "rt.plant.cpu", "[0, 1023]"),
+        (
+            "rt.plant.prefault_heap_kib=1000000000".into(),
+            "rt.plant.prefault_heap_kib",
+            "KiB",
+        ),
+        (
+            "loop.logger_buffer=1000000000000".into(),
+            "loop.logger_buffer",
+            "shared memory",
+        ),
+        (
+            "run.scenario=\"../../escaped\"".into(),
+            "run.scenario",
+            "run directory",
+        ),
+        (
+            "run.scenario=\"/tmp/absolute\"".into(),
+            "run.scenario",
+            "run directory",
+        ),
+        (long_scenario, "run.scenario", "300 characters"),
+        (
+            "loop.watchdog_ms=18446744073709".into(),
+            "loop.watchdog_ms",
+            "[1, 3600000] ms",
+        ),
+        (
+            "loop.connect_timeout_ms=18446744073709".into(),
+            "loop.connect_timeout_ms",
+            "ms",
+        ),
+        (
+            "loop.spin_us=18446744073709551".into(),
+            "loop.spin_us",
+            "µs",
+        ),
+        (
+            "log.flush_interval_ms=18446744073709".into(),
+            "log.flush_interval_ms",
+            "ms",
+        ),
+        (
+            "run.substeps=1000000000".into(),
+            "run.substeps",
+            "[1, 1000]",
+        ),
+        ("run.ts_s=1e-9".into(), "run.ts_s", "[1e-6, 1] s"),
+        ("noise.sigma=1e308".into(), "noise.sigma", "[0, 10000] N m"),
+        (
+            "run.duration_s=1e300".into(),
+            "run.duration_s",
+            "(0, 1e6] s",
+        ),
+        ("arm.g=-1e300".into(), "arm.g", "m/s²"),
+        ("controller.k2=1e200".into(), "controller.k2", "[0, 10000]"),
+        (
+            "rbf.widths=[1.0, 1e-300, 6.0, 6.0]".into(),
+            "rbf.widths[1]",
+            "[1e-6, 1000]",
+        ),
+        (
+            "reference.frequency_hz=1e12".into(),
+            "reference.frequency_hz",
+            "Hz",
+        ),
+        (
+            "metrics.window_end_s=1e100".into(),
+            "metrics.window_end_s",
+            "s",
+        ),
+        ("log.scene_rate_hz=1e9".into(), "log.scene_rate_hz", "Hz"),
+        (
+            "log.summary_interval_s=1e-9".into(),
+            "log.summary_interval_s",
+            "s",
+        ),
+        (
+            "loop.deadline_fraction=2".into(),
+            "loop.deadline_fraction",
+            "(0, 1]",
+        ),
+    ];
+    let out = std::env::temp_dir().join(format!("anpid-cli-config-runs-{}", std::process::id()));
+    for (assignment, key, detail) in &cases {
+        let output = anpid(&["sim", "--set", assignment]);
+        assert_rejected(&output, &["--set", key, detail]);
+        let output = anpid(&["run", "--out", out.to_str().unwrap(), "--set", assignment]);
+        assert_rejected(&output, &[key]);
+        assert!(
+            !out.exists(),
+            "`run --set {assignment}` created {}",
+            out.display()
+        );
+    }
+    let path = write_config("substeps.toml", "[run]\nsubsteps = 4000000000\n");
+    let output = anpid(&["sim", "--config", path.to_str().unwrap()]);
+    assert_rejected(&output, &["substeps.toml:2", "run.substeps"]);
+    for rate in ["0.5", "2000000"] {
+        let output = anpid(&["run", "--rate", rate, "--out", out.to_str().unwrap()]);
+        assert_rejected(&output, &["--rate", "1 to 1000000 Hz"]);
+    }
+    assert!(!out.exists());
+}
+
+#[test]
+fn zero_consecutive_misses_stays_valid() {
+    let output = anpid(&[
+        "sim",
+        "--set",
+        "loop.max_consecutive_misses=0",
+        "--set",
+        "run.duration_s=0.01",
+        "--json",
+    ]);
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+}
+
+#[test]
+fn huge_endless_and_odd_config_files_are_refused_with_a_short_message() {
+    let output = anpid(&["sim", "--config", "/dev/zero"]);
+    assert_rejected(&output, &["/dev/zero", "larger than 1 MiB"]);
+
+    // One 100 MB line: refused after reading 1 MiB, without quoting it.
+    let dir = tempfile::tempdir().unwrap();
+    let huge = dir.path().join("huge.toml");
+    std::fs::write(&huge, "x".repeat(100 << 20)).unwrap();
+    let output = anpid(&["sim", "--config", huge.to_str().unwrap()]);
+    assert_rejected(&output, &["huge.toml", "larger than 1 MiB"]);
+    assert!(output.stderr.len() < 300, "{} bytes", output.stderr.len());
+
+    // Just under the limit, one broken line: the error quotes a bounded excerpt of it.
+    let long = dir.path().join("long.toml");
+    let line = format!("[arm]\nl1 = [{}oops]\n", "0.25, ".repeat(150_000));
+    std::fs::write(&long, line).unwrap();
+    let output = anpid(&["sim", "--config", long.to_str().unwrap()]);
+    assert_rejected(&output, &["long.toml, line 2, column", "oops"]);
+    assert!(output.stderr.len() < 500, "{} bytes", output.stderr.len());
+
+    let output = anpid(&["sim", "--config", dir.path().to_str().unwrap()]);
+    assert_rejected(&output, &["is a directory"]);
+    let binary = dir.path().join("binary.toml");
+    std::fs::write(&binary, b"\x89PNG\r\n\x1a\n\x00\x00").unwrap();
+    let output = anpid(&["sim", "--config", binary.to_str().unwrap()]);
+    assert_rejected(&output, &["binary.toml", "not UTF-8"]);
+    let output = anpid(&["sim", "--config", "/nonexistent/anpid.toml"]);
+    assert_rejected(
+        &output,
+        &["cannot read config file /nonexistent/anpid.toml: "],
+    );
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert_eq!(stderr.matches("os error 2").count(), 1, "{stderr}");
+}
+
+/// A log's embedded configuration is validated like any other: an absurd one (4e9 RK4
+/// substeps, which made `replay --resim` hang) is rejected with exit code 2.
+#[test]
+fn a_log_with_an_absurd_embedded_config_is_rejected() {
+    use anpid::config::Config;
+    use anpid::latency::LatencyHistograms;
+    use anpid::log::{McapLogWriter, RunMetadata, RunSummary};
+
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("absurd.mcap");
+    let mut config = Config::load(None, &[]).unwrap();
+    config.run.substeps = 4_000_000_000;
+    let writer = McapLogWriter::create(&path, &RunMetadata::new(&config)).unwrap();
+    writer
+        .finish(&RunSummary::default(), &LatencyHistograms::new())
+        .unwrap();
+    let log = path.to_str().unwrap();
+    for args in [
+        vec!["replay", log, "--resim"],
+        vec!["replay", log],
+        vec!["report", log],
+    ] {
+        let output = anpid(&args);
+        assert_rejected(&output, &["absurd.mcap", "run.substeps", "[1, 1000]"]);
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert_eq!(
+            stderr.matches("[1, 1000]").count(),
+            1,
+            "said once: {stderr}"
+        );
+    }
+}
+
+#[test]
+fn a_log_that_does_not_exist_or_is_a_directory_is_bad_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("missing.mcap");
+    for command in ["replay", "report"] {
+        let output = anpid(&[command, missing.to_str().unwrap()]);
+        assert_rejected(&output, &["missing.mcap", "does not exist"]);
+        let output = anpid(&[command, dir.path().to_str().unwrap()]);
+        assert_rejected(&output, &["is a directory"]);
+    }
 }

@@ -229,6 +229,6 @@ fn garbage_empty_and_missing_files_give_a_clear_error() {
         assert_eq!(out.status.code(), Some(2), "{}", text(&out.stderr));
     }
     let missing = anpid(&["replay", dir.path().join("nope.mcap").to_str().unwrap()]);
-    assert_eq!(missing.status.code(), Some(1));
+    assert_eq!(missing.status.code(), Some(2));
     assert!(text(&missing.stderr).contains("nope.mcap"));
 }

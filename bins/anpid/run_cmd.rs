@@ -51,9 +51,13 @@ pub enum ModeArg {
 fn loop_overrides(args: &RunArgs) -> Result<Vec<String>, BadInput> {
     let mut overrides = Vec::new();
     if let Some(rate) = args.rate {
-        if !rate.is_finite() || !(0.0..=1e6).contains(&rate) {
+        // The period 1/rate must be a valid run.ts_s.
+        let ts = anpid::config::ranges::RUN_TS_S;
+        if rate != 0.0 && !ts.contains(1.0 / rate) {
             return Err(BadInput(format!(
-                "--rate {rate}: must be a number of Hz in 0..=1000000 (0 = free-running)"
+                "--rate {rate}: must be 0 (free-running) or a rate whose period is in {}, \
+                 i.e. 1 to 1000000 Hz",
+                ts.describe()
             )));
         }
         if rate == 0.0 {

@@ -209,6 +209,50 @@ impl Qos {
 /// that falls behind processes every state in order instead of skipping one.
 pub const PEER_BUFFER: usize = 64;
 
+/// Subscribers per pub-sub channel: the peer process, the logger and one spare.
+pub const MAX_SUBSCRIBERS: usize = 3;
+/// Samples a subscriber may hold at once.
+pub const SUBSCRIBER_MAX_BORROWED: usize = 4;
+/// Samples a publisher may loan at once.
+pub const PUBLISHER_MAX_LOANED: usize = 2;
+
+/// A conservative estimate of the shared memory (bytes) that the state, command and cycle
+/// channels map when the logger's buffer is `logger_buffer` samples deep.
+///
+/// iceoryx2 0.10 preallocates each publisher's data segment for
+/// `max_subscribers × (subscriber_max_buffer_size + max_borrowed) + history + max_loaned`
+/// samples of `header + payload` (`required_amount_of_samples_per_data_segment`), and each
+/// subscriber's connection holds queues of sample offsets as deep as the buffer. Measured on
+/// the project VM (iceoryx2 0.10.0, buffer 100 000): 2 067 bytes per buffer slot in all; this
+/// estimate counts 2 328 (16-byte rounding, 16 bytes of bookkeeping per sample, and 24 bytes per
+/// slot for every possible connection).
+pub const fn channels_shm_bytes(logger_buffer: usize) -> u64 {
+    let depth = if logger_buffer > PEER_BUFFER {
+        logger_buffer
+    } else {
+        PEER_BUFFER
+    };
+    let samples = (MAX_SUBSCRIBERS as u64)
+        .saturating_mul((depth as u64).saturating_add(SUBSCRIBER_MAX_BORROWED as u64))
+        .saturating_add(PUBLISHER_MAX_LOANED as u64);
+    let chunks = sample_bytes(size_of::<StateMsg>())
+        + sample_bytes(size_of::<CommandMsg>())
+        + sample_bytes(size_of::<CycleMsg>());
+    // State, command and cycle: each may have MAX_SUBSCRIBERS connections as deep as the buffer.
+    let connection_slot_bytes = 3 * MAX_SUBSCRIBERS as u64 * 24;
+    samples.saturating_mul(chunks).saturating_add(
+        (depth as u64)
+            .saturating_add(SUBSCRIBER_MAX_BORROWED as u64)
+            .saturating_mul(connection_slot_bytes),
+    )
+}
+
+/// Bytes one sample of a `payload`-byte message takes in a data segment, rounded up.
+const fn sample_bytes(payload: usize) -> u64 {
+    let header = size_of::<iceoryx2::service::header::publish_subscribe::Header>();
+    ((header + payload).div_ceil(16) * 16 + 16) as u64
+}
+
 /// The three pub-sub services plus their wake-up events.
 pub struct Services {
     pub state: PortFactory<Ipc, StateMsg, ()>,
@@ -237,7 +281,7 @@ macro_rules! pubsub_builder {
             .max_nodes(8)
             .history_size(0)
             .subscriber_max_buffer_size($qos.max_buffer.max(PEER_BUFFER))
-            .subscriber_max_borrowed_samples(4)
+            .subscriber_max_borrowed_samples(SUBSCRIBER_MAX_BORROWED)
             .enable_safe_overflow(!$qos.lossless)
     };
 }
@@ -251,13 +295,13 @@ impl Services {
                 reason: format!("{e:?}"),
             }
         };
-        let state = pubsub_builder!(node, names.state(), StateMsg, qos, 3)
+        let state = pubsub_builder!(node, names.state(), StateMsg, qos, MAX_SUBSCRIBERS)
             .create()
             .map_err(|e| fail(names.state())(&e))?;
-        let command = pubsub_builder!(node, names.command(), CommandMsg, qos, 3)
+        let command = pubsub_builder!(node, names.command(), CommandMsg, qos, MAX_SUBSCRIBERS)
             .create()
             .map_err(|e| fail(names.command())(&e))?;
-        let cycle = pubsub_builder!(node, names.cycle(), CycleMsg, qos, 3)
+        let cycle = pubsub_builder!(node, names.cycle(), CycleMsg, qos, MAX_SUBSCRIBERS)
             .create()
             .map_err(|e| fail(names.cycle())(&e))?;
         let progress = node
@@ -386,7 +430,7 @@ pub fn publisher<T: std::fmt::Debug + ZeroCopySend>(
     };
     factory
         .publisher_builder()
-        .max_loaned_samples(2)
+        .max_loaned_samples(PUBLISHER_MAX_LOANED)
         .backpressure_strategy(strategy)
         .create()
         .map_err(|e| port_error(&factory.name().to_string(), "publisher")(&e))

@@ -327,7 +327,9 @@ fn run_loop(
                     counters.misses += 1;
                     counters.streak += 1;
                     counters.longest_streak = counters.longest_streak.max(counters.streak);
-                    if counters.streak >= u64::from(config.loop_.max_consecutive_misses) {
+                    // 0 = never declare the controller lost.
+                    let limit = u64::from(config.loop_.max_consecutive_misses);
+                    if limit > 0 && counters.streak >= limit {
                         return Err(PlantError::ControllerLost {
                             cycle: k,
                             misses: counters.streak,
