@@ -216,7 +216,7 @@ fn an_altered_verdict_is_caught_at_its_cycle() {
     );
     let report = analyse(&read_log(&path).unwrap()).unwrap();
     assert_eq!(report.verdicts.disagreements, 1);
-    let first = report.verdicts.first_disagreement.unwrap();
+    let first = report.verdicts.first_disagreement.clone().unwrap();
     assert_eq!(first.cycle, 321);
     assert_eq!(first.field, "verdict");
     assert_eq!(
