@@ -238,16 +238,12 @@ fn a_controller_that_dies_ends_a_lockstep_run_with_an_error() {
     assert!(summary["cycles_completed"].as_u64().unwrap() > 0);
     // Whatever the SIGKILLed controller left in shared memory can be removed.
     let names = anpid::ipc::RunNames::new(&run_id).unwrap();
+    let prefix = names.prefix().unwrap();
     anpid::ipc::remove_run_leftovers(&names).unwrap();
     let left: Vec<_> = std::fs::read_dir("/dev/shm")
         .unwrap()
         .filter_map(Result::ok)
-        .filter(|entry| {
-            entry
-                .file_name()
-                .to_string_lossy()
-                .starts_with(&names.prefix())
-        })
+        .filter(|entry| entry.file_name().to_string_lossy().starts_with(&prefix))
         .collect();
     assert!(left.is_empty(), "{left:?}");
 }

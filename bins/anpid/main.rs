@@ -2,6 +2,7 @@
 //! none of them holds control logic.
 
 mod baseline_cmd;
+mod clean_cmd;
 mod log_input;
 mod plot;
 mod recover_cmd;
@@ -44,6 +45,8 @@ enum Command {
     Run(run_cmd::RunArgs),
     /// Measure the machine's floor: timer wake lateness and raw iceoryx2 ping-pong.
     Baseline(baseline_cmd::BaselineArgs),
+    /// Remove the shared memory of your runs whose processes are all dead.
+    Clean(clean_cmd::CleanArgs),
     /// The plant process (as `anpid-plant`); `anpid run` starts it this way.
     #[command(hide = true)]
     Plant(anpid::process::entry::PlantArgs),
@@ -72,6 +75,7 @@ fn main() -> ExitCode {
         Command::Recover(args) => recover_cmd::run(&args),
         Command::Run(args) => run_cmd::run(&args),
         Command::Baseline(args) => baseline_cmd::run(&args),
+        Command::Clean(args) => clean_cmd::run(&args),
         Command::Plant(args) => anpid::process::entry::plant(&args),
         Command::Controller(args) => anpid::process::entry::controller(&args),
         Command::Logger(args) => anpid::process::entry::logger(&args),

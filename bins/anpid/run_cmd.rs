@@ -183,6 +183,14 @@ impl Progress {
 
 pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     let config = args.config.load(&loop_overrides(args)?)?;
+    // Runs whose processes all died (kill -9, a crash) leave shared memory nothing else removes.
+    let cleaned = ipc::remove_dead_runs().context("cannot clean up after dead runs")?;
+    if !args.json && !cleaned.removed.is_empty() {
+        println!(
+            "removed the leftovers of {} dead runs",
+            cleaned.removed.len()
+        );
+    }
     let names = RunNames::unique();
     let dir = args.out.join(format!(
         "{}-{}-{}",

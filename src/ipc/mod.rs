@@ -1,35 +1,50 @@
-//! iceoryx2 wiring: the messages, the per-run service names, the QoS (fixed here, created by the
-//! plant, opened by everyone else), and the wait strategies.
+//! iceoryx2 wiring: the messages, the per-run service names and domains, the QoS (fixed here,
+//! created by the plant, opened by everyone else), the wait strategies, and the removal of what
+//! dead runs leave behind.
+//!
+//! Who can reach a run's shared memory, and what remains open, is documented in [`domain`].
 
+pub mod domain;
+mod leftovers;
 pub mod messages;
 
+use std::path::PathBuf;
 use std::time::Duration;
 
-use iceoryx2::node::Node;
+use iceoryx2::node::{Node, NodeCreationFailure, NodeListFailure};
 use iceoryx2::port::backpressure_strategy::BackpressureStrategy;
-use iceoryx2::port::listener::Listener;
-use iceoryx2::port::notifier::Notifier;
-use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::listener::{Listener, ListenerCreateError};
+use iceoryx2::port::notifier::{Notifier, NotifierCreateError};
+use iceoryx2::port::publisher::{Publisher, PublisherCreateError};
+use iceoryx2::port::subscriber::{Subscriber, SubscriberCreateError};
 use iceoryx2::prelude::*;
+use iceoryx2::service::builder::event::{EventCreateError, EventOpenError};
+use iceoryx2::service::builder::publish_subscribe::{
+    PublishSubscribeCreateError, PublishSubscribeOpenError,
+};
 use iceoryx2::service::port_factory::PortFactory as _;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
+use iceoryx2::service::service_name::ServiceNameError;
 
 use crate::config::WaitStrategy;
+use domain::{Domain, NodeCounterError, RuntimeDirError};
+pub use leftovers::{
+    CleanReport, RemovedRun, RunCleanupFailure, remove_dead_runs, remove_run_leftovers,
+};
 use messages::{CommandMsg, CycleMsg, ProgressMsg, StateMsg};
 
 /// The iceoryx2 service flavour: single-threaded inter-process ports.
 pub type Ipc = ipc::Service;
 
 /// Everything that names one run's shared-memory objects. Two runs with different ids never
-/// meet: the id is both the iceoryx2 file prefix (the isolation domain) and part of every
+/// meet: the id names the run's private iceoryx2 domain (see [`domain`]) and is part of every
 /// service name.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct RunNames {
     pub run_id: String,
 }
 
-/// A run id that is not usable as a file-name prefix.
+/// A run id that is not usable as a file name.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error(
     "run id `{0}` must be 1-40 characters of letters, digits, '-' and '_' (it names shared-memory files)"
@@ -52,13 +67,20 @@ impl RunNames {
         }
     }
 
-    /// A fresh id from the process id and the clock: unique per run and per test.
+    /// A fresh id: the process id and 48 random bits, unique per run and per test. (The run's
+    /// domain gets its own random salt besides, whatever the id.)
     pub fn unique() -> Self {
-        let nanos = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.as_nanos());
+        let mut random = [0u8; 6];
+        if getrandom::fill(&mut random).is_err() {
+            // Uniqueness is all the id needs; the clock gives it if the OS RNG does not.
+            let nanos = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_nanos());
+            random.copy_from_slice(&nanos.to_le_bytes()[..6]);
+        }
+        let random: String = random.iter().map(|b| format!("{b:02x}")).collect();
         Self {
-            run_id: format!("{}-{:x}", std::process::id(), nanos & 0xffff_ffff_ffff),
+            run_id: format!("{}-{random}", std::process::id()),
         }
     }
 
@@ -81,105 +103,206 @@ impl RunNames {
     pub fn progress(&self) -> String {
         self.service("progress")
     }
-}
 
-/// Why the iceoryx2 side could not be set up. One variant per step, each naming the object.
-#[derive(Debug, thiserror::Error)]
-pub enum IpcSetupError {
-    #[error("iceoryx2 configuration for run `{run_id}`: {reason}")]
-    Config { run_id: String, reason: String },
-    #[error("cannot create iceoryx2 node `{node}`: {reason}")]
-    Node { node: String, reason: String },
-    #[error("cannot create service `{service}`: {reason}")]
-    CreateService { service: String, reason: String },
-    #[error(
-        "cannot open service `{service}` within {timeout_ms} ms (is the plant of run `{run_id}` running?): {reason}"
-    )]
-    OpenService {
-        service: String,
-        run_id: String,
-        timeout_ms: u64,
-        reason: String,
-    },
-    #[error("cannot create a {port} port on `{service}`: {reason}")]
-    Port {
-        service: String,
-        port: &'static str,
-        reason: String,
-    },
-}
-
-impl RunNames {
-    /// The iceoryx2 file prefix of this run: its isolation domain.
-    pub fn prefix(&self) -> String {
-        format!("anpid_{}_", self.run_id.replace('-', "_"))
+    /// The iceoryx2 file prefix of this run (its isolation domain), drawn at random by the
+    /// first process that needs it and kept in the run file of this user's runtime directory.
+    pub fn prefix(&self) -> Result<String, IpcSetupError> {
+        Ok(domain::domain(&self.run_id)?.prefix)
     }
 
     /// The iceoryx2 configuration of this run's domain.
     pub fn iceoryx_config(&self) -> Result<iceoryx2::config::Config, IpcSetupError> {
-        let mut config = iceoryx2::config::Config::default();
-        let prefix = self.prefix();
-        config.global.prefix =
-            FileName::new(prefix.as_bytes()).map_err(|e| IpcSetupError::Config {
-                run_id: self.run_id.clone(),
-                reason: format!("prefix `{prefix}`: {e:?}"),
-            })?;
-        Ok(config)
+        config_for(&domain::domain(&self.run_id)?, &self.run_id)
     }
 }
 
-/// Creates this process's node in the run's isolation domain. Signal handling stays with the
-/// process (`crate::process::termination_requested`), not with iceoryx2.
+/// A publish-subscribe or event open failure.
+#[derive(Debug, thiserror::Error)]
+pub enum OpenError {
+    #[error(transparent)]
+    PublishSubscribe(PublishSubscribeOpenError),
+    #[error(transparent)]
+    Event(EventOpenError),
+}
+
+/// A port creation failure, by kind of port.
+#[derive(Debug, thiserror::Error)]
+pub enum PortError {
+    #[error(transparent)]
+    Publisher(PublisherCreateError),
+    #[error(transparent)]
+    Subscriber(SubscriberCreateError),
+    #[error(transparent)]
+    Notifier(NotifierCreateError),
+    #[error(transparent)]
+    Listener(ListenerCreateError),
+}
+
+/// Why the iceoryx2 side could not be set up or cleaned up. One variant per step, each naming
+/// the object; the iceoryx2 error is the source.
+#[derive(Debug, thiserror::Error)]
+pub enum IpcSetupError {
+    #[error("no usable per-user runtime directory for iceoryx2")]
+    RuntimeDir(#[from] RuntimeDirError),
+    #[error("iceoryx2 does not accept `{value}` as the {what} of run `{run_id}`")]
+    Name {
+        run_id: String,
+        what: &'static str,
+        value: String,
+        #[source]
+        source: SemanticStringError,
+    },
+    #[error("`{service}` is not a valid iceoryx2 service name")]
+    ServiceName {
+        service: String,
+        #[source]
+        source: ServiceNameError,
+    },
+    #[error("run `{run_id}` cannot use its node counter")]
+    NodeCounter {
+        run_id: String,
+        #[source]
+        source: NodeCounterError,
+    },
+    #[error("cannot create iceoryx2 node `{node}` of run `{run_id}` under {root}")]
+    Node {
+        node: String,
+        run_id: String,
+        root: PathBuf,
+        #[source]
+        source: NodeCreationFailure,
+    },
+    #[error("cannot create service `{service}`")]
+    CreateService {
+        service: String,
+        #[source]
+        source: PublishSubscribeCreateError,
+    },
+    #[error("cannot create event service `{service}`")]
+    CreateEvent {
+        service: String,
+        #[source]
+        source: EventCreateError,
+    },
+    #[error(
+        "the service `{service}` exists with another message type than this build's `{expected}` (a process of another anpid build?)"
+    )]
+    IncompatibleTypes {
+        service: String,
+        expected: &'static str,
+        #[source]
+        source: PublishSubscribeOpenError,
+    },
+    #[error("cannot open service `{service}` of run `{run_id}`")]
+    OpenService {
+        service: String,
+        run_id: String,
+        #[source]
+        source: OpenError,
+    },
+    #[error(
+        "service `{service}` did not appear within {timeout_ms} ms (is the plant of run `{run_id}` running, as this user, with the iceoryx2 root {root}?)"
+    )]
+    OpenTimeout {
+        service: String,
+        run_id: String,
+        timeout_ms: u64,
+        root: String,
+        #[source]
+        source: OpenError,
+    },
+    #[error("interrupted while waiting for service `{service}` of run `{run_id}`")]
+    Interrupted { service: String, run_id: String },
+    #[error("cannot create a {port} port on `{service}`")]
+    Port {
+        service: String,
+        port: &'static str,
+        #[source]
+        source: PortError,
+    },
+    #[error("cannot list the iceoryx2 nodes of run `{run_id}`")]
+    ListNodes {
+        run_id: String,
+        #[source]
+        source: NodeListFailure,
+    },
+    #[error("run `{run_id}` still has a live process: its shared memory stays")]
+    RunLive { run_id: String },
+    #[error("{count} files of run `{run_id}` could not be removed, e.g. {first}")]
+    Remaining {
+        run_id: String,
+        count: usize,
+        first: PathBuf,
+    },
+}
+
+impl IpcSetupError {
+    /// True when the service is not there (yet): the only failure worth waiting out.
+    fn service_missing(&self) -> bool {
+        matches!(
+            self,
+            Self::OpenService {
+                source: OpenError::PublishSubscribe(PublishSubscribeOpenError::DoesNotExist)
+                    | OpenError::Event(EventOpenError::DoesNotExist),
+                ..
+            }
+        )
+    }
+}
+
+/// The iceoryx2 configuration of a domain: its prefix and the per-user root.
+fn config_for(domain: &Domain, run_id: &str) -> Result<iceoryx2::config::Config, IpcSetupError> {
+    let name_error = |what: &'static str, value: String| {
+        let run_id = run_id.to_owned();
+        move |source| IpcSetupError::Name {
+            run_id,
+            what,
+            value,
+            source,
+        }
+    };
+    let mut config = iceoryx2::config::Config::default();
+    config.global.prefix = FileName::new(domain.prefix.as_bytes())
+        .map_err(name_error("iceoryx2 prefix", domain.prefix.clone()))?;
+    let root = format!("{}/", domain.iceoryx_root.display());
+    let root_path =
+        Path::new(root.as_bytes()).map_err(name_error("iceoryx2 root path", root.clone()))?;
+    config.global.set_root_path(&root_path);
+    Ok(config)
+}
+
+/// Creates this process's node in the run's domain, joining the run (see [`domain`]). Signal
+/// handling stays with the process (`crate::process::termination_requested`), not with
+/// iceoryx2.
 pub fn create_node(names: &RunNames, node_name: &str) -> Result<Node<Ipc>, IpcSetupError> {
     iceoryx2::prelude::set_log_level(LogLevel::Error);
-    let config = names.iceoryx_config()?;
-    let name = NodeName::new(node_name).map_err(|e| IpcSetupError::Node {
-        node: node_name.to_owned(),
-        reason: format!("{e:?}"),
+    let domain = domain::join(&names.run_id)?;
+    let config = config_for(&domain, &names.run_id)?;
+    let name = NodeName::new(node_name).map_err(|source| IpcSetupError::Name {
+        run_id: names.run_id.clone(),
+        what: "node name",
+        value: node_name.to_owned(),
+        source,
     })?;
-    NodeBuilder::new()
+    let counter_error = |source| IpcSetupError::NodeCounter {
+        run_id: names.run_id.clone(),
+        source,
+    };
+    // Refuse a counter someone else made before iceoryx2 opens it.
+    domain::secure_node_counter(&domain.prefix, false).map_err(counter_error)?;
+    let node = NodeBuilder::new()
         .name(&name)
         .config(&config)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Ipc>()
-        .map_err(|e| IpcSetupError::Node {
+        .map_err(|source| IpcSetupError::Node {
             node: node_name.to_owned(),
-            reason: format!("{e:?}"),
-        })
-}
-
-/// Removes what a finished run left in shared memory: the resources of nodes that died
-/// (SIGKILL leaves them), then the domain's node counter, which iceoryx2 keeps per prefix and
-/// which would otherwise accumulate one file per run. Call it only once every process of the
-/// run has been reaped. Returns the number of dead nodes cleaned up.
-pub fn remove_run_leftovers(names: &RunNames) -> Result<usize, IpcSetupError> {
-    let config = names.iceoryx_config()?;
-    let mut cleaned = 0;
-    let listed = Node::<Ipc>::list(&config, |state| {
-        if let NodeState::Dead(view) = state
-            && view.try_remove_stale_resources().is_ok()
-        {
-            cleaned += 1;
-        }
-        CallbackProgression::Continue
-    });
-    if let Err(e) = listed {
-        return Err(IpcSetupError::Config {
             run_id: names.run_id.clone(),
-            reason: format!("listing the run's nodes: {e:?}"),
-        });
-    }
-    let prefix = names.prefix();
-    if let Ok(entries) = std::fs::read_dir("/dev/shm") {
-        for entry in entries.flatten() {
-            let name = entry.file_name();
-            let name = name.to_string_lossy();
-            if name.starts_with(&prefix) && name.ends_with(".global_mgmt") {
-                let _ = std::fs::remove_file(entry.path());
-            }
-        }
-    }
-    Ok(cleaned)
+            root: domain.iceoryx_root.clone(),
+            source,
+        })?;
+    domain::secure_node_counter(&domain.prefix, true).map_err(counter_error)?;
+    Ok(node)
 }
 
 /// The QoS of the three channels, in one place.
@@ -221,9 +344,9 @@ pub struct Services {
 }
 
 fn service_name(name: &str) -> Result<ServiceName, IpcSetupError> {
-    ServiceName::new(name).map_err(|e| IpcSetupError::CreateService {
+    ServiceName::new(name).map_err(|source| IpcSetupError::ServiceName {
         service: name.to_owned(),
-        reason: format!("{e:?}"),
+        source,
     })
 }
 
@@ -242,24 +365,80 @@ macro_rules! pubsub_builder {
     };
 }
 
+fn create_failed(service: String) -> impl FnOnce(PublishSubscribeCreateError) -> IpcSetupError {
+    move |source| IpcSetupError::CreateService { service, source }
+}
+
+fn create_event(node: &Node<Ipc>, service: String) -> Result<EventFactory, IpcSetupError> {
+    node.service_builder(&service_name(&service)?)
+        .event()
+        .max_notifiers(2)
+        .max_listeners(3)
+        .create()
+        .map_err(|source| IpcSetupError::CreateEvent { service, source })
+}
+
+/// The event half of a channel.
+pub type EventFactory = iceoryx2::service::port_factory::event::PortFactory<Ipc>;
+
+/// The name iceoryx2 matches a payload type by.
+fn type_name_of<T: ZeroCopySend>() -> &'static str {
+    // SAFETY: `type_name` only returns the name the derive recorded; it has no preconditions.
+    unsafe { <T as ZeroCopySend>::type_name() }
+}
+
+fn open_pubsub<T: std::fmt::Debug + ZeroCopySend>(
+    node: &Node<Ipc>,
+    names: &RunNames,
+    service: String,
+) -> Result<PortFactory<Ipc, T, ()>, IpcSetupError> {
+    node.service_builder(&service_name(&service)?)
+        .publish_subscribe::<T>()
+        .open()
+        .map_err(|source| match source {
+            PublishSubscribeOpenError::IncompatibleTypes => IpcSetupError::IncompatibleTypes {
+                service,
+                expected: type_name_of::<T>(),
+                source,
+            },
+            _ => IpcSetupError::OpenService {
+                service,
+                run_id: names.run_id.clone(),
+                source: OpenError::PublishSubscribe(source),
+            },
+        })
+}
+
+fn open_event(
+    node: &Node<Ipc>,
+    names: &RunNames,
+    service: String,
+) -> Result<EventFactory, IpcSetupError> {
+    node.service_builder(&service_name(&service)?)
+        .event()
+        .open()
+        .map_err(|source| IpcSetupError::OpenService {
+            service,
+            run_id: names.run_id.clone(),
+            source: OpenError::Event(source),
+        })
+}
+
+/// How often `Services::open` looks again for services that are not there yet.
+const OPEN_RETRY: Duration = Duration::from_millis(5);
+
 impl Services {
     /// Creates every service with the full QoS. Only the plant calls this.
     pub fn create(node: &Node<Ipc>, names: &RunNames, qos: Qos) -> Result<Self, IpcSetupError> {
-        let fail = |service: String| {
-            move |e: &dyn std::fmt::Debug| IpcSetupError::CreateService {
-                service,
-                reason: format!("{e:?}"),
-            }
-        };
         let state = pubsub_builder!(node, names.state(), StateMsg, qos, 3)
             .create()
-            .map_err(|e| fail(names.state())(&e))?;
+            .map_err(create_failed(names.state()))?;
         let command = pubsub_builder!(node, names.command(), CommandMsg, qos, 3)
             .create()
-            .map_err(|e| fail(names.command())(&e))?;
+            .map_err(create_failed(names.command()))?;
         let cycle = pubsub_builder!(node, names.cycle(), CycleMsg, qos, 3)
             .create()
-            .map_err(|e| fail(names.cycle())(&e))?;
+            .map_err(create_failed(names.cycle()))?;
         let progress = node
             .service_builder(&service_name(&names.progress())?)
             .publish_subscribe::<ProgressMsg>()
@@ -269,21 +448,9 @@ impl Services {
             .subscriber_max_buffer_size(2)
             .enable_safe_overflow(true)
             .create()
-            .map_err(|e| fail(names.progress())(&e))?;
-        let state_event = node
-            .service_builder(&service_name(&names.state())?)
-            .event()
-            .max_notifiers(2)
-            .max_listeners(3)
-            .create()
-            .map_err(|e| fail(names.state())(&e))?;
-        let command_event = node
-            .service_builder(&service_name(&names.command())?)
-            .event()
-            .max_notifiers(2)
-            .max_listeners(3)
-            .create()
-            .map_err(|e| fail(names.command())(&e))?;
+            .map_err(create_failed(names.progress()))?;
+        let state_event = create_event(node, names.state())?;
+        let command_event = create_event(node, names.command())?;
         Ok(Self {
             state,
             command,
@@ -294,7 +461,10 @@ impl Services {
         })
     }
 
-    /// Opens the services the plant created, retrying until `timeout`.
+    /// Opens the services the plant created. Waits up to `timeout` for services that do not
+    /// exist yet (the plant is starting), and no longer once termination is requested
+    /// ([`IpcSetupError::Interrupted`]); any other failure (another message type, missing
+    /// permissions, a corrupted service) is returned at once.
     pub fn open(
         node: &Node<Ipc>,
         names: &RunNames,
@@ -302,76 +472,58 @@ impl Services {
     ) -> Result<Self, IpcSetupError> {
         let started = std::time::Instant::now();
         loop {
-            match Self::try_open(node, names) {
+            let error = match Self::try_open(node, names) {
                 Ok(services) => return Ok(services),
-                Err((service, reason)) => {
-                    if started.elapsed() >= timeout {
-                        return Err(IpcSetupError::OpenService {
-                            service,
-                            run_id: names.run_id.clone(),
-                            timeout_ms: timeout.as_millis() as u64,
-                            reason,
-                        });
-                    }
-                    std::thread::sleep(Duration::from_millis(5));
-                }
+                Err(error) if error.service_missing() => error,
+                Err(error) => return Err(error),
+            };
+            let IpcSetupError::OpenService {
+                service, source, ..
+            } = error
+            else {
+                return Err(error);
+            };
+            if crate::process::termination_requested() {
+                return Err(IpcSetupError::Interrupted {
+                    service,
+                    run_id: names.run_id.clone(),
+                });
             }
+            if started.elapsed() >= timeout {
+                return Err(IpcSetupError::OpenTimeout {
+                    service,
+                    run_id: names.run_id.clone(),
+                    timeout_ms: timeout.as_millis() as u64,
+                    root: node.config().global.root_path().to_string(),
+                    source,
+                });
+            }
+            std::thread::sleep(OPEN_RETRY);
         }
     }
 
-    fn try_open(node: &Node<Ipc>, names: &RunNames) -> Result<Self, (String, String)> {
-        let err = |service: String| move |e: &dyn std::fmt::Debug| (service, format!("{e:?}"));
-        let name = |n: String| ServiceName::new(&n).map_err(|e| (n.clone(), format!("{e:?}")));
-        let state = node
-            .service_builder(&name(names.state())?)
-            .publish_subscribe::<StateMsg>()
-            .open()
-            .map_err(|e| err(names.state())(&e))?;
-        let command = node
-            .service_builder(&name(names.command())?)
-            .publish_subscribe::<CommandMsg>()
-            .open()
-            .map_err(|e| err(names.command())(&e))?;
-        let cycle = node
-            .service_builder(&name(names.cycle())?)
-            .publish_subscribe::<CycleMsg>()
-            .open()
-            .map_err(|e| err(names.cycle())(&e))?;
-        let progress = node
-            .service_builder(&name(names.progress())?)
-            .publish_subscribe::<ProgressMsg>()
-            .open()
-            .map_err(|e| err(names.progress())(&e))?;
-        let state_event = node
-            .service_builder(&name(names.state())?)
-            .event()
-            .open()
-            .map_err(|e| err(names.state())(&e))?;
-        let command_event = node
-            .service_builder(&name(names.command())?)
-            .event()
-            .open()
-            .map_err(|e| err(names.command())(&e))?;
+    fn try_open(node: &Node<Ipc>, names: &RunNames) -> Result<Self, IpcSetupError> {
         Ok(Self {
-            state,
-            command,
-            cycle,
-            progress,
-            state_event,
-            command_event,
+            state: open_pubsub(node, names, names.state())?,
+            command: open_pubsub(node, names, names.command())?,
+            cycle: open_pubsub(node, names, names.cycle())?,
+            progress: open_pubsub(node, names, names.progress())?,
+            state_event: open_event(node, names, names.state())?,
+            command_event: open_event(node, names, names.command())?,
         })
     }
 }
 
-fn port_error(
+fn port_error<E>(
     service: &str,
     port: &'static str,
-) -> impl FnOnce(&dyn std::fmt::Debug) -> IpcSetupError {
+    kind: fn(E) -> PortError,
+) -> impl FnOnce(E) -> IpcSetupError {
     let service = service.to_owned();
     move |e| IpcSetupError::Port {
         service,
         port,
-        reason: format!("{e:?}"),
+        source: kind(e),
     }
 }
 
@@ -389,7 +541,11 @@ pub fn publisher<T: std::fmt::Debug + ZeroCopySend>(
         .max_loaned_samples(2)
         .backpressure_strategy(strategy)
         .create()
-        .map_err(|e| port_error(&factory.name().to_string(), "publisher")(&e))
+        .map_err(port_error(
+            &factory.name().to_string(),
+            "publisher",
+            PortError::Publisher,
+        ))
 }
 
 pub fn subscriber<T: std::fmt::Debug + ZeroCopySend>(
@@ -400,29 +556,37 @@ pub fn subscriber<T: std::fmt::Debug + ZeroCopySend>(
         .subscriber_builder()
         .buffer_size(buffer)
         .create()
-        .map_err(|e| port_error(&factory.name().to_string(), "subscriber")(&e))
+        .map_err(port_error(
+            &factory.name().to_string(),
+            "subscriber",
+            PortError::Subscriber,
+        ))
 }
 
-pub fn notifier(
-    factory: &iceoryx2::service::port_factory::event::PortFactory<Ipc>,
-) -> Result<Notifier<Ipc>, IpcSetupError> {
-    factory
-        .notifier_builder()
-        .create()
-        .map_err(|e| port_error(&factory.name().to_string(), "notifier")(&e))
+pub fn notifier(factory: &EventFactory) -> Result<Notifier<Ipc>, IpcSetupError> {
+    factory.notifier_builder().create().map_err(port_error(
+        &factory.name().to_string(),
+        "notifier",
+        PortError::Notifier,
+    ))
 }
 
-pub fn listener(
-    factory: &iceoryx2::service::port_factory::event::PortFactory<Ipc>,
-) -> Result<Listener<Ipc>, IpcSetupError> {
-    factory
-        .listener_builder()
-        .create()
-        .map_err(|e| port_error(&factory.name().to_string(), "listener")(&e))
+pub fn listener(factory: &EventFactory) -> Result<Listener<Ipc>, IpcSetupError> {
+    factory.listener_builder().create().map_err(port_error(
+        &factory.name().to_string(),
+        "listener",
+        PortError::Listener,
+    ))
 }
+
+/// Longest single event wait inside [`receive_until`]: a termination request is seen at least
+/// this often, whether or not the signal interrupts the wait.
+const EVENT_WAIT_SLICE: Duration = Duration::from_millis(10);
 
 /// Waits for the next sample on `subscriber` until `deadline_ns` (CLOCK_MONOTONIC), with the
-/// configured strategy. Returns the sample's value, or None at the deadline.
+/// configured strategy. Returns the sample's value, or None at the deadline — or earlier, once
+/// termination is requested (`crate::process::termination_requested`; callers tell the two
+/// apart with it).
 ///
 /// Real-time path: no allocation; syscalls are the clock, `sched_yield` and the event wait.
 pub fn receive_until<T: std::fmt::Debug + ZeroCopySend + Copy>(
@@ -436,7 +600,7 @@ pub fn receive_until<T: std::fmt::Debug + ZeroCopySend + Copy>(
             return Ok(Some(*sample));
         }
         let now = crate::rt::now_ns();
-        if now >= deadline_ns {
+        if now >= deadline_ns || crate::process::termination_requested() {
             return Ok(None);
         }
         match strategy {
@@ -446,7 +610,7 @@ pub fn receive_until<T: std::fmt::Debug + ZeroCopySend + Copy>(
                 unsafe { libc::sched_yield() };
             }
             WaitStrategy::Event => {
-                let remaining = Duration::from_nanos(deadline_ns - now);
+                let remaining = Duration::from_nanos(deadline_ns - now).min(EVENT_WAIT_SLICE);
                 // A failed wait is retried by the loop; the deadline still bounds it.
                 let _ = listener.timed_wait(|_| {}, remaining);
             }

@@ -176,6 +176,9 @@ fn run_loop(
             reason: format!("{e:?}"),
         })?;
         let Some(state) = received else {
+            if termination_requested() {
+                return Ok(());
+            }
             return Err(ControllerError::PlantSilent {
                 last_cycle,
                 waited_ms: wait / 1_000_000,

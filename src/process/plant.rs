@@ -323,6 +323,8 @@ fn run_loop(
                     counters.streak = 0;
                     plant.actuate(Some(command.tau))?
                 }
+                // The wait ended early for a termination request: stop before this cycle.
+                None if termination_requested() => break,
                 None if deadline_mode => {
                     counters.misses += 1;
                     counters.streak += 1;
