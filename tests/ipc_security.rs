@@ -226,6 +226,12 @@ fn another_user_can_neither_read_nor_inject_nor_block_and_runs_its_own() {
         .map(|e| e.path())
         .collect();
     assert!(segments.len() >= 10, "{segments:?}");
+    // One node counter: the private one anpid created, which iceoryx2 then opened.
+    let counters = segments
+        .iter()
+        .filter(|p| p.to_string_lossy().ends_with(".global_mgmt"))
+        .count();
+    assert_eq!(counters, 1, "{segments:?}");
     for segment in &segments {
         let mode = segment.metadata().unwrap().permissions().mode() & 0o777;
         assert_eq!(mode, 0o600, "{} is not private", segment.display());

@@ -9,7 +9,8 @@
 //! node counter `<prefix>node.<version>.global_mgmt` is created with mode 0666. So:
 //!
 //! - **A private directory per user.** [`user_dir`]: `$ANPID_RUNTIME_DIR`, else
-//!   `$XDG_RUNTIME_DIR/anpid`, else `<temp dir>/anpid-<uid>`. It is created 0700 and refused,
+//!   `$XDG_RUNTIME_DIR/anpid` (when that is a 0700 directory of this user's, as the XDG spec
+//!   requires), else `<temp dir>/anpid-<uid>`. It is created 0700 and refused,
 //!   with a sentence saying why, when it is a symbolic link, belongs to another user or lets group
 //!   or others in, or when its parent lets others replace it (writable by others without the
 //!   sticky bit). It holds the iceoryx2 root (`iceoryx2/`, 0700) and one file per run
@@ -26,11 +27,14 @@
 //!   Cleaning takes the exclusive lock without waiting: it gets it only when no process of the
 //!   run is alive, and it removes the run file under that lock, so a process that joins at the
 //!   same moment notices (the path no longer names the file it locked) and starts a new domain.
-//! - **The node counter is made private.** Right after each node is created, the run's
-//!   `global_mgmt` file is checked to be this user's and set to 0600 (iceoryx2 reopens it only by
-//!   its owner; measured: plant, controller and logger of the same user still create their
-//!   nodes). A `global_mgmt` file of the run's domain owned by someone else makes node creation
-//!   fail with a sentence naming the file and its owner.
+//! - **The node counter is private.** iceoryx2 would create the domain's
+//!   `<prefix>node.<version>.global_mgmt` with mode 0666; anpid creates it first, with
+//!   iceoryx2's own storage code and no global access (0200 while it is initialised, then
+//!   0600), and iceoryx2 opens the existing file (measured: plant, controller, logger and
+//!   launcher of the same user create their nodes; another user gets EACCES). After each node's
+//!   creation the file is checked again to be this user's and 0600. A `global_mgmt` file of the
+//!   run's domain owned by someone else makes node creation fail with a sentence naming the file
+//!   and its owner.
 //!
 //! # What remains
 //!
@@ -38,12 +42,11 @@
 //!   that user and publish or subscribe within the service limits. Isolation between one user's
 //!   runs is by name only; iceoryx2 0.10 has no access control (upstream issue #862).
 //! - **Watching `/dev/shm`:** it can be listed by everyone, so a live run's prefix is visible once
-//!   its first node exists. The segments themselves are 0600 (neither readable nor writable by
-//!   others). The node counter is 0666 for the few microseconds between iceoryx2's creation and
-//!   the `chmod`; a user who opens it in that window keeps a writable descriptor and can corrupt
-//!   it, which makes the run's *later* node creations fail (a denial of service, not a read or an
-//!   injection). The other names of a run contain time-based ids that nobody can create in
-//!   advance in practice.
+//!   its first file exists. Every file of the run is 0600 or stricter from its creation on
+//!   (neither readable nor writable by others). Another user can create *new* names with the
+//!   prefix; the run's own later names contain iceoryx2's time-based unique ids, which nobody
+//!   creates in advance in practice (a collision would fail that creation: a denial of service,
+//!   not a read or an injection).
 //! - **The per-user directory's name is predictable** when it falls back to the temp dir: another
 //!   user can create `/tmp/anpid-<uid>` first. anpid then refuses to run with a sentence naming
 //!   the owner (it never uses such a directory); the remedy is `XDG_RUNTIME_DIR` (systemd-logind
@@ -75,7 +78,7 @@ const SOCKET_NAME_RESERVE: usize = 45;
 /// Why the per-user directory or a run file cannot be used.
 #[derive(Debug, thiserror::Error)]
 pub enum RuntimeDirError {
-    #[error("{path} is not an absolute path (from {RUNTIME_DIR_ENV} or XDG_RUNTIME_DIR)")]
+    #[error("{path} is not an absolute path (from {RUNTIME_DIR_ENV} or TMPDIR)")]
     NotAbsolute { path: PathBuf },
     #[error("cannot create the directory {path}")]
     Create {
@@ -144,8 +147,8 @@ pub fn user_dir() -> Result<PathBuf, RuntimeDirError> {
     let uid = effective_uid();
     let dir = match std::env::var_os(RUNTIME_DIR_ENV) {
         Some(explicit) if !explicit.is_empty() => PathBuf::from(explicit),
-        _ => match std::env::var_os("XDG_RUNTIME_DIR") {
-            Some(xdg) if !xdg.is_empty() => PathBuf::from(xdg).join("anpid"),
+        _ => match std::env::var_os("XDG_RUNTIME_DIR").map(PathBuf::from) {
+            Some(xdg) if usable_xdg_runtime_dir(&xdg, uid) => xdg.join("anpid"),
             _ => std::env::temp_dir().join(format!("anpid-{uid}")),
         },
     };
@@ -166,6 +169,15 @@ pub fn user_dir() -> Result<PathBuf, RuntimeDirError> {
     }
     private_dir(&dir)?;
     Ok(dir)
+}
+
+/// `XDG_RUNTIME_DIR` as the XDG Base Directory spec requires it: an absolute directory of this
+/// user's that nobody else may enter. One inherited from another user (`sudo` keeping it) or
+/// naming a directory that is gone is ignored, like an unset one.
+fn usable_xdg_runtime_dir(dir: &Path, uid: u32) -> bool {
+    dir.is_absolute()
+        && std::fs::symlink_metadata(dir)
+            .is_ok_and(|meta| meta.is_dir() && meta.uid() == uid && meta.mode() & 0o077 == 0)
 }
 
 fn iceoryx_root_of(user_dir: &Path) -> PathBuf {
@@ -474,13 +486,23 @@ pub(crate) fn node_counter_files(prefix: &str) -> Vec<PathBuf> {
         .collect()
 }
 
-/// A node counter file that is not this user's.
+/// Why the run's node counter is not safe to use.
 #[derive(Debug, thiserror::Error)]
 pub enum NodeCounterError {
     #[error(
         "the run's node counter {path} belongs to uid {owner}, not to you (uid {you}): another user created it"
     )]
     Foreign { path: PathBuf, owner: u32, you: u32 },
+    #[error("cannot name the run's node counter")]
+    Name {
+        #[source]
+        source: iceoryx2::prelude::SemanticStringError,
+    },
+    #[error("cannot create the run's node counter")]
+    Create {
+        #[source]
+        source: iceoryx2_cal::dynamic_storage::DynamicStorageCreateError,
+    },
     #[error("cannot restrict the run's node counter {path} to its owner")]
     Restrict {
         path: PathBuf,
@@ -518,4 +540,77 @@ pub(crate) fn secure_node_counter(prefix: &str, restrict: bool) -> Result<(), No
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn private_tempdir() -> tempfile::TempDir {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::set_permissions(dir.path(), std::fs::Permissions::from_mode(0o700)).unwrap();
+        dir
+    }
+
+    #[test]
+    fn first_processes_racing_for_a_run_agree_on_one_salt() {
+        let dir = private_tempdir();
+        let path = dir.path().to_owned();
+        let racers: Vec<_> = (0..8)
+            .map(|_| {
+                let path = path.clone();
+                std::thread::spawn(move || open_or_create_run_file(&path, "race").unwrap().0)
+            })
+            .collect();
+        let domains: Vec<Domain> = racers.into_iter().map(|r| r.join().unwrap()).collect();
+        assert!(domains.iter().all(|d| *d == domains[0]), "{domains:?}");
+        let prefix = &domains[0].prefix;
+        assert_eq!(prefix.len(), prefix_len());
+        assert!(prefix.starts_with("anpid_") && prefix.ends_with('_'));
+        // No temporary file is left beside the run file.
+        let names: Vec<_> = std::fs::read_dir(path.join("runs"))
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(names, ["race"]);
+        let mode = std::fs::metadata(path.join("runs/race")).unwrap().mode() & 0o777;
+        assert_eq!(mode, 0o600);
+    }
+
+    #[test]
+    fn two_runs_get_different_domains_and_a_run_keeps_its_own() {
+        let dir = private_tempdir();
+        let a = open_or_create_run_file(dir.path(), "a").unwrap().0;
+        let b = open_or_create_run_file(dir.path(), "b").unwrap().0;
+        assert_ne!(a.prefix, b.prefix);
+        let again = open_or_create_run_file(dir.path(), "a").unwrap().0;
+        assert_eq!(a, again);
+        let (found, _) = existing_domain(dir.path(), "a").unwrap().unwrap();
+        assert_eq!(found, a);
+        assert!(existing_domain(dir.path(), "c").unwrap().is_none());
+        assert_eq!(run_ids(dir.path()).unwrap(), ["a", "b"]);
+    }
+
+    #[test]
+    fn a_run_file_that_is_not_a_salt_is_refused() {
+        let dir = private_tempdir();
+        private_dir(&dir.path().join("runs")).unwrap();
+        for content in ["", "xyz\n", "0123456789abcdeg\n", "0123456789ABCDEF\n"] {
+            std::fs::write(dir.path().join("runs/bad"), content).unwrap();
+            let error = open_or_create_run_file(dir.path(), "bad").unwrap_err();
+            assert!(
+                matches!(error, RuntimeDirError::BadRunFile { .. }),
+                "{content:?}: {error:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn the_default_directories_leave_room_for_iceoryx2_socket_names() {
+        let max = MAX_SOCKET_PATH - SOCKET_NAME_RESERVE - prefix_len();
+        for dir in ["/tmp/anpid-4294967295", "/run/user/4294967295/anpid"] {
+            let root = iceoryx_root_of(Path::new(dir)).as_os_str().len() + 1;
+            assert!(root <= max, "{dir}: {root} > {max}");
+        }
+    }
 }

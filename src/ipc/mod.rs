@@ -142,7 +142,7 @@ pub enum PortError {
 /// the object; the iceoryx2 error is the source.
 #[derive(Debug, thiserror::Error)]
 pub enum IpcSetupError {
-    #[error("no usable per-user runtime directory for iceoryx2")]
+    #[error("cannot use the per-user runtime directory")]
     RuntimeDir(#[from] RuntimeDirError),
     #[error("iceoryx2 does not accept `{value}` as the {what} of run `{run_id}`")]
     Name {
@@ -288,6 +288,7 @@ pub fn create_node(names: &RunNames, node_name: &str) -> Result<Node<Ipc>, IpcSe
         run_id: names.run_id.clone(),
         source,
     };
+    create_private_node_counter(&config).map_err(counter_error)?;
     // Refuse a counter someone else made before iceoryx2 opens it.
     domain::secure_node_counter(&domain.prefix, false).map_err(counter_error)?;
     let node = NodeBuilder::new()
@@ -303,6 +304,77 @@ pub fn create_node(names: &RunNames, node_name: &str) -> Result<Node<Ipc>, IpcSe
         })?;
     domain::secure_node_counter(&domain.prefix, true).map_err(counter_error)?;
     Ok(node)
+}
+
+/// `core::any::type_name` of iceoryx2 0.10's node counter payload.
+const ICEORYX2_NODE_COUNTER_TYPE: &str = "iceoryx2::node::global_management_segment::State";
+
+/// The layout of iceoryx2's node counter (`GlobalManagementSegment`'s private `State` in
+/// `node/global_management_segment.rs`, 0.10.0): one atomic u32 of the same type.
+#[derive(Debug, Default, ZeroCopySend)]
+#[repr(C)]
+struct NodeCounter {
+    node_counter: iceoryx2_bb_concurrency::atomic::AtomicU32,
+}
+
+/// Creates the domain's node counter (`<prefix>node.<version>.global_mgmt`) before iceoryx2
+/// does, with iceoryx2's own storage code but without its global access: iceoryx2 0.10 creates
+/// it 0666 (`enable_global_access(true)`), and a `chmod` after the node's creation leaves it
+/// writable by anyone for the rest of that creation (measured 0.3-38 ms on this loaded VM, enough
+/// for a user watching /dev/shm to grab a descriptor). Created here it is 0200 while being
+/// initialised and 0600 from then on; `NodeBuilder::create` opens it like any existing one.
+/// Another process of the run being first is fine (`AlreadyExists`).
+fn create_private_node_counter(config: &iceoryx2::config::Config) -> Result<(), NodeCounterError> {
+    use iceoryx2_cal::dynamic_storage::{
+        DynamicStorage, DynamicStorageBuilder, DynamicStorageCreateError,
+    };
+    use iceoryx2_cal::named_concept::{
+        NamedConceptBuilder, NamedConceptConfiguration, NamedConceptMgmt,
+    };
+    type Storage = iceoryx2_cal::dynamic_storage::recommended::PersistentIpc<NodeCounter>;
+    let version = iceoryx2_bb_elementary::package_version::PackageVersion::get();
+    let mut suffix = config.global.node.global_mgmt_suffix;
+    let version_part = format!(
+        ".{}_{}_{}",
+        version.major(),
+        version.minor(),
+        version.patch()
+    );
+    suffix
+        .insert_bytes(0, version_part.as_bytes())
+        .map_err(|source| NodeCounterError::Name { source })?;
+    let mut storage_config = <Storage as NamedConceptMgmt>::Configuration::default()
+        .prefix(&config.global.prefix)
+        .suffix(&suffix)
+        .path_hint(config.global.root_path());
+    // The file name carries a hash of the payload's type name: iceoryx2's, not ours. (Should a
+    // later iceoryx2 name it otherwise, iceoryx2 creates its own file next to this one and
+    // `secure_node_counter` still restricts it; tests/ipc_security.rs checks there is one.)
+    // SAFETY: only sets the type name the storage's file name is derived from.
+    unsafe {
+        <Storage as DynamicStorage<NodeCounter>>::__internal_set_type_name_in_config(
+            &mut storage_config,
+            ICEORYX2_NODE_COUNTER_TYPE,
+        );
+    }
+    // SAFETY: a constant, valid file name (no slash, not empty).
+    let name = unsafe { FileName::new_unchecked_const(b"node") };
+    let created = <<Storage as DynamicStorage<NodeCounter>>::Builder<'_> as NamedConceptBuilder<
+        Storage,
+    >>::new(&name)
+    .config(&storage_config)
+    .has_ownership(false)
+    .timeout(config.global.creation_timeout)
+    .enable_global_access(false)
+    .initializer(|counter, _| {
+        counter.write(NodeCounter::default());
+        true
+    })
+    .create();
+    match created {
+        Ok(_) | Err(DynamicStorageCreateError::AlreadyExists) => Ok(()),
+        Err(source) => Err(NodeCounterError::Create { source }),
+    }
 }
 
 /// The QoS of the three channels, in one place.
