@@ -26,12 +26,15 @@ struct TempUser {
 impl TempUser {
     fn create(tag: char) -> Self {
         let name = format!("anpid{tag}{}", std::process::id());
-        let status = Command::new("useradd")
-            .args(["--no-create-home", "--user-group", "--shell", "/bin/sh"])
-            .arg(&name)
-            .status()
-            .expect("useradd runs");
-        assert!(status.success(), "useradd {name} failed");
+        let added = retry_while_passwd_is_locked(|| {
+            Command::new("useradd")
+                .args(["--no-create-home", "--user-group", "--shell", "/bin/sh"])
+                .arg(&name)
+                .status()
+                .expect("useradd runs")
+                .success()
+        });
+        assert!(added, "useradd {name} failed");
         let id = |flag: &str| -> u32 {
             let output = Command::new("id").args([flag, &name]).output().unwrap();
             String::from_utf8_lossy(&output.stdout)
@@ -58,8 +61,44 @@ impl TempUser {
     }
 }
 
+/// The user database is locked while another useradd or userdel runs (the tests run in
+/// parallel): try again a few times.
+fn retry_while_passwd_is_locked(mut attempt: impl FnMut() -> bool) -> bool {
+    for _ in 0..50 {
+        if attempt() {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    false
+}
+
+/// The processes running as `uid`: only this test's, since the user exists for it alone (the
+/// other user's `anpid run` starts its own plant, controller and logger).
+fn processes_of(uid: u32) -> Vec<i32> {
+    use std::os::unix::fs::MetadataExt;
+    std::fs::read_dir("/proc")
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter_map(|entry| {
+            let pid: i32 = entry.file_name().to_str()?.parse().ok()?;
+            (entry.metadata().ok()?.uid() == uid).then_some(pid)
+        })
+        .collect()
+}
+
 impl Drop for TempUser {
     fn drop(&mut self) {
+        // A failed test may leave the other user's run going: end it, by pid, before userdel.
+        for pid in processes_of(self.uid) {
+            // SAFETY: kill has no memory-safety preconditions.
+            unsafe { libc::kill(pid, libc::SIGKILL) };
+        }
+        let started = Instant::now();
+        while !processes_of(self.uid).is_empty() && started.elapsed() < Duration::from_secs(10) {
+            std::thread::sleep(Duration::from_millis(20));
+        }
         let _ = std::fs::remove_dir_all(format!("/tmp/anpid-{}", self.uid));
         for entry in std::fs::read_dir("/dev/shm")
             .into_iter()
@@ -71,7 +110,15 @@ impl Drop for TempUser {
                 let _ = std::fs::remove_file(entry.path());
             }
         }
-        let _ = Command::new("userdel").arg(&self.name).status();
+        let removed = retry_while_passwd_is_locked(|| {
+            Command::new("userdel")
+                .arg(&self.name)
+                .status()
+                .is_ok_and(|status| status.success())
+        });
+        if !removed {
+            eprintln!("warning: could not remove the test user {}", self.name);
+        }
     }
 }
 
@@ -233,8 +280,9 @@ fn another_user_can_neither_read_nor_inject_nor_block_and_runs_its_own() {
         .count();
     assert_eq!(counters, 1, "{segments:?}");
     for segment in &segments {
+        // 0600, or 0200 while iceoryx2 initialises a segment.
         let mode = segment.metadata().unwrap().permissions().mode() & 0o777;
-        assert_eq!(mode, 0o600, "{} is not private", segment.display());
+        assert_eq!(mode & 0o077, 0, "{} has mode {mode:o}", segment.display());
     }
 
     // The other user tries every segment of the live run, for reading and for writing, and
