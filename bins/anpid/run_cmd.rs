@@ -161,6 +161,14 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     config
         .check_real_time()
         .map_err(|e| BadInput(e.to_string()))?;
+    // Runs whose processes all died (kill -9, a crash) leave shared memory nothing else removes.
+    let cleaned = ipc::remove_dead_runs().context("cannot clean up after dead runs")?;
+    if !args.json && !cleaned.removed.is_empty() {
+        println!(
+            "removed the leftovers of {} dead runs",
+            cleaned.removed.len()
+        );
+    }
     let (names, dir) = launcher::prepare(&args.out, &config)?;
 
     let baseline = if args.baseline {

@@ -199,6 +199,10 @@ fn run_loop(
             reason: format!("{e:?}"),
         })?;
         let Some(state) = received else {
+            if termination_requested() {
+                // The top of the loop sends the abort marker.
+                continue;
+            }
             return Err(ControllerError::PlantSilent {
                 last_cycle,
                 waited_ms: wait / 1_000_000,

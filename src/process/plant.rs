@@ -421,6 +421,11 @@ fn run_loop(
                     }
                 }
             };
+            // The wait ended early for a termination request: stop before this cycle, which
+            // has no verdict (neither on time nor missed).
+            if taken.is_none() && wait_end < limit && termination_requested() {
+                break;
+            }
             let verdict = machine.end_cycle(wait_end);
             counters.timing = machine.counters();
             match verdict.verdict {
