@@ -197,6 +197,12 @@ pub struct LogSettings {
     pub zstd_level: u32,
     /// Period of the latency-summary channel (s).
     pub summary_interval_s: f64,
+    /// Also serve the run live over the Foxglove WebSocket protocol (`anpid run --live`).
+    pub live: bool,
+    /// Where the live view listens: loopback by default, so only this machine can connect.
+    pub live_addr: std::net::SocketAddr,
+    /// Rate of the live view's samples (Hz), decimated by cycle.
+    pub live_rate_hz: f64,
 }
 
 impl Default for LogSettings {
@@ -206,6 +212,9 @@ impl Default for LogSettings {
             flush_interval_ms: 200,
             zstd_level: 1,
             summary_interval_s: 1.0,
+            live: false,
+            live_addr: std::net::SocketAddr::from(([127, 0, 0, 1], 8765)),
+            live_rate_hz: 50.0,
         }
     }
 }
@@ -591,6 +600,7 @@ impl Config {
         let log = &self.log;
         positive("log.scene_rate_hz", log.scene_rate_hz)?;
         positive("log.summary_interval_s", log.summary_interval_s)?;
+        positive("log.live_rate_hz", log.live_rate_hz)?;
         if log.flush_interval_ms == 0 {
             return Err(invalid(
                 "log.flush_interval_ms",

@@ -39,6 +39,9 @@ pub struct RunArgs {
     /// Measure the machine's floor first and print the loop's percentiles beside it.
     #[arg(long)]
     pub baseline: bool,
+    /// Serve the run live to Foxglove (WebSocket) on ADDR:PORT [default: 127.0.0.1:8765].
+    #[arg(long, value_name = "ADDR:PORT", num_args = 0..=1, default_missing_value = "127.0.0.1:8765")]
+    pub live: Option<std::net::SocketAddr>,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -77,6 +80,10 @@ fn loop_overrides(args: &RunArgs) -> Result<Vec<String>, BadInput> {
             ModeArg::Deadline => "deadline",
         };
         overrides.push(format!("loop.mode=\"{mode}\""));
+    }
+    if let Some(address) = args.live {
+        overrides.push("log.live=true".into());
+        overrides.push(format!("log.live_addr=\"{address}\""));
     }
     Ok(overrides)
 }
@@ -183,6 +190,13 @@ impl Progress {
 
 pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     let config = args.config.load(&loop_overrides(args)?)?;
+    if config.log.live {
+        anpid::log::live::check_address(config.log.live_addr).map_err(|error| {
+            let cause =
+                std::error::Error::source(&error).map_or(String::new(), |s| format!(": {s}"));
+            BadInput(format!("log.live_addr: {error}{cause}"))
+        })?;
+    }
     let names = RunNames::unique();
     let dir = args.out.join(format!(
         "{}-{}-{}",
@@ -202,6 +216,12 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     process::install_termination_handler();
     let machine = MachineSampler::start();
     let show_progress = !args.json && std::io::stdout().is_terminal();
+    if config.log.live && !args.json {
+        println!(
+            "live view: ws://{} (Foxglove: Open connection → Foxglove WebSocket)",
+            config.log.live_addr
+        );
+    }
     let mut peers = vec![spawn("plant", &dir, &names.run_id)?];
     peers.push(spawn("controller", &dir, &names.run_id)?);
     peers.push(spawn("logger", &dir, &names.run_id)?);

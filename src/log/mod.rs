@@ -12,6 +12,8 @@
 //! | `/latency/summary` | `anpid.LatencySummary` | every `log.summary_interval_s` (IPC runs) |
 //! | `/arm/scene` | `foxglove.SceneUpdate` | `log.scene_rate_hz`, decimated by cycle |
 //!
+//! With `log.live` the logger also serves these topics while the run goes on ([`live`]).
+//!
 //! Every schema is protobuf, described by one self-contained FileDescriptorSet compiled from
 //! `proto/` at build time ([`FILE_DESCRIPTOR_SET`]); every per-cycle message carries the 64-bit
 //! cycle number k. Metadata records: `config` (the resolved TOML), `build`, `machine`, `rt`,
@@ -35,6 +37,7 @@
 //! and metadata: a killed logger loses about one interval, and [`recover`] rebuilds a valid file
 //! from what survived.
 
+pub mod live;
 pub mod plot;
 mod reader;
 mod recover;

@@ -14,6 +14,7 @@ use prost::Message as _;
 use super::proto::anpid as pb;
 use super::scene::ArmScene;
 use super::{LoggedCycle, RunMetadata, RunSummary, build_description, metadata, topic};
+use crate::control::ControllerOutput;
 use crate::cycle::TorqueSource;
 use crate::latency::{
     CycleStamps, IntervalLog, IntervalLogAppendError, IntervalLogStartError, LatencyHistograms,
@@ -258,17 +259,9 @@ impl McapLogWriter {
         let log_time = self.log_time_ns(k);
         let stamps = &cycle.stamps;
 
-        let state = &mut self.state_message;
-        state.cycle = k;
-        state.t = cycle.sample.t;
-        set_pair(&mut state.q, cycle.sample.q);
-        set_pair(&mut state.dq, cycle.sample.dq);
-        set_pair(&mut state.applied_torque, cycle.actuation.applied);
-        set_pair(&mut state.noise, cycle.actuation.noise);
-        set_pair(&mut state.tau, cycle.actuation.tau);
-        state.torque_source = torque_source_to_proto(cycle.actuation.source) as i32;
+        fill_plant_state(&mut self.state_message, cycle);
         self.encoded.clear();
-        state.encode(&mut self.encoded)?;
+        self.state_message.encode(&mut self.encoded)?;
         let header = self
             .plant_state
             .next_header(log_time, stamps.state_published_ns);
@@ -277,26 +270,9 @@ impl McapLogWriter {
             .map_err(|e| self.write_error(e))?;
 
         if let Some(output) = &cycle.command {
-            let command = &mut self.command_message;
-            command.cycle = k;
-            command.t = output.t;
-            set_pair(&mut command.tau, output.tau.into());
-            set_pair(&mut command.x, output.x.into());
-            set_pair(&mut command.x_d, output.x_d.into());
-            set_pair(&mut command.dx, output.dx.into());
-            set_pair(&mut command.dx_d, output.dx_d.into());
-            set_pair(&mut command.e, output.e.into());
-            set_pair(&mut command.de, output.de.into());
-            set_pair(&mut command.ev, output.ev.into());
-            set_pair(&mut command.k0, output.k0.into());
-            set_pair(&mut command.kp, output.gains.map(|g| g.kp));
-            set_pair(&mut command.kd, output.gains.map(|g| g.kd));
-            set_pair(&mut command.ki, output.gains.map(|g| g.ki));
-            set_pair(&mut command.u_pid, output.u_pid.into());
-            set_pair(&mut command.u_nn, output.u_nn.into());
-            command.used = cycle.actuation.source == TorqueSource::Controller;
+            fill_controller_command(&mut self.command_message, cycle, output);
             self.encoded.clear();
-            command.encode(&mut self.encoded)?;
+            self.command_message.encode(&mut self.encoded)?;
             let header = self
                 .controller_command
                 .next_header(log_time, stamps.torque_published_ns);
@@ -443,7 +419,45 @@ impl McapLogWriter {
     }
 }
 
-fn fill_timing(timing: &mut pb::CycleTiming, k: u64, cycle: &LoggedCycle) {
+/// The `/plant/state` message of a cycle (the log and the live view).
+pub(super) fn fill_plant_state(state: &mut pb::PlantState, cycle: &LoggedCycle) {
+    state.cycle = cycle.sample.cycle;
+    state.t = cycle.sample.t;
+    set_pair(&mut state.q, cycle.sample.q);
+    set_pair(&mut state.dq, cycle.sample.dq);
+    set_pair(&mut state.applied_torque, cycle.actuation.applied);
+    set_pair(&mut state.noise, cycle.actuation.noise);
+    set_pair(&mut state.tau, cycle.actuation.tau);
+    state.torque_source = torque_source_to_proto(cycle.actuation.source) as i32;
+}
+
+/// The `/controller/command` message of a cycle whose command reached the logger.
+pub(super) fn fill_controller_command(
+    command: &mut pb::ControllerCommand,
+    cycle: &LoggedCycle,
+    output: &ControllerOutput,
+) {
+    command.cycle = cycle.sample.cycle;
+    command.t = output.t;
+    set_pair(&mut command.tau, output.tau.into());
+    set_pair(&mut command.x, output.x.into());
+    set_pair(&mut command.x_d, output.x_d.into());
+    set_pair(&mut command.dx, output.dx.into());
+    set_pair(&mut command.dx_d, output.dx_d.into());
+    set_pair(&mut command.e, output.e.into());
+    set_pair(&mut command.de, output.de.into());
+    set_pair(&mut command.ev, output.ev.into());
+    set_pair(&mut command.k0, output.k0.into());
+    set_pair(&mut command.kp, output.gains.map(|g| g.kp));
+    set_pair(&mut command.kd, output.gains.map(|g| g.kd));
+    set_pair(&mut command.ki, output.gains.map(|g| g.ki));
+    set_pair(&mut command.u_pid, output.u_pid.into());
+    set_pair(&mut command.u_nn, output.u_nn.into());
+    command.used = cycle.actuation.source == TorqueSource::Controller;
+}
+
+/// The `/cycle/timing` message of cycle k.
+pub(super) fn fill_timing(timing: &mut pb::CycleTiming, k: u64, cycle: &LoggedCycle) {
     let CycleStamps {
         scheduled_ns,
         wake_ns,
@@ -474,8 +488,18 @@ fn stage_latency(
     name: &str,
     histogram: &hdrhistogram::Histogram<u64>,
 ) -> Result<pb::StageLatency, crate::latency::EncodeError> {
-    let summary = crate::latency::PercentileSummary::of(histogram);
     Ok(pb::StageLatency {
+        hdr_v2_deflate: encode_v2_deflate(histogram)?,
+        ..stage_percentiles(name, &crate::latency::PercentileSummary::of(histogram))
+    })
+}
+
+/// One stage of a `/latency/summary` message, without the histogram.
+pub(super) fn stage_percentiles(
+    name: &str,
+    summary: &crate::latency::PercentileSummary,
+) -> pb::StageLatency {
+    pb::StageLatency {
         name: name.to_owned(),
         count: summary.count,
         p50_us: summary.p50,
@@ -484,6 +508,6 @@ fn stage_latency(
         p999_us: summary.p999,
         p9999_us: summary.p9999,
         max_us: summary.max,
-        hdr_v2_deflate: encode_v2_deflate(histogram)?,
-    })
+        hdr_v2_deflate: Vec::new(),
+    }
 }

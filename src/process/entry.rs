@@ -74,8 +74,13 @@ pub fn logger(args: &ProcessArgs) -> anyhow::Result<ExitCode> {
             std::fs::create_dir_all(dir)
                 .with_context(|| format!("cannot create the directory {}", dir.display()))?;
             let path = dir.join("run.mcap");
+            let live = crate::log::live::LiveFeed::start(&config)?;
+            if let Some(live) = &live {
+                println!("anpid-logger: live view on ws://{}", live.address());
+            }
             let mut sink = logger_loop::McapSink::create(&path, &config)
-                .with_context(|| format!("cannot create the log {}", path.display()))?;
+                .with_context(|| format!("cannot create the log {}", path.display()))?
+                .with_live(live);
             let run = logger_loop::run(&config, &names, &mut sink);
             let final_state = run.summary.final_q.zip(run.summary.final_dq);
             let finished = sink.finish(&run, final_state);

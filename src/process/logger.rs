@@ -24,6 +24,7 @@ pub struct McapSink {
     interval: LatencyHistograms,
     summary_every: u64,
     next_summary_cycle: u64,
+    live: Option<crate::log::live::LiveFeed>,
 }
 
 impl McapSink {
@@ -40,7 +41,14 @@ impl McapSink {
             interval: LatencyHistograms::new(),
             summary_every,
             next_summary_cycle: summary_every,
+            live: None,
         })
+    }
+
+    /// Also feeds the live view (`log.live`) with what this sink writes.
+    pub fn with_live(mut self, live: Option<crate::log::live::LiveFeed>) -> Self {
+        self.live = live;
+        self
     }
 
     /// Closes the file: summary record, latency attachments, index, footer.
@@ -61,7 +69,7 @@ impl McapSink {
                 .map_err(|e| e.to_string())?;
         }
         let (final_q, final_dq) = final_state.unwrap_or(([f64::NAN; 2], [f64::NAN; 2]));
-        let summary = crate::log::RunSummary {
+        let mut summary = crate::log::RunSummary {
             cycles,
             deadline_misses: run.summary.deadline_misses,
             late_discarded: run.summary.late_torques,
@@ -74,6 +82,9 @@ impl McapSink {
                 run.summary.lost_records.total.to_string(),
             )]),
         };
+        if let Some(live) = self.live.take() {
+            summary.extra.extend(live.finish().to_metadata());
+        }
         self.writer
             .finish(&summary, &run.histograms)
             .map_err(|e| e.to_string())
@@ -99,11 +110,17 @@ impl CycleSink for McapSink {
         self.writer
             .write_cycle(&logged)
             .map_err(|e| e.to_string())?;
+        if let Some(live) = &mut self.live {
+            live.offer_cycle(&logged);
+        }
         if cycle.cycle + 1 >= self.next_summary_cycle {
             let log_time = self.writer.log_time_ns(cycle.cycle + 1);
             self.writer
                 .write_latency_summary(log_time, &self.interval)
                 .map_err(|e| e.to_string())?;
+            if let Some(live) = &mut self.live {
+                live.offer_latency(log_time, &self.interval);
+            }
             self.interval.reset();
             self.next_summary_cycle += self.summary_every;
         }
