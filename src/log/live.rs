@@ -1,6 +1,9 @@
 //! The live view (`log.live`, `anpid run --live`): the logger serves the run while it runs over
-//! the Foxglove WebSocket protocol (subprotocol `foxglove.websocket.v1`), through the Foxglove
-//! SDK's server. Foxglove: *Open connection → Foxglove WebSocket → `ws://127.0.0.1:8765`*.
+//! Foxglove's WebSocket protocol, through the Foxglove SDK's server. Foxglove: *Open connection →
+//! Foxglove WebSocket → `ws://127.0.0.1:8765`*. The SDK speaks the protocol under the
+//! subprotocol names `foxglove.sdk.v1`/`foxglove.sdk.v1.1` only: a client offering nothing but
+//! the old name `foxglove.websocket.v1` (old Foxglove Studio, Lichtblick before its support of
+//! the new name) is refused with HTTP 400.
 //!
 //! | topic | schema | rate |
 //! |---|---|---|
