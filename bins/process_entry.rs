@@ -137,8 +137,13 @@ fn log_to(
     std::fs::create_dir_all(dir)
         .with_context(|| format!("cannot create the directory {}", dir.display()))?;
     let path = dir.join("run.mcap");
+    let live = anpid::log::live::LiveFeed::start(config)?;
+    if let Some(live) = &live {
+        println!("anpid-logger: live view on ws://{}", live.address());
+    }
     let mut sink = logger_loop::McapSink::create(&path, config)
-        .with_context(|| format!("cannot create the log {}", path.display()))?;
+        .with_context(|| format!("cannot create the log {}", path.display()))?
+        .with_live(live);
     let mut run = logger_loop::run(config, names, &mut sink);
     let finished = match sink.finish(&run) {
         Ok(_) => true,

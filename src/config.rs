@@ -247,6 +247,12 @@ pub struct LogSettings {
     pub zstd_level: u32,
     /// Period of the latency-summary channel (s).
     pub summary_interval_s: f64,
+    /// Also serve the run live over the Foxglove WebSocket protocol (`anpid run --live`).
+    pub live: bool,
+    /// Where the live view listens: loopback by default, so only this machine can connect.
+    pub live_addr: std::net::SocketAddr,
+    /// Rate of the live view's samples (Hz), decimated by cycle.
+    pub live_rate_hz: f64,
 }
 
 impl Default for LogSettings {
@@ -256,6 +262,9 @@ impl Default for LogSettings {
             flush_interval_ms: 200,
             zstd_level: 1,
             summary_interval_s: 1.0,
+            live: false,
+            live_addr: std::net::SocketAddr::from(([127, 0, 0, 1], 8765)),
+            live_rate_hz: 50.0,
         }
     }
 }
@@ -902,6 +911,7 @@ impl Config {
 
         let log = &self.log;
         LOG_SCENE_RATE_HZ.check(log.scene_rate_hz)?;
+        LOG_LIVE_RATE_HZ.check(log.live_rate_hz)?;
         LOG_FLUSH_INTERVAL_MS.check_integer(log.flush_interval_ms.into())?;
         LOG_ZSTD_LEVEL.check_integer(log.zstd_level.into())?;
         LOG_SUMMARY_INTERVAL_S.check(log.summary_interval_s)?;

@@ -35,6 +35,9 @@ pub struct RunArgs {
     /// Measure the machine's floor first and print the loop's percentiles beside it.
     #[arg(long)]
     pub baseline: bool,
+    /// Serve the run live to Foxglove (WebSocket) on ADDR:PORT [default: 127.0.0.1:8765].
+    #[arg(long, value_name = "ADDR:PORT", num_args = 0..=1, default_missing_value = "127.0.0.1:8765")]
+    pub live: Option<std::net::SocketAddr>,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -77,6 +80,10 @@ fn loop_overrides(args: &RunArgs) -> Result<Vec<String>, BadInput> {
             ModeArg::Deadline => "deadline",
         };
         overrides.push(format!("loop.mode=\"{mode}\""));
+    }
+    if let Some(address) = args.live {
+        overrides.push("log.live=true".into());
+        overrides.push(format!("log.live_addr=\"{address}\""));
     }
     Ok(overrides)
 }
@@ -161,6 +168,13 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     config
         .check_real_time()
         .map_err(|e| BadInput(e.to_string()))?;
+    if config.log.live {
+        anpid::log::live::check_address(config.log.live_addr).map_err(|error| {
+            let cause =
+                std::error::Error::source(&error).map_or(String::new(), |s| format!(": {s}"));
+            BadInput(format!("log.live_addr: {error}{cause}"))
+        })?;
+    }
     // Runs whose processes all died (kill -9, a crash) leave shared memory nothing else removes.
     let cleaned = ipc::remove_dead_runs().context("cannot clean up after dead runs")?;
     if !args.json && !cleaned.removed.is_empty() {
@@ -178,6 +192,12 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     };
 
     process::install_termination_handler();
+    if config.log.live && !args.json {
+        println!(
+            "live view: ws://{} (Foxglove: Open connection → Foxglove WebSocket)",
+            config.log.live_addr
+        );
+    }
     let mut display = ProgressDisplay {
         enabled: !args.json && std::io::stdout().is_terminal(),
         progress: None,

@@ -467,6 +467,13 @@ pub const LOG_SCENE_RATE_HZ: KeyRange = KeyRange::above(
     "Hz",
     "arm drawing; a display shows at most ~60",
 );
+pub const LOG_LIVE_RATE_HZ: KeyRange = KeyRange::above(
+    "log.live_rate_hz",
+    0.0,
+    1e3,
+    "Hz",
+    "live view; a display shows at most ~60",
+);
 pub const LOG_FLUSH_INTERVAL_MS: KeyRange =
     KeyRange::integer("log.flush_interval_ms", 1, DAY_MS, "ms", "one day");
 pub const LOG_ZSTD_LEVEL: KeyRange =
@@ -526,6 +533,7 @@ pub const ALL: &[&KeyRange] = &[
     &RT_PREFAULT_HEAP_KIB,
     &RT_TIMER_SLACK_NS,
     &LOG_SCENE_RATE_HZ,
+    &LOG_LIVE_RATE_HZ,
     &LOG_FLUSH_INTERVAL_MS,
     &LOG_ZSTD_LEVEL,
     &LOG_SUMMARY_INTERVAL_S,

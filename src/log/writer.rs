@@ -428,8 +428,18 @@ fn stage_latency(
     name: &str,
     histogram: &hdrhistogram::Histogram<u64>,
 ) -> Result<pb::StageLatency, crate::latency::EncodeError> {
-    let summary = crate::latency::PercentileSummary::of(histogram);
     Ok(pb::StageLatency {
+        hdr_v2_deflate: encode_v2_deflate(histogram)?,
+        ..stage_percentiles(name, &crate::latency::PercentileSummary::of(histogram))
+    })
+}
+
+/// One stage of a `/latency/summary` message, without the histogram.
+pub(super) fn stage_percentiles(
+    name: &str,
+    summary: &crate::latency::PercentileSummary,
+) -> pb::StageLatency {
+    pb::StageLatency {
         name: name.to_owned(),
         count: summary.count,
         p50_us: summary.p50,
@@ -438,6 +448,6 @@ fn stage_latency(
         p999_us: summary.p999,
         p9999_us: summary.p9999,
         max_us: summary.max,
-        hdr_v2_deflate: encode_v2_deflate(histogram)?,
-    })
+        hdr_v2_deflate: Vec::new(),
+    }
 }

@@ -30,6 +30,7 @@ pub struct McapSink {
     interval: LatencyHistograms,
     summary_every: u64,
     next_summary_cycle: u64,
+    live: Option<crate::log::live::LiveFeed>,
 }
 
 /// Why the log could not be finished.
@@ -55,12 +56,20 @@ impl McapSink {
             interval: LatencyHistograms::new(),
             summary_every,
             next_summary_cycle: summary_every,
+            live: None,
         })
+    }
+
+    /// Also feeds the live view (`log.live`) with what this sink writes.
+    pub fn with_live(mut self, live: Option<crate::log::live::LiveFeed>) -> Self {
+        self.live = live;
+        self
     }
 
     /// Closes the file: summary record, latency attachments, index, footer.
     pub fn finish(self, run: &LoggerRun) -> Result<crate::log::FinishedLog, LogCloseError> {
         let mut writer = self.writer;
+        let live = self.live;
         let s = &run.summary;
         if !self
             .interval
@@ -70,7 +79,7 @@ impl McapSink {
             let log_time = writer.log_time_ns(s.cycles_logged);
             writer.write_latency_summary(log_time, &self.interval)?;
         }
-        let summary = crate::log::RunSummary {
+        let mut summary = crate::log::RunSummary {
             cycles_planned: s.cycles_planned,
             cycles_completed: s.cycles_completed,
             cycles_logged: s.cycles_logged,
@@ -90,6 +99,9 @@ impl McapSink {
                 ("run_ended".to_owned(), s.run_ended.to_string()),
             ]),
         };
+        if let Some(live) = live {
+            summary.extra.extend(live.finish().to_metadata());
+        }
         Ok(writer.finish(&summary, &run.histograms)?)
     }
 }
@@ -112,10 +124,16 @@ impl CycleSink for McapSink {
             verdict: cycle.verdict(),
         };
         self.writer.write_cycle(&logged)?;
+        if let Some(live) = &mut self.live {
+            live.offer_cycle(&logged);
+        }
         if cycle.cycle + 1 >= self.next_summary_cycle {
             let log_time = self.writer.log_time_ns(cycle.cycle + 1);
             self.writer
                 .write_latency_summary(log_time, &self.interval)?;
+            if let Some(live) = &mut self.live {
+                live.offer_latency(log_time, &self.interval);
+            }
             self.interval.reset();
             self.next_summary_cycle += self.summary_every;
         }
