@@ -160,7 +160,8 @@ fn a_log_cut_at_60_percent_is_recovered() {
         cut.to_str().unwrap(),
         recovered.to_str().unwrap(),
     ]);
-    assert!(out.status.success(), "{}", text(&out.stderr));
+    // Something was lost (the cut-off chunks): exit 1.
+    assert_eq!(out.status.code(), Some(1), "{}", text(&out.stderr));
     let stdout = text(&out.stdout);
     let messages: u64 = stdout
         .split_whitespace()

@@ -52,9 +52,13 @@ use crate::latency::CycleStamps;
 use crate::metrics::TrackingMetrics;
 
 pub use reader::{
-    LogContents, LogReadError, LoggedAttachment, LoggedCommand, LoggedState, LoggedTiming, read_log,
+    LogContents, LogReadError, LoggedAttachment, LoggedCommand, LoggedState, LoggedTiming,
+    read_log, read_log_bytes,
 };
-pub use recover::{RecoverError, RecoverReport, recover};
+pub use recover::{
+    ByteRange, DataCrc, DroppedChunk, LossSource, RecoverError, RecoverReport, SkippedRange,
+    SummaryState, recover, recover_bytes,
+};
 pub use writer::{FinishedLog, LogCreateError, LogFinishError, LogWriteError, McapLogWriter};
 
 /// The generated protobuf types of `proto/` (prost).

@@ -384,11 +384,28 @@ impl Collected {
 /// Reads a complete anpid log, validating every CRC. A file without a footer is reported as
 /// [`LogReadError::Truncated`]: run [`super::recover`] on it first.
 pub fn read_log(path: &Path) -> Result<LogContents, LogReadError> {
+    let file = File::open(path).map_err(|source| LogReadError::Io {
+        path: path.to_owned(),
+        source,
+    })?;
+    read_log_from(path, file)
+}
+
+/// [`read_log`] of a log already in memory; `path` names it in errors and in
+/// [`LogContents::path`].
+pub fn read_log_bytes(path: &Path, bytes: &[u8]) -> Result<LogContents, LogReadError> {
+    read_log_from(path, std::io::Cursor::new(bytes))
+}
+
+fn read_log_from(
+    path: &Path,
+    mut file: impl std::io::Read + std::io::Seek,
+) -> Result<LogContents, LogReadError> {
     let io_error = |source| LogReadError::Io {
         path: path.to_owned(),
         source,
     };
-    let mut file = File::open(path).map_err(io_error)?;
+    let file_length = file.seek(std::io::SeekFrom::End(0)).map_err(io_error)?;
     match scan::shape(&mut file).map_err(io_error)? {
         FileShape::Empty => {
             return Err(LogReadError::Empty {
@@ -421,7 +438,7 @@ pub fn read_log(path: &Path) -> Result<LogContents, LogReadError> {
         claimed_messages: None,
     };
     let mut decoders = Decoders::default();
-    scan::for_each_record(file, scan::options(false), |record| {
+    scan::for_each_record(file, scan::options(false, file_length), |record| {
         collected.visit(record, &mut decoders)
     })
     .map_err(|error| match error {

@@ -1,14 +1,21 @@
-//! Streaming record scan shared by the reader and `recover`: bounded memory, CRCs checked.
+//! Record-level pieces shared by the reader and `recover`: a streaming scan with bounded
+//! memory and every CRC checked, the file's shape, and the framing facts of MCAP records.
 
-use std::fs::File;
-use std::io::{BufReader, Read};
+use std::io::{BufReader, Read, Seek, SeekFrom};
 
 use mcap::McapError;
-use mcap::records::Record;
+use mcap::records::{Record, op};
 use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 
 /// Read buffer: large enough that a 1 MiB chunk takes few reads.
 const READ_BUFFER_BYTES: usize = 1 << 20;
+
+/// Every record starts with an opcode (u8) and the length of its body (u64).
+pub(super) const RECORD_PREFIX_BYTES: u64 = 9;
+
+/// The largest uncompressed chunk either reader accepts. anpid's chunks hold about 1 MiB; a
+/// length field beyond this is taken as damage rather than allocated.
+pub(super) const MAX_UNCOMPRESSED_CHUNK_BYTES: u64 = 256 << 20;
 
 pub(super) enum ScanError<E> {
     Io(std::io::Error),
@@ -16,24 +23,58 @@ pub(super) enum ScanError<E> {
     Visit(E),
 }
 
-/// Validates every CRC the format has; `tolerate_truncation` drops the end-magic requirement
-/// (for recovery). A chunk is CRC-checked before any of its records is emitted.
-pub(super) fn options(tolerate_truncation: bool) -> LinearReaderOptions {
+/// Validates every CRC the format has; `tolerate_truncation` drops the end-magic requirement.
+/// A chunk is CRC-checked before any of its records is emitted. No record or chunk may claim
+/// more than the file's length or [`MAX_UNCOMPRESSED_CHUNK_BYTES`], whichever is larger: the
+/// library allocates what a length field claims before it finds the field to be garbage.
+pub(super) fn options(tolerate_truncation: bool, file_length: u64) -> LinearReaderOptions {
+    let limit = file_length.max(MAX_UNCOMPRESSED_CHUNK_BYTES);
     LinearReaderOptions::default()
         .with_skip_end_magic(tolerate_truncation)
         .with_validate_chunk_crcs(true)
         .with_prevalidate_chunk_crcs(true)
         .with_validate_data_section_crc(true)
         .with_validate_summary_section_crc(true)
+        .with_record_length_limit(usize::try_from(limit).unwrap_or(usize::MAX))
 }
 
-/// Calls `visit` for every record of the file in file order, chunks opened.
+/// [`mcap::parse_record`], except that an attachment too short for its CRC field is an error
+/// rather than a panic (mcap 0.26 slices `body[header..len - 4]` without checking).
+pub(super) fn parse_record(opcode: u8, body: &[u8]) -> Result<Record<'_>, McapError> {
+    if opcode == op::ATTACHMENT && !attachment_has_room_for_crc(body) {
+        return Err(McapError::UnexpectedEof);
+    }
+    mcap::parse_record(opcode, body)
+}
+
+fn u32_at(bytes: &[u8], at: usize) -> Option<u32> {
+    let field = bytes.get(at..at.checked_add(4)?)?;
+    Some(u32::from_le_bytes(field.try_into().ok()?))
+}
+
+/// Whether an attachment body has its header, data length and CRC fields: log_time u64,
+/// create_time u64, name (u32 length + bytes), media_type (u32 length + bytes), data length
+/// u64, data, CRC u32.
+fn attachment_has_room_for_crc(body: &[u8]) -> bool {
+    let name_at = 16;
+    let Some(name_length) = u32_at(body, name_at) else {
+        return false;
+    };
+    let media_at = name_at + 4 + name_length as usize;
+    let Some(media_length) = u32_at(body, media_at) else {
+        return false;
+    };
+    let header_length = media_at + 4 + media_length as usize + 8;
+    body.len() >= header_length + 4
+}
+
+/// Calls `visit` for every record of the input in file order, chunks opened.
 pub(super) fn for_each_record<E>(
-    file: File,
+    input: impl Read,
     options: LinearReaderOptions,
     mut visit: impl FnMut(Record<'_>) -> Result<(), E>,
 ) -> Result<(), ScanError<E>> {
-    let mut input = BufReader::with_capacity(READ_BUFFER_BYTES, file);
+    let mut input = BufReader::with_capacity(READ_BUFFER_BYTES, input);
     let mut reader = LinearReader::new_with_options(options);
     while let Some(event) = reader.next_event() {
         match event.map_err(ScanError::Mcap)? {
@@ -43,7 +84,7 @@ pub(super) fn for_each_record<E>(
                 reader.notify_read(got);
             }
             LinearReadEvent::Record { data, opcode } => {
-                let record = mcap::parse_record(opcode, data).map_err(ScanError::Mcap)?;
+                let record = parse_record(opcode, data).map_err(ScanError::Mcap)?;
                 visit(record).map_err(ScanError::Visit)?;
             }
         }
@@ -60,26 +101,28 @@ pub(super) enum FileShape {
     Complete,
 }
 
-pub(super) fn shape(file: &mut File) -> std::io::Result<FileShape> {
-    use std::io::{Seek, SeekFrom};
-    let length = file.metadata()?.len();
+/// The input's shape; leaves it positioned at its start.
+pub(super) fn shape(input: &mut (impl Read + Seek)) -> std::io::Result<FileShape> {
+    let length = input.seek(SeekFrom::End(0))?;
     if length == 0 {
         return Ok(FileShape::Empty);
     }
     let magic_length = mcap::MAGIC.len() as u64;
     let mut start = [0u8; 8];
     if length < magic_length {
+        input.seek(SeekFrom::Start(0))?;
         return Ok(FileShape::NotMcap);
     }
-    file.seek(SeekFrom::Start(0))?;
-    file.read_exact(&mut start)?;
+    input.seek(SeekFrom::Start(0))?;
+    input.read_exact(&mut start)?;
     if start[..] != *mcap::MAGIC {
+        input.seek(SeekFrom::Start(0))?;
         return Ok(FileShape::NotMcap);
     }
     let mut end = [0u8; 8];
     let shape = if length >= 2 * magic_length {
-        file.seek(SeekFrom::End(-(magic_length as i64)))?;
-        file.read_exact(&mut end)?;
+        input.seek(SeekFrom::End(-(magic_length as i64)))?;
+        input.read_exact(&mut end)?;
         if end[..] == *mcap::MAGIC {
             FileShape::Complete
         } else {
@@ -88,6 +131,6 @@ pub(super) fn shape(file: &mut File) -> std::io::Result<FileShape> {
     } else {
         FileShape::Unfinished
     };
-    file.seek(SeekFrom::Start(0))?;
+    input.seek(SeekFrom::Start(0))?;
     Ok(shape)
 }

@@ -1,0 +1,404 @@
+//! `anpid recover` through the real binary on real logs from `anpid sim --mcap`: it never
+//! writes over its input, drops a corrupt chunk and goes on, salvages a killed writer's
+//! complete chunks, and reports what was lost with the right exit code. Expected counts come
+//! from the original files' own indexes, read with the mcap crate.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::time::{Duration, Instant};
+
+const ANPID: &str = env!("CARGO_BIN_EXE_anpid");
+
+fn anpid(args: &[&str]) -> Output {
+    Command::new(ANPID)
+        .args(args)
+        .output()
+        .expect("the anpid binary runs")
+}
+
+fn text(bytes: &[u8]) -> String {
+    String::from_utf8_lossy(bytes).into_owned()
+}
+
+fn path_str(path: &Path) -> &str {
+    path.to_str().expect("temporary paths are UTF-8")
+}
+
+fn sim_log(path: &Path, overrides: &[&str]) {
+    let mut args = vec!["sim", "--set", "run.duration_s=2"];
+    for set in overrides {
+        args.extend(["--set", set]);
+    }
+    args.extend(["--mcap", path_str(path)]);
+    let out = anpid(&args);
+    assert!(out.status.success(), "sim failed: {}", text(&out.stderr));
+}
+
+/// `anpid recover IN OUT --json`: exit code and the report.
+fn recover_json(input: &Path, output: &Path) -> (Option<i32>, serde_json::Value) {
+    let out = anpid(&["recover", path_str(input), path_str(output), "--json"]);
+    let report = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!(
+            "no JSON report ({e}): {}{}",
+            text(&out.stdout),
+            text(&out.stderr)
+        )
+    });
+    (out.status.code(), report)
+}
+
+fn counts(report: &serde_json::Value, field: &str) -> BTreeMap<String, u64> {
+    report[field]
+        .as_object()
+        .unwrap_or_else(|| panic!("no {field} in {report}"))
+        .iter()
+        .map(|(topic, n)| (topic.clone(), n.as_u64().unwrap()))
+        .collect()
+}
+
+/// Messages per topic of one chunk of a complete file.
+fn chunk_messages(
+    bytes: &[u8],
+    summary: &mcap::Summary,
+    index: &mcap::records::ChunkIndex,
+) -> BTreeMap<String, u64> {
+    let mut topics = BTreeMap::new();
+    for message in summary.stream_chunk(bytes, index).unwrap() {
+        *topics
+            .entry(message.unwrap().channel.topic.clone())
+            .or_default() += 1;
+    }
+    topics
+}
+
+fn subtract(total: &BTreeMap<String, u64>, part: &BTreeMap<String, u64>) -> BTreeMap<String, u64> {
+    total
+        .iter()
+        .map(|(topic, n)| (topic.clone(), n - part.get(topic).copied().unwrap_or(0)))
+        .collect()
+}
+
+fn add(into: &mut BTreeMap<String, u64>, part: &BTreeMap<String, u64>) {
+    for (topic, n) in part {
+        *into.entry(topic.clone()).or_default() += n;
+    }
+}
+
+/// Messages per topic of a whole complete file, by its chunks.
+fn all_messages(bytes: &[u8], summary: &mcap::Summary) -> BTreeMap<String, u64> {
+    let mut topics = BTreeMap::new();
+    for index in &summary.chunk_indexes {
+        add(&mut topics, &chunk_messages(bytes, summary, index));
+    }
+    topics
+}
+
+fn summary_of(bytes: &[u8]) -> mcap::Summary {
+    mcap::Summary::read(bytes)
+        .expect("the summary reads")
+        .expect("a finished log has a summary")
+}
+
+#[test]
+fn a_clean_log_recovers_whole_with_exit_0() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("sim.mcap");
+    sim_log(&input, &[]);
+    let bytes = std::fs::read(&input).unwrap();
+    let summary = summary_of(&bytes);
+    let output = dir.path().join("out.mcap");
+    let (code, report) = recover_json(&input, &output);
+    assert_eq!(code, Some(0), "{report}");
+    assert_eq!(report["complete"], true);
+    assert_eq!(counts(&report, "salvaged"), all_messages(&bytes, &summary));
+    assert_eq!(report["lost_messages"], 0);
+    assert_eq!(report["skipped_bytes"], 0);
+
+    let out = anpid(&["recover", path_str(&input), path_str(&output)]);
+    assert_eq!(out.status.code(), Some(0));
+    assert!(
+        text(&out.stdout).contains("nothing was lost"),
+        "{}",
+        text(&out.stdout)
+    );
+    let replay = anpid(&["replay", path_str(&output)]);
+    assert_eq!(replay.status.code(), Some(0), "{}", text(&replay.stderr));
+}
+
+#[test]
+fn recovering_over_the_input_is_refused_by_any_path() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("sim.mcap");
+    sim_log(&input, &[]);
+    let original = std::fs::read(&input).unwrap();
+    let hard_link = dir.path().join("hard.mcap");
+    std::fs::hard_link(&input, &hard_link).unwrap();
+    let symlink = dir.path().join("sym.mcap");
+    std::os::unix::fs::symlink(&input, &symlink).unwrap();
+    let dotted = dir.path().join(".").join("sim.mcap");
+
+    for (from, to) in [
+        (&input, &input),
+        (&input, &hard_link),
+        (&input, &symlink),
+        (&symlink, &input),
+        (&input, &dotted),
+    ] {
+        let out = anpid(&["recover", path_str(from), path_str(to)]);
+        let stderr = text(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{from:?} -> {to:?}: {stderr}");
+        assert!(stderr.contains("the same file"), "{stderr}");
+        assert!(stderr.contains("nothing was written"), "{stderr}");
+        assert_eq!(stderr.lines().count(), 1, "{stderr}");
+        assert!(out.stdout.is_empty());
+        assert_eq!(
+            std::fs::read(&input).unwrap(),
+            original,
+            "{from:?} -> {to:?}"
+        );
+    }
+    // Nothing else appeared beside the input (no temporary file).
+    let mut names: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|entry| entry.unwrap().file_name())
+        .collect();
+    names.sort();
+    assert_eq!(names, ["hard.mcap", "sim.mcap", "sym.mcap"]);
+}
+
+#[test]
+fn unusable_input_exits_2_and_leaves_an_existing_output_untouched() {
+    let dir = tempfile::tempdir().unwrap();
+    let garbage = dir.path().join("notes.txt");
+    std::fs::write(&garbage, b"not an MCAP file, just some text\n".repeat(40)).unwrap();
+    let empty = dir.path().join("empty.mcap");
+    std::fs::write(&empty, b"").unwrap();
+    let output = dir.path().join("out.mcap");
+    let previous = b"an earlier recovery".to_vec();
+    std::fs::write(&output, &previous).unwrap();
+
+    for (input, expected) in [(&garbage, "is not an MCAP file"), (&empty, "is empty")] {
+        let out = anpid(&["recover", path_str(input), path_str(&output)]);
+        let stderr = text(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{stderr}");
+        assert!(stderr.contains(expected), "{stderr}");
+        assert!(stderr.contains(path_str(input)), "{stderr}");
+        assert_eq!(stderr.lines().count(), 1, "{stderr}");
+        assert!(!stderr.contains("panicked"), "{stderr}");
+        assert_eq!(std::fs::read(&output).unwrap(), previous);
+    }
+    let into_directory = anpid(&["recover", path_str(&garbage), path_str(dir.path())]);
+    assert_eq!(into_directory.status.code(), Some(2));
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 3);
+}
+
+#[test]
+fn a_corrupt_chunk_in_the_middle_is_dropped_and_everything_else_salvaged() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("sim.mcap");
+    sim_log(&input, &[]);
+    let mut bytes = std::fs::read(&input).unwrap();
+    let summary = summary_of(&bytes);
+    let everything = all_messages(&bytes, &summary);
+    let middle = &summary.chunk_indexes[summary.chunk_indexes.len() / 2];
+    let in_middle_chunk = chunk_messages(&bytes, &summary, middle);
+    assert!(!in_middle_chunk.is_empty());
+
+    // Four bytes of the compressed data, a quarter and a half into it.
+    let data_start = middle.compressed_data_offset().unwrap() as usize;
+    let data_length = middle.compressed_size as usize;
+    for k in 0..4 {
+        bytes[data_start + data_length / 4 + k * data_length / 8] ^= 0x5a;
+    }
+    let damaged = dir.path().join("damaged.mcap");
+    std::fs::write(&damaged, &bytes).unwrap();
+
+    let output = dir.path().join("out.mcap");
+    let (code, report) = recover_json(&damaged, &output);
+    assert_eq!(code, Some(1), "{report}");
+    assert_eq!(report["complete"], false);
+    assert_eq!(
+        counts(&report, "salvaged"),
+        subtract(&everything, &in_middle_chunk)
+    );
+    assert_eq!(counts(&report, "lost"), in_middle_chunk);
+    assert_eq!(report["loss_source"], "statistics");
+    assert_eq!(report["loss_fully_counted"], true);
+    let dropped = report["dropped_chunks"].as_array().unwrap();
+    assert_eq!(dropped.len(), 1, "{report}");
+    assert_eq!(dropped[0]["range"]["start"], middle.chunk_start_offset);
+    assert_eq!(
+        dropped[0]["range"]["end"],
+        middle.chunk_start_offset + middle.chunk_length
+    );
+    assert_eq!(counts(&dropped[0], "indexed_messages"), in_middle_chunk);
+    assert_eq!(report["chunks_kept"], summary.chunk_indexes.len() - 1);
+    assert_eq!(report["skipped"].as_array().unwrap().len(), 0);
+
+    // The output is a valid log with what was salvaged, and its summary says so.
+    let recovered = std::fs::read(&output).unwrap();
+    let recovered_summary = summary_of(&recovered);
+    assert_eq!(
+        all_messages(&recovered, &recovered_summary),
+        subtract(&everything, &in_middle_chunk)
+    );
+    let again = dir.path().join("again.mcap");
+    let (code, report) = recover_json(&output, &again);
+    assert_eq!(code, Some(0), "the recovered log is clean: {report}");
+
+    let text_out = anpid(&["recover", path_str(&damaged), path_str(&again)]);
+    let stdout = text(&text_out.stdout);
+    assert_eq!(text_out.status.code(), Some(1));
+    assert!(stdout.contains("dropped chunk at bytes"), "{stdout}");
+    assert!(stdout.contains("its CRC does not match"), "{stdout}");
+    assert!(!stdout.contains("nothing was lost"), "{stdout}");
+}
+
+#[test]
+fn a_garbage_chunk_length_resynchronises_on_the_next_record() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("sim.mcap");
+    sim_log(&input, &[]);
+    let mut bytes = std::fs::read(&input).unwrap();
+    let summary = summary_of(&bytes);
+    let everything = all_messages(&bytes, &summary);
+    let middle = &summary.chunk_indexes[summary.chunk_indexes.len() / 2];
+    let in_middle_chunk = chunk_messages(&bytes, &summary, middle);
+    // The record length's sixth byte: the length now points far past the end of the file.
+    bytes[middle.chunk_start_offset as usize + 1 + 5] ^= 0x10;
+    let damaged = dir.path().join("damaged.mcap");
+    std::fs::write(&damaged, &bytes).unwrap();
+
+    let (code, report) = recover_json(&damaged, &dir.path().join("out.mcap"));
+    assert_eq!(code, Some(1), "{report}");
+    assert_eq!(
+        counts(&report, "salvaged"),
+        subtract(&everything, &in_middle_chunk)
+    );
+    assert_eq!(counts(&report, "lost"), in_middle_chunk);
+    let skipped = report["skipped"].as_array().unwrap();
+    assert_eq!(skipped.len(), 1, "{report}");
+    assert_eq!(skipped[0]["range"]["start"], middle.chunk_start_offset);
+    assert_eq!(
+        skipped[0]["range"]["end"],
+        middle.chunk_start_offset + middle.chunk_length,
+        "resynchronised on the message index right after the chunk"
+    );
+}
+
+#[test]
+fn forty_random_flips_salvage_at_least_every_intact_chunk() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("sim.mcap");
+    // Flushing every 20 ms of log time: about 100 chunks.
+    sim_log(&input, &["log.flush_interval_ms=20"]);
+    let mut bytes = std::fs::read(&input).unwrap();
+    let summary = summary_of(&bytes);
+    assert!(summary.chunk_indexes.len() > 80);
+
+    let mut rng = fastrand::Rng::with_seed(40);
+    let flips: Vec<usize> = (0..40)
+        .map(|_| rng.usize(mcap::MAGIC.len()..bytes.len()))
+        .collect();
+    let mut intact = BTreeMap::new();
+    let mut intact_chunks = 0;
+    for index in &summary.chunk_indexes {
+        let range = index.chunk_start_offset as usize
+            ..(index.chunk_start_offset + index.chunk_length) as usize;
+        if !flips.iter().any(|at| range.contains(at)) {
+            add(&mut intact, &chunk_messages(&bytes, &summary, index));
+            intact_chunks += 1;
+        }
+    }
+    for &at in &flips {
+        bytes[at] ^= 1 << rng.u32(0..8);
+    }
+    let damaged = dir.path().join("damaged.mcap");
+    std::fs::write(&damaged, &bytes).unwrap();
+
+    let (code, report) = recover_json(&damaged, &dir.path().join("out.mcap"));
+    assert_eq!(code, Some(1), "{report}");
+    assert!(report["chunks_kept"].as_u64().unwrap() >= intact_chunks);
+    let salvaged = counts(&report, "salvaged");
+    // Messages of an intact chunk are copied when their channel is defined by a surviving
+    // record (the first chunk or the summary), else counted as on an undefined channel.
+    let undefined = report["undefined_channel_messages"].as_u64().unwrap();
+    let salvaged_total: u64 = salvaged.values().sum();
+    let intact_total: u64 = intact.values().sum();
+    assert!(salvaged_total + undefined >= intact_total, "{report}");
+    if undefined == 0 {
+        for (topic, n) in &intact {
+            assert!(
+                salvaged.get(topic).copied().unwrap_or(0) >= *n,
+                "{topic}: {report}"
+            );
+        }
+    }
+}
+
+#[test]
+fn a_killed_writer_s_complete_chunks_are_salvaged() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("killed.mcap");
+    let mut writer = Command::new(ANPID)
+        .args(["sim", "--set", "run.duration_s=100000", "--mcap"])
+        .arg(&input)
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let started = Instant::now();
+    while std::fs::metadata(&input).map_or(0, |m| m.len()) < 3 << 20 {
+        assert!(
+            started.elapsed() < Duration::from_secs(120),
+            "the writer never wrote 3 MiB"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    writer.kill().unwrap();
+    writer.wait().unwrap();
+    let bytes = std::fs::read(&input).unwrap();
+
+    // The stock reader's messages up to the first unreadable record are the complete chunks'.
+    let mut expected = BTreeMap::new();
+    let options = mcap::read::Options::IgnoreEndMagic | mcap::read::Options::ValidateChunkCrcs;
+    for message in mcap::MessageStream::new_with_options(&bytes, options).unwrap() {
+        match message {
+            Ok(message) => *expected.entry(message.channel.topic.clone()).or_default() += 1,
+            Err(_) => break,
+        }
+    }
+    assert!(!expected.is_empty());
+
+    let output = dir.path().join("out.mcap");
+    let (code, report) = recover_json(&input, &output);
+    assert_eq!(code, Some(1), "{report}");
+    assert_eq!(counts(&report, "salvaged"), expected);
+    assert_eq!(report["finished"], false);
+    assert_eq!(report["loss_fully_counted"], false);
+    assert_eq!(report["dropped_chunks"].as_array().unwrap().len(), 0);
+    assert_eq!(report["skipped"].as_array().unwrap().len(), 0);
+    let tail = &report["unfinished_tail"]["range"];
+    assert_eq!(tail["end"], bytes.len());
+
+    let out = anpid(&["recover", path_str(&input), path_str(&output)]);
+    let stdout = text(&out.stdout);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(stdout.contains("has no footer"), "{stdout}");
+    assert!(stdout.contains("an unknown number of"), "{stdout}");
+    let replay = anpid(&["replay", path_str(&output)]);
+    assert_eq!(replay.status.code(), Some(0), "{}", text(&replay.stderr));
+}
+
+#[test]
+fn a_failed_recovery_leaves_no_half_written_output() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("sim.mcap");
+    sim_log(&input, &[]);
+    // The output's directory does not exist: nothing can be created, nothing is left behind.
+    let output: PathBuf = dir.path().join("missing").join("out.mcap");
+    let out = anpid(&["recover", path_str(&input), path_str(&output)]);
+    assert_eq!(out.status.code(), Some(1), "{}", text(&out.stderr));
+    assert!(text(&out.stderr).contains("cannot create a temporary file"));
+    assert!(!output.exists());
+}
