@@ -134,3 +134,44 @@ pub(super) fn shape(input: &mut (impl Read + Seek)) -> std::io::Result<FileShape
     input.seek(SeekFrom::Start(0))?;
     Ok(shape)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// An attachment body cut two bytes into its CRC field: name "a", media type "b", data
+    /// length 0.
+    fn attachment_without_room_for_crc() -> Vec<u8> {
+        let mut body = Vec::new();
+        body.extend_from_slice(&0u64.to_le_bytes());
+        body.extend_from_slice(&0u64.to_le_bytes());
+        body.extend_from_slice(&1u32.to_le_bytes());
+        body.push(b'a');
+        body.extend_from_slice(&1u32.to_le_bytes());
+        body.push(b'b');
+        body.extend_from_slice(&0u64.to_le_bytes());
+        body.extend_from_slice(&[0, 0]);
+        body
+    }
+
+    #[test]
+    fn a_short_attachment_is_an_error_not_a_panic() {
+        let body = attachment_without_room_for_crc();
+        assert!(parse_record(op::ATTACHMENT, &body).is_err());
+        // What the guard is for: the library itself panics on this body.
+        let library = std::panic::catch_unwind(|| {
+            let _ = mcap::parse_record(op::ATTACHMENT, &body);
+        });
+        assert!(library.is_err(), "mcap no longer panics: the guard may go");
+    }
+
+    #[test]
+    fn a_whole_attachment_still_parses() {
+        let mut body = attachment_without_room_for_crc();
+        body.extend_from_slice(&[0, 0]);
+        assert!(matches!(
+            parse_record(op::ATTACHMENT, &body),
+            Ok(Record::Attachment { .. })
+        ));
+    }
+}
