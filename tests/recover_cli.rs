@@ -402,3 +402,105 @@ fn a_failed_recovery_leaves_no_half_written_output() {
     assert!(text(&out.stderr).contains("cannot create a temporary file"));
     assert!(!output.exists());
 }
+
+/// Flips a byte in the compressed data of the file's first chunk (the schemas and channels).
+fn damage_first_chunk(bytes: &mut [u8], summary: &mcap::Summary) {
+    let first = &summary.chunk_indexes[0];
+    assert_eq!(
+        chunk_messages(bytes, summary, first).len(),
+        0,
+        "holds no messages"
+    );
+    let at = first.compressed_data_offset().unwrap() + first.compressed_size / 2;
+    bytes[at as usize] ^= 0x21;
+}
+
+#[test]
+fn channels_lost_with_the_first_chunk_come_from_the_summary() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("sim.mcap");
+    sim_log(&input, &[]);
+    let mut bytes = std::fs::read(&input).unwrap();
+    let summary = summary_of(&bytes);
+    let everything = all_messages(&bytes, &summary);
+    damage_first_chunk(&mut bytes, &summary);
+    let damaged = dir.path().join("damaged.mcap");
+    std::fs::write(&damaged, &bytes).unwrap();
+
+    let output = dir.path().join("out.mcap");
+    let (code, report) = recover_json(&damaged, &output);
+    // A chunk was dropped (exit 1), but every message was salvaged, and the statistics say so.
+    assert_eq!(code, Some(1), "{report}");
+    assert_eq!(counts(&report, "salvaged"), everything);
+    assert_eq!(report["lost_messages"], 0);
+    assert_eq!(report["loss_fully_counted"], true);
+    assert_eq!(report["dropped_chunks"].as_array().unwrap().len(), 1);
+    let replay = anpid(&["replay", path_str(&output)]);
+    assert_eq!(replay.status.code(), Some(0), "{}", text(&replay.stderr));
+}
+
+#[test]
+fn without_the_first_chunk_and_the_summary_messages_are_counted_lost() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("sim.mcap");
+    sim_log(&input, &[]);
+    let full = std::fs::read(&input).unwrap();
+    let summary = summary_of(&full);
+    let everything = all_messages(&full, &summary);
+    let total: u64 = everything.values().sum();
+    let mut bytes = full.clone();
+    damage_first_chunk(&mut bytes, &summary);
+    // Cut the file right after the last chunk's message indexes: no summary, no footer.
+    let data_end = full.len() - mcap::MAGIC.len();
+    let last = summary.chunk_indexes.last().unwrap();
+    let cut = (last.chunk_start_offset + last.chunk_length + last.message_index_length) as usize;
+    assert!(cut < data_end);
+    bytes.truncate(cut);
+    let damaged = dir.path().join("damaged.mcap");
+    std::fs::write(&damaged, &bytes).unwrap();
+
+    let (code, report) = recover_json(&damaged, &dir.path().join("out.mcap"));
+    assert_eq!(code, Some(1), "{report}");
+    assert_eq!(report["messages"], 0);
+    assert_eq!(report["undefined_channel_messages"], total);
+    assert_eq!(report["lost_messages"], total);
+    assert_eq!(report["loss_source"], "message_indexes");
+    // The unfinished file may have lost more than it shows.
+    assert_eq!(report["loss_fully_counted"], false);
+}
+
+#[test]
+fn a_damaged_summary_still_defines_the_channels_lost_with_the_first_chunk() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("sim.mcap");
+    sim_log(&input, &[]);
+    let mut bytes = std::fs::read(&input).unwrap();
+    let summary = summary_of(&bytes);
+    let everything = all_messages(&bytes, &summary);
+    damage_first_chunk(&mut bytes, &summary);
+    // The summary's CRC now fails: a byte of the last chunk index's start time, which
+    // no definition depends on. Chunk indexes follow the schemas and channels.
+    let footer_at = bytes.len() - mcap::MAGIC.len() - 29;
+    let summary_start =
+        u64::from_le_bytes(bytes[footer_at + 9..footer_at + 17].try_into().unwrap()) as usize;
+    let mut at = summary_start;
+    let mut last_chunk_index = None;
+    while at < footer_at {
+        let length = u64::from_le_bytes(bytes[at + 1..at + 9].try_into().unwrap()) as usize;
+        if bytes[at] == 0x08 {
+            last_chunk_index = Some(at);
+        }
+        at += 9 + length;
+    }
+    bytes[last_chunk_index.expect("the summary has chunk indexes") + 9] ^= 0x01;
+    let damaged = dir.path().join("damaged.mcap");
+    std::fs::write(&damaged, &bytes).unwrap();
+
+    let (code, report) = recover_json(&damaged, &dir.path().join("out.mcap"));
+    assert_eq!(code, Some(1), "{report}");
+    assert_eq!(report["summary"]["state"], "damaged");
+    assert_eq!(counts(&report, "salvaged"), everything);
+    assert_eq!(report["undefined_channel_messages"], 0);
+    let notes = report["notes"].to_string();
+    assert!(notes.contains("damaged summary section"), "{notes}");
+}

@@ -148,7 +148,11 @@ fn print_report(report: &RecoverReport, args: &RecoverArgs) {
         }
     }
     if !report.loss_fully_counted {
-        let more = if report.lost.is_empty() { "" } else { " more" };
+        let more = if report.lost.is_empty() {
+            ""
+        } else {
+            " further"
+        };
         let mut causes = Vec::new();
         if !report.finished {
             causes.push("the messages its writer had not yet closed into a chunk".to_owned());

@@ -15,7 +15,7 @@
 //! the report says the loss is not fully counted.
 
 use std::borrow::Cow;
-use std::collections::{BTreeMap, HashMap, HashSet};
+use std::collections::{BTreeMap, BTreeSet, HashMap, HashSet};
 use std::fs::File;
 use std::io::{self, BufWriter, Seek, Write};
 use std::os::unix::fs::{FileExt, MetadataExt, PermissionsExt};
@@ -418,7 +418,9 @@ const MAX_PLAIN_RECORD_BYTES: u64 = MAX_UNCOMPRESSED_CHUNK_BYTES;
 const FOOTER_BODY_BYTES: u64 = 20;
 const SCAN_BLOCK_BYTES: u64 = 1 << 16;
 /// The records a resynchronisation may land on: their fields check their own length.
-const ANCHOR_OPCODES: [u8; 5] = [
+const ANCHOR_OPCODES: [u8; 7] = [
+    op::SCHEMA,
+    op::CHANNEL,
     op::CHUNK,
     op::MESSAGE_INDEX,
     op::ATTACHMENT,
@@ -613,6 +615,11 @@ struct Salvage<'s, S: Source, W: Write + Seek> {
     skipped: Vec<SkippedRange>,
     chunks_kept: u64,
     data_end_at: Option<u64>,
+    /// Second pass: copy only the messages of these channels, defined too late in the file
+    /// (a damaged summary section walked record by record) for the first pass.
+    late_channels: Option<HashSet<u16>>,
+    /// Channels that only a summary section failing its CRC defined.
+    unverified_channels: BTreeSet<u16>,
 }
 
 fn salvage<S: Source, W: Write + Seek>(
@@ -657,6 +664,8 @@ fn salvage<S: Source, W: Write + Seek>(
         skipped: Vec::new(),
         chunks_kept: 0,
         data_end_at: None,
+        late_channels: None,
+        unverified_channels: BTreeSet::new(),
     };
     let ending = salvage.read_ending().map_err(|e| match e {
         Failure::Io(e) => read_error(e),
@@ -669,6 +678,12 @@ fn salvage<S: Source, W: Write + Seek>(
             Failure::Write(e) => write_error(e),
         })?;
     let data_crc = salvage.check_data_crc().map_err(read_error)?;
+    salvage
+        .copy_late_messages(ending.walk_end)
+        .map_err(|e| match e {
+            Failure::Io(e) => read_error(e),
+            Failure::Write(e) => write_error(e),
+        })?;
     // Channels whose schema appeared after their messages, or that carried none.
     let pending: Vec<u16> = salvage.out.channels.keys().copied().collect();
     for id in pending {
@@ -827,6 +842,65 @@ impl<S: Source, W: Write + Seek> Salvage<'_, S, W> {
         })
     }
 
+    /// Messages whose channel was defined only after them (by a damaged summary section
+    /// walked record by record): a second walk copies them, out of file order.
+    fn copy_late_messages(&mut self, walk_end: u64) -> Result<(), Failure> {
+        let mut late = HashSet::new();
+        let undefined: Vec<u16> = self.out.undefined.keys().copied().collect();
+        for channel_id in undefined {
+            if self.out.register_channel(channel_id)? {
+                late.insert(channel_id);
+            }
+        }
+        if late.is_empty() {
+            return Ok(());
+        }
+        let first_pass = (
+            std::mem::take(&mut self.skipped),
+            std::mem::take(&mut self.dropped),
+            std::mem::take(&mut self.dropped_indexes),
+            self.chunks_kept,
+            self.out.metadata,
+            self.out.attachments,
+        );
+        self.late_channels = Some(late);
+        self.data_end_at = None;
+        self.walk(mcap::MAGIC.len() as u64, walk_end)?;
+        self.late_channels = None;
+        (
+            self.skipped,
+            self.dropped,
+            self.dropped_indexes,
+            self.chunks_kept,
+            self.out.metadata,
+            self.out.attachments,
+        ) = first_pass;
+        self.out.undefined.retain(|_, count| *count > 0);
+        Ok(())
+    }
+
+    /// Applies a record in the second pass: only the late channels' messages.
+    fn apply_late(&mut self, record: Record<'_>) -> Result<(), McapError> {
+        let Record::Message { header, data } = record else {
+            return Ok(());
+        };
+        let late = self
+            .late_channels
+            .as_ref()
+            .is_some_and(|late| late.contains(&header.channel_id));
+        // The first pass left a channel's messages undefined until its definition came, so
+        // they are the first `undefined` of that channel in walk order, which this pass
+        // repeats.
+        if late
+            && let Some(undefined) = self.out.undefined.get_mut(&header.channel_id)
+            && *undefined > 0
+        {
+            *undefined -= 1;
+            self.out.copy_message(&header, &data)?;
+        }
+        Ok(())
+    }
+
     /// Walks `start..end`; returns the unreadable tail, if the walk found no record in it.
     fn walk(&mut self, start: u64, end: u64) -> Result<Option<SkippedRange>, Failure> {
         let mut at = start;
@@ -936,6 +1010,7 @@ impl<S: Source, W: Write + Seek> Salvage<'_, S, W> {
             op::DATA_END if length == 4 || (!strict && length > 4) => {
                 Ok(Ok(Found::Other { end, opcode }))
             }
+            op::SCHEMA | op::CHANNEL if strict => self.examine_definition(at, opcode, length),
             _ if strict => Ok(Err(format!("no record to resynchronise on at byte {at}"))),
             op::HEADER if at != mcap::MAGIC.len() as u64 => Ok(Err(format!(
                 "a header record at byte {at}, after the start"
@@ -968,6 +1043,41 @@ impl<S: Source, W: Write + Seek> Salvage<'_, S, W> {
                 "unknown record opcode {opcode:#04x} at byte {at}"
             ))),
         }
+    }
+
+    /// A schema or channel record as a resynchronisation point: it must parse and its fields
+    /// must exactly fill its length.
+    fn examine_definition(
+        &mut self,
+        at: u64,
+        opcode: u8,
+        length: u64,
+    ) -> io::Result<Result<Found, String>> {
+        let body_at = at + RECORD_PREFIX_BYTES;
+        if length > MAX_PLAIN_RECORD_BYTES {
+            return Ok(Err(String::new()));
+        }
+        let body = self.source.bytes(body_at, length as usize)?;
+        let exact = match scan::parse_record(opcode, body) {
+            Ok(Record::Schema { header, data }) => {
+                (2 + 4 + header.name.len() + 4 + header.encoding.len() + 4 + data.len()) as u64
+                    == length
+            }
+            Ok(Record::Channel(channel)) => {
+                (2 + 2 + 4 + channel.topic.len() + 4 + channel.message_encoding.len()) as u64
+                    + string_map_length(&channel.metadata)
+                    == length
+            }
+            _ => false,
+        };
+        Ok(if exact {
+            Ok(Found::Other {
+                end: body_at + length,
+                opcode,
+            })
+        } else {
+            Err(format!("no definition record at byte {at}"))
+        })
     }
 
     /// Metadata carries no CRC: it must parse and its fields must exactly fill its length.
@@ -1155,15 +1265,20 @@ impl<S: Source, W: Write + Seek> Salvage<'_, S, W> {
                 }
                 return Ok(());
             }
-            Found::Chunk { end, damage: None } => {
-                let mut records = &self.chunk_buffer[..];
+            Found::Chunk { damage: None, .. } => {
+                let chunk = std::mem::take(&mut self.chunk_buffer);
+                let mut records = &chunk[..];
                 while let Some((opcode, body, rest)) = split_record(records) {
                     records = rest;
                     if let Ok(record) = scan::parse_record(opcode, body) {
-                        self.out.apply(record)?;
+                        if self.late_channels.is_some() {
+                            self.apply_late(record)?;
+                        } else {
+                            self.out.apply(record)?;
+                        }
                     }
                 }
-                let _ = end;
+                self.chunk_buffer = chunk;
                 self.chunks_kept += 1;
                 self.index_owner = None;
             }
@@ -1187,16 +1302,25 @@ impl<S: Source, W: Write + Seek> Salvage<'_, S, W> {
                 }
                 let body_at = at + RECORD_PREFIX_BYTES;
                 let body = self.source.bytes(body_at, (end - body_at) as usize)?;
+                let in_summary = self.data_end_at.is_some();
                 match scan::parse_record(opcode, body) {
+                    Ok(record) if self.late_channels.is_some() => {
+                        // The borrow of the source ends with the record's parse.
+                        let record = record.into_owned();
+                        self.apply_late(record)?;
+                    }
                     // A summary section walked record by record failed its CRC: its repeated
                     // definitions only fill gaps, they never contradict the data section's.
                     Ok(Record::Schema { header, .. })
-                        if self.data_end_at.is_some()
-                            && self.out.schemas.contains_key(&header.id) => {}
+                        if in_summary && self.out.schemas.contains_key(&header.id) => {}
                     Ok(Record::Channel(channel))
-                        if self.data_end_at.is_some()
-                            && self.out.channels.contains_key(&channel.id) => {}
-                    Ok(record) => self.out.apply(record)?,
+                        if in_summary && self.out.channels.contains_key(&channel.id) => {}
+                    Ok(record) => {
+                        if let (true, Record::Channel(channel)) = (in_summary, &record) {
+                            self.unverified_channels.insert(channel.id);
+                        }
+                        self.out.apply(record)?;
+                    }
                     Err(_) => {}
                 }
             }
@@ -1219,6 +1343,19 @@ impl<S: Source, W: Write + Seek> Salvage<'_, S, W> {
         }
         let skipped = std::mem::take(&mut self.skipped);
         let mut notes = Vec::new();
+        let unverified: Vec<String> = self
+            .unverified_channels
+            .iter()
+            .filter(|id| out.salvaged.contains_key(id))
+            .map(|&id| out.topic(id))
+            .collect();
+        if !unverified.is_empty() {
+            notes.push(format!(
+                "only the input's damaged summary section (its CRC fails) defines {}: their \
+                 messages were copied, but check their schemas",
+                unverified.join(", ")
+            ));
+        }
         let (lost, loss_source, loss_fully_counted, lost_metadata, lost_attachments) = match &ending
             .statistics
         {
@@ -1306,14 +1443,19 @@ impl<S: Source, W: Write + Seek> Salvage<'_, S, W> {
     }
 }
 
-/// The serialized length of a metadata record's body.
-fn metadata_length(metadata: &records::Metadata) -> u64 {
-    let strings: usize = metadata
-        .metadata
+/// The serialized length of a string map: its byte length (u32), then each key and value
+/// (u32 length + bytes).
+fn string_map_length(map: &BTreeMap<String, String>) -> u64 {
+    let strings: usize = map
         .iter()
         .map(|(key, value)| 4 + key.len() + 4 + value.len())
         .sum();
-    (4 + metadata.name.len() + 4 + strings) as u64
+    (4 + strings) as u64
+}
+
+/// The serialized length of a metadata record's body.
+fn metadata_length(metadata: &records::Metadata) -> u64 {
+    (4 + metadata.name.len()) as u64 + string_map_length(&metadata.metadata)
 }
 
 /// The first record of `records`, its body and the rest; None at the end or on a record that

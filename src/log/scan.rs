@@ -14,8 +14,9 @@ const READ_BUFFER_BYTES: usize = 1 << 20;
 pub(super) const RECORD_PREFIX_BYTES: u64 = 9;
 
 /// The largest uncompressed chunk either reader accepts. anpid's chunks hold about 1 MiB; a
-/// length field beyond this is taken as damage rather than allocated.
-pub(super) const MAX_UNCOMPRESSED_CHUNK_BYTES: u64 = 256 << 20;
+/// length field beyond this is taken as damage rather than allocated (the mcap reader zeroes
+/// the whole claimed size before it decompresses).
+pub(super) const MAX_UNCOMPRESSED_CHUNK_BYTES: u64 = 64 << 20;
 
 pub(super) enum ScanError<E> {
     Io(std::io::Error),
@@ -79,7 +80,9 @@ pub(super) fn for_each_record<E>(
     while let Some(event) = reader.next_event() {
         match event.map_err(ScanError::Mcap)? {
             LinearReadEvent::ReadRequest(wanted) => {
-                let buffer = reader.insert(wanted.max(READ_BUFFER_BYTES / 16));
+                // The request is what a length field claims: read it piecewise, so that a
+                // garbage length costs memory only for the bytes the input really has.
+                let buffer = reader.insert(wanted.clamp(READ_BUFFER_BYTES / 16, READ_BUFFER_BYTES));
                 let got = input.read(buffer).map_err(ScanError::Io)?;
                 reader.notify_read(got);
             }
