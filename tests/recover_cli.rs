@@ -504,3 +504,69 @@ fn a_damaged_summary_still_defines_the_channels_lost_with_the_first_chunk() {
     let notes = report["notes"].to_string();
     assert!(notes.contains("damaged summary section"), "{notes}");
 }
+
+fn make_fifo(path: &Path) {
+    let name = std::ffi::CString::new(path_str(path)).unwrap();
+    // SAFETY: `name` is a valid NUL-terminated path that outlives the call.
+    assert_eq!(unsafe { libc::mkfifo(name.as_ptr(), 0o600) }, 0);
+}
+
+#[test]
+fn fifos_are_refused_and_a_symlinked_output_is_replaced_at_its_target() {
+    use std::os::unix::fs::FileTypeExt;
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("sim.mcap");
+    sim_log(&input, &[]);
+    let fifo = dir.path().join("fifo");
+    make_fifo(&fifo);
+
+    // As input: refused without opening it (opening would wait for a writer).
+    let mut child = Command::new(ANPID)
+        .args([
+            "recover",
+            path_str(&fifo),
+            path_str(&dir.path().join("o.mcap")),
+        ])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let started = Instant::now();
+    let status = loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            break status;
+        }
+        if started.elapsed() > Duration::from_secs(60) {
+            child.kill().unwrap();
+            panic!("recover blocked on a FIFO input");
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    assert_eq!(status.code(), Some(2));
+    // As output: refused, and the FIFO is still there.
+    let out = anpid(&["recover", path_str(&input), path_str(&fifo)]);
+    assert_eq!(out.status.code(), Some(2), "{}", text(&out.stderr));
+    assert!(text(&out.stderr).contains("not a regular file"));
+    assert!(
+        std::fs::symlink_metadata(&fifo)
+            .unwrap()
+            .file_type()
+            .is_fifo()
+    );
+
+    let target = dir.path().join("target.mcap");
+    std::fs::write(&target, b"old").unwrap();
+    let link = dir.path().join("link.mcap");
+    std::os::unix::fs::symlink(&target, &link).unwrap();
+    let out = anpid(&["recover", path_str(&input), path_str(&link)]);
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    assert!(
+        std::fs::symlink_metadata(&link)
+            .unwrap()
+            .file_type()
+            .is_symlink()
+    );
+    assert_eq!(
+        std::fs::read(&target).unwrap()[..mcap::MAGIC.len()],
+        *mcap::MAGIC
+    );
+}

@@ -230,13 +230,21 @@ impl RecoverReport {
 }
 
 /// Recovers `broken` into `out`. Refuses (before writing anything) when `out` is `broken`
-/// itself, by any path; writes a temporary file beside `out` and renames it over `out` only
-/// once the recovered log is complete.
+/// itself, by any path, or is not a regular file; writes a temporary file beside `out` (its
+/// target, when `out` is a symlink) and renames it over `out` only once the recovered log is
+/// complete. A recovery killed midway leaves that temporary file (`.OUT.*.recover-tmp`) and
+/// `out` as it was.
 pub fn recover(broken: &Path, out: &Path) -> Result<RecoverReport, RecoverError> {
     let read_error = |source| RecoverError::Read {
         path: broken.to_owned(),
         source,
     };
+    // Checked before opening: opening a FIFO would block until something writes to it.
+    if !std::fs::metadata(broken).map_err(read_error)?.is_file() {
+        return Err(RecoverError::NotAFile {
+            path: broken.to_owned(),
+        });
+    }
     let input = File::open(broken).map_err(read_error)?;
     let input_metadata = input.metadata().map_err(read_error)?;
     if !input_metadata.is_file() {
@@ -244,6 +252,8 @@ pub fn recover(broken: &Path, out: &Path) -> Result<RecoverReport, RecoverError>
             path: broken.to_owned(),
         });
     }
+    // An existing OUT is replaced where it really is: through a symlink, its target.
+    let mut destination = out.to_owned();
     // Following symlinks: a symlink, a hard link or /proc/self/fd/N all share the inode.
     if let Ok(out_metadata) = std::fs::metadata(out) {
         if out_metadata.dev() == input_metadata.dev() && out_metadata.ino() == input_metadata.ino()
@@ -258,17 +268,27 @@ pub fn recover(broken: &Path, out: &Path) -> Result<RecoverReport, RecoverError>
                 path: out.to_owned(),
             });
         }
+        // Renaming over a device or a FIFO (say /dev/null, as root) would replace it.
+        if !out_metadata.is_file() {
+            return Err(RecoverError::NotAFile {
+                path: out.to_owned(),
+            });
+        }
+        if let Ok(real) = std::fs::canonicalize(out) {
+            destination = real;
+        }
     }
     let mut source = FileSource::new(input, input_metadata.len());
     check_shape(&mut source, broken).map_err(read_error)??;
 
-    let dir = match out.parent() {
+    let dir = match destination.parent() {
         Some(parent) if !parent.as_os_str().is_empty() => parent.to_owned(),
         _ => PathBuf::from("."),
     };
     let prefix = format!(
         ".{}.",
-        out.file_name()
+        destination
+            .file_name()
             .map_or("recovered".into(), |n| n.to_string_lossy())
     );
     // Mode 0666 less the umask, as `File::create` would give OUT.
@@ -290,7 +310,7 @@ pub fn recover(broken: &Path, out: &Path) -> Result<RecoverReport, RecoverError>
     file.sync_all().map_err(flush_error)?;
     drop(file);
     temporary
-        .persist(out)
+        .persist(&destination)
         .map_err(|error| RecoverError::Persist {
             path: out.to_owned(),
             source: error.error,
