@@ -6,7 +6,8 @@
 //! ```
 //!
 //! Exits 1 when any input panicked or broke an invariant (the inputs are saved under
-//! `--crash-dir`); aborts, naming the saved input, when one runs over `--time-limit-ms`.
+//! `--crash-dir`); aborts, naming the saved input, when one runs over `--time-limit-ms` of
+//! CPU time or `--wall-limit-ms` of wall time.
 
 #[path = "../fuzz/harness.rs"]
 mod harness;
@@ -30,9 +31,12 @@ struct Args {
     /// Targets to run (read_log, recover, config, set); all by default.
     #[arg(long)]
     target: Vec<String>,
-    /// An input running longer than this is a hang.
+    /// An input using more CPU time than this is a hang.
     #[arg(long, default_value_t = 2_000)]
     time_limit_ms: u64,
+    /// An input taking more wall time than this is a (blocked) hang.
+    #[arg(long, default_value_t = 120_000)]
+    wall_limit_ms: u64,
     /// Where failing inputs go (one directory per target).
     #[arg(long, default_value = "target/fuzz-crashes")]
     crash_dir: PathBuf,
@@ -43,8 +47,19 @@ struct Args {
 
 fn main() -> anyhow::Result<ExitCode> {
     let args = Args::parse();
-    let targets: Vec<_> = targets::all()
+    let mut all = targets::all();
+    // Only by name: checks that the watchdog catches a spinning input (the run must abort).
+    all.push(harness::Target {
+        name: "watchdog-self-test",
+        seeds: vec![Vec::new()],
+        dictionary: Vec::new(),
+        run: |_| loop {
+            std::hint::black_box(0u64);
+        },
+    });
+    let targets: Vec<_> = all
         .into_iter()
+        .filter(|t| t.name != "watchdog-self-test" || args.target.iter().any(|n| n == t.name))
         .filter(|t| args.target.is_empty() || args.target.iter().any(|n| n == t.name))
         .collect();
     anyhow::ensure!(!targets.is_empty(), "no target named {:?}", args.target);
@@ -62,6 +77,7 @@ fn main() -> anyhow::Result<ExitCode> {
         seed: args.seed,
         inputs: args.inputs,
         time_limit: Duration::from_millis(args.time_limit_ms),
+        wall_limit: Duration::from_millis(args.wall_limit_ms),
         crash_dir: args.crash_dir.clone(),
         max_saved: 20,
     };
@@ -70,7 +86,8 @@ fn main() -> anyhow::Result<ExitCode> {
         let outcome = harness::fuzz(target, &campaign);
         println!(
             "{}: {} inputs ({} seeds, mean {:.0} B) in {:.1} s = {:.0} inputs/s; {} panics, {} \
-             broken invariants, 0 hangs (limit {} ms); slowest input {:.1} ms",
+             broken invariants, 0 hangs (limits {} ms CPU, {} ms wall); slowest input {:.1} ms \
+             wall",
             outcome.target,
             outcome.inputs,
             target.seeds.len(),
@@ -80,6 +97,7 @@ fn main() -> anyhow::Result<ExitCode> {
             outcome.panics,
             outcome.broken_invariants,
             args.time_limit_ms,
+            args.wall_limit_ms,
             outcome.slowest.as_secs_f64() * 1e3,
         );
         for path in &outcome.saved {

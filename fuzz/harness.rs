@@ -34,7 +34,12 @@ pub struct Target {
 pub struct Campaign {
     pub seed: u64,
     pub inputs: u64,
+    /// CPU time of the fuzzing thread one input may take: a spinning hang. CPU rather than
+    /// wall time because this shared VM deschedules a process for seconds at a time (inputs
+    /// of 10 ms CPU measured over 10 s of wall time).
     pub time_limit: Duration,
+    /// Wall time one input may take: a blocked hang (waiting on something that never comes).
+    pub wall_limit: Duration,
     pub crash_dir: PathBuf,
     /// At most this many failing inputs are saved per target (all are counted).
     pub max_saved: usize,
@@ -221,10 +226,37 @@ fn install_panic_hook() {
 /// The input in flight and when it started, for the watchdog.
 struct InFlight {
     input: RwLock<Vec<u8>>,
-    /// Nanoseconds since the campaign's start, plus one; 0 when idle.
-    started: AtomicU64,
+    /// The fuzzing thread's CPU clock.
+    cpu_clock: libc::clockid_t,
+    /// Its CPU time when the input started, plus one; 0 when idle.
+    started_cpu: AtomicU64,
+    /// Wall nanoseconds since the campaign's start when the input started.
+    started_wall: AtomicU64,
     index: AtomicU64,
     done: AtomicBool,
+}
+
+/// The CPU clock of the calling thread, readable from any thread of the process.
+fn this_thread_cpu_clock() -> libc::clockid_t {
+    let mut clock: libc::clockid_t = 0;
+    // SAFETY: pthread_self() names the calling thread, alive for the call; `clock` is a valid
+    // place for the result.
+    let status = unsafe { libc::pthread_getcpuclockid(libc::pthread_self(), &mut clock) };
+    assert_eq!(status, 0, "pthread_getcpuclockid failed");
+    clock
+}
+
+/// CPU time on `clock` in ns; 0 if it cannot be read.
+fn cpu_time_ns(clock: libc::clockid_t) -> u64 {
+    let mut now = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `now` is a valid timespec to write; a bad clock id is reported, not undefined.
+    if unsafe { libc::clock_gettime(clock, &mut now) } != 0 {
+        return 0;
+    }
+    now.tv_sec as u64 * 1_000_000_000 + now.tv_nsec as u64
 }
 
 fn save(dir: &Path, name: &str, input: &[u8], note: Option<&str>) -> std::io::Result<PathBuf> {
@@ -235,6 +267,11 @@ fn save(dir: &Path, name: &str, input: &[u8], note: Option<&str>) -> std::io::Re
         std::fs::write(dir.join(format!("{name}.txt")), note)?;
     }
     Ok(path)
+}
+
+/// How often the watchdog looks: a twentieth of the limit, at most every 100 ms.
+fn campaign_tick(limit_ns: u64) -> Duration {
+    Duration::from_nanos(limit_ns / 20).min(Duration::from_millis(100))
 }
 
 fn target_seed(seed: u64, name: &str) -> u64 {
@@ -254,26 +291,42 @@ pub fn fuzz(target: &Target, campaign: &Campaign) -> Outcome {
     let started = Instant::now();
     let in_flight = Arc::new(InFlight {
         input: RwLock::new(Vec::new()),
-        started: AtomicU64::new(0),
+        cpu_clock: this_thread_cpu_clock(),
+        started_cpu: AtomicU64::new(0),
+        started_wall: AtomicU64::new(0),
         index: AtomicU64::new(0),
         done: AtomicBool::new(false),
     });
     let watchdog = {
         let in_flight = Arc::clone(&in_flight);
         let crash_dir = crash_dir.clone();
-        let limit = campaign.time_limit;
+        let cpu_limit = campaign.time_limit.as_nanos() as u64;
+        let wall_limit = campaign.wall_limit.as_nanos() as u64;
         let name = target.name;
         let seed = campaign.seed;
         std::thread::spawn(move || {
-            let tick = (limit / 20).clamp(Duration::from_millis(5), Duration::from_millis(100));
+            let tick = (campaign_tick(cpu_limit)).max(Duration::from_millis(5));
             while !in_flight.done.load(Ordering::Acquire) {
                 std::thread::sleep(tick);
-                let since = in_flight.started.load(Ordering::Acquire);
-                if since == 0 {
+                let since_cpu = in_flight.started_cpu.load(Ordering::Acquire);
+                if since_cpu == 0 {
                     continue;
                 }
-                let now = started.elapsed().as_nanos() as u64 + 1;
-                if now.saturating_sub(since) > limit.as_nanos() as u64 {
+                let cpu = cpu_time_ns(in_flight.cpu_clock).saturating_sub(since_cpu - 1);
+                let wall = (started.elapsed().as_nanos() as u64)
+                    .saturating_sub(in_flight.started_wall.load(Ordering::Acquire));
+                // Still the same input: it may have ended between the loads.
+                if in_flight.started_cpu.load(Ordering::Acquire) != since_cpu {
+                    continue;
+                }
+                let over = if cpu > cpu_limit {
+                    Some(format!("used {} ms of CPU time", cpu / 1_000_000))
+                } else if wall > wall_limit {
+                    Some(format!("was blocked for {} ms", wall / 1_000_000))
+                } else {
+                    None
+                };
+                if let Some(over) = over {
                     let index = in_flight.index.load(Ordering::Acquire);
                     let input = in_flight
                         .input
@@ -287,8 +340,8 @@ pub fn fuzz(target: &Target, campaign: &Campaign) -> Outcome {
                         None,
                     );
                     eprintln!(
-                        "fuzz {name}: input {index} (campaign seed {seed}) ran over the {limit:?} \
-                         time limit: a hang; saved to {}; aborting",
+                        "fuzz {name}: input {index} (campaign seed {seed}) {over}, over its \
+                         limit: a hang; saved to {}; aborting",
                         saved.map_or_else(
                             |e| format!("(not saved: {e})"),
                             |p| p.display().to_string()
@@ -321,12 +374,15 @@ pub fn fuzz(target: &Target, campaign: &Campaign) -> Outcome {
         in_flight.index.store(index, Ordering::Release);
         let began = Instant::now();
         in_flight
-            .started
-            .store(started.elapsed().as_nanos() as u64 + 1, Ordering::Release);
+            .started_wall
+            .store(started.elapsed().as_nanos() as u64, Ordering::Release);
+        in_flight
+            .started_cpu
+            .store(cpu_time_ns(in_flight.cpu_clock) + 1, Ordering::Release);
         IN_INPUT.with(|flag| flag.set(true));
         let result = panic::catch_unwind(AssertUnwindSafe(|| (target.run)(&input)));
         IN_INPUT.with(|flag| flag.set(false));
-        in_flight.started.store(0, Ordering::Release);
+        in_flight.started_cpu.store(0, Ordering::Release);
         outcome.slowest = outcome.slowest.max(began.elapsed());
         outcome.inputs += 1;
         outcome.total_input_bytes += input.len() as u64;

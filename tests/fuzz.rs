@@ -1,6 +1,6 @@
 //! The short fuzz run of the test suite: 10,000 inputs per target (the long runs use
-//! `examples/fuzz.rs`), seed 1, every input under a 30 s watchdog (generous: a loaded debug
-//! build, and only hangs should trip it). Failing inputs are saved under the cargo target's
+//! `examples/fuzz.rs`), seed 1, every input under a watchdog of 30 s of CPU time and 600 s of
+//! wall time (generous: a loaded debug build, and only hangs should trip it). Failing inputs are saved under the cargo target's
 //! tmp directory, `fuzz-crashes/<target>/`.
 
 #[allow(dead_code)]
@@ -23,6 +23,7 @@ fn fuzz_target(name: &str) {
         seed: 1,
         inputs: INPUTS,
         time_limit: Duration::from_secs(30),
+        wall_limit: Duration::from_secs(600),
         crash_dir: PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("fuzz-crashes"),
         max_saved: 10,
     };
