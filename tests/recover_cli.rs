@@ -100,6 +100,31 @@ fn summary_of(bytes: &[u8]) -> mcap::Summary {
         .expect("a finished log has a summary")
 }
 
+/// A 2 s `anpid sim` log in a fresh directory, with what its own indexes say it holds.
+struct Original {
+    dir: tempfile::TempDir,
+    input: PathBuf,
+    bytes: Vec<u8>,
+    summary: mcap::Summary,
+    everything: BTreeMap<String, u64>,
+}
+
+fn original() -> Original {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("sim.mcap");
+    sim_log(&input, &[]);
+    let bytes = std::fs::read(&input).unwrap();
+    let summary = summary_of(&bytes);
+    let everything = all_messages(&bytes, &summary);
+    Original {
+        dir,
+        input,
+        bytes,
+        summary,
+        everything,
+    }
+}
+
 #[test]
 fn a_clean_log_recovers_whole_with_exit_0() {
     let dir = tempfile::tempdir().unwrap();
@@ -195,12 +220,13 @@ fn unusable_input_exits_2_and_leaves_an_existing_output_untouched() {
 
 #[test]
 fn a_corrupt_chunk_in_the_middle_is_dropped_and_everything_else_salvaged() {
-    let dir = tempfile::tempdir().unwrap();
-    let input = dir.path().join("sim.mcap");
-    sim_log(&input, &[]);
-    let mut bytes = std::fs::read(&input).unwrap();
-    let summary = summary_of(&bytes);
-    let everything = all_messages(&bytes, &summary);
+    let Original {
+        dir,
+        mut bytes,
+        summary,
+        everything,
+        ..
+    } = original();
     let middle = &summary.chunk_indexes[summary.chunk_indexes.len() / 2];
     let in_middle_chunk = chunk_messages(&bytes, &summary, middle);
     assert!(!in_middle_chunk.is_empty());
@@ -257,12 +283,13 @@ fn a_corrupt_chunk_in_the_middle_is_dropped_and_everything_else_salvaged() {
 
 #[test]
 fn a_garbage_chunk_length_resynchronises_on_the_next_record() {
-    let dir = tempfile::tempdir().unwrap();
-    let input = dir.path().join("sim.mcap");
-    sim_log(&input, &[]);
-    let mut bytes = std::fs::read(&input).unwrap();
-    let summary = summary_of(&bytes);
-    let everything = all_messages(&bytes, &summary);
+    let Original {
+        dir,
+        mut bytes,
+        summary,
+        everything,
+        ..
+    } = original();
     let middle = &summary.chunk_indexes[summary.chunk_indexes.len() / 2];
     let in_middle_chunk = chunk_messages(&bytes, &summary, middle);
     // The record length's sixth byte: the length now points far past the end of the file.
@@ -417,12 +444,13 @@ fn damage_first_chunk(bytes: &mut [u8], summary: &mcap::Summary) {
 
 #[test]
 fn channels_lost_with_the_first_chunk_come_from_the_summary() {
-    let dir = tempfile::tempdir().unwrap();
-    let input = dir.path().join("sim.mcap");
-    sim_log(&input, &[]);
-    let mut bytes = std::fs::read(&input).unwrap();
-    let summary = summary_of(&bytes);
-    let everything = all_messages(&bytes, &summary);
+    let Original {
+        dir,
+        mut bytes,
+        summary,
+        everything,
+        ..
+    } = original();
     damage_first_chunk(&mut bytes, &summary);
     let damaged = dir.path().join("damaged.mcap");
     std::fs::write(&damaged, &bytes).unwrap();
@@ -441,12 +469,13 @@ fn channels_lost_with_the_first_chunk_come_from_the_summary() {
 
 #[test]
 fn without_the_first_chunk_and_the_summary_messages_are_counted_lost() {
-    let dir = tempfile::tempdir().unwrap();
-    let input = dir.path().join("sim.mcap");
-    sim_log(&input, &[]);
-    let full = std::fs::read(&input).unwrap();
-    let summary = summary_of(&full);
-    let everything = all_messages(&full, &summary);
+    let Original {
+        dir,
+        bytes: full,
+        summary,
+        everything,
+        ..
+    } = original();
     let total: u64 = everything.values().sum();
     let mut bytes = full.clone();
     damage_first_chunk(&mut bytes, &summary);
@@ -471,12 +500,13 @@ fn without_the_first_chunk_and_the_summary_messages_are_counted_lost() {
 
 #[test]
 fn a_damaged_summary_still_defines_the_channels_lost_with_the_first_chunk() {
-    let dir = tempfile::tempdir().unwrap();
-    let input = dir.path().join("sim.mcap");
-    sim_log(&input, &[]);
-    let mut bytes = std::fs::read(&input).unwrap();
-    let summary = summary_of(&bytes);
-    let everything = all_messages(&bytes, &summary);
+    let Original {
+        dir,
+        mut bytes,
+        summary,
+        everything,
+        ..
+    } = original();
     damage_first_chunk(&mut bytes, &summary);
     // The summary's CRC now fails: a byte of the last chunk index's start time, which
     // no definition depends on. Chunk indexes follow the schemas and channels.
