@@ -41,10 +41,18 @@ impl Default for ArmParams {
     }
 }
 
-/// Identifies the plant's arithmetic (1 = before torque switches within a sample; bump whenever
-/// the plant's floating-point results change), logged with every run so that a re-simulation
-/// of an older log can say it cannot be bit-exact.
-pub const PHYSICS_VERSION: u32 = 2;
+/// Identifies the plant's floating-point arithmetic: under one version the same configuration
+/// gives bit for bit the same trajectory (on one architecture). It is logged with every run so
+/// that a re-simulation of a log from another version says it cannot be bit-exact.
+///
+/// - 1: RK4 with `sin_cos` at every stage, the torque held over the whole sample.
+/// - 2: as 1, with a provisional piecewise-constant torque.
+/// - 3: exact switching instants and sines rotated from one `sin_cos` per sample
+///   ([`ArmParams::integrate_switched`]); differs from 2 by about an ulp per dynamics
+///   evaluation.
+///
+/// Bump it whenever a change alters any floating-point result of the plant.
+pub const PHYSICS_VERSION: u32 = 3;
 
 /// The applied torque (τ + noise, N·m) that acts from `offset_ns` into the sample until the
 /// next switch.
@@ -113,8 +121,9 @@ impl ArmParams {
     /// Joint accelerations from `M(q) ddq = τ − n(q, dq)`, solved in closed form.
     ///
     /// The same formulas as [`Self::mass_matrix`] and [`Self::bias_torque`], written for the
-    /// integrator's inner loop: two `sin_cos` calls (cos(q1+q2) by the angle-sum identity) and
-    /// one division.
+    /// integrator's inner loop: cos(q1+q2) by the angle-sum identity and one division. This is
+    /// the reference form, with `sin_cos`; the integrator feeds the same formulas rotated sines
+    /// ([`Self::integrate_switched`]).
     pub fn forward_dynamics(
         &self,
         q: &Vector2<f64>,
@@ -123,6 +132,18 @@ impl ArmParams {
     ) -> Vector2<f64> {
         let (s1, c1) = q.x.sin_cos();
         let (s2, c2) = q.y.sin_cos();
+        self.acceleration(&JointTrig { s1, c1, s2, c2 }, dq, tau)
+    }
+
+    /// ddq given sin and cos of the joint angles.
+    #[inline(always)]
+    fn acceleration(
+        &self,
+        trig: &JointTrig,
+        dq: &Vector2<f64>,
+        tau: &Vector2<f64>,
+    ) -> Vector2<f64> {
+        let JointTrig { s1, c1, s2, c2 } = *trig;
         let c12 = c1 * c2 - s1 * s2;
         let m2l2l2 = self.m2 * self.l2 * self.l2;
         let m2l1l2 = self.m2 * self.l1 * self.l2;
@@ -208,23 +229,35 @@ impl ArmParams {
         kinetic + self.g * (self.m1 * elbow_height + self.m2 * tip_height)
     }
 
-    fn derivative(&self, state: &ArmState, tau: &Vector2<f64>) -> ArmState {
-        ArmState {
-            q: state.dq,
-            dq: self.forward_dynamics(&state.q, &state.dq, tau),
-        }
+    /// One classical RK4 step of length `h` with the torque held constant, taking `sin_cos` at
+    /// every stage: the reference arithmetic (that of [`PHYSICS_VERSION`] 2). The plant
+    /// integrates with [`Self::integrate_switched`], which differs from it by a few ulp per
+    /// dynamics evaluation.
+    pub fn rk4_step(&self, state: &ArmState, tau: &Vector2<f64>, h: f64) -> ArmState {
+        self.rk4_step_with(&mut LibmTrig, state, tau, h)
     }
 
-    /// One classical RK4 step of length `h` with the torque held constant.
-    pub fn rk4_step(&self, state: &ArmState, tau: &Vector2<f64>, h: f64) -> ArmState {
+    /// Classical RK4 with the stage sines and cosines from `trig`.
+    #[inline(always)]
+    fn rk4_step_with(
+        &self,
+        trig: &mut impl StageTrig,
+        state: &ArmState,
+        tau: &Vector2<f64>,
+        h: f64,
+    ) -> ArmState {
+        let mut derivative = |at: &ArmState| ArmState {
+            q: at.dq,
+            dq: self.acceleration(&trig.at(&at.q), &at.dq, tau),
+        };
         let shifted = |by: &ArmState, scale: f64| ArmState {
             q: state.q + by.q * scale,
             dq: state.dq + by.dq * scale,
         };
-        let k1 = self.derivative(state, tau);
-        let k2 = self.derivative(&shifted(&k1, 0.5 * h), tau);
-        let k3 = self.derivative(&shifted(&k2, 0.5 * h), tau);
-        let k4 = self.derivative(&shifted(&k3, h), tau);
+        let k1 = derivative(state);
+        let k2 = derivative(&shifted(&k1, 0.5 * h));
+        let k3 = derivative(&shifted(&k2, 0.5 * h));
+        let k4 = derivative(&shifted(&k3, h));
         let sixth = h / 6.0;
         ArmState {
             q: state.q + (k1.q + (k2.q + k3.q) * 2.0 + k4.q) * sixth,
@@ -232,8 +265,51 @@ impl ArmParams {
         }
     }
 
-    /// PROVISIONAL (replaced by the integrator work): one sample with a piecewise-constant
-    /// torque, see [`TorqueSwitch`].
+    /// Integrates over one sample of length `dt` in `substeps` RK4 steps, with the torque held
+    /// (zero-order hold): [`Self::integrate_switched`] with a single switch at offset 0.
+    pub fn integrate(
+        &self,
+        state: &ArmState,
+        tau: &Vector2<f64>,
+        dt: f64,
+        substeps: u32,
+    ) -> ArmState {
+        let hold = [TorqueSwitch {
+            offset_ns: 0,
+            applied: *tau,
+        }];
+        // The period only places switches after the first; with one switch any value will do.
+        self.integrate_switched(state, &hold, dt, 1, substeps)
+    }
+
+    /// Integrates one sample of `dt` seconds (`period_ns` ns on the plant's clock) in
+    /// `substeps` RK4 steps with a piecewise-constant torque: `switches` is in time order, the
+    /// first at offset 0, and each entry's `applied` torque (τ plus the sample's noise w_k,
+    /// the same for every entry) acts from its `offset_ns` until the next entry.
+    ///
+    /// With P = `period_ns`, S = `substeps`, h = dt / S and an entry's offset o:
+    /// - Substep j covers [j·P/S, (j+1)·P/S) ns. Every RK4 step uses the torque in force; a
+    ///   substep with no instant strictly inside it is one RK4 step of exactly h. So a single
+    ///   entry at 0 (or any number of entries at 0: the last wins) is bit for bit the
+    ///   whole-sample integration [`Self::integrate`].
+    /// - Where an instant lies is decided in exact integer arithmetic: o·S is compared with
+    ///   j·P. An instant on a substep boundary (o·S a multiple of P) causes no split; its torque
+    ///   acts from that substep on. An entry with o ≥ P has no effect in this sample.
+    /// - An instant strictly inside substep j sits at the fraction f = (o·S − j·P) / P of it.
+    ///   The substep is split into RK4 steps of h·f₁, h·(f₂ − f₁), …, h·(1 − fₙ) at its
+    ///   instants f₁ ≤ … ≤ fₙ, each with the torque in force; a zero-length piece (entries at
+    ///   the same instant) takes no step, and the later entry wins.
+    /// - sin and cos of the joint angles are taken with `sin_cos` once at the start of the
+    ///   sample (the anchor) and rotated to every RK4 stage's angle by its small increment from
+    ///   the anchor ([`RotatedTrig`]); they agree with `sin_cos` to about 1 ulp. A joint that has
+    ///   moved more than [`REANCHOR_ANGLE`] from its anchor at the start of a substep is
+    ///   re-anchored there. Switches play no part in the anchoring, so a sample integrated with
+    ///   switches takes the same arithmetic as the same RK4 steps taken one by one.
+    /// - Caller bugs are caught by `debug_assert!`; a release build does not panic: an empty
+    ///   slice acts as zero torque, zero torque acts before a first entry above 0, an
+    ///   out-of-order entry takes effect where it is reached.
+    ///
+    /// Pure and allocation-free: no I/O, no clock.
     pub fn integrate_switched(
         &self,
         state: &ArmState,
@@ -242,52 +318,161 @@ impl ArmParams {
         period_ns: u64,
         substeps: u32,
     ) -> ArmState {
-        let Some(first) = switches.first() else {
-            return self.integrate(state, &Vector2::zeros(), dt, substeps);
-        };
-        if switches.len() == 1 {
-            return self.integrate(state, &first.applied, dt, substeps);
-        }
+        debug_assert!(
+            switches.first().is_none_or(|first| first.offset_ns == 0),
+            "integrate_switched: the first switch must be at offset 0"
+        );
+        debug_assert!(
+            switches.is_sorted_by_key(|switch| switch.offset_ns),
+            "integrate_switched: switches must be in time order"
+        );
         let h = dt / f64::from(substeps);
-        let at = |offset_ns: u64| dt * (offset_ns as f64 / period_ns as f64);
+        let period = u128::from(period_ns);
+        // o·S: an entry's offset in units of P/S ns, so that substep j starts at j·P.
+        let scaled = |switch: &TorqueSwitch| u128::from(switch.offset_ns) * u128::from(substeps);
+        let mut pending = switches.iter().peekable();
+        let mut torque = Vector2::zeros();
+        let mut trig = RotatedTrig::anchored(&state.q);
         let mut next = *state;
-        let mut index = 0;
         for j in 0..substeps {
-            let start = f64::from(j) * h;
-            let end_units = u64::from(j + 1) * period_ns;
-            let mut from = start;
-            while index + 1 < switches.len()
-                && switches[index + 1].offset_ns * u64::from(substeps) < end_units
-            {
-                let instant = switches[index + 1].offset_ns;
-                if instant * u64::from(substeps) > u64::from(j) * period_ns {
-                    let split = at(instant);
-                    next = self.rk4_step(&next, &switches[index].applied, split - from);
-                    from = split;
-                }
-                index += 1;
+            let start = u128::from(j) * period;
+            let end = start + period;
+            while let Some(switch) = pending.next_if(|switch| scaled(switch) <= start) {
+                torque = switch.applied;
             }
-            let step = if from == start { h } else { start + h - from };
-            next = self.rk4_step(&next, &switches[index].applied, step);
+            trig.keep_close(&next.q);
+            // The fraction of the substep integrated so far.
+            let mut done = 0.0;
+            while let Some(switch) = pending.next_if(|switch| scaled(switch) < end) {
+                let at = scaled(switch).saturating_sub(start) as f64 / period as f64;
+                if at > done {
+                    next = self.rk4_step_with(&mut trig, &next, &torque, h * (at - done));
+                    done = at;
+                }
+                torque = switch.applied;
+            }
+            let rest = if done == 0.0 { h } else { h * (1.0 - done) };
+            next = self.rk4_step_with(&mut trig, &next, &torque, rest);
         }
         next
     }
+}
 
-    /// Integrates over one sample of length `dt` in `substeps` RK4 steps, with the torque held
-    /// (zero-order hold).
-    pub fn integrate(
-        &self,
-        state: &ArmState,
-        tau: &Vector2<f64>,
-        dt: f64,
-        substeps: u32,
-    ) -> ArmState {
-        let h = dt / f64::from(substeps);
-        let mut next = *state;
-        for _ in 0..substeps {
-            next = self.rk4_step(&next, tau, h);
+/// sin and cos of both joint angles.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct JointTrig {
+    s1: f64,
+    c1: f64,
+    s2: f64,
+    c2: f64,
+}
+
+/// Where an RK4 stage gets sin and cos of its joint angles.
+trait StageTrig {
+    fn at(&mut self, q: &Vector2<f64>) -> JointTrig;
+}
+
+/// `sin_cos` at every stage: the reference.
+struct LibmTrig;
+
+impl StageTrig for LibmTrig {
+    #[inline(always)]
+    fn at(&mut self, q: &Vector2<f64>) -> JointTrig {
+        let (s1, c1) = q.x.sin_cos();
+        let (s2, c2) = q.y.sin_cos();
+        JointTrig { s1, c1, s2, c2 }
+    }
+}
+
+/// Largest increment |δ| from the anchor that [`small_angle_sin_cos`] takes (rad); a stage
+/// beyond it (or a NaN) takes `sin_cos`.
+const SMALL_ANGLE_BOUND: f64 = 1.0 / 32.0;
+
+/// A joint farther than this from its anchor at the start of a substep is re-anchored, so the
+/// stages stay within [`SMALL_ANGLE_BOUND`] unless a joint moves more than 1/64 rad in one
+/// substep (156 rad/s at the default 0.1 ms substep).
+const REANCHOR_ANGLE: f64 = SMALL_ANGLE_BOUND / 2.0;
+
+/// sin δ and cos δ of both joints for |δ| ≤ [`SMALL_ANGLE_BOUND`] = 2⁻⁵ from their Taylor
+/// series, sin through δ⁷ and cos through δ⁸: the first terms left out, δ⁹/9! < 2⁻⁶⁶·|δ| and
+/// δ¹⁰/10! < 2⁻⁷², are far below the rounding of the result (2⁻⁵³). Written on both joints at
+/// once so that the compiler may pack them, in Estrin's form (a short dependency chain: the
+/// RK4 stages wait on it).
+#[inline(always)]
+fn small_angle_sin_cos(delta: &Vector2<f64>) -> (Vector2<f64>, Vector2<f64>) {
+    const S3: f64 = -1.0 / 6.0;
+    const S5: f64 = 1.0 / 120.0;
+    const S7: f64 = -1.0 / 5040.0;
+    const C2: f64 = -1.0 / 2.0;
+    const C4: f64 = 1.0 / 24.0;
+    const C6: f64 = -1.0 / 720.0;
+    const C8: f64 = 1.0 / 40320.0;
+    let d2 = delta.component_mul(delta);
+    let d4 = d2.component_mul(&d2);
+    let sin_tail = (d2 * S5).add_scalar(S3) + d4 * S7;
+    let sin = delta + delta.component_mul(&d2).component_mul(&sin_tail);
+    let cos_low = (d2 * C2).add_scalar(1.0);
+    let cos_high = (d2 * C6).add_scalar(C4) + d4 * C8;
+    let cos = cos_low + d4.component_mul(&cos_high);
+    (sin, cos)
+}
+
+/// sin and cos of each joint angle by rotation from an anchor angle qₐ at which they were
+/// taken with `sin_cos`: at q = qₐ + δ, sin q = sin qₐ cos δ + cos qₐ sin δ and
+/// cos q = cos qₐ cos δ − sin qₐ sin δ, with [`small_angle_sin_cos`]. Every stage rotates from
+/// the anchor directly, so rounding does not accumulate along the sample. δ = q − qₐ is
+/// exact for q within a factor 2 of qₐ (Sterbenz), so the rotation sees the same rounded q as
+/// `sin_cos` would.
+#[derive(Debug, Clone, Copy)]
+struct RotatedTrig {
+    angle: Vector2<f64>,
+    sin: Vector2<f64>,
+    cos: Vector2<f64>,
+}
+
+impl RotatedTrig {
+    fn anchored(q: &Vector2<f64>) -> Self {
+        let (s1, c1) = q.x.sin_cos();
+        let (s2, c2) = q.y.sin_cos();
+        Self {
+            angle: *q,
+            sin: Vector2::new(s1, s2),
+            cos: Vector2::new(c1, c2),
         }
-        next
+    }
+
+    /// Re-anchors, at `q`, a joint that has moved more than [`REANCHOR_ANGLE`] from its anchor.
+    #[inline(always)]
+    fn keep_close(&mut self, q: &Vector2<f64>) {
+        for joint in 0..2 {
+            // Negated so that NaN re-anchors too (and then stays NaN).
+            if !((q[joint] - self.angle[joint]).abs() <= REANCHOR_ANGLE) {
+                let (sin, cos) = q[joint].sin_cos();
+                self.angle[joint] = q[joint];
+                self.sin[joint] = sin;
+                self.cos[joint] = cos;
+            }
+        }
+    }
+}
+
+impl StageTrig for RotatedTrig {
+    #[inline(always)]
+    fn at(&mut self, q: &Vector2<f64>) -> JointTrig {
+        let delta = q - self.angle;
+        // Negated so that NaN falls back too.
+        if !(delta.x.abs() <= SMALL_ANGLE_BOUND && delta.y.abs() <= SMALL_ANGLE_BOUND) {
+            return LibmTrig.at(q);
+        }
+        let (sin_delta, cos_delta) = small_angle_sin_cos(&delta);
+        let sin = self.sin.component_mul(&cos_delta) + self.cos.component_mul(&sin_delta);
+        let cos = self.cos.component_mul(&cos_delta) - self.sin.component_mul(&sin_delta);
+        JointTrig {
+            s1: sin.x,
+            c1: cos.x,
+            s2: sin.y,
+            c2: cos.y,
+        }
     }
 }
 
@@ -392,5 +577,285 @@ mod tests {
         let ddq = arm.forward_dynamics(&q, &dq, &tau);
         let residual = arm.mass_matrix(&q) * ddq + arm.bias_torque(&q, &dq) - tau;
         assert!(residual.norm() < 1e-12);
+    }
+
+    const P: u64 = 1_000_000;
+    const S: u32 = 10;
+    const DT: f64 = 1e-3;
+
+    fn moving() -> ArmState {
+        ArmState {
+            q: Vector2::new(-0.6, 1.9),
+            dq: Vector2::new(0.4, -2.2),
+        }
+    }
+
+    fn switch(offset_ns: u64, x: f64, y: f64) -> TorqueSwitch {
+        TorqueSwitch {
+            offset_ns,
+            applied: Vector2::new(x, y),
+        }
+    }
+
+    /// The integrator's arithmetic, step by step: each item is (torque, step length), the
+    /// anchor kept close at the start of every listed `substep_starts` index.
+    fn manual(arm: &ArmParams, state: &ArmState, steps: &[(Vector2<f64>, f64, bool)]) -> ArmState {
+        let mut trig = RotatedTrig::anchored(&state.q);
+        let mut next = *state;
+        for (tau, h, substep_start) in steps {
+            if *substep_start {
+                trig.keep_close(&next.q);
+            }
+            next = arm.rk4_step_with(&mut trig, &next, tau, *h);
+        }
+        next
+    }
+
+    fn assert_bits(a: &ArmState, b: &ArmState) {
+        let bits = |s: &ArmState| [s.q.x, s.q.y, s.dq.x, s.dq.y].map(f64::to_bits);
+        assert_eq!(bits(a), bits(b), "{a:?} vs {b:?}");
+    }
+
+    #[test]
+    fn arrival_at_offset_zero_is_the_whole_sample_bit_for_bit() {
+        let arm = ArmParams::default();
+        let (a, b) = (Vector2::new(1.0, -0.5), Vector2::new(-2.0, 3.0));
+        let whole = arm.integrate(&moving(), &b, DT, S);
+        let h = DT / f64::from(S);
+        let steps: Vec<_> = (0..S).map(|_| (b, h, true)).collect();
+        assert_bits(&whole, &manual(&arm, &moving(), &steps));
+        // The previous torque and the command both at 0: the command wins, no step taken.
+        let switched = arm.integrate_switched(
+            &moving(),
+            &[switch(0, a.x, a.y), switch(0, b.x, b.y)],
+            DT,
+            P,
+            S,
+        );
+        assert_bits(&whole, &switched);
+        let alone = arm.integrate_switched(&moving(), &[switch(0, b.x, b.y)], DT, P, S);
+        assert_bits(&whole, &alone);
+    }
+
+    #[test]
+    fn a_switch_on_a_substep_boundary_does_not_split() {
+        let arm = ArmParams::default();
+        let (a, b) = (Vector2::new(1.0, -0.5), Vector2::new(-2.0, 3.0));
+        let h = DT / f64::from(S);
+        for boundary in 1..S {
+            let offset = u64::from(boundary) * P / u64::from(S);
+            let switched = arm.integrate_switched(
+                &moving(),
+                &[switch(0, a.x, a.y), switch(offset, b.x, b.y)],
+                DT,
+                P,
+                S,
+            );
+            let steps: Vec<_> = (0..S)
+                .map(|j| (if j < boundary { a } else { b }, h, true))
+                .collect();
+            assert_bits(&switched, &manual(&arm, &moving(), &steps));
+        }
+        // A period that S does not divide: boundaries are where o·S is a multiple of P.
+        let period = 1_000_003u64;
+        let switched = arm.integrate_switched(
+            &moving(),
+            &[switch(0, a.x, a.y), switch(period * 3, b.x, b.y)],
+            DT,
+            period,
+            S,
+        );
+        assert_eq!(period * 3 * u64::from(S) % period, 0);
+        // period·3 ≥ period: past the sample, no effect.
+        assert_bits(&switched, &arm.integrate(&moving(), &a, DT, S));
+    }
+
+    #[test]
+    fn a_switch_inside_a_substep_splits_it_in_two_rk4_steps() {
+        let arm = ArmParams::default();
+        let (a, b) = (Vector2::new(1.0, -0.5), Vector2::new(-2.0, 3.0));
+        let h = DT / f64::from(S);
+        // 325 µs: a quarter into substep 3.
+        let switched = arm.integrate_switched(
+            &moving(),
+            &[switch(0, a.x, a.y), switch(325_000, b.x, b.y)],
+            DT,
+            P,
+            S,
+        );
+        let mut steps = vec![(a, h, true); 3];
+        steps.push((a, h * 0.25, true));
+        steps.push((b, h * (1.0 - 0.25), false));
+        steps.extend(vec![(b, h, true); 6]);
+        assert_bits(&switched, &manual(&arm, &moving(), &steps));
+        // And it lies between holding either torque throughout.
+        let all_a = arm.integrate(&moving(), &a, DT, S);
+        let all_b = arm.integrate(&moving(), &b, DT, S);
+        for i in 0..2 {
+            let (lo, hi) = (all_a.dq[i].min(all_b.dq[i]), all_a.dq[i].max(all_b.dq[i]));
+            assert!(lo < switched.dq[i] && switched.dq[i] < hi);
+        }
+    }
+
+    #[test]
+    fn several_switches_in_one_sample_and_in_one_substep() {
+        let arm = ArmParams::default();
+        let (a, b, c, d) = (
+            Vector2::new(1.0, -0.5),
+            Vector2::new(-2.0, 3.0),
+            Vector2::new(0.5, 0.5),
+            Vector2::new(4.0, -4.0),
+        );
+        let h = DT / f64::from(S);
+        // b at 120 µs (0.2 into substep 1), c at 170 µs (0.7 into it), d at 600 µs (boundary).
+        let switched = arm.integrate_switched(
+            &moving(),
+            &[
+                switch(0, a.x, a.y),
+                switch(120_000, b.x, b.y),
+                switch(170_000, c.x, c.y),
+                switch(600_000, d.x, d.y),
+            ],
+            DT,
+            P,
+            S,
+        );
+        let fraction = |ns: u64| (ns * u64::from(S) - P) as f64 / P as f64;
+        let (f1, f2) = (fraction(120_000), fraction(170_000));
+        let mut steps = vec![(a, h, true)];
+        steps.push((a, h * f1, true));
+        steps.push((b, h * (f2 - f1), false));
+        steps.push((c, h * (1.0 - f2), false));
+        steps.extend(vec![(c, h, true); 4]);
+        steps.extend(vec![(d, h, true); 4]);
+        assert_bits(&switched, &manual(&arm, &moving(), &steps));
+    }
+
+    #[test]
+    fn switches_act_in_time_order_and_the_later_of_equal_instants_wins() {
+        let arm = ArmParams::default();
+        let (a, b, c) = (
+            Vector2::new(1.0, -0.5),
+            Vector2::new(-2.0, 3.0),
+            Vector2::new(0.5, 0.5),
+        );
+        let ab = arm.integrate_switched(
+            &moving(),
+            &[switch(0, a.x, a.y), switch(450_000, b.x, b.y)],
+            DT,
+            P,
+            S,
+        );
+        let ba = arm.integrate_switched(
+            &moving(),
+            &[switch(0, b.x, b.y), switch(450_000, a.x, a.y)],
+            DT,
+            P,
+            S,
+        );
+        assert_ne!(ab, ba);
+        let same_instant = arm.integrate_switched(
+            &moving(),
+            &[
+                switch(0, a.x, a.y),
+                switch(450_000, c.x, c.y),
+                switch(450_000, b.x, b.y),
+            ],
+            DT,
+            P,
+            S,
+        );
+        assert_bits(&ab, &same_instant);
+        // An instant at or after the end of the sample has no effect in it.
+        let beyond = arm.integrate_switched(
+            &moving(),
+            &[switch(0, a.x, a.y), switch(P, b.x, b.y)],
+            DT,
+            P,
+            S,
+        );
+        assert_bits(&beyond, &arm.integrate(&moving(), &a, DT, S));
+        // No torque given: zero torque.
+        assert_bits(
+            &arm.integrate_switched(&moving(), &[], DT, P, S),
+            &arm.integrate(&moving(), &Vector2::zeros(), DT, S),
+        );
+    }
+
+    #[test]
+    fn rotated_sines_agree_with_sin_cos_to_about_an_ulp() {
+        let mut worst = 0.0f64;
+        for i in 0..2000 {
+            let anchor = -3.2 + 6.4 * f64::from(i) / 2000.0;
+            let mut trig = RotatedTrig::anchored(&Vector2::new(anchor, -anchor));
+            for d in [
+                -1.0 / 32.0,
+                -1e-3,
+                -1e-9,
+                0.0,
+                3e-7,
+                2e-4,
+                0.017,
+                1.0 / 32.0,
+            ] {
+                let q = Vector2::new(anchor + d, -anchor - d);
+                let rotated = trig.at(&q);
+                let exact = LibmTrig.at(&q);
+                for (r, e) in [
+                    (rotated.s1, exact.s1),
+                    (rotated.c1, exact.c1),
+                    (rotated.s2, exact.s2),
+                    (rotated.c2, exact.c2),
+                ] {
+                    worst = worst.max((r - e).abs());
+                }
+            }
+        }
+        assert!(worst <= 3.0 * f64::EPSILON, "worst difference {worst:e}");
+    }
+
+    #[test]
+    fn the_rotated_integrator_stays_with_the_sin_cos_reference() {
+        let arm = ArmParams::default();
+        let tau = Vector2::new(1.0, -0.5);
+        let (mut fast, mut reference) = (moving(), moving());
+        let h = DT / f64::from(S);
+        for _ in 0..1000 {
+            fast = arm.integrate(&fast, &tau, DT, S);
+            for _ in 0..S {
+                reference = arm.rk4_step(&reference, &tau, h);
+            }
+        }
+        let difference = (fast.q - reference.q).norm() + (fast.dq - reference.dq).norm();
+        assert!(difference < 1e-11, "after 1 s: {difference:e}");
+        assert!(fast.dq.norm() > 0.1, "the arm must actually have moved");
+    }
+
+    #[test]
+    fn a_fast_joint_is_re_anchored_and_stays_exact() {
+        // 300 rad/s: 0.03 rad per substep, beyond the small-angle bound within one substep.
+        let arm = frictionless();
+        let start = ArmState {
+            q: Vector2::new(0.1, 0.2),
+            dq: Vector2::new(300.0, -250.0),
+        };
+        let fast = arm.integrate(&start, &Vector2::zeros(), DT, S);
+        let mut reference = start;
+        for _ in 0..S {
+            reference = arm.rk4_step(&reference, &Vector2::zeros(), DT / f64::from(S));
+        }
+        assert!(
+            (fast.q - reference.q).norm() < 1e-12,
+            "{fast:?} {reference:?}"
+        );
+        assert!(
+            ((fast.dq - reference.dq).norm()) < 1e-9,
+            "{fast:?} {reference:?}"
+        );
+        let nan = ArmState {
+            q: Vector2::new(f64::NAN, 0.2),
+            ..start
+        };
+        assert!(arm.integrate(&nan, &Vector2::zeros(), DT, S).q.x.is_nan());
     }
 }
