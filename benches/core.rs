@@ -6,7 +6,7 @@ use std::hint::black_box;
 use criterion::{Criterion, criterion_group, criterion_main};
 use nalgebra::Vector2;
 
-use anpid::arm::{ArmParams, ArmState};
+use anpid::arm::{ArmParams, ArmState, TorqueSwitch};
 use anpid::config::Config;
 use anpid::control::rbf::{RbfActivations, RbfParams};
 use anpid::control::{ControllerKind, ControllerParams, FlexiblePid, SensorSample};
@@ -63,8 +63,35 @@ fn plant_sample(c: &mut Criterion) {
         dq: Vector2::new(0.4, -0.2),
     };
     let tau = Vector2::new(1.0, -0.5);
+    // The plant's integrator: sines rotated from one `sin_cos` per sample.
     c.bench_function("plant_sample/rk4x10", |b| {
         b.iter(|| black_box(arm.integrate(black_box(&state), &tau, 1e-3, 10)))
+    });
+    // The arithmetic before it (physics version 2): `sin_cos` at every RK4 stage.
+    c.bench_function("plant_sample/rk4x10_sin_cos", |b| {
+        b.iter(|| {
+            let mut next = *black_box(&state);
+            for _ in 0..10 {
+                next = arm.rk4_step(&next, &tau, 1e-4);
+            }
+            black_box(next)
+        })
+    });
+    // A command arriving 325 µs into the sample: one substep split in two.
+    let switches = [
+        TorqueSwitch {
+            offset_ns: 0,
+            applied: Vector2::new(0.5, 0.5),
+        },
+        TorqueSwitch {
+            offset_ns: 325_000,
+            applied: tau,
+        },
+    ];
+    c.bench_function("plant_sample/rk4x10_switched", |b| {
+        b.iter(|| {
+            black_box(arm.integrate_switched(black_box(&state), &switches, 1e-3, 1_000_000, 10))
+        })
     });
 }
 

@@ -26,6 +26,38 @@ fn the_table1_ranking_holds_on_all_48_comparisons() {
     }
 }
 
+/// Table 1 as `anpid table1 --json` printed it under physics version 2 (`sin_cos` at every RK4
+/// stage), before the integrator rotated its sines: the faster arithmetic may move the last
+/// bits, not the results.
+#[test]
+fn table1_stays_within_1e_9_of_the_physics_2_values() {
+    let recorded: serde_json::Value =
+        serde_json::from_str(include_str!("data/table1_physics2.json")).expect("fixture parses");
+    let table = Table1::compute(2).expect("table1 runs");
+    let mut compared = 0;
+    for (scenario, row) in &table.cases {
+        for (controller, cell) in row {
+            let old = &recorded[scenario][controller];
+            let old = [
+                &old["x"]["ma"],
+                &old["x"]["rms"],
+                &old["y"]["ma"],
+                &old["y"]["rms"],
+            ]
+            .map(|v| v.as_f64().expect("a number in the fixture"));
+            for (new, old) in cell.values().into_iter().zip(old) {
+                let relative = ((new - old) / old).abs();
+                assert!(
+                    relative <= 1e-9,
+                    "{scenario}/{controller}: {new} against {old} ({relative:e} relative)"
+                );
+                compared += 1;
+            }
+        }
+    }
+    assert_eq!(compared, 48);
+}
+
 #[test]
 fn the_same_configuration_gives_the_same_numbers() {
     let config = Config::builtin("case1_multistep").unwrap();

@@ -28,6 +28,53 @@ fn sim_log(path: &Path) {
     assert!(out.status.success(), "sim failed: {}", text(&out.stderr));
 }
 
+/// A log whose `build` metadata says another physics version: `replay --resim` refuses it with
+/// one clear sentence and a non-zero exit; command replay still works.
+#[test]
+fn resim_of_a_log_from_another_physics_version_fails_clearly() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("sim.mcap");
+    sim_log(&path);
+    let mut bytes = std::fs::read(&path).unwrap();
+    // The metadata map entry: key, then the value's u32 length and its text.
+    let current = anpid::arm::PHYSICS_VERSION.to_string();
+    let mut needle = b"physics_version".to_vec();
+    needle.extend((current.len() as u32).to_le_bytes());
+    needle.extend(current.as_bytes());
+    let at = bytes
+        .windows(needle.len())
+        .position(|w| w == needle)
+        .expect("the log records the physics version")
+        + needle.len()
+        - current.len();
+    let older = (anpid::arm::PHYSICS_VERSION - 1).to_string();
+    assert_eq!(older.len(), current.len());
+    bytes[at..at + older.len()].copy_from_slice(older.as_bytes());
+    // The edit breaks the data section's CRC in the DataEnd record (opcode 0x0f, length 4, just
+    // before the summary): 0 there means "not computed".
+    let data_end = [0x0f, 4, 0, 0, 0, 0, 0, 0, 0];
+    let crc = bytes
+        .windows(data_end.len())
+        .rposition(|w| w == data_end)
+        .expect("the log has a DataEnd record")
+        + data_end.len();
+    bytes[crc..crc + 4].fill(0);
+    std::fs::write(&path, &bytes).unwrap();
+    let log = path.to_str().unwrap();
+
+    let resim = anpid(&["replay", log, "--resim"]);
+    let stderr = text(&resim.stderr);
+    assert!(!resim.status.success(), "{}{stderr}", text(&resim.stdout));
+    assert!(
+        stderr.contains(&format!("physics version {older}"))
+            && stderr.contains("cannot be bit-exact"),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    let replay = anpid(&["replay", log]);
+    assert!(replay.status.success(), "{}", text(&replay.stderr));
+}
+
 #[test]
 fn a_sim_log_replays_and_resimulates_bit_exact() {
     let dir = tempfile::tempdir().unwrap();

@@ -302,6 +302,48 @@ fn an_altered_plant_state_is_caught_by_the_resimulation() {
 }
 
 #[test]
+fn a_log_of_another_physics_version_is_refused_by_the_resimulation() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("physics.mcap");
+    let config = short_config(&[]);
+    write_log(&path, &config, |_| false, |_| {});
+    let mut log = read_log(&path).unwrap();
+    let current = anpid::arm::PHYSICS_VERSION;
+    assert_eq!(
+        log.metadata["build"]["physics_version"],
+        current.to_string(),
+        "every log records the physics version"
+    );
+    for older in ["2", "1"] {
+        log.metadata
+            .get_mut("build")
+            .unwrap()
+            .insert("physics_version".to_owned(), older.to_owned());
+        let error = resimulate(&log).unwrap_err();
+        let message = error.to_string();
+        assert!(
+            message.contains(&format!("physics version {older}"))
+                && message.contains(&format!("version {current}"))
+                && message.contains("cannot be bit-exact"),
+            "{message}"
+        );
+        // Command replay does not depend on the plant's arithmetic.
+        assert!(replay_commands(&log).is_exact());
+    }
+    // A log from before the version was recorded counts as version 1.
+    log.metadata
+        .get_mut("build")
+        .unwrap()
+        .remove("physics_version");
+    assert!(
+        resimulate(&log)
+            .unwrap_err()
+            .to_string()
+            .contains("physics version 1")
+    );
+}
+
+#[test]
 fn every_figure_is_written_for_a_log_with_stamps() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("stamped.mcap");
