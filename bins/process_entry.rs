@@ -50,14 +50,15 @@ fn start() {
     process::install_termination_handler();
 }
 
-/// Prints the RT warnings and writes the summary; then the exit code: 128 + the signal when
-/// interrupted, 1 when the run ended in an error, 0 otherwise.
+/// Prints the RT warnings and writes the summary; then the exit code: 1 when the run ended in an
+/// error, 128 + the signal when a signal cut it short (`interrupted`), 0 otherwise.
 fn finish<T: serde::Serialize>(
     args: &ProcessArgs,
     name: &str,
     info: &ProcessInfo,
     summary: &T,
     failed: bool,
+    interrupted: bool,
 ) -> ExitCode {
     for warning in &info.rt_warnings {
         warn!("anpid-{name}: RT warning: {warning}");
@@ -66,9 +67,9 @@ fn finish<T: serde::Serialize>(
         warn!("anpid-{name}: error: cannot write the summary: {error}");
     }
     match process::termination_signal() {
-        Some(signal) => ExitCode::from(process::interrupted_exit_code(signal)),
-        None if failed => ExitCode::from(EXIT_FAILURE),
-        None => ExitCode::SUCCESS,
+        _ if failed => ExitCode::from(EXIT_FAILURE),
+        Some(signal) if interrupted => ExitCode::from(process::interrupted_exit_code(signal)),
+        _ => ExitCode::SUCCESS,
     }
 }
 
@@ -99,6 +100,7 @@ pub fn plant(args: &PlantArgs) -> anyhow::Result<ExitCode> {
         &s.process,
         s,
         run.error.is_some(),
+        s.interrupted,
     ))
 }
 
@@ -126,6 +128,7 @@ pub fn controller(args: &ProcessArgs) -> anyhow::Result<ExitCode> {
         &s.process,
         s,
         run.error.is_some(),
+        s.interrupted,
     ))
 }
 
@@ -195,5 +198,6 @@ pub fn logger(args: &ProcessArgs) -> anyhow::Result<ExitCode> {
         &s.process,
         s,
         run.error.is_some() || !finished,
+        s.interrupted,
     ))
 }

@@ -178,6 +178,8 @@ pub struct RunReport {
     /// Grid ticks the plant dropped after waking more than a period late (host stalls).
     pub skipped_ticks: u64,
     pub lost_records: u64,
+    /// The cycle at which writing the log failed (a full disk): the log ends before it.
+    pub log_write_failed_at: Option<u64>,
     /// Every logged verdict was recomputed from the logged stamps and agreed.
     pub verdicts_checked: bool,
     pub log_check: Option<LogCheck>,
@@ -367,6 +369,7 @@ impl RunReport {
                 .map(|c| c.lost_records)
                 .or(logger.map(|l| l.lost_records.total))
                 .unwrap_or(0),
+            log_write_failed_at: logger.and_then(|l| l.log_write_failed_at),
             verdicts_checked: end.log_check.as_ref().is_some_and(LogCheck::passed),
             log_check: end.log_check.clone(),
             rate_hz: RateReport {

@@ -156,7 +156,7 @@ fn sim_json_and_csv_carry_the_metrics_and_every_sample() {
     }
     let text = std::fs::read_to_string(&csv).unwrap();
     assert_eq!(text.lines().count(), 25002);
-    assert!(text.starts_with("cycle,t,q1,q2"));
+    assert!(text.starts_with("cycle,t,q_0,q_1,dq_0,dq_1,tau_0,tau_1"));
     std::fs::remove_file(csv).ok();
 }
 

@@ -98,8 +98,10 @@ fn a_deadline_mode_run_completes_and_accounts_for_every_cycle() {
     let round_trips = report["latency_us"]["round_trip"]["count"]
         .as_u64()
         .unwrap();
-    // Every cycle either had its torque on time (a round trip) or missed its deadline.
-    assert_eq!(round_trips + misses, 1001);
+    // Every cycle either had its torque on time (a round trip) or missed its deadline; a
+    // torque taken after its deadline has a round trip and is a miss.
+    assert!(round_trips + misses >= 1001, "{report:#}");
+    assert!(round_trips <= 1001 && misses <= 1001, "{report:#}");
     // The default metric window (5-10 s) lies beyond this 1 s run.
     assert!(report["tracking"].is_null(), "{report:#}");
 }

@@ -103,7 +103,6 @@ fn summary_of(bytes: &[u8]) -> mcap::Summary {
 /// A 2 s `anpid sim` log in a fresh directory, with what its own indexes say it holds.
 struct Original {
     dir: tempfile::TempDir,
-    input: PathBuf,
     bytes: Vec<u8>,
     summary: mcap::Summary,
     everything: BTreeMap<String, u64>,
@@ -118,7 +117,6 @@ fn original() -> Original {
     let everything = all_messages(&bytes, &summary);
     Original {
         dir,
-        input,
         bytes,
         summary,
         everything,

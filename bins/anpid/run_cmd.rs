@@ -210,11 +210,6 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     }
     if let Some(floor) = &baseline {
         report.baseline = Some(serde_json::to_value(floor)?);
-        std::fs::write(
-            dir.join("report.json"),
-            serde_json::to_string_pretty(&report)?,
-        )
-        .with_context(|| format!("cannot write {}", dir.join("report.json").display()))?;
     }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -232,6 +227,11 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
                 config.loop_.fallback
             );
         }
+    }
+    // After the report is shown: on a full disk it still reached the user.
+    if let Err(error) = launcher::write_report(&dir, &report) {
+        eprintln!("anpid: error: {}", process::error_chain(&error));
+        return Ok(ExitCode::from(report.exit_code.max(1)));
     }
     Ok(ExitCode::from(report.exit_code))
 }

@@ -34,6 +34,8 @@ pub struct SimArgs {
 struct Outputs {
     csv: Option<(csv::Writer<File>, Vec<String>)>,
     log: Option<McapLogWriter>,
+    /// The simulated-time stamps' latencies, stored with the log like a real run's.
+    latency: LatencyHistograms,
     late_index: u64,
 }
 
@@ -54,6 +56,7 @@ impl SimObserver for Outputs {
         }
         if let Some(log) = self.log.as_mut() {
             log.write_cycle(&logged)?;
+            self.latency.record_cycle(&logged.stamps);
         }
         Ok(())
     }
@@ -82,6 +85,7 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
     let mut outputs = Outputs {
         csv,
         log,
+        latency: LatencyHistograms::new(),
         late_index: 0,
     };
     let started = Instant::now();
@@ -113,7 +117,7 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
             final_dq: outcome.final_state.dq.into(),
             extra: Default::default(),
         };
-        log.finish(&summary, &LatencyHistograms::new())
+        log.finish(&summary, &outputs.latency)
             .context("cannot finish the MCAP log")?;
     }
     let simulated = outcome.cycles as f64 * config.run.ts_s;

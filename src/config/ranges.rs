@@ -422,8 +422,8 @@ pub const LOOP_LOGGER_BUFFER: KeyRange = KeyRange::integer(
     1,
     MAX_LOGGER_BUFFER,
     "samples",
-    "the state, command and cycle channels map at most 1 GiB of shared memory (about 2.3 KB \
-     per sample of depth)",
+    "the state, command, cycle and late channels map at most 1 GiB of shared memory (about \
+     3.3 KB per sample of depth)",
 );
 pub const RT_CPU: KeyRange = KeyRange::integer(
     "rt.<process>.cpu",
@@ -565,7 +565,7 @@ pub fn cross_key_rules() -> Vec<(&'static str, String)> {
         (
             "loop.logger_buffer",
             format!(
-                "estimated shared memory of the three channels at most {} GiB",
+                "estimated shared memory of the four channels at most {} GiB",
                 LOGGER_SHM_LIMIT_BYTES >> 30
             ),
         ),

@@ -179,6 +179,7 @@ pub fn encode_timing(stamps: &CycleStamps, verdict: &CycleVerdict, m: &mut pb::C
     m.miss_streak = verdict.miss_streak;
     m.controller_lost = verdict.controller_lost;
     m.torque_valid = verdict.torque_valid;
+    m.torque_arrived = verdict.torque_received_ns.is_some();
     let switches = verdict.switches.as_slice();
     m.switches.resize_with(switches.len(), Default::default);
     for (out, switch) in m.switches.iter_mut().zip(switches) {
@@ -217,8 +218,8 @@ pub fn decode_timing(m: &pb::CycleTiming) -> Result<(CycleStamps, CycleVerdict),
         wake_ns: m.wake_ns,
         deadline_ns: (m.deadline_ns != 0).then_some(m.deadline_ns),
         wait_end_ns: m.wait_end_ns,
-        torque_received_ns: (m.torque_received_ns != 0).then_some(m.torque_received_ns),
-        torque_valid: m.torque_valid || m.torque_received_ns == 0,
+        torque_received_ns: m.torque_arrived.then_some(m.torque_received_ns),
+        torque_valid: m.torque_valid || !m.torque_arrived,
         verdict,
         source: if verdict == Verdict::OnTime {
             TorqueSource::Controller

@@ -172,6 +172,8 @@ fn run_loop(
     let mut expected = 0u64;
     let mut last_cycle = None;
 
+    // Fault injection for the fault tests: a non-finite torque at this cycle.
+    let nan_torque_at = crate::process::test_fault("nan_torque_at");
     // RT path begins: from the first state to the end marker.
     loop {
         if termination_requested() {
@@ -223,7 +225,10 @@ fn run_loop(
         }
         expected = state.cycle + 1;
         last_cycle = Some(state.cycle);
-        let output = controller.step(&sample);
+        let mut output = controller.step(&sample);
+        if nan_torque_at == Some(state.cycle) {
+            output.tau.x = f64::NAN;
+        }
         let mut command = CommandMsg::from_output(state.cycle, &output);
         counters.non_finite += u64::from(!command.is_valid());
         command.state_published_ns = state.published_ns;

@@ -331,11 +331,13 @@ pub fn run(
     } else {
         config.cycles() as f64 * 1e-4
     };
+    const LOGGER_AHEAD_GRACE: Duration = Duration::from_secs(5);
     let give_up = Duration::from_secs_f64(
         paced_s * 2.0 + config.loop_.connect_timeout_ms as f64 / 1e3 + 30.0,
     );
     let started = Instant::now();
     let mut stopping_since: Option<Instant> = None;
+    let mut logger_ended_at: Option<Instant> = None;
     let mut last_progress = Instant::now();
     while peers
         .iter()
@@ -349,11 +351,21 @@ pub fn run(
                 }
             }
         }
-        // A failed process, or a logger that ended before the plant, ends the run.
-        let one_ended_early = peers.iter().any(|p| {
-            p.status
-                .is_some_and(|status| !status.success() || p.name == "logger")
-        }) && peers[0].status.is_none();
+        // A failed process ends the run; so does a logger that ended well before the plant (it
+        // ends after the plant's end marker, so the plant is normally exiting by then: allow it
+        // LOGGER_AHEAD_GRACE to finish on a loaded machine).
+        let failed = peers
+            .iter()
+            .any(|p| p.status.is_some_and(|status| !status.success()));
+        if logger_ended_at.is_none()
+            && peers
+                .iter()
+                .any(|p| p.name == "logger" && p.status.is_some())
+        {
+            logger_ended_at = Some(Instant::now());
+        }
+        let logger_far_ahead = logger_ended_at.is_some_and(|at| at.elapsed() >= LOGGER_AHEAD_GRACE);
+        let one_ended_early = (failed || logger_far_ahead) && peers[0].status.is_none();
         let interrupted = process::termination_requested();
         let overdue = started.elapsed() >= give_up;
         if (one_ended_early || interrupted || overdue || launcher_failed)
@@ -433,11 +445,16 @@ pub fn run(
         errors,
         launcher_failed,
     });
+    Ok(report)
+}
+
+/// Writes `dir/report.json`. Separate from [`run`] so that the caller can show the report first:
+/// on a full disk the report still reaches the user.
+pub fn write_report(dir: &Path, report: &RunReport) -> Result<(), LaunchError> {
     let path = dir.join("report.json");
-    let text = serde_json::to_string_pretty(&report).map_err(|e| LaunchError::Write {
+    let text = serde_json::to_string_pretty(report).map_err(|e| LaunchError::Write {
         path: path.clone(),
         source: std::io::Error::other(e),
     })?;
-    std::fs::write(&path, text).map_err(|source| LaunchError::Write { path, source })?;
-    Ok(report)
+    std::fs::write(&path, text).map_err(|source| LaunchError::Write { path, source })
 }

@@ -429,8 +429,9 @@ pub fn run<S: CycleSink>(config: &Config, names: &RunNames, sink: &mut S) -> Log
             tracking: joiner.window.result(),
             run_ended: end.ended,
             plant_end: end.reason,
-            interrupted: termination_requested(),
-            signal: crate::process::termination_signal(),
+            // A signal after the plant's end marker cut nothing short.
+            interrupted: termination_requested() && !end.ended,
+            signal: crate::process::termination_signal().filter(|_| !end.ended),
             log_write_failed_at,
             final_q: end.final_state.map(|(q, _)| q),
             final_dq: end.final_state.map(|(_, dq)| dq),

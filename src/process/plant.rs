@@ -176,8 +176,8 @@ struct Counters {
     last_wake: u64,
 }
 
-/// A fault the plant injects on purpose, for tests of what a run reports (environment
-/// variable `ANPID_TEST_FAULT`): `nan_state_at=K` makes the arm's state non-finite before
+/// A fault the plant injects on purpose, for tests of what a run reports (see
+/// [`crate::process::test_fault`]): `nan_state_at=K` makes the arm's state non-finite before
 /// cycle K's integration, as a diverging plant would.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 struct TestFault {
@@ -186,10 +186,9 @@ struct TestFault {
 
 impl TestFault {
     fn from_env() -> Self {
-        let nan_state_at = std::env::var("ANPID_TEST_FAULT")
-            .ok()
-            .and_then(|spec| spec.strip_prefix("nan_state_at=")?.parse().ok());
-        Self { nan_state_at }
+        Self {
+            nan_state_at: crate::process::test_fault("nan_state_at"),
+        }
     }
 }
 
@@ -215,6 +214,8 @@ pub fn run(config: &Config, names: &RunNames, expect_logger: bool) -> PlantRun {
     let state = plant.state();
     let elapsed_s = (counters.last_wake.saturating_sub(counters.first_wake)) as f64 / 1e9;
     let timing = counters.timing;
+    let interrupted =
+        termination_requested() && result.is_ok() && counters.completed < config.cycles();
     let summary = PlantSummary {
         process: info,
         cycles_planned: config.cycles(),
@@ -223,8 +224,10 @@ pub fn run(config: &Config, names: &RunNames, expect_logger: bool) -> PlantRun {
         late_torques: timing.late_discarded,
         longest_miss_streak: timing.longest_miss_streak,
         skipped_ticks: timing.skipped_ticks,
-        interrupted: termination_requested(),
-        signal: crate::process::termination_signal(),
+        // Interrupted: a signal cut the plan short. A signal that arrives after the last cycle
+        // or after an error (the launcher stops everyone once one process has failed) did not.
+        interrupted,
+        signal: crate::process::termination_signal().filter(|_| interrupted),
         achieved_rate_hz: if counters.completed > 1 && elapsed_s > 0.0 {
             (counters.completed - 1) as f64 / elapsed_s
         } else {
@@ -427,7 +430,6 @@ fn run_loop(
                 break;
             }
             let verdict = machine.end_cycle(wait_end);
-            counters.timing = machine.counters();
             match verdict.verdict {
                 Verdict::Watchdog => {
                     return Err(PlantError::Watchdog {
@@ -454,6 +456,9 @@ fn run_loop(
             cycle_publisher
                 .send_copy(record)
                 .map_err(|e| transfer("send(cycle)", k)(&e))?;
+            // The counters cover the cycles whose records were sent: a cycle that ended the run
+            // before its record (diverged, watchdog, invalid torque) is not in the log either.
+            counters.timing = machine.counters();
             counters.completed = k + 1;
             if counters.completed.is_multiple_of(progress_every) {
                 // Best effort: the progress channel drops what nobody reads.
@@ -506,6 +511,7 @@ fn wait_for_peers(
             >= needed_state_subscribers
             && services.command.dynamic_config().number_of_publishers() >= 1
             && services.cycle.dynamic_config().number_of_subscribers() >= needed_cycle_subscribers
+            && services.late.dynamic_config().number_of_subscribers() >= needed_cycle_subscribers
             && services.command.dynamic_config().number_of_subscribers() > needed_cycle_subscribers;
         if ready {
             return Ok(());

@@ -1,0 +1,142 @@
+//! Helpers shared by the tests that start real runs: each run gets its own output directory
+//! (and, through `anpid run`, its own run id and iceoryx2 domain), so tests never collide.
+
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+pub const ANPID: &str = env!("CARGO_BIN_EXE_anpid");
+
+/// A fresh, empty directory for one test's runs.
+pub fn out_dir(test: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("anpid-test-{test}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+pub fn anpid(args: &[&str]) -> Output {
+    Command::new(ANPID).args(args).output().expect("anpid runs")
+}
+
+pub fn text(bytes: &[u8]) -> String {
+    String::from_utf8_lossy(bytes).into_owned()
+}
+
+/// The one run directory under `out`.
+pub fn run_dir(out: &Path) -> PathBuf {
+    std::fs::read_dir(out)
+        .unwrap()
+        .filter_map(Result::ok)
+        .map(|entry| entry.path())
+        .find(|path| path.is_dir())
+        .expect("a run directory")
+}
+
+/// The JSON report `anpid run --json` printed.
+pub fn report_of(output: &Output) -> Value {
+    serde_json::from_slice(&output.stdout).unwrap_or_else(|e| {
+        panic!(
+            "no JSON report ({e}):\nstdout: {}\nstderr: {}",
+            text(&output.stdout),
+            text(&output.stderr)
+        )
+    })
+}
+
+/// `anpid run --json --out <fresh dir> extra…`: its output, report and run directory.
+pub fn run(test: &str, extra: &[&str]) -> (Output, Value, PathBuf) {
+    run_with_env(test, extra, &[])
+}
+
+pub fn run_with_env(test: &str, extra: &[&str], env: &[(&str, &str)]) -> (Output, Value, PathBuf) {
+    let out = out_dir(test);
+    let mut command = Command::new(ANPID);
+    command
+        .args(["run", "--json", "--out"])
+        .arg(&out)
+        .args(extra);
+    for (key, value) in env {
+        command.env(key, value);
+    }
+    let output = command.output().expect("anpid runs");
+    let report = report_of(&output);
+    let dir = run_dir(&out);
+    (output, report, dir)
+}
+
+/// The pid of the run's `name` process (a child of the launcher, found by its command line).
+pub fn child_pid(dir: &Path, name: &str) -> Option<i32> {
+    let needle = format!("{name}\0--config\0{}", dir.join("config.toml").display());
+    std::fs::read_dir("/proc")
+        .ok()?
+        .filter_map(Result::ok)
+        .filter_map(|entry| entry.file_name().to_str()?.parse::<i32>().ok())
+        .find(|pid| {
+            std::fs::read(format!("/proc/{pid}/cmdline"))
+                .is_ok_and(|cmdline| String::from_utf8_lossy(&cmdline).contains(&needle))
+        })
+}
+
+/// Starts a 30 s run and waits until its three processes exist and have run for a while.
+pub fn start_long_run(test: &str, extra: &[&str]) -> (Child, PathBuf) {
+    let out = out_dir(test);
+    let child = Command::new(ANPID)
+        .args(["run", "--json", "--duration", "30", "--out"])
+        .arg(&out)
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let started = Instant::now();
+    loop {
+        let dir = std::fs::read_dir(&out)
+            .ok()
+            .and_then(|mut entries| entries.next())
+            .and_then(Result::ok)
+            .map(|entry| entry.path());
+        if let Some(dir) = dir
+            && ["plant", "controller", "logger"]
+                .iter()
+                .all(|name| child_pid(&dir, name).is_some())
+        {
+            // Let the loop run for a while.
+            std::thread::sleep(Duration::from_millis(1500));
+            return (child, dir);
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(30),
+            "the run did not start"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+pub fn kill(pid: i32, signal: libc::c_int) {
+    // SAFETY: kill has no memory-safety preconditions.
+    unsafe { libc::kill(pid, signal) };
+}
+
+/// Waits for the launcher and returns its output and JSON report.
+pub fn finish(child: Child) -> (Output, Value) {
+    let output = child.wait_with_output().unwrap();
+    let report = report_of(&output);
+    (output, report)
+}
+
+/// Waits (generously: a loaded VM) until `done` holds; false if it never did.
+pub fn eventually(limit: Duration, mut done: impl FnMut() -> bool) -> bool {
+    let started = Instant::now();
+    while started.elapsed() < limit {
+        if done() {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    done()
+}

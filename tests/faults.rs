@@ -1,0 +1,289 @@
+//! Fault injection through real runs (issue 8): each process killed for real, the launcher
+//! killed, a controller stopped cleanly, non-finite values in the IPC loop, a full disk. Each
+//! test asserts the defined outcome: exit code, status, log contents, what is left over.
+//! Counts and states only, never latency (the time limits are generous bounds for "it ended").
+
+mod common;
+
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
+
+use common::{
+    ANPID, anpid, child_pid, eventually, finish, kill, out_dir, report_of, run_with_env,
+    start_long_run, text,
+};
+use serde_json::Value;
+
+/// The run id: the last two `-` separated parts of the run directory's name.
+fn run_id(dir: &Path) -> String {
+    let name = dir.file_name().unwrap().to_str().unwrap();
+    let parts: Vec<&str> = name.rsplitn(3, '-').collect();
+    format!("{}-{}", parts[1], parts[0])
+}
+
+fn alive(pid: i32) -> bool {
+    // A zombie (reaped by nobody yet) is dead for this purpose.
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .is_ok_and(|stat| !stat.split(") ").nth(1).is_some_and(|s| s.starts_with('Z')))
+}
+
+/// `anpid report LOG --json`: exit code and analysis.
+fn analyse(log: &Path) -> (Option<i32>, Value) {
+    let output = anpid(&["report", log.to_str().unwrap(), "--json"]);
+    let analysis = serde_json::from_slice(&output.stdout).unwrap_or_else(|e| {
+        panic!(
+            "report of {}: no JSON ({e}): {}{}",
+            log.display(),
+            text(&output.stdout),
+            text(&output.stderr)
+        )
+    });
+    (output.status.code(), analysis)
+}
+
+fn assert_failed(output: &std::process::Output, report: &Value, status: &str) {
+    assert_eq!(report["status"], status, "{report:#}");
+    assert_eq!(report["succeeded"], false, "{report:#}");
+    assert_ne!(output.status.code(), Some(0), "{report:#}");
+    assert_eq!(
+        output.status.code(),
+        report["exit_code"].as_i64().map(|c| c as i32)
+    );
+}
+
+#[test]
+fn kill_9_of_the_launcher_stops_the_children_and_the_logger_finishes_the_log() {
+    let (mut launcher, dir) = start_long_run("launcher-kill9", &[]);
+    let children: Vec<i32> = ["plant", "controller", "logger"]
+        .iter()
+        .map(|name| child_pid(&dir, name).unwrap())
+        .collect();
+    kill(launcher.id() as i32, libc::SIGKILL);
+    let _ = launcher.wait();
+    // PR_SET_PDEATHSIG: each child gets SIGTERM when the launcher dies and stops in order.
+    assert!(
+        eventually(Duration::from_secs(20), || children
+            .iter()
+            .all(|&pid| !alive(pid))),
+        "children still alive after the launcher died: {children:?}"
+    );
+    // The logger finished the file: it reads, and it says the run did not complete its plan.
+    let (code, analysis) = analyse(&dir.join("run.mcap"));
+    assert_eq!(code, Some(1), "{analysis:#}");
+    assert_eq!(analysis["run_completed"], false, "{analysis:#}");
+    let logged = analysis["channels"][0]["present"].as_u64().unwrap();
+    assert!(logged > 0 && logged < 30_001, "{analysis:#}");
+    assert_eq!(analysis["verdicts"]["disagreements"], 0, "{analysis:#}");
+    // Nobody wrote a report for the dead launcher; `anpid clean` removes what its run left.
+    assert!(!dir.join("report.json").exists());
+    let clean = anpid(&["clean"]);
+    assert_eq!(clean.status.code(), Some(0), "{}", text(&clean.stderr));
+}
+
+#[test]
+fn kill_9_of_the_plant_fails_the_run_and_the_log_keeps_what_was_done() {
+    let (launcher, dir) = start_long_run("plant-kill9", &[]);
+    kill(child_pid(&dir, "plant").unwrap(), libc::SIGKILL);
+    let (output, report) = finish(launcher);
+    assert_failed(&output, &report, "process_failed");
+    assert_eq!(
+        report["exits"]["plant"]["signal"],
+        libc::SIGKILL,
+        "{report:#}"
+    );
+    let (code, analysis) = analyse(&dir.join("run.mcap"));
+    assert_eq!(code, Some(1), "{analysis:#}");
+    assert_eq!(analysis["run_completed"], false, "{analysis:#}");
+    assert_eq!(analysis["verdicts"]["disagreements"], 0, "{analysis:#}");
+    // The launcher removed the run's shared memory after reaping every process.
+    let clean = anpid(&["clean"]);
+    assert!(
+        !text(&clean.stdout).contains(&run_id(&dir)),
+        "{}",
+        text(&clean.stdout)
+    );
+}
+
+#[test]
+fn kill_9_of_the_logger_fails_the_run_and_recover_salvages_its_file() {
+    let (launcher, dir) = start_long_run("logger-kill9", &[]);
+    kill(child_pid(&dir, "logger").unwrap(), libc::SIGKILL);
+    let (output, report) = finish(launcher);
+    // What the dead logger lost is the run's defining failure.
+    assert_failed(&output, &report, "log_incomplete");
+    assert_eq!(
+        report["exits"]["logger"]["signal"],
+        libc::SIGKILL,
+        "{report:#}"
+    );
+    // The plant was stopped in order: it completed fewer cycles than planned.
+    let completed = report["cycles_completed"].as_u64().unwrap();
+    assert!(completed < 30_001, "{report:#}");
+    // The killed logger's file has no footer; recover rebuilds a readable log from it.
+    let recovered = dir.join("recovered.mcap");
+    let output = anpid(&[
+        "recover",
+        dir.join("run.mcap").to_str().unwrap(),
+        recovered.to_str().unwrap(),
+    ]);
+    assert!(
+        recovered.exists(),
+        "{}{}",
+        text(&output.stdout),
+        text(&output.stderr)
+    );
+    let (_, analysis) = analyse(&recovered);
+    assert!(
+        analysis["channels"][0]["present"].as_u64().unwrap() > 0,
+        "{analysis:#}"
+    );
+}
+
+#[test]
+fn kill_9_of_the_controller_in_deadline_mode_fails_the_run() {
+    let (launcher, dir) = start_long_run(
+        "controller-kill9",
+        &["--set", "loop.max_consecutive_misses=50"],
+    );
+    kill(child_pid(&dir, "controller").unwrap(), libc::SIGKILL);
+    let (output, report) = finish(launcher);
+    assert_failed(&output, &report, "process_failed");
+    assert_eq!(
+        report["exits"]["controller"]["signal"],
+        libc::SIGKILL,
+        "{report:#}"
+    );
+    assert!(
+        report["deadline_misses"].as_u64().unwrap() >= 1,
+        "{report:#}"
+    );
+}
+
+#[test]
+fn sigterm_to_the_controller_ends_the_run_at_once_with_its_abort_marker() {
+    let (launcher, dir) = start_long_run(
+        "controller-term",
+        // Without the abort marker the plant would only stop after a million misses.
+        &["--set", "loop.max_consecutive_misses=1000000"],
+    );
+    kill(child_pid(&dir, "controller").unwrap(), libc::SIGTERM);
+    let (output, report) = finish(launcher);
+    assert_ne!(output.status.code(), Some(0), "{report:#}");
+    assert_eq!(report["succeeded"], false);
+    assert_ne!(report["status"], "ok");
+    // The plant ended on the abort marker, not on misses or the watchdog.
+    let misses = report["deadline_misses"].as_u64().unwrap();
+    assert!(misses < 100, "{report:#}");
+    let completed = report["cycles_completed"].as_u64().unwrap();
+    assert!(completed < 30_001, "{report:#}");
+    let errors = report["errors"].to_string();
+    assert!(errors.contains("abort"), "{report:#}");
+}
+
+/// The logged record of cycle `k`: (verdict, torque_valid, applied torque).
+fn logged_cycle(log: &Path, k: u64) -> (String, bool, [f64; 2]) {
+    let log = anpid::log::read_log(log).expect("the log reads");
+    let timing = log.timing.iter().find(|t| t.cycle == k).unwrap();
+    let state = log.states.iter().find(|s| s.sample.cycle == k).unwrap();
+    (
+        format!("{:?}", timing.verdict.verdict),
+        timing.verdict.torque_valid,
+        state.actuation.applied(),
+    )
+}
+
+#[test]
+fn a_non_finite_torque_in_deadline_mode_is_a_flagged_miss_and_never_applied() {
+    let (output, report, dir) = run_with_env(
+        "nan-torque-deadline",
+        &["--mode", "deadline", "--duration", "1"],
+        &[("ANPID_TEST_FAULT", "nan_torque_at=300")],
+    );
+    assert_eq!(report["status"], "ok", "{report:#}");
+    assert_eq!(output.status.code(), Some(0));
+    assert!(report["deadline_misses"].as_u64().unwrap() >= 1);
+    let log = dir.join("run.mcap");
+    let (verdict, valid, applied) = logged_cycle(&log, 300);
+    assert_eq!(verdict, "MissedInvalid");
+    assert!(!valid);
+    assert!(applied.iter().all(|v| v.is_finite()), "{applied:?}");
+    let read = anpid::log::read_log(&log).unwrap();
+    assert!(
+        read.states
+            .iter()
+            .all(|s| s.actuation.applied().iter().all(|v| v.is_finite()))
+    );
+    let controller: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("controller.json")).unwrap())
+            .unwrap();
+    assert_eq!(controller["non_finite_commands"], 1, "{controller:#}");
+}
+
+#[test]
+fn a_non_finite_torque_in_lockstep_ends_the_run_as_diverged() {
+    let (output, report, dir) = run_with_env(
+        "nan-torque-lockstep",
+        &["--mode", "lockstep", "--duration", "1"],
+        &[("ANPID_TEST_FAULT", "nan_torque_at=300")],
+    );
+    assert_failed(&output, &report, "diverged");
+    assert_eq!(report["cycles_completed"], 300, "{report:#}");
+    let read = anpid::log::read_log(&dir.join("run.mcap")).unwrap();
+    assert!(
+        read.states
+            .iter()
+            .all(|s| s.actuation.applied().iter().all(|v| v.is_finite()))
+    );
+    let (code, _) = analyse(&dir.join("run.mcap"));
+    assert_ne!(code, Some(0));
+}
+
+/// A 1 MiB tmpfs at `dir` (root may mount; then the test unmounts it even on failure).
+struct Tmpfs(std::path::PathBuf);
+
+impl Tmpfs {
+    fn mount(dir: &Path) -> Option<Self> {
+        let status = Command::new("mount")
+            .args(["-t", "tmpfs", "-o", "size=1m", "tmpfs"])
+            .arg(dir)
+            .status()
+            .ok()?;
+        status.success().then(|| Self(dir.to_owned()))
+    }
+}
+
+impl Drop for Tmpfs {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg(&self.0).status();
+    }
+}
+
+#[test]
+fn a_full_disk_is_reported_on_stdout_as_log_write_failed_at_a_cycle() {
+    let out = out_dir("disk-full");
+    let Some(_tmpfs) = Tmpfs::mount(&out) else {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI: cannot mount a tmpfs for the disk-full test (needs root)"
+        );
+        eprintln!("skipped: cannot mount a tmpfs (needs root)");
+        return;
+    };
+    let output = Command::new(ANPID)
+        .args(["run", "--json", "--duration", "3", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    let report = report_of(&output);
+    assert_failed(&output, &report, "log_write_failed");
+    // The paced loop kept going: the plant completed its plan.
+    assert_eq!(report["cycles_completed"], 3001, "{report:#}");
+    let failed_at = report["log_write_failed_at"].as_u64();
+    assert!(failed_at.is_some_and(|cycle| cycle < 3001), "{report:#}");
+    assert!(
+        text(&output.stderr).contains("report.json"),
+        "{}",
+        text(&output.stderr)
+    );
+}
