@@ -864,6 +864,26 @@ mod tests {
         }
     }
 
+    /// The README shows the table as the code defines it (regenerate with the ignored test
+    /// below and paste it between the markers).
+    #[test]
+    fn the_readme_shows_the_range_table() {
+        let readme = include_str!("../../README.md");
+        let start = readme
+            .find("<!-- ranges:begin -->\n")
+            .expect("README has the ranges:begin marker")
+            + "<!-- ranges:begin -->\n".len();
+        let end = readme
+            .find("<!-- ranges:end -->")
+            .expect("README has the ranges:end marker");
+        assert_eq!(
+            &readme[start..end],
+            markdown_table(),
+            "README.md's range table is stale: `cargo test --lib config::ranges::tests::print \
+             -- --ignored --nocapture` prints the current one"
+        );
+    }
+
     /// `cargo test --lib config::ranges::tests::print -- --ignored --nocapture` prints the
     /// README table.
     #[test]
