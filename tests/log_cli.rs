@@ -1,21 +1,11 @@
 //! The log subcommands through the real `anpid` binary: sim → replay/resim, recovery of a
 //! truncated file, and clear errors (never a panic) on unusable input.
 
+mod common;
+
 use std::path::Path;
-use std::process::{Command, Output};
 
-const ANPID: &str = env!("CARGO_BIN_EXE_anpid");
-
-fn anpid(args: &[&str]) -> Output {
-    Command::new(ANPID)
-        .args(args)
-        .output()
-        .expect("the anpid binary runs")
-}
-
-fn text(bytes: &[u8]) -> String {
-    String::from_utf8_lossy(bytes).into_owned()
-}
+use common::{anpid, text};
 
 fn sim_log(path: &Path) {
     let out = anpid(&[

@@ -3,23 +3,14 @@
 //! complete chunks, and reports what was lost with the right exit code. Expected counts come
 //! from the original files' own indexes, read with the mcap crate.
 
+mod common;
+
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
-const ANPID: &str = env!("CARGO_BIN_EXE_anpid");
-
-fn anpid(args: &[&str]) -> Output {
-    Command::new(ANPID)
-        .args(args)
-        .output()
-        .expect("the anpid binary runs")
-}
-
-fn text(bytes: &[u8]) -> String {
-    String::from_utf8_lossy(bytes).into_owned()
-}
+use common::{ANPID, anpid, text};
 
 fn path_str(path: &Path) -> &str {
     path.to_str().expect("temporary paths are UTF-8")
