@@ -62,6 +62,11 @@ pub struct RunSettings {
     pub substeps: u32,
     /// Inverse-kinematics branch for the initial state q(0) = IK(x_d(0)).
     pub elbow: Elbow,
+    /// A foreign controller: the shell command `anpid run --controller-cmd` started in place
+    /// of the built-in controller (docs/controller-contract.md). Recorded so that a log says
+    /// its torques did not come from `controller`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub controller_cmd: Option<String>,
 }
 
 impl Default for RunSettings {
@@ -73,6 +78,7 @@ impl Default for RunSettings {
             ts_s: 1e-3,
             substeps: 10,
             elbow: Elbow::Positive,
+            controller_cmd: None,
         }
     }
 }
@@ -751,6 +757,14 @@ impl Config {
         use ranges::*;
         let run = &self.run;
         check_scenario(&run.scenario)?;
+        if let Some(command) = &run.controller_cmd
+            && (command.trim().is_empty() || command.len() > 4096 || command.contains('\0'))
+        {
+            return Err(invalid(
+                "run.controller_cmd",
+                "must be a non-empty shell command of at most 4096 bytes without NUL",
+            ));
+        }
         RUN_DURATION_S.check(run.duration_s)?;
         RUN_TS_S.check(run.ts_s)?;
         RUN_SUBSTEPS.check_integer(run.substeps.into())?;

@@ -6,6 +6,7 @@ mod entry;
 
 mod baseline_cmd;
 mod clean_cmd;
+mod contract_cmd;
 mod log_input;
 mod plot;
 mod recover_cmd;
@@ -48,6 +49,8 @@ enum Command {
     Run(run_cmd::RunArgs),
     /// Measure the machine's floor: timer wake lateness and raw iceoryx2 ping-pong.
     Baseline(baseline_cmd::BaselineArgs),
+    /// The controller contract of this build: services, message layouts, layout hashes.
+    Contract(contract_cmd::ContractArgs),
     /// Remove the shared memory of your runs whose processes are all dead.
     Clean(clean_cmd::CleanArgs),
     /// The plant process (as `anpid-plant`); `anpid run` starts it this way.
@@ -79,6 +82,7 @@ fn main() -> ExitCode {
         Command::Run(args) => run_cmd::run(&args),
         Command::Baseline(args) => baseline_cmd::run(&args),
         Command::Clean(args) => clean_cmd::run(&args),
+        Command::Contract(args) => contract_cmd::run(&args),
         Command::Plant(args) => entry::plant(&args),
         Command::Controller(args) => entry::controller(&args),
         Command::Logger(args) => entry::logger(&args),

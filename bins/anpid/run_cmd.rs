@@ -38,6 +38,11 @@ pub struct RunArgs {
     /// Serve the run live to Foxglove (WebSocket) on ADDR:PORT [default: 127.0.0.1:8765].
     #[arg(long, value_name = "ADDR:PORT", num_args = 0..=1, default_missing_value = "127.0.0.1:8765")]
     pub live: Option<std::net::SocketAddr>,
+    /// Start this shell command as the controller process instead of the built-in controller
+    /// (a foreign controller speaking docs/controller-contract.md). It gets the run id, the
+    /// config path and the service prefix as arguments and in the environment.
+    #[arg(long, value_name = "CMD")]
+    pub controller_cmd: Option<String>,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -80,6 +85,12 @@ fn loop_overrides(args: &RunArgs) -> Result<Vec<String>, BadInput> {
             ModeArg::Deadline => "deadline",
         };
         overrides.push(format!("loop.mode=\"{mode}\""));
+    }
+    if let Some(command) = &args.controller_cmd {
+        overrides.push(format!(
+            "run.controller_cmd={}",
+            toml::Value::String(command.clone())
+        ));
     }
     if let Some(address) = args.live {
         overrides.push("log.live=true".into());

@@ -382,6 +382,68 @@ impl LateTorqueMsg {
     }
 }
 
+/// Longest type name a [`HelloMsg`] carries (NUL-padded).
+pub const HELLO_NAME_BYTES: usize = 64;
+
+/// `HelloMsg::magic`: "anpidhi1" as a little-endian u64.
+pub const HELLO_MAGIC: u64 = u64::from_le_bytes(*b"anpidhi1");
+
+/// Controller → plant, once, before the controller opens the state and command services: the
+/// start-up handshake (see `docs/controller-contract.md`). It names the state and command types
+/// the controller was written against and a hash of each one's full layout (field names,
+/// types, offsets; [`crate::ipc::contract`]), so that a controller with another layout is
+/// refused with a sentence naming the difference, where iceoryx2 alone (it matches a type by
+/// name, size and alignment only) would connect it to garbage or leave the plant waiting.
+///
+/// This layout is frozen: a new handshake gets a new type name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("anpid::HelloMsg.v1")]
+pub struct HelloMsg {
+    /// [`HELLO_MAGIC`].
+    pub magic: u64,
+    /// The controller's process id (for messages only).
+    pub pid: u32,
+    pub _reserved: u32,
+    /// [`crate::ipc::contract::MessageLayout::hash`] of the state type the controller reads.
+    pub state_hash: u64,
+    /// The same for the command type it publishes.
+    pub command_hash: u64,
+    /// The state type's iceoryx2 type name, UTF-8, NUL-padded.
+    pub state_type: [u8; HELLO_NAME_BYTES],
+    /// The command type's iceoryx2 type name, UTF-8, NUL-padded.
+    pub command_type: [u8; HELLO_NAME_BYTES],
+}
+
+impl Default for HelloMsg {
+    fn default() -> Self {
+        Self {
+            magic: 0,
+            pid: 0,
+            _reserved: 0,
+            state_hash: 0,
+            command_hash: 0,
+            state_type: [0; HELLO_NAME_BYTES],
+            command_type: [0; HELLO_NAME_BYTES],
+        }
+    }
+}
+
+/// `name` NUL-padded into a [`HelloMsg`] name field (cut at [`HELLO_NAME_BYTES`]).
+pub fn hello_name(name: &str) -> [u8; HELLO_NAME_BYTES] {
+    let mut out = [0u8; HELLO_NAME_BYTES];
+    for (slot, byte) in out.iter_mut().zip(name.bytes()) {
+        *slot = byte;
+    }
+    out
+}
+
+/// A [`HelloMsg`] name field as text (up to the first NUL; invalid UTF-8 shown lossily).
+pub fn hello_name_text(name: &[u8; HELLO_NAME_BYTES]) -> String {
+    let end = name.iter().position(|b| *b == 0).unwrap_or(name.len());
+    String::from_utf8_lossy(&name[..end]).into_owned()
+}
+
 /// Plant → anyone watching: the run so far, about 20 times per second.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[repr(C)]

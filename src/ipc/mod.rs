@@ -4,6 +4,7 @@
 //!
 //! Who can reach a run's shared memory, and what remains open, is documented in [`domain`].
 
+pub mod contract;
 pub mod domain;
 mod leftovers;
 pub mod messages;
@@ -31,7 +32,7 @@ use domain::{Domain, NodeCounterError, RuntimeDirError};
 pub use leftovers::{
     CleanReport, RemovedRun, RunCleanupFailure, remove_dead_runs, remove_run_leftovers,
 };
-use messages::{CommandMsg, CycleMsg, LateTorqueMsg, ProgressMsg, StateMsg};
+use messages::{CommandMsg, CycleMsg, HelloMsg, LateTorqueMsg, ProgressMsg, StateMsg};
 
 /// The iceoryx2 service flavour: single-threaded inter-process ports.
 pub type Ipc = ipc::Service;
@@ -106,6 +107,37 @@ impl RunNames {
 
     pub fn late(&self) -> String {
         self.service("late")
+    }
+
+    /// The start-up handshake (controller → plant, [`messages::HelloMsg`]).
+    pub fn hello(&self) -> String {
+        self.service("hello")
+    }
+
+    /// What every service name of the run starts with: `anpid/<run id>/`.
+    pub fn service_prefix(&self) -> String {
+        self.service("")
+    }
+
+    /// The iceoryx2 root path of this run's domain (the per-user directory's `iceoryx2/`).
+    pub fn iceoryx_root(&self) -> Result<PathBuf, IpcSetupError> {
+        Ok(domain::domain(&self.run_id)?.iceoryx_root)
+    }
+
+    /// Makes the run's domain ready for a process that is not anpid's (a foreign controller):
+    /// joins it and creates its node counter privately, as [`create_node`] does, so that the
+    /// foreign process's iceoryx2 opens a private counter instead of creating a world-writable
+    /// one.
+    pub fn prepare_domain(&self) -> Result<(), IpcSetupError> {
+        let domain = domain::join(&self.run_id)?;
+        let config = config_for(&domain, &self.run_id)?;
+        let counter_error = |source| IpcSetupError::NodeCounter {
+            run_id: self.run_id.clone(),
+            source,
+        };
+        create_private_node_counter(&config).map_err(counter_error)?;
+        domain::secure_node_counter(&domain.prefix, true).map_err(counter_error)?;
+        Ok(())
     }
 
     /// The iceoryx2 file prefix of this run (its isolation domain), drawn at random by the
@@ -463,6 +495,8 @@ pub struct Services {
     pub late: PortFactory<Ipc, LateTorqueMsg, ()>,
     /// Always overflowing: a display must never hold the plant back.
     pub progress: PortFactory<Ipc, ProgressMsg, ()>,
+    /// The start-up handshake: each controller publishes one [`HelloMsg`] (history 1).
+    pub hello: PortFactory<Ipc, HelloMsg, ()>,
     pub state_event: iceoryx2::service::port_factory::event::PortFactory<Ipc>,
     pub command_event: iceoryx2::service::port_factory::event::PortFactory<Ipc>,
 }
@@ -576,6 +610,16 @@ impl Services {
             .enable_safe_overflow(true)
             .create()
             .map_err(create_failed(names.progress()))?;
+        let hello = node
+            .service_builder(&service_name(&names.hello())?)
+            .publish_subscribe::<HelloMsg>()
+            .max_publishers(2)
+            .max_subscribers(2)
+            .history_size(1)
+            .subscriber_max_buffer_size(2)
+            .enable_safe_overflow(true)
+            .create()
+            .map_err(create_failed(names.hello()))?;
         let state_event = create_event(node, names.state())?;
         let command_event = create_event(node, names.command())?;
         Ok(Self {
@@ -584,6 +628,7 @@ impl Services {
             cycle,
             late,
             progress,
+            hello,
             state_event,
             command_event,
         })
@@ -637,6 +682,7 @@ impl Services {
             cycle: open_pubsub(node, names, names.cycle())?,
             late: open_pubsub(node, names, names.late())?,
             progress: open_pubsub(node, names, names.progress())?,
+            hello: open_pubsub(node, names, names.hello())?,
             state_event: open_event(node, names, names.state())?,
             command_event: open_event(node, names, names.command())?,
         })

@@ -24,6 +24,10 @@ pub struct ControllerSummary {
     pub interrupted: bool,
     pub signal: Option<i32>,
     pub error: Option<String>,
+    /// The shell command of a foreign controller (`anpid run --controller-cmd`); None for the
+    /// built-in one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub external_command: Option<String>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -85,6 +89,7 @@ pub fn run(config: &Config, names: &RunNames) -> ControllerRun {
                 .as_ref()
                 .err()
                 .map(|e| crate::process::error_chain(e)),
+            external_command: None,
         },
         error: result.err(),
     }
@@ -158,6 +163,16 @@ fn run_loop(
         names,
         Duration::from_millis(config.loop_.connect_timeout_ms),
     )?;
+    // The handshake first: the plant refuses a controller of another contract here.
+    // The publisher lives as long as the run: a sample outlives its publisher only in part.
+    let hello_publisher = ipc::publisher(&services.hello)?;
+    hello_publisher
+        .send_copy(crate::ipc::contract::own_hello())
+        .map_err(|e| ControllerError::Transfer {
+            operation: "send(hello)",
+            cycle: 0,
+            reason: format!("{e:?}"),
+        })?;
     let state_subscriber = ipc::subscriber(&services.state, ipc::PEER_BUFFER)?;
     let state_listener = ipc::listener(&services.state_event)?;
     let command_publisher = ipc::publisher(&services.command)?;

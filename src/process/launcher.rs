@@ -69,7 +69,7 @@ struct Peer {
 /// A started process and the two pipes the launcher reads: its output (copied to
 /// `<name>.log`) and its summary. Pipes rather than files, so that neither a full disk nor a
 /// dead launcher's files can stop a process from finishing.
-struct Spawned {
+pub(crate) struct Spawned {
     child: Child,
     output: PipeReader,
     log: Option<File>,
@@ -141,6 +141,88 @@ pub fn prepare(out: &Path, config: &Config) -> Result<(RunNames, PathBuf), Launc
 /// Starts `anpid <name>`: the same executable, so the three processes are always of this very
 /// build (the `anpid-<name>` binaries are the same code, for starting by hand).
 fn spawn(name: &'static str, exe: &Path, dir: &Path, run_id: &str) -> Result<Spawned, String> {
+    let mut command = Command::new(exe);
+    command
+        .arg(name)
+        .arg("--config")
+        .arg(dir.join("config.toml"))
+        .args(["--run-id", run_id, "--out"])
+        .arg(dir);
+    spawn_command(name, command, dir)
+}
+
+/// The environment variables a foreign controller gets (also passed as arguments, see
+/// [`external_controller_command`]).
+pub mod external_env {
+    /// The run id.
+    pub const RUN_ID: &str = "ANPID_RUN_ID";
+    /// The resolved configuration of the run (TOML).
+    pub const CONFIG: &str = "ANPID_CONFIG";
+    /// What every service name of the run starts with, `anpid/<run id>/`.
+    pub const SERVICE_PREFIX: &str = "ANPID_SERVICE_PREFIX";
+    /// The iceoryx2 `global.prefix` of the run's domain.
+    pub const ICEORYX_PREFIX: &str = "ANPID_ICEORYX_PREFIX";
+    /// The iceoryx2 `global.root-path` of the run's domain.
+    pub const ICEORYX_ROOT: &str = "ANPID_ICEORYX_ROOT";
+    /// The run directory.
+    pub const RUN_DIR: &str = "ANPID_RUN_DIR";
+}
+
+/// The command that starts a foreign controller: `/bin/sh -c 'CMD "$@"'` with the run's
+/// details appended as arguments (`--run-id ID --config PATH --service-prefix anpid/ID/
+/// --iceoryx-prefix P --iceoryx-root DIR`) and in the environment ([`external_env`]).
+pub fn external_controller_command(
+    shell_command: &str,
+    names: &RunNames,
+    config_path: &Path,
+    dir: &Path,
+) -> Result<Command, String> {
+    let why = |e: &ipc::IpcSetupError| {
+        format!(
+            "cannot prepare the run's domain for the external controller: {}",
+            process::error_chain(e)
+        )
+    };
+    names.prepare_domain().map_err(|e| why(&e))?;
+    let prefix = names.prefix().map_err(|e| why(&e))?;
+    let root = names.iceoryx_root().map_err(|e| why(&e))?;
+    let mut root_text = root.display().to_string();
+    if !root_text.ends_with('/') {
+        root_text.push('/');
+    }
+    let mut command = Command::new("/bin/sh");
+    command
+        .arg("-c")
+        .arg(format!("{shell_command} \"$@\""))
+        .arg("anpid-controller")
+        .arg("--run-id")
+        .arg(&names.run_id)
+        .arg("--config")
+        .arg(config_path)
+        .arg("--service-prefix")
+        .arg(names.service_prefix())
+        .arg("--iceoryx-prefix")
+        .arg(&prefix)
+        .arg("--iceoryx-root")
+        .arg(&root_text)
+        .env(external_env::RUN_ID, &names.run_id)
+        .env(external_env::CONFIG, config_path)
+        .env(external_env::SERVICE_PREFIX, names.service_prefix())
+        .env(external_env::ICEORYX_PREFIX, &prefix)
+        .env(external_env::ICEORYX_ROOT, &root_text)
+        .env(external_env::RUN_DIR, dir);
+    Ok(command)
+}
+
+/// Starts `command` as process `name` of the run: its own process group (a Ctrl-C reaches only
+/// the launcher, and a signal to the group reaches a shell wrapper and its children
+/// together), output to `<name>.log`, summary pipe on descriptor 3, SIGTERM when the launcher
+/// dies.
+pub(crate) fn spawn_command(
+    name: &'static str,
+    mut command: Command,
+    dir: &Path,
+) -> Result<Spawned, String> {
     let failed =
         |what: &str, e: std::io::Error| format!("cannot start the {name} process: {what}: {e}");
     let (output, output_writer) = std::io::pipe().map_err(|e| failed("output pipe", e))?;
@@ -150,13 +232,7 @@ fn spawn(name: &'static str, exe: &Path, dir: &Path, run_id: &str) -> Result<Spa
         .map_err(|e| failed("output pipe", e))?;
     let summary_fd = summary_writer.as_raw_fd();
     let launcher = std::process::id();
-    let mut command = Command::new(exe);
     command
-        .arg(name)
-        .arg("--config")
-        .arg(dir.join("config.toml"))
-        .args(["--run-id", run_id, "--out"])
-        .arg(dir)
         .env(process::SUMMARY_FD_VAR, SUMMARY_FD.to_string())
         .stdin(Stdio::null())
         // Their own process group: a Ctrl-C reaches only the launcher, which stops the run in
@@ -202,8 +278,54 @@ fn spawn(name: &'static str, exe: &Path, dir: &Path, run_id: &str) -> Result<Spa
 fn signal(peer: &mut Peer, signal: libc::c_int) {
     if let (None, Some(spawned)) = (peer.status, peer.child.as_ref()) {
         peer.stopped_by_launcher = true;
-        // SAFETY: kill has no memory-safety preconditions; the pid is our own unreaped child.
-        unsafe { libc::kill(spawned.child.id() as libc::pid_t, signal) };
+        signal_group(&spawned.child, signal);
+    }
+}
+
+/// Signals the process group `child` leads (each child of the launcher leads its own): a
+/// shell wrapper and everything it started.
+pub(crate) fn signal_group(child: &Child, signal: libc::c_int) {
+    // SAFETY: kill has no memory-safety preconditions; the group is led by our own child
+    // (unreaped, or just reaped: a group id is not reused while the group has members).
+    unsafe { libc::kill(-(child.id() as libc::pid_t), signal) };
+}
+
+/// The plant's completed cycles, for a foreign controller's summary.
+fn summaries_plant_cycles(dir: &Path, piped: &[u8]) -> u64 {
+    read_summary::<crate::process::plant::PlantSummary>(dir, "plant", piped)
+        .map_or(0, |p| p.cycles_completed)
+}
+
+/// What the launcher knows of a foreign controller (it writes no summary of its own): its
+/// command, its pid, and the plant's count of cycles, each of which it answered in lockstep.
+fn external_summary(
+    shell_command: &str,
+    peer: Option<&Peer>,
+    plant_cycles: u64,
+) -> crate::process::controller::ControllerSummary {
+    let pid = peer
+        .and_then(|p| p.child.as_ref())
+        .map_or(0, |s| s.child.id());
+    let status = peer.and_then(|p| p.status);
+    crate::process::controller::ControllerSummary {
+        process: crate::process::ProcessInfo {
+            pid,
+            cpu: None,
+            sched: "external".into(),
+            mlockall: false,
+            rt_steps: Vec::new(),
+            rt_warnings: Vec::new(),
+        },
+        cycles_processed: plant_cycles,
+        states_skipped: 0,
+        non_finite_commands: 0,
+        interrupted: false,
+        signal: status.and_then(|s| s.signal()),
+        error: status.filter(|s| !s.success()).map(|s| match s.code() {
+            Some(code) => format!("the external controller `{shell_command}` exited with code {code} (its output is in controller.log)"),
+            None => format!("the external controller `{shell_command}` was killed by signal {}", s.signal().unwrap_or(0)),
+        }),
+        external_command: Some(shell_command.to_owned()),
     }
 }
 
@@ -309,8 +431,16 @@ pub fn run(
     let mut errors = Vec::new();
     let mut launcher_failed = false;
     let mut peers: Vec<Peer> = Vec::new();
+    let external = config.run.controller_cmd.as_deref();
     for name in PROCESSES {
-        let child = match spawn(name, &exe, dir, &names.run_id) {
+        let spawned = match (name, external) {
+            ("controller", Some(shell_command)) => {
+                external_controller_command(shell_command, names, &dir.join("config.toml"), dir)
+                    .and_then(|command| spawn_command(name, command, dir))
+            }
+            _ => spawn(name, &exe, dir, &names.run_id),
+        };
+        let child = match spawned {
             Ok(child) => Some(child),
             Err(why) => {
                 errors.push(why);
@@ -346,6 +476,10 @@ pub fn run(
                 spawned.drain();
                 if let Ok(Some(status)) = spawned.child.try_wait() {
                     peer.status = Some(status);
+                    if peer.name == "controller" && external.is_some() {
+                        // What a shell wrapper left running goes with it.
+                        signal_group(&spawned.child, libc::SIGTERM);
+                    }
                 }
             }
         }
@@ -403,7 +537,14 @@ pub fn run(
     let summary_of = |name: &str| piped.get(name).map_or(&[][..], Vec::as_slice);
     let summaries = Summaries {
         plant: read_summary(dir, "plant", summary_of("plant")),
-        controller: read_summary(dir, "controller", summary_of("controller")),
+        controller: match external {
+            Some(shell_command) => Ok(external_summary(
+                shell_command,
+                peers.iter().find(|p| p.name == "controller"),
+                summaries_plant_cycles(dir, summary_of("plant")),
+            )),
+            None => read_summary(dir, "controller", summary_of("controller")),
+        },
         logger: read_summary(dir, "logger", summary_of("logger")),
     };
     let exits: BTreeMap<String, ProcessExit> = peers

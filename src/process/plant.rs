@@ -73,6 +73,12 @@ pub enum PlantError {
     #[error("the controller{logger} did not connect within {timeout_ms} ms", logger = if *.with_logger { " or the logger" } else { "" })]
     ConnectTimeout { timeout_ms: u64, with_logger: bool },
     #[error(
+        "the controller sent no handshake on `{service}` within {timeout_ms} ms (a controller publishes one anpid::HelloMsg.v1 before anything else; see docs/controller-contract.md)"
+    )]
+    NoHandshake { service: String, timeout_ms: u64 },
+    #[error("controller refused at connect: {0}")]
+    Contract(#[from] crate::ipc::contract::ContractMismatch),
+    #[error(
         "lockstep watchdog: no torque for cycle {cycle} within {watchdog_ms} ms (the controller is gone or stalled)"
     )]
     Watchdog { cycle: u64, watchdog_ms: u64 },
@@ -137,7 +143,11 @@ impl PlantError {
     pub fn end_kind(&self) -> PlantEnd {
         match self {
             Self::Rt(_) => PlantEnd::RtRequiredFailed,
-            Self::Ipc(_) | Self::Initial(_) | Self::ConnectTimeout { .. } => PlantEnd::SetupFailed,
+            Self::Ipc(_)
+            | Self::Initial(_)
+            | Self::ConnectTimeout { .. }
+            | Self::NoHandshake { .. }
+            | Self::Contract(_) => PlantEnd::SetupFailed,
             Self::ControllerLost { .. } => PlantEnd::ControllerLost,
             Self::ControllerAborted { .. } => PlantEnd::ControllerAborted,
             Self::Watchdog { .. } => PlantEnd::Watchdog,
@@ -285,8 +295,9 @@ fn run_loop(
     let command_subscriber = ipc::subscriber(&services.command, ipc::PEER_BUFFER)?;
     let state_notifier = ipc::notifier(&services.state_event)?;
     let command_listener = ipc::listener(&services.command_event)?;
+    let hello_subscriber = ipc::subscriber(&services.hello, 2)?;
 
-    wait_for_peers(config, &services, expect_logger)?;
+    wait_for_peers(config, names, &services, &hello_subscriber, expect_logger)?;
     // Connect now, not on the first transfer of the loop: mapping a peer's segment costs ~1 ms.
     {
         use iceoryx2::port::update_connections::UpdateConnections;
@@ -492,16 +503,55 @@ fn run_loop(
     outcome
 }
 
+/// Takes the controller's handshake if it has arrived: Ok(true) once an acceptable one did.
+pub fn take_hello(
+    subscriber: &iceoryx2::port::subscriber::Subscriber<
+        ipc::Ipc,
+        crate::ipc::messages::HelloMsg,
+        (),
+    >,
+    accepted: &mut bool,
+) -> Result<(), PlantError> {
+    while let Some(sample) = subscriber
+        .receive()
+        .map_err(|e| transfer("receive(hello)", 0)(&e))?
+    {
+        crate::ipc::contract::check_hello(&sample)?;
+        *accepted = true;
+    }
+    Ok(())
+}
+
 fn wait_for_peers(
     config: &Config,
+    names: &RunNames,
     services: &Services,
+    hello: &iceoryx2::port::subscriber::Subscriber<
+        ipc::Ipc,
+        crate::ipc::messages::HelloMsg,
+        (),
+    >,
     expect_logger: bool,
 ) -> Result<(), PlantError> {
     let needed_state_subscribers = if expect_logger { 2 } else { 1 };
     let needed_cycle_subscribers = usize::from(expect_logger);
     let timeout = Duration::from_millis(config.loop_.connect_timeout_ms);
     let started = std::time::Instant::now();
+    let mut greeted = false;
     loop {
+        // First, so that a refused controller is reported as such even when the launcher is
+        // already stopping the run because that controller exited.
+        take_hello(hello, &mut greeted)?;
+        if !greeted {
+            if started.elapsed() >= timeout || termination_requested() {
+                return Err(PlantError::NoHandshake {
+                    service: names.hello(),
+                    timeout_ms: config.loop_.connect_timeout_ms,
+                });
+            }
+            std::thread::sleep(Duration::from_millis(2));
+            continue;
+        }
         let ready = services.state.dynamic_config().number_of_subscribers()
             >= needed_state_subscribers
             && services.command.dynamic_config().number_of_publishers() >= 1
