@@ -24,9 +24,15 @@ pub struct ReplayArgs {
     /// Re-run the closed loop with a changed configuration and compare the tracking metrics.
     #[arg(long)]
     pub what_if: bool,
-    /// With --what-if: the controller to run instead.
-    #[arg(long, value_name = "KIND", requires = "what_if")]
+    /// The built-in controller to recompute the torques with (with --what-if: the one to run
+    /// instead). Needed to replay a log of an external controller with a built-in one.
+    #[arg(long, value_name = "KIND", conflicts_with = "controller_cmd")]
     pub controller: Option<ControllerKind>,
+    /// Feed the logged states through this external controller process (lockstep over
+    /// iceoryx2, started as `anpid run --controller-cmd` starts it) and compare every command
+    /// it publishes with the logged one bit for bit.
+    #[arg(long, value_name = "CMD", conflicts_with_all = ["what_if", "resim"])]
+    pub controller_cmd: Option<String>,
     /// With --what-if: override a key of the logged configuration (repeatable).
     #[arg(long = "set", value_name = "SECTION.KEY=VALUE", requires = "what_if")]
     pub overrides: Vec<String>,
@@ -77,7 +83,41 @@ fn metrics_json(metrics: &Option<TrackingMetrics>) -> serde_json::Value {
 }
 
 pub fn run(args: &ReplayArgs) -> anyhow::Result<ExitCode> {
-    let log = read_log_input(&args.log)?;
+    let mut log = read_log_input(&args.log)?;
+    if let Some(command) = &args.controller_cmd {
+        let work = tempfile::Builder::new()
+            .prefix("anpid-replay-")
+            .tempdir()
+            .context("cannot create a directory for the replay")?;
+        let report = anpid::process::external_replay::replay_through(&log, command, work.path())
+            .context("replay through the external controller")?;
+        print_comparison(
+            "replay of the controller commands through the external controller",
+            &report,
+            args.json,
+        )?;
+        // Nothing compared proves nothing about the external controller.
+        return Ok(exactness(&report, report.compared > 0));
+    }
+    let choice = if args.controller.is_some() {
+        replay::ControllerChoice::Builtin
+    } else {
+        replay::ControllerChoice::Logged
+    };
+    if !args.what_if {
+        let remedy = if args.resim {
+            "give --controller KIND to re-simulate with a built-in controller anyway (re-simulation through an external process is not supported)"
+        } else {
+            "give --controller-cmd \"CMD\" to feed its states through that controller, or --controller KIND to recompute with a built-in one anyway"
+        };
+        let tool = if args.resim { "`replay --resim`" } else { "`replay`" };
+        replay::check_controller_source(&log, tool, choice, remedy)
+            .map_err(|e| anpid::cli::BadInput(e.to_string()))?;
+        if let Some(kind) = args.controller {
+            log.config.run.controller = kind;
+            log.config.run.controller_cmd = None;
+        }
+    }
     if args.what_if {
         let mut overrides = args.overrides.clone();
         if let Some(kind) = args.controller {
@@ -133,9 +173,13 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<ExitCode> {
         )
     };
     print_comparison(what, &report, args.json)?;
-    Ok(if report.is_exact() {
+    Ok(exactness(&report, true))
+}
+
+fn exactness(report: &ComparisonReport, enough: bool) -> ExitCode {
+    if report.is_exact() && enough {
         ExitCode::SUCCESS
     } else {
         ExitCode::from(anpid::cli::EXIT_FAILURE)
-    })
+    }
 }

@@ -99,12 +99,7 @@ fn differing<'a>(
 /// record ends the comparison there: the controller's state beyond it is unknown.
 pub fn replay_commands(log: &LogContents) -> ComparisonReport {
     let mut controller = ControllerSide::new(&log.config);
-    let mut report = ComparisonReport {
-        compared: 0,
-        mismatched_cycles: 0,
-        first_mismatch: None,
-        stopped_at: None,
-    };
+    let mut report = ComparisonReport::new();
     let mut commands = log.commands.iter().peekable();
     for (expected, state) in (0u64..).zip(&log.states) {
         let k = state.sample.cycle;
@@ -117,16 +112,48 @@ pub fn replay_commands(log: &LogContents) -> ComparisonReport {
         let Some(logged) = commands.next_if(|c| c.cycle == k) else {
             continue;
         };
+        report.compare_command(k, &logged_output(logged), &published);
+    }
+    report
+}
+
+/// A logged command as the controller published it.
+pub fn logged_output(logged: &super::LoggedCommand) -> LoggedCommandOutput {
+    LoggedCommandOutput {
+        output: logged.output,
+        flags: logged.flags,
+    }
+}
+
+impl ComparisonReport {
+    /// An empty comparison.
+    pub fn new() -> Self {
+        Self {
+            compared: 0,
+            mismatched_cycles: 0,
+            first_mismatch: None,
+            stopped_at: None,
+        }
+    }
+
+    /// Compares cycle `k`'s logged command with the recomputed one bit for bit: every signal
+    /// (τ first), t, and the flags.
+    pub fn compare_command(
+        &mut self,
+        k: u64,
+        logged: &LoggedCommandOutput,
+        recomputed: &LoggedCommandOutput,
+    ) {
         let flags = [(
             Field::Named("flags"),
             f64::from(logged.flags),
-            f64::from(published.flags),
+            f64::from(recomputed.flags),
         )];
         let signals = logged
             .output
             .signals()
             .into_iter()
-            .zip(published.output.signals())
+            .zip(recomputed.output.signals())
             .zip(SIGNALS)
             .flat_map(|((a, b), name)| {
                 [
@@ -134,10 +161,63 @@ pub fn replay_commands(log: &LogContents) -> ComparisonReport {
                     (Field::Signal(name, 1), a[1], b[1]),
                 ]
             });
-        let time = [(Field::Named("t"), logged.output.t, published.output.t)];
-        report.record(k, &mut differing(k, signals.chain(time).chain(flags)));
+        let time = [(Field::Named("t"), logged.output.t, recomputed.output.t)];
+        self.record(k, &mut differing(k, signals.chain(time).chain(flags)));
     }
-    report
+}
+
+impl Default for ComparisonReport {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+/// A log whose torques came from a foreign controller, given to a tool that would recompute
+/// them with a built-in one.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error(
+    "{path}: its torques came from the external controller `{command}` (run.controller_cmd), not from the built-in `{controller}`, so {tool} with the built-in controller would check nothing of that run; {remedy}"
+)]
+pub struct ExternalControllerLog {
+    pub path: String,
+    pub command: String,
+    pub controller: String,
+    pub tool: &'static str,
+    pub remedy: &'static str,
+}
+
+/// How an offline tool was told to produce the torques of a log.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ControllerChoice {
+    /// Nothing said: the log's own controller.
+    Logged,
+    /// A built-in controller named explicitly (`--controller KIND`).
+    Builtin,
+    /// A foreign controller (`--controller-cmd CMD`).
+    External,
+}
+
+/// The check every offline tool that recomputes torques (`replay`, `replay --resim`, `sim
+/// --latency trace:`, `budget`) makes first: a log of a foreign controller
+/// (`run.controller_cmd` set) is refused unless the user named the controller to use —
+/// `--controller-cmd` or a built-in one explicitly. `remedy` is the tool's sentence on what to
+/// give instead.
+pub fn check_controller_source(
+    log: &LogContents,
+    tool: &'static str,
+    choice: ControllerChoice,
+    remedy: &'static str,
+) -> Result<(), ExternalControllerLog> {
+    match (&log.config.run.controller_cmd, choice) {
+        (Some(command), ControllerChoice::Logged) => Err(ExternalControllerLog {
+            path: log.path.display().to_string(),
+            command: command.clone(),
+            controller: log.config.run.controller.to_string(),
+            tool,
+            remedy,
+        }),
+        _ => Ok(()),
+    }
 }
 
 /// Why a re-simulation could not run.

@@ -70,7 +70,7 @@ struct Peer {
 /// `<name>.log`) and its summary. Pipes rather than files, so that neither a full disk nor a
 /// dead launcher's files can stop a process from finishing.
 pub(crate) struct Spawned {
-    child: Child,
+    pub(crate) child: Child,
     output: PipeReader,
     log: Option<File>,
     summary: PipeReader,
@@ -79,7 +79,7 @@ pub(crate) struct Spawned {
 
 impl Spawned {
     /// Copies whatever the pipes hold now (they are non-blocking); at the end, until EOF.
-    fn drain(&mut self) {
+    pub(crate) fn drain(&mut self) {
         let mut buffer = [0u8; 8192];
         loop {
             match self.output.read(&mut buffer) {

@@ -6,6 +6,7 @@
 //! iceoryx2 transfer, its event wake-up and the clock.
 
 pub mod controller;
+pub mod external_replay;
 pub mod launcher;
 pub mod logger;
 pub mod plant;
