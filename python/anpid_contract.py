@@ -270,11 +270,20 @@ class Connection:
                     time.sleep(0.005)
 
         # The handshake first: the plant refuses another contract with a clear error.
-        hello_service = retry(
+        self._hello_service = hello_service = retry(
             lambda: self.node.service_builder(name("hello")).publish_subscribe(HelloMsg).open(), "hello"
         )
         self.hello_publisher = hello_service.publisher_builder().create()
         self.hello_publisher.send_copy(hello if hello is not None else hello_for(state_type, command_type))
+        try:
+            self._open_loop_services(name, retry, state_type, command_type)
+        except Exception:
+            # Leave the plant time to take the handshake: its refusal names the mismatch,
+            # which is clearer than this process's own error.
+            time.sleep(0.5)
+            raise
+
+    def _open_loop_services(self, name, retry, state_type, command_type):
         state = retry(
             lambda: self.node.service_builder(name("state")).publish_subscribe(state_type).open(), "state"
         )
@@ -286,7 +295,7 @@ class Connection:
         command_event = retry(
             lambda: self.node.service_builder(name("command")).event().open(), "command event"
         )
-        self._services = (hello_service, state, command, state_event, command_event)
+        self._services = (state, command, state_event, command_event)
         self.subscriber = state.subscriber_builder().buffer_size(PEER_BUFFER).create()
         self.listener = state_event.listener_builder().create()
         self.publisher = command.publisher_builder().create()

@@ -73,7 +73,7 @@ pub enum PlantError {
     #[error("the controller{logger} did not connect within {timeout_ms} ms", logger = if *.with_logger { " or the logger" } else { "" })]
     ConnectTimeout { timeout_ms: u64, with_logger: bool },
     #[error(
-        "the controller sent no handshake on `{service}` within {timeout_ms} ms (a controller publishes one anpid::HelloMsg.v1 before anything else; see docs/controller-contract.md)"
+        "the controller did not connect within {timeout_ms} ms: no handshake on `{service}` (a controller publishes one anpid::HelloMsg.v1 before anything else; see docs/controller-contract.md)"
     )]
     NoHandshake { service: String, timeout_ms: u64 },
     #[error("controller refused at connect: {0}")]
