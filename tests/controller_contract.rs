@@ -150,7 +150,10 @@ fn the_python_pd_controller_completes_a_lockstep_run_that_replays_bit_for_bit() 
     assert_eq!(report["latency_us"]["compute"]["count"], 1001);
     assert_eq!(report["processes"]["controller"]["sched"], "external");
     assert!(
-        report["controller"].as_str().unwrap().contains("pd_controller.py"),
+        report["controller"]
+            .as_str()
+            .unwrap()
+            .contains("pd_controller.py"),
         "{report:#}"
     );
     let log = log.expect("the run wrote a log");
@@ -259,6 +262,9 @@ fn a_controller_with_another_type_name_is_refused_at_connect() {
 
 #[test]
 fn a_controller_with_another_layout_is_refused_at_connect() {
-    refused("layout", "layout", &["another layout of `anpid::CommandMsg.v2`"]);
+    refused(
+        "layout",
+        "layout",
+        &["another layout of `anpid::CommandMsg.v2`"],
+    );
 }
-

@@ -110,7 +110,11 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<ExitCode> {
         } else {
             "give --controller-cmd \"CMD\" to feed its states through that controller, or --controller KIND to recompute with a built-in one anyway"
         };
-        let tool = if args.resim { "`replay --resim`" } else { "`replay`" };
+        let tool = if args.resim {
+            "`replay --resim`"
+        } else {
+            "`replay`"
+        };
         replay::check_controller_source(&log, tool, choice, remedy)
             .map_err(|e| anpid::cli::BadInput(e.to_string()))?;
         if let Some(kind) = args.controller {

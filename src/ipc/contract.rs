@@ -155,11 +155,7 @@ impl MessageLayout {
                 ";{}:{}@{}+{}",
                 field.name, field.ty, field.offset, field.size
             ));
-            if let Some(inner) = self
-                .nested
-                .iter()
-                .find(|n| field.ty.contains(n.rust_name))
-            {
+            if let Some(inner) = self.nested.iter().find(|n| field.ty.contains(n.rust_name)) {
                 text.push_str(&format!("{{{}}}", inner.canonical));
             }
         }
@@ -241,7 +237,12 @@ pub fn command() -> MessageLayout {
         vec![
             field!(CommandMsg, cycle, "the state's cycle k", C),
             field!(CommandMsg, kind, "0 sample, 2 abort", C),
-            field!(CommandMsg, flags, "bit 0: output not finite (tau zeroed)", C),
+            field!(
+                CommandMsg,
+                flags,
+                "bit 0: output not finite (tau zeroed)",
+                C
+            ),
             field!(CommandMsg, t, "s, the state's t", C),
             field!(
                 CommandMsg,
@@ -249,7 +250,12 @@ pub fn command() -> MessageLayout {
                 "signals[0] = tau (N·m), then x, dx, x_d, dx_d, e, de, ev, k0, kp, kd, ki, u_pid, u_nn (0 if unused)",
                 C
             ),
-            field!(CommandMsg, state_published_ns, "ns, the state's published_ns echoed", C),
+            field!(
+                CommandMsg,
+                state_published_ns,
+                "ns, the state's published_ns echoed",
+                C
+            ),
             field!(CommandMsg, state_received_ns, NS, C),
             field!(CommandMsg, published_ns, NS, C),
         ],
@@ -567,7 +573,11 @@ mod tests {
                 );
                 end = field.offset + field.size;
             }
-            assert_eq!(end, layout.size, "{}: fields do not cover it", layout.rust_name);
+            assert_eq!(
+                end, layout.size,
+                "{}: fields do not cover it",
+                layout.rust_name
+            );
         }
     }
 
@@ -579,7 +589,10 @@ mod tests {
         wrong.command_hash ^= 1;
         assert!(matches!(
             check_hello(&wrong),
-            Err(ContractMismatch::Layout { type_name: "anpid::CommandMsg.v2", .. })
+            Err(ContractMismatch::Layout {
+                type_name: "anpid::CommandMsg.v2",
+                ..
+            })
         ));
         let mut wrong = hello;
         wrong.state_type = super::super::messages::hello_name("anpid::StateMsg.v0");

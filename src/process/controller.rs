@@ -68,12 +68,35 @@ struct Counters {
     non_finite: u64,
 }
 
+/// What the controller process runs: one step per state, every state in order. Anything that
+/// implements it can be served as the controller process of a run ([`serve`]).
+pub trait StepController: Clone {
+    /// The output for state k. Deterministic (the same states in, the same outputs out) for
+    /// the run's log to replay; no I/O, no allocation (it runs on the real-time path).
+    fn step(&mut self, sample: &crate::cycle::PlantSample) -> crate::control::ControllerOutput;
+}
+
+impl StepController for ControllerSide {
+    fn step(&mut self, sample: &crate::cycle::PlantSample) -> crate::control::ControllerOutput {
+        ControllerSide::step(self, sample)
+    }
+}
+
+/// The built-in controller process: [`serve`] with the configured controller.
 pub fn run(config: &Config, names: &RunNames) -> ControllerRun {
+    serve(config, names, ControllerSide::new(config))
+}
+
+/// Serves `controller` as the controller process of run `names`: the handshake, every state
+/// in order, the stamps, the command and its notification, the end and abort markers — the
+/// contract of docs/controller-contract.md. The built-in controller process and a user's own
+/// binary started by `anpid run --controller-cmd` (see [`ExternalRun`]) both run this.
+pub fn serve<C: StepController>(config: &Config, names: &RunNames, controller: C) -> ControllerRun {
     let mut counters = Counters::default();
     let (info, result) = match rt::apply_rt_settings(&config.rt.controller) {
         Ok(report) => {
             let info = ProcessInfo::new(&report);
-            (info, run_loop(config, names, &mut counters))
+            (info, run_loop(config, names, controller, &mut counters))
         }
         Err(error) => (ProcessInfo::without_rt(), Err(error.into())),
     };
@@ -98,7 +121,7 @@ pub fn run(config: &Config, names: &RunNames) -> ControllerRun {
 /// Runs a few steps on a copy before the loop, so that the first real cycle does not pay for
 /// the first calls into libm (lazy symbol binding) and cold caches. The copy is dropped: the
 /// real controller's state is untouched.
-fn warm_up(controller: &ControllerSide) {
+fn warm_up<C: StepController>(controller: &C) {
     let mut copy = controller.clone();
     let mut sample = crate::cycle::PlantSample {
         q: [0.1, 1.0],
@@ -152,9 +175,10 @@ fn connect_before_first_state(
     }
 }
 
-fn run_loop(
+fn run_loop<C: StepController>(
     config: &Config,
     names: &RunNames,
+    mut controller: C,
     counters: &mut Counters,
 ) -> Result<(), ControllerError> {
     let node = ipc::create_node(names, "controller")?;
@@ -177,7 +201,6 @@ fn run_loop(
     let state_listener = ipc::listener(&services.state_event)?;
     let command_publisher = ipc::publisher(&services.command)?;
     let command_notifier = ipc::notifier(&services.command_event)?;
-    let mut controller = ControllerSide::new(config);
     warm_up(&controller);
     let strategy = config.loop_.controller_wait;
     // The first state may take the whole start-up; later ones come every period.
@@ -255,4 +278,53 @@ fn run_loop(
         counters.processed += 1;
     }
     // RT path ends.
+}
+
+/// The run a controller binary was started for by `anpid run --controller-cmd` (or `anpid
+/// replay --controller-cmd`): read from the environment the launcher sets
+/// ([`crate::process::launcher::external_env`]). A Rust controller's `main` is then
+///
+/// ```no_run
+/// # use anpid::process::controller::{ExternalRun, serve};
+/// let run = ExternalRun::from_env().expect("started by anpid run --controller-cmd");
+/// let outcome = serve(&run.config, &run.names, anpid::cycle::ControllerSide::new(&run.config));
+/// let _ = anpid::process::write_summary(None, "controller", &outcome.summary);
+/// std::process::exit(i32::from(outcome.error.is_some()));
+/// ```
+#[derive(Debug, Clone)]
+pub struct ExternalRun {
+    pub names: RunNames,
+    pub config: Config,
+    pub config_path: std::path::PathBuf,
+}
+
+/// Why a controller binary cannot tell which run it serves.
+#[derive(Debug, thiserror::Error)]
+pub enum ExternalRunError {
+    #[error("{0} is not set: start this controller with `anpid run --controller-cmd`")]
+    Missing(&'static str),
+    #[error(transparent)]
+    RunId(#[from] crate::ipc::BadRunIdError),
+    #[error(transparent)]
+    Config(#[from] crate::config::ConfigError),
+}
+
+impl ExternalRun {
+    pub fn from_env() -> Result<Self, ExternalRunError> {
+        use crate::process::launcher::external_env;
+        let var = |name: &'static str| {
+            std::env::var(name)
+                .ok()
+                .filter(|v| !v.is_empty())
+                .ok_or(ExternalRunError::Missing(name))
+        };
+        let names = RunNames::new(&var(external_env::RUN_ID)?)?;
+        let config_path = std::path::PathBuf::from(var(external_env::CONFIG)?);
+        let config = Config::load(Some(&config_path), &[])?;
+        Ok(Self {
+            names,
+            config,
+            config_path,
+        })
+    }
 }

@@ -104,7 +104,14 @@ pub fn replay_through(
     let names = RunNames::unique();
     let outcome = {
         let mut spawned = None;
-        let result = drive(log, shell_command, work_dir, &config_path, &names, &mut spawned);
+        let result = drive(
+            log,
+            shell_command,
+            work_dir,
+            &config_path,
+            &names,
+            &mut spawned,
+        );
         if let Some(spawned) = spawned.as_mut() {
             stop(spawned);
         }
@@ -178,9 +185,8 @@ fn drive(
     let command_subscriber = ipc::subscriber(&services.command, ipc::PEER_BUFFER)?;
     let command_listener = ipc::listener(&services.command_event)?;
     let hello_subscriber = ipc::subscriber(&services.hello, 2)?;
-    let command =
-        launcher::external_controller_command(shell_command, names, config_path, dir)
-            .map_err(ExternalReplayError::Start)?;
+    let command = launcher::external_controller_command(shell_command, names, config_path, dir)
+        .map_err(ExternalReplayError::Start)?;
     *spawned = Some(
         launcher::spawn_command("controller", command, dir).map_err(ExternalReplayError::Start)?,
     );

@@ -538,11 +538,22 @@ pub fn run(
     let summaries = Summaries {
         plant: read_summary(dir, "plant", summary_of("plant")),
         controller: match external {
-            Some(shell_command) => Ok(external_summary(
-                shell_command,
-                peers.iter().find(|p| p.name == "controller"),
-                summaries_plant_cycles(dir, summary_of("plant")),
-            )),
+            // A controller served by the library ([`crate::process::controller::serve`]) pipes
+            // its own summary; the launcher's view stands in for any other.
+            Some(shell_command) => Ok(serde_json::from_slice::<
+                crate::process::controller::ControllerSummary,
+            >(summary_of("controller"))
+            .map(|mut summary| {
+                summary.external_command = Some(shell_command.to_owned());
+                summary
+            })
+            .unwrap_or_else(|_| {
+                external_summary(
+                    shell_command,
+                    peers.iter().find(|p| p.name == "controller"),
+                    summaries_plant_cycles(dir, summary_of("plant")),
+                )
+            })),
             None => read_summary(dir, "controller", summary_of("controller")),
         },
         logger: read_summary(dir, "logger", summary_of("logger")),

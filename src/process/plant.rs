@@ -526,11 +526,7 @@ fn wait_for_peers(
     config: &Config,
     names: &RunNames,
     services: &Services,
-    hello: &iceoryx2::port::subscriber::Subscriber<
-        ipc::Ipc,
-        crate::ipc::messages::HelloMsg,
-        (),
-    >,
+    hello: &iceoryx2::port::subscriber::Subscriber<ipc::Ipc, crate::ipc::messages::HelloMsg, ()>,
     expect_logger: bool,
 ) -> Result<(), PlantError> {
     let needed_state_subscribers = if expect_logger { 2 } else { 1 };
