@@ -274,7 +274,8 @@ class Connection:
             lambda: self.node.service_builder(name("hello")).publish_subscribe(HelloMsg).open(), "hello"
         )
         self.hello_publisher = hello_service.publisher_builder().create()
-        self.hello_publisher.send_copy(hello if hello is not None else hello_for(state_type, command_type))
+        self.hello = hello if hello is not None else hello_for(state_type, command_type)
+        self.hello_publisher.send_copy(self.hello)
         try:
             self._open_loop_services(name, retry, state_type, command_type)
         except Exception:
@@ -302,10 +303,14 @@ class Connection:
         self.notifier = command_event.notifier_builder().create()
         self.publisher.update_connections()
 
-    def receive(self, timeout_s: float):
-        """The next state (a copy), or None after `timeout_s` without one."""
+    def receive(self, timeout_s: float, greet: bool = False):
+        """The next state (a copy), or None after `timeout_s` without one. With `greet` the
+        handshake is sent again every 10 ms meanwhile (the plant's subscriber may have come
+        after the first one; duplicates are harmless)."""
         end = time.monotonic() + timeout_s
         while True:
+            if greet:
+                self.hello_publisher.send_copy(self.hello)
             sample = self.subscriber.receive()
             if sample is not None:
                 state = self.state_type.from_buffer_copy(sample.payload().contents)
@@ -335,7 +340,7 @@ class Connection:
             if _stop_requested:
                 self.abort(expected)
                 return 128 + _stop_requested
-            state = self.receive(first_timeout_s if first else timeout_s)
+            state = self.receive(first_timeout_s if first else timeout_s, greet=first)
             if state is None:
                 if _stop_requested:
                     continue

@@ -145,8 +145,15 @@ fn connect_before_first_state(
         (),
     >,
     command_publisher: &iceoryx2::port::publisher::Publisher<ipc::Ipc, CommandMsg, ()>,
+    hello_publisher: &iceoryx2::port::publisher::Publisher<
+        ipc::Ipc,
+        crate::ipc::messages::HelloMsg,
+        (),
+    >,
 ) -> Result<(), ControllerError> {
     use iceoryx2::port::update_connections::UpdateConnections;
+    let hello = crate::ipc::contract::own_hello();
+    let mut last_hello: Option<std::time::Instant> = None;
     let transfer = |reason: String| ControllerError::Transfer {
         operation: "connect",
         cycle: 0,
@@ -155,6 +162,14 @@ fn connect_before_first_state(
     let started = std::time::Instant::now();
     let limit = Duration::from_millis(config.loop_.connect_timeout_ms);
     loop {
+        // The handshake again every 20 ms until the first state: the plant's subscriber may
+        // not have existed at the first one (duplicates are harmless).
+        if last_hello.is_none_or(|at| at.elapsed() >= Duration::from_millis(20)) {
+            hello_publisher
+                .send_copy(hello)
+                .map_err(|e| transfer(format!("send(hello): {e:?}")))?;
+            last_hello = Some(std::time::Instant::now());
+        }
         command_publisher
             .update_connections()
             .map_err(|e| transfer(format!("{e:?}")))?;
@@ -189,14 +204,8 @@ fn run_loop<C: StepController>(
     )?;
     // The handshake first: the plant refuses a controller of another contract here.
     // The publisher lives as long as the run: a sample outlives its publisher only in part.
+    // (Sent, and sent again until the first state, by `connect_before_first_state`.)
     let hello_publisher = ipc::publisher(&services.hello)?;
-    hello_publisher
-        .send_copy(crate::ipc::contract::own_hello())
-        .map_err(|e| ControllerError::Transfer {
-            operation: "send(hello)",
-            cycle: 0,
-            reason: format!("{e:?}"),
-        })?;
     let state_subscriber = ipc::subscriber(&services.state, ipc::PEER_BUFFER)?;
     let state_listener = ipc::listener(&services.state_event)?;
     let command_publisher = ipc::publisher(&services.command)?;
@@ -206,7 +215,12 @@ fn run_loop<C: StepController>(
     // The first state may take the whole start-up; later ones come every period.
     let first_wait = config.loop_.connect_timeout_ms * 1_000_000;
     let later_wait = config.loop_.watchdog_ms.max(100) * 1_000_000;
-    connect_before_first_state(config, &state_subscriber, &command_publisher)?;
+    connect_before_first_state(
+        config,
+        &state_subscriber,
+        &command_publisher,
+        &hello_publisher,
+    )?;
     let mut expected = 0u64;
     let mut last_cycle = None;
 
