@@ -422,8 +422,8 @@ pub const LOOP_LOGGER_BUFFER: KeyRange = KeyRange::integer(
     1,
     MAX_LOGGER_BUFFER,
     "samples",
-    "the state, command and cycle channels map at most 1 GiB of shared memory (about 2.3 KB \
-     per sample of depth)",
+    "the state, command, cycle and late channels map at most 1 GiB of shared memory (about \
+     3.3 KB per sample of depth)",
 );
 pub const RT_CPU: KeyRange = KeyRange::integer(
     "rt.<process>.cpu",
@@ -565,7 +565,7 @@ pub fn cross_key_rules() -> Vec<(&'static str, String)> {
         (
             "loop.logger_buffer",
             format!(
-                "estimated shared memory of the three channels at most {} GiB",
+                "estimated shared memory of the four channels at most {} GiB",
                 LOGGER_SHM_LIMIT_BYTES >> 30
             ),
         ),
@@ -862,6 +862,26 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// The README shows the table as the code defines it (regenerate with the ignored test
+    /// below and paste it between the markers).
+    #[test]
+    fn the_readme_shows_the_range_table() {
+        let readme = include_str!("../../README.md");
+        let start = readme
+            .find("<!-- ranges:begin -->\n")
+            .expect("README has the ranges:begin marker")
+            + "<!-- ranges:begin -->\n".len();
+        let end = readme
+            .find("<!-- ranges:end -->")
+            .expect("README has the ranges:end marker");
+        assert_eq!(
+            &readme[start..end],
+            markdown_table(),
+            "README.md's range table is stale: `cargo test --lib config::ranges::tests::print \
+             -- --ignored --nocapture` prints the current one"
+        );
     }
 
     /// `cargo test --lib config::ranges::tests::print -- --ignored --nocapture` prints the
