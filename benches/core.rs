@@ -15,7 +15,7 @@ use anpid::sim;
 
 fn controller_steps(c: &mut Criterion) {
     let reference = ReferenceSpec::case2_circle();
-    for kind in ControllerKind::ALL {
+    for kind in ControllerKind::PAPER {
         let mut controller = FlexiblePid::new(
             kind,
             ControllerParams::default(),
@@ -71,7 +71,7 @@ fn plant_sample(c: &mut Criterion) {
 fn whole_scenario(c: &mut Criterion) {
     let mut group = c.benchmark_group("scenario_25s");
     group.sample_size(20);
-    for kind in ControllerKind::ALL {
+    for kind in ControllerKind::PAPER {
         let mut config = Config::builtin("case2_circle").expect("built-in config");
         config.run.controller = kind;
         group.bench_function(kind.name(), |b| {

@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::arm::{ArmParams, Elbow};
 use crate::control::ControllerKind;
-use crate::control::ControllerParams;
+use crate::control::{AnpidPlusParams, ControllerParams, CtParams, ModelParams};
 use crate::control::rbf::RbfParams;
 use crate::noise::NoiseParams;
 use crate::reference::ReferenceSpec;
@@ -277,6 +277,12 @@ pub struct Config {
     pub arm: ArmParams,
     pub controller: ControllerParams,
     pub rbf: RbfParams,
+    /// The dynamic model of `ct`, independent of `arm`.
+    pub model: ModelParams,
+    /// The gains of `ct`.
+    pub ct: CtParams,
+    /// The parameters of `anpid_plus`.
+    pub anpid_plus: AnpidPlusParams,
     pub noise: NoiseParams,
     pub reference: ReferenceSpec,
     pub metrics: MetricsSettings,
@@ -293,6 +299,9 @@ impl Default for Config {
             arm: ArmParams::default(),
             controller: ControllerParams::default(),
             rbf: RbfParams::default(),
+            model: ModelParams::default(),
+            ct: CtParams::default(),
+            anpid_plus: AnpidPlusParams::default(),
             noise: NoiseParams::default(),
             reference: ReferenceSpec::case2_circle(),
             metrics: MetricsSettings::default(),
@@ -634,11 +643,16 @@ fn check_scenario(name: &str) -> Result<(), Invalid> {
 impl Config {
     /// A configuration shipped in `config/`, by name (`default`, `case1_multistep`, …).
     pub fn builtin(name: &str) -> Result<Self, ConfigError> {
+        Self::builtin_with(name, &[])
+    }
+
+    /// A built-in configuration with `--set` overrides applied in order, then validated.
+    pub fn builtin_with(name: &str, overrides: &[String]) -> Result<Self, ConfigError> {
         let (_, text) = BUILTIN_FILES
             .iter()
             .find(|(builtin, _)| *builtin == name)
             .ok_or_else(|| ConfigError::UnknownBuiltin(excerpt(name)))?;
-        Self::from_text(&format!("built-in {name}.toml"), text, &[])
+        Self::from_text(&format!("built-in {name}.toml"), text, overrides)
     }
 
     /// Reads `path` (or the built-in default), applies the overrides in order, and validates.
@@ -817,6 +831,8 @@ impl Config {
             RBF_WIDTHS.check_at(&format!("rbf.widths[{input}]"), *value)?;
         }
 
+        self.validate_controllers_beyond_the_paper()?;
+
         NOISE_SIGMA.check(self.noise.sigma)?;
         NOISE_SEED.check_integer(self.noise.seed.into())?;
 
@@ -915,6 +931,61 @@ impl Config {
         LOG_FLUSH_INTERVAL_MS.check_integer(log.flush_interval_ms.into())?;
         LOG_ZSTD_LEVEL.check_integer(log.zstd_level.into())?;
         LOG_SUMMARY_INTERVAL_S.check(log.summary_interval_s)?;
+        Ok(())
+    }
+
+    /// `[model]`, `[ct]` and `[anpid_plus]`.
+    fn validate_controllers_beyond_the_paper(&self) -> Result<(), Invalid> {
+        use ranges::*;
+        let m = &self.model;
+        let c = &self.ct;
+        let p = &self.anpid_plus;
+        for (range, value) in [
+            (MODEL_L1, m.l1),
+            (MODEL_L2, m.l2),
+            (MODEL_M1, m.m1),
+            (MODEL_M2, m.m2),
+            (MODEL_A1, m.a1),
+            (MODEL_A2, m.a2),
+            (MODEL_G, m.g),
+            (MODEL_MASS_SCALE, m.mass_scale),
+            (CT_KP, c.kp),
+            (CT_KD, c.kd),
+            (ANPID_PLUS_K1, p.k1),
+            (ANPID_PLUS_K2, p.k2),
+            (ANPID_PLUS_ALPHA0, p.alpha0),
+            (ANPID_PLUS_BETA0, p.beta0),
+            (ANPID_PLUS_ALPHA_W, p.alpha_w),
+            (ANPID_PLUS_BETA_W, p.beta_w),
+            (ANPID_PLUS_MBAR, p.mbar),
+        ] {
+            range.check(value)?;
+        }
+        let scaled = [
+            ("model.m1", m.m1 * m.mass_scale),
+            ("model.m2", m.m2 * m.mass_scale),
+        ];
+        for (key, mass) in scaled {
+            if !(MODEL_M1.contains(mass)) {
+                return Err(invalid(
+                    key,
+                    format!(
+                        "times model.mass_scale must be in {} (got {})",
+                        MODEL_M1.describe(),
+                        number(mass)
+                    ),
+                ));
+            }
+        }
+        for (input, row) in p.rbf.centers.iter().enumerate() {
+            for (index, value) in row.iter().enumerate() {
+                RBF_CENTERS
+                    .check_at(&format!("anpid_plus.rbf.centers[{input}][{index}]"), *value)?;
+            }
+        }
+        for (input, value) in p.rbf.widths.iter().enumerate() {
+            RBF_WIDTHS.check_at(&format!("anpid_plus.rbf.widths[{input}]"), *value)?;
+        }
         Ok(())
     }
 

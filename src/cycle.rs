@@ -17,9 +17,9 @@ use nalgebra::Vector2;
 
 use crate::arm::{ArmParams, ArmState, TorqueSwitch, UnreachableError};
 use crate::config::Config;
-use crate::control::{ControllerOutput, FlexiblePid, SensorSample};
+use crate::control::{self, Controller, ControllerOutput, SensorSample};
 use crate::noise::NoiseParams;
-use crate::reference::ReferenceSpec;
+use crate::reference::{ReferenceSample, ReferenceSpec};
 pub use crate::timing::TorqueSource;
 use crate::timing::{CycleVerdict, MAX_SWITCHES, Switches};
 
@@ -217,38 +217,51 @@ impl PlantSide {
     }
 }
 
-/// The controller's side of the cycle: the reference and the adaptive controller.
+/// The controller's side of the cycle: the reference and the controller, a built-in one or
+/// yours (any [`Controller`]).
 #[derive(Debug, Clone)]
 pub struct ControllerSide {
-    controller: FlexiblePid,
+    controller: Box<dyn Controller>,
     reference: ReferenceSpec,
 }
 
 impl ControllerSide {
+    /// The built-in controller that `run.controller` names, on the configured reference.
     pub fn new(config: &Config) -> Self {
+        Self::with_controller(control::from_config(config), config.reference.clone())
+    }
+
+    /// Any controller against a reference.
+    pub fn with_controller(controller: Box<dyn Controller>, reference: ReferenceSpec) -> Self {
         Self {
-            controller: FlexiblePid::new(
-                config.run.controller,
-                config.controller,
-                config.rbf,
-                config.arm,
-                config.run.ts_s,
-            ),
-            reference: config.reference.clone(),
+            controller,
+            reference,
         }
     }
 
-    pub fn controller(&self) -> &FlexiblePid {
-        &self.controller
+    pub fn controller(&self) -> &dyn Controller {
+        self.controller.as_ref()
     }
 
     /// τ_k and its internals for the state sample of cycle k.
     pub fn step(&mut self, sample: &PlantSample) -> ControllerOutput {
+        self.step_with_reference(sample).0
+    }
+
+    /// [`Self::step`] and the reference sample the controller was given, so that a runner can
+    /// measure the tracking error itself rather than take the controller's word for it.
+    pub fn step_with_reference(
+        &mut self,
+        sample: &PlantSample,
+    ) -> (ControllerOutput, ReferenceSample) {
         let reference = self.reference.sample(sample.t);
         let sensor = SensorSample {
             q: Vector2::from(sample.q),
             dq: Vector2::from(sample.dq),
         };
-        self.controller.step(&sensor, sample.t, &reference)
+        (
+            self.controller.step(&sensor, sample.t, &reference),
+            reference,
+        )
     }
 }

@@ -15,6 +15,7 @@ use crate::config::Config;
 use crate::control::ControllerOutput;
 use crate::cycle::{Actuation, ControllerSide, PlantFault, PlantSample, PlantSide};
 use crate::metrics::{TrackingMetrics, TrackingWindow};
+use crate::reference::ReferenceSample;
 use crate::timing::{
     Arrival, ArrivalOutcome, CycleVerdict, LateTorque, TimingCounters, TimingMachine, TimingRules,
     Verdict,
@@ -118,6 +119,20 @@ pub fn tracking_window(config: &Config) -> TrackingWindow {
         config.metrics.window_end_s,
         config.run.ts_s,
     )
+}
+
+/// `x − x_d` at the sample, from the plant's joints, the configured kinematics and the
+/// reference the controller was given: the metrics never take a controller's word for its
+/// error (a built-in controller's `e` is the same number, bit for bit).
+pub fn tracking_error(
+    config: &Config,
+    sample: &PlantSample,
+    reference: &ReferenceSample,
+) -> [f64; 2] {
+    let x = config
+        .arm
+        .forward_kinematics(&nalgebra::Vector2::from(sample.q));
+    (x - reference.x).into()
 }
 
 /// The wait of one cycle, as the machine defined it.
@@ -284,8 +299,8 @@ pub fn run_controller(
             next_tick_ns: machine.following_tick_ns(),
         };
         let sample = plant.sample();
-        let output = controller.step(&sample);
-        window.record(sample.cycle, output.e.into());
+        let (output, reference) = controller.step_with_reference(&sample);
+        window.record(sample.cycle, tracking_error(config, &sample, &reference));
         let tau: [f64; 2] = output.tau.into();
         commands.put(k, tau, tau.iter().all(|v| v.is_finite()));
         timeline.sent(k, &wait);
@@ -365,4 +380,19 @@ pub fn run_with(config: &Config, observer: &mut dyn SimObserver) -> Result<SimOu
 /// Runs the configured scenario in-process with every torque at its tick.
 pub fn run(config: &Config) -> Result<SimOutcome, SimError> {
     run_with(config, &mut no_observer)
+}
+
+/// [`run`] with your controller in place of `run.controller`: the plant, the reference, the
+/// noise and the metric window still come from `config`.
+pub fn run_custom(
+    config: &Config,
+    controller: Box<dyn crate::control::Controller>,
+) -> Result<SimOutcome, SimError> {
+    let side = ControllerSide::with_controller(controller, config.reference.clone());
+    run_controller(
+        config,
+        side,
+        &mut SimulatedTimeline::new(NoLatency),
+        &mut no_observer,
+    )
 }

@@ -310,6 +310,53 @@ pub const RBF_WIDTHS: KeyRange = KeyRange::real(
     "rad, rad/s",
     "every width; a width of 0 divides by zero",
 );
+pub const MODEL_L1: KeyRange = KeyRange::real("model.l1", 1e-3, 10.0, "m", "ct's model: link length");
+pub const MODEL_L2: KeyRange = KeyRange::real("model.l2", 1e-3, 10.0, "m", "ct's model: link length");
+pub const MODEL_M1: KeyRange = KeyRange::real("model.m1", 1e-3, 1e4, "kg", "ct's model: point mass");
+pub const MODEL_M2: KeyRange = KeyRange::real("model.m2", 1e-3, 1e4, "kg", "ct's model: point mass");
+pub const MODEL_A1: KeyRange =
+    KeyRange::real("model.a1", 0.0, 1e4, "N m s/rad", "ct's model: viscous friction");
+pub const MODEL_A2: KeyRange =
+    KeyRange::real("model.a2", 0.0, 1e4, "N m s/rad", "ct's model: viscous friction");
+pub const MODEL_G: KeyRange = KeyRange::real("model.g", 0.0, 100.0, "m/s²", "ct's model: gravity");
+pub const MODEL_MASS_SCALE: KeyRange = KeyRange::above(
+    "model.mass_scale",
+    0.0,
+    100.0,
+    "",
+    "multiplies model.m1 and model.m2; 1 = as given",
+);
+pub const CT_KP: KeyRange = KeyRange::real("ct.kp", 0.0, 1e8, "1/s²", "ct's task-space stiffness");
+pub const CT_KD: KeyRange = KeyRange::real("ct.kd", 0.0, 1e5, "1/s", "ct's task-space damping");
+pub const ANPID_PLUS_K1: KeyRange =
+    KeyRange::real("anpid_plus.k1", 0.0, 1e4, "", "integral weight K1");
+pub const ANPID_PLUS_K2: KeyRange =
+    KeyRange::real("anpid_plus.k2", 0.0, 1e4, "", "proportional weight K2");
+pub const ANPID_PLUS_ALPHA0: KeyRange = KeyRange::real(
+    "anpid_plus.alpha0",
+    0.0,
+    1e4,
+    "1/s",
+    "forgetting rate of k0",
+);
+pub const ANPID_PLUS_BETA0: KeyRange =
+    KeyRange::real("anpid_plus.beta0", 0.0, 1e6, "", "learning rate of k0");
+pub const ANPID_PLUS_ALPHA_W: KeyRange = KeyRange::real(
+    "anpid_plus.alpha_w",
+    0.0,
+    1e4,
+    "1/s",
+    "forgetting rate of the weights",
+);
+pub const ANPID_PLUS_BETA_W: KeyRange = KeyRange::real(
+    "anpid_plus.beta_w",
+    0.0,
+    1e6,
+    "",
+    "learning rate of the weights",
+);
+pub const ANPID_PLUS_MBAR: KeyRange =
+    KeyRange::above("anpid_plus.mbar", 0.0, 1e4, "kg", "M̄ = mbar · I");
 pub const NOISE_SIGMA: KeyRange = KeyRange::real(
     "noise.sigma",
     0.0,
@@ -508,6 +555,23 @@ pub const ALL: &[&KeyRange] = &[
     &CONTROLLER_LAMBDA,
     &RBF_CENTERS,
     &RBF_WIDTHS,
+    &MODEL_L1,
+    &MODEL_L2,
+    &MODEL_M1,
+    &MODEL_M2,
+    &MODEL_A1,
+    &MODEL_A2,
+    &MODEL_G,
+    &MODEL_MASS_SCALE,
+    &CT_KP,
+    &CT_KD,
+    &ANPID_PLUS_K1,
+    &ANPID_PLUS_K2,
+    &ANPID_PLUS_ALPHA0,
+    &ANPID_PLUS_BETA0,
+    &ANPID_PLUS_ALPHA_W,
+    &ANPID_PLUS_BETA_W,
+    &ANPID_PLUS_MBAR,
     &NOISE_SIGMA,
     &NOISE_SEED,
     &REFERENCE_POINT,

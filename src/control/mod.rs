@@ -1,8 +1,19 @@
-//! The task-space flexible PID family (paper eqs. 5–9, spec §2): cPID, aPID and anPID are one
-//! controller with two switches, the gain law and the network.
+//! Task-space controllers for the 2-link arm, behind one [`Controller`] trait.
 //!
-//! [`FlexiblePid::step`] is pure computation on explicit state: no I/O, no clock, no allocation.
+//! - [`FlexiblePid`]: the paper's family (eqs. 5–9, spec §2) — cPID, aPID and anPID are one
+//!   controller with two switches, the gain law and the network — and two members beyond the
+//!   paper: `anpid_ff` (plus the feedforward `M̄ J⁺ (ẍ_d − J̇ q̇)`) and `anpid_plus` (the
+//!   model-free variant, its own parameters in [`AnpidPlusParams`]).
+//! - [`ComputedTorque`]: `ct`, the model-based baseline
+//!   `τ = M̂ J⁺ (ẍ_d − J̇ q̇ − K_d ė − K_p e) + n̂`.
+//! - Yours: implement [`Controller`] and run it with [`crate::sim::run_controller`]
+//!   (through [`crate::cycle::ControllerSide::with_controller`]) or in a
+//!   [`crate::table1::Comparison`].
+//!
+//! Every `step` is pure computation on explicit state: no I/O, no clock, no allocation.
 
+pub mod builtin;
+pub mod computed_torque;
 pub mod gain_law;
 pub mod jacobian;
 pub mod rbf;
@@ -14,45 +25,140 @@ use serde::{Deserialize, Serialize};
 use crate::arm::ArmParams;
 use crate::reference::ReferenceSample;
 use gain_law::{PidGains, adapt_k0, forgetting, pid_gains};
-use jacobian::damped_inverse;
+use jacobian::{damped_inverse, jacobian_rate_times_dq};
 use rbf::{RbfActivations, RbfParams, output_and_learn};
 
-/// Which member of the family runs.
+pub use builtin::from_config;
+pub use computed_torque::{ComputedTorque, CtParams, ModelParams};
+
+/// A task-space controller: one torque per sample from the joint measurement, the time and the
+/// reference (x_d, ẋ_d, ẍ_d).
+///
+/// Contract:
+/// - [`Self::step`] is pure: no I/O, no clock, no allocation, no locks (it runs on the
+///   real-time path of the controller process). Time comes in as `t`; whatever carries over to
+///   the next sample lives in `self`.
+/// - Deterministic: the same sequence of inputs gives the same outputs, bit for bit (replay
+///   relies on it).
+/// - `Clone` (through [`CloneController`], implemented for every `Clone` type) gives an
+///   independent copy: the controller process warms up on one.
+///
+/// The returned [`ControllerOutput`] carries τ and the internal signals for the log; a
+/// controller without one of them (a PD has no k0, no network) leaves it at zero. The metrics
+/// never take its `e` on trust: the runners compute the error from the plant's joints.
+pub trait Controller: CloneController + Send {
+    /// A short name for tables and logs, e.g. `anpid`.
+    fn name(&self) -> &str;
+
+    /// τ_k and its internals for the measurement of sample k at time `t`, and the advance of
+    /// the controller's state to sample k+1.
+    fn step(
+        &mut self,
+        sensor: &SensorSample,
+        t: f64,
+        reference: &ReferenceSample,
+    ) -> ControllerOutput;
+}
+
+/// The object-safe clone of a [`Controller`], implemented for every `Clone` controller: write
+/// `#[derive(Clone)]` and nothing else.
+pub trait CloneController {
+    fn clone_boxed(&self) -> Box<dyn Controller>;
+}
+
+impl<T: Controller + Clone + 'static> CloneController for T {
+    fn clone_boxed(&self) -> Box<dyn Controller> {
+        Box::new(self.clone())
+    }
+}
+
+impl Clone for Box<dyn Controller> {
+    fn clone(&self) -> Self {
+        (**self).clone_boxed()
+    }
+}
+
+impl std::fmt::Debug for dyn Controller {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Controller({})", self.name())
+    }
+}
+
+/// Which built-in controller runs (`run.controller`, `--controller`, `table1 --controllers`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
+#[serde(rename_all = "snake_case")]
 pub enum ControllerKind {
-    /// Conventional PID: k0 ≡ 0, no network.
+    /// Conventional PID: k0 ≡ 0, no network [paper].
     Cpid,
-    /// Adaptive gains (k0 learning), no network.
+    /// Adaptive gains (k0 learning), no network [paper].
     Apid,
-    /// Adaptive gains plus the RBF network.
+    /// Adaptive gains plus the RBF network [paper].
     Anpid,
+    /// Computed torque on the `[model]` section, gains from `[ct]`: the model-based baseline.
+    Ct,
+    /// anPID plus the feedforward `M̄ J⁺ (ẍ_d − J̇ q̇)`.
+    AnpidFf,
+    /// The model-free variant beyond the paper, parameters from `[anpid_plus]`.
+    AnpidPlus,
 }
 
 impl ControllerKind {
-    pub const ALL: [ControllerKind; 3] = [Self::Cpid, Self::Apid, Self::Anpid];
+    /// Every built-in controller.
+    pub const ALL: [ControllerKind; 6] = [
+        Self::Cpid,
+        Self::Apid,
+        Self::Anpid,
+        Self::Ct,
+        Self::AnpidFf,
+        Self::AnpidPlus,
+    ];
+
+    /// The paper's three: the rows of its Table 1 and of the ranking check.
+    pub const PAPER: [ControllerKind; 3] = [Self::Cpid, Self::Apid, Self::Anpid];
 
     pub fn name(self) -> &'static str {
         match self {
             Self::Cpid => "cpid",
             Self::Apid => "apid",
             Self::Anpid => "anpid",
+            Self::Ct => "ct",
+            Self::AnpidFf => "anpid_ff",
+            Self::AnpidPlus => "anpid_plus",
         }
     }
 
+    /// Whether the gain law (k0) adapts.
     pub fn adapts_gains(self) -> bool {
-        !matches!(self, Self::Cpid)
+        matches!(
+            self,
+            Self::Apid | Self::Anpid | Self::AnpidFf | Self::AnpidPlus
+        )
     }
 
+    /// Whether the RBF network is on.
     pub fn uses_network(self) -> bool {
-        matches!(self, Self::Anpid)
+        matches!(self, Self::Anpid | Self::AnpidFf | Self::AnpidPlus)
+    }
+
+    /// Whether τ gains the feedforward `M̄ J⁺ (ẍ_d − J̇ q̇)` (`anpid_plus`: its own switch).
+    pub fn feedforward(self) -> bool {
+        matches!(self, Self::AnpidFf)
+    }
+
+    /// Whether the controller uses a dynamic model of the plant (beyond M̄ and J).
+    pub fn uses_model(self) -> bool {
+        matches!(self, Self::Ct)
     }
 }
 
-/// A controller name that is not one of cpid, apid, anpid.
+/// A controller name that is not a built-in one.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("unknown controller `{0}` (expected cpid, apid or anpid)")]
+#[error("unknown controller `{0}` (expected one of {names})", names = kind_names())]
 pub struct UnknownControllerError(pub String);
+
+fn kind_names() -> String {
+    ControllerKind::ALL.map(ControllerKind::name).join(", ")
+}
 
 impl std::str::FromStr for ControllerKind {
     type Err = UnknownControllerError;
@@ -108,6 +214,73 @@ impl Default for ControllerParams {
     }
 }
 
+/// The parameters of `anpid_plus` (`[anpid_plus]`): the paper's anPID — same structure, same
+/// M̄, no plant model — with a stiffer base loop (K2), a gain law that rises fast in a transient
+/// and forgets in steady state (β0, α0), and a faster network (βw). λ is shared with the paper's
+/// controllers (`controller.lambda`).
+///
+/// Why these values: with exact measurement the error left in the 20–25 s window is the torque
+/// noise and the part of the disturbance the network has not learnt, and both shrink as the loop
+/// stiffens. The paper's rates leave k0 at 1–57. K2 = 100 gives Kp = 10⁴ + 100 k0 and
+/// Kd = 200 + k0; β0 = 4·10⁴ lets k0 reach a few hundred in the first transient; α0 = 100 makes
+/// the forgetting strong enough that k0 then settles instead of creeping up with the noise;
+/// βw = 500 learns the lumped disturbance ten times faster.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AnpidPlusParams {
+    /// Integral weight of the virtual error.
+    pub k1: f64,
+    /// Proportional weight of the virtual error.
+    pub k2: f64,
+    /// Forgetting rate of the gain law.
+    pub alpha0: f64,
+    /// Learning rate of the gain law.
+    pub beta0: f64,
+    /// Forgetting rate of the network weights.
+    pub alpha_w: f64,
+    /// Learning rate of the network weights.
+    pub beta_w: f64,
+    /// M̄ = mbar·I, the paper's value.
+    pub mbar: f64,
+    /// Add `M̄ J⁺ (ẍ_d − J̇ q̇)`.
+    pub feedforward: bool,
+    /// The network's centres and widths, the paper's grid by default.
+    pub rbf: RbfParams,
+}
+
+impl Default for AnpidPlusParams {
+    fn default() -> Self {
+        let paper = ControllerParams::default();
+        Self {
+            k1: paper.k1,
+            k2: 100.0,
+            alpha0: 100.0,
+            beta0: 40_000.0,
+            alpha_w: paper.alpha_w,
+            beta_w: 500.0,
+            mbar: paper.mbar,
+            feedforward: false,
+            rbf: RbfParams::default(),
+        }
+    }
+}
+
+impl AnpidPlusParams {
+    /// The gains and rates in the family's form, with the shared damping λ.
+    pub fn controller_params(&self, lambda: f64) -> ControllerParams {
+        ControllerParams {
+            k1: self.k1,
+            k2: self.k2,
+            alpha0: self.alpha0,
+            beta0: self.beta0,
+            alpha_w: self.alpha_w,
+            beta_w: self.beta_w,
+            mbar: self.mbar,
+            lambda,
+        }
+    }
+}
+
 /// The adaptive state carried from sample to sample. All zero at k = 0.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ControllerState {
@@ -155,10 +328,13 @@ pub struct ControllerOutput {
     pub u_nn: Vector2<f64>,
 }
 
-/// cPID, aPID or anPID with its parameters and state.
+/// A member of the family (cPID, aPID, anPID, anpid_ff, anpid_plus) with its parameters and
+/// state.
 #[derive(Debug, Clone)]
 pub struct FlexiblePid {
     kind: ControllerKind,
+    /// τ gains `M̄ J⁺ (ẍ_d − J̇ q̇)`.
+    feedforward: bool,
     params: ControllerParams,
     rbf: RbfParams,
     /// The controller's kinematic model of the arm.
@@ -178,6 +354,7 @@ impl FlexiblePid {
     ) -> Self {
         Self {
             kind,
+            feedforward: kind.feedforward(),
             params,
             rbf,
             kinematics,
@@ -185,6 +362,12 @@ impl FlexiblePid {
             state: ControllerState::default(),
             activations: RbfActivations::zeros(),
         }
+    }
+
+    /// The same controller with the feedforward on or off (the kind's default otherwise).
+    pub fn with_feedforward(mut self, feedforward: bool) -> Self {
+        self.feedforward = feedforward;
+        self
     }
 
     pub fn kind(&self) -> ControllerKind {
@@ -232,7 +415,14 @@ impl FlexiblePid {
             Vector2::zeros()
         };
         let u = u_pid + u_nn;
-        let tau = -(damped_inverse(&jacobian, p.lambda) * u) * p.mbar;
+        // τ = M̄ J⁺ (ẍ_d − J̇q̇) − M̄ J⁺ u. Without the feedforward this is the paper's
+        // τ = −M̄ J⁺ u, computed in the same order, so cPID, aPID and anPID keep their bits.
+        let command = if self.feedforward {
+            u - (reference.ddx - jacobian_rate_times_dq(&self.kinematics, &sensor.q, &sensor.dq))
+        } else {
+            u
+        };
+        let tau = -(damped_inverse(&jacobian, p.lambda) * command) * p.mbar;
 
         self.state.integral = integral + e * self.ts;
         if self.kind.adapts_gains() {
@@ -260,9 +450,39 @@ impl FlexiblePid {
     }
 }
 
+impl Controller for FlexiblePid {
+    fn name(&self) -> &str {
+        self.kind.name()
+    }
+
+    fn step(
+        &mut self,
+        sensor: &SensorSample,
+        t: f64,
+        reference: &ReferenceSample,
+    ) -> ControllerOutput {
+        FlexiblePid::step(self, sensor, t, reference)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn names_round_trip_and_unknown_names_list_the_choices() {
+        for kind in ControllerKind::ALL {
+            assert_eq!(kind.name().parse::<ControllerKind>(), Ok(kind));
+            let toml = toml::to_string(&std::collections::BTreeMap::from([("k", kind)])).unwrap();
+            assert_eq!(toml.trim(), format!("k = \"{}\"", kind.name()));
+        }
+        let error = "pid".parse::<ControllerKind>().unwrap_err().to_string();
+        assert!(error.contains("`pid`"), "{error}");
+        assert!(
+            error.contains("cpid, apid, anpid, ct, anpid_ff, anpid_plus"),
+            "{error}"
+        );
+    }
 
     fn controller(kind: ControllerKind) -> FlexiblePid {
         FlexiblePid::new(

@@ -64,12 +64,18 @@ struct Counters {
     non_finite: u64,
 }
 
+/// The controller process with the built-in controller that `run.controller` names.
 pub fn run(config: &Config, names: &RunNames) -> ControllerRun {
+    run_with(config, names, ControllerSide::new(config))
+}
+
+/// The controller process with any controller (yours: [`ControllerSide::with_controller`]).
+pub fn run_with(config: &Config, names: &RunNames, controller: ControllerSide) -> ControllerRun {
     let mut counters = Counters::default();
     let (info, result) = match rt::apply_rt_settings(&config.rt.controller) {
         Ok(report) => {
             let info = ProcessInfo::new(&report);
-            (info, run_loop(config, names, &mut counters))
+            (info, run_loop(config, names, controller, &mut counters))
         }
         Err(error) => (ProcessInfo::without_rt(), Err(error.into())),
     };
@@ -150,6 +156,7 @@ fn connect_before_first_state(
 fn run_loop(
     config: &Config,
     names: &RunNames,
+    mut controller: ControllerSide,
     counters: &mut Counters,
 ) -> Result<(), ControllerError> {
     let node = ipc::create_node(names, "controller")?;
@@ -162,7 +169,6 @@ fn run_loop(
     let state_listener = ipc::listener(&services.state_event)?;
     let command_publisher = ipc::publisher(&services.command)?;
     let command_notifier = ipc::notifier(&services.command_event)?;
-    let mut controller = ControllerSide::new(config);
     warm_up(&controller);
     let strategy = config.loop_.controller_wait;
     // The first state may take the whole start-up; later ones come every period.

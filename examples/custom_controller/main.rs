@@ -1,0 +1,78 @@
+//! Your own controller in the loop, through the library:
+//!
+//! ```text
+//! cargo run --release --example custom_controller -- sim [SCENARIO] [--set KEY=VALUE]...
+//! cargo run --release --example custom_controller -- table [--set KEY=VALUE]...
+//! ```
+//!
+//! The controller lives in its own file (`jacobian_transpose_pid.rs`) and implements
+//! [`anpid::control::Controller`]; the library does the wiring: the plant, the noise, the
+//! reference, the metrics, the table.
+
+mod jacobian_transpose_pid;
+
+use anpid::config::Config;
+use anpid::control::ControllerKind;
+use anpid::sim;
+use anpid::table1::{Comparison, Contender};
+use jacobian_transpose_pid::JacobianTransposePid;
+
+const USAGE: &str = "usage: custom_controller sim [SCENARIO] [--set KEY=VALUE]... | \
+                     table [--set KEY=VALUE]...";
+
+/// The subcommand, an optional scenario and the `--set` overrides.
+fn parse(args: &[String]) -> Result<(String, Option<String>, Vec<String>), String> {
+    let mut args = args.iter();
+    let command = args.next().ok_or(USAGE)?.clone();
+    let (mut scenario, mut overrides) = (None, Vec::new());
+    while let Some(arg) = args.next() {
+        match arg.as_str() {
+            "--set" => overrides.push(args.next().ok_or("--set needs KEY=VALUE")?.clone()),
+            other if scenario.is_none() && !other.starts_with('-') => {
+                scenario = Some(other.to_owned())
+            }
+            other => return Err(format!("unexpected argument `{other}`; {USAGE}")),
+        }
+    }
+    Ok((command, scenario, overrides))
+}
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let (command, scenario, overrides) = parse(&args)?;
+    match command.as_str() {
+        "sim" => {
+            // One scenario, in-process, every torque on time.
+            let scenario = scenario.unwrap_or_else(|| "case2_circle".into());
+            let config = Config::builtin_with(&scenario, &overrides)?;
+            let controller = JacobianTransposePid::new(&config);
+            let outcome = sim::run_custom(&config, Box::new(controller))?;
+            println!("{scenario} with jt_pid: {} cycles", outcome.cycles);
+            if let Some(m) = outcome.tracking {
+                println!(
+                    "X MA {:.3e} RMS {:.3e}, Y MA {:.3e} RMS {:.3e} (m, metric window)",
+                    m.x.ma, m.x.rms, m.y.ma, m.y.rms
+                );
+            }
+        }
+        "table" => {
+            // Table 1's scenarios, yours beside the built-in controllers.
+            let mut comparison = Comparison::of(
+                [
+                    ControllerKind::Cpid,
+                    ControllerKind::Apid,
+                    ControllerKind::Anpid,
+                    ControllerKind::Ct,
+                    ControllerKind::AnpidFf,
+                    ControllerKind::AnpidPlus,
+                ]
+                .map(Contender::from),
+            )
+            .with(Contender::custom("jt_pid", JacobianTransposePid::new));
+            comparison.overrides = overrides;
+            print!("{}", comparison.run()?.render());
+        }
+        _ => return Err(USAGE.into()),
+    }
+    Ok(())
+}

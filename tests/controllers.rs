@@ -1,0 +1,195 @@
+//! The controller trait and the controllers beyond the paper: the paper's three unchanged by the
+//! new wiring (every Table 1 value exactly as before), computed torque as the model-based sanity
+//! check, anpid_ff, the model-free anpid_plus against the paper's figures on noise seeds 1 to 5,
+//! and a controller of your own in `sim` and in a comparison.
+
+use nalgebra::Vector2;
+
+use anpid::config::{Config, TABLE1_SCENARIOS};
+use anpid::control::{Controller, ControllerKind, ControllerOutput, SensorSample};
+use anpid::reference::ReferenceSample;
+use anpid::table1::{COLUMNS, Cell, Comparison, Contender, Table1, paper_value};
+
+fn scenario(name: &str, overrides: &[&str]) -> Config {
+    let overrides: Vec<String> = overrides.iter().map(|s| s.to_string()).collect();
+    Config::builtin_with(name, &overrides).unwrap()
+}
+
+fn table(kinds: &[ControllerKind], overrides: &[&str]) -> Table1 {
+    let mut comparison = Comparison::of(kinds.iter().copied().map(Contender::from));
+    comparison.overrides = overrides.iter().map(|s| s.to_string()).collect();
+    comparison.threads = 2;
+    comparison.run().unwrap()
+}
+
+/// `anpid table1 --json` of main before this change (commit 646ce57), saved in
+/// `tests/data/table1_before_controllers.json`: the paper's three must keep every bit.
+#[test]
+fn the_paper_controllers_keep_every_table1_value_exactly() {
+    let saved: serde_json::Value =
+        serde_json::from_str(include_str!("data/table1_before_controllers.json")).unwrap();
+    let now = Table1::compute(2).unwrap();
+    let mut compared = 0;
+    for name in TABLE1_SCENARIOS {
+        for kind in ControllerKind::PAPER {
+            let cell = now.cell(name, kind).unwrap();
+            let before = &saved["cases"][name][kind.name()];
+            for (column, value) in COLUMNS.iter().zip(cell.values()) {
+                let (axis, metric) = column.split_once('.').unwrap();
+                let expected = before[axis][metric].as_f64().unwrap();
+                assert_eq!(
+                    value.to_bits(),
+                    expected.to_bits(),
+                    "{name}/{kind} {column}: {value:e} now, {expected:e} before"
+                );
+                compared += 1;
+            }
+        }
+    }
+    assert_eq!(compared, 48);
+    assert!(now.ranking_violations().is_empty());
+    // Listed among the others, and with an empty override list, they are the same again.
+    let wider = table(&ControllerKind::ALL, &[]);
+    for name in TABLE1_SCENARIOS {
+        for kind in ControllerKind::PAPER {
+            assert_eq!(wider.cell(name, kind), now.cell(name, kind), "{name}/{kind}");
+        }
+    }
+}
+
+/// Computed torque on the exact model beats the paper's anPID on every cell by a wide margin
+/// (at least 3× on every case, axis and metric).
+#[test]
+fn computed_torque_with_the_exact_model_beats_anpid_everywhere() {
+    use ControllerKind::*;
+    let table = table(&[Anpid, Ct], &[]);
+    for name in TABLE1_SCENARIOS {
+        let (ct, anpid) = (
+            table.cell(name, Ct).unwrap(),
+            table.cell(name, Anpid).unwrap(),
+        );
+        for (ours, theirs) in ct.values().into_iter().zip(anpid.values()) {
+            assert!(
+                ours < theirs / 3.0,
+                "{name}: ct {ours:e} vs anpid {theirs:e}"
+            );
+        }
+    }
+}
+
+/// The model is `[model]`, not `[arm]`: a payload on the arm alone degrades ct, the same
+/// payload in the model too restores it, and a mass mismatch degrades it.
+#[test]
+fn computed_torque_knows_only_its_model() {
+    let metrics = |overrides: &[&str]| {
+        let mut all = vec!["run.controller=ct"];
+        all.extend_from_slice(overrides);
+        let outcome = anpid::sim::run(&scenario("case3_line", &all)).unwrap();
+        Cell::from(outcome.tracking.unwrap()).values()[3]
+    };
+    let exact = metrics(&[]);
+    let unknown_payload = metrics(&["arm.m2=5.25"]);
+    let known_payload = metrics(&["arm.m2=5.25", "model.m2=5.25"]);
+    let light_model = metrics(&["model.mass_scale=0.8"]);
+    assert!(
+        unknown_payload > 3.0 * exact,
+        "{unknown_payload:e} vs {exact:e}"
+    );
+    assert!(
+        known_payload < 1.5 * exact,
+        "{known_payload:e} vs {exact:e}"
+    );
+    assert!(light_model > 2.0 * exact, "{light_model:e} vs {exact:e}");
+}
+
+/// anpid_ff is anPID plus the feedforward: the same where ẍ_d = 0 and q̇ = 0 would make it
+/// vanish, different on the moving references.
+#[test]
+fn the_feedforward_changes_anpid_on_moving_references() {
+    use ControllerKind::*;
+    let table = table(&[Anpid, AnpidFf], &[]);
+    for name in ["case1_multistep", "case2_circle"] {
+        let (ff, plain) = (
+            table.cell(name, AnpidFf).unwrap(),
+            table.cell(name, Anpid).unwrap(),
+        );
+        for (a, b) in ff.values().into_iter().zip(plain.values()) {
+            assert_ne!(a, b, "{name}");
+        }
+    }
+}
+
+/// The model-free goal: anpid_plus is below the paper's anPID figures on every case, axis and
+/// metric, for noise seeds 1 to 5.
+#[test]
+fn anpid_plus_beats_the_papers_anpid_on_every_cell_for_seeds_1_to_5() {
+    for seed in 1..=5 {
+        let seed_override = format!("noise.seed={seed}");
+        let table = table(&[ControllerKind::AnpidPlus], &[&seed_override]);
+        for name in TABLE1_SCENARIOS {
+            let ours = table
+                .cell(name, ControllerKind::AnpidPlus)
+                .unwrap()
+                .values();
+            let paper = paper_value(name, ControllerKind::Anpid).unwrap();
+            for (column, (o, p)) in COLUMNS.iter().zip(ours.into_iter().zip(paper)) {
+                assert!(
+                    o < p,
+                    "seed {seed}, {name}, {column}: {o:e} is not below the paper's {p:e}"
+                );
+            }
+        }
+    }
+}
+
+/// Zero torque and e = 0: the arm falls under gravity, far from any reference.
+#[derive(Clone)]
+struct Limp;
+
+impl Controller for Limp {
+    fn name(&self) -> &str {
+        "limp"
+    }
+
+    fn step(&mut self, _: &SensorSample, t: f64, _: &ReferenceSample) -> ControllerOutput {
+        ControllerOutput {
+            t,
+            ..Default::default()
+        }
+    }
+}
+
+/// Your own controller runs in `sim` and in a comparison with no more wiring than a factory;
+/// the metrics come from the plant and the reference, not from the controller's `e`.
+#[test]
+fn a_custom_controller_runs_in_sim_and_in_a_comparison() {
+    let config = scenario(
+        "case3_line",
+        &[
+            "run.duration_s=2",
+            "metrics.window_start_s=1",
+            "metrics.window_end_s=2",
+        ],
+    );
+    let outcome = anpid::sim::run_custom(&config, Box::new(Limp)).unwrap();
+    assert_eq!(outcome.cycles, 2001);
+    let tracking = outcome.tracking.unwrap();
+    assert!(tracking.x.ma > 0.01 && tracking.y.ma > 0.01, "{tracking:?}");
+    assert_ne!(outcome.final_state.dq, Vector2::zeros());
+
+    let mut comparison = Comparison::paper().with(Contender::custom("limp", |_: &Config| Limp));
+    comparison.overrides = vec!["run.duration_s=21".into(), "metrics.window_end_s=21".into()];
+    comparison.threads = 2;
+    let table = comparison.run().unwrap();
+    assert_eq!(table.controllers, ["cpid", "apid", "anpid", "limp"]);
+    assert_eq!(table.simulations(), 16);
+    for name in TABLE1_SCENARIOS {
+        let limp = table.cell_named(name, "limp").unwrap().values();
+        let cpid = table.cell(name, ControllerKind::Cpid).unwrap().values();
+        assert!(
+            limp[0] > 10.0 * cpid[0],
+            "{name}: a limp arm does not track: {limp:?}"
+        );
+    }
+    assert!(table.render().contains("limp "));
+}
