@@ -133,7 +133,6 @@ fn new_keys_are_validated() {
         ("model.mass_scale=0", "model.mass_scale", "must be in (0, 100]"),
         ("model.l2=-0.3", "model.l2", "must be in [0.001, 10] m"),
         ("model.m2=1e5", "model.m2", "must be in [0.001, 10000] kg"),
-        ("model.mass_scale=50", "model.m1", "times model.mass_scale"),
         ("model.g=nan", "model.g", "finite"),
         ("ct.kp=-1", "ct.kp", "must be in [0, 1e8]"),
         ("ct.kd=inf", "ct.kd", "finite"),
@@ -150,6 +149,14 @@ fn new_keys_are_validated() {
         let output = anpid(&["table1", "--set", assignment]);
         assert_rejected(&output, &[key, word]);
     }
+    let output = anpid(&[
+        "sim",
+        "--set",
+        "model.m1=500",
+        "--set",
+        "model.mass_scale=50",
+    ]);
+    assert_rejected(&output, &["model.m1", "times model.mass_scale"]);
     let output = anpid(&["sim", "--set", "anpid_plus.feedforward=maybe"]);
     assert_rejected(&output, &["feedforward"]);
     let output = anpid(&["sim", "--set", "ct.ki=1"]);

@@ -193,3 +193,33 @@ fn a_custom_controller_runs_in_sim_and_in_a_comparison() {
     }
     assert!(table.render().contains("limp "));
 }
+
+/// The example's controller (`examples/custom_controller/`), compiled here as it is there:
+/// it runs in `sim` and beside the built-ins in a comparison.
+#[path = "../examples/custom_controller/jacobian_transpose_pid.rs"]
+mod jacobian_transpose_pid;
+
+#[test]
+fn the_example_controller_runs_in_sim_and_in_a_table() {
+    use jacobian_transpose_pid::JacobianTransposePid;
+    let config = scenario("case3_line", &[]);
+    let outcome =
+        anpid::sim::run_custom(&config, Box::new(JacobianTransposePid::new(&config))).unwrap();
+    assert_eq!(outcome.cycles, config.cycles());
+    let cell = Cell::from(outcome.tracking.unwrap());
+    let cpid = table(&[ControllerKind::Cpid], &[]);
+    // A stiff Jacobian-transpose PID tracks the line better than the paper's cPID.
+    for (ours, theirs) in cell
+        .values()
+        .into_iter()
+        .zip(cpid.cell("case3_line", ControllerKind::Cpid).unwrap().values())
+    {
+        assert!(ours < theirs, "{ours:e} vs cPID {theirs:e}");
+    }
+    let mut comparison = Comparison::of([Contender::from(ControllerKind::Anpid)])
+        .with(Contender::custom("jt_pid", JacobianTransposePid::new));
+    comparison.scenarios = vec!["case3_line".into()];
+    comparison.threads = 2;
+    let both = comparison.run().unwrap();
+    assert_eq!(both.cell_named("case3_line", "jt_pid"), Some(&cell));
+}
