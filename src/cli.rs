@@ -17,7 +17,8 @@ pub struct ConfigArgs {
     /// TOML configuration file [default: the built-in config/default.toml].
     #[arg(long, short = 'c', value_name = "FILE")]
     pub config: Option<PathBuf>,
-    /// Controller to run: cpid, apid or anpid (overrides run.controller).
+    /// Controller to run: cpid, apid, anpid, ct, anpid_ff or anpid_plus (overrides
+    /// run.controller).
     #[arg(long, value_name = "KIND")]
     pub controller: Option<ControllerKind>,
     /// Override any configuration key, e.g. --set arm.l1=0.25 (repeatable).

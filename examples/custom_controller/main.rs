@@ -3,7 +3,11 @@
 //! ```text
 //! cargo run --release --example custom_controller -- sim [SCENARIO] [--set KEY=VALUE]...
 //! cargo run --release --example custom_controller -- table [--set KEY=VALUE]...
+//! cargo run --release --example custom_controller -- serve --run-id ID [--config F] [--set K=V]...
 //! ```
+//!
+//! `serve` is the controller process of a three-process run, in place of `anpid-controller`
+//! (start `anpid-plant` and `anpid-logger` with the same `--run-id`).
 //!
 //! The controller lives in its own file (`jacobian_transpose_pid.rs`) and implements
 //! [`anpid::control::Controller`]; the library does the wiring: the plant, the noise, the
@@ -18,7 +22,7 @@ use anpid::table1::{Comparison, Contender};
 use jacobian_transpose_pid::JacobianTransposePid;
 
 const USAGE: &str = "usage: custom_controller sim [SCENARIO] [--set KEY=VALUE]... | \
-                     table [--set KEY=VALUE]...";
+                     table [--set KEY=VALUE]... | serve --run-id ID [--config F]";
 
 /// The subcommand, an optional scenario and the `--set` overrides.
 fn parse(args: &[String]) -> Result<(String, Option<String>, Vec<String>), String> {
@@ -37,8 +41,35 @@ fn parse(args: &[String]) -> Result<(String, Option<String>, Vec<String>), Strin
     Ok((command, scenario, overrides))
 }
 
-fn main() -> Result<(), Box<dyn std::error::Error>> {
+/// `serve`'s options: those of `anpid-controller`.
+#[derive(clap::Parser)]
+#[command(name = "custom_controller serve")]
+struct Serve {
+    #[command(flatten)]
+    process: anpid::cli::ProcessArgs,
+}
+
+fn main() -> Result<std::process::ExitCode, Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
+    if args.first().map(String::as_str) == Some("serve") {
+        use clap::Parser as _;
+        let serve = Serve::parse_from(&args);
+        let run = anpid::process::controller::serve(&serve.process, |config| {
+            Box::new(JacobianTransposePid::new(config))
+        })?;
+        let s = &run.summary;
+        println!(
+            "custom_controller: jt_pid processed {} states, {} skipped",
+            s.cycles_processed, s.states_skipped
+        );
+        return Ok(match run.error {
+            Some(error) => {
+                eprintln!("custom_controller: error: {}", anpid::process::error_chain(&error));
+                std::process::ExitCode::FAILURE
+            }
+            None => std::process::ExitCode::SUCCESS,
+        });
+    }
     let (command, scenario, overrides) = parse(&args)?;
     match command.as_str() {
         "sim" => {
@@ -74,5 +105,5 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
         _ => return Err(USAGE.into()),
     }
-    Ok(())
+    Ok(std::process::ExitCode::SUCCESS)
 }

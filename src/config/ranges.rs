@@ -624,6 +624,10 @@ pub fn cross_key_rules() -> Vec<(&'static str, String)> {
             "metrics.window_end_s",
             "not before metrics.window_start_s".into(),
         ),
+        (
+            "model.m1, model.m2",
+            "times model.mass_scale also in the range of model.m1".into(),
+        ),
         ("loop.spin_us", "shorter than Ts when loop.paced".into()),
         ("loop.watchdog_ms", "longer than Ts when loop.paced".into()),
         (
@@ -680,6 +684,8 @@ mod tests {
         match parts.as_slice() {
             ["rt", _, field] => format!("rt.<process>.{field}"),
             ["reference", "center" | "from" | "via" | "to"] => "reference.<point>".into(),
+            // anpid_plus has a network of its own, bounded as [rbf].
+            ["anpid_plus", "rbf", field] => format!("rbf.{field}"),
             _ => path.to_owned(),
         }
     }
