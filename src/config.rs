@@ -15,8 +15,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::arm::{ArmParams, Elbow};
 use crate::control::ControllerKind;
-use crate::control::{AnpidPlusParams, ControllerParams, CtParams, ModelParams};
 use crate::control::rbf::RbfParams;
+use crate::control::{AnpidPlusParams, ControllerParams, CtParams, ModelParams};
 use crate::noise::NoiseParams;
 use crate::reference::ReferenceSpec;
 use crate::rt::{RtSettings, RtSettingsError};

@@ -130,14 +130,22 @@ fn an_unknown_or_repeated_controller_is_rejected() {
 #[test]
 fn new_keys_are_validated() {
     for (assignment, key, word) in [
-        ("model.mass_scale=0", "model.mass_scale", "must be in (0, 100]"),
+        (
+            "model.mass_scale=0",
+            "model.mass_scale",
+            "must be in (0, 100]",
+        ),
         ("model.l2=-0.3", "model.l2", "must be in [0.001, 10] m"),
         ("model.m2=1e5", "model.m2", "must be in [0.001, 10000] kg"),
         ("model.g=nan", "model.g", "finite"),
         ("ct.kp=-1", "ct.kp", "must be in [0, 1e8]"),
         ("ct.kd=inf", "ct.kd", "finite"),
         ("anpid_plus.beta0=-40", "anpid_plus.beta0", "must be in"),
-        ("anpid_plus.mbar=0", "anpid_plus.mbar", "must be in (0, 10000] kg"),
+        (
+            "anpid_plus.mbar=0",
+            "anpid_plus.mbar",
+            "must be in (0, 10000] kg",
+        ),
         (
             "anpid_plus.rbf.widths=[1.0, 0.0, 6.0, 6.0]",
             "anpid_plus.rbf.widths[1]",

@@ -52,7 +52,11 @@ fn the_paper_controllers_keep_every_table1_value_exactly() {
     let wider = table(&ControllerKind::ALL, &[]);
     for name in TABLE1_SCENARIOS {
         for kind in ControllerKind::PAPER {
-            assert_eq!(wider.cell(name, kind), now.cell(name, kind), "{name}/{kind}");
+            assert_eq!(
+                wider.cell(name, kind),
+                now.cell(name, kind),
+                "{name}/{kind}"
+            );
         }
     }
 }
@@ -209,11 +213,11 @@ fn the_example_controller_runs_in_sim_and_in_a_table() {
     let cell = Cell::from(outcome.tracking.unwrap());
     let cpid = table(&[ControllerKind::Cpid], &[]);
     // A stiff Jacobian-transpose PID tracks the line better than the paper's cPID.
-    for (ours, theirs) in cell
-        .values()
-        .into_iter()
-        .zip(cpid.cell("case3_line", ControllerKind::Cpid).unwrap().values())
-    {
+    for (ours, theirs) in cell.values().into_iter().zip(
+        cpid.cell("case3_line", ControllerKind::Cpid)
+            .unwrap()
+            .values(),
+    ) {
         assert!(ours < theirs, "{ours:e} vs cPID {theirs:e}");
     }
     let mut comparison = Comparison::of([Contender::from(ControllerKind::Anpid)])

@@ -64,7 +64,10 @@ fn main() -> Result<std::process::ExitCode, Box<dyn std::error::Error>> {
         );
         return Ok(match run.error {
             Some(error) => {
-                eprintln!("custom_controller: error: {}", anpid::process::error_chain(&error));
+                eprintln!(
+                    "custom_controller: error: {}",
+                    anpid::process::error_chain(&error)
+                );
                 std::process::ExitCode::FAILURE
             }
             None => std::process::ExitCode::SUCCESS,

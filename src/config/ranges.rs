@@ -310,14 +310,28 @@ pub const RBF_WIDTHS: KeyRange = KeyRange::real(
     "rad, rad/s",
     "every width; a width of 0 divides by zero",
 );
-pub const MODEL_L1: KeyRange = KeyRange::real("model.l1", 1e-3, 10.0, "m", "ct's model: link length");
-pub const MODEL_L2: KeyRange = KeyRange::real("model.l2", 1e-3, 10.0, "m", "ct's model: link length");
-pub const MODEL_M1: KeyRange = KeyRange::real("model.m1", 1e-3, 1e4, "kg", "ct's model: point mass");
-pub const MODEL_M2: KeyRange = KeyRange::real("model.m2", 1e-3, 1e4, "kg", "ct's model: point mass");
-pub const MODEL_A1: KeyRange =
-    KeyRange::real("model.a1", 0.0, 1e4, "N m s/rad", "ct's model: viscous friction");
-pub const MODEL_A2: KeyRange =
-    KeyRange::real("model.a2", 0.0, 1e4, "N m s/rad", "ct's model: viscous friction");
+pub const MODEL_L1: KeyRange =
+    KeyRange::real("model.l1", 1e-3, 10.0, "m", "ct's model: link length");
+pub const MODEL_L2: KeyRange =
+    KeyRange::real("model.l2", 1e-3, 10.0, "m", "ct's model: link length");
+pub const MODEL_M1: KeyRange =
+    KeyRange::real("model.m1", 1e-3, 1e4, "kg", "ct's model: point mass");
+pub const MODEL_M2: KeyRange =
+    KeyRange::real("model.m2", 1e-3, 1e4, "kg", "ct's model: point mass");
+pub const MODEL_A1: KeyRange = KeyRange::real(
+    "model.a1",
+    0.0,
+    1e4,
+    "N m s/rad",
+    "ct's model: viscous friction",
+);
+pub const MODEL_A2: KeyRange = KeyRange::real(
+    "model.a2",
+    0.0,
+    1e4,
+    "N m s/rad",
+    "ct's model: viscous friction",
+);
 pub const MODEL_G: KeyRange = KeyRange::real("model.g", 0.0, 100.0, "m/s²", "ct's model: gravity");
 pub const MODEL_MASS_SCALE: KeyRange = KeyRange::above(
     "model.mass_scale",

@@ -53,14 +53,14 @@ use std::time::Duration;
 
 use foxglove::{ChannelBuilder, Context, FoxgloveError, PartialMetadata, RawChannel, Schema};
 
+use super::codec;
 use super::proto::anpid as pb;
 use super::scene::ArmScene;
-use super::codec;
 use super::writer::stage_percentiles;
-use crate::cycle::TorqueSource;
 use super::{FILE_DESCRIPTOR_SET, LoggedCycle, topic};
 use crate::arm::ArmParams;
 use crate::config::Config;
+use crate::cycle::TorqueSource;
 use crate::latency::{LatencyHistograms, PercentileSummary, Stage};
 
 /// Samples waiting between the logger and the publisher. At the default 50 Hz this is over a
