@@ -6,8 +6,9 @@
 //! cargo run --release --example custom_controller -- serve --run-id ID [--config F] [--set K=V]...
 //! ```
 //!
-//! `serve` is the controller process of a three-process run, in place of `anpid-controller`
-//! (start `anpid-plant` and `anpid-logger` with the same `--run-id`).
+//! `serve` is the controller process of a three-process run, in place of `anpid-controller`:
+//! start `anpid-plant` and `anpid-logger` with the same `--run-id`, or give the command to
+//! `anpid run --controller-cmd` (it appends `--run-id ID --config FILE …`).
 //!
 //! The controller lives in its own file (`jacobian_transpose_pid.rs`) and implements
 //! [`anpid::control::Controller`]; the library does the wiring: the plant, the noise, the
@@ -47,6 +48,17 @@ fn parse(args: &[String]) -> Result<(String, Option<String>, Vec<String>), Strin
 struct Serve {
     #[command(flatten)]
     process: anpid::cli::ProcessArgs,
+    /// Passed by `anpid run --controller-cmd` for foreign bindings and ignored here: the
+    /// library derives the same service names and iceoryx2 domain from the run id.
+    #[arg(long, hide = true)]
+    #[allow(dead_code)]
+    service_prefix: Option<String>,
+    #[arg(long, hide = true)]
+    #[allow(dead_code)]
+    iceoryx_prefix: Option<String>,
+    #[arg(long, hide = true)]
+    #[allow(dead_code)]
+    iceoryx_root: Option<String>,
 }
 
 fn main() -> Result<std::process::ExitCode, Box<dyn std::error::Error>> {
