@@ -74,15 +74,18 @@ fn main() -> Result<std::process::ExitCode, Box<dyn std::error::Error>> {
             "custom_controller: jt_pid processed {} states, {} skipped",
             s.cycles_processed, s.states_skipped
         );
-        return Ok(match run.error {
-            Some(error) => {
-                eprintln!(
-                    "custom_controller: error: {}",
-                    anpid::process::error_chain(&error)
-                );
+        // The exit codes of anpid-controller: 1 on an error, 128 + the signal when one cut the
+        // run short, else 0.
+        let signal = anpid::process::termination_signal().filter(|_| s.interrupted);
+        return Ok(match (&run.error, signal) {
+            (Some(error), _) => {
+                eprintln!("custom_controller: error: {}", anpid::process::error_chain(error));
                 std::process::ExitCode::FAILURE
             }
-            None => std::process::ExitCode::SUCCESS,
+            (None, Some(signal)) => {
+                std::process::ExitCode::from(anpid::process::interrupted_exit_code(signal))
+            }
+            (None, None) => std::process::ExitCode::SUCCESS,
         });
     }
     let (command, scenario, overrides) = parse(&args)?;
