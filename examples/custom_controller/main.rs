@@ -79,7 +79,10 @@ fn main() -> Result<std::process::ExitCode, Box<dyn std::error::Error>> {
         let signal = anpid::process::termination_signal().filter(|_| s.interrupted);
         return Ok(match (&run.error, signal) {
             (Some(error), _) => {
-                eprintln!("custom_controller: error: {}", anpid::process::error_chain(error));
+                eprintln!(
+                    "custom_controller: error: {}",
+                    anpid::process::error_chain(error)
+                );
                 std::process::ExitCode::FAILURE
             }
             (None, Some(signal)) => {
