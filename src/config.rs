@@ -966,7 +966,7 @@ impl Config {
             ("model.m2", m.m2 * m.mass_scale),
         ];
         for (key, mass) in scaled {
-            if !(MODEL_M1.contains(mass)) {
+            if !MODEL_M1.contains(mass) {
                 return Err(invalid(
                     key,
                     format!(
