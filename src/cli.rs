@@ -7,9 +7,9 @@ use crate::config::{Config, ConfigError};
 use crate::control::ControllerKind;
 
 /// Exit code for a configuration or command-line value that was rejected before anything ran.
-pub const EXIT_BAD_INPUT: u8 = 2;
+pub const EXIT_BAD_INPUT: u8 = crate::report::exit_code::BAD_INPUT;
 /// Exit code for a run that started and failed.
-pub const EXIT_FAILURE: u8 = 1;
+pub const EXIT_FAILURE: u8 = crate::report::exit_code::FAILED;
 
 /// `--config`, `--controller` and `--set`, the same for every binary.
 #[derive(Debug, Clone, Default, clap::Args)]
@@ -75,7 +75,12 @@ pub fn error_chain_sentence(error: &(dyn std::error::Error + 'static)) -> String
 /// Whether the error rejects the input (exit code 2) rather than reporting a failed run.
 pub fn is_bad_input(error: &anyhow::Error) -> bool {
     error.chain().any(|cause| {
-        cause.downcast_ref::<ConfigError>().is_some() || cause.downcast_ref::<BadInput>().is_some()
+        cause.downcast_ref::<ConfigError>().is_some()
+            || cause.downcast_ref::<BadInput>().is_some()
+            || cause.downcast_ref::<crate::gate::GateFileError>().is_some()
+            || cause
+                .downcast_ref::<crate::load::LoadError>()
+                .is_some_and(crate::load::LoadError::is_bad_input)
     })
 }
 

@@ -890,6 +890,7 @@ impl Config {
                     RtSettingsError::ZeroTimerSlack | RtSettingsError::TimerSlackTooLarge(_) => {
                         "timer_slack_ns"
                     }
+                    RtSettingsError::NegativeCpuDmaLatency(_) => "cpu_dma_latency_us",
                 };
                 invalid(&format!("rt.{name}.{field}"), error.to_string())
             })?;
@@ -906,6 +907,12 @@ impl Config {
                 .check_integer_at(&key("prefault_heap_kib"), rt.prefault_heap_kib as i128)?;
             if let Some(slack) = rt.timer_slack_ns {
                 RT_TIMER_SLACK_NS.check_integer_at(&key("timer_slack_ns"), slack.into())?;
+            }
+            if rt.cpu_dma_latency_us != crate::rt::LEAVE_CPU_DMA_LATENCY {
+                RT_CPU_DMA_LATENCY_US.check_integer_at(
+                    &key("cpu_dma_latency_us"),
+                    rt.cpu_dma_latency_us.into(),
+                )?;
             }
         }
 

@@ -113,6 +113,7 @@ pub fn new_latency_histogram() -> Histogram<u64> {
 /// One stage of one cycle, from its stamps.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum StageSample {
+    /// The stage's duration in ns.
     Value(u64),
     /// A stamp needed by the stage is 0.
     Missing,
@@ -155,6 +156,19 @@ fn difference(earlier_ns: u64, later_ns: u64) -> StageSample {
             None => StageSample::ClockOrderViolation,
         }
     }
+}
+
+/// What `stamps` give for `stage`, the one definition of every stage's formula; `None` for the
+/// period of the first cycle (`previous_wake_ns` unknown), which has none. **RT-safe**.
+pub fn stage_sample(
+    stage: Stage,
+    previous_wake_ns: Option<u64>,
+    stamps: &CycleStamps,
+) -> Option<StageSample> {
+    Some(match stage {
+        Stage::Period => difference(previous_wake_ns?, stamps.wake_ns),
+        _ => stamps.stage(stage),
+    })
 }
 
 /// One histogram per [`Stage`], fed one [`CycleStamps`] per cycle.
@@ -216,22 +230,12 @@ impl LatencyHistograms {
 
     /// Records every stage of one cycle. **RT-safe**: no allocation, lock or syscall.
     pub fn record_cycle(&mut self, stamps: &CycleStamps) {
-        // The first cycle has no period at all, which is not a missing stamp.
-        let period = self
-            .previous_wake_ns
-            .map(|previous_wake_ns| difference(previous_wake_ns, stamps.wake_ns));
-        self.previous_wake_ns = Some(stamps.wake_ns);
-
         for stage in Stage::ALL {
-            let sample = match stage {
-                Stage::Period => match period {
-                    Some(period) => period,
-                    None => continue,
-                },
-                _ => stamps.stage(stage),
-            };
-            self.record_sample(stage, sample);
+            if let Some(sample) = stage_sample(stage, self.previous_wake_ns, stamps) {
+                self.record_sample(stage, sample);
+            }
         }
+        self.previous_wake_ns = Some(stamps.wake_ns);
     }
 
     fn record_sample(&mut self, stage: Stage, sample: StageSample) {

@@ -18,7 +18,7 @@ use crate::rt::MachineInfo;
 
 /// How a run ended. When several apply, the first in this order wins (the order of the
 /// variants, documented in the README): the cause nearest the user first, the log last.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum RunStatus {
     /// A termination signal (SIGINT, SIGTERM, SIGHUP) reached the launcher, or the plant from
@@ -26,6 +26,9 @@ pub enum RunStatus {
     Interrupted,
     /// A process's real-time setup failed while `require_rt = true`.
     RtRequiredFailed,
+    /// The load generator (`--stress`) ended before the run did: the run was not measured
+    /// under the load it was asked for.
+    LoadFailed,
     /// The plant or the controller crashed (killed by a signal, or exited without a summary),
     /// could not start or connect, or the run overran its time limit.
     ProcessFailed,
@@ -53,6 +56,7 @@ impl RunStatus {
         match self {
             Self::Interrupted => "interrupted",
             Self::RtRequiredFailed => "rt_required_failed",
+            Self::LoadFailed => "load_failed",
             Self::ProcessFailed => "process_failed",
             Self::Diverged => "diverged",
             Self::ControllerAborted => "controller_aborted",
@@ -74,8 +78,19 @@ pub mod exit_code {
     pub const FAILED: u8 = 1;
     /// Bad input, rejected before anything ran.
     pub const BAD_INPUT: u8 = 2;
-    /// A CI gate failed.
+    /// The run (or log) is fine but a CI gate (`--gate`) failed.
     pub const GATE_FAILED: u8 = 3;
+
+    /// The exit code of a result whose own code is `code` (0 only when it is ok) and whose
+    /// gates passed or not (`None`: no gates): a result that failed keeps its code whatever its
+    /// gates say; a good one that fails a gate is [`GATE_FAILED`].
+    pub fn with_gates(code: u8, gates_passed: Option<bool>) -> u8 {
+        if code == OK && gates_passed == Some(false) {
+            GATE_FAILED
+        } else {
+            code
+        }
+    }
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -192,6 +207,12 @@ pub struct RunReport {
     /// The floor measured before the run (`--baseline`), if asked for.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub baseline: Option<serde_json::Value>,
+    /// The load generator beside the run (`--stress`), if any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub load: Option<crate::load::LoadRecord>,
+    /// The CI gates' verdicts (`--gate`), if any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gates: Option<crate::gate::GateReport>,
 }
 
 /// The three summaries as read back from the run directory: each may be missing (the process
@@ -387,6 +408,39 @@ impl RunReport {
                 dq: plant.map_or([f64::NAN; 2], |p| p.final_dq),
             },
             baseline: None,
+            load: None,
+            gates: None,
+        }
+    }
+
+    /// Records the load that ran beside the run (`--stress`). A load that ended before the run
+    /// did makes the run fail with [`RunStatus::LoadFailed`], unless a cause earlier in the
+    /// precedence already decided it.
+    pub fn record_load(&mut self, record: crate::load::LoadRecord) {
+        if !record.lasted {
+            for reason in &record.ended_early {
+                self.errors.push(format!(
+                    "load: {reason}, so the run was not all measured under load"
+                ));
+            }
+            self.degrade(RunStatus::LoadFailed, exit_code::FAILED);
+        }
+        self.load = Some(record);
+    }
+
+    /// Records the gates' verdicts (`--gate`): a run that is `ok` but fails a gate exits with
+    /// [`exit_code::GATE_FAILED`] (its status stays `ok`: the run itself is sound).
+    pub fn record_gates(&mut self, gates: crate::gate::GateReport) {
+        self.exit_code = exit_code::with_gates(self.exit_code, Some(gates.passed()));
+        self.gates = Some(gates);
+    }
+
+    /// Takes `status` if it comes before the current one in the precedence.
+    fn degrade(&mut self, status: RunStatus, code: u8) {
+        if status < self.status {
+            self.status = status;
+            self.exit_code = code;
+            self.succeeded = false;
         }
     }
 
@@ -478,6 +532,22 @@ impl RunReport {
             self.machine.loadavg[1],
             self.machine.loadavg[2]
         );
+        if let Some(load) = &self.load {
+            let _ = writeln!(
+                out,
+                "load: `{}` (stress-ng {}){}",
+                load.description.spec,
+                load.description.version,
+                if load.lasted {
+                    ", running the whole run"
+                } else {
+                    ", ENDED EARLY"
+                }
+            );
+            for instance in &load.description.instances {
+                let _ = writeln!(out, "  {}", instance.command_line);
+            }
+        }
         for error in &self.errors {
             let _ = writeln!(out, "error: {error}");
         }

@@ -140,9 +140,11 @@ pub fn current_sched() -> String {
 /// How a process prepares itself for real-time work. Read from the config file; every field may
 /// be omitted.
 ///
-/// The default asks for nothing that needs privileges, so it never degrades: no pinning,
-/// `SCHED_OTHER`, no `mlockall`, timer slack untouched, and only a 256 KiB stack prefault (cheap,
-/// and it covers the stack depth of the control loop so its first cycles take no page faults).
+/// The default asks for no pinning, `SCHED_OTHER`, no `mlockall`, timer slack untouched, a
+/// 256 KiB stack prefault (cheap, and it covers the stack depth of the control loop so its first
+/// cycles take no page faults) and a PM QoS hold of `/dev/cpu_dma_latency` at 0 µs, the one step
+/// of the default that needs privileges (root, by the device's mode): without them it degrades
+/// with a warning.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RtSettings {
@@ -160,9 +162,18 @@ pub struct RtSettings {
     /// Timer slack in ns (`PR_SET_TIMERSLACK`); `None` leaves the default (50 µs). The kernel
     /// ignores slack for `SCHED_FIFO` threads, so this matters for `SCHED_OTHER` runs.
     pub timer_slack_ns: Option<u64>,
+    /// PM QoS request held for the process's lifetime: `/dev/cpu_dma_latency` is opened and this
+    /// many µs written to it, which keeps the CPUs out of idle states slower to leave than
+    /// that (`0`: the shallowest, as cyclictest does). [`LEAVE_CPU_DMA_LATENCY`] (`-1`) leaves
+    /// the system setting alone. The request is system-wide, so one process per run is enough:
+    /// the shipped configurations hold it in the plant and set `-1` for the others.
+    pub cpu_dma_latency_us: i32,
     /// Turn every failed step into an error instead of a warning in the report.
     pub require_rt: bool,
 }
+
+/// [`RtSettings::cpu_dma_latency_us`] value that leaves `/dev/cpu_dma_latency` alone.
+pub const LEAVE_CPU_DMA_LATENCY: i32 = -1;
 
 impl Default for RtSettings {
     fn default() -> Self {
@@ -173,6 +184,7 @@ impl Default for RtSettings {
             prefault_stack_kib: 256,
             prefault_heap_kib: 0,
             timer_slack_ns: None,
+            cpu_dma_latency_us: 0,
             require_rt: false,
         }
     }
@@ -193,6 +205,11 @@ pub enum RtSettingsError {
     ZeroTimerSlack,
     #[error("timer_slack_ns {0} does not fit in this platform's unsigned long")]
     TimerSlackTooLarge(u64),
+    #[error(
+        "cpu_dma_latency_us {0} is negative: use a latency in µs (0 = shallowest idle state) or \
+         -1 to leave /dev/cpu_dma_latency alone"
+    )]
+    NegativeCpuDmaLatency(i32),
 }
 
 impl RtSettings {
@@ -212,6 +229,11 @@ impl RtSettings {
                 return Err(RtSettingsError::TimerSlackTooLarge(slack));
             }
         }
+        if self.cpu_dma_latency_us < LEAVE_CPU_DMA_LATENCY {
+            return Err(RtSettingsError::NegativeCpuDmaLatency(
+                self.cpu_dma_latency_us,
+            ));
+        }
         Ok(())
     }
 }
@@ -226,6 +248,7 @@ pub enum RtStep {
     PrefaultStack,
     PrefaultHeap,
     TimerSlack,
+    CpuDmaLatency,
 }
 
 impl RtStep {
@@ -237,6 +260,7 @@ impl RtStep {
             RtStep::PrefaultStack => "prefault_stack",
             RtStep::PrefaultHeap => "prefault_heap",
             RtStep::TimerSlack => "timer_slack",
+            RtStep::CpuDmaLatency => "cpu_dma_latency",
         }
     }
 }
@@ -372,7 +396,8 @@ impl From<Result<(), StepFailure>> for Attempt {
 }
 
 /// Applies `settings` to the calling thread and process, in this order: CPU pinning,
-/// `SCHED_FIFO`, `mlockall`, stack and heap prefault, timer slack. Not real-time: call it once at
+/// `SCHED_FIFO`, `mlockall`, stack and heap prefault, timer slack, the `/dev/cpu_dma_latency`
+/// hold (which lasts until the process exits). Not real-time: call it once at
 /// start-up, before spawning threads (pinning and policy are inherited by threads spawned later)
 /// and before allocating the big buffers (so `MCL_FUTURE` locks them as they are mapped).
 ///
@@ -381,7 +406,7 @@ impl From<Result<(), StepFailure>> for Attempt {
 /// library never prints; the caller shows the report (its `Display` gives one line per step).
 pub fn apply_rt_settings(settings: &RtSettings) -> Result<RtReport, RtSetupError> {
     settings.validate()?;
-    let mut steps = Vec::with_capacity(6);
+    let mut steps = Vec::with_capacity(7);
     let mut conclude = |step: RtStep, requested: String, attempt: Attempt| {
         let result = match attempt {
             Attempt::NotRequested => RtStepResult::NotRequested,
@@ -468,6 +493,19 @@ pub fn apply_rt_settings(settings: &RtSettings) -> Result<RtReport, RtSetupError
             RtStep::TimerSlack,
             format!("{slack_ns} ns"),
             set_timer_slack(slack_ns).into(),
+        )?,
+    };
+
+    match settings.cpu_dma_latency_us {
+        LEAVE_CPU_DMA_LATENCY => conclude(
+            RtStep::CpuDmaLatency,
+            "left alone".to_owned(),
+            Attempt::NotRequested,
+        )?,
+        latency_us => conclude(
+            RtStep::CpuDmaLatency,
+            format!("{latency_us} us"),
+            hold_cpu_dma_latency(latency_us).into(),
         )?,
     };
 
@@ -669,6 +707,52 @@ fn set_timer_slack(slack_ns: u64) -> Result<(), StepFailure> {
     }
 }
 
+/// The PM QoS device: a request lives exactly as long as the file descriptor it was written to.
+pub const CPU_DMA_LATENCY_DEVICE: &str = "/dev/cpu_dma_latency";
+
+/// The open request of this process. A static rather than a field of [`RtReport`]: the request
+/// must outlive every copy or partial move of a report, up to the process's exit, where the
+/// kernel drops it with the descriptor.
+static CPU_DMA_LATENCY_REQUEST: std::sync::Mutex<Option<std::fs::File>> =
+    std::sync::Mutex::new(None);
+
+/// Asks the kernel (PM QoS) to keep every CPU out of idle states whose exit latency exceeds
+/// `latency_us`, until the process exits. A second call replaces the first request (the new
+/// one is in place before the old descriptor closes). Measured on the project VM, holding 0 µs
+/// halved the timer floor's p99 (notes/timing.md §9).
+fn hold_cpu_dma_latency(latency_us: i32) -> Result<(), StepFailure> {
+    use std::io::Write as _;
+    let mut device = std::fs::OpenOptions::new()
+        .write(true)
+        .open(CPU_DMA_LATENCY_DEVICE)
+        .map_err(|error| StepFailure::from_os(&format!("open {CPU_DMA_LATENCY_DEVICE}"), error))?;
+    // The device takes a binary s32 in native byte order (an ASCII hex string works as well).
+    device
+        .write_all(&latency_us.to_ne_bytes())
+        .map_err(|error| {
+            StepFailure::from_os(
+                &format!("write {latency_us} to {CPU_DMA_LATENCY_DEVICE}"),
+                error,
+            )
+        })?;
+    let mut request = CPU_DMA_LATENCY_REQUEST
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    *request = Some(device);
+    Ok(())
+}
+
+/// The system-wide PM QoS target now in force, in µs (the smallest request of any process), as
+/// `/dev/cpu_dma_latency` reports it; `None` when the device cannot be read.
+pub fn cpu_dma_latency_in_force_us() -> Option<i32> {
+    use std::io::Read as _;
+    let mut bytes = [0u8; 4];
+    std::fs::File::open(CPU_DMA_LATENCY_DEVICE)
+        .and_then(|mut device| device.read_exact(&mut bytes))
+        .ok()?;
+    Some(i32::from_ne_bytes(bytes))
+}
+
 // ---------------------------------------------------------------------------------------------
 // Machine information
 // ---------------------------------------------------------------------------------------------
@@ -814,6 +898,7 @@ mod tests {
             prefault_stack_kib: 512,
             prefault_heap_kib: 4096,
             timer_slack_ns: Some(1),
+            cpu_dma_latency_us: 10,
             require_rt: true,
         }
     }
@@ -896,9 +981,14 @@ mod tests {
 
     #[test]
     fn defaults_apply_without_degrading() {
-        let report = apply_rt_settings(&RtSettings::default()).expect("defaults never fail");
+        let settings = RtSettings {
+            cpu_dma_latency_us: LEAVE_CPU_DMA_LATENCY,
+            ..RtSettings::default()
+        };
+        let report = apply_rt_settings(&settings).expect("defaults never fail");
         assert!(report.fully_applied(), "{report}");
-        assert_eq!(report.steps.len(), 6);
+        assert_eq!(report.steps.len(), 7);
+        assert_eq!(report.steps[6].result, RtStepResult::NotRequested);
         assert_eq!(report.cpu, None);
         assert!(!report.mlockall);
         let stack = &report.steps[3];
@@ -1009,6 +1099,41 @@ mod tests {
         })
         .join()
         .expect("slack thread");
+    }
+
+    #[test]
+    fn negative_dma_latency_other_than_leave_is_rejected() {
+        let settings = RtSettings {
+            cpu_dma_latency_us: -2,
+            ..RtSettings::default()
+        };
+        assert_eq!(
+            settings.validate(),
+            Err(RtSettingsError::NegativeCpuDmaLatency(-2))
+        );
+        let parsed: RtSettings = toml::from_str("").expect("empty TOML");
+        assert_eq!(parsed.cpu_dma_latency_us, 0, "omitted means hold at 0 µs");
+    }
+
+    #[test]
+    fn dma_latency_hold_is_applied_or_degraded_and_in_force_while_held() {
+        let settings = RtSettings {
+            prefault_stack_kib: 0,
+            cpu_dma_latency_us: 0,
+            ..RtSettings::default()
+        };
+        let report = apply_rt_settings(&settings).expect("degrades at worst");
+        let outcome = &report.steps[6];
+        assert_eq!(outcome.step, RtStep::CpuDmaLatency);
+        assert_eq!(outcome.requested, "0 us");
+        match &outcome.result {
+            // The process holds the request: nothing can make the target larger than 0 now.
+            RtStepResult::Applied => assert_eq!(cpu_dma_latency_in_force_us(), Some(0)),
+            RtStepResult::Degraded { reason } => {
+                assert!(reason.contains(CPU_DMA_LATENCY_DEVICE), "{reason}")
+            }
+            RtStepResult::NotRequested => panic!("the hold was requested"),
+        }
     }
 
     const SAMPLE_PROC_STAT: &str = "\

@@ -6,6 +6,7 @@ mod entry;
 
 mod baseline_cmd;
 mod clean_cmd;
+mod deploy;
 mod log_input;
 mod plot;
 mod recover_cmd;

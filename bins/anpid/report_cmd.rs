@@ -26,6 +26,8 @@ pub struct ReportArgs {
     /// Print the report as one JSON object.
     #[arg(long)]
     pub json: bool,
+    #[command(flatten)]
+    pub gates: crate::deploy::GateArgs,
 }
 
 fn write_csv(log: &LogContents, out: &mut csv::Writer<File>) -> anyhow::Result<()> {
@@ -48,6 +50,14 @@ fn print_text(log: &LogContents, report: &LogReport) {
         report.expected_cycles,
         log.messages
     );
+    if let Some(load) = log.metadata.get(anpid::log::metadata::LOAD) {
+        let field = |key: &str| load.get(key).map_or("?", String::as_str);
+        println!(
+            "under load: {} (stress-ng {})",
+            field("spec"),
+            field("version")
+        );
+    }
     if let Some(build) = log.metadata.get("build") {
         let field = |key: &str| build.get(key).map_or("?", String::as_str);
         println!(
@@ -170,6 +180,9 @@ fn print_text(log: &LogContents, report: &LogReport) {
 }
 
 pub fn run(args: &ReportArgs) -> anyhow::Result<ExitCode> {
+    let mut outputs = args
+        .gates
+        .prepare(Err("a log does not hold (gate `anpid run --baseline`)"))?;
     let log = read_log_input(&args.log)?;
     let report = analyse(&log).with_context(|| format!("cannot analyse {}", log.path.display()))?;
     if let Some(path) = &args.csv {
@@ -186,9 +199,19 @@ pub fn run(args: &ReportArgs) -> anyhow::Result<ExitCode> {
     } else {
         print_text(&log, &report);
     }
-    Ok(if report.ok() {
-        ExitCode::SUCCESS
+    outputs.write_histogram(&log)?;
+    let verdicts = outputs.evaluate(&anpid::gate::log_metrics(&report))?;
+    if let Some(verdicts) = &verdicts {
+        crate::deploy::print_gates(verdicts, args.json);
+    }
+    use anpid::report::exit_code;
+    let own = if report.ok() {
+        exit_code::OK
     } else {
-        ExitCode::from(anpid::cli::EXIT_FAILURE)
-    })
+        exit_code::FAILED
+    };
+    Ok(ExitCode::from(exit_code::with_gates(
+        own,
+        verdicts.as_ref().map(anpid::gate::GateReport::passed),
+    )))
 }

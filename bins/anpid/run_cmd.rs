@@ -38,6 +38,10 @@ pub struct RunArgs {
     /// Serve the run live to Foxglove (WebSocket) on ADDR:PORT [default: 127.0.0.1:8765].
     #[arg(long, value_name = "ADDR:PORT", num_args = 0..=1, default_missing_value = "127.0.0.1:8765")]
     pub live: Option<std::net::SocketAddr>,
+    #[command(flatten)]
+    pub load: crate::deploy::LoadArgs,
+    #[command(flatten)]
+    pub gates: crate::deploy::GateArgs,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -163,6 +167,20 @@ struct ProgressDisplay {
     progress: Option<Progress>,
 }
 
+/// How long the load must last: the floor (`--baseline`), the loop, the connection and a
+/// margin. stress-ng's own `--timeout` is a multiple of this, a safety net only.
+fn planned_duration(config: &anpid::config::Config, baseline: bool) -> Duration {
+    let loop_s = if config.loop_.paced {
+        config.cycles() as f64 * config.run.ts_s
+    } else {
+        config.cycles() as f64 * 1e-4
+    };
+    let floor_s = if baseline { 10.0 } else { 0.0 };
+    Duration::from_secs_f64(
+        loop_s.min(1e7) + floor_s + config.loop_.connect_timeout_ms as f64 / 1e3 + 10.0,
+    )
+}
+
 pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     let config = args.config.load(&loop_overrides(args)?)?.resolved();
     config
@@ -183,15 +201,38 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
             cleaned.removed.len()
         );
     }
+    // Before anything runs: the gate file, the output files, stress-ng and its options.
+    let mut outputs = args.gates.prepare(if args.baseline {
+        Ok(())
+    } else {
+        Err("only `anpid run --baseline` measures")
+    })?;
+    args.load.check(&config)?;
     let (names, dir) = launcher::prepare(&args.out, &config)?;
+    // From here a Ctrl-C stops the run in order, and the load with it.
+    process::install_termination_handler();
+    let load = args.load.start(&config, &dir, planned_duration(&config, args.baseline))?;
+    if let Some(guard) = &load {
+        anpid::load::write_run_description(&dir, guard.description()).with_context(|| {
+            format!("cannot write the load description into {}", dir.display())
+        })?;
+    }
 
     let baseline = if args.baseline {
-        Some(crate::baseline_cmd::measure(&config, &names)?)
+        match crate::baseline_cmd::measure(&config, &names) {
+            Ok(floor) => Some(floor),
+            // A Ctrl-C reaches the floor's measuring child too; the load stops with `load`.
+            Err(_) if process::termination_requested() => {
+                let signal = process::termination_signal().unwrap_or(libc::SIGINT);
+                eprintln!("anpid: interrupted while measuring the floor; nothing ran");
+                return Ok(ExitCode::from(process::interrupted_exit_code(signal)));
+            }
+            Err(error) => return Err(error),
+        }
     } else {
         None
     };
 
-    process::install_termination_handler();
     if config.log.live && !args.json {
         println!(
             "live view: ws://{} (Foxglove: Open connection → Foxglove WebSocket)",
@@ -210,12 +251,33 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     }
     if let Some(floor) = &baseline {
         report.baseline = Some(serde_json::to_value(floor)?);
-        std::fs::write(
-            dir.join("report.json"),
-            serde_json::to_string_pretty(&report)?,
-        )
-        .with_context(|| format!("cannot write {}", dir.join("report.json").display()))?;
     }
+    let mut output_errors = Vec::new();
+    if let Some(guard) = load {
+        report.record_load(guard.stop());
+    }
+    if outputs.wants_histogram() {
+        // The run's own log, whatever the run's status: what it holds is what it measured.
+        let written = crate::log_input::read_log_input(&dir.join("run.mcap"))
+            .and_then(|log| outputs.write_histogram(&log));
+        if let Err(error) = written {
+            output_errors.push(format!("--hist-cyclictest: {error:#}"));
+        }
+    }
+    match outputs.evaluate(&anpid::gate::run_metrics(&report)) {
+        Ok(Some(gates)) => report.record_gates(gates),
+        Ok(None) => {}
+        Err(error) => output_errors.push(format!("{error:#}")),
+    }
+    if !output_errors.is_empty() {
+        report.errors.extend(output_errors.iter().cloned());
+        report.exit_code = report.exit_code.max(anpid::report::exit_code::FAILED);
+    }
+    std::fs::write(
+        dir.join("report.json"),
+        serde_json::to_string_pretty(&report)?,
+    )
+    .with_context(|| format!("cannot write {}", dir.join("report.json").display()))?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
@@ -232,6 +294,12 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
                 config.loop_.fallback
             );
         }
+    }
+    if let Some(gates) = &report.gates {
+        crate::deploy::print_gates(gates, args.json);
+    }
+    for error in &output_errors {
+        eprintln!("anpid: error: {error}");
     }
     Ok(ExitCode::from(report.exit_code))
 }

@@ -460,6 +460,14 @@ pub const RT_TIMER_SLACK_NS: KeyRange = KeyRange::integer(
     "ns",
     "omit to keep the default (50 µs)",
 );
+pub const RT_CPU_DMA_LATENCY_US: KeyRange = KeyRange::integer(
+    "rt.<process>.cpu_dma_latency_us",
+    0,
+    2_000_000_000,
+    "µs",
+    "PM QoS request held on /dev/cpu_dma_latency (0: the shallowest idle state); -1 leaves it \
+     alone; the kernel's own limit is 2000 s",
+);
 pub const LOG_SCENE_RATE_HZ: KeyRange = KeyRange::above(
     "log.scene_rate_hz",
     0.0,
@@ -532,6 +540,7 @@ pub const ALL: &[&KeyRange] = &[
     &RT_PREFAULT_STACK_KIB,
     &RT_PREFAULT_HEAP_KIB,
     &RT_TIMER_SLACK_NS,
+    &RT_CPU_DMA_LATENCY_US,
     &LOG_SCENE_RATE_HZ,
     &LOG_LIVE_RATE_HZ,
     &LOG_FLUSH_INTERVAL_MS,

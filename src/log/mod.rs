@@ -102,6 +102,8 @@ pub mod metadata {
     pub const MACHINE: &str = "machine";
     pub const RT: &str = "rt";
     pub const SUMMARY: &str = "summary";
+    /// The load generator that ran beside the run (absent: none did); see `crate::load`.
+    pub const LOAD: &str = "load";
     /// The key of the resolved TOML in the `config` record.
     pub const CONFIG_TOML_KEY: &str = "toml";
 }
@@ -173,6 +175,9 @@ pub struct RunMetadata {
     pub machine: BTreeMap<String, String>,
     /// Per-process real-time outcome, free-form (`rt` record), e.g. `plant.sched_fifo = "ok 80"`.
     pub rt: BTreeMap<String, String>,
+    /// The load beside the run (`load` record, written only when not empty), see
+    /// [`crate::load::LoadDescription::to_metadata`].
+    pub load: BTreeMap<String, String>,
     /// Wall-clock start of the run in seconds since the Unix epoch (the interval logs' base
     /// time).
     pub start_unix_s: f64,
@@ -188,6 +193,7 @@ impl RunMetadata {
             config: config.clone(),
             machine: machine_description(),
             rt: BTreeMap::new(),
+            load: BTreeMap::new(),
             start_unix_s,
         }
     }

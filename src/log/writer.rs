@@ -165,7 +165,11 @@ impl McapLogWriter {
             (metadata::BUILD, build_description()),
             (metadata::MACHINE, run.machine.clone()),
             (metadata::RT, run.rt.clone()),
+            (metadata::LOAD, run.load.clone()),
         ] {
+            if name == metadata::LOAD && record.is_empty() {
+                continue;
+            }
             writer
                 .write_metadata(&Metadata {
                     name: name.to_owned(),

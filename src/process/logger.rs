@@ -47,8 +47,9 @@ impl McapSink {
         path: &std::path::Path,
         config: &Config,
     ) -> Result<Self, crate::log::LogCreateError> {
-        let writer =
-            crate::log::McapLogWriter::create(path, &crate::log::RunMetadata::new(config))?;
+        let mut run = crate::log::RunMetadata::new(config);
+        run.load = crate::load::run_metadata(path.parent());
+        let writer = crate::log::McapLogWriter::create(path, &run)?;
         let summary_every =
             ((config.log.summary_interval_s / config.run.ts_s).round() as u64).max(1);
         Ok(Self {
