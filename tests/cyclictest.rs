@@ -56,12 +56,13 @@ fn cyclictest_and_anpid_histograms_read_with_one_parser() {
     let theirs = CyclictestHistogram::parse(&text(&stdout.stdout))
         .unwrap_or_else(|e| panic!("{e}\n{}", text(&stdout.stdout)));
     assert_eq!(theirs.columns.len(), 2);
-    // Thread 1 (interval 1000 µs) may be stopped before its last loop when thread 0 ends.
+    // Thread 1 (interval 1000 µs) is stopped when thread 0 ends, after however many loops it
+    // reached by then (timing-dependent): only the first column's count is exact.
     assert!(theirs.columns.iter().any(|column| column.samples() == 300));
     for column in &theirs.columns {
         assert_eq!(column.buckets.len(), 40);
         assert!(
-            (250..=300).contains(&column.samples()),
+            (1..=300).contains(&column.samples()),
             "{}",
             column.samples()
         );

@@ -231,7 +231,10 @@ fn sigint_mid_run_stops_the_load_and_reaps_it() {
     )
     .unwrap();
     assert_eq!(report["succeeded"], false);
+    assert_eq!(report["status"], "interrupted");
+    assert_eq!(status.code(), Some(130), "{}", text(&output.stderr));
     assert_eq!(report["load"]["spec"], "cpu");
+    assert_eq!(report["load"]["lasted"], true, "{}", report["load"]);
 }
 
 #[test]
@@ -292,6 +295,33 @@ fn a_load_that_ends_early_fails_the_measurement() {
     let result: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(result["load"]["lasted"], false, "{result}");
     assert!(text(&out.stderr).contains("ended during the measurement"));
+
+    // A run: status load_failed, exit 1, the reason among the errors.
+    let runs = tempfile::tempdir().unwrap();
+    let run = anpid(&[
+        "run",
+        "--duration",
+        "3",
+        "--stress",
+        "stress-ng:--cpu 1 --timeout 1s",
+        "--json",
+        "--out",
+        runs.path().to_str().unwrap(),
+    ]);
+    assert_eq!(run.status.code(), Some(1), "{}", text(&run.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    assert_eq!(report["status"], "load_failed", "{}", report["errors"]);
+    assert_eq!(report["exit_code"], 1);
+    assert_eq!(report["load"]["lasted"], false);
+    assert!(
+        report["errors"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|e| e.as_str().unwrap().contains("not all measured under load")),
+        "{}",
+        report["errors"]
+    );
 }
 
 #[test]
@@ -333,6 +363,17 @@ fn bad_specs_and_a_missing_stress_ng_are_bad_input() {
         text(&missing.stderr).contains("stress-ng is not installed"),
         "{}",
         text(&missing.stderr)
+    );
+    let missing_run = Command::new(ANPID)
+        .args(["run", "--stress", "cpu", "--out", out_dir])
+        .env("PATH", out.path())
+        .output()
+        .unwrap();
+    assert_eq!(missing_run.status.code(), Some(2));
+    let sentence = text(&missing_run.stderr);
+    assert!(
+        sentence.contains("stress-ng is not installed") && sentence.lines().count() == 1,
+        "{sentence}"
     );
     // Nothing ran: no run directory was made.
     assert_eq!(std::fs::read_dir(out.path()).unwrap().count(), 0);
