@@ -141,6 +141,9 @@ fn run_and_report_gates_agree_and_write_junit() {
         );
         return;
     }
+    // The run itself is sound (status ok); only its exit code says a gate failed.
+    assert_eq!(report["status"], "ok");
+    assert_eq!(report["exit_code"], 3);
     let verdicts: Vec<(&str, bool)> = results
         .iter()
         .map(|r| (r["key"].as_str().unwrap(), r["passed"].as_bool().unwrap()))
