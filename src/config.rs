@@ -909,10 +909,8 @@ impl Config {
                 RT_TIMER_SLACK_NS.check_integer_at(&key("timer_slack_ns"), slack.into())?;
             }
             if rt.cpu_dma_latency_us != crate::rt::LEAVE_CPU_DMA_LATENCY {
-                RT_CPU_DMA_LATENCY_US.check_integer_at(
-                    &key("cpu_dma_latency_us"),
-                    rt.cpu_dma_latency_us.into(),
-                )?;
+                RT_CPU_DMA_LATENCY_US
+                    .check_integer_at(&key("cpu_dma_latency_us"), rt.cpu_dma_latency_us.into())?;
             }
         }
 

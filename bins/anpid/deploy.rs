@@ -103,7 +103,12 @@ fn create_output(path: &Path, what: &str) -> Result<Output, BadInput> {
             path: path.to_owned(),
             file,
         })
-        .map_err(|error| BadInput(format!("cannot create the {what} {}: {error}", path.display())))
+        .map_err(|error| {
+            BadInput(format!(
+                "cannot create the {what} {}: {error}",
+                path.display()
+            ))
+        })
 }
 
 impl Output {

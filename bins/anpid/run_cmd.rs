@@ -211,11 +211,12 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     let (names, dir) = launcher::prepare(&args.out, &config)?;
     // From here a Ctrl-C stops the run in order, and the load with it.
     process::install_termination_handler();
-    let load = args.load.start(&config, &dir, planned_duration(&config, args.baseline))?;
+    let load = args
+        .load
+        .start(&config, &dir, planned_duration(&config, args.baseline))?;
     if let Some(guard) = &load {
-        anpid::load::write_run_description(&dir, guard.description()).with_context(|| {
-            format!("cannot write the load description into {}", dir.display())
-        })?;
+        anpid::load::write_run_description(&dir, guard.description())
+            .with_context(|| format!("cannot write the load description into {}", dir.display()))?;
     }
 
     let baseline = if args.baseline {
