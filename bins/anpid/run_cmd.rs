@@ -274,11 +274,6 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
         report.errors.extend(output_errors.iter().cloned());
         report.exit_code = report.exit_code.max(anpid::report::exit_code::FAILED);
     }
-    std::fs::write(
-        dir.join("report.json"),
-        serde_json::to_string_pretty(&report)?,
-    )
-    .with_context(|| format!("cannot write {}", dir.join("report.json").display()))?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
@@ -301,6 +296,11 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     }
     for error in &output_errors {
         eprintln!("anpid: error: {error}");
+    }
+    // After the report is shown: on a full disk it still reached the user.
+    if let Err(error) = launcher::write_report(&dir, &report) {
+        eprintln!("anpid: error: {}", process::error_chain(&error));
+        return Ok(ExitCode::from(report.exit_code.max(1)));
     }
     Ok(ExitCode::from(report.exit_code))
 }
