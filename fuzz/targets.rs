@@ -24,6 +24,7 @@ pub fn sim_log(overrides: &[&str]) -> Vec<u8> {
         config: config.clone(),
         machine: BTreeMap::from([("hostname".to_owned(), "fuzz-seed".to_owned())]),
         rt: BTreeMap::new(),
+        load: BTreeMap::new(),
         start_unix_s: 0.0,
     };
     let dir = tempfile::tempdir().expect("a temporary directory");

@@ -7,6 +7,8 @@ mod entry;
 mod baseline_cmd;
 mod clean_cmd;
 mod contract_cmd;
+
+mod deploy;
 mod log_input;
 mod plot;
 mod recover_cmd;
