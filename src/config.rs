@@ -253,6 +253,9 @@ pub struct LogSettings {
     pub live_addr: std::net::SocketAddr,
     /// Rate of the live view's samples (Hz), decimated by cycle.
     pub live_rate_hz: f64,
+    /// Period of the controller snapshots (`/controller/snapshot`, s): where a sliced replay
+    /// can start.
+    pub snapshot_interval_s: f64,
 }
 
 impl Default for LogSettings {
@@ -265,6 +268,7 @@ impl Default for LogSettings {
             live: false,
             live_addr: std::net::SocketAddr::from(([127, 0, 0, 1], 8765)),
             live_rate_hz: 50.0,
+            snapshot_interval_s: 1.0,
         }
     }
 }
@@ -915,6 +919,7 @@ impl Config {
         LOG_FLUSH_INTERVAL_MS.check_integer(log.flush_interval_ms.into())?;
         LOG_ZSTD_LEVEL.check_integer(log.zstd_level.into())?;
         LOG_SUMMARY_INTERVAL_S.check(log.summary_interval_s)?;
+        LOG_SNAPSHOT_INTERVAL_S.check(log.snapshot_interval_s)?;
         Ok(())
     }
 

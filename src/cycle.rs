@@ -139,6 +139,15 @@ impl PlantSide {
         }
     }
 
+    /// Continues at the cycle of `sample` from its logged state (a sliced re-simulation).
+    pub fn resume(&mut self, sample: &PlantSample) {
+        self.cycle = sample.cycle;
+        self.state = ArmState {
+            q: Vector2::from(sample.q),
+            dq: Vector2::from(sample.dq),
+        };
+    }
+
     /// Fault injection for tests (`ANPID_TEST_FAULT`): makes the arm's state non-finite, as a
     /// diverging integration would. Never called outside that hook.
     #[doc(hidden)]
@@ -240,6 +249,17 @@ impl ControllerSide {
 
     pub fn controller(&self) -> &FlexiblePid {
         &self.controller
+    }
+
+    /// The controller's adaptive state, flattened into `out`: what `/controller/snapshot`
+    /// logs. Restoring it with [`Self::restore`] continues bit for bit.
+    pub fn snapshot(&self, out: &mut Vec<f64>) {
+        self.controller.snapshot(out);
+    }
+
+    /// Continues from a snapshot taken by [`Self::snapshot`] of the same controller.
+    pub fn restore(&mut self, values: &[f64]) -> Result<(), crate::control::SnapshotLengthError> {
+        self.controller.restore(values)
     }
 
     /// τ_k and its internals for the state sample of cycle k.

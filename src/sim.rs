@@ -34,6 +34,14 @@ pub type ObserverError = Box<dyn std::error::Error + Send + Sync>;
 
 /// Sees every late torque (as it shows up) and every completed cycle, in order.
 pub trait SimObserver {
+    /// Whether the observer wants the controller's snapshot before it steps cycle k.
+    fn snapshot_due(&mut self, _cycle: u64) -> bool {
+        false
+    }
+    /// The controller's state before it steps cycle k (see [`ControllerSide::snapshot`]).
+    fn snapshot(&mut self, _cycle: u64, _values: &[f64]) -> Result<(), ObserverError> {
+        Ok(())
+    }
     fn late_torque(&mut self, _late: &LateTorque) -> Result<(), ObserverError> {
         Ok(())
     }
@@ -256,10 +264,38 @@ impl CommandRing {
     }
 }
 
+/// Where a run that does not start at cycle 0 takes up (a sliced re-simulation): the plant's
+/// state at its first cycle, the timing history before it, and the commands before it that may
+/// still arrive late. The controller comes restored from its snapshot.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ResumePoint {
+    /// The plant's state sample of the first cycle.
+    pub sample: PlantSample,
+    /// The tick of the first cycle.
+    pub scheduled_ns: u64,
+    /// Consecutive misses before the first cycle.
+    pub miss_streak: u64,
+    /// The torque in force at the end of the cycle before.
+    pub in_force: crate::timing::Switch,
+    /// Earlier commands (cycle, τ, valid) that may arrive during the run.
+    pub commands: Vec<(u64, [f64; 2], bool)>,
+}
+
 /// Runs `controller` against the configured plant on `timeline`, through the timing machine.
 pub fn run_controller(
     config: &Config,
+    controller: ControllerSide,
+    timeline: &mut dyn Timeline,
+    observer: &mut dyn SimObserver,
+) -> Result<SimOutcome, SimError> {
+    run_controller_from(config, controller, None, timeline, observer)
+}
+
+/// [`run_controller`] from `resume` (None: from cycle 0).
+pub fn run_controller_from(
+    config: &Config,
     mut controller: ControllerSide,
+    resume: Option<&ResumePoint>,
     timeline: &mut dyn Timeline,
     observer: &mut dyn SimObserver,
 ) -> Result<SimOutcome, SimError> {
@@ -268,9 +304,24 @@ pub fn run_controller(
     let mut machine = TimingMachine::new(rules, 0);
     let mut window = tracking_window(config);
     let mut commands = CommandRing::new();
+    let mut first = 0;
+    if let Some(resume) = resume {
+        first = resume.sample.cycle;
+        plant.resume(&resume.sample);
+        machine.resume_at(
+            first,
+            resume.scheduled_ns,
+            resume.miss_streak,
+            resume.in_force,
+        );
+        for &(cycle, tau, valid) in &resume.commands {
+            commands.put(cycle, tau, valid);
+        }
+    }
     let cycles = config.cycles();
     let mut end = SimEnd::Completed;
-    for k in 0..cycles {
+    let mut snapshot = Vec::new();
+    for k in first..cycles {
         let Some((scheduled_ns, wake_ns)) = timeline.start(k, machine.next_scheduled_ns())? else {
             end = SimEnd::TimelineEnded { cycle: k };
             break;
@@ -284,6 +335,12 @@ pub fn run_controller(
             next_tick_ns: machine.following_tick_ns(),
         };
         let sample = plant.sample();
+        if observer.snapshot_due(k) {
+            controller.snapshot(&mut snapshot);
+            observer
+                .snapshot(k, &snapshot)
+                .map_err(|source| SimError::Observer { cycle: k, source })?;
+        }
         let output = controller.step(&sample);
         window.record(sample.cycle, output.e.into());
         let tau: [f64; 2] = output.tau.into();

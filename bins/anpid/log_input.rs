@@ -3,15 +3,45 @@
 use std::path::Path;
 
 use anpid::cli::{BadInput, check_input_file, error_chain_sentence};
-use anpid::log::{LogContents, LogReadError, read_log};
+use anpid::log::replay::{SliceErrorOrRead, slice};
+use anpid::log::{CycleRange, LogReadError, LogStream};
 
-/// The log, or an error that names the file and the problem. A log that does not exist, is a
-/// directory, cannot be opened or is not a valid anpid log (its embedded configuration
-/// included, validated like any other) exits with code 2; an I/O error while reading it, 1.
-pub fn read_log_input(path: &Path) -> anyhow::Result<LogContents> {
+/// `--from-cycle A --to-cycle B`: a slice of the log.
+#[derive(Debug, Clone, Copy, clap::Args)]
+pub struct SliceArgs {
+    /// Start at this cycle (inclusive). Only the chunks from the nearest controller snapshot
+    /// at or before it are read.
+    #[arg(long, value_name = "A")]
+    pub from_cycle: Option<u64>,
+    /// End at this cycle (inclusive).
+    #[arg(long, value_name = "B")]
+    pub to_cycle: Option<u64>,
+}
+
+/// The log opened for streaming, or an error that names the file and the problem. A log that
+/// does not exist, is a directory, cannot be opened or is not a valid anpid log (its embedded
+/// configuration included, validated like any other) exits with code 2; an I/O error while
+/// reading it, 1.
+pub fn open_log_input(path: &Path) -> anyhow::Result<LogStream> {
     check_input_file(path, "log")?;
-    read_log(path).map_err(|error| match error {
+    LogStream::open(path).map_err(read_error)
+}
+
+/// A read error met while streaming: a damaged log is bad input (exit 2), an I/O error is not.
+pub fn read_error(error: LogReadError) -> anyhow::Error {
+    match error {
         LogReadError::Io { .. } => anyhow::Error::new(error),
         other => anyhow::Error::new(BadInput(error_chain_sentence(&other))),
+    }
+}
+
+/// The slice the arguments name, checked against the log (exit 2 when it names none).
+pub fn slice_input(stream: &mut LogStream, args: &SliceArgs) -> anyhow::Result<CycleRange> {
+    slice(stream, args.from_cycle, args.to_cycle).map_err(|error| match error {
+        SliceErrorOrRead::Slice(error) => anyhow::Error::new(BadInput(format!(
+            "{}: {error}",
+            stream.path().display()
+        ))),
+        SliceErrorOrRead::Read(error) => read_error(error),
     })
 }

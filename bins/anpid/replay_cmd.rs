@@ -10,7 +10,7 @@ use anpid::control::ControllerKind;
 use anpid::log::replay::{self, ComparisonReport};
 use anpid::metrics::TrackingMetrics;
 
-use crate::log_input::read_log_input;
+use crate::log_input::{SliceArgs, open_log_input, read_error, slice_input};
 
 #[derive(Debug, clap::Args)]
 pub struct ReplayArgs {
@@ -33,6 +33,8 @@ pub struct ReplayArgs {
     /// Print the result as one JSON object.
     #[arg(long)]
     pub json: bool,
+    #[command(flatten)]
+    pub slice: SliceArgs,
 }
 
 fn print_comparison(what: &str, report: &ComparisonReport, json: bool) -> anyhow::Result<()> {
@@ -45,6 +47,8 @@ fn print_comparison(what: &str, report: &ComparisonReport, json: bool) -> anyhow
                 "compared": report.compared,
                 "mismatched_cycles": report.mismatched_cycles,
                 "first_mismatch": report.first_mismatch,
+                "stopped_at": report.stopped_at,
+                "started_at": report.started_at,
             }))?
         );
         return Ok(());
@@ -53,6 +57,12 @@ fn print_comparison(what: &str, report: &ComparisonReport, json: bool) -> anyhow
         "{what}: {} cycles compared, {} mismatched",
         report.compared, report.mismatched_cycles
     );
+    if report.started_at > 0 {
+        println!(
+            "started at the controller snapshot of cycle {}",
+            report.started_at
+        );
+    }
     match &report.first_mismatch {
         Some(m) => println!(
             "first mismatch: cycle {} {}: logged {:e} (0x{:016x}), recomputed {:e} (0x{:016x})",
@@ -77,7 +87,8 @@ fn metrics_json(metrics: &Option<TrackingMetrics>) -> serde_json::Value {
 }
 
 pub fn run(args: &ReplayArgs) -> anyhow::Result<ExitCode> {
-    let log = read_log_input(&args.log)?;
+    let mut log = open_log_input(&args.log)?;
+    let range = slice_input(&mut log, &args.slice)?;
     if args.what_if {
         let mut overrides = args.overrides.clone();
         if let Some(kind) = args.controller {
@@ -85,7 +96,7 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<ExitCode> {
         }
         let config = replay::changed_config(&log, &overrides)
             .map_err(|e| anpid::cli::BadInput(e.to_string()))?;
-        let logged = replay::logged_tracking(&log);
+        let logged = replay::logged_tracking(&mut log).map_err(read_error)?;
         let changed = replay::what_if(&config).context("what-if re-simulation")?;
         if args.json {
             println!(
@@ -122,15 +133,22 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<ExitCode> {
         return Ok(ExitCode::SUCCESS);
     }
     let (what, report) = if args.resim {
-        (
-            "re-simulation of the plant trajectory",
-            replay::resimulate(&log).context("re-simulation")?,
-        )
+        let report = match replay::resimulate(&mut log, range) {
+            Ok(report) => report,
+            Err(replay::ResimError::Read(error))
+            | Err(replay::ResimError::Replay(replay::ReplayError::Read(error))) => {
+                return Err(read_error(error));
+            }
+            Err(error) => return Err(anyhow::Error::new(error).context("re-simulation")),
+        };
+        ("re-simulation of the plant trajectory", report)
     } else {
-        (
-            "replay of the controller commands",
-            replay::replay_commands(&log),
-        )
+        let report = match replay::replay_commands(&mut log, range) {
+            Ok(report) => report,
+            Err(replay::ReplayError::Read(error)) => return Err(read_error(error)),
+            Err(error) => return Err(anyhow::Error::new(error).context("replay")),
+        };
+        ("replay of the controller commands", report)
     };
     print_comparison(what, &report, args.json)?;
     Ok(if report.is_exact() {

@@ -7,10 +7,13 @@ use std::process::ExitCode;
 use anyhow::Context;
 
 use anpid::latency::percentile_table;
-use anpid::log::report::{LogReport, analyse};
-use anpid::log::{LogContents, columns};
+use anpid::log::plot::PlotCollector;
+use anpid::log::report::{LogReport, ReportError, analyse};
+use anpid::log::{CycleRecords, LogStream, LoggedCommandOutput, LoggedCycle, columns};
+use anpid::latency::CycleStamps;
+use anpid::timing::{CycleVerdict, Verdict};
 
-use crate::log_input::read_log_input;
+use crate::log_input::{SliceArgs, open_log_input, read_error, slice_input};
 
 #[derive(Debug, clap::Args)]
 pub struct ReportArgs {
@@ -26,28 +29,73 @@ pub struct ReportArgs {
     /// Print the report as one JSON object.
     #[arg(long)]
     pub json: bool,
+    #[command(flatten)]
+    pub slice: SliceArgs,
 }
 
-fn write_csv(log: &LogContents, out: &mut csv::Writer<File>) -> anyhow::Result<()> {
-    out.write_record(columns::header())?;
-    let mut row = Vec::new();
-    for cycle in log.cycles() {
-        columns::row(&cycle, &mut row);
-        out.write_record(&row)?;
-    }
-    out.flush()?;
-    Ok(())
+/// The cycle of a group as `LogContents::cycles` joins it: None without a plant state.
+fn joined_cycle(group: &CycleRecords) -> Option<LoggedCycle> {
+    let state = group.state?;
+    let k = state.sample.cycle;
+    let command = group
+        .command
+        .filter(|c| c.cycle == k)
+        .map(|c| LoggedCommandOutput {
+            output: c.output,
+            flags: c.flags,
+        });
+    let mut actuation = state.actuation;
+    let timing = group.timing.filter(|t| t.cycle == k);
+    let verdict = match timing {
+        Some(timing) => {
+            actuation.switches = timing.verdict.switches;
+            CycleVerdict {
+                source: actuation.source,
+                ..timing.verdict
+            }
+        }
+        None => CycleVerdict {
+            cycle: k,
+            scheduled_ns: 0,
+            wake_ns: 0,
+            deadline_ns: None,
+            wait_end_ns: 0,
+            torque_received_ns: None,
+            torque_valid: true,
+            verdict: Verdict::Missed,
+            source: actuation.source,
+            late_discarded: 0,
+            late_applied: 0,
+            deferred_switches: 0,
+            skipped_ticks: 0,
+            miss_streak: 0,
+            controller_lost: false,
+            switches: actuation.switches,
+        },
+    };
+    Some(LoggedCycle {
+        sample: state.sample,
+        actuation,
+        command,
+        stamps: timing.map_or_else(CycleStamps::default, |t| t.stamps),
+        verdict,
+    })
 }
 
-fn print_text(log: &LogContents, report: &LogReport) {
+fn print_text(log: &LogStream, report: &LogReport) {
     println!(
         "{}: {} with {}, {} cycles expected, {} messages",
-        log.path.display(),
+        log.path().display(),
         report.scenario,
         report.controller,
         report.expected_cycles,
-        log.messages
+        report.messages
     );
+    if let Some((first, last)) = report.slice {
+        println!(
+            "slice: cycles {first}..={last} (the run's stored summaries and histograms cover the whole run and are not compared)"
+        );
+    }
     if let Some(build) = log.metadata.get("build") {
         let field = |key: &str| build.get(key).map_or("?", String::as_str);
         println!(
@@ -170,16 +218,51 @@ fn print_text(log: &LogContents, report: &LogReport) {
 }
 
 pub fn run(args: &ReportArgs) -> anyhow::Result<ExitCode> {
-    let log = read_log_input(&args.log)?;
-    let report = analyse(&log).with_context(|| format!("cannot analyse {}", log.path.display()))?;
-    if let Some(path) = &args.csv {
-        let file = File::create(path)
-            .with_context(|| format!("cannot create CSV file {}", path.display()))?;
-        write_csv(&log, &mut csv::Writer::from_writer(file))
+    let mut log = open_log_input(&args.log)?;
+    let range = slice_input(&mut log, &args.slice)?;
+    let mut csv = match &args.csv {
+        Some(path) => {
+            let file = File::create(path)
+                .with_context(|| format!("cannot create CSV file {}", path.display()))?;
+            let mut out = csv::Writer::from_writer(file);
+            out.write_record(columns::header())
+                .with_context(|| format!("cannot write CSV file {}", path.display()))?;
+            Some((out, Vec::new()))
+        }
+        None => None,
+    };
+    let mut plots = args
+        .plot
+        .as_ref()
+        .map(|_| PlotCollector::new(&log.config, range.first, range.last));
+    let report = {
+        let mut visit = |group: &CycleRecords| -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
+            if let Some((out, row)) = csv.as_mut()
+                && let Some(cycle) = joined_cycle(group)
+            {
+                columns::row(&cycle, row);
+                out.write_record(row.iter())?;
+            }
+            if let Some(plots) = plots.as_mut() {
+                plots.feed(group);
+            }
+            Ok(())
+        };
+        match analyse(&mut log, range, &mut visit) {
+            Ok(report) => report,
+            Err(ReportError::Read(error)) => return Err(read_error(error)),
+            Err(error) => {
+                return Err(anyhow::Error::new(error)
+                    .context(format!("cannot analyse {}", log.path().display())));
+            }
+        }
+    };
+    if let (Some(path), Some((mut out, _))) = (&args.csv, csv) {
+        out.flush()
             .with_context(|| format!("cannot write CSV file {}", path.display()))?;
     }
-    if let Some(dir) = &args.plot {
-        crate::plot::write_plots(&log, &report, dir)?;
+    if let (Some(dir), Some(plots)) = (&args.plot, plots) {
+        crate::plot::write_plots(&log, &plots, &report, dir)?;
     }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);

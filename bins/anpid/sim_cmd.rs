@@ -38,6 +38,17 @@ struct Outputs {
 }
 
 impl SimObserver for Outputs {
+    fn snapshot_due(&mut self, cycle: u64) -> bool {
+        self.log.as_ref().is_some_and(|log| log.snapshot_due(cycle))
+    }
+
+    fn snapshot(&mut self, cycle: u64, values: &[f64]) -> Result<(), ObserverError> {
+        if let Some(log) = self.log.as_mut() {
+            log.write_snapshot(cycle, values)?;
+        }
+        Ok(())
+    }
+
     fn late_torque(&mut self, late: &LateTorque) -> Result<(), ObserverError> {
         if let Some(log) = self.log.as_mut() {
             log.write_late_torque(late, self.late_index)?;

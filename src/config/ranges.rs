@@ -485,6 +485,13 @@ pub const LOG_SUMMARY_INTERVAL_S: KeyRange = KeyRange::real(
     "s",
     "latency summary period",
 );
+pub const LOG_SNAPSHOT_INTERVAL_S: KeyRange = KeyRange::real(
+    "log.snapshot_interval_s",
+    1e-3,
+    3600.0,
+    "s",
+    "controller snapshot period: where a sliced replay can start",
+);
 
 /// Every row, in the order of the configuration files.
 pub const ALL: &[&KeyRange] = &[
@@ -537,6 +544,7 @@ pub const ALL: &[&KeyRange] = &[
     &LOG_FLUSH_INTERVAL_MS,
     &LOG_ZSTD_LEVEL,
     &LOG_SUMMARY_INTERVAL_S,
+    &LOG_SNAPSHOT_INTERVAL_S,
 ];
 
 /// The rules that tie keys together or bound the input itself, as the README lists them.

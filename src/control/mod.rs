@@ -129,6 +129,47 @@ impl Default for ControllerState {
     }
 }
 
+/// A snapshot whose length does not fit the controller it is restored into.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("a controller snapshot holds {got} values, this controller's state has {expected}")]
+pub struct SnapshotLengthError {
+    pub got: usize,
+    pub expected: usize,
+}
+
+impl ControllerState {
+    /// Values in a snapshot: integral, k0, then the weights row by row.
+    pub const SNAPSHOT_VALUES: usize = 4 + 2 * rbf::RBF_NEURONS;
+
+    /// The state flattened (integral, k0, weights row by row), appended to `out`.
+    pub fn snapshot_into(&self, out: &mut Vec<f64>) {
+        out.extend_from_slice(self.integral.as_slice());
+        out.extend_from_slice(self.k0.as_slice());
+        for row in &self.weights {
+            out.extend_from_slice(row.as_slice());
+        }
+    }
+
+    /// The state of [`Self::snapshot_into`]'s values, bit for bit.
+    pub fn from_snapshot(values: &[f64]) -> Result<Self, SnapshotLengthError> {
+        if values.len() != Self::SNAPSHOT_VALUES {
+            return Err(SnapshotLengthError {
+                got: values.len(),
+                expected: Self::SNAPSHOT_VALUES,
+            });
+        }
+        let n = rbf::RBF_NEURONS;
+        Ok(Self {
+            integral: Vector2::new(values[0], values[1]),
+            k0: Vector2::new(values[2], values[3]),
+            weights: [
+                RbfActivations::from_column_slice(&values[4..4 + n]),
+                RbfActivations::from_column_slice(&values[4 + n..4 + 2 * n]),
+            ],
+        })
+    }
+}
+
 /// Joint measurement at t_k.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct SensorSample {
@@ -193,6 +234,18 @@ impl FlexiblePid {
 
     pub fn state(&self) -> &ControllerState {
         &self.state
+    }
+
+    /// The adaptive state flattened into `out` (cleared first): a snapshot.
+    pub fn snapshot(&self, out: &mut Vec<f64>) {
+        out.clear();
+        self.state.snapshot_into(out);
+    }
+
+    /// Continues from a [`Self::snapshot`], bit for bit.
+    pub fn restore(&mut self, values: &[f64]) -> Result<(), SnapshotLengthError> {
+        self.state = ControllerState::from_snapshot(values)?;
+        Ok(())
     }
 
     /// One controller sample: measure, compare with the reference, compute τ_k, and advance
@@ -294,6 +347,33 @@ mod tests {
             assert_eq!(out.u_nn, Vector2::zeros());
         }
         assert_eq!(cpid.state().k0, Vector2::zeros());
+    }
+
+    #[test]
+    fn a_restored_snapshot_continues_bit_for_bit() {
+        let sensor = SensorSample {
+            q: Vector2::new(0.2, 1.2),
+            dq: Vector2::new(0.1, 0.0),
+        };
+        let reference = ReferenceSample {
+            x: Vector2::new(0.3, 0.1),
+            ..Default::default()
+        };
+        let mut original = controller(ControllerKind::Anpid);
+        for k in 0..7 {
+            original.step(&sensor, k as f64 * 1e-3, &reference);
+        }
+        let mut values = Vec::new();
+        original.snapshot(&mut values);
+        assert_eq!(values.len(), ControllerState::SNAPSHOT_VALUES);
+        let mut restored = controller(ControllerKind::Anpid);
+        restored.restore(&values).unwrap();
+        for k in 7..12 {
+            let a = original.step(&sensor, k as f64 * 1e-3, &reference);
+            let b = restored.step(&sensor, k as f64 * 1e-3, &reference);
+            assert_eq!(a.tau.map(f64::to_bits), b.tau.map(f64::to_bits));
+        }
+        assert!(restored.restore(&values[1..]).is_err());
     }
 
     #[test]

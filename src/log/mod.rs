@@ -12,6 +12,7 @@
 //! | `/cycle/late_torque` | `anpid.LateTorque` | every torque that was not on time |
 //! | `/latency/summary` | `anpid.LatencySummary` | every `log.summary_interval_s` (IPC runs) |
 //! | `/arm/scene` | `foxglove.SceneUpdate` | `log.scene_rate_hz`, decimated by cycle |
+//! | `/controller/snapshot` | `anpid.ControllerSnapshot` | every `log.snapshot_interval_s`: the controller's state, where a sliced replay starts |
 //!
 //! With `log.live` the logger also serves these topics while the run goes on ([`live`]).
 //!
@@ -48,6 +49,7 @@ pub mod replay;
 pub mod report;
 mod scan;
 mod scene;
+mod stream;
 pub mod verify;
 mod writer;
 
@@ -61,9 +63,10 @@ use crate::timing::CycleVerdict;
 
 pub use codec::ShapeError;
 pub use reader::{
-    LogContents, LogReadError, LoggedAttachment, LoggedCommand, LoggedState, LoggedTiming,
-    read_log, read_log_bytes,
+    LogContents, LogReadError, LoggedAttachment, LoggedCommand, LoggedSnapshot, LoggedState,
+    LoggedTiming, read_log, read_log_bytes,
 };
+pub use stream::{CycleRange, CycleRecords, LogStream, Records};
 pub use recover::{
     ByteRange, DataCrc, DroppedChunk, LossSource, RecoverError, RecoverReport, SkippedRange,
     SummaryState, recover, recover_bytes,
@@ -93,6 +96,7 @@ pub mod topic {
     pub const LATE_TORQUE: &str = "/cycle/late_torque";
     pub const LATENCY_SUMMARY: &str = "/latency/summary";
     pub const ARM_SCENE: &str = "/arm/scene";
+    pub const CONTROLLER_SNAPSHOT: &str = "/controller/snapshot";
 }
 
 /// Metadata record names.

@@ -82,6 +82,14 @@ pub struct LoggedTiming {
     pub verdict: CycleVerdict,
 }
 
+/// One `/controller/snapshot` message: the controller's state before it steps `cycle`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LoggedSnapshot {
+    pub cycle: u64,
+    pub controller: String,
+    pub state: Vec<f64>,
+}
+
 /// One attachment.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct LoggedAttachment {
@@ -107,6 +115,8 @@ pub struct LogContents {
     /// `/cycle/late_torque` with each record's running index, sorted by index.
     pub late_torques: Vec<(LateTorque, u64)>,
     pub latency_summaries: Vec<pb::LatencySummary>,
+    /// `/controller/snapshot`, in cycle order.
+    pub snapshots: Vec<LoggedSnapshot>,
     pub scene_messages: u64,
     pub attachments: Vec<LoggedAttachment>,
     /// Messages on every channel.
@@ -183,18 +193,19 @@ impl LogContents {
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Topic {
+pub(super) enum Topic {
     PlantState,
     ControllerCommand,
     CycleTiming,
     LateTorque,
     LatencySummary,
     ArmScene,
+    ControllerSnapshot,
     Other,
 }
 
 impl Topic {
-    fn of(name: &str) -> Self {
+    pub(super) fn of(name: &str) -> Self {
         match name {
             topic::PLANT_STATE => Self::PlantState,
             topic::CONTROLLER_COMMAND => Self::ControllerCommand,
@@ -202,11 +213,12 @@ impl Topic {
             topic::LATE_TORQUE => Self::LateTorque,
             topic::LATENCY_SUMMARY => Self::LatencySummary,
             topic::ARM_SCENE => Self::ArmScene,
+            topic::CONTROLLER_SNAPSHOT => Self::ControllerSnapshot,
             _ => Self::Other,
         }
     }
 
-    fn name(self) -> &'static str {
+    pub(super) fn name(self) -> &'static str {
         match self {
             Self::PlantState => topic::PLANT_STATE,
             Self::ControllerCommand => topic::CONTROLLER_COMMAND,
@@ -214,6 +226,7 @@ impl Topic {
             Self::LateTorque => topic::LATE_TORQUE,
             Self::LatencySummary => topic::LATENCY_SUMMARY,
             Self::ArmScene => topic::ARM_SCENE,
+            Self::ControllerSnapshot => topic::CONTROLLER_SNAPSHOT,
             Self::Other => "(other)",
         }
     }
@@ -222,10 +235,86 @@ impl Topic {
 /// Decoded messages, reused: prost's `clear` keeps the vectors' capacity, so decoding a
 /// message allocates nothing after the first.
 #[derive(Default)]
-struct Decoders {
+pub(super) struct Decoders {
     state: pb::PlantState,
     command: pb::ControllerCommand,
     timing: pb::CycleTiming,
+}
+
+/// One message, decoded: the one definition both readers use.
+pub(super) enum Decoded {
+    State(LoggedState),
+    Command(LoggedCommand),
+    Timing(LoggedTiming),
+    Late((LateTorque, u64)),
+    Summary(pb::LatencySummary),
+    Snapshot(LoggedSnapshot),
+    Scene,
+    Other,
+}
+
+impl Decoders {
+    /// Decodes one message of `topic`; the error is the reason.
+    pub(super) fn decode(
+        &mut self,
+        topic: Topic,
+        publish_time: u64,
+        data: &[u8],
+    ) -> Result<Decoded, String> {
+        Ok(match topic {
+            Topic::PlantState => {
+                self.state.clear();
+                self.state.merge(data).map_err(|e| e.to_string())?;
+                let (sample, actuation) =
+                    codec::decode_state(&self.state).map_err(|ShapeError(detail)| detail)?;
+                Decoded::State(LoggedState {
+                    sample,
+                    actuation,
+                    publish_time_ns: publish_time,
+                })
+            }
+            Topic::ControllerCommand => {
+                self.command.clear();
+                self.command.merge(data).map_err(|e| e.to_string())?;
+                let output = codec::decode_command(&mut self.command)
+                    .map_err(|ShapeError(detail)| detail)?;
+                Decoded::Command(LoggedCommand {
+                    cycle: self.command.cycle,
+                    output,
+                    used: self.command.used,
+                    flags: self.command.flags,
+                })
+            }
+            Topic::CycleTiming => {
+                self.timing.clear();
+                self.timing.merge(data).map_err(|e| e.to_string())?;
+                let (stamps, verdict) =
+                    codec::decode_timing(&self.timing).map_err(|ShapeError(detail)| detail)?;
+                Decoded::Timing(LoggedTiming {
+                    cycle: verdict.cycle,
+                    stamps,
+                    verdict,
+                })
+            }
+            Topic::LateTorque => {
+                let late = pb::LateTorque::decode(data).map_err(|e| e.to_string())?;
+                Decoded::Late(codec::decode_late(&late))
+            }
+            Topic::LatencySummary => {
+                Decoded::Summary(pb::LatencySummary::decode(data).map_err(|e| e.to_string())?)
+            }
+            Topic::ControllerSnapshot => {
+                let snapshot = pb::ControllerSnapshot::decode(data).map_err(|e| e.to_string())?;
+                Decoded::Snapshot(LoggedSnapshot {
+                    cycle: snapshot.cycle,
+                    controller: snapshot.controller,
+                    state: snapshot.state,
+                })
+            }
+            Topic::ArmScene => Decoded::Scene,
+            Topic::Other => Decoded::Other,
+        })
+    }
 }
 
 struct Collected {
@@ -237,6 +326,7 @@ struct Collected {
     timing: Vec<LoggedTiming>,
     late_torques: Vec<(LateTorque, u64)>,
     latency_summaries: Vec<pb::LatencySummary>,
+    snapshots: Vec<LoggedSnapshot>,
     scene_messages: u64,
     attachments: Vec<LoggedAttachment>,
     messages: u64,
@@ -267,67 +357,23 @@ impl Collected {
                     .unwrap_or(Topic::Other);
                 let index = self.messages;
                 self.messages += 1;
-                let fail = |detail: String| DecodeFailure {
+                let fail = move |detail: String| DecodeFailure {
                     topic,
                     index,
                     detail,
                 };
-                match topic {
-                    Topic::PlantState => {
-                        decoders.state.clear();
-                        decoders
-                            .state
-                            .merge(&data[..])
-                            .map_err(|e| fail(e.to_string()))?;
-                        let (sample, actuation) = codec::decode_state(&decoders.state)
-                            .map_err(|ShapeError(detail)| fail(detail))?;
-                        self.states.push(LoggedState {
-                            sample,
-                            actuation,
-                            publish_time_ns: header.publish_time,
-                        });
-                    }
-                    Topic::ControllerCommand => {
-                        decoders.command.clear();
-                        decoders
-                            .command
-                            .merge(&data[..])
-                            .map_err(|e| fail(e.to_string()))?;
-                        let output = codec::decode_command(&mut decoders.command)
-                            .map_err(|ShapeError(detail)| fail(detail))?;
-                        self.commands.push(LoggedCommand {
-                            cycle: decoders.command.cycle,
-                            output,
-                            used: decoders.command.used,
-                            flags: decoders.command.flags,
-                        });
-                    }
-                    Topic::CycleTiming => {
-                        decoders.timing.clear();
-                        decoders
-                            .timing
-                            .merge(&data[..])
-                            .map_err(|e| fail(e.to_string()))?;
-                        let (stamps, verdict) = codec::decode_timing(&decoders.timing)
-                            .map_err(|ShapeError(detail)| fail(detail))?;
-                        self.timing.push(LoggedTiming {
-                            cycle: verdict.cycle,
-                            stamps,
-                            verdict,
-                        });
-                    }
-                    Topic::LateTorque => {
-                        let late =
-                            pb::LateTorque::decode(&data[..]).map_err(|e| fail(e.to_string()))?;
-                        self.late_torques.push(codec::decode_late(&late));
-                    }
-                    Topic::LatencySummary => {
-                        let summary = pb::LatencySummary::decode(&data[..])
-                            .map_err(|e| fail(e.to_string()))?;
-                        self.latency_summaries.push(summary);
-                    }
-                    Topic::ArmScene => self.scene_messages += 1,
-                    Topic::Other => {}
+                match decoders
+                    .decode(topic, header.publish_time, &data)
+                    .map_err(fail)?
+                {
+                    Decoded::State(state) => self.states.push(state),
+                    Decoded::Command(command) => self.commands.push(command),
+                    Decoded::Timing(timing) => self.timing.push(timing),
+                    Decoded::Late(late) => self.late_torques.push(late),
+                    Decoded::Summary(summary) => self.latency_summaries.push(summary),
+                    Decoded::Snapshot(snapshot) => self.snapshots.push(snapshot),
+                    Decoded::Scene => self.scene_messages += 1,
+                    Decoded::Other => {}
                 }
             }
             Record::Metadata(record) => {
@@ -402,6 +448,7 @@ fn read_log_from(
         timing: Vec::new(),
         late_torques: Vec::new(),
         latency_summaries: Vec::new(),
+        snapshots: Vec::new(),
         scene_messages: 0,
         attachments: Vec::new(),
         messages: 0,
@@ -468,6 +515,7 @@ fn read_log_from(
     collected.commands.sort_by_key(|c| c.cycle);
     collected.timing.sort_by_key(|t| t.cycle);
     collected.late_torques.sort_by_key(|(_, index)| *index);
+    collected.snapshots.sort_by_key(|s| s.cycle);
     Ok(LogContents {
         path: path.to_owned(),
         config_toml,
@@ -478,6 +526,7 @@ fn read_log_from(
         timing: collected.timing,
         late_torques: collected.late_torques,
         latency_summaries: collected.latency_summaries,
+        snapshots: collected.snapshots,
         scene_messages: collected.scene_messages,
         attachments: collected.attachments,
         messages: collected.messages,

@@ -8,12 +8,14 @@
 use serde::Serialize;
 
 use super::verify::LoggedTimeline;
-use super::{LogContents, LoggedCommandOutput};
+use super::{
+    CycleRange, LogReadError, LogStream, LoggedCommandOutput, LoggedSnapshot, topic,
+};
 use crate::config::{Config, ConfigError};
 use crate::control::signals::SIGNALS;
 use crate::cycle::ControllerSide;
 use crate::metrics::TrackingMetrics;
-use crate::sim::{self, CycleRecord, ObserverError, SimEnd, SimError};
+use crate::sim::{self, CycleRecord, ObserverError, ResumePoint, SimEnd, SimError};
 
 /// A compared value's name: `t`, or `tau[1]`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -58,6 +60,9 @@ pub struct ComparisonReport {
     pub first_mismatch: Option<Mismatch>,
     /// The comparison could not go past this cycle (a lost state or timing record).
     pub stopped_at: Option<u64>,
+    /// Where the re-run started: the controller snapshot at or before the slice's first cycle
+    /// (0: from the start of the run).
+    pub started_at: u64,
 }
 
 impl ComparisonReport {
@@ -91,32 +96,180 @@ fn differing<'a>(
         })
 }
 
+/// A `--from-cycle/--to-cycle` pair that does not name a slice of the log.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum SliceError {
+    #[error("--from-cycle {from} is after --to-cycle {to}: a slice runs from A to B with A <= B")]
+    Reversed { from: u64, to: u64 },
+    #[error("{which} {cycle} is beyond the log, whose last cycle is {last}")]
+    BeyondLog {
+        which: &'static str,
+        cycle: u64,
+        last: u64,
+    },
+    #[error("the log holds no cycle, so it has no slice")]
+    Empty,
+}
+
+/// The slice `from..=to` of the log (either end open), checked against the cycles it holds.
+pub fn slice(
+    stream: &mut LogStream,
+    from: Option<u64>,
+    to: Option<u64>,
+) -> Result<CycleRange, SliceErrorOrRead> {
+    if from.is_none() && to.is_none() {
+        return Ok(CycleRange::ALL);
+    }
+    if let (Some(from), Some(to)) = (from, to)
+        && from > to
+    {
+        return Err(SliceError::Reversed { from, to }.into());
+    }
+    let last = stream.last_cycle()?.ok_or(SliceError::Empty)?;
+    for (which, cycle) in [("--from-cycle", from), ("--to-cycle", to)] {
+        if let Some(cycle) = cycle
+            && cycle > last
+        {
+            return Err(SliceError::BeyondLog { which, cycle, last }.into());
+        }
+    }
+    Ok(CycleRange {
+        first: from.unwrap_or(0),
+        last: to.unwrap_or(u64::MAX),
+    })
+}
+
+/// Why a slice could not be taken: bad arguments, or the log could not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum SliceErrorOrRead {
+    #[error(transparent)]
+    Slice(#[from] SliceError),
+    #[error(transparent)]
+    Read(#[from] LogReadError),
+}
+
+/// Why a replay could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    #[error(transparent)]
+    Read(#[from] LogReadError),
+    #[error("the controller snapshot of cycle {cycle} was written by `{logged}`, the log's controller is `{current}`")]
+    SnapshotController {
+        cycle: u64,
+        logged: String,
+        current: String,
+    },
+    #[error("the controller snapshot of cycle {cycle} does not fit the controller")]
+    SnapshotShape {
+        cycle: u64,
+        #[source]
+        source: crate::control::SnapshotLengthError,
+    },
+}
+
+/// How many snapshot intervals back a sliced replay looks for a snapshot before it starts
+/// from cycle 0 instead.
+const SNAPSHOT_SEARCH: u64 = 8;
+
+/// The controller snapshot at or before `cycle`: the log's snapshots lie on multiples of
+/// `log.snapshot_interval_s`. None: the log has none before it (start from cycle 0).
+pub fn snapshot_at_or_before(
+    stream: &mut LogStream,
+    cycle: u64,
+) -> Result<Option<LoggedSnapshot>, LogReadError> {
+    if cycle == 0 || stream.channel_messages(topic::CONTROLLER_SNAPSHOT) == 0 {
+        return Ok(None);
+    }
+    let every = ((stream.config.log.snapshot_interval_s / stream.config.run.ts_s).round() as u64)
+        .max(1);
+    let mut candidate = cycle / every * every;
+    for _ in 0..SNAPSHOT_SEARCH {
+        if candidate == 0 {
+            return Ok(None);
+        }
+        for group in stream.records(CycleRange {
+            first: candidate,
+            last: candidate,
+        }) {
+            if let Some(snapshot) = group?.snapshot {
+                return Ok(Some(snapshot));
+            }
+        }
+        candidate -= every;
+    }
+    Ok(None)
+}
+
+/// The log's controller, restored from the snapshot at or before `range.first`; and the cycle
+/// it starts at.
+fn controller_for(
+    stream: &mut LogStream,
+    range: CycleRange,
+) -> Result<(ControllerSide, u64), ReplayError> {
+    let mut controller = ControllerSide::new(&stream.config);
+    let Some(snapshot) = snapshot_at_or_before(stream, range.first)? else {
+        return Ok((controller, 0));
+    };
+    let current = stream.config.run.controller.to_string();
+    if snapshot.controller != current {
+        return Err(ReplayError::SnapshotController {
+            cycle: snapshot.cycle,
+            logged: snapshot.controller,
+            current,
+        });
+    }
+    controller
+        .restore(&snapshot.state)
+        .map_err(|source| ReplayError::SnapshotShape {
+            cycle: snapshot.cycle,
+            source,
+        })?;
+    Ok((controller, snapshot.cycle))
+}
+
 /// Rebuilds the controller from the logged configuration and feeds it every logged plant state
 /// in cycle order, as the controller process saw them: every state, late or not, so a lost
 /// *command* record does not break the comparison after it. Each recomputed command, as the
 /// controller would have published it (a non-finite τ becomes a flagged zero), is compared
 /// with the logged one bit for bit, signal by signal (τ first), flags included. A lost *state*
 /// record ends the comparison there: the controller's state beyond it is unknown.
-pub fn replay_commands(log: &LogContents) -> ComparisonReport {
-    let mut controller = ControllerSide::new(&log.config);
+///
+/// A slice starts at the controller snapshot at or before its first cycle and compares the
+/// cycles of the slice; the log is streamed, only the chunks from the snapshot on are read.
+pub fn replay_commands(
+    stream: &mut LogStream,
+    range: CycleRange,
+) -> Result<ComparisonReport, ReplayError> {
+    let (mut controller, start) = controller_for(stream, range)?;
     let mut report = ComparisonReport {
         compared: 0,
         mismatched_cycles: 0,
         first_mismatch: None,
         stopped_at: None,
+        started_at: start,
     };
-    let mut commands = log.commands.iter().peekable();
-    for (expected, state) in (0u64..).zip(&log.states) {
+    let mut expected = start;
+    for group in stream.records(CycleRange {
+        first: start,
+        last: range.last,
+    }) {
+        let group = group?;
+        let Some(state) = group.state else {
+            continue;
+        };
         let k = state.sample.cycle;
         if k != expected {
             report.stopped_at = Some(expected);
             break;
         }
+        expected += 1;
         let published = LoggedCommandOutput::published(&controller.step(&state.sample));
-        while commands.next_if(|c| c.cycle < k).is_some() {}
-        let Some(logged) = commands.next_if(|c| c.cycle == k) else {
+        let Some(logged) = group.command.filter(|c| c.cycle == k) else {
             continue;
         };
+        if k < range.first {
+            continue;
+        }
         let flags = [(
             Field::Named("flags"),
             f64::from(logged.flags),
@@ -137,7 +290,7 @@ pub fn replay_commands(log: &LogContents) -> ComparisonReport {
         let time = [(Field::Named("t"), logged.output.t, published.output.t)];
         report.record(k, &mut differing(k, signals.chain(time).chain(flags)));
     }
-    report
+    Ok(report)
 }
 
 /// Why a re-simulation could not run.
@@ -152,16 +305,67 @@ pub enum ResimError {
          a re-simulation cannot be bit-exact (command replay, `anpid replay LOG`, still is)"
     )]
     PhysicsVersion { logged: u32, current: u32 },
+    #[error(transparent)]
+    Replay(#[from] ReplayError),
+    #[error(transparent)]
+    Read(#[from] LogReadError),
+    #[error(
+        "a sliced re-simulation starts at the snapshot of cycle {cycle}, but the log lacks its {what}"
+    )]
+    SliceStart { cycle: u64, what: &'static str },
 }
 
 /// The physics version recorded in the log's `build` metadata (1 for logs from before it was
 /// recorded).
-pub fn logged_physics_version(log: &LogContents) -> u32 {
-    log.metadata
+pub fn logged_physics_version(stream: &LogStream) -> u32 {
+    stream
+        .metadata
         .get(super::metadata::BUILD)
         .and_then(|build| build.get("physics_version"))
         .and_then(|version| version.parse().ok())
         .unwrap_or(1)
+}
+
+/// Commands before a sliced re-simulation's first cycle kept for torques that arrive late.
+const RESUME_COMMANDS: u64 = 4096;
+
+/// Where a sliced re-simulation takes up at cycle `start`: the logged plant state and tick of
+/// `start`, the miss streak and the torque in force after `start - 1`, and the commands before
+/// it.
+fn resume_point(stream: &mut LogStream, start: u64) -> Result<ResumePoint, ResimError> {
+    let missing = |what| ResimError::SliceStart { cycle: start, what };
+    let mut commands = Vec::new();
+    let mut before = None;
+    let mut at = None;
+    for group in stream.records(CycleRange {
+        first: start.saturating_sub(RESUME_COMMANDS),
+        last: start,
+    }) {
+        let group = group?;
+        if group.cycle < start {
+            if let Some(command) = group.command {
+                let tau: [f64; 2] = command.output.tau.into();
+                let valid = command.flags == 0 && tau.iter().all(|v| v.is_finite());
+                commands.push((command.cycle, tau, valid));
+            }
+            if group.cycle + 1 == start {
+                before = group.timing.map(|t| t.verdict);
+            }
+        } else {
+            at = Some(group);
+        }
+    }
+    let at = at.ok_or_else(|| missing("records"))?;
+    let sample = at.state.ok_or_else(|| missing("plant state"))?.sample;
+    let timing = at.timing.ok_or_else(|| missing("timing record"))?;
+    let before = before.ok_or_else(|| missing("timing record of the cycle before"))?;
+    Ok(ResumePoint {
+        sample,
+        scheduled_ns: timing.stamps.scheduled_ns,
+        miss_streak: before.miss_streak,
+        in_force: before.switches.last(),
+        commands,
+    })
 }
 
 /// Re-runs the closed loop in-process with the logged configuration on the logged timeline:
@@ -169,28 +373,46 @@ pub fn logged_physics_version(log: &LogContents) -> u32 {
 /// timing machine, which re-derives every verdict and fallback. Compares the logged plant
 /// trajectory (q, dq at every tick, and the torque in force at the end of every sample) bit
 /// for bit. It stops where the logged timeline does (the end of the log or a gap).
-pub fn resimulate(log: &LogContents) -> Result<ComparisonReport, ResimError> {
-    let logged = logged_physics_version(log);
+///
+/// A slice starts at the controller snapshot at or before its first cycle, with the plant's
+/// logged state there and the logged timing history, and compares the cycles of the slice.
+pub fn resimulate(
+    stream: &mut LogStream,
+    range: CycleRange,
+) -> Result<ComparisonReport, ResimError> {
+    let logged = logged_physics_version(stream);
     if logged != crate::arm::PHYSICS_VERSION {
         return Err(ResimError::PhysicsVersion {
             logged,
             current: crate::arm::PHYSICS_VERSION,
         });
     }
-    let states = &log.states;
+    let (controller, start) = controller_for(stream, range)?;
+    let resume = if start > 0 {
+        Some(resume_point(stream, start)?)
+    } else {
+        None
+    };
+    let config = stream.config.clone();
     let mut report = ComparisonReport {
         compared: 0,
         mismatched_cycles: 0,
         first_mismatch: None,
         stopped_at: None,
+        started_at: start,
     };
-    let mut next_logged = 0usize;
+    let mut timeline = LoggedTimeline::new(stream.records(CycleRange {
+        first: start,
+        last: range.last,
+    }));
+    let logged_state = timeline.logged_state();
+    let first = range.first;
     let mut observer = |record: &CycleRecord<'_>| -> Result<(), ObserverError> {
         let k = record.sample.cycle;
-        while next_logged < states.len() && states[next_logged].sample.cycle < k {
-            next_logged += 1;
+        if k < first {
+            return Ok(());
         }
-        if let Some(logged) = states.get(next_logged).filter(|s| s.sample.cycle == k) {
+        if let Some(logged) = logged_state.get().filter(|s| s.sample.cycle == k) {
             let (ls, rs) = (&logged.sample, record.sample);
             let (la, ra) = (logged.actuation.applied(), record.actuation.applied());
             let pairs = [
@@ -206,9 +428,20 @@ pub fn resimulate(log: &LogContents) -> Result<ComparisonReport, ResimError> {
         }
         Ok(())
     };
-    let outcome = sim::run_on(&log.config, &mut LoggedTimeline::new(log), &mut observer)?;
+    let outcome = sim::run_controller_from(
+        &config,
+        controller,
+        resume.as_ref(),
+        &mut timeline,
+        &mut observer,
+    );
+    if let Some(error) = timeline.take_error() {
+        return Err(error.into());
+    }
+    let outcome = outcome?;
     if let SimEnd::TimelineEnded { cycle } = outcome.end
-        && cycle < log.config.cycles()
+        && cycle < config.cycles()
+        && cycle <= range.last
     {
         report.stopped_at = Some(cycle);
     }
@@ -216,19 +449,21 @@ pub fn resimulate(log: &LogContents) -> Result<ComparisonReport, ResimError> {
 }
 
 /// The tracking metrics of the logged run, recomputed from the logged errors e over the
-/// configured window.
-pub fn logged_tracking(log: &LogContents) -> Option<TrackingMetrics> {
-    let mut window = sim::tracking_window(&log.config);
-    for command in &log.commands {
-        window.record(command.cycle, command.output.e.into());
+/// configured window (the whole log, streamed).
+pub fn logged_tracking(stream: &mut LogStream) -> Result<Option<TrackingMetrics>, LogReadError> {
+    let mut window = sim::tracking_window(&stream.config);
+    for group in stream.records(CycleRange::ALL) {
+        if let Some(command) = group?.command {
+            window.record(command.cycle, command.output.e.into());
+        }
     }
-    window.result()
+    Ok(window.result())
 }
 
 /// The logged configuration with `overrides` (`section.key=value`) applied.
-pub fn changed_config(log: &LogContents, overrides: &[String]) -> Result<Config, ConfigError> {
-    let origin = format!("{} (config metadata)", log.path.display());
-    Config::from_text(&origin, &log.config_toml, overrides)
+pub fn changed_config(stream: &LogStream, overrides: &[String]) -> Result<Config, ConfigError> {
+    let origin = format!("{} (config metadata)", stream.path().display());
+    Config::from_text(&origin, &stream.config_toml, overrides)
 }
 
 /// The closed loop re-run in-process with `config` (every torque on time): its tracking.

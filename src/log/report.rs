@@ -4,9 +4,8 @@
 
 use serde::Serialize;
 
-use super::replay::logged_tracking;
-use super::verify::{VerdictCheck, VerdictTotals, check_verdicts};
-use super::{LogContents, topic};
+use super::verify::{VerdictCheck, VerdictChecker, VerdictTotals};
+use super::{CycleRange, CycleRecords, LogReadError, LogStream, topic};
 use crate::cycle::TorqueSource;
 use crate::latency::{
     LatencyHistograms, PercentileSummary, Stage, add_clamped, decode_v2_deflate,
@@ -28,42 +27,69 @@ pub struct ChannelGaps {
     pub first_gaps: Vec<(u64, u64)>,
 }
 
+/// Counts one channel's records as they stream past, in cycle order.
+struct GapCounter {
+    gaps: ChannelGaps,
+    next_expected: u64,
+}
+
+impl GapCounter {
+    fn new(topic: &'static str, first: u64) -> Self {
+        Self {
+            gaps: ChannelGaps {
+                topic,
+                present: 0,
+                missing: 0,
+                duplicates: 0,
+                first_gaps: Vec::new(),
+            },
+            next_expected: first,
+        }
+    }
+
+    fn feed(&mut self, cycle: u64, duplicates: u64) {
+        let gaps = &mut self.gaps;
+        gaps.duplicates += duplicates;
+        gaps.present += 1;
+        if cycle > self.next_expected {
+            gaps.missing += cycle - self.next_expected;
+            if gaps.first_gaps.len() < LISTED_GAPS {
+                gaps.first_gaps.push((self.next_expected, cycle - 1));
+            }
+        }
+        self.next_expected = cycle + 1;
+    }
+
+    /// The gaps, with everything from the last record to `end` (exclusive) missing.
+    fn finish(mut self, end: u64) -> ChannelGaps {
+        let gaps = &mut self.gaps;
+        if end > self.next_expected {
+            gaps.missing += end - self.next_expected;
+            if gaps.first_gaps.len() < LISTED_GAPS {
+                gaps.first_gaps.push((self.next_expected, end - 1));
+            }
+        }
+        self.gaps
+    }
+}
+
+#[cfg(test)]
 fn channel_gaps(
     topic: &'static str,
     cycles: impl Iterator<Item = u64>,
     expected: u64,
 ) -> ChannelGaps {
-    let mut gaps = ChannelGaps {
-        topic,
-        present: 0,
-        missing: 0,
-        duplicates: 0,
-        first_gaps: Vec::new(),
-    };
-    let mut next_expected = 0u64;
-    let mut previous: Option<u64> = None;
+    let mut counter = GapCounter::new(topic, 0);
+    let mut previous = None;
     for cycle in cycles {
         if previous == Some(cycle) {
-            gaps.duplicates += 1;
+            counter.gaps.duplicates += 1;
             continue;
         }
         previous = Some(cycle);
-        gaps.present += 1;
-        if cycle > next_expected {
-            gaps.missing += cycle - next_expected;
-            if gaps.first_gaps.len() < LISTED_GAPS {
-                gaps.first_gaps.push((next_expected, cycle - 1));
-            }
-        }
-        next_expected = cycle + 1;
+        counter.feed(cycle, 0);
     }
-    if expected > next_expected {
-        gaps.missing += expected - next_expected;
-        if gaps.first_gaps.len() < LISTED_GAPS {
-            gaps.first_gaps.push((next_expected, expected - 1));
-        }
-    }
-    gaps
+    counter.finish(expected)
 }
 
 /// One stage: percentiles recomputed from the stamps beside those stored in the log.
@@ -120,6 +146,12 @@ pub struct LogReport {
     pub plant_end: Option<String>,
     /// Every logged verdict recomputed from the stamps.
     pub verdicts: VerdictCheck,
+    /// The slice analysed (`--from-cycle/--to-cycle`, inclusive); None: the whole log. A slice
+    /// is compared with nothing the run stored for the whole of it (summary counters, stored
+    /// latency histograms).
+    pub slice: Option<(u64, u64)>,
+    /// Messages read (on every channel, inside the slice).
+    pub messages: u64,
     pub counters: CounterCheck,
     #[serde(skip)]
     pub recomputed_latency: LatencyHistograms,
@@ -153,7 +185,15 @@ pub enum ReportError {
     },
     #[error("{path} holds no cycle records: there is nothing to analyse")]
     NoCycles { path: std::path::PathBuf },
+    #[error(transparent)]
+    Read(#[from] LogReadError),
+    #[error("while analysing the records")]
+    Visit(#[source] Box<dyn std::error::Error + Send + Sync>),
 }
+
+/// What [`analyse`] hands each group of records to, beside its own analysis (CSV, plots).
+pub type Visitor<'a> =
+    dyn FnMut(&CycleRecords) -> Result<(), Box<dyn std::error::Error + Send + Sync>> + 'a;
 
 /// The `Total count` of a `.hgrm` footer.
 fn hgrm_total_count(text: &str) -> Option<u64> {
@@ -162,131 +202,149 @@ fn hgrm_total_count(text: &str) -> Option<u64> {
     value.trim().trim_end_matches(']').trim().parse().ok()
 }
 
-fn summary_number(log: &LogContents, key: &str) -> Option<u64> {
-    log.summary()
+fn summary_number(stream: &LogStream, key: &str) -> Option<u64> {
+    stream
+        .run_summary()
         .and_then(|summary| summary.get(key))
         .and_then(|value| value.parse().ok())
 }
 
-pub fn analyse(log: &LogContents) -> Result<LogReport, ReportError> {
-    if log.timing.is_empty() && log.states.is_empty() {
-        return Err(ReportError::NoCycles {
-            path: log.path.clone(),
-        });
-    }
-    let (expected_cycles, expected_from) = match summary_number(log, "cycles_completed") {
+/// Analyses the cycles of `range` in one streaming pass (memory flat in the log's length),
+/// handing every group of records to `visit` as well.
+pub fn analyse(
+    stream: &mut LogStream,
+    range: CycleRange,
+    visit: &mut Visitor<'_>,
+) -> Result<LogReport, ReportError> {
+    let whole = range.is_all();
+    let (run_cycles, expected_from) = match summary_number(stream, "cycles_completed") {
         Some(completed) => (completed, "plant"),
-        None => (log.config.cycles(), "plan"),
+        None => (stream.config.cycles(), "plan"),
     };
+    let end = run_cycles.min(range.last.saturating_add(1));
+    let expected_cycles = end.saturating_sub(range.first);
+    let config = stream.config.clone();
 
     let mut recomputed = LatencyHistograms::new();
-    let mut deadline_misses = 0;
-    let mut late_discarded = 0;
-    let mut late_applied = 0;
-    let mut skipped_ticks = 0;
-    for timing in &log.timing {
-        recomputed.record_cycle(&timing.stamps);
-        deadline_misses += u64::from(timing.verdict.verdict.is_miss());
-        late_discarded += u64::from(timing.verdict.late_discarded);
-        late_applied += u64::from(timing.verdict.late_applied);
-        skipped_ticks += timing.verdict.skipped_ticks;
-    }
-    let count_source = |source| {
-        log.states
-            .iter()
-            .filter(|s| s.actuation.source == source)
-            .count() as u64
-    };
-    let verdicts = check_verdicts(log);
-
-    let mut stored: Vec<Option<hdrhistogram::Histogram<u64>>> = vec![None; Stage::ALL.len()];
-    for summary in &log.latency_summaries {
-        for stage_latency in &summary.stages {
-            let Some(index) = Stage::ALL
-                .iter()
-                .position(|stage| stage.name() == stage_latency.name)
-            else {
-                continue;
-            };
-            let interval = decode_v2_deflate(&stage_latency.hdr_v2_deflate).map_err(|source| {
-                ReportError::Histogram {
-                    t: summary.t,
-                    stage: stage_latency.name.clone(),
-                    source,
-                }
-            })?;
-            add_clamped(
-                stored[index].get_or_insert_with(new_latency_histogram),
-                &interval,
-            );
-        }
-    }
-    // The stored interval summaries cover the cycles before the last one's end; a log cut short
-    // (and recovered) has fewer than its stamps: compare only what they cover.
-    let covered = log
-        .latency_summaries
-        .last()
-        .map(|last| (last.t / log.config.run.ts_s).round() as u64);
+    // The stamps of the cycles the stored summaries cover (those before the last summary).
     let mut covered_recomputed = LatencyHistograms::new();
-    for timing in &log.timing {
-        if covered.is_some_and(|covered| timing.cycle < covered) {
-            covered_recomputed.record_cycle(&timing.stamps);
-        }
-    }
-    let stored_summaries_cover = covered.filter(|&covered| {
-        log.timing
-            .last()
-            .is_some_and(|last| last.cycle + 1 > covered)
-    });
-    let latency: Vec<StageCheck> = Stage::ALL
-        .iter()
-        .zip(&stored)
-        .map(|(&stage, stored)| {
-            let recomputed_summary = recomputed.summary(stage);
-            let covered_summary = covered_recomputed.summary(stage);
-            let stored_summary = stored.as_ref().map(PercentileSummary::of);
-            let stored_hgrm_count = log
-                .attachment(&format!("latency/{}.hgrm", stage.name()))
-                .and_then(|a| std::str::from_utf8(&a.data).ok())
-                .and_then(hgrm_total_count);
-            let consistent = stored_summary.is_none_or(|s| s == covered_summary)
-                && stored_hgrm_count.is_none_or(|count| count == recomputed_summary.count);
-            StageCheck {
-                stage: stage.name(),
-                recomputed: recomputed_summary,
-                stored: stored_summary,
-                stored_hgrm_count,
-                consistent,
+    let mut since_summary = LatencyHistograms::new();
+    let mut covered: Option<u64> = None;
+    let mut last_timing_cycle: Option<u64> = None;
+    let mut stored: Vec<Option<hdrhistogram::Histogram<u64>>> = vec![None; Stage::ALL.len()];
+    let (mut deadline_misses, mut late_discarded, mut late_applied, mut skipped_ticks) =
+        (0, 0, 0, 0);
+    let (mut fallback_hold, mut fallback_zero) = (0, 0);
+    let mut states = GapCounter::new(topic::PLANT_STATE, range.first);
+    let mut commands = GapCounter::new(topic::CONTROLLER_COMMAND, range.first);
+    let mut timings = GapCounter::new(topic::CYCLE_TIMING, range.first);
+    let mut checker = VerdictChecker::new(&config, range.first);
+    let mut window = crate::sim::tracking_window(&config);
+    let mut any_cycle = false;
+    let mut records = stream.records(range);
+    for group in records.by_ref() {
+        let group = group?;
+        for summary in &group.latency_summaries {
+            if !whole {
+                break;
             }
-        })
-        .collect();
+            for stage_latency in &summary.stages {
+                let Some(index) = Stage::ALL
+                    .iter()
+                    .position(|stage| stage.name() == stage_latency.name)
+                else {
+                    continue;
+                };
+                let interval =
+                    decode_v2_deflate(&stage_latency.hdr_v2_deflate).map_err(|source| {
+                        ReportError::Histogram {
+                            t: summary.t,
+                            stage: stage_latency.name.clone(),
+                            source,
+                        }
+                    })?;
+                add_clamped(
+                    stored[index].get_or_insert_with(new_latency_histogram),
+                    &interval,
+                );
+            }
+            covered_recomputed.add(&since_summary);
+            since_summary.reset();
+            covered = Some((summary.t / config.run.ts_s).round() as u64);
+        }
+        if let Some(state) = &group.state {
+            any_cycle = true;
+            states.feed(state.sample.cycle, group.duplicate_states);
+            match state.actuation.source {
+                TorqueSource::Hold => fallback_hold += 1,
+                TorqueSource::Zero => fallback_zero += 1,
+                TorqueSource::Controller => {}
+            }
+        }
+        if let Some(command) = &group.command {
+            commands.feed(command.cycle, group.duplicate_commands);
+            window.record(command.cycle, command.output.e.into());
+        }
+        if let Some(timing) = &group.timing {
+            any_cycle = true;
+            timings.feed(timing.cycle, group.duplicate_timing);
+            recomputed.record_cycle(&timing.stamps);
+            since_summary.record_cycle(&timing.stamps);
+            last_timing_cycle = Some(timing.cycle);
+            deadline_misses += u64::from(timing.verdict.verdict.is_miss());
+            late_discarded += u64::from(timing.verdict.late_discarded);
+            late_applied += u64::from(timing.verdict.late_applied);
+            skipped_ticks += timing.verdict.skipped_ticks;
+        }
+        checker.feed(&group);
+        visit(&group).map_err(ReportError::Visit)?;
+    }
+    let messages = records.messages();
+    drop(records);
+    if !any_cycle {
+        return Err(ReportError::NoCycles {
+            path: stream.path().to_owned(),
+        });
+    }
+    let verdicts = checker.finish();
+    let stored_summaries_cover = covered
+        .filter(|&covered| last_timing_cycle.is_some_and(|last| last + 1 > covered));
+    let mut latency = Vec::with_capacity(Stage::ALL.len());
+    for (&stage, stored) in Stage::ALL.iter().zip(&stored) {
+        let recomputed_summary = recomputed.summary(stage);
+        let covered_summary = covered_recomputed.summary(stage);
+        let stored_summary = stored.as_ref().map(PercentileSummary::of);
+        let stored_hgrm_count = if whole {
+            stream
+                .attachment(&format!("latency/{}.hgrm", stage.name()))?
+                .and_then(|a| String::from_utf8(a.data).ok())
+                .and_then(|text| hgrm_total_count(&text))
+        } else {
+            None
+        };
+        let consistent = stored_summary.is_none_or(|s| s == covered_summary)
+            && stored_hgrm_count.is_none_or(|count| count == recomputed_summary.count);
+        latency.push(StageCheck {
+            stage: stage.name(),
+            recomputed: recomputed_summary,
+            stored: stored_summary,
+            stored_hgrm_count,
+            consistent,
+        });
+    }
 
-    let channels = vec![
-        channel_gaps(
-            topic::PLANT_STATE,
-            log.states.iter().map(|s| s.sample.cycle),
-            expected_cycles,
-        ),
-        channel_gaps(
-            topic::CONTROLLER_COMMAND,
-            log.commands.iter().map(|c| c.cycle),
-            expected_cycles,
-        ),
-        channel_gaps(
-            topic::CYCLE_TIMING,
-            log.timing.iter().map(|t| t.cycle),
-            expected_cycles,
-        ),
-    ];
+    let channels = vec![states.finish(end), commands.finish(end), timings.finish(end)];
     let lost_records =
         channels.iter().map(|c| c.missing).sum::<u64>() + verdicts.late_records_missing;
     let summary = match (
-        summary_number(log, "deadline_misses"),
-        summary_number(log, "late_discarded"),
-        summary_number(log, "late_applied"),
-        summary_number(log, "skipped_ticks"),
+        summary_number(stream, "deadline_misses"),
+        summary_number(stream, "late_discarded"),
+        summary_number(stream, "late_applied"),
+        summary_number(stream, "skipped_ticks"),
     ) {
-        (Some(deadline_misses), Some(late_discarded), late_applied, Some(skipped_ticks)) => {
+        (Some(deadline_misses), Some(late_discarded), late_applied, Some(skipped_ticks))
+            if whole =>
+        {
             Some(VerdictTotals {
                 deadline_misses,
                 late_discarded,
@@ -304,23 +362,23 @@ pub fn analyse(log: &LogContents) -> Result<LogReport, ReportError> {
         recomputed: verdicts.recomputed,
     };
 
-    let plant_end = log
-        .summary()
+    let plant_end = stream
+        .run_summary()
         .and_then(|summary| summary.get("plant_end"))
         .cloned();
-    let run_completed = summary_number(log, "cycles_completed") == Some(log.config.cycles())
+    let run_completed = summary_number(stream, "cycles_completed") == Some(config.cycles())
         && plant_end.as_deref().is_none_or(|end| end == "completed");
     Ok(LogReport {
         run_completed,
         plant_end,
-        scenario: log.config.run.scenario.clone(),
-        controller: log.config.run.controller.to_string(),
+        scenario: config.run.scenario.clone(),
+        controller: config.run.controller.to_string(),
         expected_cycles,
         expected_from,
-        tracking: logged_tracking(log),
+        tracking: window.result(),
         deadline_misses,
-        fallback_hold: count_source(TorqueSource::Hold),
-        fallback_zero: count_source(TorqueSource::Zero),
+        fallback_hold,
+        fallback_zero,
         late_discarded,
         late_applied,
         skipped_ticks,
@@ -331,6 +389,8 @@ pub fn analyse(log: &LogContents) -> Result<LogReport, ReportError> {
         stored_summaries_cover,
         verdicts,
         counters,
+        slice: (!whole).then(|| (range.first, end.saturating_sub(1))),
+        messages,
         recomputed_latency: recomputed,
     })
 }

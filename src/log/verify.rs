@@ -3,11 +3,13 @@
 //! `replay --resim`, which re-derives every fallback through that machine instead of reading
 //! the decisions back.
 
-use std::collections::BTreeMap;
+use std::cell::Cell;
+use std::rc::Rc;
 
 use serde::Serialize;
 
-use super::{LogContents, LoggedTiming};
+use super::{CycleRecords, LogReadError, LoggedState};
+use crate::config::Config;
 use crate::sim::{Taken, Timeline, TimelineError, Wait};
 use crate::timing::{Arrival, ArrivalOutcome, CycleVerdict, Switch, TimingMachine, TimingRules};
 
@@ -19,80 +21,127 @@ struct LoggedArrival {
     valid: bool,
 }
 
-/// The logged timeline: per cycle, the stamps and the torques taken during its wait in the
-/// order the plant took them (by receive stamp).
-pub struct LoggedTimeline<'a> {
-    timing: BTreeMap<u64, &'a LoggedTiming>,
-    arrivals: BTreeMap<u64, Vec<LoggedArrival>>,
-    /// The arrivals of the current cycle still to hand out.
-    pending: std::vec::IntoIter<LoggedArrival>,
+/// The torques the plant took during the wait of the group's cycle, in the order it took them
+/// (by receive stamp; torque k ends the wait, so it is last among equal stamps).
+fn arrivals_of(group: &CycleRecords, out: &mut Vec<LoggedArrival>) {
+    out.clear();
+    for (late, _) in &group.late_torques {
+        out.push(LoggedArrival {
+            cycle: late.cycle,
+            received_ns: late.received_ns,
+            valid: late.valid,
+        });
+    }
+    if let Some(timing) = &group.timing
+        && let Some(received_ns) = timing.verdict.torque_received_ns
+    {
+        out.push(LoggedArrival {
+            cycle: timing.cycle,
+            received_ns,
+            valid: timing.verdict.torque_valid,
+        });
+    }
+    out.sort_by_key(|a| (a.received_ns, a.cycle));
 }
 
-impl<'a> LoggedTimeline<'a> {
-    pub fn new(log: &'a LogContents) -> Self {
-        let timing: BTreeMap<u64, &LoggedTiming> =
-            log.timing.iter().map(|t| (t.cycle, t)).collect();
-        let mut arrivals: BTreeMap<u64, Vec<LoggedArrival>> = BTreeMap::new();
-        for (late, _) in &log.late_torques {
-            arrivals
-                .entry(late.received_in_cycle)
-                .or_default()
-                .push(LoggedArrival {
-                    cycle: late.cycle,
-                    received_ns: late.received_ns,
-                    valid: late.valid,
-                });
-        }
-        for t in &log.timing {
-            if let Some(received_ns) = t.verdict.torque_received_ns {
-                arrivals.entry(t.cycle).or_default().push(LoggedArrival {
-                    cycle: t.cycle,
-                    received_ns,
-                    valid: t.verdict.torque_valid,
-                });
-            }
-        }
-        for list in arrivals.values_mut() {
-            // The plant took them in stamp order; torque k ends the wait, so it is last among
-            // equal stamps.
-            list.sort_by_key(|a| (a.received_ns, a.cycle));
-        }
+/// The logged timeline, streamed: per cycle, the stamps and the torques taken during its wait
+/// in the order the plant took them. It ends at the first cycle without a timing record (the
+/// end of the log or of the slice, or a gap) or at a read error ([`Self::take_error`]).
+pub struct LoggedTimeline<I> {
+    records: I,
+    /// The group of the cycle being run.
+    current: Option<CycleRecords>,
+    /// A group read ahead (a later cycle than the one asked for).
+    ahead: Option<CycleRecords>,
+    arrivals: Vec<LoggedArrival>,
+    next_arrival: usize,
+    /// The logged plant state of the cycle being run, for the observer.
+    logged_state: Rc<Cell<Option<LoggedState>>>,
+    error: Option<LogReadError>,
+}
+
+impl<I: Iterator<Item = Result<CycleRecords, LogReadError>>> LoggedTimeline<I> {
+    pub fn new(records: I) -> Self {
         Self {
-            timing,
-            arrivals,
-            pending: Vec::new().into_iter(),
+            records,
+            current: None,
+            ahead: None,
+            arrivals: Vec::new(),
+            next_arrival: 0,
+            logged_state: Rc::new(Cell::new(None)),
+            error: None,
+        }
+    }
+
+    /// The logged state of the cycle the timeline is at, updated by every `start`.
+    pub fn logged_state(&self) -> Rc<Cell<Option<LoggedState>>> {
+        Rc::clone(&self.logged_state)
+    }
+
+    /// The read error that ended the timeline, if one did.
+    pub fn take_error(&mut self) -> Option<LogReadError> {
+        self.error.take()
+    }
+
+    /// The group of `cycle`, skipping earlier ones; None past it or at the end.
+    fn group(&mut self, cycle: u64) -> Option<CycleRecords> {
+        loop {
+            let group = match self.ahead.take() {
+                Some(group) => group,
+                None => match self.records.next()? {
+                    Ok(group) => group,
+                    Err(error) => {
+                        self.error = Some(error);
+                        return None;
+                    }
+                },
+            };
+            if group.cycle < cycle {
+                continue;
+            }
+            if group.cycle > cycle {
+                self.ahead = Some(group);
+                return None;
+            }
+            return Some(group);
         }
     }
 }
 
-impl Timeline for LoggedTimeline<'_> {
+impl<I: Iterator<Item = Result<CycleRecords, LogReadError>>> Timeline for LoggedTimeline<I> {
     fn start(&mut self, cycle: u64, _grid_ns: u64) -> Result<Option<(u64, u64)>, TimelineError> {
-        let Some(record) = self.timing.get(&cycle) else {
+        self.current = self.group(cycle);
+        self.logged_state
+            .set(self.current.as_ref().and_then(|group| group.state));
+        let Some(group) = &self.current else {
             return Ok(None);
         };
-        self.pending = self
-            .arrivals
-            .get(&cycle)
-            .cloned()
-            .unwrap_or_default()
-            .into_iter();
-        Ok(Some((record.stamps.scheduled_ns, record.stamps.wake_ns)))
+        let Some(timing) = &group.timing else {
+            return Ok(None);
+        };
+        let stamps = (timing.stamps.scheduled_ns, timing.stamps.wake_ns);
+        arrivals_of(group, &mut self.arrivals);
+        self.next_arrival = 0;
+        Ok(Some(stamps))
     }
 
     fn sent(&mut self, _cycle: u64, _wait: &Wait) {}
 
     fn next_arrival(&mut self, _cycle: u64, _wait: &Wait) -> Option<Taken> {
-        self.pending.next().map(|a| Taken {
+        let a = self.arrivals.get(self.next_arrival)?;
+        self.next_arrival += 1;
+        Some(Taken {
             cycle: a.cycle,
             received_ns: a.received_ns,
             valid: Some(a.valid),
         })
     }
 
-    fn wait_end(&mut self, cycle: u64, _wait: &Wait, _taken: Option<u64>) -> u64 {
-        self.timing
-            .get(&cycle)
-            .map_or(0, |record| record.verdict.wait_end_ns)
+    fn wait_end(&mut self, _cycle: u64, _wait: &Wait, _taken: Option<u64>) -> u64 {
+        self.current
+            .as_ref()
+            .and_then(|group| group.timing.as_ref())
+            .map_or(0, |timing| timing.verdict.wait_end_ns)
     }
 }
 
@@ -218,82 +267,99 @@ fn compare(
 
 /// Recomputes every logged cycle's verdict from its logged stamps (tick, wake-up, the receive
 /// stamps of the torques taken during its wait, the end of the wait) through the timing
-/// machine, and compares it with the logged verdict record. Where a record is missing the
-/// machine takes up the logged history (miss streak, torque in force) at the next record, and
-/// says so.
-pub fn check_verdicts(log: &LogContents) -> VerdictCheck {
-    let rules = TimingRules::from_config(&log.config);
-    let mut machine = TimingMachine::new(rules, 0);
-    let mut timeline = LoggedTimeline::new(log);
-    let mut check = VerdictCheck {
-        checked: 0,
-        disagreements: 0,
-        first_disagreement: None,
-        resynchronised_at: Vec::new(),
-        late_records_missing: 0,
-        recomputed: VerdictTotals::default(),
-        logged: VerdictTotals::default(),
-    };
-    let mut expected_index = 0u64;
-    for (_, index) in &log.late_torques {
-        check.late_records_missing += index.saturating_sub(expected_index);
-        expected_index = expected_index.max(index + 1);
+/// machine, and compares it with the logged verdict record, one cycle at a time
+/// ([`Self::feed`]). Where a record is missing the machine takes up the logged history (miss
+/// streak, torque in force) at the next record, and says so.
+pub struct VerdictChecker {
+    rules: TimingRules,
+    machine: TimingMachine,
+    check: VerdictCheck,
+    previous: Option<CycleVerdict>,
+    /// The first cycle fed (a slice's start is taken up without counting as a gap).
+    first: u64,
+    expected_late_index: Option<u64>,
+    arrivals: Vec<LoggedArrival>,
+}
+
+impl VerdictChecker {
+    /// A checker for a log of `config` whose records start at cycle `first` (0: the whole log).
+    pub fn new(config: &Config, first: u64) -> Self {
+        let rules = TimingRules::from_config(config);
+        Self {
+            machine: TimingMachine::new(rules, 0),
+            rules,
+            check: VerdictCheck {
+                checked: 0,
+                disagreements: 0,
+                first_disagreement: None,
+                resynchronised_at: Vec::new(),
+                late_records_missing: 0,
+                recomputed: VerdictTotals::default(),
+                logged: VerdictTotals::default(),
+            },
+            previous: None,
+            first,
+            expected_late_index: (first == 0).then_some(0),
+            arrivals: Vec::new(),
+        }
     }
-    let sources: BTreeMap<u64, crate::timing::TorqueSource> = log
-        .states
-        .iter()
-        .map(|s| (s.sample.cycle, s.actuation.source))
-        .collect();
-    let mut previous: Option<&CycleVerdict> = None;
-    for record in &log.timing {
+
+    /// Checks the cycle of `group` (groups in cycle order).
+    pub fn feed(&mut self, group: &CycleRecords) {
+        for (_, index) in &group.late_torques {
+            // A slice does not know the running index before it: it starts at the first seen.
+            let expected = *self.expected_late_index.get_or_insert(*index);
+            self.check.late_records_missing += index.saturating_sub(expected);
+            self.expected_late_index = Some(expected.max(index + 1));
+        }
+        let Some(record) = &group.timing else {
+            return;
+        };
+        let check = &mut self.check;
+        let machine = &mut self.machine;
         let logged = CycleVerdict {
-            source: sources
-                .get(&record.cycle)
-                .copied()
-                .unwrap_or(record.verdict.source),
+            source: group
+                .state
+                .map_or(record.verdict.source, |s| s.actuation.source),
             ..record.verdict
         };
-        let continuous = match previous {
+        let continuous = match &self.previous {
             None => record.cycle == 0,
             Some(p) => p.cycle + 1 == record.cycle,
         };
         if !continuous {
             // A gap hides the history of the cycles in it: take up the record's own claim of
             // the streak before it, and the torque in force last seen.
-            check.resynchronised_at.push(record.cycle);
+            if self.previous.is_some() || record.cycle != self.first {
+                check.resynchronised_at.push(record.cycle);
+            }
             let streak = logged
                 .miss_streak
                 .saturating_sub(u64::from(logged.verdict.is_miss()));
-            let in_force = previous.map_or(Switch::default(), |p| p.switches.last());
+            let in_force = self
+                .previous
+                .map_or(Switch::default(), |p| p.switches.last());
             machine.resume_at(record.cycle, record.stamps.scheduled_ns, streak, in_force);
         } else if record.cycle == 0 {
             machine.resume_at(0, record.stamps.scheduled_ns, 0, Switch::default());
         }
         let grid_ns = machine.next_scheduled_ns();
-        let Ok(Some((scheduled, wake))) = timeline.start(record.cycle, grid_ns) else {
-            continue;
-        };
-        let limit = machine.begin_cycle(scheduled, wake, record.stamps.state_published_ns);
-        let wait = Wait {
-            scheduled_ns: scheduled,
-            wake_ns: wake,
-            limit_ns: limit,
-            deadline_mode: rules.mode == crate::config::LoopMode::Deadline,
-            next_tick_ns: machine.following_tick_ns(),
-        };
-        while let Some(taken) = timeline.next_arrival(record.cycle, &wait) {
+        let (scheduled, wake) = (record.stamps.scheduled_ns, record.stamps.wake_ns);
+        machine.begin_cycle(scheduled, wake, record.stamps.state_published_ns);
+        arrivals_of(group, &mut self.arrivals);
+        for taken in &self.arrivals {
             let arrival = Arrival {
                 cycle: taken.cycle,
                 received_ns: taken.received_ns,
                 // The torque values do not enter a verdict; switches are compared without them.
                 tau: [0.0; 2],
-                valid: taken.valid.unwrap_or(true),
+                valid: taken.valid,
             };
             if let ArrivalOutcome::Future = machine.arrival(&arrival) {
                 break;
             }
         }
-        let recomputed = machine.end_cycle(timeline.wait_end(record.cycle, &wait, None));
+        let recomputed = machine.end_cycle(record.verdict.wait_end_ns);
         check.checked += 1;
         for (totals, verdict) in [
             (&mut check.logged, &logged),
@@ -304,7 +370,7 @@ pub fn check_verdicts(log: &LogContents) -> VerdictCheck {
             totals.late_applied += u64::from(verdict.late_applied);
             totals.skipped_ticks += verdict.skipped_ticks;
         }
-        let off_grid = (rules.paced && scheduled != grid_ns).then(|| {
+        let off_grid = (self.rules.paced && scheduled != grid_ns).then(|| {
             (
                 "scheduled_ns",
                 scheduled.to_string(),
@@ -329,7 +395,10 @@ pub fn check_verdicts(log: &LogContents) -> VerdictCheck {
                 });
             }
         }
-        previous = Some(&record.verdict);
+        self.previous = Some(record.verdict);
     }
-    check
+
+    pub fn finish(self) -> VerdictCheck {
+        self.check
+    }
 }

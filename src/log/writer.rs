@@ -106,7 +106,12 @@ pub struct McapLogWriter {
     late_torque: Channel,
     latency_summary: Channel,
     arm_scene: Channel,
+    controller_snapshot: Channel,
     period_ns: u64,
+    /// A controller snapshot every this many cycles.
+    snapshot_every_cycles: u64,
+    controller_name: String,
+    snapshot_message: pb::ControllerSnapshot,
     flush_interval_ns: u64,
     last_flush_log_time_ns: u64,
     /// A scene message every this many cycles.
@@ -157,6 +162,8 @@ impl McapLogWriter {
         let latency_summary =
             channel("anpid.LatencySummary", topic::LATENCY_SUMMARY).map_err(mcap_error)?;
         let arm_scene = channel("foxglove.SceneUpdate", topic::ARM_SCENE).map_err(mcap_error)?;
+        let controller_snapshot = channel("anpid.ControllerSnapshot", topic::CONTROLLER_SNAPSHOT)
+            .map_err(mcap_error)?;
 
         let config_record =
             BTreeMap::from([(metadata::CONFIG_TOML_KEY.to_owned(), run.config.to_toml())]);
@@ -186,6 +193,10 @@ impl McapLogWriter {
         } else {
             u64::MAX
         };
+        let snapshot_every_cycles = ((run.config.log.snapshot_interval_s * 1e9
+            / period_ns as f64)
+            .round() as u64)
+            .max(1);
         let mut interval_logs = Vec::with_capacity(Stage::ALL.len());
         for stage in Stage::ALL {
             interval_logs.push((stage, IntervalLog::new(run.start_unix_s)?));
@@ -199,7 +210,11 @@ impl McapLogWriter {
             late_torque,
             latency_summary,
             arm_scene,
+            controller_snapshot,
             period_ns,
+            snapshot_every_cycles,
+            controller_name: run.config.run.controller.to_string(),
+            snapshot_message: pb::ControllerSnapshot::default(),
             flush_interval_ns: settings.flush_interval_ms.saturating_mul(1_000_000),
             last_flush_log_time_ns: 0,
             scene_every_cycles,
@@ -292,6 +307,27 @@ impl McapLogWriter {
         }
 
         self.flush_if_due(log_time)
+    }
+
+    /// Whether cycle k is due a controller snapshot (every `log.snapshot_interval_s`, from 0).
+    pub fn snapshot_due(&self, cycle: u64) -> bool {
+        cycle.is_multiple_of(self.snapshot_every_cycles)
+    }
+
+    /// Writes one `/controller/snapshot` message: the controller's state before it steps
+    /// cycle k ([`crate::cycle::ControllerSide::snapshot`]), at the log time of cycle k.
+    pub fn write_snapshot(&mut self, cycle: u64, state: &[f64]) -> Result<(), LogWriteError> {
+        let log_time = self.log_time_ns(cycle);
+        self.snapshot_message.cycle = cycle;
+        self.snapshot_message.controller.clone_from(&self.controller_name);
+        self.snapshot_message.state.clear();
+        self.snapshot_message.state.extend_from_slice(state);
+        self.encoded.clear();
+        self.snapshot_message.encode(&mut self.encoded)?;
+        let header = self.controller_snapshot.next_header(log_time, 0);
+        self.writer
+            .write_to_known_channel(&header, &self.encoded)
+            .map_err(|e| self.write_error(e))
     }
 
     /// Writes one `/cycle/late_torque` message, at the log time of the cycle in which the

@@ -239,11 +239,11 @@ pub fn check_log(path: &Path, plant: Option<&crate::process::plant::PlantSummary
         counter_difference: None,
         unreadable: Some(why),
     };
-    let log = match crate::log::read_log(path) {
+    let mut log = match crate::log::LogStream::open(path) {
         Ok(log) => log,
         Err(error) => return unreadable(process::error_chain(&error)),
     };
-    let report = match analyse(&log) {
+    let report = match analyse(&mut log, crate::log::CycleRange::ALL, &mut |_| Ok(())) {
         Ok(report) => report,
         Err(error) => return unreadable(process::error_chain(&error)),
     };
@@ -284,7 +284,7 @@ pub fn check_log(path: &Path, plant: Option<&crate::process::plant::PlantSummary
         _ => (None, None),
     };
     LogCheck {
-        cycles_logged: log.timing.len() as u64,
+        cycles_logged: report.channels[2].present,
         lost_records: report.lost_records,
         verdicts_checked: report.verdicts.checked,
         verdict_disagreements: report.verdicts.disagreements,
