@@ -230,3 +230,66 @@ fn garbage_empty_and_missing_files_give_a_clear_error() {
     assert_eq!(missing.status.code(), Some(2));
     assert!(text(&missing.stderr).contains("nope.mcap"));
 }
+
+#[test]
+fn a_slice_replays_resimulates_and_reports_through_the_cli() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("sim.mcap");
+    sim_log(&path);
+    let log = path.to_str().unwrap();
+    let slice = ["--from-cycle", "1500", "--to-cycle", "1799", "--json"];
+    for resim in [false, true] {
+        let mut args = vec!["replay", log];
+        if resim {
+            args.push("--resim");
+        }
+        args.extend(slice);
+        let out = anpid(&args);
+        assert!(out.status.success(), "{}{}", text(&out.stdout), text(&out.stderr));
+        let result: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(result["exact"], true, "{result}");
+        assert_eq!(result["compared"], 300);
+        assert_eq!(result["started_at"], 1000, "the snapshot at 1 s");
+    }
+    let mut args = vec!["report", log];
+    args.extend(slice);
+    let out = anpid(&args);
+    assert!(out.status.success(), "{}{}", text(&out.stdout), text(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(report["expected_cycles"], 300);
+    assert_eq!(report["verdicts"]["checked"], 300);
+    assert_eq!(report["slice"], serde_json::json!([1500, 1799]));
+}
+
+#[test]
+fn a_slice_that_is_reversed_or_beyond_the_log_exits_2_with_a_sentence() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("sim.mcap");
+    sim_log(&path);
+    let log = path.to_str().unwrap();
+    for (args, expected) in [
+        (
+            vec!["replay", log, "--from-cycle", "900", "--to-cycle", "100"],
+            "--from-cycle 900 is after --to-cycle 100",
+        ),
+        (
+            vec!["report", log, "--from-cycle", "900", "--to-cycle", "100"],
+            "--from-cycle 900 is after --to-cycle 100",
+        ),
+        (
+            vec!["replay", log, "--resim", "--from-cycle", "5000"],
+            "--from-cycle 5000 is beyond the log, whose last cycle is 2000",
+        ),
+        (
+            vec!["report", log, "--from-cycle", "10", "--to-cycle", "99999"],
+            "--to-cycle 99999 is beyond the log, whose last cycle is 2000",
+        ),
+    ] {
+        let out = anpid(&args);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {}", text(&out.stderr));
+        let stderr = text(&out.stderr);
+        assert!(stderr.contains(expected), "{args:?}: {stderr}");
+        assert_eq!(stderr.trim().lines().count(), 1, "one sentence: {stderr}");
+        assert!(!stderr.contains("panicked"));
+    }
+}

@@ -6,10 +6,21 @@ use std::path::Path;
 use anpid::config::Config;
 use anpid::latency::LatencyHistograms;
 use anpid::log::replay::{replay_commands, resimulate};
-use anpid::log::report::analyse;
-use anpid::log::{LoggedCycle, McapLogWriter, RunMetadata, RunSummary, read_log, topic};
+use anpid::log::report::{LogReport, analyse};
+use anpid::log::{
+    CycleRange, CycleRecords, LogStream, LoggedCycle, McapLogWriter, RunMetadata, RunSummary,
+    read_log, topic,
+};
 use anpid::sim::{self, CycleRecord, LatencyModel, ObserverError, SimObserver, SimulatedTimeline};
 use anpid::timing::LateTorque;
+
+fn open(path: &Path) -> LogStream {
+    LogStream::open(path).expect("the log opens")
+}
+
+fn report_of(path: &Path, range: CycleRange) -> LogReport {
+    analyse(&mut open(path), range, &mut |_| Ok(())).expect("analyse")
+}
 
 fn short_config(extra: &[&str]) -> Config {
     let mut overrides: Vec<String> = [
@@ -59,6 +70,13 @@ fn write_log(
         edit: &'a mut E,
     }
     impl<E: FnMut(&mut LoggedCycle)> SimObserver for Writer<'_, E> {
+        fn snapshot_due(&mut self, cycle: u64) -> bool {
+            self.writer.snapshot_due(cycle)
+        }
+        fn snapshot(&mut self, cycle: u64, values: &[f64]) -> Result<(), ObserverError> {
+            self.writer.write_snapshot(cycle, values)?;
+            Ok(())
+        }
         fn late_torque(&mut self, late: &LateTorque) -> Result<(), ObserverError> {
             self.writer.write_late_torque(late, self.late)?;
             self.late += 1;
@@ -177,7 +195,7 @@ fn every_channel_round_trips_bit_for_bit() {
     let summary = log.summary().unwrap();
     assert_eq!(summary["cycles_logged"], config.cycles().to_string());
 
-    let report = analyse(&log).expect("analyse");
+    let report = report_of(&path, CycleRange::ALL);
     assert!(report.latency_consistent, "{:#?}", report.latency);
     let commands = report
         .channels
@@ -214,7 +232,7 @@ fn an_altered_verdict_is_caught_at_its_cycle() {
             }
         },
     );
-    let report = analyse(&read_log(&path).unwrap()).unwrap();
+    let report = report_of(&path, CycleRange::ALL);
     assert_eq!(report.verdicts.disagreements, 1);
     let first = report.verdicts.first_disagreement.clone().unwrap();
     assert_eq!(first.cycle, 321);
@@ -244,7 +262,7 @@ fn a_torque_altered_by_one_ulp_is_caught_at_its_cycle() {
             }
         },
     );
-    let report = replay_commands(&read_log(&path).unwrap());
+    let report = replay_commands(&mut open(&path), CycleRange::ALL).unwrap();
     assert_eq!(report.compared, config.cycles());
     assert_eq!(report.mismatched_cycles, 1);
     let mismatch = report.first_mismatch.unwrap();
@@ -264,12 +282,12 @@ fn a_deadline_run_with_misses_replays_and_resimulates_bit_exact() {
         write_log(&path, &config, |k| k % 7 == 6, |_| {});
         let log = read_log(&path).unwrap();
         assert!(log.states.iter().any(|s| s.actuation.source.is_fallback()));
-        let replay = replay_commands(&log);
+        let replay = replay_commands(&mut open(&path), CycleRange::ALL).unwrap();
         assert!(
             replay.is_exact() && replay.compared == config.cycles(),
             "{fallback}: {replay:?}"
         );
-        let resim = resimulate(&log).unwrap();
+        let resim = resimulate(&mut open(&path), CycleRange::ALL).unwrap();
         assert!(
             resim.is_exact() && resim.compared == config.cycles(),
             "{fallback}: {resim:?}"
@@ -292,8 +310,7 @@ fn an_altered_plant_state_is_caught_by_the_resimulation() {
             }
         },
     );
-    let log = read_log(&path).unwrap();
-    let resim = resimulate(&log).unwrap();
+    let resim = resimulate(&mut open(&path), CycleRange::ALL).unwrap();
     let mismatch = resim.first_mismatch.unwrap();
     assert_eq!(
         (mismatch.cycle, mismatch.field.to_string().as_str()),
@@ -307,10 +324,15 @@ fn every_figure_is_written_for_a_log_with_stamps() {
     let path = dir.path().join("stamped.mcap");
     let config = short_config(&[]);
     write_log(&path, &config, |_| false, |_| {});
-    let log = read_log(&path).unwrap();
-    let report = analyse(&log).unwrap();
+    let mut log = open(&path);
+    let mut collector = anpid::log::plot::PlotCollector::new(&config, 0, u64::MAX);
+    let report = analyse(&mut log, CycleRange::ALL, &mut |group| {
+        collector.feed(group);
+        Ok(())
+    })
+    .unwrap();
     let plots = dir.path().join("plots");
-    let written = anpid::log::plot::write_plots(&log, &report, &plots).unwrap();
+    let written = collector.write(&report, &[], &plots).unwrap();
     let names: Vec<String> = written
         .iter()
         .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
@@ -321,8 +343,9 @@ fn every_figure_is_written_for_a_log_with_stamps() {
         "torques.png",
         "k0.png",
         "u_nn.png",
+        "timing.png",
+        "latency_histogram.png",
         "latency_percentiles.png",
-        "wake_lateness.png",
     ] {
         assert!(
             names.iter().any(|n| n == expected),
@@ -337,4 +360,156 @@ fn every_figure_is_written_for_a_log_with_stamps() {
             std::fs::copy(plots.join(name), Path::new(&keep).join(name)).unwrap();
         }
     }
+}
+
+/// Every group of records of the stream, as the old reader's vectors hold them.
+fn streamed(path: &Path, range: CycleRange) -> Vec<CycleRecords> {
+    open(path)
+        .records(range)
+        .collect::<Result<Vec<_>, _>>()
+        .expect("the stream reads")
+}
+
+#[test]
+fn the_streaming_reader_yields_the_records_the_whole_log_reader_does() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("stream.mcap");
+    let config = short_config(&["loop.fallback=\"hold\""]);
+    write_log(
+        &path,
+        &config,
+        |k| k % 13 == 4,
+        |cycle| {
+            if cycle.sample.cycle % 101 == 7 {
+                cycle.command = None;
+            }
+        },
+    );
+    let log = read_log(&path).unwrap();
+    let groups = streamed(&path, CycleRange::ALL);
+    let states: Vec<_> = groups.iter().filter_map(|g| g.state).collect();
+    let commands: Vec<_> = groups.iter().filter_map(|g| g.command).collect();
+    let timing: Vec<_> = groups.iter().filter_map(|g| g.timing).collect();
+    let late: Vec<_> = groups
+        .iter()
+        .flat_map(|g| g.late_torques.iter().copied())
+        .collect();
+    let summaries: Vec<_> = groups
+        .iter()
+        .flat_map(|g| g.latency_summaries.iter().cloned())
+        .collect();
+    let snapshots: Vec<_> = groups.iter().filter_map(|g| g.snapshot.clone()).collect();
+    assert_eq!(states, log.states);
+    assert_eq!(commands, log.commands);
+    assert_eq!(timing, log.timing);
+    assert_eq!(late, log.late_torques);
+    assert_eq!(summaries, log.latency_summaries);
+    assert_eq!(snapshots, log.snapshots);
+    assert_eq!(groups.iter().map(|g| g.messages).sum::<u64>(), log.messages);
+    let stream = open(&path);
+    assert_eq!(stream.config, log.config);
+    assert_eq!(stream.metadata, log.metadata);
+    assert_eq!(stream.messages(), log.messages);
+}
+
+#[test]
+fn a_controller_snapshot_is_logged_every_interval() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("snapshots.mcap");
+    let config = short_config(&["log.snapshot_interval_s=0.25"]);
+    write_log(&path, &config, |_| false, |_| {});
+    let log = read_log(&path).unwrap();
+    let cycles: Vec<u64> = log.snapshots.iter().map(|s| s.cycle).collect();
+    // 2 s at 1 kHz, every 250 cycles from cycle 0.
+    assert_eq!(cycles, (0..config.cycles()).step_by(250).collect::<Vec<_>>());
+    for snapshot in &log.snapshots {
+        assert_eq!(snapshot.controller, "anpid");
+        assert_eq!(
+            snapshot.state.len(),
+            anpid::control::ControllerState::SNAPSHOT_VALUES
+        );
+    }
+    // The first is the initial (zero) state; a later one has learnt.
+    assert!(log.snapshots[0].state.iter().all(|v| *v == 0.0));
+    assert!(log.snapshots[4].state.iter().any(|v| *v != 0.0));
+}
+
+#[test]
+fn a_sliced_replay_and_resimulation_are_bit_exact_from_the_snapshot_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("slice.mcap");
+    let config = short_config(&[
+        "log.snapshot_interval_s=0.3",
+        "loop.fallback=\"hold\"",
+        "log.flush_interval_ms=50",
+    ]);
+    write_log(&path, &config, |k| k % 9 == 5, |_| {});
+    let slice = CycleRange {
+        first: 1000,
+        last: 1500,
+    };
+    let replay = replay_commands(&mut open(&path), slice).unwrap();
+    assert!(replay.is_exact(), "{replay:?}");
+    assert_eq!(replay.compared, 501);
+    assert_eq!(replay.started_at, 900, "the snapshot at or before 1000");
+    let resim = resimulate(&mut open(&path), slice).unwrap();
+    assert!(resim.is_exact(), "{resim:?}");
+    assert_eq!(resim.compared, 501);
+    assert_eq!(resim.started_at, 900);
+    assert_eq!(resim.stopped_at, None);
+
+    // An altered command inside the slice is caught at the same cycle as by a full replay.
+    let altered = dir.path().join("altered.mcap");
+    write_log(
+        &altered,
+        &config,
+        |k| k % 9 == 5,
+        |cycle| {
+            if cycle.sample.cycle == 1234
+                && let Some(command) = cycle.command.as_mut()
+            {
+                command.output.e.x = f64::from_bits(command.output.e.x.to_bits() ^ 1);
+            }
+        },
+    );
+    let full = replay_commands(&mut open(&altered), CycleRange::ALL).unwrap();
+    let sliced = replay_commands(&mut open(&altered), slice).unwrap();
+    assert_eq!(full.first_mismatch, sliced.first_mismatch);
+    assert_eq!(sliced.first_mismatch.unwrap().cycle, 1234);
+}
+
+#[test]
+fn a_sliced_report_counts_the_slice_only() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("report.mcap");
+    let config = short_config(&["log.flush_interval_ms=50"]);
+    write_log(
+        &path,
+        &config,
+        |k| k % 10 == 3,
+        |cycle| {
+            if cycle.sample.cycle == 1111 {
+                cycle.command = None;
+            }
+        },
+    );
+    let slice = CycleRange {
+        first: 1000,
+        last: 1199,
+    };
+    let report = report_of(&path, slice);
+    assert_eq!(report.slice, Some((1000, 1199)));
+    assert_eq!(report.expected_cycles, 200);
+    assert_eq!(report.deadline_misses, 20);
+    assert_eq!(report.verdicts.checked, 200);
+    assert!(report.verdicts.agrees(), "{:#?}", report.verdicts);
+    assert!(report.verdicts.resynchronised_at.is_empty());
+    let commands = &report.channels[1];
+    assert_eq!(commands.topic, topic::CONTROLLER_COMMAND);
+    assert_eq!((commands.present, commands.missing), (199, 1));
+    assert_eq!(commands.first_gaps, vec![(1111, 1111)]);
+    assert_eq!(report.channels[0].present, 200);
+    assert_eq!(report.channels[0].missing, 0);
+    // Fewer messages read than the whole log holds.
+    assert!(report.messages < open(&path).messages() / 5);
 }

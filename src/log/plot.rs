@@ -395,7 +395,7 @@ impl PlotCollector {
         let latency = &report.recomputed_latency;
         if Stage::ALL
             .iter()
-            .any(|&s| s != Stage::Period && latency.histogram(s).max() > 0)
+            .any(|&s| s != Stage::Period && latency.histogram(s).len() > 0)
         {
             let path = dir.join("latency_histogram.png");
             latency_histogram(&path, &name, report)?;
