@@ -245,7 +245,12 @@ fn a_slice_replays_resimulates_and_reports_through_the_cli() {
         }
         args.extend(slice);
         let out = anpid(&args);
-        assert!(out.status.success(), "{}{}", text(&out.stdout), text(&out.stderr));
+        assert!(
+            out.status.success(),
+            "{}{}",
+            text(&out.stdout),
+            text(&out.stderr)
+        );
         let result: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
         assert_eq!(result["exact"], true, "{result}");
         assert_eq!(result["compared"], 300);
@@ -254,7 +259,12 @@ fn a_slice_replays_resimulates_and_reports_through_the_cli() {
     let mut args = vec!["report", log];
     args.extend(slice);
     let out = anpid(&args);
-    assert!(out.status.success(), "{}{}", text(&out.stdout), text(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}{}",
+        text(&out.stdout),
+        text(&out.stderr)
+    );
     let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(report["expected_cycles"], 300);
     assert_eq!(report["verdicts"]["checked"], 300);
@@ -286,7 +296,12 @@ fn a_slice_that_is_reversed_or_beyond_the_log_exits_2_with_a_sentence() {
         ),
     ] {
         let out = anpid(&args);
-        assert_eq!(out.status.code(), Some(2), "{args:?}: {}", text(&out.stderr));
+        assert_eq!(
+            out.status.code(),
+            Some(2),
+            "{args:?}: {}",
+            text(&out.stderr)
+        );
         let stderr = text(&out.stderr);
         assert!(stderr.contains(expected), "{args:?}: {stderr}");
         assert_eq!(stderr.trim().lines().count(), 1, "one sentence: {stderr}");

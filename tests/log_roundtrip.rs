@@ -421,7 +421,10 @@ fn a_controller_snapshot_is_logged_every_interval() {
     let log = read_log(&path).unwrap();
     let cycles: Vec<u64> = log.snapshots.iter().map(|s| s.cycle).collect();
     // 2 s at 1 kHz, every 250 cycles from cycle 0.
-    assert_eq!(cycles, (0..config.cycles()).step_by(250).collect::<Vec<_>>());
+    assert_eq!(
+        cycles,
+        (0..config.cycles()).step_by(250).collect::<Vec<_>>()
+    );
     for snapshot in &log.snapshots {
         assert_eq!(snapshot.controller, "anpid");
         assert_eq!(

@@ -38,10 +38,9 @@ pub fn read_error(error: LogReadError) -> anyhow::Error {
 /// The slice the arguments name, checked against the log (exit 2 when it names none).
 pub fn slice_input(stream: &mut LogStream, args: &SliceArgs) -> anyhow::Result<CycleRange> {
     slice(stream, args.from_cycle, args.to_cycle).map_err(|error| match error {
-        SliceErrorOrRead::Slice(error) => anyhow::Error::new(BadInput(format!(
-            "{}: {error}",
-            stream.path().display()
-        ))),
+        SliceErrorOrRead::Slice(error) => {
+            anyhow::Error::new(BadInput(format!("{}: {error}", stream.path().display())))
+        }
         SliceErrorOrRead::Read(error) => read_error(error),
     })
 }

@@ -6,11 +6,11 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 
+use anpid::latency::CycleStamps;
 use anpid::latency::percentile_table;
 use anpid::log::plot::PlotCollector;
 use anpid::log::report::{LogReport, ReportError, analyse};
 use anpid::log::{CycleRecords, LogStream, LoggedCommandOutput, LoggedCycle, columns};
-use anpid::latency::CycleStamps;
 use anpid::timing::{CycleVerdict, Verdict};
 
 use crate::log_input::{SliceArgs, open_log_input, read_error, slice_input};
@@ -236,18 +236,19 @@ pub fn run(args: &ReportArgs) -> anyhow::Result<ExitCode> {
         .as_ref()
         .map(|_| PlotCollector::new(&log.config, range.first, range.last));
     let report = {
-        let mut visit = |group: &CycleRecords| -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
-            if let Some((out, row)) = csv.as_mut()
-                && let Some(cycle) = joined_cycle(group)
-            {
-                columns::row(&cycle, row);
-                out.write_record(row.iter())?;
-            }
-            if let Some(plots) = plots.as_mut() {
-                plots.feed(group);
-            }
-            Ok(())
-        };
+        let mut visit =
+            |group: &CycleRecords| -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
+                if let Some((out, row)) = csv.as_mut()
+                    && let Some(cycle) = joined_cycle(group)
+                {
+                    columns::row(&cycle, row);
+                    out.write_record(row.iter())?;
+                }
+                if let Some(plots) = plots.as_mut() {
+                    plots.feed(group);
+                }
+                Ok(())
+            };
         match analyse(&mut log, range, &mut visit) {
             Ok(report) => report,
             Err(ReportError::Read(error)) => return Err(read_error(error)),

@@ -66,11 +66,11 @@ pub use reader::{
     LogContents, LogReadError, LoggedAttachment, LoggedCommand, LoggedSnapshot, LoggedState,
     LoggedTiming, read_log, read_log_bytes,
 };
-pub use stream::{CycleRange, CycleRecords, LogStream, Records};
 pub use recover::{
     ByteRange, DataCrc, DroppedChunk, LossSource, RecoverError, RecoverReport, SkippedRange,
     SummaryState, recover, recover_bytes,
 };
+pub use stream::{CycleRange, CycleRecords, LogStream, Records};
 pub use writer::{FinishedLog, LogCreateError, LogFinishError, LogWriteError, McapLogWriter};
 
 /// The generated protobuf types of `proto/` (prost).

@@ -333,8 +333,14 @@ impl PlotCollector {
                 "tracking.png",
                 format!("{name}: reference and output"),
                 vec![
-                    ("x (m)", vec![("x_d", Signal::Xd, RED), ("x", Signal::X, BLUE)]),
-                    ("y (m)", vec![("y_d", Signal::Yd, RED), ("y", Signal::Y, BLUE)]),
+                    (
+                        "x (m)",
+                        vec![("x_d", Signal::Xd, RED), ("x", Signal::X, BLUE)],
+                    ),
+                    (
+                        "y (m)",
+                        vec![("y_d", Signal::Yd, RED), ("y", Signal::Y, BLUE)],
+                    ),
                 ],
                 false,
             ),
@@ -370,7 +376,10 @@ impl PlotCollector {
                 format!("{name}: network output u_NN"),
                 vec![(
                     "u_NN",
-                    vec![("u_NN x", Signal::UnnX, BLUE), ("u_NN y", Signal::UnnY, RED)],
+                    vec![
+                        ("u_NN x", Signal::UnnX, BLUE),
+                        ("u_NN y", Signal::UnnY, RED),
+                    ],
                 )],
                 false,
             ),
@@ -423,8 +432,7 @@ impl PlotCollector {
             let root = root
                 .titled(title, (FONT_FAMILY, 24))
                 .map_err(|e| e.to_string())?;
-            for (area, (y_label, series)) in
-                root.split_evenly((panels.len(), 1)).iter().zip(panels)
+            for (area, (y_label, series)) in root.split_evenly((panels.len(), 1)).iter().zip(panels)
             {
                 let y_range = finite_range(
                     series
@@ -604,9 +612,7 @@ fn latency_histogram(path: &Path, name: &str, report: &LogReport) -> Result<(), 
         .max()
         .unwrap_or(1)
         .max(1);
-    let cycles = stages
-        .first()
-        .map_or(0, |&s| hists.histogram(s).len());
+    let cycles = stages.first().map_or(0, |&s| hists.histogram(s).len());
     figure(path, |root| {
         let mut chart = ChartBuilder::on(root)
             .caption(
@@ -628,7 +634,8 @@ fn latency_histogram(path: &Path, name: &str, report: &LogReport) -> Result<(), 
             .label_style((FONT_FAMILY, 14))
             .draw()
             .map_err(|e| e.to_string())?;
-        for (stage, counts) in &curves {
+        let x_end = (buckets * bucket_us) as f64 * 1.02;
+        for (index, (stage, counts)) in curves.iter().enumerate() {
             let color = stage_color(*stage);
             // A step line: each bucket a flat top; empty buckets drop to the axis floor.
             let points: Vec<(f64, f64)> = counts
@@ -654,10 +661,13 @@ fn latency_histogram(path: &Path, name: &str, report: &LogReport) -> Result<(), 
                     color.stroke_width(1),
                 ))
                 .map_err(|e| e.to_string())?;
+            // Labels staggered down the log axis, and kept inside the plot at its right edge.
+            let label_y = highest as f64 * 1.5 / 2f64.powi(index as i32);
+            let label_x = if max > 0.85 * x_end { max - 0.1 * x_end } else { max };
             chart
                 .draw_series([Text::new(
-                    format!("max {max:.0}"),
-                    (max, highest as f64 * 1.5),
+                    format!(" max {max:.0} µs"),
+                    (label_x, label_y),
                     (FONT_FAMILY, 13).into_font().color(&color),
                 )])
                 .map_err(|e| e.to_string())?;
@@ -752,10 +762,7 @@ fn latency_percentiles(
         / 2.0;
     figure(path, |root| {
         let mut chart = ChartBuilder::on(root)
-            .caption(
-                format!("{name}: latency by percentile"),
-                (FONT_FAMILY, 24),
-            )
+            .caption(format!("{name}: latency by percentile"), (FONT_FAMILY, 24))
             .margin(15)
             .x_label_area_size(50)
             .y_label_area_size(90)
@@ -795,11 +802,7 @@ fn latency_percentiles(
                     PathElement::new([(x, y), (x + 8, y)], color.stroke_width(2))
                 });
             chart
-                .draw_series(
-                    points
-                        .iter()
-                        .map(|&p| Circle::new(p, 4, color.filled())),
-                )
+                .draw_series(points.iter().map(|&p| Circle::new(p, 4, color.filled())))
                 .map_err(|e| e.to_string())?;
         }
         chart

@@ -8,9 +8,7 @@
 use serde::Serialize;
 
 use super::verify::LoggedTimeline;
-use super::{
-    CycleRange, LogReadError, LogStream, LoggedCommandOutput, LoggedSnapshot, topic,
-};
+use super::{CycleRange, LogReadError, LogStream, LoggedCommandOutput, LoggedSnapshot, topic};
 use crate::config::{Config, ConfigError};
 use crate::control::signals::SIGNALS;
 use crate::cycle::ControllerSide;
@@ -153,7 +151,9 @@ pub enum SliceErrorOrRead {
 pub enum ReplayError {
     #[error(transparent)]
     Read(#[from] LogReadError),
-    #[error("the controller snapshot of cycle {cycle} was written by `{logged}`, the log's controller is `{current}`")]
+    #[error(
+        "the controller snapshot of cycle {cycle} was written by `{logged}`, the log's controller is `{current}`"
+    )]
     SnapshotController {
         cycle: u64,
         logged: String,
@@ -180,8 +180,8 @@ pub fn snapshot_at_or_before(
     if cycle == 0 || stream.channel_messages(topic::CONTROLLER_SNAPSHOT) == 0 {
         return Ok(None);
     }
-    let every = ((stream.config.log.snapshot_interval_s / stream.config.run.ts_s).round() as u64)
-        .max(1);
+    let every =
+        ((stream.config.log.snapshot_interval_s / stream.config.run.ts_s).round() as u64).max(1);
     let mut candidate = cycle / every * every;
     for _ in 0..SNAPSHOT_SEARCH {
         if candidate == 0 {

@@ -307,8 +307,8 @@ pub fn analyse(
         });
     }
     let verdicts = checker.finish();
-    let stored_summaries_cover = covered
-        .filter(|&covered| last_timing_cycle.is_some_and(|last| last + 1 > covered));
+    let stored_summaries_cover =
+        covered.filter(|&covered| last_timing_cycle.is_some_and(|last| last + 1 > covered));
     let mut latency = Vec::with_capacity(Stage::ALL.len());
     for (&stage, stored) in Stage::ALL.iter().zip(&stored) {
         let recomputed_summary = recomputed.summary(stage);
@@ -333,7 +333,11 @@ pub fn analyse(
         });
     }
 
-    let channels = vec![states.finish(end), commands.finish(end), timings.finish(end)];
+    let channels = vec![
+        states.finish(end),
+        commands.finish(end),
+        timings.finish(end),
+    ];
     let lost_records =
         channels.iter().map(|c| c.missing).sum::<u64>() + verdicts.late_records_missing;
     let summary = match (

@@ -184,7 +184,12 @@ impl LogStream {
                 Ok(Record::Metadata(record)) => {
                     stream.metadata.insert(record.name, record.metadata);
                 }
-                Ok(_) => return Err(corrupt(format!("metadata index {} points elsewhere", index.name))),
+                Ok(_) => {
+                    return Err(corrupt(format!(
+                        "metadata index {} points elsewhere",
+                        index.name
+                    )));
+                }
                 Err(e) => return Err(corrupt(format!("metadata record {}: {e}", index.name))),
             }
         }
@@ -198,13 +203,12 @@ impl LogStream {
                 name: metadata::CONFIG,
             })?;
         let origin = format!("{} (config metadata)", path.display());
-        stream.config =
-            Config::from_text(&origin, &stream.config_toml, &[]).map_err(|source| {
-                LogReadError::BadConfig {
-                    path: path.to_owned(),
-                    source,
-                }
-            })?;
+        stream.config = Config::from_text(&origin, &stream.config_toml, &[]).map_err(|source| {
+            LogReadError::BadConfig {
+                path: path.to_owned(),
+                source,
+            }
+        })?;
         stream.period_ns = stream.config.period_ns().max(1);
         Ok(stream)
     }
@@ -232,28 +236,34 @@ impl LogStream {
         })
     }
 
-    /// The last cycle with a state, command or timing record (reads the last chunk only).
+    /// The last cycle with a state, command or timing record (reads the last chunks only).
     pub fn last_cycle(&mut self) -> Result<Option<u64>, LogReadError> {
-        let Some(start) = self
+        let mut starts: Vec<(u64, u64)> = self
             .summary
             .chunk_indexes
             .iter()
-            .max_by_key(|c| c.message_end_time)
-            .map(|c| c.message_start_time)
-        else {
-            return Ok(None);
-        };
-        let mut last = None;
-        for group in self.records(CycleRange {
-            first: start / self.period_ns,
-            last: u64::MAX,
-        }) {
-            let group = group?;
-            if group.has_cycle() {
-                last = Some(group.cycle);
+            .map(|c| (c.message_end_time, c.message_start_time))
+            .collect();
+        starts.sort_unstable_by(|a, b| b.cmp(a));
+        // The last chunk may hold only a latency summary: widen until a cycle shows up.
+        let mut earliest = u64::MAX;
+        for (_, start) in starts {
+            earliest = earliest.min(start);
+            let mut last = None;
+            for group in self.records(CycleRange {
+                first: earliest / self.period_ns,
+                last: u64::MAX,
+            }) {
+                let group = group?;
+                if group.has_cycle() {
+                    last = Some(group.cycle);
+                }
+            }
+            if last.is_some() {
+                return Ok(last);
             }
         }
-        Ok(last)
+        Ok(None)
     }
 
     /// Messages logged on `name`, from the statistics record.
@@ -435,14 +445,12 @@ impl Records<'_> {
                 let decompressor = self.decompressor.as_mut().expect("created above");
                 decompressor
                     .decompress_to_buffer(&data[..], &mut self.uncompressed)
-                    .map_err(|e| {
-                        LogReadError::Corrupt {
-                            path: path.clone(),
-                            detail: format!(
-                                "the chunk at offset {} does not decompress: {e}",
-                                index.chunk_start_offset
-                            ),
-                        }
+                    .map_err(|e| LogReadError::Corrupt {
+                        path: path.clone(),
+                        detail: format!(
+                            "the chunk at offset {} does not decompress: {e}",
+                            index.chunk_start_offset
+                        ),
                     })?;
             }
             other => {
@@ -482,7 +490,9 @@ impl Records<'_> {
                 .ok()
                 .and_then(|length| prefix.checked_add(length))
                 .filter(|&end| end <= bytes.len())
-                .ok_or_else(|| self.corrupt("a record runs past the end of its chunk".to_owned()))?;
+                .ok_or_else(|| {
+                    self.corrupt("a record runs past the end of its chunk".to_owned())
+                })?;
             if opcode == mcap::records::op::MESSAGE {
                 let record = scan::parse_record(opcode, &bytes[prefix..end])
                     .map_err(|e| self.corrupt(format!("a message record: {e}")))?;
@@ -576,7 +586,10 @@ impl Iterator for Records<'_> {
             if self.next_chunk >= self.chunks.len() {
                 self.failed = true;
                 let claimed = self.stream.messages();
-                if self.range.is_all() && self.stream.summary.stats.is_some() && claimed != self.messages {
+                if self.range.is_all()
+                    && self.stream.summary.stats.is_some()
+                    && claimed != self.messages
+                {
                     return Some(Err(self.corrupt(format!(
                         "the statistics record counts {claimed} messages, the chunks hold {}",
                         self.messages

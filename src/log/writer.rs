@@ -162,8 +162,8 @@ impl McapLogWriter {
         let latency_summary =
             channel("anpid.LatencySummary", topic::LATENCY_SUMMARY).map_err(mcap_error)?;
         let arm_scene = channel("foxglove.SceneUpdate", topic::ARM_SCENE).map_err(mcap_error)?;
-        let controller_snapshot = channel("anpid.ControllerSnapshot", topic::CONTROLLER_SNAPSHOT)
-            .map_err(mcap_error)?;
+        let controller_snapshot =
+            channel("anpid.ControllerSnapshot", topic::CONTROLLER_SNAPSHOT).map_err(mcap_error)?;
 
         let config_record =
             BTreeMap::from([(metadata::CONFIG_TOML_KEY.to_owned(), run.config.to_toml())]);
@@ -193,10 +193,8 @@ impl McapLogWriter {
         } else {
             u64::MAX
         };
-        let snapshot_every_cycles = ((run.config.log.snapshot_interval_s * 1e9
-            / period_ns as f64)
-            .round() as u64)
-            .max(1);
+        let snapshot_every_cycles =
+            ((run.config.log.snapshot_interval_s * 1e9 / period_ns as f64).round() as u64).max(1);
         let mut interval_logs = Vec::with_capacity(Stage::ALL.len());
         for stage in Stage::ALL {
             interval_logs.push((stage, IntervalLog::new(run.start_unix_s)?));
@@ -319,7 +317,9 @@ impl McapLogWriter {
     pub fn write_snapshot(&mut self, cycle: u64, state: &[f64]) -> Result<(), LogWriteError> {
         let log_time = self.log_time_ns(cycle);
         self.snapshot_message.cycle = cycle;
-        self.snapshot_message.controller.clone_from(&self.controller_name);
+        self.snapshot_message
+            .controller
+            .clone_from(&self.controller_name);
         self.snapshot_message.state.clear();
         self.snapshot_message.state.extend_from_slice(state);
         self.encoded.clear();
