@@ -663,7 +663,11 @@ fn latency_histogram(path: &Path, name: &str, report: &LogReport) -> Result<(), 
                 .map_err(|e| e.to_string())?;
             // Labels staggered down the log axis, and kept inside the plot at its right edge.
             let label_y = highest as f64 * 1.5 / 2f64.powi(index as i32);
-            let label_x = if max > 0.85 * x_end { max - 0.1 * x_end } else { max };
+            let label_x = if max > 0.85 * x_end {
+                max - 0.1 * x_end
+            } else {
+                max
+            };
             chart
                 .draw_series([Text::new(
                     format!(" max {max:.0} µs"),
