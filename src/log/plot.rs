@@ -261,7 +261,6 @@ pub struct PlotCollector {
     signals: Vec<Envelope>,
     misses: Vec<u64>,
     skipped: Vec<u64>,
-    fallbacks: Vec<u64>,
     window_s: (f64, f64),
 }
 
@@ -278,7 +277,6 @@ impl PlotCollector {
             signals: vec![Envelope::new(); SIGNAL_COUNT],
             misses: vec![0; COLUMNS],
             skipped: vec![0; COLUMNS],
-            fallbacks: vec![0; COLUMNS],
             window_s: (config.metrics.window_start_s, config.metrics.window_end_s),
         }
     }
@@ -296,11 +294,6 @@ impl PlotCollector {
         {
             self.misses[column] += u64::from(timing.verdict.verdict.is_miss());
             self.skipped[column] += timing.verdict.skipped_ticks;
-        }
-        if let Some(state) = &group.state
-            && let Some(column) = self.axis.column(state.sample.cycle)
-        {
-            self.fallbacks[column] += u64::from(state.actuation.source.is_fallback());
         }
     }
 
@@ -327,8 +320,8 @@ impl PlotCollector {
             "min/max per {:.3} s column",
             self.axis.column_span_s().max(self.axis.ts)
         );
-        type Panel<'a> = (&'static str, Vec<(&'static str, Signal, RGBColor)>);
-        let figures: [(&str, String, Vec<Panel<'_>>, bool); 5] = [
+        type Panel = (&'static str, Vec<(&'static str, Signal, RGBColor)>);
+        let figures: [(&str, String, Vec<Panel>, bool); 5] = [
             (
                 "tracking.png",
                 format!("{name}: reference and output"),
@@ -691,7 +684,7 @@ fn latency_histogram(path: &Path, name: &str, report: &LogReport) -> Result<(), 
 fn percentile_label(x: f64) -> String {
     let nines = x.log10();
     if (nines - nines.round()).abs() > 1e-6 || nines.round() < 1.0 {
-        return if nines.round() == 0.0 && (nines).abs() < 1e-6 {
+        return if nines.abs() < 1e-6 {
             "0 %".to_owned()
         } else {
             String::new()
