@@ -10,7 +10,7 @@ use anpid::control::ControllerKind;
 use anpid::log::replay::{self, ComparisonReport};
 use anpid::metrics::TrackingMetrics;
 
-use crate::log_input::read_log_input;
+use crate::log_input::{SliceArgs, open_log_input, read_error, read_log_input, slice_input};
 
 #[derive(Debug, clap::Args)]
 pub struct ReplayArgs {
@@ -39,6 +39,8 @@ pub struct ReplayArgs {
     /// Print the result as one JSON object.
     #[arg(long)]
     pub json: bool,
+    #[command(flatten)]
+    pub slice: SliceArgs,
 }
 
 fn print_comparison(what: &str, report: &ComparisonReport, json: bool) -> anyhow::Result<()> {
@@ -51,6 +53,8 @@ fn print_comparison(what: &str, report: &ComparisonReport, json: bool) -> anyhow
                 "compared": report.compared,
                 "mismatched_cycles": report.mismatched_cycles,
                 "first_mismatch": report.first_mismatch,
+                "stopped_at": report.stopped_at,
+                "started_at": report.started_at,
             }))?
         );
         return Ok(());
@@ -59,6 +63,12 @@ fn print_comparison(what: &str, report: &ComparisonReport, json: bool) -> anyhow
         "{what}: {} cycles compared, {} mismatched",
         report.compared, report.mismatched_cycles
     );
+    if report.started_at > 0 {
+        println!(
+            "started at the controller snapshot of cycle {}",
+            report.started_at
+        );
+    }
     match &report.first_mismatch {
         Some(m) => println!(
             "first mismatch: cycle {} {}: logged {:e} (0x{:016x}), recomputed {:e} (0x{:016x})",
@@ -83,8 +93,9 @@ fn metrics_json(metrics: &Option<TrackingMetrics>) -> serde_json::Value {
 }
 
 pub fn run(args: &ReplayArgs) -> anyhow::Result<ExitCode> {
-    let mut log = read_log_input(&args.log)?;
     if let Some(command) = &args.controller_cmd {
+        // Through an external process: the whole log in memory (no slices).
+        let log = read_log_input(&args.log)?;
         let work = tempfile::Builder::new()
             .prefix("anpid-replay-")
             .tempdir()
@@ -99,6 +110,8 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<ExitCode> {
         // Nothing compared proves nothing about the external controller.
         return Ok(exactness(&report, report.compared > 0));
     }
+    let mut log = open_log_input(&args.log)?;
+    let range = slice_input(&mut log, &args.slice)?;
     let choice = if args.controller.is_some() {
         replay::ControllerChoice::Builtin
     } else {
@@ -115,7 +128,7 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<ExitCode> {
         } else {
             "`replay`"
         };
-        replay::check_controller_source(&log, tool, choice, remedy)
+        replay::check_controller_source(&args.log, &log.config, tool, choice, remedy)
             .map_err(|e| anpid::cli::BadInput(e.to_string()))?;
         if let Some(kind) = args.controller {
             log.config.run.controller = kind;
@@ -129,7 +142,7 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<ExitCode> {
         }
         let config = replay::changed_config(&log, &overrides)
             .map_err(|e| anpid::cli::BadInput(e.to_string()))?;
-        let logged = replay::logged_tracking(&log);
+        let logged = replay::logged_tracking(&mut log).map_err(read_error)?;
         let changed = replay::what_if(&config).context("what-if re-simulation")?;
         if args.json {
             println!(
@@ -166,15 +179,22 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<ExitCode> {
         return Ok(ExitCode::SUCCESS);
     }
     let (what, report) = if args.resim {
-        (
-            "re-simulation of the plant trajectory",
-            replay::resimulate(&log).context("re-simulation")?,
-        )
+        let report = match replay::resimulate(&mut log, range) {
+            Ok(report) => report,
+            Err(replay::ResimError::Read(error))
+            | Err(replay::ResimError::Replay(replay::ReplayError::Read(error))) => {
+                return Err(read_error(error));
+            }
+            Err(error) => return Err(anyhow::Error::new(error).context("re-simulation")),
+        };
+        ("re-simulation of the plant trajectory", report)
     } else {
-        (
-            "replay of the controller commands",
-            replay::replay_commands(&log),
-        )
+        let report = match replay::replay_commands(&mut log, range) {
+            Ok(report) => report,
+            Err(replay::ReplayError::Read(error)) => return Err(read_error(error)),
+            Err(error) => return Err(anyhow::Error::new(error).context("replay")),
+        };
+        ("replay of the controller commands", report)
     };
     print_comparison(what, &report, args.json)?;
     Ok(exactness(&report, true))
