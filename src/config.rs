@@ -146,6 +146,16 @@ pub enum LatePolicy {
     Apply,
 }
 
+impl LatePolicy {
+    /// The configuration's spelling: `discard` or `apply`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Discard => "discard",
+            Self::Apply => "apply",
+        }
+    }
+}
+
 /// How a process waits for the next sample of its peer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]

@@ -5,6 +5,7 @@
 mod entry;
 
 mod baseline_cmd;
+mod budget_cmd;
 mod clean_cmd;
 mod log_input;
 mod plot;
@@ -48,6 +49,8 @@ enum Command {
     Run(run_cmd::RunArgs),
     /// Measure the machine's floor: timer wake lateness and raw iceoryx2 ping-pong.
     Baseline(baseline_cmd::BaselineArgs),
+    /// How much latency each controller tolerates (within a tolerance) and where it diverges.
+    Budget(budget_cmd::BudgetArgs),
     /// Remove the shared memory of your runs whose processes are all dead.
     Clean(clean_cmd::CleanArgs),
     /// The plant process (as `anpid-plant`); `anpid run` starts it this way.
@@ -79,6 +82,7 @@ fn main() -> ExitCode {
         Command::Run(args) => run_cmd::run(&args),
         Command::Baseline(args) => baseline_cmd::run(&args),
         Command::Clean(args) => clean_cmd::run(&args),
+        Command::Budget(args) => budget_cmd::run(&args),
         Command::Plant(args) => entry::plant(&args),
         Command::Controller(args) => entry::controller(&args),
         Command::Logger(args) => entry::logger(&args),

@@ -8,10 +8,11 @@ use std::time::Instant;
 use anyhow::Context;
 use serde_json::json;
 
-use anpid::cli::ConfigArgs;
+use anpid::cli::{BadInput, ConfigArgs, check_input_file};
+use anpid::latency_model::{self, DelayLaw, Latency, LatencySpec};
 use anpid::latency::LatencyHistograms;
 use anpid::log::{LoggedCycle, McapLogWriter, RunMetadata, RunSummary, columns};
-use anpid::sim::{self, CycleRecord, ObserverError, SimObserver};
+use anpid::sim::{self, CycleRecord, ObserverError, SimEnd, SimObserver, SimulatedTimeline};
 use anpid::timing::LateTorque;
 
 #[derive(Debug, clap::Args)]
@@ -28,6 +29,14 @@ pub struct SimArgs {
     /// Write every cycle to this MCAP log (zero timing stamps: the run reads no clock).
     #[arg(long, value_name = "FILE")]
     pub mcap: Option<PathBuf>,
+    /// Run deadline mode with torques arriving per this model: fixed:US,
+    /// normal:MEAN_US,SD_US, lognormal:MEDIAN_US,SIGMA or trace:LOG[,scale=S], each optionally
+    /// with ,drop=P.
+    #[arg(long, value_name = "MODEL")]
+    pub latency: Option<String>,
+    /// Seed of the latency model's draws [default: derived from noise.seed, its own stream].
+    #[arg(long, value_name = "N", requires = "latency")]
+    pub latency_seed: Option<u64>,
 }
 
 /// Writes every cycle to the CSV file and the MCAP log that were asked for.
@@ -61,6 +70,32 @@ impl SimObserver for Outputs {
 
 pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
     let config = args.config.load(&[])?;
+    let latency = match &args.latency {
+        Some(text) => {
+            let spec = LatencySpec::parse(text).map_err(|e| BadInput(format!("--latency: {e}")))?;
+            if !config.loop_.deadline_mode() {
+                return Err(BadInput(
+                    "--latency runs deadline mode: it needs loop.mode = \"deadline\" and \
+                     loop.paced = true"
+                        .into(),
+                )
+                .into());
+            }
+            if let DelayLaw::Trace { path, .. } = &spec.law {
+                check_input_file(path, "trace log")?;
+            }
+            let seed = args
+                .latency_seed
+                .unwrap_or_else(|| latency_model::default_seed(config.noise.seed));
+            Some(Latency::from_spec(&spec, seed).map_err(|e| {
+                BadInput(format!(
+                    "--latency {text}: {}",
+                    anpid::cli::error_chain_sentence(&e)
+                ))
+            })?)
+        }
+        None => None,
+    };
     let csv = match &args.csv {
         Some(path) => {
             let file = File::create(path)
@@ -85,7 +120,10 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
         late_index: 0,
     };
     let started = Instant::now();
-    let outcome = sim::run_with(&config, &mut outputs)?;
+    let outcome = match latency {
+        Some(model) => sim::run_on(&config, &mut SimulatedTimeline::new(model), &mut outputs)?,
+        None => sim::run_with(&config, &mut outputs)?,
+    };
     let wall = started.elapsed().as_secs_f64();
     if let Some((mut out, _)) = outputs.csv {
         out.flush().context("cannot write the CSV file")?;
@@ -117,6 +155,11 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
             .context("cannot finish the MCAP log")?;
     }
     let simulated = outcome.cycles as f64 * config.run.ts_s;
+    let (end_name, lost_at) = match outcome.end {
+        SimEnd::Completed => ("completed", None),
+        SimEnd::ControllerLost { cycle } => ("controller_lost", Some(cycle)),
+        SimEnd::TimelineEnded { cycle } => ("timeline_ended", Some(cycle)),
+    };
     let realtime_factor = simulated / wall;
     let final_q: [f64; 2] = outcome.final_state.q.into();
     let final_dq: [f64; 2] = outcome.final_state.dq.into();
@@ -133,6 +176,13 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
             "final": {"q": final_q, "dq": final_dq},
             "wall_s": wall,
             "realtime_factor": realtime_factor,
+            "latency": args.latency,
+            "deadline_misses": outcome.timing.deadline_misses,
+            "late_discarded": outcome.timing.late_discarded,
+            "late_applied": outcome.timing.late_applied,
+            "longest_miss_streak": outcome.timing.longest_miss_streak,
+            "end": end_name,
+            "lost_at_cycle": lost_at,
         });
         if let Some(tracking) = tracking {
             object["x"] = tracking["x"].clone();
@@ -153,10 +203,30 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
             "final state: q = ({:.17}, {:.17}) rad, dq = ({:.17}, {:.17}) rad/s",
             final_q[0], final_q[1], final_dq[0], final_dq[1]
         );
+        if let Some(text) = &args.latency {
+            let t = outcome.timing;
+            println!(
+                "latency {text} (late torques: {}): {} deadline misses, {} late discarded, \
+                 {} late applied, longest miss streak {}",
+                config.loop_.late.name(),
+                t.deadline_misses,
+                t.late_discarded,
+                t.late_applied,
+                t.longest_miss_streak
+            );
+        }
         println!(
             "wall time {:.3} s, {:.0}x faster than real time",
             wall, realtime_factor
         );
+    }
+    if let SimEnd::ControllerLost { cycle } = outcome.end {
+        eprintln!(
+            "anpid: the controller was lost at cycle {cycle}: {} deadline misses in a row \
+             (loop.max_consecutive_misses; 0 disables the stop)",
+            config.loop_.max_consecutive_misses
+        );
+        return Ok(ExitCode::from(anpid::report::exit_code::FAILED));
     }
     Ok(ExitCode::SUCCESS)
 }

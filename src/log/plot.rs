@@ -18,7 +18,7 @@ use super::report::LogReport;
 use crate::latency::Stage;
 
 const FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
-const FONT_FAMILY: &str = "sans-serif";
+pub(crate) const FONT_FAMILY: &str = "sans-serif";
 const WIDTH: u32 = 1200;
 const HEIGHT: u32 = 800;
 /// Points drawn per series at most: more is invisible at this width and slow to draw.
@@ -47,7 +47,7 @@ pub enum PlotError {
     },
 }
 
-fn register_font() {
+pub(crate) fn register_font() {
     static REGISTER: Once = Once::new();
     REGISTER.call_once(|| {
         // The font is compiled in and known to parse; a failure would only lose the text.
@@ -108,7 +108,7 @@ fn save_png(path: &Path, buffer: &[u8]) -> Result<(), PlotError> {
 }
 
 /// Draws into an RGB buffer with `draw`, then writes it as PNG.
-fn figure(
+pub(crate) fn figure(
     path: &Path,
     draw: impl FnOnce(&DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>) -> Result<(), String>,
 ) -> Result<(), PlotError> {
