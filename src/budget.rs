@@ -142,6 +142,7 @@ pub enum BudgetError {
 struct Watch {
     bound: f64,
     peak_tau: [f64; 2],
+    misses: u64,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -150,6 +151,7 @@ struct BeyondBound;
 
 impl SimObserver for Watch {
     fn cycle(&mut self, record: &CycleRecord<'_>) -> Result<(), ObserverError> {
+        self.misses += u64::from(record.verdict.verdict.is_miss());
         let tau: [f64; 2] = record.output.tau.into();
         for (peak, t) in self.peak_tau.iter_mut().zip(tau) {
             *peak = peak.max(t.abs());
@@ -171,6 +173,7 @@ pub fn evaluate(
     let mut watch = Watch {
         bound: divergence_bound_m(config),
         peak_tau: [0.0; 2],
+        misses: 0,
     };
     let mut timeline = SimulatedTimeline::new(sweep.model(value));
     let result = sim::run_controller(
@@ -182,7 +185,7 @@ pub fn evaluate(
     let diverged_point = |cycles| Point {
         value,
         tracking: None,
-        misses: 0,
+        misses: watch.misses,
         peak_tau: watch.peak_tau,
         diverged: true,
         cycles,

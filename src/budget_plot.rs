@@ -142,6 +142,8 @@ pub fn write(report: &BudgetReport, dir: &Path) -> Result<PathBuf, PlotError> {
             })
             .y_desc("RMS |e| over the metric window (m)")
             .label_style((FONT_FAMILY, 15))
+            .x_label_formatter(&|v| trim(*v))
+            .y_label_formatter(&|v| format!("{v:.1e}"))
             .draw()
             .map_err(|e| e.to_string())?;
         for &(kind, y) in &references {
@@ -217,4 +219,9 @@ pub fn write(report: &BudgetReport, dir: &Path) -> Result<PathBuf, PlotError> {
             .map_err(|e| e.to_string())
     })?;
     Ok(path)
+}
+
+fn trim(v: f64) -> String {
+    let text = format!("{v:.3}");
+    text.trim_end_matches('0').trim_end_matches('.').to_owned()
 }

@@ -35,13 +35,13 @@ pub struct BudgetArgs {
     #[arg(long, value_enum, default_value = "apply")]
     pub late: Late,
     /// Fixed latencies to sweep, µs [default: 0,500,1000,2000,4000,8000,16000,32000].
-    #[arg(long, value_name = "US,US,...", value_delimiter = ',', conflicts_with = "trace")]
+    #[arg(long, value_name = "US,US,...", value_delimiter = ',', conflicts_with = "trace", allow_hyphen_values = true)]
     pub fixed: Option<Vec<String>>,
     /// Sweep scales of this recorded run's arrival offsets instead (an `anpid run` log).
     #[arg(long, value_name = "LOG")]
     pub trace: Option<PathBuf>,
     /// Scales of the trace [default: 0,1,2,4,8,16,32,64,128].
-    #[arg(long, value_name = "S,S,...", value_delimiter = ',', requires = "trace")]
+    #[arg(long, value_name = "S,S,...", value_delimiter = ',', requires = "trace", allow_hyphen_values = true)]
     pub scale: Option<Vec<String>>,
     /// Relative degradation allowed: every tracking metric within (1 + tolerance) × its
     /// zero-latency value.

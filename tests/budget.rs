@@ -1,0 +1,373 @@
+//! Timing in the simulation (`anpid sim --latency`) and the latency budget (`anpid budget`):
+//! the four guarantees of the latency models, the JSON schema, exit codes for bad input, and
+//! results that do not depend on the number of threads.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use serde_json::Value;
+
+use anpid::config::Config;
+use anpid::cycle::{ControllerSide, PlantSide};
+use anpid::latency_model::{Latency, Trace};
+use anpid::sim::{self, CycleRecord, ObserverError, SimEnd, SimulatedTimeline};
+
+const ANPID: &str = env!("CARGO_BIN_EXE_anpid");
+
+fn out_dir(test: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("anpid-budget-{test}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn anpid(args: &[&str]) -> Output {
+    Command::new(ANPID).args(args).output().expect("anpid runs")
+}
+
+fn text(bytes: &[u8]) -> String {
+    String::from_utf8_lossy(bytes).into_owned()
+}
+
+fn json(output: &Output) -> Value {
+    serde_json::from_slice(&output.stdout).unwrap_or_else(|e| {
+        panic!(
+            "no JSON ({e}):\nstdout: {}\nstderr: {}",
+            text(&output.stdout),
+            text(&output.stderr)
+        )
+    })
+}
+
+/// A short case: 2 s, metric window 1..2 s.
+const SHORT: [&str; 4] = [
+    "--set",
+    "run.duration_s=2",
+    "--set",
+    "metrics.window_start_s=1",
+];
+
+fn short_config(extra: &[&str]) -> Config {
+    let mut overrides: Vec<String> = vec![
+        "run.duration_s=2".into(),
+        "metrics.window_start_s=1".into(),
+        "metrics.window_end_s=2".into(),
+    ];
+    overrides.extend(extra.iter().map(|s| s.to_string()));
+    Config::load(None, &overrides).unwrap()
+}
+
+#[test]
+fn fixed_zero_latency_is_plain_sim_bit_for_bit() {
+    let dir = out_dir("fixed0");
+    let plain = dir.join("plain.csv");
+    let fixed = dir.join("fixed.csv");
+    for (path, latency) in [(&plain, None), (&fixed, Some("fixed:0"))] {
+        let mut args = vec!["sim", "--csv", path.to_str().unwrap()];
+        args.extend(SHORT);
+        if let Some(model) = latency {
+            args.extend(["--latency", model]);
+        }
+        let output = anpid(&args);
+        assert!(output.status.success(), "{}", text(&output.stderr));
+    }
+    let (a, b) = (std::fs::read(&plain).unwrap(), std::fs::read(&fixed).unwrap());
+    assert!(a.len() > 1000);
+    assert!(a == b, "the CSV of every cycle differs");
+}
+
+#[test]
+fn apply_with_m_samples_of_delay_is_command_k_over_sample_k_plus_m() {
+    let ts_us = 1000.0;
+    for m in [1u64, 3] {
+        let config = short_config(&["loop.late=apply", "loop.max_consecutive_misses=0"]);
+        let mut timeline = SimulatedTimeline::new(Latency::fixed_us(m as f64 * ts_us));
+        let outcome = sim::run_on(&config, &mut timeline, &mut sim::no_observer).unwrap();
+        assert_eq!(outcome.end, SimEnd::Completed);
+        assert_eq!(outcome.timing.deadline_misses, config.cycles());
+
+        // The reference: the command of sample k acts over the whole of sample k + M (zero
+        // before the first one arrives).
+        let mut plant = PlantSide::new(&config).unwrap();
+        let mut controller = ControllerSide::new(&config);
+        let mut window = sim::tracking_window(&config);
+        let mut queue = std::collections::VecDeque::new();
+        for _ in 0..config.cycles() {
+            let sample = plant.sample();
+            let output = controller.step(&sample);
+            window.record(sample.cycle, output.e.into());
+            queue.push_back(<[f64; 2]>::from(output.tau));
+            let tau = if queue.len() > m as usize {
+                queue.pop_front().unwrap()
+            } else {
+                [0.0; 2]
+            };
+            plant.actuate_whole(tau).unwrap();
+        }
+        assert_eq!(outcome.final_state, *plant.state(), "M = {m}");
+        assert_eq!(outcome.tracking, window.result(), "M = {m}");
+    }
+    // And through the command line: the same final state as printed by the library run.
+    let output = anpid(&[
+        "sim",
+        "--set",
+        "run.duration_s=2",
+        "--set",
+        "metrics.window_start_s=1",
+        "--set",
+        "loop.late=apply",
+        "--set",
+        "loop.max_consecutive_misses=0",
+        "--latency",
+        "fixed:2000",
+        "--json",
+    ]);
+    assert!(output.status.success(), "{}", text(&output.stderr));
+    let report = json(&output);
+    assert_eq!(report["deadline_misses"], 2001);
+    assert_eq!(report["late_applied"], 1999);
+}
+
+#[test]
+fn a_fixed_latency_beyond_the_deadline_with_discard_misses_every_cycle_until_the_streak() {
+    for (streak, expected) in [(None, 50u64), (Some("7"), 7)] {
+        let mut args = vec!["sim", "--latency", "fixed:600", "--json"];
+        let set;
+        if let Some(n) = streak {
+            set = format!("loop.max_consecutive_misses={n}");
+            args.extend(["--set", set.as_str()]);
+        }
+        let output = anpid(&args);
+        assert_eq!(output.status.code(), Some(1), "{}", text(&output.stderr));
+        assert!(text(&output.stderr).contains("controller was lost"));
+        let report = json(&output);
+        assert_eq!(report["samples"], expected);
+        assert_eq!(report["deadline_misses"], expected);
+        assert_eq!(report["late_discarded"], expected);
+        assert_eq!(report["end"], "controller_lost");
+        assert_eq!(report["lost_at_cycle"], expected - 1);
+    }
+}
+
+/// Every verdict and the final state of the sim driven by the trace of a real run.
+fn sim_verdicts(config: &Config, trace: Trace) -> (Vec<(u64, &'static str)>, sim::SimOutcome) {
+    let mut verdicts = Vec::new();
+    let mut observer = |record: &CycleRecord<'_>| -> Result<(), ObserverError> {
+        verdicts.push((record.verdict.cycle, record.verdict.verdict.name()));
+        Ok(())
+    };
+    let mut timeline = SimulatedTimeline::new(Latency::trace(std::sync::Arc::new(trace), 1.0));
+    let outcome = sim::run_on(config, &mut timeline, &mut observer).unwrap();
+    (verdicts, outcome)
+}
+
+fn run_dir(out: &Path) -> PathBuf {
+    std::fs::read_dir(out)
+        .unwrap()
+        .filter_map(Result::ok)
+        .map(|entry| entry.path())
+        .find(|path| path.is_dir())
+        .expect("a run directory")
+}
+
+#[test]
+fn the_trace_of_an_at_arrival_ipc_run_reproduces_its_verdicts_and_final_state() {
+    let out = out_dir("trace");
+    let output = anpid(&[
+        "run",
+        "--json",
+        "--out",
+        out.to_str().unwrap(),
+        "--rate",
+        "1000",
+        "--duration",
+        "1.5",
+        "--set",
+        "loop.deadline_fraction=0.03",
+        "--set",
+        "loop.max_consecutive_misses=0",
+        "--set",
+        "metrics.window_start_s=0.5",
+        "--set",
+        "metrics.window_end_s=1.5",
+    ]);
+    let report = json(&output);
+    if report["lost_records"] != 0 {
+        eprintln!("the run lost log records on this loaded machine; nothing to compare");
+        return;
+    }
+    let dir = run_dir(&out);
+    let log_path = dir.join("run.mcap");
+    let log = anpid::log::read_log(&log_path).unwrap();
+    assert_eq!(
+        log.config.loop_.actuation,
+        Some(anpid::config::ActuationMode::AtArrival)
+    );
+    let config = Config::load(Some(&dir.join("config.toml")), &[]).unwrap();
+    let (verdicts, outcome) = sim_verdicts(&config, Trace::from_log(&log).unwrap());
+    let logged: Vec<(u64, &'static str)> = log
+        .timing
+        .iter()
+        .map(|t| (t.cycle, t.verdict.verdict.name()))
+        .collect();
+    assert_eq!(verdicts.len(), logged.len());
+    for (sim, ipc) in verdicts.iter().zip(&logged) {
+        assert_eq!(sim, ipc, "the verdict of cycle {}", ipc.0);
+    }
+    let misses = logged.iter().filter(|(_, v)| *v != "on_time").count() as u64;
+    assert_eq!(outcome.timing.deadline_misses, misses);
+    let final_state: anpid::report::FinalState =
+        serde_json::from_value(report["final"].clone()).unwrap();
+    assert_eq!(<[f64; 2]>::from(outcome.final_state.q), final_state.q);
+    assert_eq!(<[f64; 2]>::from(outcome.final_state.dq), final_state.dq);
+
+    // The same through `anpid sim --latency trace:` with the run's config.toml.
+    let cli = anpid(&[
+        "sim",
+        "--config",
+        dir.join("config.toml").to_str().unwrap(),
+        "--latency",
+        &format!("trace:{}", log_path.display()),
+        "--json",
+    ]);
+    assert!(cli.status.success(), "{}", text(&cli.stderr));
+    assert_eq!(json(&cli)["deadline_misses"], misses);
+
+    // And the budget on that trace.
+    let budget = anpid(&[
+        "budget",
+        "--trace",
+        log_path.to_str().unwrap(),
+        "--scale",
+        "0,1,8",
+        "--controller",
+        "apid",
+        "--set",
+        "run.duration_s=1",
+        "--set",
+        "metrics.window_start_s=0.5",
+        "--set",
+        "metrics.window_end_s=1",
+        "--json",
+    ]);
+    assert!(budget.status.success(), "{}", text(&budget.stderr));
+    let answer = json(&budget);
+    assert!(answer["trace"]["p999_us"].as_f64().unwrap() > 0.0);
+    let apid = &answer["controllers"]["apid"];
+    assert!(apid["budget_scale"].is_f64(), "{apid:#}");
+    assert!(apid["budget_us"].is_null());
+    assert!(apid["points"][0]["latency_us"].is_null());
+    assert_eq!(apid["points"][0]["scale"], 0.0);
+}
+
+const BUDGET_SHORT: [&str; 8] = [
+    "--set",
+    "run.duration_s=2",
+    "--set",
+    "metrics.window_start_s=1",
+    "--set",
+    "metrics.window_end_s=2",
+    "--fixed",
+    "0,4000,16000,32000",
+];
+
+#[test]
+fn budget_json_has_the_schema_of_the_issue() {
+    let mut args = vec!["budget", "--json", "--controller", "apid,anpid"];
+    args.extend(BUDGET_SHORT);
+    let output = anpid(&args);
+    assert!(output.status.success(), "{}", text(&output.stderr));
+    let answer = json(&output);
+    assert_eq!(answer["late"], "apply");
+    assert_eq!(answer["tolerance"], 0.1);
+    let controllers = answer["controllers"].as_object().unwrap();
+    assert_eq!(controllers.len(), 2);
+    for (name, c) in controllers {
+        let points = c["points"].as_array().unwrap();
+        assert!(points.len() >= 4, "{name}");
+        for p in points {
+            assert!(p["latency_us"].is_f64());
+            assert!(p["scale"].is_null());
+            assert!(p["misses"].is_u64());
+            let diverged = p["diverged"].as_bool().unwrap();
+            for axis in ["x", "y"] {
+                if diverged {
+                    assert!(p[axis].is_null());
+                } else {
+                    assert!(p[axis]["ma"].is_f64() && p[axis]["rms"].is_f64(), "{p}");
+                }
+            }
+        }
+        assert!(c["budget_us"].is_f64() || c["budget_us"].is_null());
+        assert!(c["cliff_us"].is_f64() || c["cliff_us"].is_null());
+        assert!(c["budget_scale"].is_null());
+        // Zero latency is within any tolerance of itself.
+        assert!(c["budget_us"].as_f64().unwrap() >= 0.0);
+    }
+    // The text output announces the late policy.
+    let mut args = vec!["budget", "--controller", "cpid"];
+    args.extend(BUDGET_SHORT);
+    let output = anpid(&args);
+    assert!(output.status.success());
+    let shown = text(&output.stdout);
+    assert!(shown.contains("late torques: apply (transport delay"), "{shown}");
+    assert!(shown.contains("cPID: within 10 %"), "{shown}");
+}
+
+#[test]
+fn budget_results_do_not_depend_on_the_thread_count() {
+    let run = |threads: &str| {
+        let mut args = vec!["budget", "--json", "--threads", threads];
+        args.extend(BUDGET_SHORT);
+        let output = anpid(&args);
+        assert!(output.status.success(), "{}", text(&output.stderr));
+        json(&output)
+    };
+    let one = run("1");
+    assert_eq!(one, run("2"));
+    assert_eq!(one, run("5"));
+}
+
+#[test]
+fn bad_latency_and_budget_input_exits_2_with_one_sentence() {
+    let dir = out_dir("bad");
+    let not_a_log = dir.join("notes.txt");
+    std::fs::write(&not_a_log, "hello").unwrap();
+    let missing = dir.join("missing.mcap");
+    let not_a_log_model = format!("trace:{}", not_a_log.display());
+    let missing_model = format!("trace:{}", missing.display());
+    let cases: Vec<(Vec<&str>, &str)> = vec![
+        (vec!["sim", "--latency", "fixed:-5"], "fixed:-5"),
+        (vec!["sim", "--latency", "fixed:NaN"], "not finite"),
+        (vec!["sim", "--latency", "normal:100"], "normal:MEAN_US,SD_US"),
+        (vec!["sim", "--latency", "fixed:10,drop=1.5"], "drop"),
+        (vec!["sim", "--latency", "uniform:3"], "not one of"),
+        (vec!["sim", "--latency", &missing_model], "does not exist"),
+        (vec!["sim", "--latency", &not_a_log_model], "not an MCAP"),
+        (vec!["budget", "--fixed", "0,-1"], "--fixed"),
+        (vec!["budget", "--fixed", "0,abc"], "not a number"),
+        (vec!["budget", "--tolerance", "nan"], "--tolerance"),
+        (vec!["budget", "--resolution", "0"], "--resolution"),
+        (vec!["budget", "--controller", "pid"], "unknown controller"),
+        (
+            vec!["budget", "--trace", missing.to_str().unwrap()],
+            "does not exist",
+        ),
+        (
+            vec!["budget", "--trace", not_a_log.to_str().unwrap()],
+            "not an MCAP",
+        ),
+        (
+            vec!["budget", "--trace", "Cargo.toml", "--scale", "-2"],
+            "not an MCAP",
+        ),
+        (vec!["budget", "--threads", "0"], "--threads"),
+    ];
+    for (args, needle) in cases {
+        let output = anpid(&args);
+        let stderr = text(&output.stderr);
+        assert_eq!(output.status.code(), Some(2), "{args:?}: {stderr}");
+        assert!(stderr.contains(needle), "{args:?}: {stderr}");
+        assert_eq!(stderr.trim().lines().count(), 1, "{args:?}: {stderr}");
+    }
+}
