@@ -35,9 +35,8 @@ use crate::metrics::TrackingMetrics;
 use crate::sim::{self, CycleRecord, ObserverError, SimError, SimObserver, SimulatedTimeline};
 
 /// The default sweep (ms): 0, 0.5, 1, 2, 4, 8, 16, 32.
-pub const DEFAULT_SWEEP_US: [f64; 8] = [
-    0.0, 500.0, 1000.0, 2000.0, 4000.0, 8000.0, 16000.0, 32000.0,
-];
+pub const DEFAULT_SWEEP_US: [f64; 8] =
+    [0.0, 500.0, 1000.0, 2000.0, 4000.0, 8000.0, 16000.0, 32000.0];
 /// The default trace scales.
 pub const DEFAULT_SCALES: [f64; 9] = [0.0, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0];
 
@@ -193,9 +192,11 @@ pub fn evaluate(
     };
     match result {
         Ok(outcome) => {
-            let finite = outcome
-                .tracking
-                .is_some_and(|m| [m.x.ma, m.x.rms, m.y.ma, m.y.rms].iter().all(|v| v.is_finite()));
+            let finite = outcome.tracking.is_some_and(|m| {
+                [m.x.ma, m.x.rms, m.y.ma, m.y.rms]
+                    .iter()
+                    .all(|v| v.is_finite())
+            });
             Ok(Point {
                 value,
                 tracking: outcome.tracking.filter(|_| finite),
@@ -229,7 +230,8 @@ fn evaluate_all(
 ) -> Result<Vec<Point>, BudgetError> {
     let next = AtomicUsize::new(0);
     let threads = threads.clamp(1, jobs.len().max(1));
-    let mut slots: Vec<Option<Result<Point, BudgetError>>> = (0..jobs.len()).map(|_| None).collect();
+    let mut slots: Vec<Option<Result<Point, BudgetError>>> =
+        (0..jobs.len()).map(|_| None).collect();
     std::thread::scope(|scope| {
         let handles: Vec<_> = (0..threads)
             .map(|_| {
@@ -359,7 +361,10 @@ pub fn run(request: &BudgetRequest) -> Result<BudgetReport, BudgetError> {
     loop {
         let mut wanted: Vec<(usize, f64)> = Vec::new();
         for c in 0..configs.len() {
-            for bracket in [budget_brackets[c], cliff_brackets[c]].into_iter().flatten() {
+            for bracket in [budget_brackets[c], cliff_brackets[c]]
+                .into_iter()
+                .flatten()
+            {
                 if bracket.bad - bracket.good > resolution {
                     let mid = 0.5 * (bracket.good + bracket.bad);
                     if !points[c].contains_key(&mid.to_bits()) && !wanted.contains(&(c, mid)) {

@@ -93,7 +93,9 @@ pub fn write(report: &BudgetReport, dir: &Path) -> Result<PathBuf, PlotError> {
         .flat_map(|(_, p)| p.iter().map(|&(x, _)| x))
         .chain(cliffs.iter().map(|&(_, x)| x))
         .chain(percentiles.iter().map(|&(_, x)| x));
-    let (x_low, x_high) = xs.fold((f64::INFINITY, 0.0f64), |(lo, hi), x| (lo.min(x), hi.max(x)));
+    let (x_low, x_high) = xs.fold((f64::INFINITY, 0.0f64), |(lo, hi), x| {
+        (lo.min(x), hi.max(x))
+    });
     let (x_low, x_high) = if x_low.is_finite() {
         (x_low / 1.5, x_high * 1.5)
     } else {
@@ -103,7 +105,9 @@ pub fn write(report: &BudgetReport, dir: &Path) -> Result<PathBuf, PlotError> {
         .iter()
         .flat_map(|(_, p)| p.iter().map(|&(_, y)| y))
         .chain(references.iter().map(|&(_, y)| y));
-    let (y_low, y_high) = ys.fold((f64::INFINITY, 0.0f64), |(lo, hi), y| (lo.min(y), hi.max(y)));
+    let (y_low, y_high) = ys.fold((f64::INFINITY, 0.0f64), |(lo, hi), y| {
+        (lo.min(y), hi.max(y))
+    });
     let (y_low, y_high) = if y_low.is_finite() {
         (y_low / 1.5, (y_high * 1.5).max(y_low * 10.0))
     } else {
@@ -128,10 +132,7 @@ pub fn write(report: &BudgetReport, dir: &Path) -> Result<PathBuf, PlotError> {
             .margin(15)
             .x_label_area_size(50)
             .y_label_area_size(90)
-            .build_cartesian_2d(
-                (x_low..x_high).log_scale(),
-                (y_low..y_high).log_scale(),
-            )
+            .build_cartesian_2d((x_low..x_high).log_scale(), (y_low..y_high).log_scale())
             .map_err(|e| e.to_string())?;
         chart
             .configure_mesh()
@@ -158,7 +159,10 @@ pub fn write(report: &BudgetReport, dir: &Path) -> Result<PathBuf, PlotError> {
                 .map_err(|e| e.to_string())?;
             chart
                 .draw_series(DashedLineSeries::new(
-                    [(x_low, y * (1.0 + tolerance)), (x_high, y * (1.0 + tolerance))],
+                    [
+                        (x_low, y * (1.0 + tolerance)),
+                        (x_high, y * (1.0 + tolerance)),
+                    ],
                     2,
                     4,
                     c.mix(0.6).stroke_width(1),

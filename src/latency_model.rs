@@ -154,9 +154,7 @@ impl LatencySpec {
             let Some(&last) = parts.last() else { break };
             match last.split_once('=') {
                 Some(("drop", value)) if drop.is_none() => drop = Some(value),
-                Some(("scale", value)) if scale.is_none() && kind == "trace" => {
-                    scale = Some(value)
-                }
+                Some(("scale", value)) if scale.is_none() && kind == "trace" => scale = Some(value),
                 Some((key, _)) => {
                     return Err(LatencyParseError::Arguments {
                         model: text.to_owned(),
@@ -345,10 +343,21 @@ impl Trace {
 /// A delay law ready to draw from (a trace loaded).
 #[derive(Debug, Clone)]
 pub enum Delay {
-    Fixed { ns: u64 },
-    Normal { mean_us: f64, sd_us: f64 },
-    LogNormal { median_us: f64, sigma: f64 },
-    Trace { trace: std::sync::Arc<Trace>, scale: f64 },
+    Fixed {
+        ns: u64,
+    },
+    Normal {
+        mean_us: f64,
+        sd_us: f64,
+    },
+    LogNormal {
+        median_us: f64,
+        sigma: f64,
+    },
+    Trace {
+        trace: std::sync::Arc<Trace>,
+        scale: f64,
+    },
 }
 
 /// A latency model for [`crate::sim::SimulatedTimeline`]: a delay law, drops, a seed.
@@ -470,7 +479,10 @@ mod tests {
 
     #[test]
     fn parses_every_model() {
-        assert_eq!(LatencySpec::parse("fixed:250").unwrap(), LatencySpec::fixed(250.0));
+        assert_eq!(
+            LatencySpec::parse("fixed:250").unwrap(),
+            LatencySpec::fixed(250.0)
+        );
         let normal = LatencySpec::parse("normal:100,20,drop=0.1").unwrap();
         assert_eq!(
             normal.law,
@@ -531,6 +543,11 @@ mod tests {
         assert!((200..400).contains(&dropped), "{dropped} of 1000 dropped");
         assert!(forward.contains(&Some(0)), "negative draws clamp at 0");
         let mut other = Latency::from_spec(&spec, 8).unwrap();
-        assert_ne!(forward, (0..1000).map(|k| other.arrival_offset_ns(k)).collect::<Vec<_>>());
+        assert_ne!(
+            forward,
+            (0..1000)
+                .map(|k| other.arrival_offset_ns(k))
+                .collect::<Vec<_>>()
+        );
     }
 }

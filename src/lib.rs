@@ -9,6 +9,8 @@
 //! - the runtime: [`rt`] (clocks, sleeping, RT setup), [`latency`] (histograms).
 
 pub mod arm;
+pub mod budget;
+pub mod budget_plot;
 pub mod cli;
 pub mod config;
 pub mod control;
@@ -16,8 +18,6 @@ pub mod cycle;
 pub mod ipc;
 pub mod latency;
 pub mod latency_model;
-pub mod budget;
-pub mod budget_plot;
 pub mod log;
 pub mod lossless;
 pub mod metrics;

@@ -2,8 +2,7 @@
 //! the four guarantees of the latency models, the JSON schema, exit codes for bad input, and
 //! results that do not depend on the number of threads.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
 use serde_json::Value;
 
@@ -12,22 +11,9 @@ use anpid::cycle::{ControllerSide, PlantSide};
 use anpid::latency_model::{Latency, Trace};
 use anpid::sim::{self, CycleRecord, ObserverError, SimEnd, SimulatedTimeline};
 
-const ANPID: &str = env!("CARGO_BIN_EXE_anpid");
+mod common;
 
-fn out_dir(test: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("anpid-budget-{test}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
-fn anpid(args: &[&str]) -> Output {
-    Command::new(ANPID).args(args).output().expect("anpid runs")
-}
-
-fn text(bytes: &[u8]) -> String {
-    String::from_utf8_lossy(bytes).into_owned()
-}
+use common::{anpid, out_dir, text};
 
 fn json(output: &Output) -> Value {
     serde_json::from_slice(&output.stdout).unwrap_or_else(|e| {
@@ -71,7 +57,10 @@ fn fixed_zero_latency_is_plain_sim_bit_for_bit() {
         let output = anpid(&args);
         assert!(output.status.success(), "{}", text(&output.stderr));
     }
-    let (a, b) = (std::fs::read(&plain).unwrap(), std::fs::read(&fixed).unwrap());
+    let (a, b) = (
+        std::fs::read(&plain).unwrap(),
+        std::fs::read(&fixed).unwrap(),
+    );
     assert!(a.len() > 1000);
     assert!(a == b, "the CSV of every cycle differs");
 }
@@ -161,42 +150,29 @@ fn sim_verdicts(config: &Config, trace: Trace) -> (Vec<(u64, &'static str)>, sim
     (verdicts, outcome)
 }
 
-fn run_dir(out: &Path) -> PathBuf {
-    std::fs::read_dir(out)
-        .unwrap()
-        .filter_map(Result::ok)
-        .map(|entry| entry.path())
-        .find(|path| path.is_dir())
-        .expect("a run directory")
-}
-
 #[test]
 fn the_trace_of_an_at_arrival_ipc_run_reproduces_its_verdicts_and_final_state() {
-    let out = out_dir("trace");
-    let output = anpid(&[
-        "run",
-        "--json",
-        "--out",
-        out.to_str().unwrap(),
-        "--rate",
-        "1000",
-        "--duration",
-        "1.5",
-        "--set",
-        "loop.deadline_fraction=0.03",
-        "--set",
-        "loop.max_consecutive_misses=0",
-        "--set",
-        "metrics.window_start_s=0.5",
-        "--set",
-        "metrics.window_end_s=1.5",
-    ]);
-    let report = json(&output);
+    let (_, report, dir) = common::run(
+        "budget-trace",
+        &[
+            "--rate",
+            "1000",
+            "--duration",
+            "1.5",
+            "--set",
+            "loop.deadline_fraction=0.03",
+            "--set",
+            "loop.max_consecutive_misses=0",
+            "--set",
+            "metrics.window_start_s=0.5",
+            "--set",
+            "metrics.window_end_s=1.5",
+        ],
+    );
     if report["lost_records"] != 0 {
         eprintln!("the run lost log records on this loaded machine; nothing to compare");
         return;
     }
-    let dir = run_dir(&out);
     let log_path = dir.join("run.mcap");
     let log = anpid::log::read_log(&log_path).unwrap();
     assert_eq!(
@@ -310,7 +286,10 @@ fn budget_json_has_the_schema_of_the_issue() {
     let output = anpid(&args);
     assert!(output.status.success());
     let shown = text(&output.stdout);
-    assert!(shown.contains("late torques: apply (transport delay"), "{shown}");
+    assert!(
+        shown.contains("late torques: apply (transport delay"),
+        "{shown}"
+    );
     assert!(shown.contains("cPID: within 10 %"), "{shown}");
 }
 
@@ -339,7 +318,10 @@ fn bad_latency_and_budget_input_exits_2_with_one_sentence() {
     let cases: Vec<(Vec<&str>, &str)> = vec![
         (vec!["sim", "--latency", "fixed:-5"], "fixed:-5"),
         (vec!["sim", "--latency", "fixed:NaN"], "not finite"),
-        (vec!["sim", "--latency", "normal:100"], "normal:MEAN_US,SD_US"),
+        (
+            vec!["sim", "--latency", "normal:100"],
+            "normal:MEAN_US,SD_US",
+        ),
         (vec!["sim", "--latency", "fixed:10,drop=1.5"], "drop"),
         (vec!["sim", "--latency", "uniform:3"], "not one of"),
         (vec!["sim", "--latency", &missing_model], "does not exist"),

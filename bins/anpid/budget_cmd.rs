@@ -35,13 +35,25 @@ pub struct BudgetArgs {
     #[arg(long, value_enum, default_value = "apply")]
     pub late: Late,
     /// Fixed latencies to sweep, µs [default: 0,500,1000,2000,4000,8000,16000,32000].
-    #[arg(long, value_name = "US,US,...", value_delimiter = ',', conflicts_with = "trace", allow_hyphen_values = true)]
+    #[arg(
+        long,
+        value_name = "US,US,...",
+        value_delimiter = ',',
+        conflicts_with = "trace",
+        allow_hyphen_values = true
+    )]
     pub fixed: Option<Vec<String>>,
     /// Sweep scales of this recorded run's arrival offsets instead (an `anpid run` log).
     #[arg(long, value_name = "LOG")]
     pub trace: Option<PathBuf>,
     /// Scales of the trace [default: 0,1,2,4,8,16,32,64,128].
-    #[arg(long, value_name = "S,S,...", value_delimiter = ',', requires = "trace", allow_hyphen_values = true)]
+    #[arg(
+        long,
+        value_name = "S,S,...",
+        value_delimiter = ',',
+        requires = "trace",
+        allow_hyphen_values = true
+    )]
     pub scale: Option<Vec<String>>,
     /// Relative degradation allowed: every tracking metric within (1 + tolerance) × its
     /// zero-latency value.
@@ -143,10 +155,7 @@ fn request(args: &BudgetArgs) -> anyhow::Result<BudgetRequest> {
         Some(path) => {
             check_input_file(path, "trace log")?;
             let trace = Trace::load(path).map_err(|e| {
-                BadInput(format!(
-                    "--trace: {}",
-                    anpid::cli::error_chain_sentence(&e)
-                ))
+                BadInput(format!("--trace: {}", anpid::cli::error_chain_sentence(&e)))
             })?;
             let scales = match &args.scale {
                 Some(items) => parse_list("--scale", items, MAX_SCALE)?,
@@ -247,7 +256,10 @@ fn answer(c: &ControllerBudget, report: &BudgetReport) -> String {
     let within = match c.budget {
         None => format!("{name}: not within {percent} even at zero latency"),
         Some(b) if c.budget_open => {
-            format!("{name}: within {percent} over the whole sweep (up to {})", value(b))
+            format!(
+                "{name}: within {percent} over the whole sweep (up to {})",
+                value(b)
+            )
         }
         Some(b) if report.trace.is_some() => {
             format!("{name}: stays within {percent} up to {}", value(b))

@@ -9,8 +9,8 @@ use anyhow::Context;
 use serde_json::json;
 
 use anpid::cli::{BadInput, ConfigArgs, check_input_file};
-use anpid::latency_model::{self, DelayLaw, Latency, LatencySpec};
 use anpid::latency::LatencyHistograms;
+use anpid::latency_model::{self, DelayLaw, Latency, LatencySpec};
 use anpid::log::{LoggedCycle, McapLogWriter, RunMetadata, RunSummary, columns};
 use anpid::sim::{self, CycleRecord, ObserverError, SimEnd, SimObserver, SimulatedTimeline};
 use anpid::timing::LateTorque;
