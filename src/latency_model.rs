@@ -14,8 +14,9 @@
 //! (which draws from `noise.seed`) and a model can be asked for any cycle in any order. The
 //! default latency seed is derived from `noise.seed` ([`default_seed`]).
 //!
-//! A trace also replays the plant's wake lateness (wake − scheduled, scaled alike): the deadline
-//! counts from the wake-up, so a recorded run's verdicts are reproduced only with it. A torque
+//! At scale 1 a trace also replays the plant's wake lateness (wake − scheduled): the deadline
+//! counts from the wake-up, so a recorded run's verdicts are reproduced only with it. Scaled
+//! traces do not (a scaled wake-up would skip ticks and lose the delay in simulated time). A torque
 //! that never arrived in the log never arrives; beyond the trace's last cycle the trace wraps
 //! around.
 
@@ -444,8 +445,10 @@ impl Latency {
 impl LatencyModel for Latency {
     fn wake_late_ns(&mut self, cycle: u64) -> u64 {
         match &self.delay {
-            Delay::Trace { trace, scale } if !trace.is_empty() => {
-                scaled(trace.wake_late_ns[cycle as usize % trace.len()], *scale)
+            // Only the recorded run itself (scale 1) replays the wake lateness: a scaled one
+            // would skip ticks, and simulated time would lose the delay it is meant to add.
+            Delay::Trace { trace, scale } if !trace.is_empty() && *scale == 1.0 => {
+                trace.wake_late_ns[cycle as usize % trace.len()]
             }
             _ => 0,
         }
