@@ -9,6 +9,8 @@
 //! - the runtime: [`rt`] (clocks, sleeping, RT setup), [`latency`] (histograms).
 
 pub mod arm;
+pub mod budget;
+pub mod budget_plot;
 pub mod cli;
 pub mod config;
 pub mod control;
@@ -18,6 +20,7 @@ pub mod floor;
 pub mod gate;
 pub mod ipc;
 pub mod latency;
+pub mod latency_model;
 pub mod load;
 pub mod log;
 pub mod lossless;

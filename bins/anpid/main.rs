@@ -5,6 +5,7 @@
 mod entry;
 
 mod baseline_cmd;
+mod budget_cmd;
 mod clean_cmd;
 mod contract_cmd;
 
@@ -53,6 +54,9 @@ enum Command {
     Baseline(baseline_cmd::BaselineArgs),
     /// The controller contract of this build: services, message layouts, layout hashes.
     Contract(contract_cmd::ContractArgs),
+
+    /// How much latency each controller tolerates (within a tolerance) and where it diverges.
+    Budget(budget_cmd::BudgetArgs),
     /// Remove the shared memory of your runs whose processes are all dead.
     Clean(clean_cmd::CleanArgs),
     /// The plant process (as `anpid-plant`); `anpid run` starts it this way.
@@ -85,6 +89,7 @@ fn main() -> ExitCode {
         Command::Baseline(args) => baseline_cmd::run(&args),
         Command::Clean(args) => clean_cmd::run(&args),
         Command::Contract(args) => contract_cmd::run(&args),
+        Command::Budget(args) => budget_cmd::run(&args),
         Command::Plant(args) => entry::plant(&args),
         Command::Controller(args) => entry::controller(&args),
         Command::Logger(args) => entry::logger(&args),

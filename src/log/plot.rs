@@ -26,7 +26,7 @@ use crate::config::Config;
 use crate::latency::{PercentileSummary, Stage};
 
 const FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
-const FONT_FAMILY: &str = "sans-serif";
+pub(crate) const FONT_FAMILY: &str = "sans-serif";
 const WIDTH: u32 = 1200;
 const HEIGHT: u32 = 800;
 /// Columns of a time-series envelope: one per pixel of the plot area, about.
@@ -56,7 +56,7 @@ pub enum PlotError {
     },
 }
 
-fn register_font() {
+pub(crate) fn register_font() {
     static REGISTER: Once = Once::new();
     REGISTER.call_once(|| {
         // The font is compiled in and known to parse; a failure would only lose the text.
@@ -99,7 +99,7 @@ fn save_png(path: &Path, buffer: &[u8]) -> Result<(), PlotError> {
 type Area<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
 
 /// Draws into an RGB buffer with `draw`, then writes it as PNG.
-fn figure(
+pub(crate) fn figure(
     path: &Path,
     draw: impl FnOnce(&Area<'_>) -> Result<(), String>,
 ) -> Result<(), PlotError> {
