@@ -446,7 +446,9 @@ impl RotatedTrig {
     fn keep_close(&mut self, q: &Vector2<f64>) {
         for joint in 0..2 {
             // Negated so that NaN re-anchors too (and then stays NaN).
-            if !((q[joint] - self.angle[joint]).abs() <= REANCHOR_ANGLE) {
+            // NaN re-anchors too (then sin_cos takes over).
+            let drift = (q[joint] - self.angle[joint]).abs();
+            if drift.is_nan() || drift > REANCHOR_ANGLE {
                 let (sin, cos) = q[joint].sin_cos();
                 self.angle[joint] = q[joint];
                 self.sin[joint] = sin;

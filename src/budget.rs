@@ -155,7 +155,8 @@ impl SimObserver for Watch {
         for (peak, t) in self.peak_tau.iter_mut().zip(tau) {
             *peak = peak.max(t.abs());
         }
-        if !(record.output.e.norm() <= self.bound) {
+        let error = record.output.e.norm();
+        if error.is_nan() || error > self.bound {
             return Err(Box::new(BeyondBound));
         }
         Ok(())

@@ -88,7 +88,7 @@ fn write_log(
             (self.edit)(&mut cycle);
             self.interval.record_cycle(&cycle.stamps);
             self.writer.write_cycle(&cycle)?;
-            if (k + 1) % 500 == 0 {
+            if (k + 1).is_multiple_of(500) {
                 self.writer
                     .write_latency_summary(self.writer.log_time_ns(k + 1), &self.interval)?;
                 self.whole_run.add(&self.interval);

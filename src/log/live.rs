@@ -168,6 +168,9 @@ impl LiveRecord {
 }
 
 /// What the logger hands over: plain copies, no allocation.
+// Boxing the large variant would allocate per sample on the logger's side; the bounded queue's
+// slots are this size either way.
+#[allow(clippy::large_enum_variant)]
 enum Sample {
     Cycle(LoggedCycle),
     Latency {

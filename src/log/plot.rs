@@ -255,6 +255,9 @@ pub struct FloorCurve {
     pub summary: PercentileSummary,
 }
 
+/// A panel of a time-series figure: its title and its (label, signal, colour) series.
+type Panel<'a> = (&'a str, Vec<(&'a str, Signal, RGBColor)>);
+
 /// Everything the figures need, gathered one cycle at a time in constant memory.
 pub struct PlotCollector {
     axis: TimeAxis,
@@ -397,7 +400,7 @@ impl PlotCollector {
         let latency = &report.recomputed_latency;
         if Stage::ALL
             .iter()
-            .any(|&s| s != Stage::Period && latency.histogram(s).len() > 0)
+            .any(|&s| s != Stage::Period && !latency.histogram(s).is_empty())
         {
             let path = dir.join("latency_histogram.png");
             latency_histogram(&path, &name, report)?;
@@ -415,7 +418,7 @@ impl PlotCollector {
         &self,
         path: &Path,
         title: &str,
-        panels: &[(&str, Vec<(&str, Signal, RGBColor)>)],
+        panels: &[Panel<'_>],
         window: bool,
         decimation: &str,
     ) -> Result<(), PlotError> {
@@ -570,7 +573,7 @@ fn drawn_stages(report: &LogReport) -> Vec<Stage> {
     Stage::ALL
         .iter()
         .copied()
-        .filter(|&s| s != Stage::Period && report.recomputed_latency.histogram(s).len() > 0)
+        .filter(|&s| s != Stage::Period && !report.recomputed_latency.histogram(s).is_empty())
         .collect()
 }
 

@@ -83,6 +83,8 @@ pub fn child_pid(dir: &Path, name: &str) -> Option<i32> {
 }
 
 /// Starts a 30 s run and waits until its three processes exist and have run for a while.
+// The child goes back to the caller, which waits for it (`finish`).
+#[allow(clippy::zombie_processes)]
 pub fn start_long_run(test: &str, extra: &[&str]) -> (Child, PathBuf) {
     let out = out_dir(test);
     let child = Command::new(ANPID)
@@ -109,10 +111,12 @@ pub fn start_long_run(test: &str, extra: &[&str]) -> (Child, PathBuf) {
             std::thread::sleep(Duration::from_millis(1500));
             return (child, dir);
         }
-        assert!(
-            started.elapsed() < Duration::from_secs(30),
-            "the run did not start"
-        );
+        if started.elapsed() >= Duration::from_secs(30) {
+            let mut child = child;
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("the run did not start");
+        }
         std::thread::sleep(Duration::from_millis(50));
     }
 }
