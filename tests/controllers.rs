@@ -22,8 +22,10 @@ fn table(kinds: &[ControllerKind], overrides: &[&str]) -> Table1 {
     comparison.run().unwrap()
 }
 
-/// `anpid table1 --json` of main before this change (commit 646ce57), saved in
-/// `tests/data/table1_before_controllers.json`: the paper's three must keep every bit.
+/// `anpid table1 --json` saved in `tests/data/table1_before_controllers.json`: the paper's three
+/// must keep every bit. Captured on main before the new controllers (646ce57, physics version 2)
+/// and re-captured once at physics version 3, whose integrator (issue 9) moves these values by
+/// at most 1e-13 relative (`tests/closed_loop.rs` checks that against the physics-2 values).
 #[test]
 fn the_paper_controllers_keep_every_table1_value_exactly() {
     let saved: serde_json::Value =
