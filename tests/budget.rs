@@ -187,8 +187,20 @@ fn the_trace_of_an_at_arrival_ipc_run_reproduces_its_verdicts_and_final_state() 
         .map(|t| (t.cycle, t.verdict.verdict.name()))
         .collect();
     assert_eq!(verdicts.len(), logged.len());
+    // Every miss at the same cycle. Whether a torque after its deadline was taken in its own
+    // wait (`missed_late`: the plant's wait overshot) or in a later one (`missed`) depends on
+    // when the plant's wait ended, which a trace of arrival offsets does not carry; both are
+    // the same miss, with the same fallback from the deadline on.
     for (sim, ipc) in verdicts.iter().zip(&logged) {
-        assert_eq!(sim, ipc, "the verdict of cycle {}", ipc.0);
+        assert_eq!(sim.0, ipc.0);
+        assert_eq!(
+            sim.1 == "on_time",
+            ipc.1 == "on_time",
+            "the verdict of cycle {}: sim {}, IPC {}",
+            ipc.0,
+            sim.1,
+            ipc.1
+        );
     }
     let misses = logged.iter().filter(|(_, v)| *v != "on_time").count() as u64;
     assert_eq!(outcome.timing.deadline_misses, misses);

@@ -13,9 +13,8 @@ use anpid::cli::{BadInput, ConfigArgs};
 use anpid::config::Config;
 use anpid::cyclictest::{CyclictestOptions, CyclictestRun};
 use anpid::floor::Floor;
-use anpid::ipc::messages::{CommandMsg, StateMsg, kind};
-use anpid::ipc::{self, Qos, RunNames, Services};
-use anpid::latency::{PercentileSummary, new_latency_histogram};
+use anpid::ipc::RunNames;
+use anpid::latency::PercentileSummary;
 use anpid::load::{LoadGuard, LoadRecord};
 use anpid::report::RunReport;
 use anpid::rt;
@@ -52,122 +51,6 @@ pub struct BaselineArgs {
 /// What the ping side writes to the pong's stdin once its timer floor is measured.
 const PONG_GO: &[u8] = b"go\n";
 
-/// Wake lateness on the absolute grid; returns it and the grid points skipped. Like cyclictest
-/// (`while (now > next) next += interval`) and the loop's `overrun = "skip"`, grid points that
-/// passed while a wake was late are skipped: measuring them would turn one host stall into a
-/// run of ever smaller latenesses (a 5 ms stall at 10 kHz: 50 samples) and inflate every
-/// percentile beyond what cyclictest reports for the same machine.
-fn timer_floor(period_ns: u64, spin_ns: u64, cycles: u64) -> (PercentileSummary, u64) {
-    let mut histogram = new_latency_histogram();
-    let mut scheduled = rt::now_ns() + 2_000_000;
-    let mut skipped = 0;
-    for _ in 0..cycles {
-        let woke = rt::wait_until_ns(scheduled, spin_ns);
-        histogram.saturating_record(woke.saturating_sub(scheduled).max(1));
-        scheduled += period_ns;
-        while woke > scheduled {
-            scheduled += period_ns;
-            skipped += 1;
-        }
-    }
-    (PercentileSummary::of(&histogram), skipped)
-}
-
-fn ping(
-    config: &Config,
-    names: &RunNames,
-    period_ns: u64,
-    cycles: u64,
-) -> anyhow::Result<PercentileSummary> {
-    let node = ipc::create_node(names, "ping")?;
-    let services = Services::create(
-        &node,
-        names,
-        Qos {
-            max_buffer: ipc::PEER_BUFFER,
-            lossless: false,
-        },
-    )?;
-    let publisher = ipc::publisher(&services.state)?;
-    let subscriber = ipc::subscriber(&services.command, ipc::PEER_BUFFER)?;
-    let notifier = ipc::notifier(&services.state_event)?;
-    let listener = ipc::listener(&services.command_event)?;
-    let waited = std::time::Instant::now();
-    use iceoryx2::service::port_factory::PortFactory as _;
-    while services.command.dynamic_config().number_of_publishers() < 1 {
-        if waited.elapsed() > Duration::from_millis(config.loop_.connect_timeout_ms) {
-            bail!("the pong process did not connect");
-        }
-        std::thread::sleep(Duration::from_millis(2));
-    }
-    let mut histogram = new_latency_histogram();
-    let spin = config.loop_.spin_us * 1000;
-    let t0 = rt::now_ns() + 2_000_000;
-    for k in 0..=cycles {
-        if period_ns > 0 {
-            rt::wait_until_ns(t0 + k * period_ns, spin);
-        }
-        let kind_code = if k == cycles { kind::END } else { kind::SAMPLE };
-        let sent = rt::now_ns();
-        publisher.send_copy(StateMsg {
-            cycle: k,
-            kind: kind_code,
-            published_ns: sent,
-            ..StateMsg::default()
-        })?;
-        let _ = notifier.notify();
-        if k == cycles {
-            break;
-        }
-        let deadline = sent + 1_000_000_000;
-        loop {
-            match ipc::receive_until(&subscriber, &listener, config.loop_.plant_wait, deadline)? {
-                Some(reply) if reply.cycle == k => {
-                    histogram.saturating_record((rt::now_ns() - sent).max(1));
-                    break;
-                }
-                Some(_) => continue,
-                None => bail!("no pong for ping {k} within 1 s"),
-            }
-        }
-    }
-    Ok(PercentileSummary::of(&histogram))
-}
-
-fn pong(config: &Config, names: &RunNames) -> anyhow::Result<()> {
-    let node = ipc::create_node(names, "pong")?;
-    let services = Services::open(
-        &node,
-        names,
-        Duration::from_millis(config.loop_.connect_timeout_ms),
-    )?;
-    let subscriber = ipc::subscriber(&services.state, ipc::PEER_BUFFER)?;
-    let listener = ipc::listener(&services.state_event)?;
-    let publisher = ipc::publisher(&services.command)?;
-    let notifier = ipc::notifier(&services.command_event)?;
-    loop {
-        let deadline = rt::now_ns() + 10_000_000_000;
-        let Some(state) = ipc::receive_until(
-            &subscriber,
-            &listener,
-            config.loop_.controller_wait,
-            deadline,
-        )?
-        else {
-            bail!("the ping process went silent");
-        };
-        if state.kind != kind::SAMPLE {
-            return Ok(());
-        }
-        publisher.send_copy(CommandMsg {
-            cycle: state.cycle,
-            published_ns: rt::now_ns(),
-            ..CommandMsg::default()
-        })?;
-        let _ = notifier.notify();
-    }
-}
-
 /// Measures the floor with `config`'s plant RT setup (ping) and controller RT setup (pong).
 pub fn measure_in_process(config: &Config, rate: f64, duration: f64) -> anyhow::Result<Floor> {
     let period_ns = if rate > 0.0 {
@@ -203,12 +86,12 @@ pub fn measure_in_process(config: &Config, rate: f64, duration: f64) -> anyhow::
         (period_ns, cycles)
     };
     let (timer, timer_skipped) =
-        timer_floor(timer_period, config.loop_.spin_us * 1000, timer_cycles);
+        anpid::floor::timer_floor(timer_period, config.loop_.spin_us * 1000, timer_cycles);
     if let Some(mut go) = child.stdin.take() {
         // A pong that already died shows up as a failed ping-pong below.
         let _ = go.write_all(PONG_GO);
     }
-    let result = ping(config, &names, period_ns, cycles);
+    let result = anpid::floor::ping(config, &names, period_ns, cycles);
     let output = child.wait_with_output()?;
     let _ = std::fs::remove_file(&config_file);
     let round_trip = result?;
@@ -308,7 +191,7 @@ pub fn run(args: &BaselineArgs) -> anyhow::Result<ExitCode> {
         let report = rt::apply_rt_settings(&config.rt.controller)?;
         println!("{}", report.sched);
         std::io::stdout().flush()?;
-        pong(&config, &names)?;
+        anpid::floor::pong(&config, &names)?;
         return Ok(ExitCode::SUCCESS);
     }
     if !args.rate.is_finite() || !(0.0..=1e6).contains(&args.rate) {
