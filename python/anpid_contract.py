@@ -280,8 +280,12 @@ class Connection:
             self._open_loop_services(name, retry, state_type, command_type)
         except Exception:
             # Leave the plant time to take the handshake: its refusal names the mismatch,
-            # which is clearer than this process's own error.
-            time.sleep(0.5)
+            # which is clearer than this process's own error. Repeat it meanwhile, as the
+            # loop does until the first state: a sample sent before the plant's subscriber
+            # connected is not delivered.
+            for _ in range(100):
+                self.hello_publisher.send_copy(self.hello)
+                time.sleep(0.02)
             raise
 
     def _open_loop_services(self, name, retry, state_type, command_type):
