@@ -6,12 +6,10 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 
-use anpid::latency::CycleStamps;
 use anpid::latency::percentile_table;
 use anpid::log::plot::PlotCollector;
 use anpid::log::report::{LogReport, ReportError, analyse};
-use anpid::log::{CycleRecords, LogStream, LoggedCommandOutput, LoggedCycle, columns};
-use anpid::timing::{CycleVerdict, Verdict};
+use anpid::log::{CycleRecords, LogStream, LoggedCycle, columns};
 
 use crate::log_input::{SliceArgs, open_log_input, read_error, slice_input};
 
@@ -37,51 +35,13 @@ pub struct ReportArgs {
 
 /// The cycle of a group as `LogContents::cycles` joins it: None without a plant state.
 fn joined_cycle(group: &CycleRecords) -> Option<LoggedCycle> {
-    let state = group.state?;
+    let state = group.state.as_ref()?;
     let k = state.sample.cycle;
-    let command = group
-        .command
-        .filter(|c| c.cycle == k)
-        .map(|c| LoggedCommandOutput {
-            output: c.output,
-            flags: c.flags,
-        });
-    let mut actuation = state.actuation;
-    let timing = group.timing.filter(|t| t.cycle == k);
-    let verdict = match timing {
-        Some(timing) => {
-            actuation.switches = timing.verdict.switches;
-            CycleVerdict {
-                source: actuation.source,
-                ..timing.verdict
-            }
-        }
-        None => CycleVerdict {
-            cycle: k,
-            scheduled_ns: 0,
-            wake_ns: 0,
-            deadline_ns: None,
-            wait_end_ns: 0,
-            torque_received_ns: None,
-            torque_valid: true,
-            verdict: Verdict::Missed,
-            source: actuation.source,
-            late_discarded: 0,
-            late_applied: 0,
-            deferred_switches: 0,
-            skipped_ticks: 0,
-            miss_streak: 0,
-            controller_lost: false,
-            switches: actuation.switches,
-        },
-    };
-    Some(LoggedCycle {
-        sample: state.sample,
-        actuation,
-        command,
-        stamps: timing.map_or_else(CycleStamps::default, |t| t.stamps),
-        verdict,
-    })
+    Some(anpid::log::join_cycle(
+        state,
+        group.command.as_ref().filter(|c| c.cycle == k),
+        group.timing.as_ref().filter(|t| t.cycle == k),
+    ))
 }
 
 fn print_text(log: &LogStream, report: &LogReport) {

@@ -64,7 +64,7 @@ use crate::timing::CycleVerdict;
 pub use codec::ShapeError;
 pub use reader::{
     LogContents, LogReadError, LoggedAttachment, LoggedCommand, LoggedSnapshot, LoggedState,
-    LoggedTiming, read_log, read_log_bytes,
+    LoggedTiming, join_cycle, read_log, read_log_bytes,
 };
 pub use recover::{
     ByteRange, DataCrc, DroppedChunk, LossSource, RecoverError, RecoverReport, SkippedRange,

@@ -145,50 +145,61 @@ impl LogContents {
                 let k = state.sample.cycle;
                 while commands.next_if(|c| c.cycle < k).is_some() {}
                 while timing.next_if(|t| t.cycle < k).is_some() {}
-                let command = commands
-                    .next_if(|c| c.cycle == k)
-                    .map(|c| LoggedCommandOutput {
-                        output: c.output,
-                        flags: c.flags,
-                    });
+                let command = commands.next_if(|c| c.cycle == k);
                 let timing = timing.next_if(|t| t.cycle == k);
-                let mut actuation = state.actuation;
-                let verdict = match timing {
-                    Some(timing) => {
-                        actuation.switches = timing.verdict.switches;
-                        CycleVerdict {
-                            source: actuation.source,
-                            ..timing.verdict
-                        }
-                    }
-                    None => CycleVerdict {
-                        cycle: k,
-                        scheduled_ns: 0,
-                        wake_ns: 0,
-                        deadline_ns: None,
-                        wait_end_ns: 0,
-                        torque_received_ns: None,
-                        torque_valid: true,
-                        verdict: Verdict::Missed,
-                        source: actuation.source,
-                        late_discarded: 0,
-                        late_applied: 0,
-                        deferred_switches: 0,
-                        skipped_ticks: 0,
-                        miss_streak: 0,
-                        controller_lost: false,
-                        switches: actuation.switches,
-                    },
-                };
-                LoggedCycle {
-                    sample: state.sample,
-                    actuation,
-                    command,
-                    stamps: timing.map_or_else(CycleStamps::default, |t| t.stamps),
-                    verdict,
-                }
+                join_cycle(state, command, timing)
             })
             .collect()
+    }
+}
+
+/// One cycle's records joined as [`LogContents::cycles`] and the streaming tools see them: the
+/// command (None: not logged), the timing's switches and verdict (zero stamps and an empty
+/// verdict when not logged). `command` and `timing` must be of the state's cycle.
+pub fn join_cycle(
+    state: &LoggedState,
+    command: Option<&LoggedCommand>,
+    timing: Option<&LoggedTiming>,
+) -> LoggedCycle {
+    let k = state.sample.cycle;
+    let command = command.map(|c| LoggedCommandOutput {
+        output: c.output,
+        flags: c.flags,
+    });
+    let mut actuation = state.actuation;
+    let verdict = match timing {
+        Some(timing) => {
+            actuation.switches = timing.verdict.switches;
+            CycleVerdict {
+                source: actuation.source,
+                ..timing.verdict
+            }
+        }
+        None => CycleVerdict {
+            cycle: k,
+            scheduled_ns: 0,
+            wake_ns: 0,
+            deadline_ns: None,
+            wait_end_ns: 0,
+            torque_received_ns: None,
+            torque_valid: true,
+            verdict: Verdict::Missed,
+            source: actuation.source,
+            late_discarded: 0,
+            late_applied: 0,
+            deferred_switches: 0,
+            skipped_ticks: 0,
+            miss_streak: 0,
+            controller_lost: false,
+            switches: actuation.switches,
+        },
+    };
+    LoggedCycle {
+        sample: state.sample,
+        actuation,
+        command,
+        stamps: timing.map_or_else(CycleStamps::default, |t| t.stamps),
+        verdict,
     }
 }
 
