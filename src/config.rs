@@ -69,6 +69,17 @@ pub struct RunSettings {
     pub controller_cmd: Option<String>,
 }
 
+impl RunSettings {
+    /// The controller as reports and gate tables name it: the built-in kind (`anpid`), or
+    /// ``external `CMD` `` for a foreign one.
+    pub fn controller_label(&self) -> String {
+        match &self.controller_cmd {
+            Some(command) => format!("external `{command}`"),
+            None => self.controller.to_string(),
+        }
+    }
+}
+
 impl Default for RunSettings {
     fn default() -> Self {
         Self {

@@ -163,6 +163,9 @@ pub struct Metric {
 /// The flat set of metrics a gate file is checked against.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct Metrics {
+    /// What was measured, for the gate table and the JUnit file: e.g. ``run 1a2b: case2_circle
+    /// with external `python3 pd.py`, lockstep``.
+    pub subject: Option<String>,
     pub values: BTreeMap<String, Metric>,
     /// Why a known metric is absent, where the builder knows.
     pub absent: BTreeMap<String, String>,
@@ -224,7 +227,13 @@ impl Metrics {
 
 /// The metrics of a run report, including the floor ratios when it carries a floor.
 pub fn run_metrics(report: &RunReport) -> Metrics {
-    let mut metrics = Metrics::default();
+    let mut metrics = Metrics {
+        subject: Some(format!(
+            "run {}: {} with {}, {}",
+            report.run_id, report.scenario, report.controller, report.mode
+        )),
+        ..Metrics::default()
+    };
     metrics.values.insert(
         STATUS.to_owned(),
         Metric {
@@ -287,7 +296,13 @@ pub fn run_metrics(report: &RunReport) -> Metrics {
 /// out its plan, no record is missing, and every stored histogram, verdict and counter agrees
 /// with the stamps; else `"failed"`.
 pub fn log_metrics(report: &LogReport) -> Metrics {
-    let mut metrics = Metrics::default();
+    let mut metrics = Metrics {
+        subject: Some(format!(
+            "logged run: {} with {}",
+            report.scenario, report.controller
+        )),
+        ..Metrics::default()
+    };
     let ok = report.ok();
     metrics.values.insert(
         STATUS.to_owned(),
@@ -533,6 +548,7 @@ impl GateFile {
     pub fn evaluate(&self, metrics: &Metrics) -> GateReport {
         GateReport {
             origin: self.origin.clone(),
+            subject: metrics.subject.clone(),
             results: self
                 .thresholds
                 .iter()
@@ -635,6 +651,9 @@ pub struct GateResult {
 pub struct GateReport {
     /// The gate file.
     pub origin: String,
+    /// What was gated ([`Metrics::subject`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub subject: Option<String>,
     pub results: Vec<GateResult>,
 }
 
@@ -683,8 +702,11 @@ impl GateReport {
         let mut out = String::new();
         let _ = writeln!(
             out,
-            "gates from {}: {} of {} passed",
+            "gates from {}{}: {} of {} passed",
             self.origin,
+            self.subject
+                .as_ref()
+                .map_or_else(String::new, |subject| format!(" on {subject}")),
             self.results.len() - self.failures(),
             self.results.len()
         );
@@ -733,6 +755,12 @@ impl GateReport {
         property.push_attribute(("name", "gate_file"));
         property.push_attribute(("value", self.origin.as_str()));
         let _ = writer.write_event(Event::Empty(property));
+        if let Some(subject) = &self.subject {
+            let mut property = BytesStart::new("property");
+            property.push_attribute(("name", "subject"));
+            property.push_attribute(("value", subject.as_str()));
+            let _ = writer.write_event(Event::Empty(property));
+        }
         let _ = writer.write_event(Event::End(BytesEnd::new("properties")));
         for result in &self.results {
             let value = result

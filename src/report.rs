@@ -369,10 +369,7 @@ impl RunReport {
         Self {
             run_id: end.run_id.to_owned(),
             scenario: config.run.scenario.clone(),
-            controller: match &config.run.controller_cmd {
-                Some(command) => format!("external `{command}`"),
-                None => config.run.controller.to_string(),
-            },
+            controller: config.run.controller_label(),
             mode: if config.loop_.paced {
                 format!("{:?}", config.loop_.mode).to_lowercase()
             } else {

@@ -118,6 +118,57 @@ pub enum SimError {
         #[source]
         source: ObserverError,
     },
+    #[error("cycle {cycle}: the controller failed")]
+    Controller {
+        cycle: u64,
+        #[source]
+        source: ObserverError,
+    },
+}
+
+/// What the loop asks for each cycle's command: the controller side of [`crate::cycle`] (a
+/// built-in controller or yours), or anything else that answers a state with a command — a
+/// foreign controller process in `anpid replay --resim --controller-cmd`
+/// ([`crate::process::external_replay`]).
+pub trait LoopController {
+    /// τ_k and its internals for the state of cycle k, and the reference sample the tracking
+    /// error is measured against. An error ends the run ([`SimError::Controller`]).
+    fn step_cycle(
+        &mut self,
+        sample: &PlantSample,
+    ) -> Result<(ControllerOutput, ReferenceSample), ObserverError>;
+
+    /// The controller's state for the log's snapshots ([`ControllerSide::snapshot`]); a
+    /// controller whose state the loop cannot see writes nothing.
+    fn snapshot(&self, out: &mut Vec<f64>) {
+        out.clear();
+    }
+}
+
+impl LoopController for ControllerSide {
+    fn step_cycle(
+        &mut self,
+        sample: &PlantSample,
+    ) -> Result<(ControllerOutput, ReferenceSample), ObserverError> {
+        Ok(self.step_with_reference(sample))
+    }
+
+    fn snapshot(&self, out: &mut Vec<f64>) {
+        ControllerSide::snapshot(self, out);
+    }
+}
+
+impl<C: LoopController + ?Sized> LoopController for &mut C {
+    fn step_cycle(
+        &mut self,
+        sample: &PlantSample,
+    ) -> Result<(ControllerOutput, ReferenceSample), ObserverError> {
+        (**self).step_cycle(sample)
+    }
+
+    fn snapshot(&self, out: &mut Vec<f64>) {
+        (**self).snapshot(out);
+    }
 }
 
 /// The tracking window of a configuration, in samples.
@@ -299,7 +350,7 @@ pub struct ResumePoint {
 /// Runs `controller` against the configured plant on `timeline`, through the timing machine.
 pub fn run_controller(
     config: &Config,
-    controller: ControllerSide,
+    controller: impl LoopController,
     timeline: &mut dyn Timeline,
     observer: &mut dyn SimObserver,
 ) -> Result<SimOutcome, SimError> {
@@ -309,7 +360,7 @@ pub fn run_controller(
 /// [`run_controller`] from `resume` (None: from cycle 0).
 pub fn run_controller_from(
     config: &Config,
-    mut controller: ControllerSide,
+    mut controller: impl LoopController,
     resume: Option<&ResumePoint>,
     timeline: &mut dyn Timeline,
     observer: &mut dyn SimObserver,
@@ -356,7 +407,9 @@ pub fn run_controller_from(
                 .snapshot(k, &snapshot)
                 .map_err(|source| SimError::Observer { cycle: k, source })?;
         }
-        let (output, reference) = controller.step_with_reference(&sample);
+        let (output, reference) = controller
+            .step_cycle(&sample)
+            .map_err(|source| SimError::Controller { cycle: k, source })?;
         window.record(sample.cycle, tracking_error(config, &sample, &reference));
         let tau: [f64; 2] = output.tau.into();
         commands.put(k, tau, tau.iter().all(|v| v.is_finite()));

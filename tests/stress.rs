@@ -378,3 +378,92 @@ fn bad_specs_and_a_missing_stress_ng_are_bad_input() {
     // Nothing ran: no run directory was made.
     assert_eq!(std::fs::read_dir(out.path()).unwrap().count(), 0);
 }
+
+/// The interpreter of the Python controller, if it has iceoryx2 (else the CI failure or skip).
+fn python_with_iceoryx2() -> Option<String> {
+    let python = std::env::var("ANPID_PYTHON").unwrap_or_else(|_| "python3".to_owned());
+    let ok = Command::new(&python)
+        .args(["-c", "import iceoryx2"])
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|status| status.success());
+    if !ok {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "{python} lacks the iceoryx2 package: pip install -r python/requirements.txt"
+        );
+        eprintln!("SKIPPED: {python} lacks iceoryx2 (pip install -r python/requirements.txt)");
+    }
+    ok.then_some(python)
+}
+
+/// `--controller-cmd` with `--stress`: the Python controller under the cpu preset, in lockstep
+/// and in deadline mode. The report and the log record the load and the external controller,
+/// the load is stopped and reaped, and a sound run's log replays through the controller bit
+/// for bit.
+#[test]
+fn an_external_controller_runs_under_load_in_both_modes() {
+    let _machine = machine();
+    if !stress_ng_present() {
+        return;
+    }
+    let Some(python) = python_with_iceoryx2() else {
+        return;
+    };
+    let command = format!(
+        "{python} {}/examples/python/pd_controller.py",
+        env!("CARGO_MANIFEST_DIR")
+    );
+    for (mode, rate, cycles) in [("lockstep", "1000", 1001), ("deadline", "100", 101)] {
+        let out = tempfile::tempdir().unwrap();
+        let run = anpid(&[
+            "run",
+            "--json",
+            "--mode",
+            mode,
+            "--rate",
+            rate,
+            "--duration",
+            "1",
+            "--stress",
+            "cpu",
+            "--controller-cmd",
+            &command,
+            "--out",
+            out.path().to_str().unwrap(),
+        ]);
+        let report: serde_json::Value = serde_json::from_slice(&run.stdout)
+            .unwrap_or_else(|e| panic!("{mode}: no JSON report ({e}): {}", text(&run.stderr)));
+        assert_eq!(report["load"]["spec"], "cpu", "{mode}: {report:#}");
+        assert_eq!(report["controller"], format!("external `{command}`"));
+        assert_eq!(report["processes"]["controller"]["sched"], "external");
+        let dir = only_run_dir(out.path());
+        let log_path = dir.join("run.mcap");
+        let log = anpid::log::read_log(&log_path).expect("the run's log reads");
+        assert_eq!(log.config.run.controller_cmd.as_deref(), Some(command.as_str()));
+        assert_eq!(log.metadata[anpid::log::metadata::LOAD]["spec"], "cpu");
+        let scratch = dir.join("stress-ng-tmp");
+        assert!(processes_mentioning(scratch.to_str().unwrap()).is_empty());
+        if report["succeeded"] != true {
+            // A run the shared machine broke says so; nothing more is sure.
+            assert_eq!(run.status.code(), Some(1), "{mode}: {report:#}");
+            eprintln!("NOTE: {mode} run under load failed: {}", report["errors"]);
+            continue;
+        }
+        assert_eq!(run.status.code(), Some(0), "{mode}: {}", text(&run.stderr));
+        assert_eq!(report["load"]["lasted"], true);
+        assert_eq!(report["cycles_completed"], cycles, "{mode}");
+        assert_eq!(report["lost_records"], 0, "{mode}");
+        let replayed = anpid(&[
+            "replay",
+            log_path.to_str().unwrap(),
+            "--json",
+            "--controller-cmd",
+            &command,
+        ]);
+        assert!(replayed.status.success(), "{mode}: {}", text(&replayed.stderr));
+        let result: serde_json::Value = serde_json::from_slice(&replayed.stdout).unwrap();
+        assert_eq!(result["exact"], true);
+        assert_eq!(result["compared"], cycles);
+    }
+}

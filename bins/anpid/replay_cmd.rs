@@ -9,6 +9,7 @@ use serde_json::json;
 use anpid::control::ControllerKind;
 use anpid::log::replay::{self, ComparisonReport};
 use anpid::metrics::TrackingMetrics;
+use anpid::process::external_replay;
 
 use crate::log_input::{SliceArgs, open_log_input, read_error, read_log_input, slice_input};
 
@@ -30,8 +31,9 @@ pub struct ReplayArgs {
     pub controller: Option<ControllerKind>,
     /// Feed the logged states through this external controller process (lockstep over
     /// iceoryx2, started as `anpid run --controller-cmd` starts it) and compare every command
-    /// it publishes with the logged one bit for bit.
-    #[arg(long, value_name = "CMD", conflicts_with_all = ["what_if", "resim"])]
+    /// it publishes with the logged one bit for bit. With --resim: re-simulate the loop with
+    /// it in the loop and compare the plant trajectory.
+    #[arg(long, value_name = "CMD", conflicts_with = "what_if")]
     pub controller_cmd: Option<String>,
     /// With --what-if: override a key of the logged configuration (repeatable).
     #[arg(long = "set", value_name = "SECTION.KEY=VALUE", requires = "what_if")]
@@ -94,21 +96,7 @@ fn metrics_json(metrics: &Option<TrackingMetrics>) -> serde_json::Value {
 
 pub fn run(args: &ReplayArgs) -> anyhow::Result<ExitCode> {
     if let Some(command) = &args.controller_cmd {
-        // Through an external process: the whole log in memory (no slices).
-        let log = read_log_input(&args.log)?;
-        let work = tempfile::Builder::new()
-            .prefix("anpid-replay-")
-            .tempdir()
-            .context("cannot create a directory for the replay")?;
-        let report = anpid::process::external_replay::replay_through(&log, command, work.path())
-            .context("replay through the external controller")?;
-        print_comparison(
-            "replay of the controller commands through the external controller",
-            &report,
-            args.json,
-        )?;
-        // Nothing compared proves nothing about the external controller.
-        return Ok(exactness(&report, report.compared > 0));
+        return external(args, command);
     }
     let mut log = open_log_input(&args.log)?;
     let range = slice_input(&mut log, &args.slice)?;
@@ -119,7 +107,7 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<ExitCode> {
     };
     if !args.what_if {
         let remedy = if args.resim {
-            "give --controller KIND to re-simulate with a built-in controller anyway (re-simulation through an external process is not supported)"
+            "give --controller-cmd \"CMD\" to re-simulate with that controller in the loop, or --controller KIND to re-simulate with a built-in one anyway"
         } else {
             "give --controller-cmd \"CMD\" to feed its states through that controller, or --controller KIND to recompute with a built-in one anyway"
         };
@@ -198,6 +186,50 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<ExitCode> {
     };
     print_comparison(what, &report, args.json)?;
     Ok(exactness(&report, true))
+}
+
+/// `replay --controller-cmd CMD` (with --resim or without): through an external process, from
+/// cycle 0 (a foreign controller has no snapshot), comparing the cycles of the slice.
+fn external(args: &ReplayArgs, command: &str) -> anyhow::Result<ExitCode> {
+    let work = tempfile::Builder::new()
+        .prefix("anpid-replay-")
+        .tempdir()
+        .context("cannot create a directory for the replay")?;
+    let (what, report) = if args.resim {
+        let mut log = open_log_input(&args.log)?;
+        let range = slice_input(&mut log, &args.slice)?;
+        let report = match external_replay::resimulate_through(&mut log, range, command, work.path())
+        {
+            Ok(report) => report,
+            Err(external_replay::ExternalResimError::Resim(replay::ResimError::Read(error)))
+            | Err(external_replay::ExternalResimError::Resim(replay::ResimError::Replay(
+                replay::ReplayError::Read(error),
+            ))) => return Err(read_error(error)),
+            Err(error) => {
+                return Err(anyhow::Error::new(error)
+                    .context("re-simulation through the external controller"));
+            }
+        };
+        (
+            "re-simulation of the plant trajectory through the external controller",
+            report,
+        )
+    } else {
+        // The whole log in memory.
+        let mut stream = open_log_input(&args.log)?;
+        let range = slice_input(&mut stream, &args.slice)?;
+        drop(stream);
+        let log = read_log_input(&args.log)?;
+        let report = external_replay::replay_through(&log, range, command, work.path())
+            .context("replay through the external controller")?;
+        (
+            "replay of the controller commands through the external controller",
+            report,
+        )
+    };
+    print_comparison(what, &report, args.json)?;
+    // Nothing compared proves nothing about the external controller.
+    Ok(exactness(&report, report.compared > 0))
 }
 
 fn exactness(report: &ComparisonReport, enough: bool) -> ExitCode {

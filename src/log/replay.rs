@@ -13,7 +13,9 @@ use crate::config::{Config, ConfigError};
 use crate::control::signals::SIGNALS;
 use crate::cycle::ControllerSide;
 use crate::metrics::TrackingMetrics;
-use crate::sim::{self, CycleRecord, ObserverError, ResumePoint, SimEnd, SimError};
+use crate::sim::{
+    self, CycleRecord, LoopController, ObserverError, ResumePoint, SimEnd, SimError,
+};
 
 /// A compared value's name: `t`, or `tau[1]`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -464,6 +466,31 @@ pub fn resimulate(
     stream: &mut LogStream,
     range: CycleRange,
 ) -> Result<ComparisonReport, ResimError> {
+    check_physics_version(stream)?;
+    let (controller, start) = controller_for(stream, range)?;
+    let resume = if start > 0 {
+        Some(resume_point(stream, start)?)
+    } else {
+        None
+    };
+    resimulate_from(stream, range, controller, resume.as_ref())
+}
+
+/// [`resimulate`] with `controller` in place of the log's own: from cycle 0 (a controller the
+/// loop cannot restore from a snapshot), comparing the cycles of `range`. `anpid replay --resim
+/// --controller-cmd` passes a foreign controller process here
+/// ([`crate::process::external_replay::resimulate_through`]).
+pub fn resimulate_with(
+    stream: &mut LogStream,
+    range: CycleRange,
+    controller: impl LoopController,
+) -> Result<ComparisonReport, ResimError> {
+    check_physics_version(stream)?;
+    resimulate_from(stream, range, controller, None)
+}
+
+/// A re-simulation is bit-exact only with the physics that wrote the log.
+fn check_physics_version(stream: &LogStream) -> Result<(), ResimError> {
     let logged = logged_physics_version(stream);
     if logged != crate::arm::PHYSICS_VERSION {
         return Err(ResimError::PhysicsVersion {
@@ -471,12 +498,16 @@ pub fn resimulate(
             current: crate::arm::PHYSICS_VERSION,
         });
     }
-    let (controller, start) = controller_for(stream, range)?;
-    let resume = if start > 0 {
-        Some(resume_point(stream, start)?)
-    } else {
-        None
-    };
+    Ok(())
+}
+
+fn resimulate_from(
+    stream: &mut LogStream,
+    range: CycleRange,
+    controller: impl LoopController,
+    resume: Option<&ResumePoint>,
+) -> Result<ComparisonReport, ResimError> {
+    let start = resume.map_or(0, |resume| resume.sample.cycle);
     let config = stream.config.clone();
     let mut report = ComparisonReport {
         started_at: start,
@@ -509,13 +540,8 @@ pub fn resimulate(
         }
         Ok(())
     };
-    let outcome = sim::run_controller_from(
-        &config,
-        controller,
-        resume.as_ref(),
-        &mut timeline,
-        &mut observer,
-    );
+    let outcome =
+        sim::run_controller_from(&config, controller, resume, &mut timeline, &mut observer);
     if let Some(error) = timeline.take_error() {
         return Err(error.into());
     }

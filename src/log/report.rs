@@ -376,7 +376,7 @@ pub fn analyse(
         run_completed,
         plant_end,
         scenario: config.run.scenario.clone(),
-        controller: config.run.controller.to_string(),
+        controller: config.run.controller_label(),
         expected_cycles,
         expected_from,
         tracking: window.result(),

@@ -1,23 +1,38 @@
-//! `anpid replay LOG --controller-cmd CMD`: feeds a log's states through a foreign controller
-//! process, in lockstep over iceoryx2, and compares every command it publishes with the logged
-//! one bit for bit — the foreign counterpart of [`crate::log::replay::replay_commands`].
+//! A foreign controller process driven in lockstep over iceoryx2 ([`ExternalController`]), for
+//! the two offline checks of a log of one:
+//!
+//! - `anpid replay LOG --controller-cmd CMD` ([`replay_through`]) feeds the logged states
+//!   through it and compares every command it publishes with the logged one bit for bit — the
+//!   foreign counterpart of [`crate::log::replay::replay_commands`];
+//! - `anpid replay LOG --resim --controller-cmd CMD` ([`resimulate_through`]) re-runs the
+//!   closed loop with it in the loop, on the logged timeline through the timing machine, and
+//!   compares the plant trajectory — the counterpart of [`crate::log::replay::resimulate`].
 //!
 //! This process plays the plant: it creates the run's services in a fresh domain, starts CMD
 //! exactly as `anpid run --controller-cmd` does (same arguments, environment, process group),
-//! checks its handshake, publishes each logged state (cycle, t, q, dq; fresh stamps) and waits
-//! for its command, then sends the end marker and reaps the process.
+//! checks its handshake, publishes each state (cycle, t, q, dq; fresh stamps) and waits for its
+//! command, then sends the end marker and reaps the process.
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
+use iceoryx2::node::Node;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+
 use crate::config::WaitStrategy;
-use crate::ipc::messages::{StateMsg, kind};
-use crate::ipc::{self, IpcSetupError, Qos, RunNames, Services};
-use crate::log::LogContents;
-use crate::log::LoggedCommandOutput;
-use crate::log::replay::{ComparisonReport, logged_output};
+use crate::control::ControllerOutput;
+use crate::cycle::PlantSample;
+use crate::ipc::messages::{CommandMsg, HelloMsg, StateMsg, kind};
+use crate::ipc::{self, Ipc, IpcSetupError, Qos, RunNames, Services};
+use crate::log::replay::{ComparisonReport, ResimError, logged_output};
+use crate::log::{CycleRange, LogContents, LogStream, LoggedCommandOutput};
 use crate::process::launcher::{self, Spawned};
+use crate::reference::ReferenceSample;
 use crate::rt;
+use crate::sim::{LoopController, ObserverError};
 
 /// Why a replay through a foreign controller could not be carried out.
 #[derive(Debug, thiserror::Error)]
@@ -83,45 +98,6 @@ fn transfer(operation: &'static str, cycle: u64) -> impl FnOnce(String) -> Exter
 /// How long one command may take before the controller counts as silent.
 const COMMAND_TIMEOUT: Duration = Duration::from_secs(10);
 
-/// Replays `log` through `shell_command`, working in `work_dir` (created; it receives the
-/// configuration the controller reads and the controller's output, `controller.log`).
-pub fn replay_through(
-    log: &LogContents,
-    shell_command: &str,
-    work_dir: &Path,
-) -> Result<ComparisonReport, ExternalReplayError> {
-    std::fs::create_dir_all(work_dir).map_err(|source| ExternalReplayError::Directory {
-        path: work_dir.to_owned(),
-        source,
-    })?;
-    let config_path = work_dir.join("config.toml");
-    std::fs::write(&config_path, &log.config_toml).map_err(|source| {
-        ExternalReplayError::Directory {
-            path: config_path.clone(),
-            source,
-        }
-    })?;
-    let names = RunNames::unique();
-    let outcome = {
-        let mut spawned = None;
-        let result = drive(
-            log,
-            shell_command,
-            work_dir,
-            &config_path,
-            &names,
-            &mut spawned,
-        );
-        if let Some(spawned) = spawned.as_mut() {
-            stop(spawned);
-        }
-        result
-    };
-    // Best effort: everything of the replay's domain is dead by now.
-    let _ = ipc::remove_run_leftovers(&names);
-    outcome
-}
-
 /// Waits for the controller to exit after the end marker; stops its group if it lingers.
 fn stop(spawned: &mut Spawned) {
     let started = Instant::now();
@@ -165,97 +141,166 @@ fn exited(
     Ok(())
 }
 
-fn drive(
-    log: &LogContents,
-    shell_command: &str,
-    dir: &Path,
-    config_path: &Path,
-    names: &RunNames,
-    spawned: &mut Option<Spawned>,
-) -> Result<ComparisonReport, ExternalReplayError> {
-    use iceoryx2::service::port_factory::PortFactory as _;
-    let node = ipc::create_node(names, "replay")?;
-    let qos = Qos {
-        max_buffer: ipc::PEER_BUFFER,
-        lossless: true,
-    };
-    let services = Services::create(&node, names, qos)?;
-    let state_publisher = ipc::publisher(&services.state)?;
-    let state_notifier = ipc::notifier(&services.state_event)?;
-    let command_subscriber = ipc::subscriber(&services.command, ipc::PEER_BUFFER)?;
-    let command_listener = ipc::listener(&services.command_event)?;
-    let hello_subscriber = ipc::subscriber(&services.hello, 2)?;
-    let command = launcher::external_controller_command(shell_command, names, config_path, dir)
-        .map_err(ExternalReplayError::Start)?;
-    *spawned = Some(
-        launcher::spawn_command("controller", command, dir).map_err(ExternalReplayError::Start)?,
-    );
+/// The ports of this process, playing the plant (dropped before the domain is cleaned up).
+struct Link {
+    state_publisher: Publisher<Ipc, StateMsg, ()>,
+    state_notifier: Notifier<Ipc>,
+    command_subscriber: Subscriber<Ipc, CommandMsg, ()>,
+    command_listener: Listener<Ipc>,
+    hello_subscriber: Subscriber<Ipc, HelloMsg, ()>,
+    services: Services,
+    _node: Node<Ipc>,
+}
 
-    // The handshake, then both ports of the controller.
-    let timeout_ms = log.config.loop_.connect_timeout_ms;
-    let started = Instant::now();
-    let mut greeted = false;
-    loop {
-        while let Some(hello) = hello_subscriber
-            .receive()
-            .map_err(|e| transfer("receive(hello)", 0)(format!("{e:?}")))?
-        {
-            crate::ipc::contract::check_hello(&hello)?;
-            greeted = true;
-        }
-        let connected = services.state.dynamic_config().number_of_subscribers() >= 1
-            && services.command.dynamic_config().number_of_publishers() >= 1;
-        if greeted && connected {
-            break;
-        }
-        exited(spawned, dir, 0)?;
-        if started.elapsed() >= Duration::from_millis(timeout_ms) {
-            return Err(ExternalReplayError::ConnectTimeout {
-                timeout_ms,
-                what: if greeted {
-                    "no state subscriber or command publisher"
-                } else {
-                    "no handshake"
-                },
-                output: output_tail(dir),
-            });
-        }
-        std::thread::sleep(Duration::from_millis(2));
+/// A foreign controller process started for an offline check and driven in lockstep: one
+/// state out, its command back. Dropping it sends the end marker (once), stops and reaps the
+/// process and removes what the check left in shared memory.
+pub struct ExternalController {
+    link: Option<Link>,
+    spawned: Option<Spawned>,
+    names: RunNames,
+    dir: PathBuf,
+    /// The cycle of the next state: the end marker carries it.
+    next_cycle: u64,
+    ended: bool,
+}
+
+impl ExternalController {
+    /// Starts `shell_command` for the run configuration `config_toml` (written to
+    /// `work_dir/config.toml`, which the controller reads; its output goes to
+    /// `work_dir/controller.log`) and waits for its handshake and ports, at most
+    /// `connect_timeout_ms`.
+    pub fn start(
+        config_toml: &str,
+        connect_timeout_ms: u64,
+        shell_command: &str,
+        work_dir: &Path,
+    ) -> Result<Self, ExternalReplayError> {
+        std::fs::create_dir_all(work_dir).map_err(|source| ExternalReplayError::Directory {
+            path: work_dir.to_owned(),
+            source,
+        })?;
+        let config_path = work_dir.join("config.toml");
+        std::fs::write(&config_path, config_toml).map_err(|source| {
+            ExternalReplayError::Directory {
+                path: config_path.clone(),
+                source,
+            }
+        })?;
+        let mut controller = Self {
+            link: None,
+            spawned: None,
+            names: RunNames::unique(),
+            dir: work_dir.to_owned(),
+            next_cycle: 0,
+            ended: false,
+        };
+        // On an error the drop stops whatever started.
+        controller.connect(shell_command, &config_path, connect_timeout_ms)?;
+        Ok(controller)
     }
-    {
+
+    fn connect(
+        &mut self,
+        shell_command: &str,
+        config_path: &Path,
+        timeout_ms: u64,
+    ) -> Result<(), ExternalReplayError> {
+        use iceoryx2::service::port_factory::PortFactory as _;
+        let node = ipc::create_node(&self.names, "replay")?;
+        let qos = Qos {
+            max_buffer: ipc::PEER_BUFFER,
+            lossless: true,
+        };
+        let services = Services::create(&node, &self.names, qos)?;
+        let link = Link {
+            state_publisher: ipc::publisher(&services.state)?,
+            state_notifier: ipc::notifier(&services.state_event)?,
+            command_subscriber: ipc::subscriber(&services.command, ipc::PEER_BUFFER)?,
+            command_listener: ipc::listener(&services.command_event)?,
+            hello_subscriber: ipc::subscriber(&services.hello, 2)?,
+            services,
+            _node: node,
+        };
+        let link = self.link.insert(link);
+        let command =
+            launcher::external_controller_command(shell_command, &self.names, config_path, &self.dir)
+                .map_err(ExternalReplayError::Start)?;
+        self.spawned = Some(
+            launcher::spawn_command("controller", command, &self.dir)
+                .map_err(ExternalReplayError::Start)?,
+        );
+
+        // The handshake, then both ports of the controller.
+        let started = Instant::now();
+        let mut greeted = false;
+        loop {
+            while let Some(hello) = link
+                .hello_subscriber
+                .receive()
+                .map_err(|e| transfer("receive(hello)", 0)(format!("{e:?}")))?
+            {
+                crate::ipc::contract::check_hello(&hello)?;
+                greeted = true;
+            }
+            let connected = link.services.state.dynamic_config().number_of_subscribers() >= 1
+                && link
+                    .services
+                    .command
+                    .dynamic_config()
+                    .number_of_publishers()
+                    >= 1;
+            if greeted && connected {
+                break;
+            }
+            exited(&mut self.spawned, &self.dir, 0)?;
+            if started.elapsed() >= Duration::from_millis(timeout_ms) {
+                return Err(ExternalReplayError::ConnectTimeout {
+                    timeout_ms,
+                    what: if greeted {
+                        "no state subscriber or command publisher"
+                    } else {
+                        "no handshake"
+                    },
+                    output: output_tail(&self.dir),
+                });
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
         use iceoryx2::port::update_connections::UpdateConnections;
-        state_publisher
+        link.state_publisher
             .update_connections()
             .map_err(|e| transfer("connect", 0)(format!("{e:?}")))?;
-        command_subscriber
+        link.command_subscriber
             .update_connections()
             .map_err(|e| transfer("connect", 0)(format!("{e:?}")))?;
+        Ok(())
     }
 
-    let mut report = ComparisonReport::new();
-    let mut commands = log.commands.iter().peekable();
-    let mut sent = 0u64;
-    for (expected, state) in (0u64..).zip(&log.states) {
-        let k = state.sample.cycle;
-        if k != expected {
-            report.stopped_at = Some(expected);
-            break;
-        }
-        let mut message = StateMsg::from_sample(&state.sample);
+    /// Publishes the state `sample` (fresh stamps) and waits for the controller's command for
+    /// it: an abort marker, a command for another cycle, an exit or
+    /// [`COMMAND_TIMEOUT`] of silence is an error.
+    pub fn step(&mut self, sample: &PlantSample) -> Result<CommandMsg, ExternalReplayError> {
+        let k = sample.cycle;
+        let link = self
+            .link
+            .as_ref()
+            .ok_or(ExternalReplayError::Aborted { cycle: k })?;
+        let mut message = StateMsg::from_sample(sample);
         message.scheduled_ns = rt::now_ns();
         message.wake_ns = message.scheduled_ns;
         message.published_ns = rt::now_ns();
-        state_publisher
+        link.state_publisher
             .send_copy(message)
             .map_err(|e| transfer("send(state)", k)(format!("{e:?}")))?;
-        let _ = state_notifier.notify();
-        sent = k + 1;
+        let _ = link.state_notifier.notify();
+        self.next_cycle = k + 1;
         let deadline = Instant::now() + COMMAND_TIMEOUT;
         let reply = loop {
             let slice = rt::now_ns() + 20_000_000;
             if let Some(reply) = ipc::receive_until(
-                &command_subscriber,
-                &command_listener,
+                &link.command_subscriber,
+                &link.command_listener,
                 WaitStrategy::Event,
                 slice,
             )
@@ -263,7 +308,7 @@ fn drive(
             {
                 break reply;
             }
-            exited(spawned, dir, k)?;
+            exited(&mut self.spawned, &self.dir, k)?;
             if Instant::now() >= deadline {
                 return Err(ExternalReplayError::Silent {
                     cycle: k,
@@ -280,28 +325,150 @@ fn drive(
                 got: reply.cycle,
             });
         }
+        Ok(reply)
+    }
+
+    /// Sends the end marker (the controller leaves on it) and waits for the process to exit.
+    pub fn finish(mut self) -> Result<(), ExternalReplayError> {
+        self.end()
+    }
+
+    fn end(&mut self) -> Result<(), ExternalReplayError> {
+        if self.ended {
+            return Ok(());
+        }
+        self.ended = true;
+        let mut sent = Ok(());
+        if let Some(link) = self.link.as_ref() {
+            let end = StateMsg {
+                cycle: self.next_cycle,
+                kind: kind::END,
+                ..StateMsg::default()
+            };
+            sent = link
+                .state_publisher
+                .send_copy(end)
+                .map(drop)
+                .map_err(|e| transfer("send(end)", self.next_cycle)(format!("{e:?}")));
+            let _ = link.state_notifier.notify();
+        }
+        // The ports stay until the controller has left.
+        if let Some(spawned) = self.spawned.as_mut() {
+            stop(spawned);
+        }
+        sent
+    }
+}
+
+impl Drop for ExternalController {
+    fn drop(&mut self) {
+        let _ = self.end();
+        self.link = None;
+        // Best effort: everything of the check's domain is dead by now.
+        let _ = ipc::remove_run_leftovers(&self.names);
+    }
+}
+
+/// The foreign controller as the controller of the in-process loop (`replay --resim
+/// --controller-cmd`): each cycle's state goes to the process, its command comes back; the
+/// reference the tracking error is measured against is the run's own.
+struct InTheLoop<'a> {
+    controller: &'a mut ExternalController,
+    reference: crate::reference::ReferenceSpec,
+}
+
+impl LoopController for InTheLoop<'_> {
+    fn step_cycle(
+        &mut self,
+        sample: &PlantSample,
+    ) -> Result<(ControllerOutput, ReferenceSample), ObserverError> {
+        let command = self.controller.step(sample)?;
+        Ok((command.output(), self.reference.sample(sample.t)))
+    }
+}
+
+/// Replays `log` through `shell_command`, working in `work_dir` (created; it receives the
+/// configuration the controller reads and the controller's output, `controller.log`). The
+/// states go through from cycle 0 (a foreign controller has no snapshot to start from) up to
+/// the end of `range`; the commands of `range` are compared.
+pub fn replay_through(
+    log: &LogContents,
+    range: CycleRange,
+    shell_command: &str,
+    work_dir: &Path,
+) -> Result<ComparisonReport, ExternalReplayError> {
+    let mut controller = ExternalController::start(
+        &log.config_toml,
+        log.config.loop_.connect_timeout_ms,
+        shell_command,
+        work_dir,
+    )?;
+    let mut report = ComparisonReport::new();
+    let mut commands = log.commands.iter().peekable();
+    for (expected, state) in (0u64..).zip(&log.states) {
+        let k = state.sample.cycle;
+        if k > range.last {
+            break;
+        }
+        if k != expected {
+            report.stopped_at = Some(expected);
+            break;
+        }
+        let reply = controller.step(&state.sample)?;
         while commands.next_if(|c| c.cycle < k).is_some() {}
         let Some(logged) = commands.next_if(|c| c.cycle == k) else {
             continue;
         };
+        if k < range.first {
+            continue;
+        }
         let recomputed = LoggedCommandOutput {
             output: reply.output(),
             flags: reply.flags,
         };
         report.compare_command(k, &logged_output(logged), &recomputed);
     }
-    let end = StateMsg {
-        cycle: sent,
-        kind: kind::END,
-        ..StateMsg::default()
-    };
-    state_publisher
-        .send_copy(end)
-        .map_err(|e| transfer("send(end)", sent)(format!("{e:?}")))?;
-    let _ = state_notifier.notify();
-    // The controller leaves on the end marker; the ports stay until it has.
-    if let Some(spawned) = spawned.as_mut() {
-        stop(spawned);
-    }
+    controller.finish()?;
+    Ok(report)
+}
+
+/// Why a re-simulation through a foreign controller could not be carried out.
+#[derive(Debug, thiserror::Error)]
+pub enum ExternalResimError {
+    #[error(transparent)]
+    Start(#[from] ExternalReplayError),
+    #[error(transparent)]
+    Resim(#[from] ResimError),
+}
+
+/// Re-simulates the run of `stream` with `shell_command` in the loop: the plant re-integrated
+/// from the logged configuration, each cycle's state sent to the process and its command taken
+/// back (lockstep over iceoryx2), and every tick, wake-up, receive stamp and end of wait as the
+/// plant recorded them, through the timing machine — which re-derives every verdict and
+/// fallback, as [`crate::log::replay::resimulate`] does for the built-in controller. Compares
+/// the plant trajectory (q, dq, t, the applied torque) of the cycles of `range` bit for bit;
+/// a foreign controller has no snapshot, so the loop always starts at cycle 0.
+pub fn resimulate_through(
+    stream: &mut LogStream,
+    range: CycleRange,
+    shell_command: &str,
+    work_dir: &Path,
+) -> Result<ComparisonReport, ExternalResimError> {
+    let mut controller = ExternalController::start(
+        &stream.config_toml,
+        stream.config.loop_.connect_timeout_ms,
+        shell_command,
+        work_dir,
+    )?;
+    let reference = stream.config.reference.clone();
+    let report = crate::log::replay::resimulate_with(
+        stream,
+        range,
+        InTheLoop {
+            controller: &mut controller,
+            reference,
+        },
+    )?;
+    controller.finish()?;
     Ok(report)
 }

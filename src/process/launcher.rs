@@ -116,11 +116,16 @@ fn set_nonblocking(fd: i32) -> std::io::Result<()> {
     Ok(())
 }
 
-/// The run directory of `config` with id `names` under `out`.
+/// The run directory of `config` with id `names` under `out`: `SCENARIO-CONTROLLER-ID`, with
+/// `external` for a foreign controller (`run.controller` did not run).
 pub fn run_directory(out: &Path, config: &Config, names: &RunNames) -> PathBuf {
+    let controller = match config.run.controller_cmd {
+        Some(_) => "external".to_owned(),
+        None => config.run.controller.to_string(),
+    };
     out.join(format!(
         "{}-{}-{}",
-        config.run.scenario, config.run.controller, names.run_id
+        config.run.scenario, controller, names.run_id
     ))
 }
 
