@@ -477,9 +477,22 @@ fn the_python_controller_resimulates_lockstep_and_deadline_runs_bit_for_bit() {
         return;
     };
     let command = pd_command(&python);
-    for (mode, rate) in [("lockstep", "1000"), ("deadline", "1000")] {
-        let out = out_dir(&format!("resim-{mode}"));
-        let output = anpid(&[
+    // The third run misses every deadline (1 µs after the wake-up: no round trip is that
+    // fast), never stopping for it: the re-simulation re-derives every fallback and every
+    // late torque from the logged stamps.
+    let every_miss = [
+        "--set",
+        "loop.deadline_fraction=0.001",
+        "--set",
+        "loop.max_consecutive_misses=0",
+    ];
+    for (name, mode, extra) in [
+        ("lockstep", "lockstep", &[][..]),
+        ("deadline", "deadline", &[][..]),
+        ("every-miss", "deadline", &every_miss[..]),
+    ] {
+        let out = out_dir(&format!("resim-{name}"));
+        let mut args = vec![
             "run",
             "--json",
             "--out",
@@ -487,21 +500,28 @@ fn the_python_controller_resimulates_lockstep_and_deadline_runs_bit_for_bit() {
             "--mode",
             mode,
             "--rate",
-            rate,
+            "1000",
             "--duration",
             "1",
             "--controller-cmd",
             &command,
-        ]);
+        ];
+        args.extend_from_slice(extra);
+        let output = anpid(&args);
         let report = json(&output);
         assert_eq!(report["cycles_completed"], 1001, "{report:#}");
         assert_eq!(report["lost_records"], 0, "{report:#}");
         let log_path = run_dir(&out).join("run.mcap");
         let (resimulated, result) = replay(&log_path, &command, &["--resim"]);
         assert_exact(&resimulated, &result, 1001);
+        if name == "every-miss" {
+            assert_eq!(report["succeeded"], true, "{report:#}");
+            assert_eq!(report["deadline_misses"], 1001, "{report:#}");
+            assert!(report["late_torques"].as_u64().unwrap() > 0, "{report:#}");
+        }
         if mode == "deadline" {
             eprintln!(
-                "deadline run: {} misses, {} late torques re-derived",
+                "{name} run: {} misses, {} late torques re-derived",
                 report["deadline_misses"], report["late_torques"]
             );
             continue;
