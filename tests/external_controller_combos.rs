@@ -209,7 +209,8 @@ fn subject_of(properties: &[(String, String)]) -> &str {
         .expect("a subject property")
 }
 
-const FAILING_GATES: &str = "status = \"ok\"\nlost_records_max = 0\ncycles_completed_min = 1000000000\n";
+const FAILING_GATES: &str =
+    "status = \"ok\"\nlost_records_max = 0\ncycles_completed_min = 1000000000\n";
 
 /// Lockstep, 1 kHz: the Python controller with a failing gate, the floor and the live view in
 /// one run. Exit 3 (the run is sound, a gate failed); the gate table and the JUnit file name
@@ -255,7 +256,12 @@ fn lockstep_external_run_with_gate_baseline_and_live_view() {
     assert_eq!(report["lost_records"], 0);
     assert_eq!(report["latency_us"]["round_trip"]["count"], 1001);
     assert_eq!(report["processes"]["controller"]["sched"], "external");
-    assert!(report["baseline"]["timer_wake_late_us"]["count"].as_u64().unwrap() > 0);
+    assert!(
+        report["baseline"]["timer_wake_late_us"]["count"]
+            .as_u64()
+            .unwrap()
+            > 0
+    );
     let run_id = report["run_id"].as_str().unwrap();
     let controller = format!("external `{command}`");
     assert_eq!(report["controller"], controller.as_str());
@@ -298,7 +304,10 @@ fn lockstep_external_run_with_gate_baseline_and_live_view() {
 
     let log = anpid::log::read_log(&dir.join("run.mcap")).expect("the log reads");
     assert_eq!(log.states.len(), 1001);
-    assert_eq!(log.config.run.controller_cmd.as_deref(), Some(command.as_str()));
+    assert_eq!(
+        log.config.run.controller_cmd.as_deref(),
+        Some(command.as_str())
+    );
     assert_live_matches_log(client, &log);
 }
 
@@ -349,8 +358,17 @@ fn deadline_external_run_with_passing_floor_gate_and_live_view() {
     assert_eq!(results.len(), 4);
     assert!(results.iter().all(|r| r["passed"] == true), "{results:?}");
     // The floor ratio was computed: the floor and the run are both in the report.
-    assert!(results[3]["value"].as_f64().unwrap() > 0.0, "{}", results[3]);
-    assert!(report["baseline"]["pingpong_round_trip_us"]["count"].as_u64().unwrap() > 0);
+    assert!(
+        results[3]["value"].as_f64().unwrap() > 0.0,
+        "{}",
+        results[3]
+    );
+    assert!(
+        report["baseline"]["pingpong_round_trip_us"]["count"]
+            .as_u64()
+            .unwrap()
+            > 0
+    );
     let subject = format!(
         "run {}: case2_circle with external `{command}`, deadline",
         report["run_id"].as_str().unwrap()
@@ -378,7 +396,10 @@ fn deadline_external_run_with_passing_floor_gate_and_live_view() {
     assert_eq!(checked.status.code(), Some(3), "{}", text(&checked));
     let subject = format!("logged run: case2_circle with external `{command}`");
     let stdout = String::from_utf8_lossy(&checked.stdout);
-    assert!(stdout.contains(&format!("on {subject}: 2 of 3 passed")), "{stdout}");
+    assert!(
+        stdout.contains(&format!("on {subject}: 2 of 3 passed")),
+        "{stdout}"
+    );
     let (properties, failed) = junit(&junit_path);
     assert_eq!(subject_of(&properties), subject);
     assert_eq!(failed, ["cycles_completed_min"]);
@@ -386,7 +407,13 @@ fn deadline_external_run_with_passing_floor_gate_and_live_view() {
 
 /// `anpid replay [--resim] LOG --controller-cmd CMD --json`: the comparison.
 fn replay(log: &Path, command: &str, extra: &[&str]) -> (Output, Value) {
-    let mut args = vec!["replay", log.to_str().unwrap(), "--json", "--controller-cmd", command];
+    let mut args = vec![
+        "replay",
+        log.to_str().unwrap(),
+        "--json",
+        "--controller-cmd",
+        command,
+    ];
     args.extend_from_slice(extra);
     let output = anpid(&args);
     let result = json(&output);
@@ -455,16 +482,20 @@ fn the_rust_example_runs_replays_and_resimulates_through_controller_cmd() {
     assert_eq!(report["final"]["q"], serde_json::json!(final_q));
     assert_eq!(report["final"]["dq"], serde_json::json!(final_dq));
     // And every logged torque is the simulation's.
-    let mut side =
-        anpid::cycle::ControllerSide::with_controller(
-            Box::new(jacobian_transpose_pid::JacobianTransposePid::new(&config)),
-            config.reference.clone(),
-        );
+    let mut side = anpid::cycle::ControllerSide::with_controller(
+        Box::new(jacobian_transpose_pid::JacobianTransposePid::new(&config)),
+        config.reference.clone(),
+    );
     for (state, command) in log.states.iter().zip(&log.commands) {
         assert_eq!(state.sample.cycle, command.cycle);
         let tau: [f64; 2] = side.step(&state.sample).tau.into();
         let logged: [f64; 2] = command.output.tau.into();
-        assert_eq!(tau.map(f64::to_bits), logged.map(f64::to_bits), "cycle {}", command.cycle);
+        assert_eq!(
+            tau.map(f64::to_bits),
+            logged.map(f64::to_bits),
+            "cycle {}",
+            command.cycle
+        );
     }
 }
 
@@ -534,16 +565,11 @@ fn the_python_controller_resimulates_lockstep_and_deadline_runs_bit_for_bit() {
         );
         assert_exact(&sliced, &result, 101);
         assert_eq!(result["started_at"], 0);
-        let (sliced, result) =
-            replay(&log_path, &command, &["--from-cycle", "990"]);
+        let (sliced, result) = replay(&log_path, &command, &["--from-cycle", "990"]);
         assert_exact(&sliced, &result, 11);
         // Another controller (other gains): caught at its first differing torque, before the
         // arm's state differs.
-        let (other, result) = replay(
-            &log_path,
-            &format!("{command} --kp 3001"),
-            &["--resim"],
-        );
+        let (other, result) = replay(&log_path, &format!("{command} --kp 3001"), &["--resim"]);
         assert_eq!(other.status.code(), Some(1), "{}", text(&other));
         assert_eq!(result["exact"], false);
         assert_eq!(result["first_mismatch"]["field"], "applied_torque[0]");

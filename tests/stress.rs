@@ -440,7 +440,10 @@ fn an_external_controller_runs_under_load_in_both_modes() {
         let dir = only_run_dir(out.path());
         let log_path = dir.join("run.mcap");
         let log = anpid::log::read_log(&log_path).expect("the run's log reads");
-        assert_eq!(log.config.run.controller_cmd.as_deref(), Some(command.as_str()));
+        assert_eq!(
+            log.config.run.controller_cmd.as_deref(),
+            Some(command.as_str())
+        );
         assert_eq!(log.metadata[anpid::log::metadata::LOAD]["spec"], "cpu");
         let scratch = dir.join("stress-ng-tmp");
         assert!(processes_mentioning(scratch.to_str().unwrap()).is_empty());
@@ -461,7 +464,11 @@ fn an_external_controller_runs_under_load_in_both_modes() {
             "--controller-cmd",
             &command,
         ]);
-        assert!(replayed.status.success(), "{mode}: {}", text(&replayed.stderr));
+        assert!(
+            replayed.status.success(),
+            "{mode}: {}",
+            text(&replayed.stderr)
+        );
         let result: serde_json::Value = serde_json::from_slice(&replayed.stdout).unwrap();
         assert_eq!(result["exact"], true);
         assert_eq!(result["compared"], cycles);

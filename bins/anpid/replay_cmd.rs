@@ -198,18 +198,20 @@ fn external(args: &ReplayArgs, command: &str) -> anyhow::Result<ExitCode> {
     let (what, report) = if args.resim {
         let mut log = open_log_input(&args.log)?;
         let range = slice_input(&mut log, &args.slice)?;
-        let report = match external_replay::resimulate_through(&mut log, range, command, work.path())
-        {
-            Ok(report) => report,
-            Err(external_replay::ExternalResimError::Resim(replay::ResimError::Read(error)))
-            | Err(external_replay::ExternalResimError::Resim(replay::ResimError::Replay(
-                replay::ReplayError::Read(error),
-            ))) => return Err(read_error(error)),
-            Err(error) => {
-                return Err(anyhow::Error::new(error)
-                    .context("re-simulation through the external controller"));
-            }
-        };
+        let report =
+            match external_replay::resimulate_through(&mut log, range, command, work.path()) {
+                Ok(report) => report,
+                Err(external_replay::ExternalResimError::Resim(replay::ResimError::Read(
+                    error,
+                )))
+                | Err(external_replay::ExternalResimError::Resim(replay::ResimError::Replay(
+                    replay::ReplayError::Read(error),
+                ))) => return Err(read_error(error)),
+                Err(error) => {
+                    return Err(anyhow::Error::new(error)
+                        .context("re-simulation through the external controller"));
+                }
+            };
         (
             "re-simulation of the plant trajectory through the external controller",
             report,

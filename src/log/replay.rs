@@ -13,9 +13,7 @@ use crate::config::{Config, ConfigError};
 use crate::control::signals::SIGNALS;
 use crate::cycle::ControllerSide;
 use crate::metrics::TrackingMetrics;
-use crate::sim::{
-    self, CycleRecord, LoopController, ObserverError, ResumePoint, SimEnd, SimError,
-};
+use crate::sim::{self, CycleRecord, LoopController, ObserverError, ResumePoint, SimEnd, SimError};
 
 /// A compared value's name: `t`, or `tau[1]`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

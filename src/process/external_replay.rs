@@ -223,9 +223,13 @@ impl ExternalController {
             _node: node,
         };
         let link = self.link.insert(link);
-        let command =
-            launcher::external_controller_command(shell_command, &self.names, config_path, &self.dir)
-                .map_err(ExternalReplayError::Start)?;
+        let command = launcher::external_controller_command(
+            shell_command,
+            &self.names,
+            config_path,
+            &self.dir,
+        )
+        .map_err(ExternalReplayError::Start)?;
         self.spawned = Some(
             launcher::spawn_command("controller", command, &self.dir)
                 .map_err(ExternalReplayError::Start)?,
