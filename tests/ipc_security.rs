@@ -100,6 +100,7 @@ impl Drop for TempUser {
             std::thread::sleep(Duration::from_millis(20));
         }
         let _ = std::fs::remove_dir_all(format!("/tmp/anpid-{}", self.uid));
+        let _ = std::fs::remove_dir_all(format!("/dev/shm/anpid-{}", self.uid));
         for entry in std::fs::read_dir("/dev/shm")
             .into_iter()
             .flatten()
@@ -321,7 +322,7 @@ fn another_user_can_neither_read_nor_inject_nor_block_and_runs_its_own() {
     assert_eq!(controller.status.code(), Some(1), "{}", text(&controller));
     assert!(stderr.contains("did not appear within 500 ms"), "{stderr}");
     assert!(
-        stderr.contains(&format!("/tmp/anpid-{}/iceoryx2/", user.uid)),
+        stderr.contains(&format!("/dev/shm/anpid-{}/iceoryx2/", user.uid)),
         "{stderr}"
     );
     // Pointed at root's directory, anpid refuses it.
@@ -372,7 +373,7 @@ fn another_user_can_neither_read_nor_inject_nor_block_and_runs_its_own() {
     // The other user's runtime directory is its own and private.
     {
         use std::os::unix::fs::MetadataExt;
-        let meta = std::fs::metadata(format!("/tmp/anpid-{}", user.uid)).unwrap();
+        let meta = std::fs::metadata(format!("/dev/shm/anpid-{}", user.uid)).unwrap();
         assert_eq!((meta.uid(), meta.mode() & 0o777), (user.uid, 0o700));
     }
     // The planted file is still there, untouched and unused.

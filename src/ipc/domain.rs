@@ -10,7 +10,8 @@
 //!
 //! - **A private directory per user.** [`user_dir`]: `$ANPID_RUNTIME_DIR`, else
 //!   `$XDG_RUNTIME_DIR/anpid` (when that is a 0700 directory of this user's, as the XDG spec
-//!   requires), else `<temp dir>/anpid-<uid>`. It is created 0700 and refused,
+//!   requires), else `/dev/shm/anpid-<uid>` (tmpfs; see [`fallback_parent`] for why not `/tmp`),
+//!   else `<temp dir>/anpid-<uid>` when there is no usable `/dev/shm`. It is created 0700 and refused,
 //!   with a sentence saying why, when it is a symbolic link, belongs to another user or lets group
 //!   or others in, or when its parent lets others replace it (writable by others without the
 //!   sticky bit). It holds the iceoryx2 root (`iceoryx2/`, 0700) and one file per run
@@ -47,12 +48,12 @@
 //!   prefix; the run's own later names contain iceoryx2's time-based unique ids, which nobody
 //!   creates in advance in practice (a collision would fail that creation: a denial of service,
 //!   not a read or an injection).
-//! - **The per-user directory's name is predictable** when it falls back to the temp dir: another
-//!   user can create `/tmp/anpid-<uid>` first. anpid then refuses to run with a sentence naming
+//! - **The per-user directory's name is predictable** when it falls back to `/dev/shm` or the
+//!   temp dir: another user can create `/dev/shm/anpid-<uid>` first. anpid then refuses to run with a sentence naming
 //!   the owner (it never uses such a directory); the remedy is `XDG_RUNTIME_DIR` (systemd-logind
 //!   makes one per user that nobody else can create) or `ANPID_RUNTIME_DIR`.
 //! - **Processes of one run must see the same directory:** a different `ANPID_RUNTIME_DIR`,
-//!   `XDG_RUNTIME_DIR` or `TMPDIR` between them is a different domain (they never meet; the
+//!   `XDG_RUNTIME_DIR` (or `TMPDIR` where there is no `/dev/shm`) between them is a different domain (they never meet; the
 //!   open-timeout error names the directory searched).
 
 use std::fs::File;
@@ -149,7 +150,7 @@ pub fn user_dir() -> Result<PathBuf, RuntimeDirError> {
         Some(explicit) if !explicit.is_empty() => PathBuf::from(explicit),
         _ => match std::env::var_os("XDG_RUNTIME_DIR").map(PathBuf::from) {
             Some(xdg) if usable_xdg_runtime_dir(&xdg, uid) => xdg.join("anpid"),
-            _ => std::env::temp_dir().join(format!("anpid-{uid}")),
+            _ => fallback_parent().join(format!("anpid-{uid}")),
         },
     };
     if !dir.is_absolute() {
@@ -169,6 +170,20 @@ pub fn user_dir() -> Result<PathBuf, RuntimeDirError> {
     }
     private_dir(&dir)?;
     Ok(dir)
+}
+
+/// Where the per-user directory goes without `XDG_RUNTIME_DIR`: `/dev/shm`, where iceoryx2 keeps
+/// the run's segments anyway, else the temp dir. Not `/tmp` first, because iceoryx2 fsyncs every
+/// file it creates under its root (service descriptions, node details): on a disk with much dirty
+/// data (a build beside the run, `--stress io`) one such fsync took 44 s here, and service
+/// creation outlived the connect timeout. On tmpfs an fsync returns at once.
+fn fallback_parent() -> PathBuf {
+    let shm = Path::new("/dev/shm");
+    if shm.is_dir() && check_parent(shm).is_ok() {
+        shm.to_owned()
+    } else {
+        std::env::temp_dir()
+    }
 }
 
 /// `XDG_RUNTIME_DIR` as the XDG Base Directory spec requires it: an absolute directory of this
@@ -608,7 +623,11 @@ mod tests {
     #[test]
     fn the_default_directories_leave_room_for_iceoryx2_socket_names() {
         let max = MAX_SOCKET_PATH - SOCKET_NAME_RESERVE - prefix_len();
-        for dir in ["/tmp/anpid-4294967295", "/run/user/4294967295/anpid"] {
+        for dir in [
+            "/tmp/anpid-4294967295",
+            "/dev/shm/anpid-4294967295",
+            "/run/user/4294967295/anpid",
+        ] {
             let root = iceoryx_root_of(Path::new(dir)).as_os_str().len() + 1;
             assert!(root <= max, "{dir}: {root} > {max}");
         }

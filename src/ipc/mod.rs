@@ -273,13 +273,20 @@ pub enum IpcSetupError {
 }
 
 impl IpcSetupError {
-    /// True when the service is not there (yet): the only failure worth waiting out.
-    fn service_missing(&self) -> bool {
+    /// True when the service is not ready yet: it does not exist, or its creator has not
+    /// finished creating it (iceoryx2's `HangsInCreation`, which a creator descheduled by a heavy
+    /// load shows for a while). These are the only failures worth waiting out; a creator that
+    /// died mid-creation still ends in [`IpcSetupError::OpenTimeout`] with that cause.
+    fn service_not_ready(&self) -> bool {
         matches!(
             self,
             Self::OpenService {
-                source: OpenError::PublishSubscribe(PublishSubscribeOpenError::DoesNotExist)
-                    | OpenError::Event(EventOpenError::DoesNotExist),
+                source: OpenError::PublishSubscribe(
+                    PublishSubscribeOpenError::DoesNotExist
+                        | PublishSubscribeOpenError::HangsInCreation
+                ) | OpenError::Event(
+                    EventOpenError::DoesNotExist | EventOpenError::HangsInCreation
+                ),
                 ..
             }
         )
@@ -634,8 +641,8 @@ impl Services {
         })
     }
 
-    /// Opens the services the plant created. Waits up to `timeout` for services that do not
-    /// exist yet (the plant is starting), and no longer once termination is requested
+    /// Opens the services the plant created. Waits up to `timeout` for services that are not
+    /// ready yet (the plant is starting), and no longer once termination is requested
     /// ([`IpcSetupError::Interrupted`]); any other failure (another message type, missing
     /// permissions, a corrupted service) is returned at once.
     pub fn open(
@@ -647,7 +654,7 @@ impl Services {
         loop {
             let error = match Self::try_open(node, names) {
                 Ok(services) => return Ok(services),
-                Err(error) if error.service_missing() => error,
+                Err(error) if error.service_not_ready() => error,
                 Err(error) => return Err(error),
             };
             let IpcSetupError::OpenService {
