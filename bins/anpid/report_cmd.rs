@@ -108,6 +108,21 @@ fn print_text(log: &LogStream, report: &LogReport) {
     }
     println!("latency recomputed from the per-cycle stamps (µs):");
     print!("{}", percentile_table(&report.recomputed_latency));
+    let worst: Vec<String> = report
+        .latency
+        .iter()
+        .filter_map(|check| {
+            check.worst.map(|w| {
+                format!(
+                    "{} {:.1} µs at cycle {} ({:.3} s)",
+                    check.stage, w.value_us, w.cycle, w.at_s
+                )
+            })
+        })
+        .collect();
+    if !worst.is_empty() {
+        println!("worst cycle per stage: {}", worst.join("; "));
+    }
     if let Some(covered) = report.stored_summaries_cover {
         println!(
             "the stored latency summaries cover cycles 0..{covered} only (the log was cut short): compared over those"

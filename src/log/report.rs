@@ -8,8 +8,8 @@ use super::verify::{VerdictCheck, VerdictChecker, VerdictTotals};
 use super::{CycleRange, CycleRecords, LogReadError, LogStream, topic};
 use crate::cycle::TorqueSource;
 use crate::latency::{
-    LatencyHistograms, PercentileSummary, Stage, add_clamped, decode_v2_deflate,
-    new_latency_histogram,
+    CycleStamps, LatencyHistograms, PercentileSummary, Stage, StageSample, add_clamped,
+    decode_v2_deflate, new_latency_histogram, stage_sample,
 };
 use crate::metrics::TrackingMetrics;
 
@@ -102,6 +102,51 @@ pub struct StageCheck {
     /// Sample count of the stored whole-run `.hgrm`, when present.
     pub stored_hgrm_count: Option<u64>,
     pub consistent: bool,
+    /// The cycle with this stage's largest value (the first of equals), exact rather than
+    /// bucketed; None when the stage has no sample.
+    pub worst: Option<WorstCycle>,
+}
+
+/// Where a stage's largest value happened.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct WorstCycle {
+    pub cycle: u64,
+    pub value_us: f64,
+    /// Time into the run: its scheduled instant minus the first logged cycle's, s.
+    pub at_s: f64,
+}
+
+/// The worst cycle of every stage, from the stamps (the same stage formulas as the histograms).
+#[derive(Debug, Default)]
+struct WorstCycles {
+    worst: [Option<(u64, u64, u64)>; Stage::ALL.len()],
+    previous_wake_ns: Option<u64>,
+    first_scheduled_ns: Option<u64>,
+}
+
+impl WorstCycles {
+    fn record(&mut self, cycle: u64, stamps: &CycleStamps) {
+        let first = *self.first_scheduled_ns.get_or_insert(stamps.scheduled_ns);
+        for stage in Stage::ALL {
+            if let Some(StageSample::Value(value)) =
+                stage_sample(stage, self.previous_wake_ns, stamps)
+            {
+                let slot = &mut self.worst[stage.index()];
+                if slot.is_none_or(|(_, worst, _)| value > worst) {
+                    *slot = Some((cycle, value, stamps.scheduled_ns.saturating_sub(first)));
+                }
+            }
+        }
+        self.previous_wake_ns = Some(stamps.wake_ns);
+    }
+
+    fn of(&self, stage: Stage) -> Option<WorstCycle> {
+        self.worst[stage.index()].map(|(cycle, value_ns, at_ns)| WorstCycle {
+            cycle,
+            value_us: value_ns as f64 / 1e3,
+            at_s: at_ns as f64 / 1e9,
+        })
+    }
 }
 
 /// The run's counters as the log's summary states them, beside the same counters recomputed
@@ -229,6 +274,7 @@ pub fn analyse(
     // The stamps of the cycles the stored summaries cover (those before the last summary).
     let mut covered_recomputed = LatencyHistograms::new();
     let mut since_summary = LatencyHistograms::new();
+    let mut worst = WorstCycles::default();
     let mut covered: Option<u64> = None;
     let mut last_timing_cycle: Option<u64> = None;
     let mut stored: Vec<Option<hdrhistogram::Histogram<u64>>> = vec![None; Stage::ALL.len()];
@@ -290,6 +336,7 @@ pub fn analyse(
             timings.feed(timing.cycle, group.duplicate_timing);
             recomputed.record_cycle(&timing.stamps);
             since_summary.record_cycle(&timing.stamps);
+            worst.record(timing.cycle, &timing.stamps);
             last_timing_cycle = Some(timing.cycle);
             deadline_misses += u64::from(timing.verdict.verdict.is_miss());
             late_discarded += u64::from(timing.verdict.late_discarded);
@@ -330,6 +377,7 @@ pub fn analyse(
             stored: stored_summary,
             stored_hgrm_count,
             consistent,
+            worst: worst.of(stage),
         });
     }
 
@@ -402,6 +450,36 @@ pub fn analyse(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_worst_cycle_is_the_first_with_the_largest_exact_value() {
+        let cycle = |k: u64, wake_late: u64, round_trip: u64| {
+            let scheduled_ns = 1_000_000_000 + k * 1_000_000;
+            let wake_ns = scheduled_ns + wake_late;
+            CycleStamps {
+                scheduled_ns,
+                wake_ns,
+                state_published_ns: wake_ns + 100,
+                state_received_ns: wake_ns + 200,
+                torque_published_ns: wake_ns + 300,
+                torque_received_ns: wake_ns + 100 + round_trip,
+            }
+        };
+        let mut worst = WorstCycles::default();
+        for (k, wake_late, round_trip) in [
+            (3, 500, 2_000),
+            (4, 90_001, 1_999),
+            (5, 90_001, 7_001),
+            (6, 10, 7_001),
+        ] {
+            worst.record(k, &cycle(k, wake_late, round_trip));
+        }
+        let wake = worst.of(Stage::WakeLate).unwrap();
+        assert_eq!((wake.cycle, wake.value_us, wake.at_s), (4, 90.001, 0.001));
+        let round_trip = worst.of(Stage::RoundTrip).unwrap();
+        assert_eq!((round_trip.cycle, round_trip.value_us), (5, 7.001));
+        assert_eq!(WorstCycles::default().of(Stage::Compute), None);
+    }
 
     #[test]
     fn gaps_are_listed_as_inclusive_ranges() {
