@@ -488,7 +488,7 @@ pub fn resimulate_with(
 }
 
 /// A re-simulation is bit-exact only with the physics that wrote the log.
-fn check_physics_version(stream: &LogStream) -> Result<(), ResimError> {
+pub fn check_physics_version(stream: &LogStream) -> Result<(), ResimError> {
     let logged = logged_physics_version(stream);
     if logged != crate::arm::PHYSICS_VERSION {
         return Err(ResimError::PhysicsVersion {

@@ -458,6 +458,8 @@ pub fn resimulate_through(
     shell_command: &str,
     work_dir: &Path,
 ) -> Result<ComparisonReport, ExternalResimError> {
+    // Before anything starts: a log of other physics cannot be re-simulated bit for bit.
+    crate::log::replay::check_physics_version(stream)?;
     let mut controller = ExternalController::start(
         &stream.config_toml,
         stream.config.loop_.connect_timeout_ms,
