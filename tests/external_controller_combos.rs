@@ -19,6 +19,23 @@ use serde_json::Value;
 mod jacobian_transpose_pid;
 
 const ROOT: &str = env!("CARGO_MANIFEST_DIR");
+
+/// The tests with `--baseline` run alone: the floor measurement runs at the plant's FIFO
+/// priority on its CPU and could starve another test's SCHED_OTHER controller past its
+/// watchdog. The others share the machine.
+static FLOOR: std::sync::RwLock<()> = std::sync::RwLock::new(());
+
+fn alone() -> std::sync::RwLockWriteGuard<'static, ()> {
+    FLOOR
+        .write()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+fn shared() -> std::sync::RwLockReadGuard<'static, ()> {
+    FLOOR
+        .read()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
 const ANPID: &str = env!("CARGO_BIN_EXE_anpid");
 const LIVE_CLIENT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/python/live_client.py");
 
@@ -217,6 +234,7 @@ const FAILING_GATES: &str =
 /// the run and its external controller; the live client saw the logged states bit for bit.
 #[test]
 fn lockstep_external_run_with_gate_baseline_and_live_view() {
+    let _machine = alone();
     let Some(python) = python_with("iceoryx2, websockets, google.protobuf") else {
         return;
     };
@@ -316,6 +334,7 @@ fn lockstep_external_run_with_gate_baseline_and_live_view() {
 /// external controller).
 #[test]
 fn deadline_external_run_with_passing_floor_gate_and_live_view() {
+    let _machine = alone();
     let Some(python) = python_with("iceoryx2, websockets, google.protobuf") else {
         return;
     };
@@ -432,6 +451,7 @@ fn assert_exact(output: &Output, result: &Value, compared: u64) {
 /// state of the in-process simulation of the same controller through the library.
 #[test]
 fn the_rust_example_runs_replays_and_resimulates_through_controller_cmd() {
+    let _machine = shared();
     let Some(example) = example_binary() else {
         return;
     };
@@ -504,23 +524,26 @@ fn the_rust_example_runs_replays_and_resimulates_through_controller_cmd() {
 /// another controller caught at its first torque, and the plain refusal without the command.
 #[test]
 fn the_python_controller_resimulates_lockstep_and_deadline_runs_bit_for_bit() {
+    let _machine = shared();
     let Some(python) = python_with("iceoryx2") else {
         return;
     };
     let command = pd_command(&python);
-    // The third run misses every deadline (1 µs after the wake-up: no round trip is that
-    // fast), never stopping for it: the re-simulation re-derives every fallback and every
-    // late torque from the logged stamps.
+    // The deadline runs at 100 Hz: a SCHED_OTHER interpreter on a loaded machine may stall for
+    // tens of ms, and 64 states behind (the controller's buffer) it would lose states. The third
+    // run misses every deadline (10 µs after the wake-up: no round trip is that fast), never
+    // stopping for it: the re-simulation re-derives every fallback and every late torque from
+    // the logged stamps.
     let every_miss = [
         "--set",
         "loop.deadline_fraction=0.001",
         "--set",
         "loop.max_consecutive_misses=0",
     ];
-    for (name, mode, extra) in [
-        ("lockstep", "lockstep", &[][..]),
-        ("deadline", "deadline", &[][..]),
-        ("every-miss", "deadline", &every_miss[..]),
+    for (name, mode, rate, cycles, extra) in [
+        ("lockstep", "lockstep", "1000", 1001, &[][..]),
+        ("deadline", "deadline", "100", 101, &[][..]),
+        ("every-miss", "deadline", "100", 101, &every_miss[..]),
     ] {
         let out = out_dir(&format!("resim-{name}"));
         let mut args = vec![
@@ -531,7 +554,7 @@ fn the_python_controller_resimulates_lockstep_and_deadline_runs_bit_for_bit() {
             "--mode",
             mode,
             "--rate",
-            "1000",
+            rate,
             "--duration",
             "1",
             "--controller-cmd",
@@ -540,14 +563,14 @@ fn the_python_controller_resimulates_lockstep_and_deadline_runs_bit_for_bit() {
         args.extend_from_slice(extra);
         let output = anpid(&args);
         let report = json(&output);
-        assert_eq!(report["cycles_completed"], 1001, "{report:#}");
+        assert_eq!(report["succeeded"], true, "{report:#}");
+        assert_eq!(report["cycles_completed"], cycles, "{report:#}");
         assert_eq!(report["lost_records"], 0, "{report:#}");
         let log_path = run_dir(&out).join("run.mcap");
         let (resimulated, result) = replay(&log_path, &command, &["--resim"]);
-        assert_exact(&resimulated, &result, 1001);
+        assert_exact(&resimulated, &result, cycles);
         if name == "every-miss" {
-            assert_eq!(report["succeeded"], true, "{report:#}");
-            assert_eq!(report["deadline_misses"], 1001, "{report:#}");
+            assert_eq!(report["deadline_misses"], cycles, "{report:#}");
             assert!(report["late_torques"].as_u64().unwrap() > 0, "{report:#}");
         }
         if mode == "deadline" {
@@ -571,6 +594,12 @@ fn the_python_controller_resimulates_lockstep_and_deadline_runs_bit_for_bit() {
         // arm's state differs.
         let (other, result) = replay(&log_path, &format!("{command} --kp 3001"), &["--resim"]);
         assert_eq!(other.status.code(), Some(1), "{}", text(&other));
+        assert!(
+            String::from_utf8_lossy(&other.stderr)
+                .contains(&format!("the log's torques came from `{command}`")),
+            "{}",
+            text(&other)
+        );
         assert_eq!(result["exact"], false);
         assert_eq!(result["first_mismatch"]["field"], "applied_torque[0]");
         // Without the command: refused, naming what to give.
@@ -587,6 +616,7 @@ fn the_python_controller_resimulates_lockstep_and_deadline_runs_bit_for_bit() {
 /// A command that is not a controller: the re-simulation says why, exit 1, nothing hangs.
 #[test]
 fn a_resim_through_a_command_that_exits_says_so() {
+    let _machine = shared();
     let Some(python) = python_with("iceoryx2") else {
         return;
     };

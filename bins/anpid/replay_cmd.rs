@@ -195,9 +195,21 @@ fn external(args: &ReplayArgs, command: &str) -> anyhow::Result<ExitCode> {
         .prefix("anpid-replay-")
         .tempdir()
         .context("cannot create a directory for the replay")?;
+    let mut stream = open_log_input(&args.log)?;
+    let range = slice_input(&mut stream, &args.slice)?;
+    // Any command may be checked against any log; a different one is worth a word.
+    match &stream.config.run.controller_cmd {
+        Some(logged) if logged != command => eprintln!(
+            "note: the log's torques came from `{logged}`; checking them with `{command}`"
+        ),
+        None => eprintln!(
+            "note: the log's torques came from the built-in `{}`; checking them with `{command}`",
+            stream.config.run.controller
+        ),
+        Some(_) => {}
+    }
     let (what, report) = if args.resim {
-        let mut log = open_log_input(&args.log)?;
-        let range = slice_input(&mut log, &args.slice)?;
+        let mut log = stream;
         let report =
             match external_replay::resimulate_through(&mut log, range, command, work.path()) {
                 Ok(report) => report,
@@ -218,8 +230,6 @@ fn external(args: &ReplayArgs, command: &str) -> anyhow::Result<ExitCode> {
         )
     } else {
         // The whole log in memory.
-        let mut stream = open_log_input(&args.log)?;
-        let range = slice_input(&mut stream, &args.slice)?;
         drop(stream);
         let log = read_log_input(&args.log)?;
         let report = external_replay::replay_through(&log, range, command, work.path())
