@@ -251,8 +251,16 @@ pub struct LoggerRun {
     pub error: Option<LoggerError>,
 }
 
-/// A cycle without its command is written once this many later cycles have arrived: a late
-/// command trails its cycle record by a few periods at most.
+/// How far (in cycles) the cycle channel may run ahead of the command channel before a cycle
+/// is written without its command, beyond the subscriber depth. A cycle record waits for its
+/// command until the command channel has delivered a later command (then the command is lost:
+/// channels are in order) or the run ends. Only when the command channel stalls (a dead
+/// controller) does this bound apply: `logger_buffer + JOIN_LAG` cycles, more than a command
+/// buffer can hold, so a command still in flight is never passed over. A bound in cycles
+/// received rather than time: a logger descheduled for tens of ms in the middle of draining the
+/// cycle channel takes hundreds of cycle records whose commands are still in their buffer
+/// (measured: 3812 commands received and never written at 10 kHz under a build, with the old
+/// fixed lag of 256 cycles).
 const JOIN_LAG: u64 = 256;
 
 /// Continuity of one channel: records are numbered from 0 (by cycle, or by index).
@@ -286,6 +294,10 @@ struct Joiner<'a, S: CycleSink> {
     pending_commands: BTreeMap<u64, CommandMsg>,
     next_emit: u64,
     newest_cycle: u64,
+    /// One past the newest command received (0: none yet).
+    commands_through: u64,
+    /// See [`JOIN_LAG`].
+    lag_limit: u64,
     cycles_logged: u64,
     commands_logged: u64,
     without_command: u64,
@@ -295,6 +307,32 @@ struct Joiner<'a, S: CycleSink> {
     skipped_ticks: u64,
     /// The first write failure: the cycle and why. Nothing is written after it.
     write_failed: Option<(u64, LogWriteError)>,
+}
+
+impl<'a, S: CycleSink> Joiner<'a, S> {
+    fn new(sink: &'a mut S, config: &Config) -> Self {
+        Self {
+            sink,
+            histograms: LatencyHistograms::new(),
+            window: tracking_window(config),
+            pending_cycles: BTreeMap::new(),
+            pending_commands: BTreeMap::new(),
+            next_emit: 0,
+            newest_cycle: 0,
+            commands_through: 0,
+            lag_limit: u64::try_from(config.loop_.logger_buffer)
+                .unwrap_or(u64::MAX)
+                .saturating_add(JOIN_LAG),
+            cycles_logged: 0,
+            commands_logged: 0,
+            without_command: 0,
+            misses: 0,
+            late: 0,
+            late_applied: 0,
+            skipped_ticks: 0,
+            write_failed: None,
+        }
+    }
 }
 
 impl<S: CycleSink> Joiner<'_, S> {
@@ -317,13 +355,25 @@ impl<S: CycleSink> Joiner<'_, S> {
                 }
             };
             let command = self.pending_commands.get(&cycle.cycle).copied();
-            if command.is_none() && !finished && self.newest_cycle < cycle.cycle + JOIN_LAG {
+            let command_passed = self.commands_through > cycle.cycle;
+            let stalled = self.newest_cycle >= cycle.cycle.saturating_add(self.lag_limit);
+            if command.is_none() && !finished && !command_passed && !stalled {
                 return;
             }
             self.pending_cycles.remove(&cycle.cycle);
             self.pending_commands.remove(&cycle.cycle);
             self.record(&cycle, command.as_ref());
             self.next_emit = cycle.cycle + 1;
+        }
+    }
+
+    /// Takes a command from the command channel (in order).
+    fn command(&mut self, command: CommandMsg) {
+        self.commands_through = self.commands_through.max(command.cycle + 1);
+        // A command for a cycle already written (only after a stall beyond the lag limit) has
+        // no record left to join: it is counted with the cycles written without a command.
+        if command.cycle >= self.next_emit {
+            self.pending_commands.insert(command.cycle, command);
         }
     }
 
@@ -371,23 +421,7 @@ pub fn run<S: CycleSink>(config: &Config, names: &RunNames, sink: &mut S) -> Log
         Ok(report) => (ProcessInfo::new(&report), None),
         Err(error) => (ProcessInfo::without_rt(), Some(LoggerError::from(error))),
     };
-    let mut joiner = Joiner {
-        sink,
-        histograms: LatencyHistograms::new(),
-        window: tracking_window(config),
-        pending_cycles: BTreeMap::new(),
-        pending_commands: BTreeMap::new(),
-        next_emit: 0,
-        newest_cycle: 0,
-        cycles_logged: 0,
-        commands_logged: 0,
-        without_command: 0,
-        misses: 0,
-        late: 0,
-        late_applied: 0,
-        skipped_ticks: 0,
-        write_failed: None,
-    };
+    let mut joiner = Joiner::new(sink, config);
     let mut continuity = [Continuity::default(); 4];
     let mut end = EndMarker::default();
     let result = match rt_error {
@@ -497,7 +531,7 @@ fn drain_loop<S: CycleSink>(
             let command = *sample;
             if command.kind == kind::SAMPLE {
                 continuity[1].observe(command.cycle);
-                joiner.pending_commands.insert(command.cycle, command);
+                joiner.command(command);
             }
         }
         while let Some(sample) = late_torques
@@ -559,5 +593,99 @@ fn drain_loop<S: CycleSink>(
             });
         }
         std::thread::sleep(Duration::from_millis(1));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Keeps, per written cycle, whether its command came with it.
+    #[derive(Default)]
+    struct Written(Vec<(u64, bool)>);
+
+    impl CycleSink for Written {
+        fn write(
+            &mut self,
+            cycle: &CycleMsg,
+            command: Option<&CommandMsg>,
+        ) -> Result<(), LogWriteError> {
+            self.0.push((cycle.cycle, command.is_some()));
+            Ok(())
+        }
+        fn late_torque(&mut self, _: &LateTorqueMsg) -> Result<(), LogWriteError> {
+            Ok(())
+        }
+    }
+
+    fn take_cycles<S: CycleSink>(joiner: &mut Joiner<'_, S>, cycles: std::ops::Range<u64>) {
+        for k in cycles {
+            joiner.newest_cycle = joiner.newest_cycle.max(k);
+            joiner.pending_cycles.insert(
+                k,
+                CycleMsg {
+                    cycle: k,
+                    ..CycleMsg::default()
+                },
+            );
+        }
+    }
+
+    fn take_commands<S: CycleSink>(joiner: &mut Joiner<'_, S>, cycles: impl Iterator<Item = u64>) {
+        for k in cycles {
+            joiner.command(CommandMsg {
+                cycle: k,
+                ..CommandMsg::default()
+            });
+        }
+    }
+
+    #[test]
+    fn commands_that_trail_a_long_burst_of_cycle_records_are_still_joined() {
+        let config = Config::default();
+        let mut sink = Written::default();
+        let mut joiner = Joiner::new(&mut sink, &config);
+        // A descheduled logger takes 5000 cycle records before the commands of most of them.
+        take_commands(&mut joiner, 0..100);
+        take_cycles(&mut joiner, 0..5000);
+        joiner.emit_ready(false);
+        take_commands(&mut joiner, 100..5000);
+        joiner.emit_ready(false);
+        joiner.emit_ready(true);
+        assert_eq!(joiner.without_command, 0);
+        assert_eq!(joiner.commands_logged, 5000);
+        assert!(joiner.pending_commands.is_empty());
+        assert_eq!(sink.0.len(), 5000);
+        assert!(
+            sink.0
+                .iter()
+                .enumerate()
+                .all(|(k, &(c, joined))| c == k as u64 && joined)
+        );
+    }
+
+    #[test]
+    fn a_command_is_given_up_once_a_later_one_arrived_or_the_controller_stalled() {
+        let config = Config::default();
+        let mut sink = Written::default();
+        let mut joiner = Joiner::new(&mut sink, &config);
+        take_cycles(&mut joiner, 0..10);
+        take_commands(&mut joiner, (0..10).filter(|&k| k != 4));
+        joiner.emit_ready(false);
+        // Command 4 was passed by command 5: lost, so every cycle is written without waiting.
+        assert_eq!(joiner.cycles_logged, 10);
+        assert_eq!(joiner.without_command, 1);
+        // No command after cycle 9: the cycles wait up to the lag limit, then go out alone.
+        let limit = joiner.lag_limit;
+        take_cycles(&mut joiner, 10..10 + limit);
+        joiner.emit_ready(false);
+        assert_eq!(joiner.cycles_logged, 10);
+        take_cycles(&mut joiner, 10 + limit..11 + limit);
+        joiner.emit_ready(false);
+        assert_eq!(joiner.cycles_logged, 11);
+        assert_eq!(joiner.without_command, 2);
+        drop(joiner);
+        assert_eq!(sink.0[4], (4, false));
+        assert_eq!(sink.0[10], (10, false));
     }
 }
