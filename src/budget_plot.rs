@@ -179,7 +179,9 @@ pub fn write(report: &BudgetReport, dir: &Path) -> Result<PathBuf, PlotError> {
                 ))
                 .map_err(|e| e.to_string())?;
         }
-        for &(name, x) in &percentiles {
+        // Labelled from the bottom up, one step apart: p50, p99 and p99.9 often lie within a
+        // factor of two of each other, and the legend fills the top left.
+        for (index, &(name, x)) in percentiles.iter().enumerate() {
             chart
                 .draw_series(LineSeries::new(
                     [(x, y_low), (x, y_high)],
@@ -189,7 +191,7 @@ pub fn write(report: &BudgetReport, dir: &Path) -> Result<PathBuf, PlotError> {
             chart
                 .draw_series([Text::new(
                     format!("recorded {name}"),
-                    (x * 1.03, y_high / 1.15),
+                    (x * 1.03, y_low * 1.12 * 1.35f64.powi(index as i32 + 1)),
                     (FONT_FAMILY, 15).into_font().color(&RGBColor(90, 90, 90)),
                 )])
                 .map_err(|e| e.to_string())?;
