@@ -182,9 +182,10 @@ pub fn logger(args: &ProcessArgs) -> anyhow::Result<ExitCode> {
     let s = &run.summary;
     let round_trip = s.latency_us.get("round_trip");
     say!(
-        "anpid-logger: {} cycles logged, {} lost records, {} deadline misses, round trip p50 {:.1} us, p99 {:.1} us",
+        "anpid-logger: {} cycles logged, {} lost records, {} cycles without their command, {} deadline misses, round trip p50 {:.1} us, p99 {:.1} us",
         s.cycles_logged,
         s.lost_records.total,
+        s.cycles_without_command,
         s.deadline_misses,
         round_trip.map_or(f64::NAN, |r| r.p50),
         round_trip.map_or(f64::NAN, |r| r.p99)
