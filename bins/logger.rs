@@ -5,11 +5,15 @@ use std::process::ExitCode;
 
 use clap::Parser;
 
-use anpid::cli::ProcessArgs;
+// The options, error line and exit codes of every binary (not all used here).
+#[allow(dead_code)]
+mod cli;
 // Each binary runs one of the three process bodies.
 #[allow(dead_code)]
 #[path = "process_entry.rs"]
 mod entry;
+
+use cli::ProcessArgs;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -23,6 +27,6 @@ struct Cli {
 }
 
 fn main() -> ExitCode {
-    anpid::cli::default_sigpipe();
-    anpid::cli::exit_code("anpid-logger", entry::logger(&Cli::parse().args))
+    cli::default_sigpipe();
+    cli::exit_code("anpid-logger", entry::logger(&Cli::parse().args))
 }

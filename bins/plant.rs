@@ -4,6 +4,9 @@ use std::process::ExitCode;
 
 use clap::Parser;
 
+// The options, error line and exit codes of every binary (not all used here).
+#[allow(dead_code)]
+mod cli;
 // Each binary runs one of the three process bodies.
 #[allow(dead_code)]
 #[path = "process_entry.rs"]
@@ -23,6 +26,6 @@ struct Cli {
 }
 
 fn main() -> ExitCode {
-    anpid::cli::default_sigpipe();
-    anpid::cli::exit_code("anpid-plant", entry::plant(&Cli::parse().args))
+    cli::default_sigpipe();
+    cli::exit_code("anpid-plant", entry::plant(&Cli::parse().args))
 }

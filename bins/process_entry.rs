@@ -14,10 +14,12 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 
-use anpid::cli::{EXIT_FAILURE, ProcessArgs};
 use anpid::process::{
-    self, ProcessInfo, controller as controller_loop, logger as logger_loop, plant as plant_loop,
+    self, ProcessInfo, ProcessOptions, controller as controller_loop, logger as logger_loop,
+    plant as plant_loop,
 };
+
+use crate::cli::{EXIT_FAILURE, ProcessArgs};
 
 /// The plant's options: the common ones and whether to wait for a logger.
 #[derive(Debug, Clone, clap::Args)]
@@ -53,7 +55,7 @@ fn start() {
 /// Prints the RT warnings and writes the summary; then the exit code: 1 when the run ended in an
 /// error, 128 + the signal when a signal cut it short (`interrupted`), 0 otherwise.
 fn finish<T: serde::Serialize>(
-    args: &ProcessArgs,
+    options: &ProcessOptions,
     name: &str,
     info: &ProcessInfo,
     summary: &T,
@@ -63,7 +65,7 @@ fn finish<T: serde::Serialize>(
     for warning in &info.rt_warnings {
         warn!("anpid-{name}: RT warning: {warning}");
     }
-    if let Err(error) = process::write_summary(args.out.as_deref(), name, summary) {
+    if let Err(error) = process::write_summary(options.out.as_deref(), name, summary) {
         warn!("anpid-{name}: error: cannot write the summary: {error}");
     }
     match process::termination_signal() {
@@ -75,9 +77,10 @@ fn finish<T: serde::Serialize>(
 
 /// `anpid-plant` (and `anpid plant`).
 pub fn plant(args: &PlantArgs) -> anyhow::Result<ExitCode> {
-    let config = args.process.config.load(&[])?;
+    let options = args.process.options();
+    let config = options.load_config()?;
     config.check_real_time()?;
-    let names = args.process.names()?;
+    let names = options.names()?;
     start();
     let run = plant_loop::run(&config, &names, !args.no_logger);
     let s = &run.summary;
@@ -95,7 +98,7 @@ pub fn plant(args: &PlantArgs) -> anyhow::Result<ExitCode> {
         warn!("anpid-plant: error: {}", process::error_chain(error));
     }
     Ok(finish(
-        &args.process,
+        &options,
         "plant",
         &s.process,
         s,
@@ -106,8 +109,9 @@ pub fn plant(args: &PlantArgs) -> anyhow::Result<ExitCode> {
 
 /// `anpid-controller` (and `anpid controller`).
 pub fn controller(args: &ProcessArgs) -> anyhow::Result<ExitCode> {
-    let config = args.config.load(&[])?;
-    let names = args.names()?;
+    let options = args.options();
+    let config = options.load_config()?;
+    let names = options.names()?;
     start();
     let run = controller_loop::run(&config, &names);
     let s = &run.summary;
@@ -123,7 +127,7 @@ pub fn controller(args: &ProcessArgs) -> anyhow::Result<ExitCode> {
         warn!("anpid-controller: error: {}", process::error_chain(error));
     }
     Ok(finish(
-        args,
+        &options,
         "controller",
         &s.process,
         s,
@@ -169,10 +173,11 @@ fn log_to(
 
 /// `anpid-logger` (and `anpid logger`).
 pub fn logger(args: &ProcessArgs) -> anyhow::Result<ExitCode> {
-    let config = args.config.load(&[])?;
-    let names = args.names()?;
+    let options = args.options();
+    let config = options.load_config()?;
+    let names = options.names()?;
     start();
-    let (run, finished) = match &args.out {
+    let (run, finished) = match &options.out {
         Some(dir) => log_to(dir, &config, &names)?,
         None => (
             logger_loop::run(&config, &names, &mut logger_loop::NoSink),
@@ -193,7 +198,7 @@ pub fn logger(args: &ProcessArgs) -> anyhow::Result<ExitCode> {
         warn!("anpid-logger: error: {}", process::error_chain(error));
     }
     Ok(finish(
-        args,
+        &options,
         "logger",
         &s.process,
         s,

@@ -11,11 +11,11 @@
 pub mod arm;
 pub mod budget;
 pub mod budget_plot;
-pub mod cli;
 pub mod config;
 pub mod control;
 pub mod cycle;
 pub mod cyclictest;
+pub mod errors;
 pub mod floor;
 pub mod gate;
 pub mod ipc;

@@ -9,7 +9,7 @@ use std::time::Duration;
 use anyhow::{Context, bail};
 use serde::Serialize;
 
-use anpid::cli::{BadInput, ConfigArgs};
+use crate::cli::{BadInput, ConfigArgs};
 use anpid::config::Config;
 use anpid::cyclictest::{CyclictestOptions, CyclictestRun};
 use anpid::floor::Floor;
@@ -399,7 +399,7 @@ fn compare(args: &BaselineArgs, config: &Config) -> anyhow::Result<ExitCode> {
     Ok(if load_errors.is_empty() {
         ExitCode::SUCCESS
     } else {
-        ExitCode::from(anpid::cli::EXIT_FAILURE)
+        ExitCode::from(crate::cli::EXIT_FAILURE)
     })
 }
 

@@ -7,8 +7,8 @@ use std::sync::Arc;
 use anyhow::Context;
 use serde_json::{Value, json};
 
+use crate::cli::{BadInput, check_input_file};
 use anpid::budget::{self, BudgetReport, BudgetRequest, ControllerBudget, Point, Sweep};
-use anpid::cli::{BadInput, check_input_file};
 use anpid::config::{Config, LatePolicy};
 use anpid::control::ControllerKind;
 use anpid::latency_model::{MAX_OFFSET_US, MAX_SCALE, Trace};
@@ -151,7 +151,10 @@ fn request(args: &BudgetArgs) -> anyhow::Result<BudgetRequest> {
         Some(path) => {
             check_input_file(path, "trace log")?;
             let trace = Trace::load(path).map_err(|e| {
-                BadInput(format!("--trace: {}", anpid::cli::error_chain_sentence(&e)))
+                BadInput(format!(
+                    "--trace: {}",
+                    anpid::errors::error_chain_sentence(&e)
+                ))
             })?;
             let scales = match &args.scale {
                 Some(items) => parse_list("--scale", items, MAX_SCALE)?,

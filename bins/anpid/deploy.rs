@@ -10,7 +10,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 
-use anpid::cli::BadInput;
+use crate::cli::BadInput;
 use anpid::config::Config;
 use anpid::cyclictest;
 use anpid::gate::{GateFile, GateReport, Metrics};

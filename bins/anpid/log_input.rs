@@ -2,7 +2,9 @@
 
 use std::path::Path;
 
-use anpid::cli::{BadInput, check_input_file, error_chain_sentence};
+use anpid::errors::error_chain_sentence;
+
+use crate::cli::{BadInput, check_input_file};
 use anpid::log::replay::{SliceErrorOrRead, slice};
 use anpid::log::{CycleRange, LogReadError, LogStream};
 

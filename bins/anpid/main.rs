@@ -1,6 +1,8 @@
 //! `anpid`: the command-line front end. Subcommands wire the library to files and terminals;
 //! none of them holds control logic.
 
+#[path = "../cli.rs"]
+mod cli;
 #[path = "../process_entry.rs"]
 mod entry;
 
@@ -64,14 +66,14 @@ enum Command {
     Plant(entry::PlantArgs),
     /// The controller process (as `anpid-controller`).
     #[command(hide = true)]
-    Controller(anpid::cli::ProcessArgs),
+    Controller(cli::ProcessArgs),
     /// The logger process (as `anpid-logger`).
     #[command(hide = true)]
-    Logger(anpid::cli::ProcessArgs),
+    Logger(cli::ProcessArgs),
 }
 
 fn main() -> ExitCode {
-    anpid::cli::default_sigpipe();
+    cli::default_sigpipe();
     let cli = Cli::parse();
     let command = cli
         .command
@@ -94,5 +96,5 @@ fn main() -> ExitCode {
         Command::Controller(args) => entry::controller(&args),
         Command::Logger(args) => entry::logger(&args),
     };
-    anpid::cli::exit_code("anpid", result)
+    cli::exit_code("anpid", result)
 }

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use anpid::cli::BadInput;
+use crate::cli::BadInput;
 use anpid::log::{ByteRange, DataCrc, LossSource, RecoverReport, SummaryState, recover};
 
 #[derive(Debug, clap::Args)]

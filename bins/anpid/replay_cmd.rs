@@ -129,7 +129,7 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<ExitCode> {
             "`replay`"
         };
         replay::check_controller_source(&args.log, &log.config, tool, choice, remedy)
-            .map_err(|e| anpid::cli::BadInput(e.to_string()))?;
+            .map_err(|e| crate::cli::BadInput(e.to_string()))?;
         if let Some(kind) = args.controller {
             log.config.run.controller = kind;
             log.config.run.controller_cmd = None;
@@ -141,7 +141,7 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<ExitCode> {
             overrides.push(format!("run.controller={kind}"));
         }
         let config = replay::changed_config(&log, &overrides)
-            .map_err(|e| anpid::cli::BadInput(e.to_string()))?;
+            .map_err(|e| crate::cli::BadInput(e.to_string()))?;
         let logged = replay::logged_tracking(&mut log).map_err(read_error)?;
         let changed = replay::what_if(&config).context("what-if re-simulation")?;
         if args.json {
@@ -204,6 +204,6 @@ fn exactness(report: &ComparisonReport, enough: bool) -> ExitCode {
     if report.is_exact() && enough {
         ExitCode::SUCCESS
     } else {
-        ExitCode::from(anpid::cli::EXIT_FAILURE)
+        ExitCode::from(crate::cli::EXIT_FAILURE)
     }
 }

@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 
-use anpid::cli::{BadInput, ConfigArgs};
+use crate::cli::{BadInput, ConfigArgs};
 use anpid::config::LoopMode;
 use anpid::ipc::{self, RunNames, Services};
 use anpid::process::{self, launcher, launcher::LaunchObserver};

@@ -8,7 +8,7 @@ use std::time::Instant;
 use anyhow::Context;
 use serde_json::json;
 
-use anpid::cli::{BadInput, ConfigArgs, check_input_file};
+use crate::cli::{BadInput, ConfigArgs, check_input_file};
 use anpid::latency::LatencyHistograms;
 use anpid::latency_model::{self, DelayLaw, Latency, LatencySpec};
 use anpid::log::{LoggedCycle, McapLogWriter, RunMetadata, RunSummary, columns};
@@ -104,7 +104,7 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
             Some(Latency::from_spec(&spec, seed).map_err(|e| {
                 BadInput(format!(
                     "--latency {text}: {}",
-                    anpid::cli::error_chain_sentence(&e)
+                    anpid::errors::error_chain_sentence(&e)
                 ))
             })?)
         }

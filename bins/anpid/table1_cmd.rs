@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use serde_json::json;
 
-use anpid::cli::BadInput;
+use crate::cli::BadInput;
 use anpid::control::ControllerKind;
 use anpid::table1::{Comparison, Contender};
 

@@ -18,12 +18,14 @@ mod jacobian_transpose_pid;
 
 use anpid::config::Config;
 use anpid::control::ControllerKind;
+use anpid::process::ProcessOptions;
+use anpid::process::controller::serve_process;
 use anpid::sim;
 use anpid::table1::{Comparison, Contender};
 use jacobian_transpose_pid::JacobianTransposePid;
 
 const USAGE: &str = "usage: custom_controller sim [SCENARIO] [--set KEY=VALUE]... | \
-                     table [--set KEY=VALUE]... | serve --run-id ID [--config F]";
+                     table [--set KEY=VALUE]... | serve --run-id ID [--config F] [--set K=V]... [--out DIR]";
 
 /// The subcommand, an optional scenario and the `--set` overrides.
 fn parse(args: &[String]) -> Result<(String, Option<String>, Vec<String>), String> {
@@ -42,31 +44,19 @@ fn parse(args: &[String]) -> Result<(String, Option<String>, Vec<String>), Strin
     Ok((command, scenario, overrides))
 }
 
-/// `serve`'s options: those of `anpid-controller`.
-#[derive(clap::Parser)]
-#[command(name = "custom_controller serve")]
-struct Serve {
-    #[command(flatten)]
-    process: anpid::cli::ProcessArgs,
-    /// Passed by `anpid run --controller-cmd` for foreign bindings and ignored here: the
-    /// library derives the same service names and iceoryx2 domain from the run id.
-    #[arg(long, hide = true)]
-    #[allow(dead_code)]
-    service_prefix: Option<String>,
-    #[arg(long, hide = true)]
-    #[allow(dead_code)]
-    iceoryx_prefix: Option<String>,
-    #[arg(long, hide = true)]
-    #[allow(dead_code)]
-    iceoryx_root: Option<String>,
-}
-
 fn main() -> Result<std::process::ExitCode, Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     if args.first().map(String::as_str) == Some("serve") {
-        use clap::Parser as _;
-        let serve = Serve::parse_from(&args);
-        let run = anpid::process::controller::serve_process(&serve.process, |config| {
+        // The options of `anpid-controller` (those `anpid run --controller-cmd` appends); a
+        // wrong one is bad input, exit code 2.
+        let options = match ProcessOptions::from_args(&args[1..]) {
+            Ok(options) => options,
+            Err(error) => {
+                eprintln!("custom_controller: error: {error}");
+                return Ok(std::process::ExitCode::from(2));
+            }
+        };
+        let run = serve_process(&options, |config| {
             Box::new(JacobianTransposePid::new(config))
         })?;
         let s = &run.summary;

@@ -93,28 +93,29 @@ pub enum ServeError {
     #[error("the controller's configuration")]
     Config(#[from] crate::config::ConfigError),
     #[error("the run id")]
-    RunId(#[source] crate::cli::BadInput),
+    RunId(#[source] crate::ipc::BadRunIdError),
     #[error("cannot write the controller's summary")]
     Summary(#[source] std::io::Error),
 }
 
 /// The controller process of a run with your controller, from your own binary: what
-/// `anpid-controller` does (configuration and run id from `args`, termination handler, the
-/// loop, the summary where the launcher expects it) with `build(&config)` in place of the
-/// built-in controller. The caller prints and picks the exit code (`run.error`).
+/// `anpid-controller` does (configuration and run id from `options`, e.g.
+/// [`ProcessOptions::from_args`](crate::process::ProcessOptions::from_args), termination
+/// handler, the loop, the summary where the launcher expects it) with `build(&config)` in place
+/// of the built-in controller. The caller prints and picks the exit code (`run.error`).
 pub fn serve_process(
-    args: &crate::cli::ProcessArgs,
+    options: &crate::process::ProcessOptions,
     build: impl FnOnce(&Config) -> Box<dyn crate::control::Controller>,
 ) -> Result<ControllerRun, ServeError> {
-    let config = args.config.load(&[])?;
-    let names = args.names().map_err(ServeError::RunId)?;
+    let config = options.load_config()?;
+    let names = options.names().map_err(ServeError::RunId)?;
     // SAFETY: ignoring SIGPIPE has no preconditions; writes to a closed pipe then fail with
     // EPIPE, which the summary write reports.
     unsafe { libc::signal(libc::SIGPIPE, libc::SIG_IGN) };
     crate::process::install_termination_handler();
     let side = ControllerSide::with_controller(build(&config), config.reference.clone());
     let run = serve(&config, &names, side);
-    crate::process::write_summary(args.out.as_deref(), "controller", &run.summary)
+    crate::process::write_summary(options.out.as_deref(), "controller", &run.summary)
         .map_err(ServeError::Summary)?;
     Ok(run)
 }

@@ -1,5 +1,6 @@
 //! The three processes of the real-time loop as library functions, so that the binaries in
-//! `bins/` only parse options, call one of these, and print the summary.
+//! `bins/` only parse options (into [`ProcessOptions`]), call one of these, and print the
+//! summary.
 //!
 //! The real-time path of each process is marked `RT path begins` / `RT path ends` in its loop:
 //! inside it there is no allocation, no locking, no formatting and no syscall other than the
@@ -9,7 +10,10 @@ pub mod controller;
 pub mod external_replay;
 pub mod launcher;
 pub mod logger;
+mod options;
 pub mod plant;
+
+pub use options::{DEFAULT_RUN_ID, ProcessArgsError, ProcessOptions};
 
 use std::sync::atomic::{AtomicI32, Ordering};
 

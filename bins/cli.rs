@@ -1,15 +1,18 @@
-//! Command-line pieces shared by every binary: configuration options and exit codes.
+//! Command-line pieces shared by every binary (`#[path]`-included by each): the configuration
+//! and process options, how an error is printed, and the exit codes.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use crate::config::{Config, ConfigError};
-use crate::control::ControllerKind;
+use anpid::config::{Config, ConfigError};
+use anpid::control::ControllerKind;
+use anpid::errors::error_sentence;
+use anpid::process::ProcessOptions;
 
 /// Exit code for a configuration or command-line value that was rejected before anything ran.
-pub const EXIT_BAD_INPUT: u8 = crate::report::exit_code::BAD_INPUT;
+pub const EXIT_BAD_INPUT: u8 = anpid::report::exit_code::BAD_INPUT;
 /// Exit code for a run that started and failed.
-pub const EXIT_FAILURE: u8 = crate::report::exit_code::FAILED;
+pub const EXIT_FAILURE: u8 = anpid::report::exit_code::FAILED;
 
 /// `--config`, `--controller` and `--set`, the same for every binary.
 #[derive(Debug, Clone, Default, clap::Args)]
@@ -42,46 +45,16 @@ impl ConfigArgs {
     }
 }
 
-/// An error and its causes as one line: `what: why: root cause`. A cause whose text an outer
-/// message already contains (a Display that embeds its source) is not repeated, and line breaks
-/// inside a message are folded, so that every cause appears exactly once.
-pub fn error_sentence<'a>(
-    causes: impl IntoIterator<Item = &'a (dyn std::error::Error + 'static)>,
-) -> String {
-    let mut sentence = String::new();
-    for cause in causes {
-        let text = cause
-            .to_string()
-            .lines()
-            .map(str::trim)
-            .filter(|line| !line.is_empty())
-            .collect::<Vec<_>>()
-            .join(" ");
-        if text.is_empty() || sentence.contains(&text) {
-            continue;
-        }
-        if !sentence.is_empty() {
-            sentence.push_str(": ");
-        }
-        sentence.push_str(&text);
-    }
-    sentence
-}
-
-/// [`error_sentence`] of a plain error and its `source()` chain.
-pub fn error_chain_sentence(error: &(dyn std::error::Error + 'static)) -> String {
-    error_sentence(std::iter::successors(Some(error), |cause| cause.source()))
-}
-
 /// Whether the error rejects the input (exit code 2) rather than reporting a failed run.
 pub fn is_bad_input(error: &anyhow::Error) -> bool {
     error.chain().any(|cause| {
         cause.downcast_ref::<ConfigError>().is_some()
             || cause.downcast_ref::<BadInput>().is_some()
-            || cause.downcast_ref::<crate::gate::GateFileError>().is_some()
+            || cause.downcast_ref::<anpid::ipc::BadRunIdError>().is_some()
+            || cause.downcast_ref::<anpid::gate::GateFileError>().is_some()
             || cause
-                .downcast_ref::<crate::load::LoadError>()
-                .is_some_and(crate::load::LoadError::is_bad_input)
+                .downcast_ref::<anpid::load::LoadError>()
+                .is_some_and(anpid::load::LoadError::is_bad_input)
     })
 }
 
@@ -150,7 +123,7 @@ pub struct ProcessArgs {
     pub config: ConfigArgs,
     /// Run id shared by the three processes of one run: it names the iceoryx2 domain and
     /// services, so runs with different ids never meet.
-    #[arg(long, value_name = "ID", default_value = "manual")]
+    #[arg(long, value_name = "ID", default_value = anpid::process::DEFAULT_RUN_ID)]
     pub run_id: String,
     /// Directory for this process's JSON summary (the launcher reads it).
     #[arg(long, value_name = "DIR")]
@@ -158,8 +131,14 @@ pub struct ProcessArgs {
 }
 
 impl ProcessArgs {
-    pub fn names(&self) -> Result<crate::ipc::RunNames, BadInput> {
-        crate::ipc::RunNames::new(&self.run_id).map_err(|e| BadInput(e.to_string()))
+    /// The library's options of the process (the dedicated options become overrides).
+    pub fn options(&self) -> ProcessOptions {
+        ProcessOptions {
+            run_id: self.run_id.clone(),
+            config: self.config.config.clone(),
+            overrides: self.config.all_overrides(&[]),
+            out: self.out.clone(),
+        }
     }
 }
 
@@ -167,33 +146,19 @@ impl ProcessArgs {
 mod tests {
     use super::*;
 
-    #[derive(Debug, thiserror::Error)]
-    #[error("cannot open the log: {0}")]
-    struct Repeating(#[source] std::io::Error);
-
-    #[derive(Debug, thiserror::Error)]
-    #[error("cannot open the log")]
-    struct Clean(#[source] std::io::Error);
-
     fn root() -> std::io::Error {
         std::io::Error::from_raw_os_error(21)
     }
 
     #[test]
-    fn every_cause_appears_once_in_one_line() {
-        let expected = format!("while replaying: cannot open the log: {}", root());
-        for error in [
-            anyhow::Error::new(Repeating(root())).context("while replaying"),
-            anyhow::Error::new(Clean(root())).context("while replaying"),
-        ] {
-            assert_eq!(error_sentence(error.chain()), expected);
-        }
+    fn an_anyhow_chain_is_one_line() {
+        let error = anyhow::Error::new(root()).context("while replaying");
+        assert_eq!(
+            error_sentence(error.chain()),
+            format!("while replaying: {}", root())
+        );
         let multi_line = anyhow::anyhow!("first line\n  second line\n");
         assert_eq!(error_sentence(multi_line.chain()), "first line second line");
-        assert_eq!(
-            error_chain_sentence(&Repeating(root())),
-            format!("cannot open the log: {}", root())
-        );
     }
 
     #[test]
@@ -201,7 +166,14 @@ mod tests {
         let config = Config::from_text("x.toml", "", &["arm.l1=-1".into()]).unwrap_err();
         assert!(is_bad_input(&anyhow::Error::new(config).context("loading")));
         assert!(is_bad_input(&anyhow::Error::new(BadInput("--rate".into()))));
-        assert!(!is_bad_input(&anyhow::Error::new(Clean(root()))));
+        let run_id = ProcessOptions {
+            run_id: "a/b".into(),
+            ..ProcessOptions::default()
+        };
+        assert!(is_bad_input(&anyhow::Error::new(
+            run_id.names().unwrap_err()
+        )));
+        assert!(!is_bad_input(&anyhow::Error::new(root())));
     }
 
     #[test]
@@ -215,5 +187,37 @@ mod tests {
         let file = dir.path().join("present");
         std::fs::write(&file, b"x").unwrap();
         check_input_file(&file, "log").unwrap();
+    }
+
+    #[test]
+    fn the_process_options_are_the_librarys() {
+        use clap::Parser as _;
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            args: ProcessArgs,
+        }
+        let cli = Cli::parse_from([
+            "p",
+            "--run-id",
+            "r1",
+            "-c",
+            "f.toml",
+            "--set",
+            "a.b=1",
+            "--controller",
+            "ct",
+        ]);
+        let expected = ProcessOptions {
+            run_id: "r1".into(),
+            config: Some("f.toml".into()),
+            overrides: vec!["a.b=1".into(), "run.controller=ct".into()],
+            out: None,
+        };
+        assert_eq!(cli.args.options(), expected);
+        assert_eq!(
+            Cli::parse_from(["p"]).args.options(),
+            ProcessOptions::default()
+        );
     }
 }
