@@ -7,10 +7,24 @@
 pub fn error_sentence<'a>(
     causes: impl IntoIterator<Item = &'a (dyn std::error::Error + 'static)>,
 ) -> String {
+    join_causes(causes.into_iter().map(ToString::to_string))
+}
+
+/// [`error_sentence`] of a plain error and its `source()` chain.
+pub fn error_chain_sentence(error: &dyn std::error::Error) -> String {
+    let mut texts = vec![error.to_string()];
+    let mut cause = error.source();
+    while let Some(inner) = cause {
+        texts.push(inner.to_string());
+        cause = inner.source();
+    }
+    join_causes(texts.into_iter())
+}
+
+fn join_causes(texts: impl Iterator<Item = String>) -> String {
     let mut sentence = String::new();
-    for cause in causes {
-        let text = cause
-            .to_string()
+    for text in texts {
+        let text = text
             .lines()
             .map(str::trim)
             .filter(|line| !line.is_empty())
@@ -25,11 +39,6 @@ pub fn error_sentence<'a>(
         sentence.push_str(&text);
     }
     sentence
-}
-
-/// [`error_sentence`] of a plain error and its `source()` chain.
-pub fn error_chain_sentence(error: &(dyn std::error::Error + 'static)) -> String {
-    error_sentence(std::iter::successors(Some(error), |cause| cause.source()))
 }
 
 #[cfg(test)]

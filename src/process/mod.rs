@@ -64,21 +64,8 @@ pub fn interrupted_exit_code(signal: i32) -> u8 {
     u8::try_from(128 + signal).unwrap_or(u8::MAX)
 }
 
-/// An error and its causes as one line: "a: b: c".
-pub fn error_chain(error: &dyn std::error::Error) -> String {
-    let mut text = error.to_string();
-    let mut cause = error.source();
-    while let Some(inner) = cause {
-        let inner_text = inner.to_string();
-        // A cause whose text its wrapper already shows is not repeated.
-        if !text.ends_with(&inner_text) {
-            text.push_str(": ");
-            text.push_str(&inner_text);
-        }
-        cause = inner.source();
-    }
-    text
-}
+/// An error and its causes as one line, for summaries and `report.json`.
+pub use crate::errors::error_chain_sentence as error_chain;
 
 /// Who a process is and how it was set up, for the run report.
 #[derive(Debug, Clone, Serialize, Deserialize)]
