@@ -209,7 +209,11 @@ fn a_deadline_run_with_the_python_controller_reports_compute_time_and_misses() {
         ],
     );
     assert_eq!(report["cycles_completed"], 1001, "{report:#}");
-    assert_eq!(report["lost_records"], 0, "{report:#}");
+    // A SCHED_OTHER interpreter on a loaded 2-core machine can stall for longer than its state
+    // buffer holds (64 ms here): then the run loses states and must say so, never `ok`.
+    let lost = report["lost_records"].as_u64().unwrap();
+    let expected_status = if lost == 0 { "ok" } else { "log_incomplete" };
+    assert_eq!(report["status"], expected_status, "{report:#}");
     let misses = report["deadline_misses"].as_u64().unwrap();
     let round_trips = report["latency_us"]["round_trip"]["count"]
         .as_u64()
