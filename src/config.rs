@@ -289,6 +289,25 @@ impl Default for LogSettings {
     }
 }
 
+/// When the controller's snapshots are due: its state before it steps cycle k, for every k
+/// that is a multiple of `log.snapshot_interval_s` in periods (rounded, at least 1), from cycle
+/// 0. The one rule of `sim --mcap`, the controller process, the log check and sliced replay.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SnapshotSchedule {
+    every: u64,
+}
+
+impl SnapshotSchedule {
+    /// Cycles between two snapshots (at least 1).
+    pub fn every(&self) -> u64 {
+        self.every
+    }
+
+    pub fn due(&self, cycle: u64) -> bool {
+        cycle.is_multiple_of(self.every)
+    }
+}
+
 /// The whole configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -749,6 +768,26 @@ impl Config {
     /// The controller sample period in ns, the plant's tick spacing.
     pub fn period_ns(&self) -> u64 {
         (self.run.ts_s * 1e9).round() as u64
+    }
+
+    /// When the controller's snapshots are due ([`SnapshotSchedule`]).
+    pub fn snapshot_schedule(&self) -> SnapshotSchedule {
+        SnapshotSchedule {
+            every: ((self.log.snapshot_interval_s * 1e9 / self.period_ns().max(1) as f64).round()
+                as u64)
+                .max(1),
+        }
+    }
+
+    /// Cycles between two controller snapshots.
+    pub fn snapshot_every_cycles(&self) -> u64 {
+        self.snapshot_schedule().every()
+    }
+
+    /// Whether the controller's state before it steps cycle k is due a snapshot
+    /// ([`SnapshotSchedule::due`]).
+    pub fn snapshot_due(&self, cycle: u64) -> bool {
+        self.snapshot_schedule().due(cycle)
     }
 
     /// The torque deadline after each tick, in ns.

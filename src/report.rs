@@ -215,6 +215,20 @@ pub struct RunReport {
     /// The CI gates' verdicts (`--gate`), if any.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub gates: Option<crate::gate::GateReport>,
+    /// The controller's snapshots (`log.snapshot_interval_s`), when it took any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub snapshots: Option<SnapshotReport>,
+}
+
+/// What became of the controller's snapshots: published by the controller, written by the
+/// logger (one published but not logged is also in `lost_records`, through the log check).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SnapshotReport {
+    pub published: u64,
+    pub logged: u64,
+    /// Due but not published: staged for a state the controller never got, too large for
+    /// the message, or a failed send.
+    pub not_published: u64,
 }
 
 /// The three summaries as read back from the run directory: each may be missing (the process
@@ -416,6 +430,17 @@ impl RunReport {
             baseline: None,
             load: None,
             gates: None,
+            snapshots: summaries
+                .controller
+                .as_ref()
+                .ok()
+                .map(|c| c.snapshots)
+                .filter(|s| s.published + s.unpublished() > 0)
+                .map(|s| SnapshotReport {
+                    published: s.published,
+                    logged: logger.map_or(0, |l| l.snapshots_logged),
+                    not_published: s.unpublished(),
+                }),
         }
     }
 

@@ -111,7 +111,8 @@ fn the_contract_json_lists_every_message_with_offsets() {
             "anpid::HelloMsg.v1",
             "anpid::CycleMsg.v3",
             "anpid::LateTorqueMsg.v1",
-            "anpid::ProgressMsg.v1"
+            "anpid::ProgressMsg.v1",
+            "anpid::SnapshotMsg.v1"
         ]
     );
     let command = &contract["messages"][1];

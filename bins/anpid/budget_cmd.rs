@@ -24,9 +24,10 @@ pub struct BudgetArgs {
     /// TOML configuration file [default: the built-in config/default.toml].
     #[arg(long, short = 'c', value_name = "FILE")]
     pub config: Option<PathBuf>,
-    /// Controllers: cpid, apid, anpid, comma-separated, or all.
-    #[arg(long, value_name = "K[,K...]|all", default_value = "all")]
-    pub controller: String,
+    /// Controllers: cpid, apid, anpid, comma-separated, or all [default: all]. Needed, even
+    /// as `all`, with a --trace of an external controller's run.
+    #[arg(long, value_name = "K[,K...]|all")]
+    pub controller: Option<String>,
     /// Override any configuration key, e.g. --set run.duration_s=10 (repeatable).
     #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
     pub overrides: Vec<String>,
@@ -150,6 +151,12 @@ fn request(args: &BudgetArgs) -> anyhow::Result<BudgetRequest> {
     let sweep = match &args.trace {
         Some(path) => {
             check_input_file(path, "trace log")?;
+            crate::log_input::check_trace_controller(
+                path,
+                "`budget --trace`",
+                args.controller.is_some(),
+                "give --controller K[,K...] (or all) to run built-in controllers on that run's timing anyway",
+            )?;
             let trace = Trace::load(path).map_err(|e| {
                 BadInput(format!("--trace: {}", anpid::cli::error_chain_sentence(&e)))
             })?;
@@ -174,7 +181,7 @@ fn request(args: &BudgetArgs) -> anyhow::Result<BudgetRequest> {
     };
     Ok(BudgetRequest {
         config,
-        controllers: controllers(&args.controller)?,
+        controllers: controllers(args.controller.as_deref().unwrap_or("all"))?,
         sweep,
         tolerance,
         resolution_us,

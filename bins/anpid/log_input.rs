@@ -3,7 +3,7 @@
 use std::path::Path;
 
 use anpid::cli::{BadInput, check_input_file, error_chain_sentence};
-use anpid::log::replay::{SliceErrorOrRead, slice};
+use anpid::log::replay::{ControllerChoice, SliceErrorOrRead, check_controller_source, slice};
 use anpid::log::{CycleRange, LogReadError, LogStream};
 
 /// `--from-cycle A --to-cycle B`: a slice of the log.
@@ -50,4 +50,24 @@ pub fn slice_input(stream: &mut LogStream, args: &SliceArgs) -> anyhow::Result<C
         }
         SliceErrorOrRead::Read(error) => read_error(error),
     })
+}
+
+/// The rule of every tool that runs a built-in controller on a recorded run
+/// ([`check_controller_source`]), for the tools that take only its timing (`sim --latency
+/// trace:`, `budget --trace`): a log whose torques came from an external controller is refused
+/// (exit 2) unless a built-in controller was named explicitly (`explicit`).
+pub fn check_trace_controller(
+    path: &Path,
+    tool: &'static str,
+    explicit: bool,
+    remedy: &'static str,
+) -> anyhow::Result<()> {
+    let log = open_log_input(path)?;
+    let choice = if explicit {
+        ControllerChoice::Builtin
+    } else {
+        ControllerChoice::Logged
+    };
+    check_controller_source(path, &log.config, tool, choice, remedy)
+        .map_err(|e| anyhow::Error::new(BadInput(e.to_string())))
 }

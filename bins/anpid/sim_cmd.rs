@@ -97,6 +97,12 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
             }
             if let DelayLaw::Trace { path, .. } = &spec.law {
                 check_input_file(path, "trace log")?;
+                crate::log_input::check_trace_controller(
+                    path,
+                    "`sim --latency trace:`",
+                    args.config.controller.is_some(),
+                    "give --controller KIND to run a built-in controller on that run's timing anyway",
+                )?;
             }
             let seed = args
                 .latency_seed

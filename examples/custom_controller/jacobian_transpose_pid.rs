@@ -13,7 +13,7 @@ use nalgebra::Vector2;
 use anpid::arm::ArmParams;
 use anpid::config::Config;
 use anpid::control::gain_law::PidGains;
-use anpid::control::{Controller, ControllerOutput, SensorSample};
+use anpid::control::{Controller, ControllerOutput, SensorSample, SnapshotLengthError};
 use anpid::reference::ReferenceSample;
 
 #[derive(Debug, Clone)]
@@ -74,6 +74,25 @@ impl Controller for JacobianTransposePid {
             gains: [self.gains; 2],
             u_pid: force,
             ..ControllerOutput::default()
+        }
+    }
+
+    /// The state (∫e dt) for the log's snapshots: a sliced replay starts from one.
+    fn snapshot(&self, out: &mut Vec<f64>) {
+        out.clear();
+        out.extend_from_slice(self.integral.as_slice());
+    }
+
+    fn restore(&mut self, values: &[f64]) -> Result<(), SnapshotLengthError> {
+        match values {
+            [x, y] => {
+                self.integral = Vector2::new(*x, *y);
+                Ok(())
+            }
+            _ => Err(SnapshotLengthError {
+                got: values.len(),
+                expected: 2,
+            }),
         }
     }
 }

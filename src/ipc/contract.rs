@@ -16,7 +16,7 @@ use iceoryx2::prelude::ZeroCopySend;
 use serde::Serialize;
 
 use super::messages::{
-    CommandMsg, CycleMsg, HelloMsg, LateTorqueMsg, ProgressMsg, StateMsg, SwitchMsg,
+    CommandMsg, CycleMsg, HelloMsg, LateTorqueMsg, ProgressMsg, SnapshotMsg, StateMsg, SwitchMsg,
 };
 use crate::latency::CycleStamps;
 
@@ -373,6 +373,38 @@ pub fn progress() -> MessageLayout {
     )
 }
 
+/// [`SnapshotMsg`]: controller → logger, optional.
+pub fn snapshot() -> MessageLayout {
+    const C: &str = "controller";
+    MessageLayout::new::<SnapshotMsg>(
+        type_name_of::<SnapshotMsg>(),
+        "SnapshotMsg",
+        vec![
+            field!(
+                SnapshotMsg,
+                cycle,
+                "the cycle whose state the controller has not yet stepped",
+                C
+            ),
+            field!(SnapshotMsg, index, "count of published snapshots, from 0", C),
+            field!(SnapshotMsg, kind, "0 sample", C),
+            field!(SnapshotMsg, len, "values used (the rest are 0)", C),
+            field!(
+                SnapshotMsg,
+                controller,
+                "the controller's name, UTF-8, NUL-padded",
+                C
+            ),
+            field!(
+                SnapshotMsg,
+                values,
+                "the controller's state, as its restore reads it",
+                C
+            ),
+        ],
+    )
+}
+
 /// A service of a run: its name below the run's service prefix and its messages.
 #[derive(Debug, Clone, Serialize)]
 pub struct ServiceEntry {
@@ -384,7 +416,7 @@ pub struct ServiceEntry {
 }
 
 /// Every service of a run, as a controller sees it.
-pub const SERVICES: [ServiceEntry; 8] = [
+pub const SERVICES: [ServiceEntry; 9] = [
     ServiceEntry {
         leaf: "hello",
         pattern: "publish_subscribe",
@@ -433,6 +465,12 @@ pub const SERVICES: [ServiceEntry; 8] = [
         payload: "anpid::ProgressMsg.v1",
         controller_role: "none",
     },
+    ServiceEntry {
+        leaf: "snapshot",
+        pattern: "publish_subscribe",
+        payload: "anpid::SnapshotMsg.v1",
+        controller_role: "optional: publish its state every log.snapshot_interval_s (sliced replay starts there)",
+    },
 ];
 
 /// The whole contract as `anpid contract --json` prints it.
@@ -461,6 +499,7 @@ pub fn contract() -> Contract {
             cycle(),
             late_torque(),
             progress(),
+            snapshot(),
         ],
         hash_algorithm: "fnv1a64 of the canonical text",
     }

@@ -11,7 +11,9 @@
 //! - the plant publishes a [`LateTorqueMsg`] for every torque that was not on time, with its own
 //!   cycle and receive stamp, so that every miss can be re-checked from the log;
 //! - now and then the plant publishes a [`ProgressMsg`] for progress displays, on a channel of
-//!   its own that may drop samples, so that no display can slow the loop.
+//!   its own that may drop samples, so that no display can slow the loop;
+//! - every `log.snapshot_interval_s` the controller may publish a [`SnapshotMsg`] (to the
+//!   logger): its state before it steps that cycle, where a sliced replay of the log starts.
 
 use iceoryx2::prelude::ZeroCopySend;
 
@@ -444,6 +446,99 @@ pub fn hello_name_text(name: &[u8; HELLO_NAME_BYTES]) -> String {
     String::from_utf8_lossy(&name[..end]).into_owned()
 }
 
+/// Values a [`SnapshotMsg`] carries at most (the built-in controllers need 516).
+pub const SNAPSHOT_MAX_VALUES: usize = 1024;
+
+/// Longest controller name a [`SnapshotMsg`] carries (UTF-8, NUL-padded).
+pub const SNAPSHOT_NAME_BYTES: usize = 32;
+
+/// Controller → logger, optional: the controller's state *before* it steps cycle `cycle`
+/// ([`crate::control::Controller::snapshot`]), every `log.snapshot_interval_s` from cycle 0
+/// ([`crate::config::Config::snapshot_due`]). The logger writes it to `/controller/snapshot`,
+/// where a sliced replay starts. A controller that publishes none is still a valid controller;
+/// its log's slices then replay from cycle 0.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("anpid::SnapshotMsg.v1")]
+pub struct SnapshotMsg {
+    /// The cycle whose state the controller had not yet stepped.
+    pub cycle: u64,
+    /// Counts the run's published snapshots from 0, so that a lost one shows.
+    pub index: u64,
+    pub kind: u32,
+    /// Values used in `values` (≤ [`SNAPSHOT_MAX_VALUES`]); the rest are 0.
+    pub len: u32,
+    /// The controller's name ([`crate::control::Controller::name`]), NUL-padded.
+    pub controller: [u8; SNAPSHOT_NAME_BYTES],
+    pub values: [f64; SNAPSHOT_MAX_VALUES],
+}
+
+impl Default for SnapshotMsg {
+    fn default() -> Self {
+        Self {
+            cycle: 0,
+            index: 0,
+            kind: kind::SAMPLE,
+            len: 0,
+            controller: [0; SNAPSHOT_NAME_BYTES],
+            values: [0.0; SNAPSHOT_MAX_VALUES],
+        }
+    }
+}
+
+/// A snapshot with more values than a [`SnapshotMsg`] carries.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("a controller snapshot of {len} values, more than the {SNAPSHOT_MAX_VALUES} a snapshot message carries")]
+pub struct SnapshotTooLarge {
+    pub len: usize,
+}
+
+impl SnapshotMsg {
+    /// Fills the message in place (a loaned sample): no allocation.
+    pub fn fill(
+        &mut self,
+        cycle: u64,
+        index: u64,
+        controller: &str,
+        values: &[f64],
+    ) -> Result<(), SnapshotTooLarge> {
+        if values.len() > SNAPSHOT_MAX_VALUES {
+            return Err(SnapshotTooLarge { len: values.len() });
+        }
+        self.cycle = cycle;
+        self.index = index;
+        self.kind = kind::SAMPLE;
+        self.len = values.len() as u32;
+        self.controller = [0; SNAPSHOT_NAME_BYTES];
+        for (slot, byte) in self.controller.iter_mut().zip(controller.bytes()) {
+            *slot = byte;
+        }
+        self.values[..values.len()].copy_from_slice(values);
+        self.values[values.len()..].fill(0.0);
+        Ok(())
+    }
+
+    /// The values used (a `len` beyond the array is cut to it).
+    pub fn values(&self) -> &[f64] {
+        &self.values[..(self.len as usize).min(SNAPSHOT_MAX_VALUES)]
+    }
+
+    /// The controller's name, up to the first NUL (invalid UTF-8 up to where it is valid).
+    pub fn controller_name(&self) -> &str {
+        let end = self
+            .controller
+            .iter()
+            .position(|b| *b == 0)
+            .unwrap_or(SNAPSHOT_NAME_BYTES);
+        match std::str::from_utf8(&self.controller[..end]) {
+            Ok(name) => name,
+            Err(error) => {
+                std::str::from_utf8(&self.controller[..error.valid_up_to()]).unwrap_or_default()
+            }
+        }
+    }
+}
+
 /// Plant → anyone watching: the run so far, about 20 times per second.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[repr(C)]
@@ -531,6 +626,33 @@ mod tests {
     }
 
     #[test]
+    fn snapshot_layout_and_round_trip() {
+        assert_eq!(align_of::<SnapshotMsg>(), 8);
+        assert_eq!(offset_of!(SnapshotMsg, index), 8);
+        assert_eq!(offset_of!(SnapshotMsg, kind), 16);
+        assert_eq!(offset_of!(SnapshotMsg, len), 20);
+        assert_eq!(offset_of!(SnapshotMsg, controller), 24);
+        assert_eq!(offset_of!(SnapshotMsg, values), 56);
+        assert_eq!(size_of::<SnapshotMsg>(), 56 + 8 * SNAPSHOT_MAX_VALUES);
+        let mut message = SnapshotMsg::default();
+        message.values[7] = 1.0;
+        message.fill(250, 1, "anpid", &[1.5, -0.0, 2.0]).unwrap();
+        assert_eq!(message.values(), &[1.5, -0.0, 2.0]);
+        assert_eq!(message.values[7], 0.0);
+        assert_eq!(message.controller_name(), "anpid");
+        let too_many = vec![0.0; SNAPSHOT_MAX_VALUES + 1];
+        assert_eq!(
+            message.fill(0, 0, "x", &too_many),
+            Err(SnapshotTooLarge {
+                len: SNAPSHOT_MAX_VALUES + 1
+            })
+        );
+        let long = "n".repeat(SNAPSHOT_NAME_BYTES + 5);
+        message.fill(0, 0, &long, &[]).unwrap();
+        assert_eq!(message.controller_name().len(), SNAPSHOT_NAME_BYTES);
+    }
+
+    #[test]
     fn type_names_are_versioned() {
         use iceoryx2::prelude::ZeroCopySend;
         // SAFETY: type_name only returns the static name the derive attached.
@@ -541,6 +663,7 @@ mod tests {
                 CycleMsg::type_name(),
                 LateTorqueMsg::type_name(),
                 ProgressMsg::type_name(),
+                SnapshotMsg::type_name(),
             ]
         };
         assert_eq!(
@@ -550,7 +673,8 @@ mod tests {
                 "anpid::CommandMsg.v2",
                 "anpid::CycleMsg.v3",
                 "anpid::LateTorqueMsg.v1",
-                "anpid::ProgressMsg.v1"
+                "anpid::ProgressMsg.v1",
+                "anpid::SnapshotMsg.v1"
             ]
         );
     }

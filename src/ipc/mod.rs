@@ -32,7 +32,7 @@ use domain::{Domain, NodeCounterError, RuntimeDirError};
 pub use leftovers::{
     CleanReport, RemovedRun, RunCleanupFailure, remove_dead_runs, remove_run_leftovers,
 };
-use messages::{CommandMsg, CycleMsg, HelloMsg, LateTorqueMsg, ProgressMsg, StateMsg};
+use messages::{CommandMsg, CycleMsg, HelloMsg, LateTorqueMsg, ProgressMsg, SnapshotMsg, StateMsg};
 
 /// The iceoryx2 service flavour: single-threaded inter-process ports.
 pub type Ipc = ipc::Service;
@@ -107,6 +107,11 @@ impl RunNames {
 
     pub fn late(&self) -> String {
         self.service("late")
+    }
+
+    /// The controller's snapshots (controller → logger, [`messages::SnapshotMsg`], optional).
+    pub fn snapshot(&self) -> String {
+        self.service("snapshot")
     }
 
     /// The start-up handshake (controller → plant, [`messages::HelloMsg`]).
@@ -440,6 +445,12 @@ impl Qos {
 /// that falls behind processes every state in order instead of skipping one.
 pub const PEER_BUFFER: usize = 64;
 
+/// Depth of the logger's snapshot buffer: a snapshot comes every `log.snapshot_interval_s`
+/// (at least 1 ms), so 64 cover any drain stall of the logger but the longest; a snapshot the
+/// buffer drops shows as a gap in [`messages::SnapshotMsg::index`]. Fixed, so that the channel
+/// maps about 1.2 MB (not counted by [`channels_shm_bytes`], which does not grow with it).
+pub const SNAPSHOT_BUFFER: usize = 64;
+
 /// Subscribers per pub-sub channel: the peer process, the logger and one spare.
 pub const MAX_SUBSCRIBERS: usize = 3;
 /// Samples a subscriber may hold at once.
@@ -497,6 +508,9 @@ pub struct Services {
     pub progress: PortFactory<Ipc, ProgressMsg, ()>,
     /// The start-up handshake: each controller publishes one [`HelloMsg`] (history 1).
     pub hello: PortFactory<Ipc, HelloMsg, ()>,
+    /// The controller's snapshots, to the logger ([`SNAPSHOT_BUFFER`] deep, the run's
+    /// overflow rule).
+    pub snapshot: PortFactory<Ipc, SnapshotMsg, ()>,
     pub state_event: iceoryx2::service::port_factory::event::PortFactory<Ipc>,
     pub command_event: iceoryx2::service::port_factory::event::PortFactory<Ipc>,
 }
@@ -620,6 +634,18 @@ impl Services {
             .enable_safe_overflow(true)
             .create()
             .map_err(create_failed(names.hello()))?;
+        let snapshot = node
+            .service_builder(&service_name(&names.snapshot())?)
+            .publish_subscribe::<SnapshotMsg>()
+            .max_publishers(1)
+            .max_subscribers(2)
+            .max_nodes(8)
+            .history_size(0)
+            .subscriber_max_buffer_size(SNAPSHOT_BUFFER)
+            .subscriber_max_borrowed_samples(SUBSCRIBER_MAX_BORROWED)
+            .enable_safe_overflow(!qos.lossless)
+            .create()
+            .map_err(create_failed(names.snapshot()))?;
         let state_event = create_event(node, names.state())?;
         let command_event = create_event(node, names.command())?;
         Ok(Self {
@@ -629,6 +655,7 @@ impl Services {
             late,
             progress,
             hello,
+            snapshot,
             state_event,
             command_event,
         })
@@ -683,6 +710,7 @@ impl Services {
             late: open_pubsub(node, names, names.late())?,
             progress: open_pubsub(node, names, names.progress())?,
             hello: open_pubsub(node, names, names.hello())?,
+            snapshot: open_pubsub(node, names, names.snapshot())?,
             state_event: open_event(node, names, names.state())?,
             command_event: open_event(node, names, names.command())?,
         })

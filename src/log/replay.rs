@@ -180,8 +180,7 @@ pub fn snapshot_at_or_before(
     if cycle == 0 || stream.channel_messages(topic::CONTROLLER_SNAPSHOT) == 0 {
         return Ok(None);
     }
-    let every =
-        ((stream.config.log.snapshot_interval_s / stream.config.run.ts_s).round() as u64).max(1);
+    let every = stream.config.snapshot_every_cycles();
     let mut candidate = cycle / every * every;
     for _ in 0..SNAPSHOT_SEARCH {
         if candidate == 0 {
@@ -332,7 +331,7 @@ impl Default for ComparisonReport {
 /// them with a built-in one.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error(
-    "{path}: its torques came from the external controller `{command}` (run.controller_cmd), not from the built-in `{controller}`, so {tool} with the built-in controller would check nothing of that run; {remedy}"
+    "{path}: its torques came from the external controller `{command}` (run.controller_cmd), not from the built-in `{controller}`, so {tool} with the built-in controller would not reproduce that run; {remedy}"
 )]
 pub struct ExternalControllerLog {
     pub path: String,

@@ -131,8 +131,12 @@ pub struct LogReport {
     pub late_discarded: u64,
     pub late_applied: u64,
     pub skipped_ticks: u64,
+    /// The per-cycle channels (state, command, timing), then `/controller/snapshot` when the
+    /// log holds snapshots: a due cycle ([`crate::config::Config::snapshot_due`]) with a
+    /// command but no snapshot is one missing (a controller that publishes none has none).
     pub channels: Vec<ChannelGaps>,
-    /// Every logged record missing: a gap on a per-cycle channel or in the late torques.
+    /// Every logged record missing: a gap on a per-cycle channel, in the late torques or in
+    /// the controller snapshots.
     pub lost_records: u64,
     pub latency: Vec<StageCheck>,
     pub latency_consistent: bool,
@@ -240,6 +244,9 @@ pub fn analyse(
     let mut timings = GapCounter::new(topic::CYCLE_TIMING, range.first);
     let mut checker = VerdictChecker::new(&config, range.first);
     let mut window = crate::sim::tracking_window(&config);
+    let mut snapshots = (stream.channel_messages(topic::CONTROLLER_SNAPSHOT) > 0).then(|| {
+        GapCounter::new(topic::CONTROLLER_SNAPSHOT, range.first).gaps
+    });
     let mut any_cycle = false;
     let mut records = stream.records(range);
     for group in records.by_ref() {
@@ -296,6 +303,17 @@ pub fn analyse(
             late_applied += u64::from(timing.verdict.late_applied);
             skipped_ticks += timing.verdict.skipped_ticks;
         }
+        if let Some(gaps) = snapshots.as_mut() {
+            let commanded = group.command.as_ref().is_some_and(|c| c.cycle == group.cycle);
+            if group.snapshot.is_some() {
+                gaps.present += 1;
+            } else if commanded && config.snapshot_due(group.cycle) {
+                gaps.missing += 1;
+                if gaps.first_gaps.len() < LISTED_GAPS {
+                    gaps.first_gaps.push((group.cycle, group.cycle));
+                }
+            }
+        }
         checker.feed(&group);
         visit(&group).map_err(ReportError::Visit)?;
     }
@@ -333,11 +351,12 @@ pub fn analyse(
         });
     }
 
-    let channels = vec![
+    let mut channels = vec![
         states.finish(end),
         commands.finish(end),
         timings.finish(end),
     ];
+    channels.extend(snapshots);
     let lost_records =
         channels.iter().map(|c| c.missing).sum::<u64>() + verdicts.late_records_missing;
     let summary = match (

@@ -108,8 +108,7 @@ pub struct McapLogWriter {
     arm_scene: Channel,
     controller_snapshot: Channel,
     period_ns: u64,
-    /// A controller snapshot every this many cycles.
-    snapshot_every_cycles: u64,
+    snapshots: crate::config::SnapshotSchedule,
     controller_name: String,
     snapshot_message: pb::ControllerSnapshot,
     flush_interval_ns: u64,
@@ -197,8 +196,6 @@ impl McapLogWriter {
         } else {
             u64::MAX
         };
-        let snapshot_every_cycles =
-            ((run.config.log.snapshot_interval_s * 1e9 / period_ns as f64).round() as u64).max(1);
         let mut interval_logs = Vec::with_capacity(Stage::ALL.len());
         for stage in Stage::ALL {
             interval_logs.push((stage, IntervalLog::new(run.start_unix_s)?));
@@ -214,7 +211,7 @@ impl McapLogWriter {
             arm_scene,
             controller_snapshot,
             period_ns,
-            snapshot_every_cycles,
+            snapshots: run.config.snapshot_schedule(),
             controller_name: run.config.run.controller.to_string(),
             snapshot_message: pb::ControllerSnapshot::default(),
             flush_interval_ns: settings.flush_interval_ms.saturating_mul(1_000_000),
@@ -311,19 +308,37 @@ impl McapLogWriter {
         self.flush_if_due(log_time)
     }
 
-    /// Whether cycle k is due a controller snapshot (every `log.snapshot_interval_s`, from 0).
+    /// Whether cycle k is due a controller snapshot ([`crate::config::Config::snapshot_due`]).
     pub fn snapshot_due(&self, cycle: u64) -> bool {
-        cycle.is_multiple_of(self.snapshot_every_cycles)
+        self.snapshots.due(cycle)
     }
 
     /// Writes one `/controller/snapshot` message: the controller's state before it steps
-    /// cycle k ([`crate::cycle::ControllerSide::snapshot`]), at the log time of cycle k.
+    /// cycle k ([`crate::cycle::ControllerSide::snapshot`]), at the log time of cycle k, under
+    /// the configured controller's name.
     pub fn write_snapshot(&mut self, cycle: u64, state: &[f64]) -> Result<(), LogWriteError> {
-        let log_time = self.log_time_ns(cycle);
-        self.snapshot_message.cycle = cycle;
         self.snapshot_message
             .controller
             .clone_from(&self.controller_name);
+        self.encode_snapshot(cycle, state)
+    }
+
+    /// [`Self::write_snapshot`] under the name the controller gave itself (the controller
+    /// process's snapshots: a controller of your own is not `run.controller`).
+    pub fn write_snapshot_of(
+        &mut self,
+        cycle: u64,
+        controller: &str,
+        state: &[f64],
+    ) -> Result<(), LogWriteError> {
+        self.snapshot_message.controller.clear();
+        self.snapshot_message.controller.push_str(controller);
+        self.encode_snapshot(cycle, state)
+    }
+
+    fn encode_snapshot(&mut self, cycle: u64, state: &[f64]) -> Result<(), LogWriteError> {
+        let log_time = self.log_time_ns(cycle);
+        self.snapshot_message.cycle = cycle;
         self.snapshot_message.state.clear();
         self.snapshot_message.state.extend_from_slice(state);
         self.encoded.clear();

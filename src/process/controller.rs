@@ -24,6 +24,10 @@ pub struct ControllerSummary {
     pub interrupted: bool,
     pub signal: Option<i32>,
     pub error: Option<String>,
+    /// The controller's snapshots for the log (`log.snapshot_interval_s`): published, and
+    /// why any due one was not.
+    #[serde(default)]
+    pub snapshots: crate::process::snapshot::SnapshotCounts,
     /// The shell command of a foreign controller (`anpid run --controller-cmd`); None for the
     /// built-in one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -66,6 +70,7 @@ struct Counters {
     processed: u64,
     skipped: u64,
     non_finite: u64,
+    snapshots: crate::process::snapshot::SnapshotCounts,
 }
 
 /// What the controller process runs: one step per state, every state in order. Anything that
@@ -74,11 +79,30 @@ pub trait StepController: Clone {
     /// The output for state k. Deterministic (the same states in, the same outputs out) for
     /// the run's log to replay; no I/O, no allocation (it runs on the real-time path).
     fn step(&mut self, sample: &crate::cycle::PlantSample) -> crate::control::ControllerOutput;
+
+    /// The name the controller's snapshots are logged under (`/controller/snapshot`); None,
+    /// the default: it publishes none, and slices of its log replay from cycle 0.
+    fn snapshot_name(&self) -> Option<&str> {
+        None
+    }
+
+    /// Its state before the next step, into `out` (cleared first) — what its restore reads
+    /// ([`crate::control::Controller::snapshot`]). Called only when [`Self::snapshot_name`] is
+    /// Some, between a publish and the next state; no allocation within `out`'s capacity.
+    fn snapshot(&self, _out: &mut Vec<f64>) {}
 }
 
 impl StepController for ControllerSide {
     fn step(&mut self, sample: &crate::cycle::PlantSample) -> crate::control::ControllerOutput {
         ControllerSide::step(self, sample)
+    }
+
+    fn snapshot_name(&self) -> Option<&str> {
+        Some(self.controller().name())
+    }
+
+    fn snapshot(&self, out: &mut Vec<f64>) {
+        self.controller().snapshot(out);
     }
 }
 
@@ -138,6 +162,7 @@ pub fn serve<C: StepController>(config: &Config, names: &RunNames, controller: C
             cycles_processed: counters.processed,
             states_skipped: counters.skipped,
             non_finite_commands: counters.non_finite,
+            snapshots: counters.snapshots,
             interrupted: termination_requested(),
             signal: crate::process::termination_signal(),
             error: result
@@ -177,6 +202,7 @@ fn connect_before_first_state(
         (),
     >,
     command_publisher: &iceoryx2::port::publisher::Publisher<ipc::Ipc, CommandMsg, ()>,
+    snapshots: &crate::process::snapshot::SnapshotSender,
     hello_publisher: &iceoryx2::port::publisher::Publisher<
         ipc::Ipc,
         crate::ipc::messages::HelloMsg,
@@ -203,6 +229,9 @@ fn connect_before_first_state(
             last_hello = Some(std::time::Instant::now());
         }
         command_publisher
+            .update_connections()
+            .map_err(|e| transfer(format!("{e:?}")))?;
+        snapshots
             .update_connections()
             .map_err(|e| transfer(format!("{e:?}")))?;
         if state_subscriber
@@ -242,6 +271,7 @@ fn run_loop<C: StepController>(
     let state_listener = ipc::listener(&services.state_event)?;
     let command_publisher = ipc::publisher(&services.command)?;
     let command_notifier = ipc::notifier(&services.command_event)?;
+    let mut snapshots = crate::process::snapshot::SnapshotSender::new(config, &services.snapshot)?;
     warm_up(&controller);
     let strategy = config.loop_.controller_wait;
     // The first state may take the whole start-up; later ones come every period.
@@ -251,8 +281,10 @@ fn run_loop<C: StepController>(
         config,
         &state_subscriber,
         &command_publisher,
+        &snapshots,
         &hello_publisher,
     )?;
+    snapshots.before_first_state(&controller);
     let mut expected = 0u64;
     let mut last_cycle = None;
 
@@ -327,6 +359,9 @@ fn run_loop<C: StepController>(
             })?;
         let _ = command_notifier.notify();
         counters.processed += 1;
+        // RT path edge: the command is out; the snapshot due (if any) goes after it.
+        snapshots.after_command(state.cycle, &controller);
+        counters.snapshots = snapshots.counts;
     }
     // RT path ends.
 }

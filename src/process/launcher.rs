@@ -319,6 +319,7 @@ fn external_summary(
         cycles_processed: plant_cycles,
         states_skipped: 0,
         non_finite_commands: 0,
+        snapshots: Default::default(),
         interrupted: false,
         signal: status.and_then(|s| s.signal()),
         error: status.filter(|s| !s.success()).map(|s| match s.code() {

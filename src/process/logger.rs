@@ -1,4 +1,4 @@
-//! The logger process: drains the state, command, cycle and late-torque channels off the
+//! The logger process: drains the state, command, cycle, late-torque and snapshot channels off the
 //! real-time path, checks continuity per channel (every lost record is counted, never silent),
 //! joins each cycle with its command, builds the latency histograms from the stamps, and hands
 //! every joined cycle, in cycle order, and every late torque to a [`CycleSink`] (the MCAP
@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 
 use crate::config::Config;
-use crate::ipc::messages::{CommandMsg, CycleMsg, LateTorqueMsg, StateMsg, kind};
+use crate::ipc::messages::{CommandMsg, CycleMsg, LateTorqueMsg, SnapshotMsg, StateMsg, kind};
 use crate::ipc::{self, IpcSetupError, RunNames, Services};
 use crate::latency::{CycleStamps, LatencyHistograms, PercentileSummary};
 use crate::log::{LogWriteError, LoggedCommandOutput, LoggedCycle};
@@ -145,6 +145,14 @@ impl CycleSink for McapSink {
         self.writer
             .write_late_torque(&late.late_torque(), late.index)
     }
+
+    fn snapshot(&mut self, snapshot: &SnapshotMsg) -> Result<(), LogWriteError> {
+        self.writer.write_snapshot_of(
+            snapshot.cycle,
+            snapshot.controller_name(),
+            snapshot.values(),
+        )
+    }
 }
 
 /// Receives every cycle, joined with its command (None if the command never reached the
@@ -156,6 +164,11 @@ pub trait CycleSink {
         command: Option<&CommandMsg>,
     ) -> Result<(), LogWriteError>;
     fn late_torque(&mut self, late: &LateTorqueMsg) -> Result<(), LogWriteError>;
+    /// A controller snapshot, as it comes (`/controller/snapshot`; the log groups it with its
+    /// cycle by log time).
+    fn snapshot(&mut self, _snapshot: &SnapshotMsg) -> Result<(), LogWriteError> {
+        Ok(())
+    }
 }
 
 /// A sink that keeps nothing (counting and histograms only).
@@ -178,6 +191,9 @@ pub struct LostRecords {
     pub command: u64,
     pub cycle: u64,
     pub late_torque: u64,
+    /// Gaps in the controller's snapshot index (snapshots it published that never came).
+    #[serde(default)]
+    pub snapshot: u64,
     pub total: u64,
 }
 
@@ -190,6 +206,9 @@ pub struct LoggerSummary {
     pub cycles_completed: Option<u64>,
     pub cycles_logged: u64,
     pub commands_logged: u64,
+    /// Controller snapshots written to the log (`/controller/snapshot`).
+    #[serde(default)]
+    pub snapshots_logged: u64,
     /// Cycles whose command never reached the logger.
     pub cycles_without_command: u64,
     pub lost_records: LostRecords,
@@ -293,6 +312,7 @@ struct Joiner<'a, S: CycleSink> {
     late: u64,
     late_applied: u64,
     skipped_ticks: u64,
+    snapshots_logged: u64,
     /// The first write failure: the cycle and why. Nothing is written after it.
     write_failed: Option<(u64, LogWriteError)>,
 }
@@ -363,6 +383,16 @@ impl<S: CycleSink> Joiner<'_, S> {
             self.write_failed = Some((late.received_in_cycle, error));
         }
     }
+
+    fn snapshot(&mut self, snapshot: &SnapshotMsg) {
+        if self.write_failed.is_some() {
+            return;
+        }
+        match self.sink.snapshot(snapshot) {
+            Ok(()) => self.snapshots_logged += 1,
+            Err(error) => self.write_failed = Some((snapshot.cycle, error)),
+        }
+    }
 }
 
 /// Runs the logger until the plant's end marker (or a signal), then drains and closes.
@@ -386,9 +416,10 @@ pub fn run<S: CycleSink>(config: &Config, names: &RunNames, sink: &mut S) -> Log
         late: 0,
         late_applied: 0,
         skipped_ticks: 0,
+        snapshots_logged: 0,
         write_failed: None,
     };
-    let mut continuity = [Continuity::default(); 4];
+    let mut continuity = [Continuity::default(); 5];
     let mut end = EndMarker::default();
     let result = match rt_error {
         Some(error) => Err(error),
@@ -405,6 +436,7 @@ pub fn run<S: CycleSink>(config: &Config, names: &RunNames, sink: &mut S) -> Log
         command: continuity[1].lost,
         cycle: continuity[2].lost,
         late_torque: continuity[3].lost,
+        snapshot: continuity[4].lost,
         total: continuity.iter().map(|c| c.lost).sum(),
     };
     let latency_us = joiner
@@ -420,6 +452,7 @@ pub fn run<S: CycleSink>(config: &Config, names: &RunNames, sink: &mut S) -> Log
             cycles_completed: end.completed,
             cycles_logged: joiner.cycles_logged,
             commands_logged: joiner.commands_logged,
+            snapshots_logged: joiner.snapshots_logged,
             cycles_without_command: joiner.without_command,
             lost_records: lost,
             deadline_misses: joiner.misses,
@@ -460,7 +493,7 @@ fn drain_loop<S: CycleSink>(
     config: &Config,
     names: &RunNames,
     joiner: &mut Joiner<'_, S>,
-    continuity: &mut [Continuity; 4],
+    continuity: &mut [Continuity; 5],
     end: &mut EndMarker,
 ) -> Result<(), LoggerError> {
     let node = ipc::create_node(names, "logger")?;
@@ -474,6 +507,7 @@ fn drain_loop<S: CycleSink>(
     let commands = ipc::subscriber::<CommandMsg>(&services.command, depth)?;
     let cycles = ipc::subscriber::<CycleMsg>(&services.cycle, depth)?;
     let late_torques = ipc::subscriber::<LateTorqueMsg>(&services.late, depth)?;
+    let snapshots = ipc::subscriber::<SnapshotMsg>(&services.snapshot, ipc::SNAPSHOT_BUFFER)?;
     let silence_limit = Duration::from_millis(
         config
             .loop_
@@ -507,6 +541,13 @@ fn drain_loop<S: CycleSink>(
             received_any = true;
             continuity[3].observe(sample.index);
             joiner.late_torque(&sample);
+        }
+        while let Some(sample) = snapshots.receive().map_err(receive_error("snapshot"))? {
+            received_any = true;
+            if sample.kind == kind::SAMPLE {
+                continuity[4].observe(sample.index);
+                joiner.snapshot(&sample);
+            }
         }
         while let Some(sample) = cycles.receive().map_err(receive_error("cycle"))? {
             received_any = true;

@@ -10,6 +10,7 @@ pub mod external_replay;
 pub mod launcher;
 pub mod logger;
 pub mod plant;
+pub mod snapshot;
 
 use std::sync::atomic::{AtomicI32, Ordering};
 

@@ -1,0 +1,139 @@
+//! The controller process's snapshots: every `log.snapshot_interval_s` (the one rule,
+//! [`crate::config::Config::snapshot_due`]) the controller's state before it steps that cycle,
+//! published to the logger on the run's `snapshot` service ([`SnapshotMsg`]), which writes it
+//! to `/controller/snapshot` as `anpid sim --mcap` does — so a sliced `replay` of an IPC run
+//! starts there.
+//!
+//! At the edge of the real-time path: nothing here runs between a state's arrival and its
+//! command. After command k−1 is published the state for cycle k (if due) is copied into a
+//! preallocated buffer ("staged"); after command k is published the staged snapshot goes out —
+//! only if the state the controller stepped was k's, so that a snapshot in the log is always
+//! the state before that cycle's step. A snapshot that cannot go out (a skipped state, too many
+//! values, a failed send) is counted, never sent wrong; one lost on the way shows as a gap in
+//! [`SnapshotMsg::index`] at the logger, and the log check counts every due cycle with a
+//! command but no snapshot.
+
+use iceoryx2::port::publisher::Publisher;
+use serde::{Deserialize, Serialize};
+
+use crate::config::Config;
+use crate::ipc::messages::{SNAPSHOT_MAX_VALUES, SnapshotMsg};
+use crate::ipc::{self, Ipc, IpcSetupError};
+use crate::process::controller::StepController;
+
+/// What became of the snapshots the controller owed.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SnapshotCounts {
+    pub published: u64,
+    /// Staged for a cycle whose state never reached the controller (a skipped state).
+    pub skipped_state: u64,
+    /// More values than a [`SnapshotMsg`] carries ([`SNAPSHOT_MAX_VALUES`]).
+    pub too_large: u64,
+    /// The loan or the send failed.
+    pub send_failed: u64,
+}
+
+impl SnapshotCounts {
+    /// Snapshots due that were not published.
+    pub fn unpublished(&self) -> u64 {
+        self.skipped_state + self.too_large + self.send_failed
+    }
+}
+
+/// The publisher and its preallocated buffer.
+pub struct SnapshotSender {
+    publisher: Publisher<Ipc, SnapshotMsg, ()>,
+    schedule: crate::config::SnapshotSchedule,
+    cycles: u64,
+    /// The staged state, capacity [`SNAPSHOT_MAX_VALUES`]: filling it does not allocate.
+    buffer: Vec<f64>,
+    /// The cycle of the staged snapshot.
+    staged: Option<u64>,
+    pub counts: SnapshotCounts,
+    /// Fault injection for the tests: the snapshot of this cycle is lost on the way (its
+    /// index is used, nothing is sent).
+    lose_at: Option<u64>,
+}
+
+impl SnapshotSender {
+    /// The publisher on the run's snapshot service, and the buffer (allocated here, once).
+    pub fn new(
+        config: &Config,
+        factory: &iceoryx2::service::port_factory::publish_subscribe::PortFactory<
+            Ipc,
+            SnapshotMsg,
+            (),
+        >,
+    ) -> Result<Self, IpcSetupError> {
+        Ok(Self {
+            publisher: ipc::publisher(factory)?,
+            schedule: config.snapshot_schedule(),
+            cycles: config.cycles(),
+            buffer: Vec::with_capacity(SNAPSHOT_MAX_VALUES),
+            staged: None,
+            counts: SnapshotCounts::default(),
+            lose_at: crate::process::test_fault("lose_snapshot_at"),
+        })
+    }
+
+    /// Connects to the logger's subscriber before the first state (the first transfer over a
+    /// new connection maps the peer's segment, ~1 ms).
+    pub fn update_connections(&self) -> Result<(), iceoryx2::port::update_connections::ConnectionFailure> {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        self.publisher.update_connections()
+    }
+
+    /// Stages cycle 0's snapshot: before the first state.
+    pub fn before_first_state(&mut self, controller: &impl StepController) {
+        if self.cycles > 0 {
+            self.stage(0, controller);
+        }
+    }
+
+    /// Real-time path edge: command `cycle` has been published. Sends the snapshot staged for
+    /// `cycle` (the state before that step) and stages the next one if it is due. No
+    /// allocation (a controller with more than [`SNAPSHOT_MAX_VALUES`] values grows the buffer
+    /// once, and its snapshots are counted too large).
+    pub fn after_command(&mut self, cycle: u64, controller: &impl StepController) {
+        match self.staged.take() {
+            Some(staged) if staged == cycle => self.send(cycle, controller),
+            // Staged for a state that never came: that state was skipped.
+            Some(_) => self.counts.skipped_state += 1,
+            None => {}
+        }
+        let next = cycle + 1;
+        if next < self.cycles && self.schedule.due(next) {
+            self.stage(next, controller);
+        }
+    }
+
+    fn stage(&mut self, cycle: u64, controller: &impl StepController) {
+        if controller.snapshot_name().is_some() {
+            controller.snapshot(&mut self.buffer);
+            self.staged = Some(cycle);
+        }
+    }
+
+    fn send(&mut self, cycle: u64, controller: &impl StepController) {
+        if self.lose_at == Some(cycle) {
+            self.counts.published += 1;
+            return;
+        }
+        let name = controller.snapshot_name().unwrap_or_default();
+        let Ok(mut sample) = self.publisher.loan() else {
+            self.counts.send_failed += 1;
+            return;
+        };
+        let filled = sample
+            .payload_mut()
+            .fill(cycle, self.counts.published, name, &self.buffer);
+        if filled.is_err() {
+            self.counts.too_large += 1;
+            return;
+        }
+        match sample.send() {
+            Ok(_) => self.counts.published += 1,
+            Err(_) => self.counts.send_failed += 1,
+        }
+    }
+}
