@@ -103,7 +103,11 @@ fn the_trace_tools_refuse_an_external_controllers_log_unless_a_builtin_is_named(
             "`sim --latency trace:`",
         ),
         (
-            [&["budget", "--trace", log, "--scale", "0,1"][..], &SHORT[..]].concat(),
+            [
+                &["budget", "--trace", log, "--scale", "0,1"][..],
+                &SHORT[..],
+            ]
+            .concat(),
             "`budget --trace`",
         ),
     ];
@@ -124,7 +128,14 @@ fn the_trace_tools_refuse_an_external_controllers_log_unless_a_builtin_is_named(
     // A built-in controller named explicitly runs on that run's timing.
     let sim = anpid(
         &[
-            &["sim", "--latency", &latency, "--controller", "anpid", "--json"][..],
+            &[
+                "sim",
+                "--latency",
+                &latency,
+                "--controller",
+                "anpid",
+                "--json",
+            ][..],
             &SHORT[..],
         ]
         .concat(),
@@ -150,6 +161,9 @@ fn the_trace_tools_refuse_an_external_controllers_log_unless_a_builtin_is_named(
     );
     assert!(budget.status.success(), "{}", text(&budget));
     let result: Value = serde_json::from_slice(&budget.stdout).unwrap();
-    assert!(result["controllers"]["anpid"]["points"].is_array(), "{result:#}");
+    assert!(
+        result["controllers"]["anpid"]["points"].is_array(),
+        "{result:#}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -386,7 +386,12 @@ pub fn snapshot() -> MessageLayout {
                 "the cycle whose state the controller has not yet stepped",
                 C
             ),
-            field!(SnapshotMsg, index, "count of published snapshots, from 0", C),
+            field!(
+                SnapshotMsg,
+                index,
+                "count of published snapshots, from 0",
+                C
+            ),
             field!(SnapshotMsg, kind, "0 sample", C),
             field!(SnapshotMsg, len, "values used (the rest are 0)", C),
             field!(

@@ -488,7 +488,9 @@ impl Default for SnapshotMsg {
 
 /// A snapshot with more values than a [`SnapshotMsg`] carries.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
-#[error("a controller snapshot of {len} values, more than the {SNAPSHOT_MAX_VALUES} a snapshot message carries")]
+#[error(
+    "a controller snapshot of {len} values, more than the {SNAPSHOT_MAX_VALUES} a snapshot message carries"
+)]
 pub struct SnapshotTooLarge {
     pub len: usize,
 }

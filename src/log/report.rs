@@ -244,9 +244,8 @@ pub fn analyse(
     let mut timings = GapCounter::new(topic::CYCLE_TIMING, range.first);
     let mut checker = VerdictChecker::new(&config, range.first);
     let mut window = crate::sim::tracking_window(&config);
-    let mut snapshots = (stream.channel_messages(topic::CONTROLLER_SNAPSHOT) > 0).then(|| {
-        GapCounter::new(topic::CONTROLLER_SNAPSHOT, range.first).gaps
-    });
+    let mut snapshots = (stream.channel_messages(topic::CONTROLLER_SNAPSHOT) > 0)
+        .then(|| GapCounter::new(topic::CONTROLLER_SNAPSHOT, range.first).gaps);
     let mut any_cycle = false;
     let mut records = stream.records(range);
     for group in records.by_ref() {
@@ -304,7 +303,10 @@ pub fn analyse(
             skipped_ticks += timing.verdict.skipped_ticks;
         }
         if let Some(gaps) = snapshots.as_mut() {
-            let commanded = group.command.as_ref().is_some_and(|c| c.cycle == group.cycle);
+            let commanded = group
+                .command
+                .as_ref()
+                .is_some_and(|c| c.cycle == group.cycle);
             if group.snapshot.is_some() {
                 gaps.present += 1;
             } else if commanded && config.snapshot_due(group.cycle) {

@@ -78,7 +78,9 @@ impl SnapshotSender {
 
     /// Connects to the logger's subscriber before the first state (the first transfer over a
     /// new connection maps the peer's segment, ~1 ms).
-    pub fn update_connections(&self) -> Result<(), iceoryx2::port::update_connections::ConnectionFailure> {
+    pub fn update_connections(
+        &self,
+    ) -> Result<(), iceoryx2::port::update_connections::ConnectionFailure> {
         use iceoryx2::port::update_connections::UpdateConnections;
         self.publisher.update_connections()
     }
@@ -134,6 +136,46 @@ impl SnapshotSender {
         match sample.send() {
             Ok(_) => self.counts.published += 1,
             Err(_) => self.counts.send_failed += 1,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::control::ControllerKind;
+    use crate::cycle::{ControllerSide, PlantSample};
+
+    /// Staging a built-in controller's snapshot fills the preallocated buffer in place (no
+    /// reallocation on the real-time path's edge) and fits a [`SnapshotMsg`].
+    #[test]
+    fn every_builtin_snapshot_fits_the_preallocated_buffer() {
+        for kind in ControllerKind::ALL {
+            let config = Config::load(None, &[format!("run.controller={kind}")]).unwrap();
+            let mut side = ControllerSide::new(&config);
+            for cycle in 0..5 {
+                let sample = PlantSample {
+                    cycle,
+                    t: cycle as f64 * config.run.ts_s,
+                    q: [0.1, 1.0],
+                    dq: [0.0; 2],
+                };
+                StepController::step(&mut side, &sample);
+            }
+            let mut buffer = Vec::with_capacity(SNAPSHOT_MAX_VALUES);
+            let before = buffer.as_ptr();
+            StepController::snapshot(&side, &mut buffer);
+            assert_eq!(
+                buffer.as_ptr(),
+                before,
+                "{kind}: the buffer was reallocated"
+            );
+            assert!(buffer.len() <= SNAPSHOT_MAX_VALUES, "{kind}");
+            assert_eq!(side.snapshot_name(), Some(kind.name()));
+            let mut message = SnapshotMsg::default();
+            message.fill(5, 0, kind.name(), &buffer).unwrap();
+            let mut restored = ControllerSide::new(&config);
+            restored.restore(message.values()).unwrap();
         }
     }
 }
