@@ -519,6 +519,13 @@ impl RunReport {
                 let _ = writeln!(out, "log not re-checked");
             }
         }
+        if let Some(s) = &self.snapshots {
+            let _ = writeln!(
+                out,
+                "controller snapshots: {} published, {} logged, {} due but not published",
+                s.published, s.logged, s.not_published
+            );
+        }
         out.push('\n');
         out.push_str(&summary_rows(Stage::ALL.iter().filter_map(|stage| {
             self.latency_us
