@@ -241,3 +241,33 @@ fn a_lost_snapshot_is_counted_the_run_is_not_ok_and_a_slice_starts_earlier() {
     assert_eq!(result["compared"], 101, "{result}");
     let _ = std::fs::remove_dir_all(run_dir.parent().unwrap());
 }
+
+#[test]
+fn the_last_snapshot_is_logged_even_when_it_trails_the_runs_end() {
+    // Cycle 1000 is the last: its snapshot goes out after its command, here 100 ms after, as
+    // from a controller preempted between the two; the logger waits for it.
+    let (output, report, run_dir) = run(
+        "trailing",
+        &[
+            "--mode",
+            "lockstep",
+            "--rate",
+            "1000",
+            "--duration",
+            "1",
+            "--set",
+            EVERY_QUARTER_SECOND,
+        ],
+        &[("ANPID_TEST_FAULT", "delay_snapshot_at=1000")],
+    );
+    assert!(output.status.success(), "{}", text(&output));
+    assert_eq!(report["succeeded"], true, "{report:#}");
+    assert_eq!(report["lost_records"], 0, "{report:#}");
+    assert_eq!(report["snapshots"]["logged"], 5, "{report:#}");
+    let cycles: Vec<u64> = snapshots(&run_dir.join("run.mcap"))
+        .iter()
+        .map(|s| s.0)
+        .collect();
+    assert_eq!(cycles, [0, 250, 500, 750, 1000]);
+    let _ = std::fs::remove_dir_all(run_dir.parent().unwrap());
+}

@@ -519,6 +519,44 @@ struct EndMarker {
     final_state: Option<([f64; 2], [f64; 2])>,
 }
 
+/// The controller publishes the snapshot of a due cycle k right after command k: at the end of
+/// a run the logger may have every cycle joined while that snapshot is still on its way (the
+/// controller preempted between the two). Once the controller has published any snapshot, the
+/// one of the newest due cycle with a command is waited for too (within the end's grace).
+struct SnapshotsOwed {
+    schedule: crate::config::SnapshotSchedule,
+    seen: bool,
+    owed: Option<u64>,
+    newest: Option<u64>,
+}
+
+impl SnapshotsOwed {
+    fn new(config: &Config) -> Self {
+        Self {
+            schedule: config.snapshot_schedule(),
+            seen: false,
+            owed: None,
+            newest: None,
+        }
+    }
+
+    fn command(&mut self, cycle: u64) {
+        if self.schedule.due(cycle) {
+            self.owed = self.owed.max(Some(cycle));
+        }
+    }
+
+    fn snapshot(&mut self, cycle: u64) {
+        self.seen = true;
+        self.newest = self.newest.max(Some(cycle));
+    }
+
+    /// Nothing owed: a controller that publishes no snapshots, or the newest owed one came.
+    fn settled(&self) -> bool {
+        !self.seen || self.newest >= self.owed
+    }
+}
+
 fn receive_error(channel: &'static str) -> impl Fn(iceoryx2::port::ReceiveError) -> LoggerError {
     move |source| LoggerError::Receive { channel, source }
 }
@@ -552,6 +590,7 @@ fn drain_loop<S: CycleSink>(
     );
     let mut last_record = Instant::now();
     let mut last_cycle = None;
+    let mut owed = SnapshotsOwed::new(config);
     let mut end_seen_at: Option<Instant> = None;
     let mut final_pass_done = false;
     loop {
@@ -567,6 +606,7 @@ fn drain_loop<S: CycleSink>(
             let command = *sample;
             if command.kind == kind::SAMPLE {
                 continuity[1].observe(command.cycle);
+                owed.command(command.cycle);
                 joiner.command(command);
             }
         }
@@ -582,6 +622,7 @@ fn drain_loop<S: CycleSink>(
             received_any = true;
             if sample.kind == kind::SAMPLE {
                 continuity[4].observe(sample.index);
+                owed.snapshot(sample.cycle);
                 joiner.snapshot(&sample);
             }
         }
@@ -607,7 +648,8 @@ fn drain_loop<S: CycleSink>(
         }
         if let Some(seen) = end_seen_at {
             // Late commands may trail the end marker; give them a moment.
-            let all_joined = joiner.pending_cycles.is_empty();
+            // So may the snapshot the controller publishes after the last due command.
+            let all_joined = joiner.pending_cycles.is_empty() && owed.settled();
             if all_joined || seen.elapsed() >= Duration::from_millis(200) {
                 // The end marker came on the cycle channel, after this pass had drained the
                 // others: drain them all once more, since the plant has published its last.

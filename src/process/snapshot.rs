@@ -53,6 +53,9 @@ pub struct SnapshotSender {
     /// Fault injection for the tests: the snapshot of this cycle is lost on the way (its
     /// index is used, nothing is sent).
     lose_at: Option<u64>,
+    /// Fault injection for the tests: the snapshot of this cycle goes out 100 ms late (a
+    /// controller preempted between the command and the snapshot).
+    delay_at: Option<u64>,
 }
 
 impl SnapshotSender {
@@ -73,6 +76,7 @@ impl SnapshotSender {
             staged: None,
             counts: SnapshotCounts::default(),
             lose_at: crate::process::test_fault("lose_snapshot_at"),
+            delay_at: crate::process::test_fault("delay_snapshot_at"),
         })
     }
 
@@ -120,6 +124,9 @@ impl SnapshotSender {
         if self.lose_at == Some(cycle) {
             self.counts.published += 1;
             return;
+        }
+        if self.delay_at == Some(cycle) {
+            std::thread::sleep(std::time::Duration::from_millis(100));
         }
         let name = controller.snapshot_name().unwrap_or_default();
         let Ok(mut sample) = self.publisher.loan() else {
