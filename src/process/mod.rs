@@ -12,6 +12,7 @@ pub mod launcher;
 pub mod logger;
 mod options;
 pub mod plant;
+pub mod snapshot;
 
 pub use options::{DEFAULT_RUN_ID, ProcessArgsError, ProcessOptions};
 
