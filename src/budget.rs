@@ -28,11 +28,11 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use crate::config::{Config, LatePolicy};
-use crate::control::ControllerKind;
 use crate::cycle::ControllerSide;
 use crate::latency_model::{Latency, Trace, TracePercentiles};
 use crate::metrics::TrackingMetrics;
 use crate::sim::{self, CycleRecord, ObserverError, SimError, SimObserver, SimulatedTimeline};
+use crate::table1::Contender;
 
 /// The default sweep (ms): 0, 0.5, 1, 2, 4, 8, 16, 32.
 pub const DEFAULT_SWEEP_US: [f64; 8] =
@@ -75,7 +75,8 @@ impl Sweep {
 pub struct BudgetRequest {
     /// The scenario; its `loop.late` is used as is.
     pub config: Config,
-    pub controllers: Vec<ControllerKind>,
+    /// Built-in controllers, or yours ([`Contender::custom`]).
+    pub controllers: Vec<Contender>,
     pub sweep: Sweep,
     pub tolerance: f64,
     pub resolution_us: f64,
@@ -101,7 +102,7 @@ pub struct Point {
 /// The answer for one controller.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ControllerBudget {
-    pub kind: ControllerKind,
+    pub contender: Contender,
     /// Every evaluated point, by value.
     pub points: Vec<Point>,
     /// The zero-latency point the tolerance refers to.
@@ -130,7 +131,7 @@ pub struct BudgetReport {
 pub enum BudgetError {
     #[error("{controller} at {value}: the simulation failed")]
     Sim {
-        controller: &'static str,
+        controller: String,
         value: f64,
         #[source]
         source: SimError,
@@ -166,6 +167,7 @@ impl SimObserver for Watch {
 /// Runs one controller at one point.
 pub fn evaluate(
     config: &Config,
+    contender: &Contender,
     sweep: &Sweep,
     value: f64,
     swept: bool,
@@ -176,12 +178,13 @@ pub fn evaluate(
         misses: 0,
     };
     let mut timeline = SimulatedTimeline::new(sweep.model(value));
-    let result = sim::run_controller(
-        config,
-        ControllerSide::new(config),
-        &mut timeline,
-        &mut watch,
-    );
+    let side = match contender {
+        Contender::Builtin(_) => ControllerSide::new(config),
+        Contender::Custom { build, .. } => {
+            ControllerSide::with_controller(build(config), config.reference.clone())
+        }
+    };
+    let result = sim::run_controller(config, side, &mut timeline, &mut watch);
     let diverged_point = |cycles| Point {
         value,
         tracking: None,
@@ -215,7 +218,7 @@ pub fn evaluate(
         })),
         Err(SimError::InvalidTorque { cycle }) => Ok(diverged_point(cycle)),
         Err(source) => Err(BudgetError::Sim {
-            controller: config.run.controller.name(),
+            controller: contender.name().to_owned(),
             value,
             source,
         }),
@@ -225,6 +228,7 @@ pub fn evaluate(
 /// Evaluates every job on `threads` threads; results in job order.
 fn evaluate_all(
     configs: &[Config],
+    contenders: &[Contender],
     sweep: &Sweep,
     jobs: &[(usize, f64, bool)],
     threads: usize,
@@ -243,7 +247,16 @@ fn evaluate_all(
                         let Some(&(controller, value, swept)) = jobs.get(index) else {
                             break;
                         };
-                        done.push((index, evaluate(&configs[controller], sweep, value, swept)));
+                        done.push((
+                            index,
+                            evaluate(
+                                &configs[controller],
+                                &contenders[controller],
+                                sweep,
+                                value,
+                                swept,
+                            ),
+                        ));
                     }
                     done
                 })
@@ -293,9 +306,11 @@ pub fn run(request: &BudgetRequest) -> Result<BudgetReport, BudgetError> {
     let configs: Vec<Config> = request
         .controllers
         .iter()
-        .map(|&kind| {
+        .map(|contender| {
             let mut config = request.config.clone();
-            config.run.controller = kind;
+            if let Contender::Builtin(kind) = contender {
+                config.run.controller = *kind;
+            }
             config.loop_.max_consecutive_misses = 0;
             config
         })
@@ -313,7 +328,13 @@ pub fn run(request: &BudgetRequest) -> Result<BudgetReport, BudgetError> {
             jobs.push((controller, value, true));
         }
     }
-    let results = evaluate_all(&configs, &request.sweep, &jobs, request.threads)?;
+    let results = evaluate_all(
+        &configs,
+        &request.controllers,
+        &request.sweep,
+        &jobs,
+        request.threads,
+    )?;
     // Points per controller, keyed by the value's bits (values are ≥ 0, so bits order them).
     let mut points: Vec<BTreeMap<u64, Point>> = vec![BTreeMap::new(); configs.len()];
     for (&(controller, value, _), point) in jobs.iter().zip(results) {
@@ -378,7 +399,13 @@ pub fn run(request: &BudgetRequest) -> Result<BudgetReport, BudgetError> {
             break;
         }
         let jobs: Vec<(usize, f64, bool)> = wanted.iter().map(|&(c, v)| (c, v, false)).collect();
-        let results = evaluate_all(&configs, &request.sweep, &jobs, request.threads)?;
+        let results = evaluate_all(
+            &configs,
+            &request.controllers,
+            &request.sweep,
+            &jobs,
+            request.threads,
+        )?;
         for (&(c, value, _), point) in jobs.iter().zip(results) {
             points[c].insert(value.to_bits(), point);
         }
@@ -422,7 +449,7 @@ pub fn run(request: &BudgetRequest) -> Result<BudgetReport, BudgetError> {
                 None => zero.diverged.then_some(0.0),
             };
             ControllerBudget {
-                kind: request.controllers[c],
+                contender: request.controllers[c].clone(),
                 points: points[c].values().copied().collect(),
                 reference: zero,
                 budget,

@@ -12,6 +12,7 @@ use plotters::prelude::*;
 use crate::budget::BudgetReport;
 use crate::control::ControllerKind;
 use crate::log::plot::{FONT_FAMILY, PlotError, figure, register_font};
+use crate::table1::Contender;
 
 const COLORS: [RGBColor; 6] = [
     RGBColor(214, 39, 40),
@@ -45,6 +46,33 @@ pub fn label(kind: ControllerKind) -> &'static str {
     }
 }
 
+/// The colour your own controllers get (the built-in ones have theirs).
+const CUSTOM_COLORS: [RGBColor; 3] = [
+    RGBColor(23, 190, 207),
+    RGBColor(227, 119, 194),
+    RGBColor(64, 64, 64),
+];
+
+/// The name of a built-in controller ([`label`]) or yours, in the budget's output and plot.
+pub fn contender_label(contender: &Contender) -> String {
+    match contender {
+        Contender::Builtin(kind) => label(*kind).to_owned(),
+        Contender::Custom { name, .. } => name.clone(),
+    }
+}
+
+/// A controller's label and colour in the plot; `custom` counts your controllers so far.
+fn style(contender: &Contender, custom: &mut usize) -> (String, RGBColor) {
+    let color = match contender {
+        Contender::Builtin(kind) => color(*kind),
+        Contender::Custom { .. } => {
+            *custom += 1;
+            CUSTOM_COLORS[(*custom - 1) % CUSTOM_COLORS.len()]
+        }
+    };
+    (contender_label(contender), color)
+}
+
 /// Writes `dir/budget.png` (the directory is created if needed).
 pub fn write(report: &BudgetReport, dir: &Path) -> Result<PathBuf, PlotError> {
     register_font();
@@ -59,10 +87,17 @@ pub fn write(report: &BudgetReport, dir: &Path) -> Result<PathBuf, PlotError> {
         None => value / 1e3,
     };
     let rms = |m: &crate::metrics::TrackingMetrics| m.x.rms.hypot(m.y.rms);
-    let curves: Vec<(ControllerKind, Vec<(f64, f64)>)> = report
+    let mut custom = 0;
+    let styles: Vec<(String, RGBColor)> = report
         .controllers
         .iter()
-        .map(|c| {
+        .map(|c| style(&c.contender, &mut custom))
+        .collect();
+    let curves: Vec<(&(String, RGBColor), Vec<(f64, f64)>)> = report
+        .controllers
+        .iter()
+        .zip(&styles)
+        .map(|(c, style)| {
             let points = c
                 .points
                 .iter()
@@ -70,19 +105,21 @@ pub fn write(report: &BudgetReport, dir: &Path) -> Result<PathBuf, PlotError> {
                 .filter_map(|p| p.tracking.as_ref().map(|m| (x_of(p.value), rms(m))))
                 .filter(|&(x, y)| x > 0.0 && y > 0.0 && y.is_finite())
                 .collect();
-            (c.kind, points)
+            (style, points)
         })
         .collect();
-    let references: Vec<(ControllerKind, f64)> = report
+    let references: Vec<(&(String, RGBColor), f64)> = report
         .controllers
         .iter()
-        .filter_map(|c| c.reference.tracking.as_ref().map(|m| (c.kind, rms(m))))
+        .zip(&styles)
+        .filter_map(|(c, style)| c.reference.tracking.as_ref().map(|m| (style, rms(m))))
         .filter(|&(_, y)| y > 0.0 && y.is_finite())
         .collect();
-    let cliffs: Vec<(ControllerKind, f64)> = report
+    let cliffs: Vec<(&(String, RGBColor), f64)> = report
         .controllers
         .iter()
-        .filter_map(|c| c.cliff.map(|v| (c.kind, x_of(v))))
+        .zip(&styles)
+        .filter_map(|(c, style)| c.cliff.map(|v| (style, x_of(v))))
         .filter(|&(_, x)| x > 0.0)
         .collect();
     let percentiles: Vec<(&str, f64)> = report
@@ -157,8 +194,8 @@ pub fn write(report: &BudgetReport, dir: &Path) -> Result<PathBuf, PlotError> {
             .y_label_formatter(&|v| format!("{v:.1e}"))
             .draw()
             .map_err(|e| e.to_string())?;
-        for &(kind, y) in &references {
-            let c = color(kind);
+        for &((_, c), y) in &references {
+            let c = *c;
             chart
                 .draw_series(DashedLineSeries::new(
                     [(x_low, y), (x_high, y)],
@@ -196,8 +233,8 @@ pub fn write(report: &BudgetReport, dir: &Path) -> Result<PathBuf, PlotError> {
                 )])
                 .map_err(|e| e.to_string())?;
         }
-        for (index, &(kind, x)) in cliffs.iter().enumerate() {
-            let c = color(kind);
+        for (index, &((name, c), x)) in cliffs.iter().enumerate() {
+            let c = *c;
             chart
                 .draw_series(DashedLineSeries::new(
                     [(x, y_low), (x, y_high)],
@@ -208,18 +245,18 @@ pub fn write(report: &BudgetReport, dir: &Path) -> Result<PathBuf, PlotError> {
                 .map_err(|e| e.to_string())?;
             chart
                 .draw_series([Text::new(
-                    format!("{} cliff", label(kind)),
+                    format!("{name} cliff"),
                     (x * 1.03, y_low * 1.4f64.powi(index as i32 + 1)),
                     (FONT_FAMILY, 15).into_font().color(&c),
                 )])
                 .map_err(|e| e.to_string())?;
         }
-        for (kind, points) in &curves {
-            let c = color(*kind);
+        for ((name, c), points) in &curves {
+            let c = *c;
             chart
                 .draw_series(LineSeries::new(points.iter().copied(), c.stroke_width(3)))
                 .map_err(|e| e.to_string())?
-                .label(label(*kind))
+                .label(name.as_str())
                 .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], c.stroke_width(3)));
             chart
                 .draw_series(points.iter().map(|&p| Circle::new(p, 4, c.filled())))

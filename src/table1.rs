@@ -109,6 +109,14 @@ impl Contender {
     }
 }
 
+/// Two contenders are the same controller when they have the same name (a comparison keys
+/// its rows by name).
+impl PartialEq for Contender {
+    fn eq(&self, other: &Self) -> bool {
+        self.kind() == other.kind() && self.name() == other.name()
+    }
+}
+
 impl std::fmt::Debug for Contender {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(f, "Contender({})", self.name())

@@ -229,3 +229,38 @@ fn the_example_controller_runs_in_sim_and_in_a_table() {
     let both = comparison.run().unwrap();
     assert_eq!(both.cell_named("case3_line", "jt_pid"), Some(&cell));
 }
+
+/// The example's controller in the latency budget: the library's sweep takes it beside a
+/// built-in one, and a built-in's answer is the same as when it is swept alone.
+#[test]
+fn the_example_controller_has_a_latency_budget() {
+    use anpid::budget::{self, BudgetRequest, Sweep};
+    use jacobian_transpose_pid::JacobianTransposePid;
+    let config = scenario("case2_circle", &["loop.late=apply"]);
+    let request = |controllers: Vec<Contender>| BudgetRequest {
+        config: config.clone(),
+        controllers,
+        sweep: Sweep::Fixed(vec![0.0, 2000.0, 8000.0, 32000.0]),
+        tolerance: 0.1,
+        resolution_us: 500.0,
+        threads: 2,
+    };
+    let both = budget::run(&request(vec![
+        Contender::from(ControllerKind::Anpid),
+        Contender::custom("jt_pid", JacobianTransposePid::new),
+    ]))
+    .unwrap();
+    let alone = budget::run(&request(vec![Contender::from(ControllerKind::Anpid)])).unwrap();
+    assert_eq!(both.controllers[0], alone.controllers[0]);
+    let ours = &both.controllers[1];
+    assert_eq!(ours.contender.name(), "jt_pid");
+    // Its zero-latency point is the plain simulation of the same controller.
+    let mut deadline = config.clone();
+    deadline.loop_.max_consecutive_misses = 0;
+    let plain =
+        anpid::sim::run_custom(&deadline, Box::new(JacobianTransposePid::new(&deadline))).unwrap();
+    assert_eq!(ours.reference.tracking, plain.tracking);
+    let budget = ours.budget.expect("within the tolerance at zero latency");
+    assert!(budget > 0.0 && budget < 32000.0, "{budget}");
+    assert!(ours.cliff.is_some_and(|cliff| cliff > budget), "{ours:?}");
+}

@@ -115,8 +115,8 @@ fn controllers(text: &str) -> Result<Vec<ControllerKind>, BadInput> {
 }
 
 /// cPID, aPID, anPID, … as the plot labels them.
-fn display(kind: ControllerKind) -> &'static str {
-    anpid::budget_plot::label(kind)
+fn display(contender: &anpid::table1::Contender) -> String {
+    anpid::budget_plot::contender_label(contender)
 }
 
 fn ms(us: f64) -> String {
@@ -184,7 +184,10 @@ fn request(args: &BudgetArgs) -> anyhow::Result<BudgetRequest> {
     };
     Ok(BudgetRequest {
         config,
-        controllers: controllers(args.controller.as_deref().unwrap_or("all"))?,
+        controllers: controllers(args.controller.as_deref().unwrap_or("all"))?
+            .into_iter()
+            .map(anpid::table1::Contender::Builtin)
+            .collect(),
         sweep,
         tolerance,
         resolution_us,
@@ -228,7 +231,7 @@ fn report_json(report: &BudgetReport, bound: f64) -> Value {
                 (json!(c.budget), Value::Null, json!(c.cliff), Value::Null)
             };
             (
-                c.kind.name().to_owned(),
+                c.contender.name().to_owned(),
                 json!({
                     "points": c.points.iter().map(|p| point_json(p, trace)).collect::<Vec<_>>(),
                     "budget_us": budget_us,
@@ -254,7 +257,7 @@ fn report_json(report: &BudgetReport, bound: f64) -> Value {
 /// "aPID: within 10 % up to 6.2 ms, diverges at 6.5 ms".
 fn answer(c: &ControllerBudget, report: &BudgetReport) -> String {
     let percent = format!("{} %", report.tolerance * 100.0);
-    let name = display(c.kind);
+    let name = display(&c.contender);
     let value = |v: f64| match report.trace {
         Some(p) => format!("{v:.3}× this run's latency (p99.9 {})", ms(v * p.p999_us)),
         None => ms(v),
@@ -319,7 +322,7 @@ fn print_text(report: &BudgetReport, config: &Config, bound: f64, trace_path: Op
         println!();
         println!(
             "{}:\n  {:>12} {:>7} {:>11} {:>11} {:>11} {:>11} {:>9} {:>9}",
-            display(c.kind),
+            display(&c.contender),
             unit,
             "misses",
             "x MA (m)",

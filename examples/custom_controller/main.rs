@@ -3,6 +3,7 @@
 //! ```text
 //! cargo run --release --example custom_controller -- sim [SCENARIO] [--set KEY=VALUE]...
 //! cargo run --release --example custom_controller -- table [--set KEY=VALUE]...
+//! cargo run --release --example custom_controller -- budget [SCENARIO] [--set KEY=VALUE]...
 //! cargo run --release --example custom_controller -- serve --run-id ID [--config F] [--set K=V]...
 //! ```
 //!
@@ -16,6 +17,7 @@
 
 mod jacobian_transpose_pid;
 
+use anpid::budget;
 use anpid::config::Config;
 use anpid::control::ControllerKind;
 use anpid::process::ProcessOptions;
@@ -25,7 +27,7 @@ use anpid::table1::{Comparison, Contender};
 use jacobian_transpose_pid::JacobianTransposePid;
 
 const USAGE: &str = "usage: custom_controller sim [SCENARIO] [--set KEY=VALUE]... | \
-                     table [--set KEY=VALUE]... | serve --run-id ID [--config F] [--set K=V]... [--out DIR]";
+                     table [--set KEY=VALUE]... | budget [SCENARIO] [--set KEY=VALUE]... | serve --run-id ID [--config F] [--set K=V]... [--out DIR]";
 
 /// The subcommand, an optional scenario and the `--set` overrides.
 fn parse(args: &[String]) -> Result<(String, Option<String>, Vec<String>), String> {
@@ -113,6 +115,37 @@ fn main() -> Result<std::process::ExitCode, Box<dyn std::error::Error>> {
             .with(Contender::custom("jt_pid", JacobianTransposePid::new));
             comparison.overrides = overrides;
             print!("{}", comparison.run()?.render());
+        }
+        "budget" => {
+            // The latency budget (anpid budget's default sweep, late torques applied), yours
+            // beside anPID.
+            let scenario = scenario.unwrap_or_else(|| "case2_circle".into());
+            let mut overrides = overrides;
+            overrides.extend(["loop.mode=deadline".into(), "loop.late=apply".into()]);
+            let config = Config::builtin_with(&scenario, &overrides)?;
+            let request = budget::BudgetRequest {
+                config,
+                controllers: vec![
+                    Contender::from(ControllerKind::Anpid),
+                    Contender::custom("jt_pid", JacobianTransposePid::new),
+                ],
+                sweep: budget::Sweep::Fixed(budget::DEFAULT_SWEEP_US.to_vec()),
+                tolerance: 0.1,
+                resolution_us: 100.0,
+                threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            };
+            let report = budget::run(&request)?;
+            println!("{scenario}, late torques applied, tolerance 10 %:");
+            for c in &report.controllers {
+                let ms =
+                    |us: Option<f64>| us.map_or("—".to_owned(), |us| format!("{} ms", us / 1e3));
+                println!(
+                    "  {}: within 10 % up to {}, diverges at {}",
+                    c.contender.name(),
+                    ms(c.budget),
+                    ms(c.cliff)
+                );
+            }
         }
         _ => return Err(USAGE.into()),
     }
