@@ -61,8 +61,11 @@ pub fn contender_label(contender: &Contender) -> String {
     }
 }
 
-/// A controller's label and colour in the plot; `custom` counts your controllers so far.
-fn style(contender: &Contender, custom: &mut usize) -> (String, RGBColor) {
+/// A controller's label and colour in the plot.
+type Style = (String, RGBColor);
+
+/// [`Style`] of a controller; `custom` counts your controllers so far.
+fn style(contender: &Contender, custom: &mut usize) -> Style {
     let color = match contender {
         Contender::Builtin(kind) => color(*kind),
         Contender::Custom { .. } => {
@@ -88,12 +91,12 @@ pub fn write(report: &BudgetReport, dir: &Path) -> Result<PathBuf, PlotError> {
     };
     let rms = |m: &crate::metrics::TrackingMetrics| m.x.rms.hypot(m.y.rms);
     let mut custom = 0;
-    let styles: Vec<(String, RGBColor)> = report
+    let styles: Vec<Style> = report
         .controllers
         .iter()
         .map(|c| style(&c.contender, &mut custom))
         .collect();
-    let curves: Vec<(&(String, RGBColor), Vec<(f64, f64)>)> = report
+    let curves: Vec<(&Style, Vec<(f64, f64)>)> = report
         .controllers
         .iter()
         .zip(&styles)
@@ -108,14 +111,14 @@ pub fn write(report: &BudgetReport, dir: &Path) -> Result<PathBuf, PlotError> {
             (style, points)
         })
         .collect();
-    let references: Vec<(&(String, RGBColor), f64)> = report
+    let references: Vec<(&Style, f64)> = report
         .controllers
         .iter()
         .zip(&styles)
         .filter_map(|(c, style)| c.reference.tracking.as_ref().map(|m| (style, rms(m))))
         .filter(|&(_, y)| y > 0.0 && y.is_finite())
         .collect();
-    let cliffs: Vec<(&(String, RGBColor), f64)> = report
+    let cliffs: Vec<(&Style, f64)> = report
         .controllers
         .iter()
         .zip(&styles)
