@@ -526,12 +526,40 @@ pub enum NodeCounterError {
     },
 }
 
+/// How long a node counter that another process of the run is still initialising (mode 0200,
+/// see `create_private_node_counter`) is waited for.
+const NODE_COUNTER_INIT_WAIT: std::time::Duration = std::time::Duration::from_secs(5);
+
+/// Opens a node counter for inspection. While a peer of the same run initialises it, it is
+/// 0200 and cannot be opened for reading by anyone but root: wait for it to become 0600 (a few
+/// ms; measured failing a second user's run when not waited for), up to
+/// [`NODE_COUNTER_INIT_WAIT`].
+fn open_node_counter(path: &Path, you: u32) -> std::io::Result<File> {
+    let started = std::time::Instant::now();
+    loop {
+        match open_run_file(path) {
+            Err(error) if error.kind() == std::io::ErrorKind::PermissionDenied => {
+                let initialising = std::fs::symlink_metadata(path)
+                    .is_ok_and(|meta| meta.uid() == you && meta.mode() & 0o777 == 0o200);
+                if !initialising
+                    || started.elapsed() >= NODE_COUNTER_INIT_WAIT
+                    || crate::process::termination_requested()
+                {
+                    return Err(error);
+                }
+                std::thread::sleep(std::time::Duration::from_millis(1));
+            }
+            other => return other,
+        }
+    }
+}
+
 /// Checks that every node counter file of the domain is this user's and, when `restrict`, sets
 /// it to 0600 (iceoryx2 creates it 0666; its owner still opens it read-write).
 pub(crate) fn secure_node_counter(prefix: &str, restrict: bool) -> Result<(), NodeCounterError> {
     let you = effective_uid();
     for path in node_counter_files(prefix) {
-        let file = match open_run_file(&path) {
+        let file = match open_node_counter(&path, you) {
             Ok(file) => file,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => continue,
             Err(source) => return Err(NodeCounterError::Restrict { path, source }),
