@@ -3,27 +3,16 @@
 //! The run completes every cycle and ends on the very state of the in-process simulation with
 //! the same controller. Its own run id keeps it apart from every other run.
 
-use std::path::PathBuf;
+mod common;
+
 use std::process::{Command, Stdio};
 
 #[path = "../examples/custom_controller/jacobian_transpose_pid.rs"]
 mod jacobian_transpose_pid;
 
-/// `target/<profile>/examples/custom_controller`, which `cargo test` builds with the tests.
-fn example_binary() -> Option<PathBuf> {
-    let deps = std::env::current_exe().ok()?.parent()?.to_path_buf();
-    let path = deps.parent()?.join("examples").join("custom_controller");
-    path.is_file().then_some(path)
-}
-
 #[test]
 fn the_example_serves_as_the_controller_process_and_matches_the_simulation() {
-    let Some(example) = example_binary() else {
-        assert!(
-            std::env::var_os("CI").is_none(),
-            "the custom_controller example was not built"
-        );
-        eprintln!("skipped: target/*/examples/custom_controller is missing (cargo test builds it)");
+    let Some(example) = common::example_binary() else {
         return;
     };
     let dir = std::env::temp_dir().join(format!("anpid-custom-process-{}", std::process::id()));

@@ -10,6 +10,8 @@
 //! packages, or without the built example, the tests fail under CI (`CI` set) and are skipped,
 //! loudly, elsewhere. They assert counts, exit codes and equality, never latency.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 
@@ -55,21 +57,6 @@ fn python_with(modules: &str) -> Option<String> {
         "{python} lacks {modules}: pip install -r python/requirements.txt -r tests/python/requirements.txt"
     );
     eprintln!("SKIPPED: {python} lacks {modules}");
-    None
-}
-
-/// `target/<profile>/examples/custom_controller`, which `cargo test` builds with the tests.
-fn example_binary() -> Option<PathBuf> {
-    let deps = std::env::current_exe().ok()?.parent()?.to_path_buf();
-    let path = deps.parent()?.join("examples").join("custom_controller");
-    if path.is_file() {
-        return Some(path);
-    }
-    assert!(
-        std::env::var_os("CI").is_none(),
-        "the custom_controller example was not built"
-    );
-    eprintln!("SKIPPED: target/*/examples/custom_controller is missing (cargo test builds it)");
     None
 }
 
@@ -452,7 +439,7 @@ fn assert_exact(output: &Output, result: &Value, compared: u64) {
 #[test]
 fn the_rust_example_runs_replays_and_resimulates_through_controller_cmd() {
     let _machine = shared();
-    let Some(example) = example_binary() else {
+    let Some(example) = common::example_binary() else {
         return;
     };
     let command = format!("{} serve", example.display());

@@ -5,25 +5,12 @@
 //! The external controller is the Rust example (`examples/custom_controller`, which `cargo
 //! test` builds), served through the library. Its own run id keeps the run apart.
 
+mod common;
+
 use std::path::PathBuf;
 use std::process::{Command, Output};
 
 use serde_json::Value;
-
-/// `target/<profile>/examples/custom_controller`, which `cargo test` builds with the tests.
-fn example_binary() -> Option<PathBuf> {
-    let deps = std::env::current_exe().ok()?.parent()?.to_path_buf();
-    let path = deps.parent()?.join("examples").join("custom_controller");
-    if path.is_file() {
-        return Some(path);
-    }
-    assert!(
-        std::env::var_os("CI").is_none(),
-        "the custom_controller example was not built"
-    );
-    eprintln!("SKIPPED: target/*/examples/custom_controller is missing (cargo test builds it)");
-    None
-}
 
 fn anpid(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_anpid"))
@@ -85,7 +72,7 @@ const SHORT: [&str; 6] = [
 
 #[test]
 fn the_trace_tools_refuse_an_external_controllers_log_unless_a_builtin_is_named() {
-    let Some(example) = example_binary() else {
+    let Some(example) = common::example_binary() else {
         return;
     };
     let (dir, log) = external_log(&example);

@@ -144,3 +144,20 @@ pub fn eventually(limit: Duration, mut done: impl FnMut() -> bool) -> bool {
     }
     done()
 }
+
+/// `target/<profile>/examples/custom_controller`, which `cargo test` builds with the tests
+/// (`cargo test --test X` alone does not: build it with `cargo build --example custom_controller`).
+/// Missing: a failure under `CI`, else None with a note.
+pub fn example_binary() -> Option<PathBuf> {
+    let deps = std::env::current_exe().ok()?.parent()?.to_path_buf();
+    let path = deps.parent()?.join("examples").join("custom_controller");
+    if path.is_file() {
+        return Some(path);
+    }
+    assert!(
+        std::env::var_os("CI").is_none(),
+        "the custom_controller example was not built"
+    );
+    eprintln!("SKIPPED: target/*/examples/custom_controller is missing (cargo test builds it)");
+    None
+}
