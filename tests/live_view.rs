@@ -113,28 +113,50 @@ fn assert_every_cycle_logged(report: &Value, run_dir: &Path) -> anpid::log::LogC
     log
 }
 
-/// The `anpid logger` child of the launcher `launcher`, once it exists.
-fn logger_pid(launcher: u32, within: Duration) -> Option<u32> {
+/// The `anpid logger` child of the launcher `run`, once it exists. A launcher that ended first
+/// (or no logger within `within`) fails the test with the launcher's own output, which says why.
+fn logger_pid(run: &mut Child, within: Duration) -> u32 {
+    let launcher = run.id();
     let started = Instant::now();
     while started.elapsed() < within {
-        for entry in std::fs::read_dir("/proc").ok()?.filter_map(Result::ok) {
+        if let Some(status) = run.try_wait().unwrap() {
+            let mut stdout = String::new();
+            let mut stderr = String::new();
+            use std::io::Read;
+            let _ = run
+                .stdout
+                .take()
+                .map(|mut out| out.read_to_string(&mut stdout));
+            let _ = run
+                .stderr
+                .take()
+                .map(|mut err| err.read_to_string(&mut stderr));
+            panic!(
+                "anpid run ended ({status}) before its logger was seen:\nstdout: {stdout}\nstderr: {stderr}"
+            );
+        }
+        let entries = std::fs::read_dir("/proc").unwrap().filter_map(Result::ok);
+        for entry in entries {
             let Ok(pid) = entry.file_name().to_string_lossy().parse::<u32>() else {
                 continue;
             };
-            let Some(fields) = stat_fields(&entry.path().join("stat")) else {
+            // After the command name: state is field 3, ppid field 4. Only the launcher's
+            // children have their command line read: reading another process's waits for its
+            // memory map lock, which a busy process (a load generator, an mlockall) holds long.
+            let parent = stat_fields(&entry.path().join("stat"))
+                .and_then(|fields| fields.get(1).and_then(|ppid| ppid.parse::<u32>().ok()));
+            if parent != Some(launcher) {
                 continue;
-            };
-            // After the command name: state is field 3, ppid field 4.
-            let parent = fields.get(1).and_then(|ppid| ppid.parse::<u32>().ok());
+            }
             let cmdline = std::fs::read(entry.path().join("cmdline")).unwrap_or_default();
-            let is_logger = cmdline.split(|&byte| byte == 0).nth(1) == Some(b"logger");
-            if parent == Some(launcher) && is_logger {
-                return Some(pid);
+            if cmdline.split(|&byte| byte == 0).nth(1) == Some(b"logger") {
+                return pid;
             }
         }
         std::thread::sleep(Duration::from_millis(20));
     }
-    None
+    let _ = run.kill();
+    panic!("no logger child of anpid run (pid {launcher}) within {within:?}");
 }
 
 /// The fields of a `/proc/.../stat` after the parenthesised command name.
@@ -224,7 +246,7 @@ fn the_live_view_serves_the_logged_run_over_the_foxglove_protocol() {
     let port = free_port();
     let dir = out_dir("watch");
     // A FIFO, memory-locked logger: the live view's threads must not inherit either.
-    let run = start_run(
+    let mut run = start_run(
         &dir,
         port,
         &[
@@ -239,7 +261,7 @@ fn the_live_view_serves_the_logged_run_over_the_foxglove_protocol() {
         ],
     );
     let client = start_client(&python, port, &["--mode", "watch", "--max-seconds", "60"]);
-    let logger = logger_pid(run.id(), Duration::from_secs(20)).expect("the logger process");
+    let logger = logger_pid(&mut run, Duration::from_secs(60));
     let logger_threads = logger_threads_with_live_view(logger, Duration::from_secs(20));
     let summary = client_summary(&client.wait_with_output().unwrap());
     let report = finished_report(run);
