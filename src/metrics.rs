@@ -48,8 +48,13 @@ impl TrackingWindow {
         Self::new((start_s / ts).round() as u64, (end_s / ts).round() as u64)
     }
 
+    /// Whether sample `sample` is one the metrics take (the others need no error computed).
+    pub fn contains(&self, sample: u64) -> bool {
+        (self.first..=self.last).contains(&sample)
+    }
+
     pub fn record(&mut self, sample: u64, error: [f64; 2]) {
-        if sample < self.first || sample > self.last {
+        if !self.contains(sample) {
             return;
         }
         for ((max_abs, sum_sq), value) in self.max_abs.iter_mut().zip(&mut self.sum_sq).zip(error) {

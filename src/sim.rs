@@ -303,7 +303,10 @@ impl<M: LatencyModel> Timeline for SimulatedTimeline<M> {
 
 /// The last commands, by cycle, for torques that arrive late.
 struct CommandRing {
-    slots: Vec<Option<(u64, [f64; 2], bool)>>,
+    /// Per slot: cycle + 1 (0: empty), the bits of τ, valid (0 or 1). All integers, so that the
+    /// ring is allocated zeroed and a page is touched only when a cycle reaches it: the 2.6 MB
+    /// of `Option`s filled at start were a third of `sim`'s start-up.
+    slots: Vec<[u64; 4]>,
 }
 
 const COMMAND_RING: usize = 1 << 16;
@@ -311,17 +314,24 @@ const COMMAND_RING: usize = 1 << 16;
 impl CommandRing {
     fn new() -> Self {
         Self {
-            slots: vec![None; COMMAND_RING],
+            slots: vec![[0; 4]; COMMAND_RING],
         }
     }
 
     fn put(&mut self, cycle: u64, tau: [f64; 2], valid: bool) {
-        self.slots[(cycle as usize) % COMMAND_RING] = Some((cycle, tau, valid));
+        self.slots[(cycle as usize) % COMMAND_RING] = [
+            cycle.wrapping_add(1),
+            tau[0].to_bits(),
+            tau[1].to_bits(),
+            u64::from(valid),
+        ];
     }
 
     fn get(&self, cycle: u64) -> Result<([f64; 2], bool), TimelineError> {
         match self.slots[(cycle as usize) % COMMAND_RING] {
-            Some((stored, tau, valid)) if stored == cycle => Ok((tau, valid)),
+            [stored, tau0, tau1, valid] if stored == cycle.wrapping_add(1) && stored != 0 => {
+                Ok(([f64::from_bits(tau0), f64::from_bits(tau1)], valid != 0))
+            }
             _ => Err(TimelineError::TooLate {
                 cycle,
                 capacity: COMMAND_RING,
@@ -410,7 +420,9 @@ pub fn run_controller_from(
         let (output, reference) = controller
             .step_cycle(&sample)
             .map_err(|source| SimError::Controller { cycle: k, source })?;
-        window.record(sample.cycle, tracking_error(config, &sample, &reference));
+        if window.contains(sample.cycle) {
+            window.record(sample.cycle, tracking_error(config, &sample, &reference));
+        }
         let tau: [f64; 2] = output.tau.into();
         commands.put(k, tau, tau.iter().all(|v| v.is_finite()));
         timeline.sent(k, &wait);
@@ -505,4 +517,29 @@ pub fn run_custom(
         &mut SimulatedTimeline::new(NoLatency),
         &mut no_observer,
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_command_ring_returns_each_command_bit_for_bit_until_it_is_overwritten() {
+        let mut ring = CommandRing::new();
+        assert!(matches!(ring.get(0), Err(TimelineError::TooLate { .. })));
+        let odd = [f64::from_bits(0x7ff8_0000_0000_0001), -0.0];
+        ring.put(0, odd, false);
+        ring.put(7, [1.5, -2.25], true);
+        let (tau, valid) = ring.get(0).unwrap();
+        assert_eq!(tau.map(f64::to_bits), odd.map(f64::to_bits));
+        assert!(!valid);
+        assert_eq!(ring.get(7).unwrap(), ([1.5, -2.25], true));
+        assert!(ring.get(6).is_err(), "never put");
+        ring.put(COMMAND_RING as u64, [3.0, 4.0], true);
+        assert!(
+            ring.get(0).is_err(),
+            "overwritten by the cycle a ring later"
+        );
+        assert_eq!(ring.get(COMMAND_RING as u64).unwrap(), ([3.0, 4.0], true));
+    }
 }

@@ -42,26 +42,29 @@ pub struct SimArgs {
 /// Writes every cycle to the CSV file and the MCAP log that were asked for.
 struct Outputs {
     csv: Option<(csv::Writer<File>, Vec<String>)>,
-    log: Option<McapLogWriter>,
-    /// The simulated-time stamps' latencies, stored with the log like a real run's.
-    latency: LatencyHistograms,
+    /// The log, and the simulated-time stamps' latencies stored with it like a real run's
+    /// (allocated only for a log: their ~1.3 MB, touched page by page, were most of what `sim`
+    /// spent starting up beyond a bare process).
+    log: Option<(McapLogWriter, LatencyHistograms)>,
     late_index: u64,
 }
 
 impl SimObserver for Outputs {
     fn snapshot_due(&mut self, cycle: u64) -> bool {
-        self.log.as_ref().is_some_and(|log| log.snapshot_due(cycle))
+        self.log
+            .as_ref()
+            .is_some_and(|(log, _)| log.snapshot_due(cycle))
     }
 
     fn snapshot(&mut self, cycle: u64, values: &[f64]) -> Result<(), ObserverError> {
-        if let Some(log) = self.log.as_mut() {
+        if let Some((log, _)) = self.log.as_mut() {
             log.write_snapshot(cycle, values)?;
         }
         Ok(())
     }
 
     fn late_torque(&mut self, late: &LateTorque) -> Result<(), ObserverError> {
-        if let Some(log) = self.log.as_mut() {
+        if let Some((log, _)) = self.log.as_mut() {
             log.write_late_torque(late, self.late_index)?;
         }
         self.late_index += 1;
@@ -69,14 +72,17 @@ impl SimObserver for Outputs {
     }
 
     fn cycle(&mut self, record: &CycleRecord<'_>) -> Result<(), ObserverError> {
+        if self.csv.is_none() && self.log.is_none() {
+            return Ok(());
+        }
         let logged = LoggedCycle::in_process(record);
         if let Some((out, row)) = self.csv.as_mut() {
             columns::row(&logged, row);
             out.write_record(row.iter())?;
         }
-        if let Some(log) = self.log.as_mut() {
+        if let Some((log, latency)) = self.log.as_mut() {
             log.write_cycle(&logged)?;
-            self.latency.record_cycle(&logged.stamps);
+            latency.record_cycle(&logged.stamps);
         }
         Ok(())
     }
@@ -128,16 +134,16 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
         None => None,
     };
     let log = match &args.mcap {
-        Some(path) => Some(
+        Some(path) => Some((
             McapLogWriter::create(path, &RunMetadata::new(&config))
                 .with_context(|| format!("cannot start MCAP log {}", path.display()))?,
-        ),
+            LatencyHistograms::new(),
+        )),
         None => None,
     };
     let mut outputs = Outputs {
         csv,
         log,
-        latency: LatencyHistograms::new(),
         late_index: 0,
     };
     let started = Instant::now();
@@ -149,7 +155,7 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
     if let Some((mut out, _)) = outputs.csv {
         out.flush().context("cannot write the CSV file")?;
     }
-    if let Some(log) = outputs.log {
+    if let Some((log, latency)) = outputs.log {
         let timing = outcome.timing;
         let summary = RunSummary {
             cycles_planned: config.cycles(),
@@ -172,7 +178,7 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
             final_dq: outcome.final_state.dq.into(),
             extra: Default::default(),
         };
-        log.finish(&summary, &outputs.latency)
+        log.finish(&summary, &latency)
             .context("cannot finish the MCAP log")?;
     }
     let simulated = outcome.cycles as f64 * config.run.ts_s;
