@@ -117,11 +117,6 @@ fn run_dir(out: &Path) -> PathBuf {
     dirs[0].clone()
 }
 
-fn free_port() -> u16 {
-    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-    listener.local_addr().unwrap().port()
-}
-
 fn start_live_client(python: &str, port: u16) -> Child {
     Command::new(python)
         .arg(LIVE_CLIENT)
@@ -230,7 +225,7 @@ fn lockstep_external_run_with_gate_baseline_and_live_view() {
     let gates = out.join("gates.toml");
     std::fs::write(&gates, FAILING_GATES).unwrap();
     let junit_path = out.join("junit.xml");
-    let port = free_port();
+    let port = common::free_listen_port();
     let run = spawn_run(
         &out.join("runs"),
         &[
@@ -334,7 +329,7 @@ fn deadline_external_run_with_passing_floor_gate_and_live_view() {
          round_trip_vs_floor.p50_max = 1e12\n",
     )
     .unwrap();
-    let port = free_port();
+    let port = common::free_listen_port();
     let run = spawn_run(
         &out.join("runs"),
         &[

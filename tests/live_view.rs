@@ -14,6 +14,8 @@ use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
+mod common;
+
 const CLIENT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/python/live_client.py");
 
 fn python() -> Option<String> {
@@ -34,11 +36,6 @@ fn python() -> Option<String> {
         "SKIPPED: {python} lacks websockets/protobuf (pip install -r tests/python/requirements.txt)"
     );
     None
-}
-
-fn free_port() -> u16 {
-    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-    listener.local_addr().unwrap().port()
 }
 
 fn out_dir(test: &str) -> PathBuf {
@@ -243,7 +240,7 @@ fn plant_cycles(summary: &Value) -> Vec<u64> {
 #[test]
 fn the_live_view_serves_the_logged_run_over_the_foxglove_protocol() {
     let Some(python) = python() else { return };
-    let port = free_port();
+    let port = common::free_listen_port();
     let dir = out_dir("watch");
     // A FIFO, memory-locked logger: the live view's threads must not inherit either.
     let mut run = start_run(
@@ -367,7 +364,7 @@ fn the_live_view_serves_the_logged_run_over_the_foxglove_protocol() {
 #[test]
 fn a_client_that_stops_reading_loses_live_samples_not_log_records() {
     let Some(python) = python() else { return };
-    let port = free_port();
+    let port = common::free_listen_port();
     let dir = out_dir("stall");
     // Every cycle goes live, so a stalled client falls far behind its socket buffers.
     let run = start_run(

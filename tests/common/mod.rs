@@ -161,3 +161,25 @@ pub fn example_binary() -> Option<PathBuf> {
     eprintln!("SKIPPED: target/*/examples/custom_controller is missing (cargo test builds it)");
     None
 }
+
+/// A loopback port for a server under test, free when asked, and below the kernel's ephemeral
+/// range. A port from `bind(…:0)` is in that range: once released, any client's `connect` (the
+/// live-view clients of a parallel test, retrying every 50 ms) may take it as its source port,
+/// and the server's own bind then fails with "address in use".
+pub fn free_listen_port() -> u16 {
+    let ephemeral_low = std::fs::read_to_string("/proc/sys/net/ipv4/ip_local_port_range")
+        .ok()
+        .and_then(|range| range.split_whitespace().next()?.parse::<u16>().ok())
+        .unwrap_or(32768);
+    let low = 10_000u16.min(ephemeral_low / 2);
+    let span = u32::from(ephemeral_low - low);
+    // Parallel tests start from different places (pid, clock), then probe in order.
+    let seed = std::process::id()
+        ^ std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |since| since.subsec_nanos());
+    (0..span)
+        .map(|step| low + ((seed.wrapping_add(step.wrapping_mul(7919))) % span) as u16)
+        .find(|&port| std::net::TcpListener::bind(("127.0.0.1", port)).is_ok())
+        .expect("a free loopback port below the ephemeral range")
+}
