@@ -378,10 +378,14 @@ fn a_killed_writer_s_complete_chunks_are_salvaged() {
     // The stock reader's messages up to the first unreadable record are the complete chunks'.
     let mut expected = BTreeMap::new();
     let options = mcap::read::Options::IgnoreEndMagic | mcap::read::Options::ValidateChunkCrcs;
+    let mut ends_inside_a_record = false;
     for message in mcap::MessageStream::new_with_options(&bytes, options).unwrap() {
         match message {
             Ok(message) => *expected.entry(message.channel.topic.clone()).or_default() += 1,
-            Err(_) => break,
+            Err(_) => {
+                ends_inside_a_record = true;
+                break;
+            }
         }
     }
     assert!(!expected.is_empty());
@@ -394,8 +398,13 @@ fn a_killed_writer_s_complete_chunks_are_salvaged() {
     assert_eq!(report["loss_fully_counted"], false);
     assert_eq!(report["dropped_chunks"].as_array().unwrap().len(), 0);
     assert_eq!(report["skipped"].as_array().unwrap().len(), 0);
-    let tail = &report["unfinished_tail"]["range"];
-    assert_eq!(tail["end"], bytes.len());
+    // The kill usually lands inside a record, which is then the unfinished tail, up to the end
+    // of the file; now and then it lands on a record boundary, and there is no tail.
+    if ends_inside_a_record {
+        assert_eq!(report["unfinished_tail"]["range"]["end"], bytes.len());
+    } else {
+        assert!(report["unfinished_tail"].is_null(), "{report}");
+    }
 
     let out = anpid(&["recover", path_str(&input), path_str(&output)]);
     let stdout = text(&out.stdout);
@@ -404,6 +413,31 @@ fn a_killed_writer_s_complete_chunks_are_salvaged() {
     assert!(stdout.contains("an unknown number of"), "{stdout}");
     let replay = anpid(&["replay", path_str(&output)]);
     assert_eq!(replay.status.code(), Some(0), "{}", text(&replay.stderr));
+}
+
+/// A writer killed just after a whole chunk reached the file: no unfinished tail, and the
+/// stock reader ends cleanly where the salvaged part ends.
+#[test]
+fn a_log_cut_on_a_chunk_boundary_has_no_unfinished_tail() {
+    let original = original();
+    let chunk = &original.summary.chunk_indexes[original.summary.chunk_indexes.len() / 2];
+    let cut = (chunk.chunk_start_offset + chunk.chunk_length) as usize;
+    let input = original.dir.path().join("cut.mcap");
+    std::fs::write(&input, &original.bytes[..cut]).unwrap();
+
+    let options = mcap::read::Options::IgnoreEndMagic | mcap::read::Options::ValidateChunkCrcs;
+    let mut expected: BTreeMap<String, u64> = BTreeMap::new();
+    for message in mcap::MessageStream::new_with_options(&original.bytes[..cut], options).unwrap() {
+        let message = message.expect("a file cut on a record boundary reads to its end");
+        *expected.entry(message.channel.topic.clone()).or_default() += 1;
+    }
+    let output = original.dir.path().join("out.mcap");
+    let (code, report) = recover_json(&input, &output);
+    assert_eq!(code, Some(1), "{report}");
+    assert_eq!(counts(&report, "salvaged"), expected);
+    assert_eq!(report["finished"], false);
+    assert_eq!(report["loss_fully_counted"], false);
+    assert!(report["unfinished_tail"].is_null(), "{report}");
 }
 
 #[test]
