@@ -407,7 +407,9 @@ fn root_refuses_a_runtime_directory_another_user_made() {
         return;
     }
     let user = TempUser::create('f');
-    let scratch = tempfile::tempdir().unwrap();
+    // Under /tmp, not $TMPDIR: a long $TMPDIR makes the directory too long for iceoryx2's socket
+    // names, and the refusal would be for that instead.
+    let scratch = tempfile::tempdir_in("/tmp").unwrap();
     // What another user could do to /tmp/anpid-0 if root had none yet.
     let foreign = owned_dir(&user, scratch.path().join("anpid-0"));
     for args in [&["controller", "--run-id", "foreign"][..], &["clean"]] {
