@@ -11,29 +11,9 @@ use std::process::{Command, Output};
 
 use serde_json::Value;
 
+mod common;
+
 const ROOT: &str = env!("CARGO_MANIFEST_DIR");
-
-fn python() -> String {
-    std::env::var("ANPID_PYTHON").unwrap_or_else(|_| "python3".to_owned())
-}
-
-/// The interpreter if it has iceoryx2 (the skip or the CI failure otherwise).
-fn python_with_iceoryx2() -> Option<String> {
-    let python = python();
-    let ok = Command::new(&python)
-        .args(["-c", "import iceoryx2"])
-        .status()
-        .is_ok_and(|status| status.success());
-    if ok {
-        return Some(python);
-    }
-    assert!(
-        std::env::var_os("CI").is_none(),
-        "{python} lacks the iceoryx2 package: pip install -r python/requirements.txt"
-    );
-    eprintln!("SKIPPED: {python} lacks iceoryx2 (pip install -r python/requirements.txt)");
-    None
-}
 
 fn out_dir(test: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("anpid-contract-{test}-{}", std::process::id()));
@@ -79,7 +59,7 @@ fn run(test: &str, extra: &[&str]) -> (Output, Value, Option<PathBuf>) {
 
 #[test]
 fn the_ctypes_layouts_match_the_binarys_contract() {
-    let python = python();
+    let python = common::python();
     let output = Command::new(&python)
         .arg(format!("{ROOT}/tests/python/test_contract_layout.py"))
         .env("ANPID_BIN", env!("CARGO_BIN_EXE_anpid"))
@@ -125,7 +105,7 @@ fn the_contract_json_lists_every_message_with_offsets() {
 
 #[test]
 fn the_python_pd_controller_completes_a_lockstep_run_that_replays_bit_for_bit() {
-    let Some(python) = python_with_iceoryx2() else {
+    let Some(python) = common::python_with("iceoryx2", "-r python/requirements.txt") else {
         return;
     };
     let command = pd_command(&python);
@@ -192,7 +172,7 @@ fn the_python_pd_controller_completes_a_lockstep_run_that_replays_bit_for_bit() 
 
 #[test]
 fn a_deadline_run_with_the_python_controller_reports_compute_time_and_misses() {
-    let Some(python) = python_with_iceoryx2() else {
+    let Some(python) = common::python_with("iceoryx2", "-r python/requirements.txt") else {
         return;
     };
     let command = pd_command(&python);
@@ -230,7 +210,7 @@ fn a_deadline_run_with_the_python_controller_reports_compute_time_and_misses() {
 }
 
 fn refused(test: &str, broken: &str, expected: &[&str]) {
-    let Some(python) = python_with_iceoryx2() else {
+    let Some(python) = common::python_with("iceoryx2", "-r python/requirements.txt") else {
         return;
     };
     let command = format!("{python} {ROOT}/tests/python/bad_controller.py --break {broken}");

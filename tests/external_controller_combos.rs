@@ -41,25 +41,6 @@ fn shared() -> std::sync::RwLockReadGuard<'static, ()> {
 const ANPID: &str = env!("CARGO_BIN_EXE_anpid");
 const LIVE_CLIENT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/python/live_client.py");
 
-/// The interpreter if it imports `modules` (the skip, or the failure under CI, otherwise).
-fn python_with(modules: &str) -> Option<String> {
-    let python = std::env::var("ANPID_PYTHON").unwrap_or_else(|_| "python3".to_owned());
-    let ok = Command::new(&python)
-        .args(["-c", &format!("import {modules}")])
-        .stderr(Stdio::null())
-        .status()
-        .is_ok_and(|status| status.success());
-    if ok {
-        return Some(python);
-    }
-    assert!(
-        std::env::var_os("CI").is_none(),
-        "{python} lacks {modules}: pip install -r python/requirements.txt -r tests/python/requirements.txt"
-    );
-    eprintln!("SKIPPED: {python} lacks {modules}");
-    None
-}
-
 fn pd_command(python: &str) -> String {
     format!("{python} {ROOT}/examples/python/pd_controller.py")
 }
@@ -217,7 +198,10 @@ const FAILING_GATES: &str =
 #[test]
 fn lockstep_external_run_with_gate_baseline_and_live_view() {
     let _machine = alone();
-    let Some(python) = python_with("iceoryx2, websockets, google.protobuf") else {
+    let Some(python) = common::python_with(
+        "iceoryx2, websockets, google.protobuf",
+        "-r python/requirements.txt -r tests/python/requirements.txt",
+    ) else {
         return;
     };
     let command = pd_command(&python);
@@ -317,7 +301,10 @@ fn lockstep_external_run_with_gate_baseline_and_live_view() {
 #[test]
 fn deadline_external_run_with_passing_floor_gate_and_live_view() {
     let _machine = alone();
-    let Some(python) = python_with("iceoryx2, websockets, google.protobuf") else {
+    let Some(python) = common::python_with(
+        "iceoryx2, websockets, google.protobuf",
+        "-r python/requirements.txt -r tests/python/requirements.txt",
+    ) else {
         return;
     };
     let command = pd_command(&python);
@@ -507,7 +494,7 @@ fn the_rust_example_runs_replays_and_resimulates_through_controller_cmd() {
 #[test]
 fn the_python_controller_resimulates_lockstep_and_deadline_runs_bit_for_bit() {
     let _machine = shared();
-    let Some(python) = python_with("iceoryx2") else {
+    let Some(python) = common::python_with("iceoryx2", "-r python/requirements.txt") else {
         return;
     };
     let command = pd_command(&python);
@@ -599,7 +586,7 @@ fn the_python_controller_resimulates_lockstep_and_deadline_runs_bit_for_bit() {
 #[test]
 fn a_resim_through_a_command_that_exits_says_so() {
     let _machine = shared();
-    let Some(python) = python_with("iceoryx2") else {
+    let Some(python) = common::python_with("iceoryx2", "-r python/requirements.txt") else {
         return;
     };
     let out = out_dir("resim-exit");

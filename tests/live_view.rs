@@ -18,26 +18,6 @@ mod common;
 
 const CLIENT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/python/live_client.py");
 
-fn python() -> Option<String> {
-    let python = std::env::var("ANPID_PYTHON").unwrap_or_else(|_| "python3".to_owned());
-    let ready = Command::new(&python)
-        .args(["-c", "import websockets, google.protobuf"])
-        .stderr(Stdio::null())
-        .status()
-        .is_ok_and(|status| status.success());
-    if ready {
-        return Some(python);
-    }
-    assert!(
-        std::env::var_os("CI").is_none(),
-        "{python} lacks websockets/protobuf: install tests/python/requirements.txt"
-    );
-    eprintln!(
-        "SKIPPED: {python} lacks websockets/protobuf (pip install -r tests/python/requirements.txt)"
-    );
-    None
-}
-
 fn out_dir(test: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("anpid-live-{test}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -239,7 +219,12 @@ fn plant_cycles(summary: &Value) -> Vec<u64> {
 
 #[test]
 fn the_live_view_serves_the_logged_run_over_the_foxglove_protocol() {
-    let Some(python) = python() else { return };
+    let Some(python) = common::python_with(
+        "websockets, google.protobuf",
+        "-r tests/python/requirements.txt",
+    ) else {
+        return;
+    };
     let port = common::free_listen_port();
     let dir = out_dir("watch");
     // A FIFO, memory-locked logger: the live view's threads must not inherit either.
@@ -363,7 +348,12 @@ fn the_live_view_serves_the_logged_run_over_the_foxglove_protocol() {
 
 #[test]
 fn a_client_that_stops_reading_loses_live_samples_not_log_records() {
-    let Some(python) = python() else { return };
+    let Some(python) = common::python_with(
+        "websockets, google.protobuf",
+        "-r tests/python/requirements.txt",
+    ) else {
+        return;
+    };
     let port = common::free_listen_port();
     let dir = out_dir("stall");
     // Every cycle goes live, so a stalled client falls far behind its socket buffers.

@@ -7,27 +7,15 @@
 
 use std::process::Command;
 
-fn python() -> String {
-    std::env::var("ANPID_PYTHON").unwrap_or_else(|_| "python3".to_owned())
-}
+mod common;
 
 #[test]
 fn stock_python_readers_decode_the_log() {
-    let python = python();
-    let has_readers = Command::new(&python)
-        .args(["-c", "import mcap, mcap_protobuf"])
-        .status()
-        .is_ok_and(|status| status.success());
-    if !has_readers {
-        assert!(
-            std::env::var_os("CI").is_none(),
-            "{python} lacks mcap/mcap-protobuf-support: install tests/python/requirements.txt"
-        );
-        eprintln!(
-            "SKIPPED: {python} lacks the mcap readers (pip install -r tests/python/requirements.txt)"
-        );
+    let Some(python) =
+        common::python_with("mcap, mcap_protobuf", "-r tests/python/requirements.txt")
+    else {
         return;
-    }
+    };
     let output = Command::new(&python)
         .arg(concat!(
             env!("CARGO_MANIFEST_DIR"),

@@ -12,6 +12,8 @@ use std::time::{Duration, Instant};
 
 use anpid::load::{CorePlacement, LoadGuard, LoadOptions, LoadSpec, group_exists};
 
+mod common;
+
 const ANPID: &str = env!("CARGO_BIN_EXE_anpid");
 
 /// One loaded test at a time.
@@ -379,24 +381,6 @@ fn bad_specs_and_a_missing_stress_ng_are_bad_input() {
     assert_eq!(std::fs::read_dir(out.path()).unwrap().count(), 0);
 }
 
-/// The interpreter of the Python controller, if it has iceoryx2 (else the CI failure or skip).
-fn python_with_iceoryx2() -> Option<String> {
-    let python = std::env::var("ANPID_PYTHON").unwrap_or_else(|_| "python3".to_owned());
-    let ok = Command::new(&python)
-        .args(["-c", "import iceoryx2"])
-        .stderr(Stdio::null())
-        .status()
-        .is_ok_and(|status| status.success());
-    if !ok {
-        assert!(
-            std::env::var_os("CI").is_none(),
-            "{python} lacks the iceoryx2 package: pip install -r python/requirements.txt"
-        );
-        eprintln!("SKIPPED: {python} lacks iceoryx2 (pip install -r python/requirements.txt)");
-    }
-    ok.then_some(python)
-}
-
 /// `--controller-cmd` with `--stress`: the Python controller under the cpu preset, in lockstep
 /// and in deadline mode. The report and the log record the load and the external controller,
 /// the load is stopped and reaped, and a sound run's log replays through the controller bit
@@ -407,7 +391,7 @@ fn an_external_controller_runs_under_load_in_both_modes() {
     if !stress_ng_present() {
         return;
     }
-    let Some(python) = python_with_iceoryx2() else {
+    let Some(python) = common::python_with("iceoryx2", "-r python/requirements.txt") else {
         return;
     };
     let command = format!(

@@ -183,3 +183,29 @@ pub fn free_listen_port() -> u16 {
         .find(|&port| std::net::TcpListener::bind(("127.0.0.1", port)).is_ok())
         .expect("a free loopback port below the ephemeral range")
 }
+
+/// The interpreter the Python tests use: `$ANPID_PYTHON` (`.ci/run` makes a venv), else
+/// `python3`.
+pub fn python() -> String {
+    std::env::var("ANPID_PYTHON").unwrap_or_else(|_| "python3".to_owned())
+}
+
+/// [`python`] if it can `import MODULES` (comma-separated). Without them the test fails under
+/// CI (`CI` set) and is skipped, loudly, elsewhere; `requirements` says what to install.
+pub fn python_with(modules: &str, requirements: &str) -> Option<String> {
+    let python = python();
+    let ready = Command::new(&python)
+        .args(["-c", &format!("import {modules}")])
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|status| status.success());
+    if ready {
+        return Some(python);
+    }
+    assert!(
+        std::env::var_os("CI").is_none(),
+        "{python} lacks {modules}: pip install {requirements}"
+    );
+    eprintln!("SKIPPED: {python} lacks {modules} (pip install {requirements})");
+    None
+}
