@@ -29,26 +29,18 @@ fn anpid(args: &[&str]) -> Output {
         .expect("anpid starts")
 }
 
-fn text(output: &Output) -> String {
-    format!(
-        "stdout: {}\nstderr: {}",
-        String::from_utf8_lossy(&output.stdout),
-        String::from_utf8_lossy(&output.stderr)
-    )
-}
-
-fn pd_command(python: &str) -> String {
-    format!("{python} {ROOT}/examples/python/pd_controller.py")
-}
-
 /// `anpid run --json` with `extra`; the report and the run's log.
 fn run(test: &str, extra: &[&str]) -> (Output, Value, Option<PathBuf>) {
     let dir = out_dir(test);
     let mut args = vec!["run", "--json", "--out", dir.to_str().unwrap()];
     args.extend_from_slice(extra);
     let output = anpid(&args);
-    let report: Value = serde_json::from_slice(&output.stdout)
-        .unwrap_or_else(|e| panic!("the report is JSON ({e}):\n{}", text(&output)));
+    let report: Value = serde_json::from_slice(&output.stdout).unwrap_or_else(|e| {
+        panic!(
+            "the report is JSON ({e}):\n{}",
+            common::output_text(&output)
+        )
+    });
     let log = std::fs::read_dir(&dir)
         .unwrap()
         .filter_map(Result::ok)
@@ -69,7 +61,7 @@ fn the_ctypes_layouts_match_the_binarys_contract() {
         eprintln!("SKIPPED: {python} does not start");
         return;
     };
-    assert!(output.status.success(), "{}", text(&output));
+    assert!(output.status.success(), "{}", common::output_text(&output));
 }
 
 #[test]
@@ -108,7 +100,7 @@ fn the_python_pd_controller_completes_a_lockstep_run_that_replays_bit_for_bit() 
     let Some(python) = common::python_with("iceoryx2", "-r python/requirements.txt") else {
         return;
     };
-    let command = pd_command(&python);
+    let command = common::pd_command(&python);
     let (output, report, log) = run(
         "lockstep",
         &[
@@ -142,7 +134,11 @@ fn the_python_pd_controller_completes_a_lockstep_run_that_replays_bit_for_bit() 
 
     // Through the same external controller: every torque bit for bit.
     let replayed = anpid(&["replay", log, "--json", "--controller-cmd", &command]);
-    assert!(replayed.status.success(), "{}", text(&replayed));
+    assert!(
+        replayed.status.success(),
+        "{}",
+        common::output_text(&replayed)
+    );
     let result: Value = serde_json::from_slice(&replayed.stdout).unwrap();
     assert_eq!(result["exact"], true);
     assert_eq!(result["compared"], 1001);
@@ -150,7 +146,12 @@ fn the_python_pd_controller_completes_a_lockstep_run_that_replays_bit_for_bit() 
     // The built-in controller would check nothing of this run: refused unless asked for.
     for tool in [&["replay", log][..], &["replay", log, "--resim"][..]] {
         let refused = anpid(tool);
-        assert_eq!(refused.status.code(), Some(2), "{}", text(&refused));
+        assert_eq!(
+            refused.status.code(),
+            Some(2),
+            "{}",
+            common::output_text(&refused)
+        );
         let stderr = String::from_utf8_lossy(&refused.stderr);
         assert!(
             stderr.contains("external controller") && stderr.contains("pd_controller.py"),
@@ -158,13 +159,23 @@ fn the_python_pd_controller_completes_a_lockstep_run_that_replays_bit_for_bit() 
         );
     }
     let builtin = anpid(&["replay", log, "--controller", "anpid"]);
-    assert_eq!(builtin.status.code(), Some(1), "{}", text(&builtin));
+    assert_eq!(
+        builtin.status.code(),
+        Some(1),
+        "{}",
+        common::output_text(&builtin)
+    );
     assert!(String::from_utf8_lossy(&builtin.stdout).contains("mismatched"));
 
     // Another controller (other gains) is caught at its first torque.
     let other = format!("{command} --kp 3001");
     let replayed = anpid(&["replay", log, "--json", "--controller-cmd", &other]);
-    assert_eq!(replayed.status.code(), Some(1), "{}", text(&replayed));
+    assert_eq!(
+        replayed.status.code(),
+        Some(1),
+        "{}",
+        common::output_text(&replayed)
+    );
     let result: Value = serde_json::from_slice(&replayed.stdout).unwrap();
     assert_eq!(result["exact"], false);
     assert_eq!(result["first_mismatch"]["field"], "tau[0]");
@@ -175,7 +186,7 @@ fn a_deadline_run_with_the_python_controller_reports_compute_time_and_misses() {
     let Some(python) = common::python_with("iceoryx2", "-r python/requirements.txt") else {
         return;
     };
-    let command = pd_command(&python);
+    let command = common::pd_command(&python);
     let (_, report, _) = run(
         "deadline",
         &[

@@ -41,10 +41,6 @@ fn shared() -> std::sync::RwLockReadGuard<'static, ()> {
 const ANPID: &str = env!("CARGO_BIN_EXE_anpid");
 const LIVE_CLIENT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/python/live_client.py");
 
-fn pd_command(python: &str) -> String {
-    format!("{python} {ROOT}/examples/python/pd_controller.py")
-}
-
 fn out_dir(test: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("anpid-ext-{test}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
@@ -61,17 +57,9 @@ fn anpid(args: &[&str]) -> Output {
         .expect("anpid starts")
 }
 
-fn text(output: &Output) -> String {
-    format!(
-        "stdout: {}\nstderr: {}",
-        String::from_utf8_lossy(&output.stdout),
-        String::from_utf8_lossy(&output.stderr)
-    )
-}
-
 fn json(output: &Output) -> Value {
     serde_json::from_slice(&output.stdout)
-        .unwrap_or_else(|e| panic!("not JSON ({e}):\n{}", text(output)))
+        .unwrap_or_else(|e| panic!("not JSON ({e}):\n{}", common::output_text(output)))
 }
 
 fn spawn_run(out: &Path, extra: &[&str]) -> Child {
@@ -113,7 +101,11 @@ fn start_live_client(python: &str, port: u16) -> Child {
 /// the logged state of its cycle.
 fn assert_live_matches_log(client: Child, log: &anpid::log::LogContents) {
     let output = client.wait_with_output().unwrap();
-    assert!(output.status.success(), "live client: {}", text(&output));
+    assert!(
+        output.status.success(),
+        "live client: {}",
+        common::output_text(&output)
+    );
     let summary = json(&output);
     assert_eq!(summary["server_name"], "anpid");
     assert_eq!(summary["bad_frames"], 0);
@@ -204,7 +196,7 @@ fn lockstep_external_run_with_gate_baseline_and_live_view() {
     ) else {
         return;
     };
-    let command = pd_command(&python);
+    let command = common::pd_command(&python);
     let out = out_dir("lockstep-combo");
     let gates = out.join("gates.toml");
     std::fs::write(&gates, FAILING_GATES).unwrap();
@@ -234,7 +226,12 @@ fn lockstep_external_run_with_gate_baseline_and_live_view() {
     let output = run.wait_with_output().unwrap();
     let report = json(&output);
     assert_eq!(report["succeeded"], true, "{report:#}");
-    assert_eq!(output.status.code(), Some(3), "{}", text(&output));
+    assert_eq!(
+        output.status.code(),
+        Some(3),
+        "{}",
+        common::output_text(&output)
+    );
     assert_eq!(report["exit_code"], 3);
     assert_eq!(report["cycles_completed"], 1001);
     assert_eq!(report["lost_records"], 0);
@@ -307,7 +304,7 @@ fn deadline_external_run_with_passing_floor_gate_and_live_view() {
     ) else {
         return;
     };
-    let command = pd_command(&python);
+    let command = common::pd_command(&python);
     let out = out_dir("deadline-combo");
     let gates = out.join("gates.toml");
     std::fs::write(
@@ -339,7 +336,12 @@ fn deadline_external_run_with_passing_floor_gate_and_live_view() {
     let output = run.wait_with_output().unwrap();
     let report = json(&output);
     assert_eq!(report["succeeded"], true, "{report:#}");
-    assert_eq!(output.status.code(), Some(0), "{}", text(&output));
+    assert_eq!(
+        output.status.code(),
+        Some(0),
+        "{}",
+        common::output_text(&output)
+    );
     assert_eq!(report["cycles_completed"], 101);
     assert_eq!(report["mode"], "deadline");
     let results = report["gates"]["results"].as_array().unwrap();
@@ -381,7 +383,12 @@ fn deadline_external_run_with_passing_floor_gate_and_live_view() {
         "--junit",
         junit_path.to_str().unwrap(),
     ]);
-    assert_eq!(checked.status.code(), Some(3), "{}", text(&checked));
+    assert_eq!(
+        checked.status.code(),
+        Some(3),
+        "{}",
+        common::output_text(&checked)
+    );
     let subject = format!("logged run: case2_circle with external `{command}`");
     let stdout = String::from_utf8_lossy(&checked.stdout);
     assert!(
@@ -409,7 +416,12 @@ fn replay(log: &Path, command: &str, extra: &[&str]) -> (Output, Value) {
 }
 
 fn assert_exact(output: &Output, result: &Value, compared: u64) {
-    assert_eq!(output.status.code(), Some(0), "{}", text(output));
+    assert_eq!(
+        output.status.code(),
+        Some(0),
+        "{}",
+        common::output_text(output)
+    );
     assert_eq!(result["exact"], true, "{result:#}");
     assert_eq!(result["compared"], compared, "{result:#}");
     assert_eq!(result["stopped_at"], Value::Null, "{result:#}");
@@ -442,7 +454,12 @@ fn the_rust_example_runs_replays_and_resimulates_through_controller_cmd() {
     ]);
     let report = json(&output);
     assert_eq!(report["succeeded"], true, "{report:#}");
-    assert_eq!(output.status.code(), Some(0), "{}", text(&output));
+    assert_eq!(
+        output.status.code(),
+        Some(0),
+        "{}",
+        common::output_text(&output)
+    );
     assert_eq!(report["cycles_completed"], 1001);
     assert_eq!(report["lost_records"], 0);
     assert_eq!(report["controller"], format!("external `{command}`"));
@@ -497,7 +514,7 @@ fn the_python_controller_resimulates_lockstep_and_deadline_runs_bit_for_bit() {
     let Some(python) = common::python_with("iceoryx2", "-r python/requirements.txt") else {
         return;
     };
-    let command = pd_command(&python);
+    let command = common::pd_command(&python);
     // The deadline runs at 100 Hz: a SCHED_OTHER interpreter on a loaded machine may stall for
     // tens of ms, and 64 states behind (the controller's buffer) it would lose states. The third
     // run misses every deadline (10 µs after the wake-up: no round trip is that fast), never
@@ -562,18 +579,28 @@ fn the_python_controller_resimulates_lockstep_and_deadline_runs_bit_for_bit() {
         // Another controller (other gains): caught at its first differing torque, before the
         // arm's state differs.
         let (other, result) = replay(&log_path, &format!("{command} --kp 3001"), &["--resim"]);
-        assert_eq!(other.status.code(), Some(1), "{}", text(&other));
+        assert_eq!(
+            other.status.code(),
+            Some(1),
+            "{}",
+            common::output_text(&other)
+        );
         assert!(
             String::from_utf8_lossy(&other.stderr)
                 .contains(&format!("the log's torques came from `{command}`")),
             "{}",
-            text(&other)
+            common::output_text(&other)
         );
         assert_eq!(result["exact"], false);
         assert_eq!(result["first_mismatch"]["field"], "applied_torque[0]");
         // Without the command: refused, naming what to give.
         let refused = anpid(&["replay", log_path.to_str().unwrap(), "--resim"]);
-        assert_eq!(refused.status.code(), Some(2), "{}", text(&refused));
+        assert_eq!(
+            refused.status.code(),
+            Some(2),
+            "{}",
+            common::output_text(&refused)
+        );
         let stderr = String::from_utf8_lossy(&refused.stderr);
         assert!(
             stderr.contains("pd_controller.py") && stderr.contains("--controller-cmd"),
@@ -600,9 +627,14 @@ fn a_resim_through_a_command_that_exits_says_so() {
         "--duration",
         "0.2",
         "--controller-cmd",
-        &pd_command(&python),
+        &common::pd_command(&python),
     ]);
-    assert_eq!(json(&output)["succeeded"], true, "{}", text(&output));
+    assert_eq!(
+        json(&output)["succeeded"],
+        true,
+        "{}",
+        common::output_text(&output)
+    );
     let log_path = run_dir(&out).join("run.mcap");
     let failed = anpid(&[
         "replay",
@@ -611,7 +643,12 @@ fn a_resim_through_a_command_that_exits_says_so() {
         "--controller-cmd",
         "echo not a controller; exit 7",
     ]);
-    assert_eq!(failed.status.code(), Some(1), "{}", text(&failed));
+    assert_eq!(
+        failed.status.code(),
+        Some(1),
+        "{}",
+        common::output_text(&failed)
+    );
     let stderr = String::from_utf8_lossy(&failed.stderr);
     assert!(
         stderr.contains("exited") && stderr.contains("not a controller"),

@@ -11,6 +11,8 @@ use std::process::{Command, Output};
 
 use serde_json::Value;
 
+mod common;
+
 fn out_dir(test: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("anpid-snap-{test}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
@@ -27,28 +29,29 @@ fn anpid(args: &[&str], env: &[(&str, &str)]) -> Output {
     command.output().expect("anpid starts")
 }
 
-fn text(output: &Output) -> String {
-    format!(
-        "stdout: {}\nstderr: {}",
-        String::from_utf8_lossy(&output.stdout),
-        String::from_utf8_lossy(&output.stderr)
-    )
-}
-
 /// `anpid run --json --out DIR extra…`: the output, the report and the run directory.
 fn run(test: &str, extra: &[&str], env: &[(&str, &str)]) -> (Output, Value, PathBuf) {
     let dir = out_dir(test);
     let mut args = vec!["run", "--json", "--out", dir.to_str().unwrap()];
     args.extend_from_slice(extra);
     let output = anpid(&args, env);
-    let report: Value = serde_json::from_slice(&output.stdout)
-        .unwrap_or_else(|e| panic!("the report is JSON ({e}):\n{}", text(&output)));
+    let report: Value = serde_json::from_slice(&output.stdout).unwrap_or_else(|e| {
+        panic!(
+            "the report is JSON ({e}):\n{}",
+            common::output_text(&output)
+        )
+    });
     let run_dir = std::fs::read_dir(&dir)
         .unwrap()
         .filter_map(Result::ok)
         .map(|entry| entry.path())
         .find(|path| path.join("run.mcap").exists())
-        .unwrap_or_else(|| panic!("a run directory with a log:\n{}", text(&output)));
+        .unwrap_or_else(|| {
+            panic!(
+                "a run directory with a log:\n{}",
+                common::output_text(&output)
+            )
+        });
     (output, report, run_dir)
 }
 
@@ -61,7 +64,11 @@ fn sliced_replay(log: &Path, resim: bool, from: u64, to: u64) -> Value {
     }
     args.extend(["--from-cycle", &from, "--to-cycle", &to, "--json"]);
     let output = anpid(&args, &[]);
-    assert!(output.status.success(), "{args:?}: {}", text(&output));
+    assert!(
+        output.status.success(),
+        "{args:?}: {}",
+        common::output_text(&output)
+    );
     serde_json::from_slice(&output.stdout).unwrap()
 }
 
@@ -99,7 +106,7 @@ fn a_lockstep_run_logs_the_simulations_snapshots_and_its_slices_start_there() {
         ],
         &[],
     );
-    assert!(output.status.success(), "{}", text(&output));
+    assert!(output.status.success(), "{}", common::output_text(&output));
     assert_eq!(report["succeeded"], true, "{report:#}");
     assert_eq!(report["lost_records"], 0, "{report:#}");
     // 2001 cycles, a snapshot before cycles 0, 250, …, 2000.
@@ -129,7 +136,7 @@ fn a_lockstep_run_logs_the_simulations_snapshots_and_its_slices_start_there() {
         ],
         &[],
     );
-    assert!(sim.status.success(), "{}", text(&sim));
+    assert!(sim.status.success(), "{}", common::output_text(&sim));
     assert_eq!(snapshots(&sim_log), logged);
 
     // A slice starts at the snapshot at or before A and is bit-exact from there.
@@ -141,7 +148,7 @@ fn a_lockstep_run_logs_the_simulations_snapshots_and_its_slices_start_there() {
     }
     // The report lists the snapshot channel, complete.
     let out = anpid(&["report", log.to_str().unwrap(), "--json"], &[]);
-    assert!(out.status.success(), "{}", text(&out));
+    assert!(out.status.success(), "{}", common::output_text(&out));
     let analysis: Value = serde_json::from_slice(&out.stdout).unwrap();
     let channel = analysis["channels"]
         .as_array()
@@ -260,7 +267,7 @@ fn the_last_snapshot_is_logged_even_when_it_trails_the_runs_end() {
         ],
         &[("ANPID_TEST_FAULT", "delay_snapshot_at=1000")],
     );
-    assert!(output.status.success(), "{}", text(&output));
+    assert!(output.status.success(), "{}", common::output_text(&output));
     assert_eq!(report["succeeded"], true, "{report:#}");
     assert_eq!(report["lost_records"], 0, "{report:#}");
     assert_eq!(report["snapshots"]["logged"], 5, "{report:#}");

@@ -19,14 +19,6 @@ fn anpid(args: &[&str]) -> Output {
         .expect("anpid starts")
 }
 
-fn text(output: &Output) -> String {
-    format!(
-        "stdout: {}\nstderr: {}",
-        String::from_utf8_lossy(&output.stdout),
-        String::from_utf8_lossy(&output.stderr)
-    )
-}
-
 /// A short lockstep run with the example as its controller process: its log.
 fn external_log(example: &std::path::Path) -> (PathBuf, PathBuf) {
     let dir = std::env::temp_dir().join(format!("anpid-trace-source-{}", std::process::id()));
@@ -47,8 +39,12 @@ fn external_log(example: &std::path::Path) -> (PathBuf, PathBuf) {
         "--controller-cmd",
         &command,
     ]);
-    let report: Value = serde_json::from_slice(&output.stdout)
-        .unwrap_or_else(|e| panic!("the report is JSON ({e}):\n{}", text(&output)));
+    let report: Value = serde_json::from_slice(&output.stdout).unwrap_or_else(|e| {
+        panic!(
+            "the report is JSON ({e}):\n{}",
+            common::output_text(&output)
+        )
+    });
     assert_eq!(report["succeeded"], true, "{report:#}");
     assert_eq!(report["cycles_completed"], 1001, "{report:#}");
     let log = std::fs::read_dir(&dir)
@@ -100,7 +96,12 @@ fn the_trace_tools_refuse_an_external_controllers_log_unless_a_builtin_is_named(
     ];
     for (args, tool) in &refusals {
         let out = anpid(args);
-        assert_eq!(out.status.code(), Some(2), "{args:?}: {}", text(&out));
+        assert_eq!(
+            out.status.code(),
+            Some(2),
+            "{args:?}: {}",
+            common::output_text(&out)
+        );
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(
             stderr.contains("external controller")
@@ -127,7 +128,7 @@ fn the_trace_tools_refuse_an_external_controllers_log_unless_a_builtin_is_named(
         ]
         .concat(),
     );
-    assert!(sim.status.success(), "{}", text(&sim));
+    assert!(sim.status.success(), "{}", common::output_text(&sim));
     let result: Value = serde_json::from_slice(&sim.stdout).unwrap();
     assert_eq!(result["samples"], 1001, "{result:#}");
     let budget = anpid(
@@ -146,7 +147,7 @@ fn the_trace_tools_refuse_an_external_controllers_log_unless_a_builtin_is_named(
         ]
         .concat(),
     );
-    assert!(budget.status.success(), "{}", text(&budget));
+    assert!(budget.status.success(), "{}", common::output_text(&budget));
     let result: Value = serde_json::from_slice(&budget.stdout).unwrap();
     assert!(
         result["controllers"]["anpid"]["points"].is_array(),

@@ -209,3 +209,20 @@ pub fn python_with(modules: &str, requirements: &str) -> Option<String> {
     eprintln!("SKIPPED: {python} lacks {modules} (pip install {requirements})");
     None
 }
+
+/// Both streams of a finished command, for an assertion's message.
+pub fn output_text(output: &Output) -> String {
+    format!(
+        "stdout: {}\nstderr: {}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    )
+}
+
+/// The shell command that starts the example Python PD controller with `python`.
+pub fn pd_command(python: &str) -> String {
+    format!(
+        "{python} {}/examples/python/pd_controller.py",
+        env!("CARGO_MANIFEST_DIR")
+    )
+}
