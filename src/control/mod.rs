@@ -26,7 +26,7 @@ use crate::arm::ArmParams;
 use crate::reference::ReferenceSample;
 use gain_law::{PidGains, adapt_k0, forgetting, pid_gains};
 use jacobian::{damped_inverse, jacobian_rate_times_dq};
-use rbf::{RbfActivations, RbfParams, output_and_learn};
+use rbf::{RbfActivations, RbfParams, outputs_and_learn};
 
 pub use builtin::from_config;
 pub use computed_torque::{ComputedTorque, CtParams, ModelParams};
@@ -476,13 +476,15 @@ impl FlexiblePid {
         let u_nn = if self.kind.uses_network() {
             let z = [sensor.q.x, sensor.q.y, sensor.dq.x, sensor.dq.y];
             self.rbf.activations(&z, &mut self.activations);
-            let mut output = [0.0; 2];
-            for (axis, (row, out)) in self.state.weights.iter_mut().zip(&mut output).enumerate() {
-                let decay = -p.alpha_w * forgetting(e[axis]);
-                let drive = p.beta_w * ev[axis];
-                *out = output_and_learn(row, &self.activations, decay, drive, self.ts);
-            }
-            Vector2::from(output)
+            let decay = [0, 1].map(|axis| -p.alpha_w * forgetting(e[axis]));
+            let drive = [0, 1].map(|axis| p.beta_w * ev[axis]);
+            Vector2::from(outputs_and_learn(
+                &mut self.state.weights,
+                &self.activations,
+                decay,
+                drive,
+                self.ts,
+            ))
         } else {
             Vector2::zeros()
         };

@@ -37,37 +37,127 @@ impl Default for RbfParams {
     }
 }
 
-/// One output row `u_NN,i = W_i ξ` and, in the same pass over the 256 weights, the forward-Euler
-/// step of its learning law `W_i += Ts (decay W_i + drive ξ)` (paper eq. 9), where
-/// `decay = −αw |e_i|/(1+|e_i|)` and `drive = βw e_v,i`. Both use the weights of sample k.
+/// The output rows `u_NN,i = W_i ξ` and, in the same pass over their weights, the forward-Euler
+/// step of each row's learning law `W_i += Ts (decay_i W_i + drive_i ξ)` (paper eq. 9), where
+/// `decay_i = −αw |e_i|/(1+|e_i|)` and `drive_i = βw e_v,i`. Both use the weights of sample k.
 ///
-/// The sum runs in 8 interleaved partial sums combined pairwise: a single running sum is a
-/// 256-long dependency chain, eight lanes let the CPU overlap them. The order is fixed, so the
-/// result is the same on every run.
-pub fn output_and_learn(
-    weights: &mut RbfActivations,
+/// Each row's sum runs in 8 interleaved partial sums combined pairwise: a single running sum is
+/// a 256-long dependency chain, eight lanes let the CPU overlap them. The order is fixed, so the
+/// result is the same on every run, and the same whether rows are passed together or one at a
+/// time. Passing both rows at once interleaves their chains, which halves the time the sums
+/// wait on each other.
+pub fn outputs_and_learn<const ROWS: usize>(
+    weights: &mut [RbfActivations; ROWS],
     xi: &RbfActivations,
-    decay: f64,
-    drive: f64,
+    decay: [f64; ROWS],
+    drive: [f64; ROWS],
     ts: f64,
-) -> f64 {
-    const LANES: usize = 8;
-    // W + Ts (decay W + drive ξ) = W (1 + Ts decay) + (Ts drive) ξ: the same Euler step with
-    // two multiplications and one addition per weight instead of three and two.
-    let keep = 1.0 + ts * decay;
-    let learn = ts * drive;
-    let mut lanes = [0.0f64; LANES];
-    for (w, x) in weights
-        .as_mut_slice()
-        .chunks_exact_mut(LANES)
-        .zip(xi.as_slice().chunks_exact(LANES))
-    {
-        for lane in 0..LANES {
-            let weight = w[lane];
-            lanes[lane] += weight * x[lane];
-            w[lane] = weight * keep + learn * x[lane];
+) -> [f64; ROWS] {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx") {
+        // SAFETY: the only requirement of a `#[target_feature(enable = "avx")]` function is
+        // that the CPU has AVX, which the line above checked.
+        return unsafe { outputs_and_learn_avx(weights, xi, decay, drive, ts) };
+    }
+    learn_rows(weights, xi, decay, drive, ts)
+}
+
+/// Lanes of the partial sums of one row (see [`outputs_and_learn`]).
+const LANES: usize = 8;
+
+/// [`learn_rows`] in 4-wide AVX vectors, the rows interleaved chunk by chunk: lanes 0–3 of a
+/// row's sums in one register, 4–7 in another. AVX without FMA: every multiplication and
+/// addition is rounded on its own, in the same order as in [`learn_rows`], so both give the
+/// same bits. Written with intrinsics because the compiler's own vectorisation of the
+/// interleaved loop shuffled lanes across rows and was slower than the scalar build.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+fn outputs_and_learn_avx<const ROWS: usize>(
+    weights: &mut [RbfActivations; ROWS],
+    xi: &RbfActivations,
+    decay: [f64; ROWS],
+    drive: [f64; ROWS],
+    ts: f64,
+) -> [f64; ROWS] {
+    use std::arch::x86_64::{
+        __m256d, _mm256_add_pd, _mm256_loadu_pd, _mm256_mul_pd, _mm256_set1_pd, _mm256_setzero_pd,
+        _mm256_storeu_pd,
+    };
+    let keep = decay.map(|decay| _mm256_set1_pd(1.0 + ts * decay));
+    let learn = drive.map(|drive| _mm256_set1_pd(ts * drive));
+    let mut sums: [[__m256d; 2]; ROWS] = [[_mm256_setzero_pd(); 2]; ROWS];
+    let inputs = xi.as_slice().as_ptr();
+    let rows = weights
+        .each_mut()
+        .map(|row| row.as_mut_slice().as_mut_ptr());
+    for chunk in (0..RBF_NEURONS).step_by(LANES) {
+        for (half, at) in [chunk, chunk + 4].into_iter().enumerate() {
+            // SAFETY: `at + 3 < RBF_NEURONS`, the length of `xi` (`chunk` steps by 8 below
+            // 256, `at` is `chunk` or `chunk + 4`); unaligned loads need no alignment.
+            let x = unsafe { _mm256_loadu_pd(inputs.add(at)) };
+            for ((row, row_sums), (keep, learn)) in
+                rows.iter().zip(&mut sums).zip(keep.iter().zip(&learn))
+            {
+                // SAFETY: each row has RBF_NEURONS weights, so `at..at + 4` is in bounds, and
+                // the rows are distinct `&mut` borrows, so nothing else reads or writes them.
+                unsafe {
+                    let w = _mm256_loadu_pd(row.add(at));
+                    row_sums[half] = _mm256_add_pd(row_sums[half], _mm256_mul_pd(w, x));
+                    let updated = _mm256_add_pd(_mm256_mul_pd(w, *keep), _mm256_mul_pd(*learn, x));
+                    _mm256_storeu_pd(row.add(at), updated);
+                }
+            }
         }
     }
+    sums.map(|[low, high]| {
+        let mut lanes = [0.0; LANES];
+        // SAFETY: `lanes` holds 8 f64, the two 4-wide stores fill it exactly.
+        unsafe {
+            _mm256_storeu_pd(lanes.as_mut_ptr(), low);
+            _mm256_storeu_pd(lanes.as_mut_ptr().add(4), high);
+        }
+        combine_lanes(&lanes)
+    })
+}
+
+/// The rows one after the other, each in 8 scalar lanes (which the compiler packs 2-wide).
+#[inline(always)]
+fn learn_rows<const ROWS: usize>(
+    weights: &mut [RbfActivations; ROWS],
+    xi: &RbfActivations,
+    decay: [f64; ROWS],
+    drive: [f64; ROWS],
+    ts: f64,
+) -> [f64; ROWS] {
+    let mut outputs = [0.0; ROWS];
+    for (row, (output, (decay, drive))) in weights
+        .iter_mut()
+        .zip(outputs.iter_mut().zip(decay.into_iter().zip(drive)))
+    {
+        // W + Ts (decay W + drive ξ) = W (1 + Ts decay) + (Ts drive) ξ: the same Euler step
+        // with two multiplications and one addition per weight instead of three and two.
+        let keep = 1.0 + ts * decay;
+        let learn = ts * drive;
+        let mut lanes = [0.0f64; LANES];
+        for (w, x) in row
+            .as_mut_slice()
+            .chunks_exact_mut(LANES)
+            .zip(xi.as_slice().chunks_exact(LANES))
+        {
+            for lane in 0..LANES {
+                let weight = w[lane];
+                lanes[lane] += weight * x[lane];
+                w[lane] = weight * keep + learn * x[lane];
+            }
+        }
+        *output = combine_lanes(&lanes);
+    }
+    outputs
+}
+
+/// A row's output from its 8 partial sums, combined pairwise in a fixed order.
+#[inline(always)]
+fn combine_lanes(lanes: &[f64; LANES]) -> f64 {
     let quads = [
         lanes[0] + lanes[4],
         lanes[1] + lanes[5],
@@ -100,17 +190,17 @@ impl RbfParams {
                 *factor = self.gaussian(input, centre, z[input]);
             }
         }
-        let mut neurons = xi.as_mut_slice().chunks_exact_mut(CENTRES_PER_INPUT);
+        // 64 blocks of 4 neurons that share (j1, j2, j3): fixed-size blocks, so that the
+        // compiler writes each block with packed multiplications and no bounds checks.
+        let (blocks, _) = xi.as_mut_slice().as_chunks_mut::<CENTRES_PER_INPUT>();
+        let mut block = 0;
         for f0 in factors[0] {
             for f1 in factors[1] {
                 let p01 = f0 * f1;
                 for f2 in factors[2] {
                     let p012 = p01 * f2;
-                    if let Some(block) = neurons.next() {
-                        for (neuron, f3) in block.iter_mut().zip(factors[3]) {
-                            *neuron = p012 * f3;
-                        }
-                    }
+                    blocks[block] = factors[3].map(|f3| p012 * f3);
+                    block += 1;
                 }
             }
         }
@@ -155,16 +245,52 @@ mod tests {
 
     #[test]
     fn output_uses_the_old_weights_and_learning_updates_them() {
-        let mut weights = RbfActivations::from_fn(|i, _| i as f64);
+        let weights = RbfActivations::from_fn(|i, _| i as f64);
         let xi = RbfActivations::from_fn(|i, _| if i % 2 == 0 { 1.0 } else { 0.5 });
         let expected: f64 = (0..RBF_NEURONS)
             .map(|i| i as f64 * if i % 2 == 0 { 1.0 } else { 0.5 })
             .sum();
+        let mut rows = [weights];
         assert_eq!(
-            output_and_learn(&mut weights, &xi, -0.5, 2.0, 0.1),
-            expected
+            outputs_and_learn(&mut rows, &xi, [-0.5], [2.0], 0.1),
+            [expected]
         );
-        assert_eq!(weights[3], 3.0 * (1.0 + 0.1 * -0.5) + (0.1 * 2.0) * 0.5);
+        assert_eq!(rows[0][3], 3.0 * (1.0 + 0.1 * -0.5) + (0.1 * 2.0) * 0.5);
+    }
+
+    /// Weights and activations with bits in every position, so that any reordering of the
+    /// arithmetic would show.
+    fn scrambled(seed: u64) -> RbfActivations {
+        RbfActivations::from_fn(|i, _| {
+            let mixed = (i as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ seed;
+            (mixed >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        })
+    }
+
+    #[test]
+    fn rows_together_equal_rows_one_at_a_time_and_the_portable_build_bit_for_bit() {
+        let xi = scrambled(7);
+        let (decay, drive, ts) = ([-0.003, -0.0071], [0.37, -1.9], 1e-3);
+        let mut together = [scrambled(1), scrambled(2)];
+        let mut portable = together;
+        let mut single = together;
+        let outputs = outputs_and_learn(&mut together, &xi, decay, drive, ts);
+        assert_eq!(
+            outputs.map(f64::to_bits),
+            learn_rows(&mut portable, &xi, decay, drive, ts).map(f64::to_bits)
+        );
+        for (row, weights) in single.iter_mut().enumerate() {
+            let [output] = outputs_and_learn(
+                std::array::from_mut(weights),
+                &xi,
+                [decay[row]],
+                [drive[row]],
+                ts,
+            );
+            assert_eq!(output.to_bits(), outputs[row].to_bits());
+        }
+        assert_eq!(together, portable);
+        assert_eq!(together, single);
     }
 
     #[test]
