@@ -50,9 +50,12 @@ impl Default for ArmParams {
 /// - 3: exact switching instants and sines rotated from one `sin_cos` per sample
 ///   ([`ArmParams::integrate_switched`]); differs from 2 by about an ulp per dynamics
 ///   evaluation.
+/// - 4: as 3, in an order with shorter dependency chains (the stage increments from the
+///   anchor built directly, det M as m2 l1² l2² (m1 + m2 sin² q2), the velocity terms last);
+///   differs from 3 by about an ulp per step.
 ///
 /// Bump it whenever a change alters any floating-point result of the plant.
-pub const PHYSICS_VERSION: u32 = 3;
+pub const PHYSICS_VERSION: u32 = 4;
 
 /// The applied torque (τ + noise, N·m) that acts from `offset_ns` into the sample until the
 /// next switch.
@@ -144,25 +147,27 @@ impl ArmParams {
         tau: &Vector2<f64>,
     ) -> Vector2<f64> {
         let JointTrig { s1, c1, s2, c2 } = *trig;
+        // The terms of the joint angles first, the velocities last: an RK4 stage's angles are
+        // known a stage before its velocities, so only the last few operations wait on them.
         let c12 = c1 * c2 - s1 * s2;
         let m2l2l2 = self.m2 * self.l2 * self.l2;
         let m2l1l2 = self.m2 * self.l1 * self.l2;
         let m11 = m2l2l2 + 2.0 * (m2l1l2 * c2) + (self.m1 + self.m2) * self.l1 * self.l1;
         let m12 = m2l2l2 + m2l1l2 * c2;
         let m22 = m2l2l2;
+        // det M = m11 m22 − m12² = m2 l1² l2² (m1 + m2 sin² q2), without the cancellation and
+        // in fewer steps.
+        let inverse_det = (1.0 / (self.m2 * self.l1 * self.l1 * self.l2 * self.l2))
+            / (self.m1 + self.m2 * (s2 * s2));
+        let (p11, p12, p22) = (m11 * inverse_det, m12 * inverse_det, m22 * inverse_det);
         let h = m2l1l2 * s2;
         let gravity_link2 = self.m2 * self.l2 * self.g * c12;
-        let n1 = -h * dq.y * (dq.y + 2.0 * dq.x)
-            + gravity_link2
-            + (self.m1 + self.m2) * self.l1 * self.g * c1
-            + self.a1 * dq.x;
-        let n2 = h * dq.x * dq.x + gravity_link2 + self.a2 * dq.y;
-        let (r1, r2) = (tau.x - n1, tau.y - n2);
-        let inverse_det = 1.0 / (m11 * m22 - m12 * m12);
-        Vector2::new(
-            (m22 * r1 - m12 * r2) * inverse_det,
-            (m11 * r2 - m12 * r1) * inverse_det,
-        )
+        let free1 = tau.x - (gravity_link2 + (self.m1 + self.m2) * self.l1 * self.g * c1);
+        let free2 = tau.y - gravity_link2;
+        let v1 = -h * dq.y * (dq.y + 2.0 * dq.x) + self.a1 * dq.x;
+        let v2 = h * dq.x * dq.x + self.a2 * dq.y;
+        let (r1, r2) = (free1 - v1, free2 - v2);
+        Vector2::new(p22 * r1 - p12 * r2, p11 * r2 - p12 * r1)
     }
 
     /// End-effector position.
@@ -265,6 +270,67 @@ impl ArmParams {
         }
     }
 
+    /// Classical RK4 with the stages' sines rotated from `trig`'s anchor, written so that each
+    /// stage waits on as few operations as possible after the accelerations it needs:
+    /// - the stage angles are never formed: each stage's increment from the anchor is built
+    ///   from the step's start and the acceleration two stages back, e.g.
+    ///   δ₃ = (q − qₐ) + (h/2) q̇ + (h²/4) a₁, one multiply-add after a₁;
+    /// - the end's velocity and increment are the sums of everything known early plus one
+    ///   multiple of the last acceleration, and so is the next step's δ₂ when `next_h` says
+    ///   that the next step has the same length (it is carried to it in `ahead`).
+    ///
+    /// `from_anchor` is the start's increment from the anchor, `ahead` the δ₂ carried from the
+    /// previous step (None: computed here).
+    #[inline(always)]
+    fn rk4_step_rotated(
+        &self,
+        trig: &RotatedTrig,
+        start: &RotatedStart,
+        tau: &Vector2<f64>,
+        h: f64,
+        next_h: Option<f64>,
+    ) -> RotatedStart {
+        let RotatedStart {
+            state,
+            from_anchor,
+            ahead,
+        } = start;
+        let half = 0.5 * h;
+        let sixth = h / 6.0;
+        let half_ahead = ahead.unwrap_or_else(|| from_anchor + state.dq * half);
+        let full_ahead = from_anchor + state.dq * h;
+        let a1 = self.acceleration(&trig.at_increment(from_anchor), &state.dq, tau);
+        let dq2 = state.dq + a1 * half;
+        let a2 = self.acceleration(&trig.at_increment(&half_ahead), &dq2, tau);
+        let dq3 = state.dq + a2 * half;
+        let a3 = self.acceleration(
+            &trig.at_increment(&(half_ahead + a1 * (half * half))),
+            &dq3,
+            tau,
+        );
+        let dq4 = state.dq + a3 * h;
+        let a4 = self.acceleration(
+            &trig.at_increment(&(full_ahead + a2 * (h * half))),
+            &dq4,
+            tau,
+        );
+        // dq4 = q̇ + h a₃ folded into the increment: one multiply-add after a₃.
+        let end_from_anchor =
+            (from_anchor + (state.dq * 2.0 + (dq2 + dq3) * 2.0) * sixth) + a3 * (h * sixth);
+        let early = state.dq + (a1 + (a2 + a3) * 2.0) * sixth;
+        let next_ahead = next_h
+            .filter(|next| next.to_bits() == h.to_bits())
+            .map(|_| (end_from_anchor + early * half) + a4 * (sixth * half));
+        RotatedStart {
+            state: ArmState {
+                q: state.q + (state.dq + (dq2 + dq3) * 2.0 + dq4) * sixth,
+                dq: early + a4 * sixth,
+            },
+            from_anchor: end_from_anchor,
+            ahead: next_ahead,
+        }
+    }
+
     /// Integrates over one sample of length `dt` in `substeps` RK4 steps, with the torque held
     /// (zero-order hold): [`Self::integrate_switched`] with a single switch at offset 0.
     pub fn integrate(
@@ -332,29 +398,97 @@ impl ArmParams {
         let scaled = |switch: &TorqueSwitch| u128::from(switch.offset_ns) * u128::from(substeps);
         let mut pending = switches.iter().peekable();
         let mut torque = Vector2::zeros();
-        let mut trig = RotatedTrig::anchored(&state.q);
-        let mut next = *state;
+        let mut stepper = Stepper::new(self, state);
         for j in 0..substeps {
             let start = u128::from(j) * period;
             let end = start + period;
             while let Some(switch) = pending.next_if(|switch| scaled(switch) <= start) {
                 torque = switch.applied;
             }
-            trig.keep_close(&next.q);
+            let mut starts_substep = true;
             // The fraction of the substep integrated so far.
             let mut done = 0.0;
             while let Some(switch) = pending.next_if(|switch| scaled(switch) < end) {
                 let at = scaled(switch).saturating_sub(start) as f64 / period as f64;
                 if at > done {
-                    next = self.rk4_step_with(&mut trig, &next, &torque, h * (at - done));
+                    stepper.push(torque, h * (at - done), starts_substep);
+                    starts_substep = false;
                     done = at;
                 }
                 torque = switch.applied;
             }
             let rest = if done == 0.0 { h } else { h * (1.0 - done) };
-            next = self.rk4_step_with(&mut trig, &next, &torque, rest);
+            stepper.push(torque, rest, starts_substep);
         }
-        next
+        stepper.finish()
+    }
+}
+
+/// Where an RK4 step starts: the state, its increment from the anchor, and the next δ₂ if the
+/// previous step could compute it ([`ArmParams::rk4_step_rotated`]).
+#[derive(Debug, Clone, Copy)]
+struct RotatedStart {
+    state: ArmState,
+    from_anchor: Vector2<f64>,
+    ahead: Option<Vector2<f64>>,
+}
+
+/// Runs a sample's RK4 steps one behind as they are pushed, so that each step knows the length
+/// of the next.
+struct Stepper<'a> {
+    arm: &'a ArmParams,
+    trig: RotatedTrig,
+    start: RotatedStart,
+    /// The step pushed last and not yet taken: (torque, length, starts a substep).
+    pending: Option<(Vector2<f64>, f64, bool)>,
+}
+
+impl<'a> Stepper<'a> {
+    fn new(arm: &'a ArmParams, state: &ArmState) -> Self {
+        Self {
+            arm,
+            trig: RotatedTrig::anchored(&state.q),
+            start: RotatedStart {
+                state: *state,
+                from_anchor: Vector2::zeros(),
+                ahead: None,
+            },
+            pending: None,
+        }
+    }
+
+    /// A step of length `h` with `torque`; a substep's first step re-anchors a joint that has
+    /// moved more than [`REANCHOR_ANGLE`] from its anchor.
+    #[inline(always)]
+    fn push(&mut self, torque: Vector2<f64>, h: f64, starts_substep: bool) {
+        if let Some(step) = self.pending.replace((torque, h, starts_substep)) {
+            self.take(step, Some(h));
+        }
+    }
+
+    #[inline(always)]
+    fn take(
+        &mut self,
+        (torque, h, starts_substep): (Vector2<f64>, f64, bool),
+        next_h: Option<f64>,
+    ) {
+        if starts_substep
+            && self
+                .trig
+                .keep_close(&self.start.state.q, &mut self.start.from_anchor)
+        {
+            self.start.ahead = None;
+        }
+        self.start = self
+            .arm
+            .rk4_step_rotated(&self.trig, &self.start, &torque, h, next_h);
+    }
+
+    fn finish(mut self) -> ArmState {
+        if let Some(step) = self.pending.take() {
+            self.take(step, None);
+        }
+        self.start.state
     }
 }
 
@@ -396,8 +530,9 @@ const REANCHOR_ANGLE: f64 = SMALL_ANGLE_BOUND / 2.0;
 /// sin δ and cos δ of both joints for |δ| ≤ [`SMALL_ANGLE_BOUND`] = 2⁻⁵ from their Taylor
 /// series, sin through δ⁷ and cos through δ⁸: the first terms left out, δ⁹/9! < 2⁻⁶⁶·|δ| and
 /// δ¹⁰/10! < 2⁻⁷², are far below the rounding of the result (2⁻⁵³). Written on both joints at
-/// once so that the compiler may pack them, in Estrin's form (a short dependency chain: the
-/// RK4 stages wait on it).
+/// once so that the compiler may pack them, split in halves as (δ − δ³/6) + δ⁵ (1/5! − δ²/7!)
+/// and (1 − δ²/2 + δ⁴/4!) + δ⁶ (−1/6! + δ²/8!): five multiplications deep instead of six, a
+/// short dependency chain (the RK4 stages wait on it).
 #[inline(always)]
 fn small_angle_sin_cos(delta: &Vector2<f64>) -> (Vector2<f64>, Vector2<f64>) {
     const S3: f64 = -1.0 / 6.0;
@@ -408,21 +543,21 @@ fn small_angle_sin_cos(delta: &Vector2<f64>) -> (Vector2<f64>, Vector2<f64>) {
     const C6: f64 = -1.0 / 720.0;
     const C8: f64 = 1.0 / 40320.0;
     let d2 = delta.component_mul(delta);
+    let d3 = delta.component_mul(&d2);
     let d4 = d2.component_mul(&d2);
-    let sin_tail = (d2 * S5).add_scalar(S3) + d4 * S7;
-    let sin = delta + delta.component_mul(&d2).component_mul(&sin_tail);
-    let cos_low = (d2 * C2).add_scalar(1.0);
-    let cos_high = (d2 * C6).add_scalar(C4) + d4 * C8;
-    let cos = cos_low + d4.component_mul(&cos_high);
+    let d5 = d3.component_mul(&d2);
+    let d6 = d4.component_mul(&d2);
+    let sin = (delta + d3 * S3) + d5.component_mul(&(d2 * S7).add_scalar(S5));
+    let cos = ((d2 * C2).add_scalar(1.0) + d4 * C4) + d6.component_mul(&(d2 * C8).add_scalar(C6));
     (sin, cos)
 }
 
 /// sin and cos of each joint angle by rotation from an anchor angle qₐ at which they were
 /// taken with `sin_cos`: at q = qₐ + δ, sin q = sin qₐ cos δ + cos qₐ sin δ and
 /// cos q = cos qₐ cos δ − sin qₐ sin δ, with [`small_angle_sin_cos`]. Every stage rotates from
-/// the anchor directly, so rounding does not accumulate along the sample. δ = q − qₐ is
-/// exact for q within a factor 2 of qₐ (Sterbenz), so the rotation sees the same rounded q as
-/// `sin_cos` would.
+/// the anchor directly, so rounding does not accumulate along the sample. The integrator
+/// carries δ itself from step to step ([`ArmParams::rk4_step_rotated`]) rather than forming q
+/// and subtracting qₐ: δ is then rounded relative to its own small size, not to |q|.
 #[derive(Debug, Clone, Copy)]
 struct RotatedTrig {
     angle: Vector2<f64>,
@@ -441,30 +576,35 @@ impl RotatedTrig {
         }
     }
 
-    /// Re-anchors, at `q`, a joint that has moved more than [`REANCHOR_ANGLE`] from its anchor.
+    /// Re-anchors, at `q`, a joint whose increment `from_anchor` is beyond [`REANCHOR_ANGLE`]
+    /// (its increment becomes 0); true if a joint was re-anchored.
     #[inline(always)]
-    fn keep_close(&mut self, q: &Vector2<f64>) {
+    fn keep_close(&mut self, q: &Vector2<f64>, from_anchor: &mut Vector2<f64>) -> bool {
+        let mut moved = false;
         for joint in 0..2 {
-            // Negated so that NaN re-anchors too (and then stays NaN).
             // NaN re-anchors too (then sin_cos takes over).
-            let drift = (q[joint] - self.angle[joint]).abs();
+            let drift = from_anchor[joint].abs();
             if drift.is_nan() || drift > REANCHOR_ANGLE {
                 let (sin, cos) = q[joint].sin_cos();
                 self.angle[joint] = q[joint];
                 self.sin[joint] = sin;
                 self.cos[joint] = cos;
+                from_anchor[joint] = 0.0;
+                moved = true;
             }
         }
+        moved
     }
 }
 
-impl StageTrig for RotatedTrig {
+impl RotatedTrig {
+    /// sin and cos at the anchor plus `delta`.
     #[inline(always)]
-    fn at(&mut self, q: &Vector2<f64>) -> JointTrig {
-        let delta = q - self.angle;
+    fn at_increment(&self, delta: &Vector2<f64>) -> JointTrig {
+        let delta = *delta;
         // Negated so that NaN falls back too.
         if !(delta.x.abs() <= SMALL_ANGLE_BOUND && delta.y.abs() <= SMALL_ANGLE_BOUND) {
-            return LibmTrig.at(q);
+            return LibmTrig.at(&(self.angle + delta));
         }
         let (sin_delta, cos_delta) = small_angle_sin_cos(&delta);
         let sin = self.sin.component_mul(&cos_delta) + self.cos.component_mul(&sin_delta);
@@ -475,6 +615,13 @@ impl StageTrig for RotatedTrig {
             s2: sin.y,
             c2: cos.y,
         }
+    }
+}
+
+impl StageTrig for RotatedTrig {
+    #[inline(always)]
+    fn at(&mut self, q: &Vector2<f64>) -> JointTrig {
+        self.at_increment(&(q - self.angle))
     }
 }
 
@@ -602,15 +749,11 @@ mod tests {
     /// The integrator's arithmetic, step by step: each item is (torque, step length), the
     /// anchor kept close at the start of every listed `substep_starts` index.
     fn manual(arm: &ArmParams, state: &ArmState, steps: &[(Vector2<f64>, f64, bool)]) -> ArmState {
-        let mut trig = RotatedTrig::anchored(&state.q);
-        let mut next = *state;
+        let mut stepper = Stepper::new(arm, state);
         for (tau, h, substep_start) in steps {
-            if *substep_start {
-                trig.keep_close(&next.q);
-            }
-            next = arm.rk4_step_with(&mut trig, &next, tau, *h);
+            stepper.push(*tau, *h, *substep_start);
         }
-        next
+        stepper.finish()
     }
 
     fn assert_bits(a: &ArmState, b: &ArmState) {

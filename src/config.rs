@@ -1133,10 +1133,14 @@ impl Config {
                 REFERENCE_DURATION_S.check(*duration_s)?;
             }
         }
+        const TOLERANCE_M: f64 = 1e-9;
+        // Far above the rounding of a sampled point (≈ 1e-16 m), so that a path proven inside
+        // by its bounds is never one a sample would put outside.
+        const ROUNDING_MARGIN_M: f64 = 1e-12;
         let (inner, outer) = self.arm.workspace();
         let reachable = |x: &Vector2<f64>| {
             let r = x.norm();
-            r >= inner - 1e-9 && r <= outer + 1e-9
+            r >= inner - TOLERANCE_M && r <= outer + TOLERANCE_M
         };
         for p in self.reference.key_points() {
             let x = Vector2::new(p[0], p[1]);
@@ -1152,7 +1156,13 @@ impl Config {
                 ));
             }
         }
-        let samples = self.cycles();
+        // A path inside by its shape needs no samples: for a 25 s circle they were a quarter of
+        // `sim`'s start-up.
+        let inside_by_shape = self.reference.distance_bounds().is_some_and(|(near, far)| {
+            near >= inner - TOLERANCE_M + ROUNDING_MARGIN_M
+                && far <= outer + TOLERANCE_M - ROUNDING_MARGIN_M
+        });
+        let samples = if inside_by_shape { 0 } else { self.cycles() };
         let stride = (samples / 20_000).max(1);
         for k in (0..samples).step_by(stride as usize) {
             let t = k as f64 * self.run.ts_s;
@@ -1289,6 +1299,23 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(error.contains("workspace"), "{error}");
+    }
+
+    #[test]
+    fn a_circle_with_its_axis_points_inside_is_still_rejected_where_it_leaves() {
+        // Its four axis points lie in the workspace [0.1, 0.5] m; the point nearest the origin,
+        // at r = 0.083 m, does not.
+        let error = Config::from_text(
+            "x.toml",
+            "",
+            &[
+                "reference.center=[0.2, 0.2]".into(),
+                "reference.radius=0.2".into(),
+            ],
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(error.contains("the path leaves the workspace"), "{error}");
     }
 
     fn rejection(text: &str, overrides: &[&str]) -> (String, String) {

@@ -155,6 +155,18 @@ impl ReferenceSpec {
         }
     }
 
+    /// Bounds on the distance from the origin of every point of the path, where they follow
+    /// from its shape alone: a circle's points lie between `| |c| − r |` and `|c| + r`.
+    pub fn distance_bounds(&self) -> Option<(f64, f64)> {
+        match self {
+            Self::Circle { center, radius, .. } => {
+                let centre = center[0].hypot(center[1]);
+                Some(((centre - radius).abs(), centre + radius))
+            }
+            Self::Multistep { .. } | Self::Line { .. } | Self::ViaPoint { .. } => None,
+        }
+    }
+
     /// Evaluates the reference at time t.
     pub fn sample(&self, t: f64) -> ReferenceSample {
         match self {
