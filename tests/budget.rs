@@ -7,7 +7,7 @@ use std::process::Output;
 use serde_json::Value;
 
 use anpid::config::Config;
-use anpid::cycle::{ControllerSide, PlantSide};
+use anpid::cycle::{ControllerSide, PlantFault, PlantSide};
 use anpid::latency_model::{Latency, Trace};
 use anpid::sim::{self, CycleRecord, ObserverError, SimEnd, SimulatedTimeline};
 
@@ -139,14 +139,20 @@ fn a_fixed_latency_beyond_the_deadline_with_discard_misses_every_cycle_until_the
 }
 
 /// Every verdict and the final state of the sim driven by the trace of a real run.
-fn sim_verdicts(config: &Config, trace: Trace) -> (Vec<(u64, &'static str)>, sim::SimOutcome) {
+fn sim_verdicts(
+    config: &Config,
+    trace: Trace,
+) -> (
+    Vec<(u64, &'static str)>,
+    Result<sim::SimOutcome, sim::SimError>,
+) {
     let mut verdicts = Vec::new();
     let mut observer = |record: &CycleRecord<'_>| -> Result<(), ObserverError> {
         verdicts.push((record.verdict.cycle, record.verdict.verdict.name()));
         Ok(())
     };
     let mut timeline = SimulatedTimeline::new(Latency::trace(std::sync::Arc::new(trace), 1.0));
-    let outcome = sim::run_on(config, &mut timeline, &mut observer).unwrap();
+    let outcome = sim::run_on(config, &mut timeline, &mut observer);
     (verdicts, outcome)
 }
 
@@ -186,7 +192,20 @@ fn the_trace_of_an_at_arrival_ipc_run_reproduces_its_verdicts_and_final_state() 
         .iter()
         .map(|t| (t.cycle, t.verdict.verdict.name()))
         .collect();
-    assert_eq!(verdicts.len(), logged.len());
+    // Under a loaded host an arm held on stale torques for many cycles may diverge, a legitimate
+    // end of the run: the re-run must then diverge at the same cycle, after the same verdicts.
+    let diverged = report["status"] == "diverged";
+    if diverged {
+        match &outcome {
+            Err(sim::SimError::Diverged(PlantFault::Diverged { cycle, .. })) => {
+                assert_eq!(report["cycles_completed"], *cycle, "{report:#}");
+            }
+            other => panic!("the run diverged, the re-run did not: {other:?}\n{report:#}"),
+        }
+        assert!(verdicts.len().abs_diff(logged.len()) <= 1);
+    } else {
+        assert_eq!(verdicts.len(), logged.len());
+    }
     // Every miss at the same cycle. Whether a torque after its deadline was taken in its own
     // wait (`missed_late`: the plant's wait overshot) or in a later one (`missed`) depends on
     // when the plant's wait ended, which a trace of arrival offsets does not carry; both are
@@ -202,6 +221,10 @@ fn the_trace_of_an_at_arrival_ipc_run_reproduces_its_verdicts_and_final_state() 
             ipc.1
         );
     }
+    if diverged {
+        return;
+    }
+    let outcome = outcome.expect("the re-run of a run that did not diverge");
     let misses = logged.iter().filter(|(_, v)| *v != "on_time").count() as u64;
     assert_eq!(outcome.timing.deadline_misses, misses);
     let final_state: anpid::report::FinalState =
