@@ -83,8 +83,8 @@ fn outputs_and_learn_avx<const ROWS: usize>(
         __m256d, _mm256_add_pd, _mm256_loadu_pd, _mm256_mul_pd, _mm256_set1_pd, _mm256_setzero_pd,
         _mm256_storeu_pd,
     };
-    let keep = decay.map(|decay| _mm256_set1_pd(1.0 + ts * decay));
-    let learn = drive.map(|drive| _mm256_set1_pd(ts * drive));
+    let keep = decay.map(|decay| _mm256_set1_pd(keep_factor(decay, ts)));
+    let learn = drive.map(|drive| _mm256_set1_pd(learn_factor(drive, ts)));
     let mut sums: [[__m256d; 2]; ROWS] = [[_mm256_setzero_pd(); 2]; ROWS];
     let inputs = xi.as_slice().as_ptr();
     let rows = weights
@@ -134,10 +134,7 @@ fn learn_rows<const ROWS: usize>(
         .iter_mut()
         .zip(outputs.iter_mut().zip(decay.into_iter().zip(drive)))
     {
-        // W + Ts (decay W + drive ξ) = W (1 + Ts decay) + (Ts drive) ξ: the same Euler step
-        // with two multiplications and one addition per weight instead of three and two.
-        let keep = 1.0 + ts * decay;
-        let learn = ts * drive;
+        let (keep, learn) = (keep_factor(decay, ts), learn_factor(drive, ts));
         let mut lanes = [0.0f64; LANES];
         for (w, x) in row
             .as_mut_slice()
@@ -153,6 +150,19 @@ fn learn_rows<const ROWS: usize>(
         *output = combine_lanes(&lanes);
     }
     outputs
+}
+
+/// W + Ts (decay W + drive ξ) = W (1 + Ts decay) + (Ts drive) ξ: the same Euler step with two
+/// multiplications and one addition per weight instead of three and two. The factor of W.
+#[inline(always)]
+fn keep_factor(decay: f64, ts: f64) -> f64 {
+    1.0 + ts * decay
+}
+
+/// The factor of ξ in the Euler step (see [`keep_factor`]).
+#[inline(always)]
+fn learn_factor(drive: f64, ts: f64) -> f64 {
+    ts * drive
 }
 
 /// A row's output from its 8 partial sums, combined pairwise in a fixed order.
