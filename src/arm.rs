@@ -618,6 +618,8 @@ impl RotatedTrig {
     }
 }
 
+/// For the tests, which compare a rotated stage with `sin_cos` at the same angle.
+#[cfg(test)]
 impl StageTrig for RotatedTrig {
     #[inline(always)]
     fn at(&mut self, q: &Vector2<f64>) -> JointTrig {

@@ -217,12 +217,17 @@ fn plant_cycles(summary: &Value) -> Vec<u64> {
         .collect()
 }
 
-#[test]
-fn the_live_view_serves_the_logged_run_over_the_foxglove_protocol() {
-    let Some(python) = common::python_with(
+/// The interpreter for the WebSocket clients (both tests need the same modules).
+fn client_python() -> Option<String> {
+    common::python_with(
         "websockets, google.protobuf",
         "-r tests/python/requirements.txt",
-    ) else {
+    )
+}
+
+#[test]
+fn the_live_view_serves_the_logged_run_over_the_foxglove_protocol() {
+    let Some(python) = client_python() else {
         return;
     };
     let port = common::free_listen_port();
@@ -348,10 +353,7 @@ fn the_live_view_serves_the_logged_run_over_the_foxglove_protocol() {
 
 #[test]
 fn a_client_that_stops_reading_loses_live_samples_not_log_records() {
-    let Some(python) = common::python_with(
-        "websockets, google.protobuf",
-        "-r tests/python/requirements.txt",
-    ) else {
+    let Some(python) = client_python() else {
         return;
     };
     let port = common::free_listen_port();
