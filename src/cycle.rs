@@ -39,8 +39,9 @@ impl PlantSample {
     }
 }
 
-/// What the plant did in cycle k: the torque switches of the sample (from the timing machine)
-/// plus its own noise.
+/// What the plant did in cycle k: the torque in force at the end of the sample plus its own
+/// noise. Which torques acted from which instant of the sample is the verdict's
+/// ([`CycleVerdict::switches`]), not copied here.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Actuation {
     pub cycle: u64,
@@ -48,14 +49,14 @@ pub struct Actuation {
     pub source: TorqueSource,
     /// The noise pair w_k, the same over the whole sample.
     pub noise: [f64; 2],
-    /// The torques (before noise) that acted, from which instant of the sample.
-    pub switches: Switches,
+    /// The torque before noise in force at the end of the sample: the last switch's.
+    pub tau: [f64; 2],
 }
 
 impl Actuation {
     /// The torque before noise in force at the end of the sample.
     pub fn tau(&self) -> [f64; 2] {
-        self.switches.last().tau
+        self.tau
     }
 
     /// τ + w_k in force at the end of the sample.
@@ -219,7 +220,7 @@ impl PlantSide {
             cycle: self.cycle,
             source,
             noise,
-            switches: *switches,
+            tau: switches.last().tau,
         };
         self.cycle += 1;
         Ok(actuation)

@@ -301,11 +301,12 @@ impl<M: LatencyModel> Timeline for SimulatedTimeline<M> {
     }
 }
 
-/// The last commands, by cycle, for torques that arrive late.
+/// The commands whose torques did not reach the plant in their own cycle's wait, by cycle, for
+/// the wait they show up in. Only those are kept: in a run without latency nothing is, so
+/// none of the ring's pages is ever touched.
 struct CommandRing {
     /// Per slot: cycle + 1 (0: empty), the bits of τ, valid (0 or 1). All integers, so that the
-    /// ring is allocated zeroed and a page is touched only when a cycle reaches it: the 2.6 MB
-    /// of `Option`s filled at start were a third of `sim`'s start-up.
+    /// ring is allocated zeroed and a page is touched only when a command is kept in it.
     slots: Vec<[u64; 4]>,
 }
 
@@ -327,10 +328,17 @@ impl CommandRing {
         ];
     }
 
-    fn get(&self, cycle: u64) -> Result<([f64; 2], bool), TimelineError> {
+    /// The command of `cycle`, whose torque the plant takes during the wait of cycle `now`.
+    fn get(&self, cycle: u64, now: u64) -> Result<([f64; 2], bool), TimelineError> {
         match self.slots[(cycle as usize) % COMMAND_RING] {
             [stored, tau0, tau1, valid] if stored == cycle.wrapping_add(1) && stored != 0 => {
                 Ok(([f64::from_bits(tau0), f64::from_bits(tau1)], valid != 0))
+            }
+            _ if now.saturating_sub(cycle) < COMMAND_RING as u64 => {
+                Err(TimelineError::Inconsistent {
+                    cycle: now,
+                    reason: format!("torque {cycle} reaches the plant a second time"),
+                })
             }
             _ => Err(TimelineError::TooLate {
                 cycle,
@@ -424,8 +432,9 @@ pub fn run_controller_from(
             window.record(sample.cycle, tracking_error(config, &sample, &reference));
         }
         let tau: [f64; 2] = output.tau.into();
-        commands.put(k, tau, tau.iter().all(|v| v.is_finite()));
+        let command = (tau, tau.iter().all(|v| v.is_finite()));
         timeline.sent(k, &wait);
+        let mut command_taken = false;
         let mut taken = None;
         while let Some(taken_torque) = timeline.next_arrival(k, &wait) {
             let Taken {
@@ -433,7 +442,16 @@ pub fn run_controller_from(
                 received_ns,
                 valid,
             } = taken_torque;
-            let (tau, command_valid) = commands.get(of)?;
+            let (tau, command_valid) = match of.cmp(&k) {
+                std::cmp::Ordering::Equal if !command_taken => {
+                    command_taken = true;
+                    command
+                }
+                std::cmp::Ordering::Greater => {
+                    return Err(SimError::FutureTorque { cycle: k, got: of });
+                }
+                _ => commands.get(of, k)?,
+            };
             let arrival = Arrival {
                 cycle: of,
                 received_ns,
@@ -455,6 +473,10 @@ pub fn run_controller_from(
                     return Err(SimError::FutureTorque { cycle: k, got: of });
                 }
             }
+        }
+        if !command_taken {
+            // Torque k is still on its way, or lost: kept for the wait it may show up in.
+            commands.put(k, command.0, command.1);
         }
         let verdict = machine.end_cycle(timeline.wait_end(k, &wait, taken));
         match verdict.verdict {
@@ -526,20 +548,34 @@ mod tests {
     #[test]
     fn the_command_ring_returns_each_command_bit_for_bit_until_it_is_overwritten() {
         let mut ring = CommandRing::new();
-        assert!(matches!(ring.get(0), Err(TimelineError::TooLate { .. })));
+        assert!(matches!(
+            ring.get(0, 1),
+            Err(TimelineError::Inconsistent { .. })
+        ));
         let odd = [f64::from_bits(0x7ff8_0000_0000_0001), -0.0];
         ring.put(0, odd, false);
         ring.put(7, [1.5, -2.25], true);
-        let (tau, valid) = ring.get(0).unwrap();
+        let (tau, valid) = ring.get(0, 9).unwrap();
         assert_eq!(tau.map(f64::to_bits), odd.map(f64::to_bits));
         assert!(!valid);
-        assert_eq!(ring.get(7).unwrap(), ([1.5, -2.25], true));
-        assert!(ring.get(6).is_err(), "never put");
-        ring.put(COMMAND_RING as u64, [3.0, 4.0], true);
+        assert_eq!(ring.get(7, 9).unwrap(), ([1.5, -2.25], true));
+        let never_kept = ring.get(6, 9).unwrap_err().to_string();
+        assert_eq!(
+            never_kept,
+            "cycle 9: torque 6 reaches the plant a second time"
+        );
+        let ring_later = COMMAND_RING as u64;
+        ring.put(ring_later, [3.0, 4.0], true);
         assert!(
-            ring.get(0).is_err(),
+            matches!(
+                ring.get(0, ring_later + 1),
+                Err(TimelineError::TooLate { .. })
+            ),
             "overwritten by the cycle a ring later"
         );
-        assert_eq!(ring.get(COMMAND_RING as u64).unwrap(), ([3.0, 4.0], true));
+        assert_eq!(
+            ring.get(ring_later, ring_later + 1).unwrap(),
+            ([3.0, 4.0], true)
+        );
     }
 }

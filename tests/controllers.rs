@@ -25,7 +25,8 @@ fn table(kinds: &[ControllerKind], overrides: &[&str]) -> Table1 {
 /// `anpid table1 --json` saved in `tests/data/table1_before_controllers.json`: the paper's three
 /// must keep every bit. Captured on main before the new controllers (646ce57, physics version 2)
 /// and re-captured at physics versions 3 and 4, whose integrators (issue 9) move these values by
-/// at most 1e-13 relative (`tests/closed_loop.rs` checks that against the physics-2 values).
+/// at most 1e-13 relative, and at controller version 2 (the network's own `exp`, 5e-14 for
+/// anPID); `tests/closed_loop.rs` checks them against the physics-2 values.
 #[test]
 fn the_paper_controllers_keep_every_table1_value_exactly() {
     let saved: serde_json::Value =

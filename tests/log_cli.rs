@@ -18,28 +18,23 @@ fn sim_log(path: &Path) {
     assert!(out.status.success(), "sim failed: {}", text(&out.stderr));
 }
 
-/// A log whose `build` metadata says another physics version: `replay --resim` refuses it with
-/// one clear sentence and a non-zero exit; command replay still works.
-#[test]
-fn resim_of_a_log_from_another_physics_version_fails_clearly() {
-    let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("sim.mcap");
-    sim_log(&path);
-    let mut bytes = std::fs::read(&path).unwrap();
+/// Rewrites the value of `key` in the log's `build` metadata to `value`, of the same length.
+fn set_build_metadata(path: &Path, key: &str, value: &str) {
+    let mut bytes = std::fs::read(path).unwrap();
     // The metadata map entry: key, then the value's u32 length and its text.
-    let current = anpid::arm::PHYSICS_VERSION.to_string();
-    let mut needle = b"physics_version".to_vec();
-    needle.extend((current.len() as u32).to_le_bytes());
-    needle.extend(current.as_bytes());
+    let mut needle = key.as_bytes().to_vec();
+    needle.extend((value.len() as u32).to_le_bytes());
     let at = bytes
         .windows(needle.len())
         .position(|w| w == needle)
-        .expect("the log records the physics version")
-        + needle.len()
-        - current.len();
-    let older = (anpid::arm::PHYSICS_VERSION - 1).to_string();
-    assert_eq!(older.len(), current.len());
-    bytes[at..at + older.len()].copy_from_slice(older.as_bytes());
+        .unwrap_or_else(|| {
+            panic!(
+                "the log records {key} with a value of {} bytes",
+                value.len()
+            )
+        })
+        + needle.len();
+    bytes[at..at + value.len()].copy_from_slice(value.as_bytes());
     // The edit breaks the data section's CRC in the DataEnd record (opcode 0x0f, length 4, just
     // before the summary): 0 there means "not computed".
     let data_end = [0x0f, 4, 0, 0, 0, 0, 0, 0, 0];
@@ -49,7 +44,18 @@ fn resim_of_a_log_from_another_physics_version_fails_clearly() {
         .expect("the log has a DataEnd record")
         + data_end.len();
     bytes[crc..crc + 4].fill(0);
-    std::fs::write(&path, &bytes).unwrap();
+    std::fs::write(path, &bytes).unwrap();
+}
+
+/// A log whose `build` metadata says another physics version: `replay --resim` refuses it with
+/// one clear sentence and a non-zero exit; command replay still works.
+#[test]
+fn resim_of_a_log_from_another_physics_version_fails_clearly() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("sim.mcap");
+    sim_log(&path);
+    let older = (anpid::arm::PHYSICS_VERSION - 1).to_string();
+    set_build_metadata(&path, "physics_version", &older);
     let log = path.to_str().unwrap();
 
     let resim = anpid(&["replay", log, "--resim"]);
@@ -63,6 +69,55 @@ fn resim_of_a_log_from_another_physics_version_fails_clearly() {
     assert!(!stderr.contains("panicked"), "{stderr}");
     let replay = anpid(&["replay", log]);
     assert!(replay.status.success(), "{}", text(&replay.stderr));
+}
+
+/// A log from before the network's arithmetic changed (controller version 1): replaying an
+/// anPID log says why its torques cannot be reproduced and exits non-zero, rather than
+/// reporting mismatches; a cPID log of the same version, whose arithmetic did not change,
+/// still replays and re-simulates bit for bit.
+#[test]
+fn replay_of_a_log_from_another_controller_version_fails_clearly_where_the_controller_changed() {
+    let dir = tempfile::tempdir().unwrap();
+    let older = (anpid::control::CONTROLLER_VERSION - 1).to_string();
+    for (controller, reproducible) in [("anpid", false), ("anpid_plus", false), ("cpid", true)] {
+        let path = dir.path().join(format!("{controller}.mcap"));
+        let out = anpid(&[
+            "sim",
+            "--controller",
+            controller,
+            "--set",
+            "run.duration_s=1",
+            "--mcap",
+            path.to_str().unwrap(),
+        ]);
+        assert!(out.status.success(), "{}", text(&out.stderr));
+        set_build_metadata(&path, "controller_version", &older);
+        let log = path.to_str().unwrap();
+        for resim in [false, true] {
+            let mut args = vec!["replay", log];
+            if resim {
+                args.push("--resim");
+            }
+            let out = anpid(&args);
+            let stderr = text(&out.stderr);
+            assert!(!stderr.contains("panicked"), "{stderr}");
+            if reproducible {
+                assert!(out.status.success(), "{controller} {args:?}: {stderr}");
+            } else {
+                assert_eq!(
+                    out.status.code(),
+                    Some(1),
+                    "{controller} {args:?}: {stderr}"
+                );
+                assert!(
+                    stderr.contains(&format!("controller version {older}"))
+                        && stderr.contains(&format!("computes `{controller}` differently"))
+                        && stderr.contains("cannot be reproduced bit for bit"),
+                    "{controller} {args:?}: {stderr}"
+                );
+            }
+        }
+    }
 }
 
 #[test]

@@ -14,6 +14,7 @@
 
 pub mod builtin;
 pub mod computed_torque;
+pub mod exp;
 pub mod gain_law;
 pub mod jacobian;
 pub mod rbf;
@@ -103,6 +104,20 @@ impl std::fmt::Debug for dyn Controller {
     }
 }
 
+/// The version of the built-in controllers' floating-point arithmetic, recorded in every log's
+/// `build` metadata (`controller_version`; a log from before it was recorded is version 1).
+/// Replaying a log reproduces a controller's torques bit for bit only if that controller's
+/// arithmetic has not changed between the log's version and this one
+/// ([`ControllerKind::arithmetic_changed_in`]).
+///
+/// - 1: the network's Gaussians by the platform's `exp` (libm).
+/// - 2: the Gaussians by [`exp::exp`], the same bits in every build and on every machine, 4 at a
+///   time; within 1 ulp of version 1's, and Table 1 within 5e-14 relative of it.
+///
+/// Bump it, and [`ControllerKind::arithmetic_changed_in`], whenever a change alters any
+/// floating-point result of a built-in controller.
+pub const CONTROLLER_VERSION: u32 = 2;
+
 /// Which built-in controller runs (`run.controller`, `--controller`, `table1 --controllers`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -162,6 +177,12 @@ impl ControllerKind {
     /// Whether τ gains the feedforward `M̄ J⁺ (ẍ_d − J̇ q̇)` (`anpid_plus`: its own switch).
     pub fn feedforward(self) -> bool {
         matches!(self, Self::AnpidFf)
+    }
+
+    /// The last [`CONTROLLER_VERSION`] that changed this controller's arithmetic: a log of
+    /// version `v` replays bit for bit if `arithmetic_changed_in() <= v <= CONTROLLER_VERSION`.
+    pub fn arithmetic_changed_in(self) -> u32 {
+        if self.uses_network() { 2 } else { 1 }
     }
 
     /// Whether the controller uses a dynamic model of the plant (beyond M̄ and J).

@@ -6,6 +6,8 @@
 //! the same factors in the same order, so they agree bit for bit.
 
 use nalgebra::SVector;
+
+use super::exp;
 use serde::{Deserialize, Serialize};
 
 pub const RBF_INPUTS: usize = 4;
@@ -183,23 +185,48 @@ pub fn neuron_index(j: [usize; RBF_INPUTS]) -> usize {
 }
 
 impl RbfParams {
-    /// `exp(−(z − c)² / (2 b²))`, with the division folded into a per-input factor that the
-    /// factorised loop computes once per input.
-    fn gaussian(&self, input: usize, centre: usize, value: f64) -> f64 {
+    /// The argument `−(z − c)² / (2 b²)` of a Gaussian, with the division folded into a
+    /// per-input factor.
+    #[inline(always)]
+    fn gaussian_argument(&self, input: usize, centre: usize, value: f64) -> f64 {
         let offset = value - self.centers[input][centre];
         let width = self.widths[input];
         let scale = -0.5 / (width * width);
-        (offset * offset * scale).exp()
+        offset * offset * scale
     }
 
-    /// ξ(z) from the 16 per-input Gaussians.
+    /// `exp(−(z − c)² / (2 b²))`, one Gaussian on its own.
+    fn gaussian(&self, input: usize, centre: usize, value: f64) -> f64 {
+        exp::exp(self.gaussian_argument(input, centre, value))
+    }
+
+    /// ξ(z) from the 16 per-input Gaussians, 4 at a time with AVX2 where the CPU has it (the
+    /// same operations in the same order, so the same bits; see [`exp::exp_all`]).
     pub fn activations(&self, z: &[f64; RBF_INPUTS], xi: &mut RbfActivations) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the only requirement of a `#[target_feature(enable = "avx2")]` function
+            // is that the CPU has AVX2, which the line above checked.
+            return unsafe { self.activations_avx2(z, xi) };
+        }
+        self.activations_portable(z, xi);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn activations_avx2(&self, z: &[f64; RBF_INPUTS], xi: &mut RbfActivations) {
+        self.activations_portable(z, xi);
+    }
+
+    #[inline(always)]
+    fn activations_portable(&self, z: &[f64; RBF_INPUTS], xi: &mut RbfActivations) {
         let mut factors = [[0.0; CENTRES_PER_INPUT]; RBF_INPUTS];
         for (input, row) in factors.iter_mut().enumerate() {
-            for (centre, factor) in row.iter_mut().enumerate() {
-                *factor = self.gaussian(input, centre, z[input]);
+            for (centre, argument) in row.iter_mut().enumerate() {
+                *argument = self.gaussian_argument(input, centre, z[input]);
             }
         }
+        exp::exp_each(factors.as_flattened_mut());
         // 64 blocks of 4 neurons that share (j1, j2, j3): fixed-size blocks, so that the
         // compiler writes each block with packed multiplications and no bounds checks.
         let (blocks, _) = xi.as_mut_slice().as_chunks_mut::<CENTRES_PER_INPUT>();
@@ -250,6 +277,26 @@ mod tests {
             rbf.activations(&z, &mut fast);
             rbf.activations_naive(&z, &mut naive);
             assert_eq!(fast, naive, "{z:?}");
+        }
+    }
+
+    #[test]
+    fn the_avx2_activations_equal_the_portable_build_bit_for_bit() {
+        let rbf = RbfParams::default();
+        let (mut dispatched, mut portable) = (RbfActivations::zeros(), RbfActivations::zeros());
+        for z in [
+            [0.0, 1.0, 0.0, 0.0],
+            [-1.3, 2.2, 4.0, -3.5],
+            [-3.2, 0.1, -7.0, 90.0],
+            [f64::NAN, 2.9, 0.01, -0.02],
+        ] {
+            rbf.activations(&z, &mut dispatched);
+            rbf.activations_portable(&z, &mut portable);
+            assert_eq!(
+                dispatched.map(f64::to_bits),
+                portable.map(f64::to_bits),
+                "{z:?}"
+            );
         }
     }
 

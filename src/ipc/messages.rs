@@ -247,7 +247,7 @@ impl CycleMsg {
         verdict: &CycleVerdict,
         stamps: CycleStamps,
     ) -> Result<Self, TooManySwitchesError> {
-        let switches = actuation.switches.as_slice();
+        let switches = verdict.switches.as_slice();
         if switches.len() > WIRE_SWITCHES {
             return Err(TooManySwitchesError {
                 cycle: sample.cycle,
@@ -317,7 +317,7 @@ impl CycleMsg {
             cycle: self.cycle,
             source: source_from_code(self.source).unwrap_or_default(),
             noise: self.noise,
-            switches: self.switches(),
+            tau: self.switches().last().tau,
         }
     }
 

@@ -95,13 +95,7 @@ pub fn decode_state(m: &pb::PlantState) -> Result<(PlantSample, Actuation), Shap
         cycle: m.cycle,
         source,
         noise: pair("noise", &m.noise)?,
-        // Until joined with the timing record: the torque in force at the end of the sample.
-        switches: Switches::single(Switch {
-            offset_ns: 0,
-            tau,
-            source,
-            command_cycle: None,
-        }),
+        tau,
     };
     Ok((sample, actuation))
 }

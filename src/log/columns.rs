@@ -70,7 +70,8 @@ pub fn row(cycle: &LoggedCycle, out: &mut Vec<String>) {
         out.push(value.to_string());
     }
     // offset_ns:command_cycle pairs, e.g. "0:41 250000:42"; `-` for a fallback.
-    let switches: Vec<String> = a
+    let switches: Vec<String> = cycle
+        .verdict
         .switches
         .as_slice()
         .iter()

@@ -216,6 +216,10 @@ pub fn build_description() -> BTreeMap<String, String> {
             "physics_version".to_owned(),
             crate::arm::PHYSICS_VERSION.to_string(),
         ),
+        (
+            "controller_version".to_owned(),
+            crate::control::CONTROLLER_VERSION.to_string(),
+        ),
     ])
 }
 

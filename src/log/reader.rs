@@ -15,7 +15,7 @@ use crate::config::{Config, ConfigError};
 use crate::control::ControllerOutput;
 use crate::cycle::{Actuation, PlantSample};
 use crate::latency::CycleStamps;
-use crate::timing::{CycleVerdict, LateTorque, Verdict};
+use crate::timing::{CycleVerdict, LateTorque, Switch, Switches, Verdict};
 
 /// Why a log could not be read.
 #[derive(Debug, thiserror::Error)]
@@ -166,15 +166,12 @@ pub fn join_cycle(
         output: c.output,
         flags: c.flags,
     });
-    let mut actuation = state.actuation;
+    let actuation = state.actuation;
     let verdict = match timing {
-        Some(timing) => {
-            actuation.switches = timing.verdict.switches;
-            CycleVerdict {
-                source: actuation.source,
-                ..timing.verdict
-            }
-        }
+        Some(timing) => CycleVerdict {
+            source: actuation.source,
+            ..timing.verdict
+        },
         None => CycleVerdict {
             cycle: k,
             scheduled_ns: 0,
@@ -191,7 +188,13 @@ pub fn join_cycle(
             skipped_ticks: 0,
             miss_streak: 0,
             controller_lost: false,
-            switches: actuation.switches,
+            // Without the timing record: the torque in force at the end of the sample.
+            switches: Switches::single(Switch {
+                offset_ns: 0,
+                tau: actuation.tau,
+                source: actuation.source,
+                command_cycle: None,
+            }),
         },
     };
     LoggedCycle {
@@ -252,7 +255,10 @@ pub(super) struct Decoders {
     timing: pb::CycleTiming,
 }
 
-/// One message, decoded: the one definition both readers use.
+/// One message, decoded: the one definition both readers use. A timing record (its switch list)
+/// is the largest by far; it is not boxed because a reader holds one `Decoded` at a time and
+/// boxing would allocate per record, which the decoders above exist to avoid.
+#[allow(clippy::large_enum_variant)]
 pub(super) enum Decoded {
     State(LoggedState),
     Command(LoggedCommand),

@@ -159,6 +159,16 @@ pub enum ReplayError {
         logged: String,
         current: String,
     },
+    #[error(
+        "the log was written by controller version {logged} and this build is version {current}, \
+         which computes `{controller}` differently: its torques cannot be reproduced bit for bit \
+         (re-run the scenario with this build to get a log it replays)"
+    )]
+    ControllerVersion {
+        controller: &'static str,
+        logged: u32,
+        current: u32,
+    },
     #[error("the controller snapshot of cycle {cycle} does not fit the controller")]
     SnapshotShape {
         cycle: u64,
@@ -199,12 +209,40 @@ pub fn snapshot_at_or_before(
     Ok(None)
 }
 
+/// The controller version recorded in the log's `build` metadata (1 for logs from before it
+/// was recorded).
+pub fn logged_controller_version(stream: &LogStream) -> u32 {
+    stream
+        .metadata
+        .get(super::metadata::BUILD)
+        .and_then(|build| build.get("controller_version"))
+        .and_then(|version| version.parse().ok())
+        .unwrap_or(1)
+}
+
+/// A replay reproduces the log's built-in controller bit for bit only with the arithmetic that
+/// wrote the log (see [`crate::control::CONTROLLER_VERSION`]).
+pub fn check_controller_version(stream: &LogStream) -> Result<(), ReplayError> {
+    let logged = logged_controller_version(stream);
+    let current = crate::control::CONTROLLER_VERSION;
+    let kind = stream.config.run.controller;
+    if !(kind.arithmetic_changed_in()..=current).contains(&logged) {
+        return Err(ReplayError::ControllerVersion {
+            controller: kind.name(),
+            logged,
+            current,
+        });
+    }
+    Ok(())
+}
+
 /// The log's controller, restored from the snapshot at or before `range.first`; and the cycle
 /// it starts at.
 fn controller_for(
     stream: &mut LogStream,
     range: CycleRange,
 ) -> Result<(ControllerSide, u64), ReplayError> {
+    check_controller_version(stream)?;
     let mut controller = ControllerSide::new(&stream.config);
     let Some(snapshot) = snapshot_at_or_before(stream, range.first)? else {
         return Ok((controller, 0));
