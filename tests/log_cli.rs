@@ -111,7 +111,7 @@ fn replay_of_a_log_from_another_controller_version_fails_clearly_where_the_contr
                 );
                 assert!(
                     stderr.contains(&format!("controller version {older}"))
-                        && stderr.contains(&format!("computes `{controller}` differently"))
+                        && stderr.contains(&format!("`{controller}` in this build"))
                         && stderr.contains("cannot be reproduced bit for bit"),
                     "{controller} {args:?}: {stderr}"
                 );

@@ -160,13 +160,14 @@ pub enum ReplayError {
         current: String,
     },
     #[error(
-        "the log was written by controller version {logged} and this build is version {current}, \
-         which computes `{controller}` differently: its torques cannot be reproduced bit for bit \
-         (re-run the scenario with this build to get a log it replays)"
+        "the log was written by controller version {logged}, and `{controller}` in this build \
+         (controller version {current}) does not compute as that version does: its torques \
+         cannot be reproduced bit for bit (re-run the scenario with this build to get a log it \
+         replays)"
     )]
     ControllerVersion {
         controller: &'static str,
-        logged: u32,
+        logged: String,
         current: u32,
     },
     #[error("the controller snapshot of cycle {cycle} does not fit the controller")]
@@ -209,24 +210,33 @@ pub fn snapshot_at_or_before(
     Ok(None)
 }
 
-/// The controller version recorded in the log's `build` metadata (1 for logs from before it
-/// was recorded).
-pub fn logged_controller_version(stream: &LogStream) -> u32 {
-    stream
+/// A version recorded in the log's `build` metadata under `key` (1 for logs from before it was
+/// recorded): its number, if it is one, and how to show it in a message (a value that is not a
+/// number quoted, and cut short).
+pub fn logged_build_version(stream: &LogStream, key: &str) -> (String, Option<u32>) {
+    let Some(text) = stream
         .metadata
         .get(super::metadata::BUILD)
-        .and_then(|build| build.get("controller_version"))
-        .and_then(|version| version.parse().ok())
-        .unwrap_or(1)
+        .and_then(|build| build.get(key))
+    else {
+        return ("1".to_owned(), Some(1));
+    };
+    match text.parse() {
+        Ok(number) => (text.clone(), Some(number)),
+        Err(_) => (
+            format!("{:?}", text.chars().take(40).collect::<String>()),
+            None,
+        ),
+    }
 }
 
 /// A replay reproduces the log's built-in controller bit for bit only with the arithmetic that
 /// wrote the log (see [`crate::control::CONTROLLER_VERSION`]).
 pub fn check_controller_version(stream: &LogStream) -> Result<(), ReplayError> {
-    let logged = logged_controller_version(stream);
+    let (logged, number) = logged_build_version(stream, "controller_version");
     let current = crate::control::CONTROLLER_VERSION;
     let kind = stream.config.run.controller;
-    if !(kind.arithmetic_changed_in()..=current).contains(&logged) {
+    if !number.is_some_and(|logged| (kind.arithmetic_changed_in()..=current).contains(&logged)) {
         return Err(ReplayError::ControllerVersion {
             controller: kind.name(),
             logged,
@@ -425,7 +435,7 @@ pub enum ResimError {
         "the log was written by physics version {logged} and this build is version {current}: \
          a re-simulation cannot be bit-exact (command replay, `anpid replay LOG`, still is)"
     )]
-    PhysicsVersion { logged: u32, current: u32 },
+    PhysicsVersion { logged: String, current: u32 },
     #[error(transparent)]
     Replay(#[from] ReplayError),
     #[error(transparent)]
@@ -434,17 +444,6 @@ pub enum ResimError {
         "a sliced re-simulation starts at the snapshot of cycle {cycle}, but the log lacks its {what}"
     )]
     SliceStart { cycle: u64, what: &'static str },
-}
-
-/// The physics version recorded in the log's `build` metadata (1 for logs from before it was
-/// recorded).
-pub fn logged_physics_version(stream: &LogStream) -> u32 {
-    stream
-        .metadata
-        .get(super::metadata::BUILD)
-        .and_then(|build| build.get("physics_version"))
-        .and_then(|version| version.parse().ok())
-        .unwrap_or(1)
 }
 
 /// Commands before a sliced re-simulation's first cycle kept for torques that arrive late.
@@ -526,8 +525,8 @@ pub fn resimulate_with(
 
 /// A re-simulation is bit-exact only with the physics that wrote the log.
 pub fn check_physics_version(stream: &LogStream) -> Result<(), ResimError> {
-    let logged = logged_physics_version(stream);
-    if logged != crate::arm::PHYSICS_VERSION {
+    let (logged, number) = logged_build_version(stream, "physics_version");
+    if number != Some(crate::arm::PHYSICS_VERSION) {
         return Err(ResimError::PhysicsVersion {
             logged,
             current: crate::arm::PHYSICS_VERSION,
