@@ -95,6 +95,11 @@ pub enum TimelineError {
     TooLate { cycle: u64, capacity: usize },
     #[error("cycle {cycle}: {reason}")]
     Inconsistent { cycle: u64, reason: String },
+    #[error(
+        "torque {cycle} arrives, but the re-simulation knows the commands from cycle {first} on: \
+         start the slice earlier, or re-simulate the whole log"
+    )]
+    BeforeHistory { cycle: u64, first: u64 },
 }
 
 /// Why an in-process run could not complete.
@@ -308,14 +313,18 @@ struct CommandRing {
     /// Per slot: cycle + 1 (0: empty), the bits of τ, valid (0 or 1). All integers, so that the
     /// ring is allocated zeroed and a page is touched only when a command is kept in it.
     slots: Vec<[u64; 4]>,
+    /// The first cycle whose command the run knows (a sliced re-simulation knows a few
+    /// thousand before its start).
+    first_known: u64,
 }
 
 const COMMAND_RING: usize = 1 << 16;
 
 impl CommandRing {
-    fn new() -> Self {
+    fn new(first_known: u64) -> Self {
         Self {
             slots: vec![[0; 4]; COMMAND_RING],
+            first_known,
         }
     }
 
@@ -328,12 +337,19 @@ impl CommandRing {
         ];
     }
 
-    /// The command of `cycle`, whose torque the plant takes during the wait of cycle `now`.
-    fn get(&self, cycle: u64, now: u64) -> Result<([f64; 2], bool), TimelineError> {
-        match self.slots[(cycle as usize) % COMMAND_RING] {
+    /// The command of `cycle`, whose torque the plant takes during the wait of cycle `now`; a
+    /// torque reaches the plant once, so the command is taken out.
+    fn take(&mut self, cycle: u64, now: u64) -> Result<([f64; 2], bool), TimelineError> {
+        let slot = &mut self.slots[(cycle as usize) % COMMAND_RING];
+        match *slot {
             [stored, tau0, tau1, valid] if stored == cycle.wrapping_add(1) && stored != 0 => {
+                *slot = [0; 4];
                 Ok(([f64::from_bits(tau0), f64::from_bits(tau1)], valid != 0))
             }
+            _ if cycle < self.first_known => Err(TimelineError::BeforeHistory {
+                cycle,
+                first: self.first_known,
+            }),
             _ if now.saturating_sub(cycle) < COMMAND_RING as u64 => {
                 Err(TimelineError::Inconsistent {
                     cycle: now,
@@ -363,6 +379,9 @@ pub struct ResumePoint {
     pub in_force: crate::timing::Switch,
     /// Earlier commands (cycle, τ, valid) that may arrive during the run.
     pub commands: Vec<(u64, [f64; 2], bool)>,
+    /// The first cycle `commands` covers: a torque of an earlier cycle is beyond what the run
+    /// knows.
+    pub commands_from: u64,
 }
 
 /// Runs `controller` against the configured plant on `timeline`, through the timing machine.
@@ -387,7 +406,7 @@ pub fn run_controller_from(
     let rules = TimingRules::from_config(config);
     let mut machine = TimingMachine::new(rules, 0);
     let mut window = tracking_window(config);
-    let mut commands = CommandRing::new();
+    let mut commands = CommandRing::new(resume.map_or(0, |resume| resume.commands_from));
     let mut first = 0;
     if let Some(resume) = resume {
         first = resume.sample.cycle;
@@ -450,7 +469,7 @@ pub fn run_controller_from(
                 std::cmp::Ordering::Greater => {
                     return Err(SimError::FutureTorque { cycle: k, got: of });
                 }
-                _ => commands.get(of, k)?,
+                _ => commands.take(of, k)?,
             };
             let arrival = Arrival {
                 cycle: of,
@@ -546,36 +565,53 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_command_ring_returns_each_command_bit_for_bit_until_it_is_overwritten() {
-        let mut ring = CommandRing::new();
+    fn the_command_ring_returns_each_command_once_bit_for_bit_until_it_is_overwritten() {
+        let mut ring = CommandRing::new(0);
         assert!(matches!(
-            ring.get(0, 1),
+            ring.take(0, 1),
             Err(TimelineError::Inconsistent { .. })
         ));
         let odd = [f64::from_bits(0x7ff8_0000_0000_0001), -0.0];
         ring.put(0, odd, false);
         ring.put(7, [1.5, -2.25], true);
-        let (tau, valid) = ring.get(0, 9).unwrap();
+        let (tau, valid) = ring.take(0, 9).unwrap();
         assert_eq!(tau.map(f64::to_bits), odd.map(f64::to_bits));
         assert!(!valid);
-        assert_eq!(ring.get(7, 9).unwrap(), ([1.5, -2.25], true));
-        let never_kept = ring.get(6, 9).unwrap_err().to_string();
+        assert_eq!(ring.take(7, 9).unwrap(), ([1.5, -2.25], true));
+        assert_eq!(
+            ring.take(7, 10).unwrap_err().to_string(),
+            "cycle 10: torque 7 reaches the plant a second time"
+        );
+        let never_kept = ring.take(6, 9).unwrap_err().to_string();
         assert_eq!(
             never_kept,
             "cycle 9: torque 6 reaches the plant a second time"
         );
         let ring_later = COMMAND_RING as u64;
-        ring.put(ring_later, [3.0, 4.0], true);
+        ring.put(3, [3.0, 4.0], true);
+        ring.put(ring_later + 3, [5.0, 6.0], true);
         assert!(
             matches!(
-                ring.get(0, ring_later + 1),
+                ring.take(3, ring_later + 4),
                 Err(TimelineError::TooLate { .. })
             ),
             "overwritten by the cycle a ring later"
         );
         assert_eq!(
-            ring.get(ring_later, ring_later + 1).unwrap(),
-            ([3.0, 4.0], true)
+            ring.take(ring_later + 3, ring_later + 4).unwrap(),
+            ([5.0, 6.0], true)
         );
+    }
+
+    #[test]
+    fn a_resumed_run_names_a_torque_from_before_what_it_knows() {
+        let mut ring = CommandRing::new(5_904);
+        ring.put(5_904, [1.0, 2.0], true);
+        assert_eq!(
+            ring.take(5_000, 10_000).unwrap_err().to_string(),
+            "torque 5000 arrives, but the re-simulation knows the commands from cycle 5904 on: \
+             start the slice earlier, or re-simulate the whole log"
+        );
+        assert_eq!(ring.take(5_904, 10_000).unwrap(), ([1.0, 2.0], true));
     }
 }

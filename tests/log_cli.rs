@@ -91,6 +91,15 @@ fn replay_of_a_log_from_another_controller_version_fails_clearly_where_the_contr
             path.to_str().unwrap(),
         ]);
         assert!(out.status.success(), "{}", text(&out.stderr));
+        let newer = (anpid::control::CONTROLLER_VERSION + 1).to_string();
+        set_build_metadata(&path, "controller_version", &newer);
+        let out = anpid(&["replay", path.to_str().unwrap()]);
+        assert_eq!(out.status.code(), Some(1), "{}", text(&out.stderr));
+        assert!(
+            text(&out.stderr).contains(&format!("controller version {newer}, newer than")),
+            "{}",
+            text(&out.stderr)
+        );
         set_build_metadata(&path, "controller_version", &older);
         let log = path.to_str().unwrap();
         for resim in [false, true] {
@@ -361,6 +370,56 @@ fn a_slice_replays_resimulates_and_reports_through_the_cli() {
     assert_eq!(report["expected_cycles"], 300);
     assert_eq!(report["verdicts"]["checked"], 300);
     assert_eq!(report["slice"], serde_json::json!([1500, 1799]));
+}
+
+/// With latency, a sample starts with the torque in force from the cycle before (a late
+/// command, held): a sliced report takes it from the record before the slice, so its verdicts
+/// agree with the log wherever the slice starts.
+#[test]
+fn a_sliced_report_of_a_run_with_latency_recomputes_every_verdict() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("late.mcap");
+    let out = anpid(&[
+        "sim",
+        "--set",
+        "run.duration_s=2",
+        "--latency",
+        "normal:800,600",
+        "--mcap",
+        path.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let log = path.to_str().unwrap();
+    for (from, to) in [
+        ("1", "40"),
+        ("700", "701"),
+        ("1200", "1500"),
+        ("1999", "2000"),
+    ] {
+        let out = anpid(&[
+            "report",
+            log,
+            "--from-cycle",
+            from,
+            "--to-cycle",
+            to,
+            "--json",
+        ]);
+        assert!(
+            out.status.success(),
+            "{from}..={to}: {}{}",
+            text(&out.stdout),
+            text(&out.stderr)
+        );
+        let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let checked = report["verdicts"]["checked"].as_u64().unwrap();
+        let span = to.parse::<u64>().unwrap() - from.parse::<u64>().unwrap() + 1;
+        assert_eq!(checked, span, "{from}..={to}: {report}");
+        assert_eq!(
+            report["verdicts"]["disagreements"], 0,
+            "{from}..={to}: {report}"
+        );
+    }
 }
 
 #[test]

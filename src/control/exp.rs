@@ -11,7 +11,10 @@
 //! its Taylor polynomial of degree 13 (truncation below 5e-18 relative), and the scaling by
 //! `2ⁿ` in two exact halves, so that a result in the subnormal range is rounded only once.
 //! Every operation is a plain IEEE multiplication, addition or bit move, in a fixed order: no
-//! FMA, no branch, no table. Within 1 ulp of the correctly rounded value (test below).
+//! FMA, no branch, no table. Within 1 ulp of libm's value everywhere (test below; about 10 % of
+//! random arguments differ by that ulp). Like most polynomial `exp`s it is not monotone to the
+//! last bit: a review found 6 steps down by 1 ulp in 2·10⁸ random neighbours, all near −0.25,
+//! which no use here depends on.
 
 /// Adding it rounds a float below 2⁵¹ in magnitude to an integer, in the low mantissa bits.
 const ROUNDING_SHIFTER: f64 = 6_755_399_441_055_744.0; // 1.5 · 2⁵²

@@ -170,6 +170,11 @@ pub enum ReplayError {
         logged: String,
         current: u32,
     },
+    #[error(
+        "the log was written by controller version {logged}, newer than this build's \
+         {current}: its torques can be reproduced only by a build of that version or later"
+    )]
+    NewerControllerVersion { logged: u32, current: u32 },
     #[error("the controller snapshot of cycle {cycle} does not fit the controller")]
     SnapshotShape {
         cycle: u64,
@@ -236,6 +241,9 @@ pub fn check_controller_version(stream: &LogStream) -> Result<(), ReplayError> {
     let (logged, number) = logged_build_version(stream, "controller_version");
     let current = crate::control::CONTROLLER_VERSION;
     let kind = stream.config.run.controller;
+    if let Some(logged) = number.filter(|&logged| logged > current) {
+        return Err(ReplayError::NewerControllerVersion { logged, current });
+    }
     if !number.is_some_and(|logged| (kind.arithmetic_changed_in()..=current).contains(&logged)) {
         return Err(ReplayError::ControllerVersion {
             controller: kind.name(),
@@ -485,6 +493,7 @@ fn resume_point(stream: &mut LogStream, start: u64) -> Result<ResumePoint, Resim
         miss_streak: before.miss_streak,
         in_force: before.switches.last(),
         commands,
+        commands_from: start.saturating_sub(RESUME_COMMANDS),
     })
 }
 

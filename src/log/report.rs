@@ -289,6 +289,16 @@ pub fn analyse(
     let mut commands = GapCounter::new(topic::CONTROLLER_COMMAND, range.first);
     let mut timings = GapCounter::new(topic::CYCLE_TIMING, range.first);
     let mut checker = VerdictChecker::new(&config, range.first);
+    if let Some(before) = range.first.checked_sub(1) {
+        for group in stream.records(CycleRange {
+            first: before,
+            last: before,
+        }) {
+            if let Some(timing) = group?.timing {
+                checker.take_up_after(&timing.verdict);
+            }
+        }
+    }
     let mut window = crate::sim::tracking_window(&config);
     let mut snapshots = (stream.channel_messages(topic::CONTROLLER_SNAPSHOT) > 0)
         .then(|| GapCounter::new(topic::CONTROLLER_SNAPSHOT, range.first).gaps);

@@ -277,6 +277,8 @@ pub struct VerdictChecker {
     previous: Option<CycleVerdict>,
     /// The first cycle fed (a slice's start is taken up without counting as a gap).
     first: u64,
+    /// The torque in force before `first`, from the record before the slice.
+    in_force_before_first: Option<Switch>,
     expected_late_index: Option<u64>,
     arrivals: Vec<LoggedArrival>,
 }
@@ -299,8 +301,17 @@ impl VerdictChecker {
             },
             previous: None,
             first,
+            in_force_before_first: None,
             expected_late_index: (first == 0).then_some(0),
             arrivals: Vec::new(),
+        }
+    }
+
+    /// A slice starts after `before`, the logged verdict of the cycle before it: its torque in
+    /// force is where the slice's first sample starts.
+    pub fn take_up_after(&mut self, before: &CycleVerdict) {
+        if before.cycle + 1 == self.first {
+            self.in_force_before_first = Some(before.switches.last());
         }
     }
 
@@ -336,9 +347,10 @@ impl VerdictChecker {
             let streak = logged
                 .miss_streak
                 .saturating_sub(u64::from(logged.verdict.is_miss()));
-            let in_force = self
-                .previous
-                .map_or(Switch::default(), |p| p.switches.last());
+            let in_force = match self.previous {
+                Some(previous) => previous.switches.last(),
+                None => self.in_force_before_first.unwrap_or_default(),
+            };
             machine.resume_at(record.cycle, record.stamps.scheduled_ns, streak, in_force);
         } else if record.cycle == 0 {
             machine.resume_at(0, record.stamps.scheduled_ns, 0, Switch::default());
