@@ -7,15 +7,17 @@ use std::path::Path;
 
 use common::{anpid, text};
 
-fn sim_log(path: &Path) {
-    let out = anpid(&[
-        "sim",
-        "--set",
-        "run.duration_s=2",
-        "--mcap",
-        path.to_str().unwrap(),
-    ]);
+/// A 2 s `anpid sim` log at `path`, with `extra` arguments (a later `--set` wins).
+fn sim_log_with(path: &Path, extra: &[&str]) {
+    let mut args = vec!["sim", "--set", "run.duration_s=2"];
+    args.extend(extra);
+    args.extend(["--mcap", path.to_str().unwrap()]);
+    let out = anpid(&args);
     assert!(out.status.success(), "sim failed: {}", text(&out.stderr));
+}
+
+fn sim_log(path: &Path) {
+    sim_log_with(path, &[]);
 }
 
 /// Rewrites the value of `key` in the log's `build` metadata to `value`, of the same length.
@@ -81,16 +83,7 @@ fn replay_of_a_log_from_another_controller_version_fails_clearly_where_the_contr
     let older = (anpid::control::CONTROLLER_VERSION - 1).to_string();
     for (controller, reproducible) in [("anpid", false), ("anpid_plus", false), ("cpid", true)] {
         let path = dir.path().join(format!("{controller}.mcap"));
-        let out = anpid(&[
-            "sim",
-            "--controller",
-            controller,
-            "--set",
-            "run.duration_s=1",
-            "--mcap",
-            path.to_str().unwrap(),
-        ]);
-        assert!(out.status.success(), "{}", text(&out.stderr));
+        sim_log_with(&path, &["--controller", controller]);
         let newer = (anpid::control::CONTROLLER_VERSION + 1).to_string();
         set_build_metadata(&path, "controller_version", &newer);
         let out = anpid(&["replay", path.to_str().unwrap()]);
@@ -379,16 +372,7 @@ fn a_slice_replays_resimulates_and_reports_through_the_cli() {
 fn a_sliced_report_of_a_run_with_latency_recomputes_every_verdict() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("late.mcap");
-    let out = anpid(&[
-        "sim",
-        "--set",
-        "run.duration_s=2",
-        "--latency",
-        "normal:800,600",
-        "--mcap",
-        path.to_str().unwrap(),
-    ]);
-    assert!(out.status.success(), "{}", text(&out.stderr));
+    sim_log_with(&path, &["--latency", "normal:800,600"]);
     let log = path.to_str().unwrap();
     for (from, to) in [
         ("1", "40"),
