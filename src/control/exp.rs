@@ -70,20 +70,9 @@ pub fn exp(x: f64) -> f64 {
     e_r * power_of_two(half) * power_of_two(n - half)
 }
 
-/// [`exp`] of every value in place, 4 at a time with AVX2 where the CPU has it. Both builds
-/// compile the same [`exp`] without FMA, so they give the same bits.
-pub fn exp_all(values: &mut [f64]) {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the only requirement of a `#[target_feature(enable = "avx2")]` function is
-        // that the CPU has AVX2, which the line above checked.
-        return unsafe { exp_all_avx2(values) };
-    }
-    exp_each(values);
-}
-
 /// [`exp`] of every value in place, compiled for the caller's target features: a caller built
-/// for AVX2 gets the AVX2 loop.
+/// for AVX2 (the RBF activations) gets the AVX2 loop. Both builds compile the same [`exp`]
+/// without FMA, so they give the same bits.
 #[inline(always)]
 pub fn exp_each(values: &mut [f64]) {
     for value in values {
@@ -91,15 +80,24 @@ pub fn exp_each(values: &mut [f64]) {
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn exp_all_avx2(values: &mut [f64]) {
-    exp_each(values);
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// [`exp_each`] in an AVX2 build where the CPU has AVX2, as the activations call it.
+    fn exp_all(values: &mut [f64]) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            #[target_feature(enable = "avx2")]
+            fn exp_all_avx2(values: &mut [f64]) {
+                exp_each(values);
+            }
+            // SAFETY: the only requirement of a `#[target_feature(enable = "avx2")]` function
+            // is that the CPU has AVX2, which the line above checked.
+            return unsafe { exp_all_avx2(values) };
+        }
+        exp_each(values);
+    }
 
     /// The distance in representable doubles between two finite non-negative values.
     fn ulps(a: f64, b: f64) -> u64 {

@@ -6,9 +6,9 @@
 //! the same factors in the same order, so they agree bit for bit.
 
 use nalgebra::SVector;
+use serde::{Deserialize, Serialize};
 
 use super::exp;
-use serde::{Deserialize, Serialize};
 
 pub const RBF_INPUTS: usize = 4;
 pub const CENTRES_PER_INPUT: usize = 4;
@@ -201,7 +201,7 @@ impl RbfParams {
     }
 
     /// ξ(z) from the 16 per-input Gaussians, 4 at a time with AVX2 where the CPU has it (the
-    /// same operations in the same order, so the same bits; see [`exp::exp_all`]).
+    /// same operations in the same order, so the same bits; see [`exp::exp_each`]).
     pub fn activations(&self, z: &[f64; RBF_INPUTS], xi: &mut RbfActivations) {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") {
@@ -264,40 +264,45 @@ impl RbfParams {
 mod tests {
     use super::*;
 
-    #[test]
-    fn factorised_equals_naive_bit_for_bit() {
+    type Activate = fn(&RbfParams, &[f64; RBF_INPUTS], &mut RbfActivations);
+
+    /// Both ways of computing ξ give the same bits at every input of `inputs`.
+    fn assert_same_activations(inputs: &[[f64; RBF_INPUTS]], first: Activate, second: Activate) {
         let rbf = RbfParams::default();
-        let (mut fast, mut naive) = (RbfActivations::zeros(), RbfActivations::zeros());
-        for z in [
-            [0.0, 1.0, 0.0, 0.0],
-            [-1.3, 2.2, 4.0, -3.5],
-            [-3.2, 0.1, -7.0, 9.0],
-            [0.3, 2.9, 0.01, -0.02],
-        ] {
-            rbf.activations(&z, &mut fast);
-            rbf.activations_naive(&z, &mut naive);
-            assert_eq!(fast, naive, "{z:?}");
+        let (mut a, mut b) = (RbfActivations::zeros(), RbfActivations::zeros());
+        for z in inputs {
+            first(&rbf, z, &mut a);
+            second(&rbf, z, &mut b);
+            assert_eq!(a.map(f64::to_bits), b.map(f64::to_bits), "{z:?}");
         }
     }
 
     #[test]
+    fn factorised_equals_naive_bit_for_bit() {
+        assert_same_activations(
+            &[
+                [0.0, 1.0, 0.0, 0.0],
+                [-1.3, 2.2, 4.0, -3.5],
+                [-3.2, 0.1, -7.0, 9.0],
+                [0.3, 2.9, 0.01, -0.02],
+            ],
+            RbfParams::activations,
+            RbfParams::activations_naive,
+        );
+    }
+
+    #[test]
     fn the_avx2_activations_equal_the_portable_build_bit_for_bit() {
-        let rbf = RbfParams::default();
-        let (mut dispatched, mut portable) = (RbfActivations::zeros(), RbfActivations::zeros());
-        for z in [
-            [0.0, 1.0, 0.0, 0.0],
-            [-1.3, 2.2, 4.0, -3.5],
-            [-3.2, 0.1, -7.0, 90.0],
-            [f64::NAN, 2.9, 0.01, -0.02],
-        ] {
-            rbf.activations(&z, &mut dispatched);
-            rbf.activations_portable(&z, &mut portable);
-            assert_eq!(
-                dispatched.map(f64::to_bits),
-                portable.map(f64::to_bits),
-                "{z:?}"
-            );
-        }
+        assert_same_activations(
+            &[
+                [0.0, 1.0, 0.0, 0.0],
+                [-1.3, 2.2, 4.0, -3.5],
+                [-3.2, 0.1, -7.0, 90.0],
+                [f64::NAN, 2.9, 0.01, -0.02],
+            ],
+            RbfParams::activations,
+            RbfParams::activations_portable,
+        );
     }
 
     #[test]
