@@ -211,7 +211,8 @@ pub fn evaluate(
                 swept,
             })
         }
-        Err(SimError::Observer { cycle, .. }) => Ok(diverged_point(cycle)),
+        // The watch saw cycle `cycle` run (and diverge); a plant fault stops inside it.
+        Err(SimError::Observer { cycle, .. }) => Ok(diverged_point(cycle + 1)),
         Err(SimError::Diverged(fault)) => Ok(diverged_point(match fault {
             crate::cycle::PlantFault::NonFiniteTorque { cycle, .. }
             | crate::cycle::PlantFault::Diverged { cycle, .. } => cycle,
@@ -315,7 +316,13 @@ pub fn run(request: &BudgetRequest) -> Result<BudgetReport, BudgetError> {
             config
         })
         .collect();
-    let mut values: Vec<f64> = request.sweep.values().to_vec();
+    // -0 is 0: the points are keyed by their bits, and the reference is +0's.
+    let mut values: Vec<f64> = request
+        .sweep
+        .values()
+        .iter()
+        .map(|&value| if value == 0.0 { 0.0 } else { value })
+        .collect();
     values.sort_by(f64::total_cmp);
     values.dedup();
     let reference_missing = values.first().is_none_or(|&v| v != 0.0);

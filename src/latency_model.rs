@@ -238,10 +238,26 @@ pub enum TraceError {
     #[error("cannot read the trace")]
     Read(#[from] LogReadError),
     #[error(
-        "{path} holds no timing stamps (an `anpid sim` log?): a trace needs a recorded \
-         `anpid run` in deadline mode"
+        "{path} holds no timing stamps: a trace needs a log with the stamps of every cycle \
+         (an `anpid run`, or an `anpid sim --latency` log)"
     )]
     NoStamps { path: PathBuf },
+    /// A trace with holes would replay each lost record as a torque that never arrived.
+    #[error(
+        "{path} lacks the timing records of {missing} cycles (the first: cycle {first}), so \
+         their arrivals are unknown: a trace needs every cycle's record (`anpid report` lists \
+         the gaps)"
+    )]
+    MissingCycles {
+        path: PathBuf,
+        missing: u64,
+        first: u64,
+    },
+    #[error(
+        "{path} lacks {missing} of its late-torque records, so the arrivals of those torques \
+         are unknown: a trace needs every record (`anpid report` counts them)"
+    )]
+    MissingLateTorques { path: PathBuf, missing: u64 },
 }
 
 /// The per-cycle offsets of a recorded run, relative to each cycle's tick.
@@ -290,6 +306,24 @@ impl Trace {
             scheduled[k] = Some(s);
             wake_late_ns[k] = t.stamps.wake_ns.saturating_sub(s);
             arrival_ns[k] = t.verdict.torque_received_ns.map(|r| r.saturating_sub(s));
+        }
+        if let Some(first) = scheduled.iter().position(Option::is_none) {
+            return Err(TraceError::MissingCycles {
+                path: log.path.clone(),
+                missing: scheduled.iter().filter(|s| s.is_none()).count() as u64,
+                first: first as u64,
+            });
+        }
+        // The running index counts every late torque from 0: a hole is a lost record.
+        let mut indexes: Vec<u64> = log.late_torques.iter().map(|(_, index)| *index).collect();
+        indexes.sort_unstable();
+        indexes.dedup();
+        let expected = indexes.last().map_or(0, |last| last + 1);
+        if expected > indexes.len() as u64 {
+            return Err(TraceError::MissingLateTorques {
+                path: log.path.clone(),
+                missing: expected - indexes.len() as u64,
+            });
         }
         for (late, _) in &log.late_torques {
             let k = late.cycle as usize;

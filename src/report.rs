@@ -162,6 +162,10 @@ pub struct LogCheck {
     pub counters_agree: Option<bool>,
     /// Where the counters differ, e.g. "deadline misses: plant 4, stamps 465".
     pub counter_difference: Option<String>,
+    /// The totals recomputed from the logged stamps: the report's counts when the plant left
+    /// no summary of its own.
+    #[serde(default)]
+    pub recomputed: crate::log::verify::VerdictTotals,
     /// Why the log could not be checked at all.
     pub unreadable: Option<String>,
 }
@@ -171,6 +175,56 @@ impl LogCheck {
         self.unreadable.is_none()
             && self.verdict_disagreements == 0
             && self.counters_agree != Some(false)
+    }
+}
+
+/// The source of a run report's cycle counts. The plant's own summary is the first choice; a
+/// plant that died without one leaves the log, whose stamps give the same counts for the
+/// cycles it reported (they are recomputed, not copied, as in [`LogCheck`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CountedFrom {
+    #[default]
+    PlantSummary,
+    Log,
+    /// Neither the plant nor a readable log: the counts are 0 and say nothing.
+    Nothing,
+}
+
+/// The counts of a report, and where they come from.
+struct Counts {
+    from: CountedFrom,
+    cycles: u64,
+    deadline_misses: u64,
+    late_torques: u64,
+    skipped_ticks: u64,
+}
+
+impl Counts {
+    fn of(plant: Option<&PlantSummary>, log_check: Option<&LogCheck>) -> Self {
+        match (plant, log_check.filter(|check| check.unreadable.is_none())) {
+            (Some(plant), _) => Self {
+                from: CountedFrom::PlantSummary,
+                cycles: plant.cycles_completed,
+                deadline_misses: plant.deadline_misses,
+                late_torques: plant.late_torques,
+                skipped_ticks: plant.skipped_ticks,
+            },
+            (None, Some(check)) => Self {
+                from: CountedFrom::Log,
+                cycles: check.cycles_logged,
+                deadline_misses: check.recomputed.deadline_misses,
+                late_torques: check.recomputed.late_discarded,
+                skipped_ticks: check.recomputed.skipped_ticks,
+            },
+            (None, None) => Self {
+                from: CountedFrom::Nothing,
+                cycles: 0,
+                deadline_misses: 0,
+                late_torques: 0,
+                skipped_ticks: 0,
+            },
+        }
     }
 }
 
@@ -188,6 +242,10 @@ pub struct RunReport {
     pub errors: Vec<String>,
     pub cycles_planned: u64,
     pub cycles_completed: u64,
+    /// Where `cycles_completed`, `deadline_misses`, `late_torques` and `skipped_ticks` come
+    /// from.
+    #[serde(default)]
+    pub counted_from: CountedFrom,
     pub deadline_misses: u64,
     pub late_torques: u64,
     /// Grid ticks the plant dropped after waking more than a period late (host stalls).
@@ -380,6 +438,7 @@ impl RunReport {
         }
         errors.dedup();
         let (status, exit_code) = decide_status(&end, &errors);
+        let counts = Counts::of(plant, end.log_check.as_ref());
         Self {
             run_id: end.run_id.to_owned(),
             scenario: config.run.scenario.clone(),
@@ -394,10 +453,11 @@ impl RunReport {
             exit_code,
             errors,
             cycles_planned: config.cycles(),
-            cycles_completed: plant.map_or(0, |p| p.cycles_completed),
-            deadline_misses: plant.map_or(0, |p| p.deadline_misses),
-            late_torques: plant.map_or(0, |p| p.late_torques),
-            skipped_ticks: plant.map_or(0, |p| p.skipped_ticks),
+            cycles_completed: counts.cycles,
+            counted_from: counts.from,
+            deadline_misses: counts.deadline_misses,
+            late_torques: counts.late_torques,
+            skipped_ticks: counts.skipped_ticks,
             lost_records: end
                 .log_check
                 .as_ref()
@@ -484,20 +544,38 @@ impl RunReport {
             self.mode,
             self.status.name().to_uppercase()
         );
+        let achieved = match self.counted_from {
+            CountedFrom::PlantSummary => format!("{:.1} Hz achieved", self.rate_hz.achieved),
+            CountedFrom::Log | CountedFrom::Nothing => "achieved rate unknown".to_owned(),
+        };
         let _ = writeln!(
             out,
-            "cycles {}/{}  rate {} Hz target, {:.1} Hz achieved  deadline misses {}  late torques {}  skipped ticks {}  lost log records {}",
+            "cycles {}/{}  rate {} Hz target, {achieved}  deadline misses {}  late torques {}  skipped ticks {}  lost log records {}",
             self.cycles_completed,
             self.cycles_planned,
             self.rate_hz
                 .target
                 .map_or_else(|| "free".to_owned(), |t| format!("{t:.0}")),
-            self.rate_hz.achieved,
             self.deadline_misses,
             self.late_torques,
             self.skipped_ticks,
             self.lost_records
         );
+        match self.counted_from {
+            CountedFrom::PlantSummary => {}
+            CountedFrom::Log => {
+                let _ = writeln!(
+                    out,
+                    "the plant left no summary: its counts are recomputed from the stamps of the cycles it logged, and the log's records are counted as lost against the whole plan"
+                );
+            }
+            CountedFrom::Nothing => {
+                let _ = writeln!(
+                    out,
+                    "the plant left no summary and the log is unreadable: nothing is counted"
+                );
+            }
+        }
         match &self.log_check {
             Some(check) if check.unreadable.is_none() => {
                 let _ = writeln!(

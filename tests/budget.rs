@@ -7,7 +7,7 @@ use std::process::Output;
 use serde_json::Value;
 
 use anpid::config::Config;
-use anpid::cycle::{ControllerSide, PlantFault, PlantSide};
+use anpid::cycle::{ControllerSide, PlantSide};
 use anpid::latency_model::{Latency, Trace};
 use anpid::sim::{self, CycleRecord, ObserverError, SimEnd, SimulatedTimeline};
 
@@ -185,27 +185,26 @@ fn the_trace_of_an_at_arrival_ipc_run_reproduces_its_verdicts_and_final_state() 
         log.config.loop_.actuation,
         Some(anpid::config::ActuationMode::AtArrival)
     );
-    let config = Config::load(Some(&dir.join("config.toml")), &[]).unwrap();
+    // Under a loaded host an arm held on stale torques for many cycles may diverge, a legitimate
+    // end of the run. The sample that diverged (cycle N) left no record, so the trace has no
+    // arrival for it: the re-run covers the N logged cycles, and ends in the state the plant
+    // reported, the one before the diverging sample.
+    let diverged = report["status"] == "diverged";
+    let mut overrides = Vec::new();
+    if diverged {
+        let completed = report["cycles_completed"].as_u64().unwrap();
+        assert_eq!(log.timing.len() as u64, completed, "{report:#}");
+        let ts = log.config.run.ts_s;
+        overrides.push(format!("run.duration_s={}", (completed - 1) as f64 * ts));
+    }
+    let config = Config::load(Some(&dir.join("config.toml")), &overrides).unwrap();
     let (verdicts, outcome) = sim_verdicts(&config, Trace::from_log(&log).unwrap());
     let logged: Vec<(u64, &'static str)> = log
         .timing
         .iter()
         .map(|t| (t.cycle, t.verdict.verdict.name()))
         .collect();
-    // Under a loaded host an arm held on stale torques for many cycles may diverge, a legitimate
-    // end of the run: the re-run must then diverge at the same cycle, after the same verdicts.
-    let diverged = report["status"] == "diverged";
-    if diverged {
-        match &outcome {
-            Err(sim::SimError::Diverged(PlantFault::Diverged { cycle, .. })) => {
-                assert_eq!(report["cycles_completed"], *cycle, "{report:#}");
-            }
-            other => panic!("the run diverged, the re-run did not: {other:?}\n{report:#}"),
-        }
-        assert!(verdicts.len().abs_diff(logged.len()) <= 1);
-    } else {
-        assert_eq!(verdicts.len(), logged.len());
-    }
+    assert_eq!(verdicts.len(), logged.len());
     // Every miss at the same cycle. Whether a torque after its deadline was taken in its own
     // wait (`missed_late`: the plant's wait overshot) or in a later one (`missed`) depends on
     // when the plant's wait ended, which a trace of arrival offsets does not carry; both are
@@ -221,10 +220,7 @@ fn the_trace_of_an_at_arrival_ipc_run_reproduces_its_verdicts_and_final_state() 
             ipc.1
         );
     }
-    if diverged {
-        return;
-    }
-    let outcome = outcome.expect("the re-run of a run that did not diverge");
+    let outcome = outcome.expect("the re-run of the logged cycles");
     let misses = logged.iter().filter(|(_, v)| *v != "on_time").count() as u64;
     assert_eq!(outcome.timing.deadline_misses, misses);
     let final_state: anpid::report::FinalState =
@@ -233,14 +229,20 @@ fn the_trace_of_an_at_arrival_ipc_run_reproduces_its_verdicts_and_final_state() 
     assert_eq!(<[f64; 2]>::from(outcome.final_state.dq), final_state.dq);
 
     // The same through `anpid sim --latency trace:` with the run's config.toml.
-    let cli = anpid(&[
+    let latency = format!("trace:{}", log_path.display());
+    let run_config = dir.join("config.toml");
+    let mut args = vec![
         "sim",
         "--config",
-        dir.join("config.toml").to_str().unwrap(),
+        run_config.to_str().unwrap(),
         "--latency",
-        &format!("trace:{}", log_path.display()),
+        &latency,
         "--json",
-    ]);
+    ];
+    for set in &overrides {
+        args.extend(["--set", set.as_str()]);
+    }
+    let cli = anpid(&args);
     assert!(cli.status.success(), "{}", text(&cli.stderr));
     assert_eq!(json(&cli)["deadline_misses"], misses);
 
@@ -387,4 +389,168 @@ fn bad_latency_and_budget_input_exits_2_with_one_sentence() {
         assert!(stderr.contains(needle), "{args:?}: {stderr}");
         assert_eq!(stderr.trim().lines().count(), 1, "{args:?}: {stderr}");
     }
+}
+
+#[test]
+fn setups_budget_cannot_answer_exit_2_before_running() {
+    let dir = out_dir("budget-setups");
+    let a_file = dir.join("a-file");
+    std::fs::write(&a_file, "not a directory").unwrap();
+    // A plain sim log: its torques all arrive at their ticks.
+    let plain = dir.join("plain.mcap");
+    let output = anpid(&[
+        "sim",
+        "--set",
+        "run.duration_s=0.2",
+        "--mcap",
+        plain.to_str().unwrap(),
+    ]);
+    assert!(output.status.success(), "{}", text(&output.stderr));
+    let cases: Vec<(Vec<&str>, &str)> = vec![
+        (
+            vec!["budget", "--set", "run.duration_s=1"],
+            "the metric window starts at",
+        ),
+        (
+            vec!["budget", "--plot", a_file.to_str().unwrap()],
+            "not a directory",
+        ),
+        (
+            vec!["budget", "--set", "loop.late=discard"],
+            "takes the late-torque rule from --late",
+        ),
+        (
+            vec!["budget", "--set", "loop.mode=lockstep"],
+            "budget runs deadline mode",
+        ),
+        (
+            vec!["budget", "--trace", plain.to_str().unwrap()],
+            "arrived at its tick",
+        ),
+    ];
+    for (args, needle) in cases {
+        let output = anpid(&args);
+        let stderr = text(&output.stderr);
+        assert_eq!(output.status.code(), Some(2), "{args:?}: {stderr}");
+        assert!(stderr.contains(needle), "{args:?}: {stderr}");
+        assert_eq!(stderr.trim().lines().count(), 1, "{args:?}: {stderr}");
+        assert!(output.stdout.is_empty(), "{args:?}");
+    }
+    assert_eq!(std::fs::read_to_string(&a_file).unwrap(), "not a directory");
+}
+
+#[test]
+fn minus_zero_is_the_zero_point_and_a_diverged_point_counts_the_cycles_it_ran() {
+    let run = |fixed: &str| {
+        let mut args = vec!["budget", "--json", "--controller", "anpid"];
+        args.extend(&BUDGET_SHORT[..6]);
+        args.extend(["--fixed", fixed]);
+        let output = anpid(&args);
+        assert!(output.status.success(), "{fixed}: {}", text(&output.stderr));
+        json(&output)
+    };
+    let answer = run("-0,32000");
+    assert_eq!(answer, run("0,32000"));
+    // At 32 ms every torque is late: a point that diverged missed every cycle it ran.
+    let points = answer["controllers"]["anpid"]["points"].as_array().unwrap();
+    let diverged: Vec<&Value> = points.iter().filter(|p| p["diverged"] == true).collect();
+    assert!(!diverged.is_empty(), "{answer:#}");
+    for point in diverged {
+        if point["latency_us"].as_f64().unwrap() >= 1000.0 {
+            assert_eq!(point["cycles"], point["misses"], "{point}");
+        }
+    }
+}
+
+#[test]
+fn a_diverged_sim_prints_its_json_and_exits_1() {
+    let output = anpid(&[
+        "sim",
+        "--json",
+        "--set",
+        "run.duration_s=1",
+        "--latency",
+        "fixed:50000",
+        "--set",
+        "loop.late=apply",
+        "--set",
+        "loop.max_consecutive_misses=0",
+    ]);
+    assert_eq!(output.status.code(), Some(1), "{}", text(&output.stderr));
+    let report = json(&output);
+    assert_eq!(report["end"], "diverged", "{report:#}");
+    let cycle = report["diverged_at_cycle"].as_u64().unwrap();
+    assert!(cycle > 0 && cycle < 1000, "{report:#}");
+    assert!(
+        text(&output.stderr).contains(&format!("cycle {cycle}")),
+        "{}",
+        text(&output.stderr)
+    );
+}
+
+#[test]
+fn sim_outputs_that_cannot_be_created_exit_2() {
+    let dir = out_dir("sim-outputs");
+    let a_file = dir.join("a-file");
+    std::fs::write(&a_file, "").unwrap();
+    for (flag, path) in [
+        ("--csv", dir.join("missing-dir").join("x.csv")),
+        ("--mcap", a_file.join("x.mcap")),
+    ] {
+        let output = anpid(&[
+            "sim",
+            "--set",
+            "run.duration_s=0.1",
+            flag,
+            path.to_str().unwrap(),
+        ]);
+        let stderr = text(&output.stderr);
+        assert_eq!(output.status.code(), Some(2), "{flag}: {stderr}");
+        assert!(stderr.contains(flag), "{stderr}");
+        assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
+    }
+}
+
+#[test]
+fn a_trace_with_lost_records_is_refused_rather_than_replayed_as_torques_that_never_came() {
+    let dir = out_dir("trace-gaps");
+    let log_path = dir.join("late.mcap");
+    let output = anpid(&[
+        "sim",
+        "--controller",
+        "cpid",
+        "--set",
+        "run.duration_s=0.2",
+        "--set",
+        "loop.late=apply",
+        "--set",
+        "loop.max_consecutive_misses=0",
+        "--latency",
+        "fixed:1500",
+        "--mcap",
+        log_path.to_str().unwrap(),
+    ]);
+    assert!(output.status.success(), "{}", text(&output.stderr));
+    let log = anpid::log::read_log(&log_path).unwrap();
+    assert!(log.late_torques.len() > 10, "{}", log.late_torques.len());
+    // Complete, it is a trace: the last torque, due after the run's end, never arrived.
+    let whole = Trace::from_log(&log).unwrap();
+    assert_eq!(whole.len(), 201);
+    assert_eq!(whole.percentiles().never_arrived, 1);
+
+    let mut gap = log.clone();
+    gap.timing.retain(|t| !(50..60).contains(&t.cycle));
+    let error = Trace::from_log(&gap).unwrap_err().to_string();
+    assert!(
+        error.contains("lacks the timing records of 10 cycles (the first: cycle 50)"),
+        "{error}"
+    );
+
+    let mut lost_late = log.clone();
+    lost_late.late_torques.remove(5);
+    let error = Trace::from_log(&lost_late).unwrap_err().to_string();
+    assert!(
+        error.contains("lacks 1 of its late-torque records"),
+        "{error}"
+    );
 }

@@ -96,6 +96,31 @@ fn kill_9_of_the_plant_fails_the_run_and_the_log_keeps_what_was_done() {
     assert_eq!(code, Some(1), "{analysis:#}");
     assert_eq!(analysis["run_completed"], false, "{analysis:#}");
     assert_eq!(analysis["verdicts"]["disagreements"], 0, "{analysis:#}");
+    // The dead plant left no summary: the report counts what its log shows, and says so.
+    assert_eq!(report["counted_from"], "log", "{report:#}");
+    let logged = analysis["channels"][2]["present"].as_u64().unwrap();
+    assert!(logged > 0, "{analysis:#}");
+    assert_eq!(report["cycles_completed"], logged, "{report:#}");
+    let recomputed = &analysis["verdicts"]["recomputed"];
+    for (counted, stamped) in [
+        ("deadline_misses", "deadline_misses"),
+        ("late_torques", "late_discarded"),
+        ("skipped_ticks", "skipped_ticks"),
+    ] {
+        assert_eq!(
+            report[counted], recomputed[stamped],
+            "{counted}: {report:#}"
+        );
+    }
+    let rendered = serde_json::from_value::<anpid::report::RunReport>(report.clone())
+        .unwrap()
+        .render();
+    assert!(
+        rendered.contains(&format!("cycles {logged}/30001 "))
+            && rendered.contains("achieved rate unknown")
+            && rendered.contains("the plant left no summary"),
+        "{rendered}"
+    );
     // The launcher removed the run's shared memory after reaping every process.
     let clean = anpid(&["clean"]);
     assert!(

@@ -24,8 +24,9 @@ pub struct BudgetArgs {
     /// TOML configuration file [default: the built-in config/default.toml].
     #[arg(long, short = 'c', value_name = "FILE")]
     pub config: Option<PathBuf>,
-    /// Controllers: cpid, apid, anpid, comma-separated, or all [default: all]. Needed, even
-    /// as `all`, with a --trace of an external controller's run.
+    /// Controllers, comma-separated (cpid, apid, anpid, ct, anpid_ff, anpid_plus), or all
+    /// [default: all, the six]. Needed, even as `all`, with a --trace of an external
+    /// controller's run.
     #[arg(long, value_name = "K[,K...]|all")]
     pub controller: Option<String>,
     /// Override any configuration key, e.g. --set run.duration_s=10 (repeatable).
@@ -136,14 +137,47 @@ fn request(args: &BudgetArgs) -> anyhow::Result<BudgetRequest> {
         Late::Apply => "apply",
         Late::Discard => "discard",
     };
-    let mut overrides = args.overrides.clone();
-    overrides.push(format!("loop.late={late}"));
-    let config = Config::load(args.config.as_deref(), &overrides)?;
-    if !config.loop_.deadline_mode() {
+    if let Some(set) = args.overrides.iter().find(|set| {
+        set.split('=')
+            .next()
+            .is_some_and(|key| key.trim() == "loop.late")
+    }) {
+        return Err(BadInput(format!(
+            "--set {set}: budget takes the late-torque rule from --late (default apply), not from loop.late"
+        ))
+        .into());
+    }
+    // The mode first, from the configuration as given: `--late apply` on a lockstep
+    // configuration would otherwise be reported as the conflict.
+    let given = Config::load(args.config.as_deref(), &args.overrides)?;
+    if !given.loop_.deadline_mode() {
         return Err(BadInput(
             "budget runs deadline mode: it needs loop.mode = \"deadline\" and loop.paced = true"
                 .into(),
         )
+        .into());
+    }
+    let mut overrides = args.overrides.clone();
+    overrides.push(format!("loop.late={late}"));
+    let config = Config::load(args.config.as_deref(), &overrides)?;
+    let metrics = &config.metrics;
+    if metrics.window_start_s > config.run.duration_s {
+        return Err(BadInput(format!(
+            "the metric window starts at {} s but the run lasts {} s: budget compares tracking \
+             over that window, so set metrics.window_start_s within run.duration_s",
+            metrics.window_start_s, config.run.duration_s
+        ))
+        .into());
+    }
+    if let Some(dir) = args
+        .plot
+        .as_ref()
+        .filter(|dir| dir.exists() && !dir.is_dir())
+    {
+        return Err(BadInput(format!(
+            "--plot {}: not a directory (budget.png is written into a directory)",
+            dir.display()
+        ))
         .into());
     }
     let tolerance = parse_number("--tolerance", &args.tolerance, 0.0, 1e6)?;
@@ -163,6 +197,15 @@ fn request(args: &BudgetArgs) -> anyhow::Result<BudgetRequest> {
                     anpid::errors::error_chain_sentence(&e)
                 ))
             })?;
+            if trace.percentiles().p999_us == 0.0 {
+                return Err(BadInput(format!(
+                    "--trace {}: every torque in it arrived at its tick (p99.9 0 µs), so no \
+                     scale of it is a latency: give a recorded `anpid run` or an `anpid sim \
+                     --latency` log",
+                    path.display()
+                ))
+                .into());
+            }
             let scales = match &args.scale {
                 Some(items) => parse_list("--scale", items, MAX_SCALE)?,
                 None => budget::DEFAULT_SCALES.to_vec(),
@@ -349,7 +392,7 @@ fn print_text(report: &BudgetReport, config: &Config, bound: f64, trace_path: Op
                     shown,
                     p.misses,
                     if p.diverged {
-                        format!("diverged at cycle {}", p.cycles)
+                        format!("diverged after {} cycles", p.cycles)
                     } else {
                         "no samples in the metric window".to_owned()
                     },

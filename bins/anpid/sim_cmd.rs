@@ -9,6 +9,7 @@ use anyhow::Context;
 use serde_json::json;
 
 use crate::cli::{BadInput, ConfigArgs, check_input_file};
+use anpid::cycle::PlantFault;
 use anpid::latency::LatencyHistograms;
 use anpid::latency_model::{self, DelayLaw, Latency, LatencySpec};
 use anpid::log::{LoggedCycle, McapLogWriter, RunMetadata, RunSummary, columns};
@@ -26,7 +27,8 @@ pub struct SimArgs {
     /// to this CSV file.
     #[arg(long, value_name = "FILE")]
     pub csv: Option<PathBuf>,
-    /// Write every cycle to this MCAP log (zero timing stamps: the run reads no clock).
+    /// Write every cycle to this MCAP log, with simulated stamps (the run reads no clock):
+    /// tick k at k·Ts and, with --latency, the modelled arrivals.
     #[arg(long, value_name = "FILE")]
     pub mcap: Option<PathBuf>,
     /// Run deadline mode with torques arriving per this model: fixed:US,
@@ -124,8 +126,9 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
     };
     let csv = match &args.csv {
         Some(path) => {
-            let file = File::create(path)
-                .with_context(|| format!("cannot create CSV file {}", path.display()))?;
+            let file = File::create(path).map_err(|e| {
+                BadInput(format!("--csv {}: cannot create it: {e}", path.display()))
+            })?;
             let mut out = csv::Writer::from_writer(file);
             out.write_record(columns::header())
                 .with_context(|| format!("cannot write CSV file {}", path.display()))?;
@@ -135,8 +138,13 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
     };
     let log = match &args.mcap {
         Some(path) => Some((
-            McapLogWriter::create(path, &RunMetadata::new(&config))
-                .with_context(|| format!("cannot start MCAP log {}", path.display()))?,
+            McapLogWriter::create(path, &RunMetadata::new(&config)).map_err(|e| {
+                BadInput(format!(
+                    "--mcap {}: cannot create it: {}",
+                    path.display(),
+                    anpid::errors::error_chain_sentence(&e)
+                ))
+            })?,
             LatencyHistograms::new(),
         )),
         None => None,
@@ -147,9 +155,32 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
         late_index: 0,
     };
     let started = Instant::now();
-    let outcome = match latency {
-        Some(model) => sim::run_on(&config, &mut SimulatedTimeline::new(model), &mut outputs)?,
-        None => sim::run_with(&config, &mut outputs)?,
+    let result = match latency {
+        Some(model) => sim::run_on(&config, &mut SimulatedTimeline::new(model), &mut outputs),
+        None => sim::run_with(&config, &mut outputs),
+    };
+    let outcome = match result {
+        Ok(outcome) => outcome,
+        Err(error) => {
+            if args.json
+                && let sim::SimError::Diverged(
+                    PlantFault::NonFiniteTorque { cycle, .. } | PlantFault::Diverged { cycle, .. },
+                ) = &error
+            {
+                // A JSON reader gets its object for a diverged run too; the sentence goes to
+                // stderr as for every failure.
+                let object = json!({
+                    "scenario": config.run.scenario,
+                    "controller": config.run.controller,
+                    "latency": args.latency,
+                    "end": "diverged",
+                    "diverged_at_cycle": cycle,
+                    "error": anpid::errors::error_chain_sentence(&error),
+                });
+                println!("{}", serde_json::to_string_pretty(&object)?);
+            }
+            return Err(error.into());
+        }
     };
     let wall = started.elapsed().as_secs_f64();
     if let Some((mut out, _)) = outputs.csv {

@@ -162,7 +162,7 @@ pub struct VerdictDisagreement {
 }
 
 /// Totals of the verdicts over the run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, serde::Deserialize)]
 pub struct VerdictTotals {
     pub deadline_misses: u64,
     pub late_discarded: u64,

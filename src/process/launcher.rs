@@ -365,6 +365,7 @@ pub fn check_log(path: &Path, plant: Option<&crate::process::plant::PlantSummary
         first_disagreement: None,
         counters_agree: None,
         counter_difference: None,
+        recomputed: Default::default(),
         unreadable: Some(why),
     };
     let mut log = match crate::log::LogStream::open(path) {
@@ -419,6 +420,7 @@ pub fn check_log(path: &Path, plant: Option<&crate::process::plant::PlantSummary
         first_disagreement: report.verdicts.first_disagreement.clone(),
         counters_agree,
         counter_difference,
+        recomputed,
         unreadable: None,
     }
 }
