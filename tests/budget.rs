@@ -369,6 +369,10 @@ fn bad_latency_and_budget_input_exits_2_with_one_sentence() {
         (vec!["budget", "--resolution", "0"], "--resolution"),
         (vec!["budget", "--controller", "pid"], "unknown controller"),
         (
+            vec!["budget", "--controller", "all,cpid"],
+            "`all` stands alone",
+        ),
+        (
             vec!["budget", "--trace", missing.to_str().unwrap()],
             "does not exist",
         ),

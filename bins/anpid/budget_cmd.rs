@@ -104,6 +104,11 @@ fn controllers(text: &str) -> Result<Vec<ControllerKind>, BadInput> {
     }
     let mut kinds = Vec::new();
     for name in text.split(',') {
+        if name.trim() == "all" {
+            return Err(BadInput(format!(
+                "--controller {text}: `all` stands alone, not in a list"
+            )));
+        }
         let kind: ControllerKind = name
             .trim()
             .parse()
