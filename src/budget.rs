@@ -213,10 +213,7 @@ pub fn evaluate(
         }
         // The watch saw cycle `cycle` run (and diverge); a plant fault stops inside it.
         Err(SimError::Observer { cycle, .. }) => Ok(diverged_point(cycle + 1)),
-        Err(SimError::Diverged(fault)) => Ok(diverged_point(match fault {
-            crate::cycle::PlantFault::NonFiniteTorque { cycle, .. }
-            | crate::cycle::PlantFault::Diverged { cycle, .. } => cycle,
-        })),
+        Err(SimError::Diverged(fault)) => Ok(diverged_point(fault.cycle())),
         Err(SimError::InvalidTorque { cycle }) => Ok(diverged_point(cycle)),
         Err(source) => Err(BudgetError::Sim {
             controller: contender.name().to_owned(),

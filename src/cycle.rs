@@ -66,17 +66,38 @@ impl Actuation {
     }
 }
 
-/// Why the plant cannot go on.
+/// Why the plant cannot go on. `before` is the state it stays in: the one before the sample
+/// that failed, as a run's summary reports it.
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
 pub enum PlantFault {
     #[error("cycle {cycle}: torque ({}, {}) is not finite", tau[0], tau[1])]
-    NonFiniteTorque { cycle: u64, tau: [f64; 2] },
+    NonFiniteTorque {
+        cycle: u64,
+        tau: [f64; 2],
+        before: ArmState,
+    },
     #[error("cycle {cycle}: the arm diverged ({quantity} = {value} after the sample)")]
     Diverged {
         cycle: u64,
         quantity: &'static str,
         value: f64,
+        before: ArmState,
     },
+}
+
+impl PlantFault {
+    /// The cycle whose sample failed; the cycles before it completed.
+    pub fn cycle(&self) -> u64 {
+        match *self {
+            Self::NonFiniteTorque { cycle, .. } | Self::Diverged { cycle, .. } => cycle,
+        }
+    }
+
+    pub fn before(&self) -> ArmState {
+        match *self {
+            Self::NonFiniteTorque { before, .. } | Self::Diverged { before, .. } => before,
+        }
+    }
 }
 
 /// The first non-finite quantity of a state, by name.
@@ -194,6 +215,7 @@ impl PlantSide {
                 return Err(PlantFault::NonFiniteTorque {
                     cycle: self.cycle,
                     tau: switch.tau,
+                    before: self.state,
                 });
             }
             *out = TorqueSwitch {
@@ -213,6 +235,7 @@ impl PlantSide {
                 cycle: self.cycle,
                 quantity,
                 value,
+                before: self.state,
             });
         }
         self.state = next;

@@ -25,6 +25,21 @@ fn json(output: &Output) -> Value {
     })
 }
 
+/// `anpid ARGS` is refused as bad input: exit 2, one sentence on stderr naming `needle`,
+/// nothing on stdout.
+fn assert_bad_input(args: &[&str], needle: &str) {
+    let output = anpid(args);
+    let stderr = text(&output.stderr);
+    assert_eq!(output.status.code(), Some(2), "{args:?}: {stderr}");
+    assert!(stderr.contains(needle), "{args:?}: {stderr}");
+    assert_eq!(stderr.trim().lines().count(), 1, "{args:?}: {stderr}");
+    assert!(
+        output.stdout.is_empty(),
+        "{args:?}: {}",
+        text(&output.stdout)
+    );
+}
+
 /// A short case: 2 s, metric window 1..2 s.
 const SHORT: [&str; 4] = [
     "--set",
@@ -387,11 +402,7 @@ fn bad_latency_and_budget_input_exits_2_with_one_sentence() {
         (vec!["budget", "--threads", "0"], "--threads"),
     ];
     for (args, needle) in cases {
-        let output = anpid(&args);
-        let stderr = text(&output.stderr);
-        assert_eq!(output.status.code(), Some(2), "{args:?}: {stderr}");
-        assert!(stderr.contains(needle), "{args:?}: {stderr}");
-        assert_eq!(stderr.trim().lines().count(), 1, "{args:?}: {stderr}");
+        assert_bad_input(&args, needle);
     }
 }
 
@@ -433,12 +444,7 @@ fn setups_budget_cannot_answer_exit_2_before_running() {
         ),
     ];
     for (args, needle) in cases {
-        let output = anpid(&args);
-        let stderr = text(&output.stderr);
-        assert_eq!(output.status.code(), Some(2), "{args:?}: {stderr}");
-        assert!(stderr.contains(needle), "{args:?}: {stderr}");
-        assert_eq!(stderr.trim().lines().count(), 1, "{args:?}: {stderr}");
-        assert!(output.stdout.is_empty(), "{args:?}");
+        assert_bad_input(&args, needle);
     }
     assert_eq!(std::fs::read_to_string(&a_file).unwrap(), "not a directory");
 }
@@ -467,10 +473,14 @@ fn minus_zero_is_the_zero_point_and_a_diverged_point_counts_the_cycles_it_ran() 
 }
 
 #[test]
-fn a_diverged_sim_prints_its_json_and_exits_1() {
+fn a_diverged_sim_prints_its_json_exits_1_and_finishes_its_log() {
+    let dir = out_dir("sim-diverged");
+    let log_path = dir.join("diverged.mcap");
     let output = anpid(&[
         "sim",
         "--json",
+        "--mcap",
+        log_path.to_str().unwrap(),
         "--set",
         "run.duration_s=1",
         "--latency",
@@ -490,6 +500,16 @@ fn a_diverged_sim_prints_its_json_and_exits_1() {
         "{}",
         text(&output.stderr)
     );
+    // The log holds every cycle before the diverging one and says how the run ended.
+    let report = anpid(&["report", log_path.to_str().unwrap(), "--json"]);
+    assert_eq!(report.status.code(), Some(1), "{}", text(&report.stderr));
+    let analysis = json(&report);
+    assert_eq!(analysis["plant_end"], "diverged", "{analysis:#}");
+    assert_eq!(analysis["lost_records"], 0, "{analysis:#}");
+    assert_eq!(analysis["channels"][2]["present"], cycle, "{analysis:#}");
+    assert_eq!(analysis["counters"]["agree"], true, "{analysis:#}");
+    let resim = anpid(&["replay", log_path.to_str().unwrap(), "--resim"]);
+    assert!(resim.status.success(), "{}", text(&resim.stdout));
 }
 
 #[test]
@@ -501,17 +521,16 @@ fn sim_outputs_that_cannot_be_created_exit_2() {
         ("--csv", dir.join("missing-dir").join("x.csv")),
         ("--mcap", a_file.join("x.mcap")),
     ] {
-        let output = anpid(&[
-            "sim",
-            "--set",
-            "run.duration_s=0.1",
+        assert_bad_input(
+            &[
+                "sim",
+                "--set",
+                "run.duration_s=0.1",
+                flag,
+                path.to_str().unwrap(),
+            ],
             flag,
-            path.to_str().unwrap(),
-        ]);
-        let stderr = text(&output.stderr);
-        assert_eq!(output.status.code(), Some(2), "{flag}: {stderr}");
-        assert!(stderr.contains(flag), "{stderr}");
-        assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
+        );
     }
 }
 

@@ -9,12 +9,14 @@ use anyhow::Context;
 use serde_json::json;
 
 use crate::cli::{BadInput, ConfigArgs, check_input_file};
-use anpid::cycle::PlantFault;
+use anpid::arm::ArmState;
+use anpid::config::Config;
 use anpid::latency::LatencyHistograms;
 use anpid::latency_model::{self, DelayLaw, Latency, LatencySpec};
 use anpid::log::{LoggedCycle, McapLogWriter, RunMetadata, RunSummary, columns};
+use anpid::metrics::TrackingMetrics;
 use anpid::sim::{self, CycleRecord, ObserverError, SimEnd, SimObserver, SimulatedTimeline};
-use anpid::timing::LateTorque;
+use anpid::timing::{LateTorque, TimingCounters};
 
 #[derive(Debug, clap::Args)]
 pub struct SimArgs {
@@ -49,6 +51,8 @@ struct Outputs {
     /// spent starting up beyond a bare process).
     log: Option<(McapLogWriter, LatencyHistograms)>,
     late_index: u64,
+    /// The totals of the cycles written, for the summary of a run that ended in a fault.
+    written: TimingCounters,
 }
 
 impl SimObserver for Outputs {
@@ -85,6 +89,54 @@ impl SimObserver for Outputs {
         if let Some((log, latency)) = self.log.as_mut() {
             log.write_cycle(&logged)?;
             latency.record_cycle(&logged.stamps);
+        }
+        let verdict = record.verdict;
+        let written = &mut self.written;
+        written.cycles += 1;
+        written.deadline_misses += u64::from(verdict.verdict.is_miss());
+        written.late_discarded += u64::from(verdict.late_discarded);
+        written.late_applied += u64::from(verdict.late_applied);
+        written.skipped_ticks += verdict.skipped_ticks;
+        Ok(())
+    }
+}
+
+/// How a run ended, for its log's summary.
+struct Ended {
+    /// Cycles completed: those before the end.
+    cycles: u64,
+    how: &'static str,
+    timing: TimingCounters,
+    tracking: Option<TrackingMetrics>,
+    /// The state the plant ended in (after a fault: the one before the failed sample).
+    state: ArmState,
+}
+
+impl Outputs {
+    /// Flushes the CSV file, and finishes the log with the summary of `ended` (None: an error
+    /// the log cannot describe; the writer then closes it without one).
+    fn finish(self, config: &Config, ended: Option<&Ended>) -> anyhow::Result<()> {
+        if let Some((mut out, _)) = self.csv {
+            out.flush().context("cannot write the CSV file")?;
+        }
+        if let (Some((log, latency)), Some(ended)) = (self.log, ended) {
+            let summary = RunSummary {
+                cycles_planned: config.cycles(),
+                cycles_completed: Some(ended.cycles),
+                cycles_logged: ended.cycles,
+                plant_end: Some(ended.how.to_owned()),
+                deadline_misses: ended.timing.deadline_misses,
+                late_discarded: ended.timing.late_discarded,
+                late_applied: ended.timing.late_applied,
+                skipped_ticks: ended.timing.skipped_ticks,
+                lost_commands: 0,
+                tracking: ended.tracking,
+                final_q: ended.state.q.into(),
+                final_dq: ended.state.dq.into(),
+                extra: Default::default(),
+            };
+            log.finish(&summary, &latency)
+                .context("cannot finish the MCAP log")?;
         }
         Ok(())
     }
@@ -153,20 +205,41 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
         csv,
         log,
         late_index: 0,
+        written: TimingCounters::default(),
     };
     let started = Instant::now();
     let result = match latency {
         Some(model) => sim::run_on(&config, &mut SimulatedTimeline::new(model), &mut outputs),
         None => sim::run_with(&config, &mut outputs),
     };
+    let wall = started.elapsed().as_secs_f64();
+    // The outputs keep what ran, also when the loop diverged: the log then ends with a summary
+    // that says so (without one it would read as cut short).
+    let ended = match &result {
+        Ok(outcome) => Some(Ended {
+            cycles: outcome.cycles,
+            how: match outcome.end {
+                SimEnd::ControllerLost { .. } => "controller_lost",
+                _ => "completed",
+            },
+            timing: outcome.timing,
+            tracking: outcome.tracking,
+            state: outcome.final_state,
+        }),
+        Err(sim::SimError::Diverged(fault)) => Some(Ended {
+            cycles: fault.cycle(),
+            how: "diverged",
+            timing: outputs.written,
+            tracking: None,
+            state: fault.before(),
+        }),
+        Err(_) => None,
+    };
+    outputs.finish(&config, ended.as_ref())?;
     let outcome = match result {
         Ok(outcome) => outcome,
         Err(error) => {
-            if args.json
-                && let sim::SimError::Diverged(
-                    PlantFault::NonFiniteTorque { cycle, .. } | PlantFault::Diverged { cycle, .. },
-                ) = &error
-            {
+            if let (true, sim::SimError::Diverged(fault)) = (args.json, &error) {
                 // A JSON reader gets its object for a diverged run too; the sentence goes to
                 // stderr as for every failure.
                 let object = json!({
@@ -174,7 +247,7 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
                     "controller": config.run.controller,
                     "latency": args.latency,
                     "end": "diverged",
-                    "diverged_at_cycle": cycle,
+                    "diverged_at_cycle": fault.cycle(),
                     "error": anpid::errors::error_chain_sentence(&error),
                 });
                 println!("{}", serde_json::to_string_pretty(&object)?);
@@ -182,36 +255,6 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
             return Err(error.into());
         }
     };
-    let wall = started.elapsed().as_secs_f64();
-    if let Some((mut out, _)) = outputs.csv {
-        out.flush().context("cannot write the CSV file")?;
-    }
-    if let Some((log, latency)) = outputs.log {
-        let timing = outcome.timing;
-        let summary = RunSummary {
-            cycles_planned: config.cycles(),
-            cycles_completed: Some(outcome.cycles),
-            cycles_logged: outcome.cycles,
-            plant_end: Some(
-                match outcome.end {
-                    sim::SimEnd::ControllerLost { .. } => "controller_lost",
-                    _ => "completed",
-                }
-                .to_owned(),
-            ),
-            deadline_misses: timing.deadline_misses,
-            late_discarded: timing.late_discarded,
-            late_applied: timing.late_applied,
-            skipped_ticks: timing.skipped_ticks,
-            lost_commands: 0,
-            tracking: outcome.tracking,
-            final_q: outcome.final_state.q.into(),
-            final_dq: outcome.final_state.dq.into(),
-            extra: Default::default(),
-        };
-        log.finish(&summary, &latency)
-            .context("cannot finish the MCAP log")?;
-    }
     let simulated = outcome.cycles as f64 * config.run.ts_s;
     let (end_name, lost_at) = match outcome.end {
         SimEnd::Completed => ("completed", None),
