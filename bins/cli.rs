@@ -116,6 +116,34 @@ pub fn check_input_file(path: &std::path::Path, what: &str) -> Result<(), BadInp
     })
 }
 
+/// Checks, before anything is created, that `path` (named on the command line as `what`) can
+/// be a new file: not a directory, in a directory that exists. A command that writes several
+/// outputs checks them all first, so that a bad one does not leave another truncated.
+pub fn check_output_file(path: &std::path::Path, what: &str) -> Result<(), BadInput> {
+    let shown = path.display();
+    if path.is_dir() {
+        return Err(BadInput(format!(
+            "{what} {shown} is a directory, not a file"
+        )));
+    }
+    let parent = path
+        .parent()
+        .filter(|parent| !parent.as_os_str().is_empty())
+        .unwrap_or(std::path::Path::new("."));
+    if !parent.is_dir() {
+        let why = if parent.exists() {
+            "is not a directory"
+        } else {
+            "does not exist"
+        };
+        return Err(BadInput(format!(
+            "{what} {shown}: {} {why}",
+            parent.display()
+        )));
+    }
+    Ok(())
+}
+
 /// Options every loop process takes besides the configuration.
 #[derive(Debug, Clone, clap::Args)]
 pub struct ProcessArgs {

@@ -251,7 +251,15 @@ pub fn run_metrics(report: &RunReport) -> Metrics {
         "miss_ratio",
         report.deadline_misses as f64 / report.cycles_completed.max(1) as f64,
     );
-    metrics.number("achieved_rate_hz", report.rate_hz.achieved);
+    // Only the plant measures its rate: without its summary there is no rate to gate on.
+    if report.counted_from == crate::report::CountedFrom::PlantSummary {
+        metrics.number("achieved_rate_hz", report.rate_hz.achieved);
+    } else {
+        metrics.absent.insert(
+            "achieved_rate_hz".to_owned(),
+            "the plant left no summary".to_owned(),
+        );
+    }
     for (stage, summary) in &report.latency_us {
         metrics.percentiles(|q| stage_metric(stage, q), summary);
     }

@@ -48,6 +48,11 @@ impl TrackingWindow {
         Self::new((start_s / ts).round() as u64, (end_s / ts).round() as u64)
     }
 
+    /// The first sample the metrics take.
+    pub fn first_sample(&self) -> u64 {
+        self.first
+    }
+
     /// Whether sample `sample` is one the metrics take (the others need no error computed).
     pub fn contains(&self, sample: u64) -> bool {
         (self.first..=self.last).contains(&sample)

@@ -424,7 +424,7 @@ fn setups_budget_cannot_answer_exit_2_before_running() {
     let cases: Vec<(Vec<&str>, &str)> = vec![
         (
             vec!["budget", "--set", "run.duration_s=1"],
-            "the metric window starts at",
+            "holds no sample of the 1 s run",
         ),
         (
             vec!["budget", "--plot", a_file.to_str().unwrap()],
@@ -440,7 +440,7 @@ fn setups_budget_cannot_answer_exit_2_before_running() {
         ),
         (
             vec!["budget", "--trace", plain.to_str().unwrap()],
-            "arrived at its tick",
+            "did so at its tick",
         ),
     ];
     for (args, needle) in cases {
@@ -510,6 +510,29 @@ fn a_diverged_sim_prints_its_json_exits_1_and_finishes_its_log() {
     assert_eq!(analysis["counters"]["agree"], true, "{analysis:#}");
     let resim = anpid(&["replay", log_path.to_str().unwrap(), "--resim"]);
     assert!(resim.status.success(), "{}", text(&resim.stdout));
+    // Its final state is the one before the diverging sample: that of the same run cut to the
+    // cycles it completed.
+    let summary = &anpid::log::read_log(&log_path).unwrap().metadata["summary"];
+    let duration = format!("run.duration_s={}", (cycle - 1) as f64 * 0.001);
+    let cut = json(&anpid(&[
+        "sim",
+        "--json",
+        "--set",
+        &duration,
+        "--latency",
+        "fixed:50000",
+        "--set",
+        "loop.late=apply",
+        "--set",
+        "loop.max_consecutive_misses=0",
+    ]));
+    assert_eq!(cut["samples"], cycle);
+    let shown = |values: &Value| {
+        let values: Vec<f64> = serde_json::from_value(values.clone()).unwrap();
+        format!("{values:?}")
+    };
+    assert_eq!(summary["final_q"], shown(&cut["final"]["q"]));
+    assert_eq!(summary["final_dq"], shown(&cut["final"]["dq"]));
 }
 
 #[test]
@@ -532,6 +555,23 @@ fn sim_outputs_that_cannot_be_created_exit_2() {
             flag,
         );
     }
+    // Every output is checked before any is created: a bad --mcap leaves an existing CSV whole.
+    let kept = dir.join("kept.csv");
+    std::fs::write(&kept, "earlier results\n").unwrap();
+    let bad_log = a_file.join("x.mcap");
+    assert_bad_input(
+        &[
+            "sim",
+            "--set",
+            "run.duration_s=0.1",
+            "--csv",
+            kept.to_str().unwrap(),
+            "--mcap",
+            bad_log.to_str().unwrap(),
+        ],
+        "is not a directory",
+    );
+    assert_eq!(std::fs::read_to_string(&kept).unwrap(), "earlier results\n");
 }
 
 #[test]

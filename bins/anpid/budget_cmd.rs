@@ -165,12 +165,13 @@ fn request(args: &BudgetArgs) -> anyhow::Result<BudgetRequest> {
     let mut overrides = args.overrides.clone();
     overrides.push(format!("loop.late={late}"));
     let config = Config::load(args.config.as_deref(), &overrides)?;
-    let metrics = &config.metrics;
-    if metrics.window_start_s > config.run.duration_s {
+    // The window's first sample, found as the metrics find it (rounded to a sample).
+    let window = anpid::sim::tracking_window(&config);
+    if window.first_sample() >= config.cycles() {
         return Err(BadInput(format!(
-            "the metric window starts at {} s but the run lasts {} s: budget compares tracking \
-             over that window, so set metrics.window_start_s within run.duration_s",
-            metrics.window_start_s, config.run.duration_s
+            "the metric window [{}, {}] s holds no sample of the {} s run: budget compares \
+             tracking over that window, so set metrics.window_start_s within run.duration_s",
+            config.metrics.window_start_s, config.metrics.window_end_s, config.run.duration_s
         ))
         .into());
     }
@@ -202,11 +203,11 @@ fn request(args: &BudgetArgs) -> anyhow::Result<BudgetRequest> {
                     anpid::errors::error_chain_sentence(&e)
                 ))
             })?;
-            if trace.percentiles().p999_us == 0.0 {
+            if trace.percentiles().max_us == 0.0 {
                 return Err(BadInput(format!(
-                    "--trace {}: every torque in it arrived at its tick (p99.9 0 µs), so no \
-                     scale of it is a latency: give a recorded `anpid run` or an `anpid sim \
-                     --latency` log",
+                    "--trace {}: every torque in it that arrived did so at its tick (the largest \
+                     offset is 0 µs), so no scale of it is a latency: give a recorded `anpid \
+                     run` or an `anpid sim --latency` log",
                     path.display()
                 ))
                 .into());
@@ -417,11 +418,7 @@ pub fn run(args: &BudgetArgs) -> anyhow::Result<ExitCode> {
     let request = request(args)?;
     let bound = budget::divergence_bound_m(&request.config);
     let report = budget::run(&request)?;
-    if let Some(dir) = &args.plot {
-        let path = anpid::budget_plot::write(&report, dir)
-            .with_context(|| format!("cannot plot into {}", dir.display()))?;
-        eprintln!("wrote {}", path.display());
-    }
+    // The answer first: a plot that cannot be written then loses nothing of the sweep.
     if args.json {
         println!(
             "{}",
@@ -429,6 +426,11 @@ pub fn run(args: &BudgetArgs) -> anyhow::Result<ExitCode> {
         );
     } else {
         print_text(&report, &request.config, bound, args.trace.as_ref());
+    }
+    if let Some(dir) = &args.plot {
+        let path = anpid::budget_plot::write(&report, dir)
+            .with_context(|| format!("cannot plot into {}", dir.display()))?;
+        eprintln!("wrote {}", path.display());
     }
     Ok(ExitCode::SUCCESS)
 }

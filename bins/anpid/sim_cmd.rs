@@ -8,15 +8,17 @@ use std::time::Instant;
 use anyhow::Context;
 use serde_json::json;
 
-use crate::cli::{BadInput, ConfigArgs, check_input_file};
+use crate::cli::{BadInput, ConfigArgs, check_input_file, check_output_file};
 use anpid::arm::ArmState;
 use anpid::config::Config;
 use anpid::latency::LatencyHistograms;
 use anpid::latency_model::{self, DelayLaw, Latency, LatencySpec};
+use anpid::log::verify::VerdictTotals;
 use anpid::log::{LoggedCycle, McapLogWriter, RunMetadata, RunSummary, columns};
 use anpid::metrics::TrackingMetrics;
+use anpid::process::plant::PlantEnd;
 use anpid::sim::{self, CycleRecord, ObserverError, SimEnd, SimObserver, SimulatedTimeline};
-use anpid::timing::{LateTorque, TimingCounters};
+use anpid::timing::LateTorque;
 
 #[derive(Debug, clap::Args)]
 pub struct SimArgs {
@@ -52,7 +54,7 @@ struct Outputs {
     log: Option<(McapLogWriter, LatencyHistograms)>,
     late_index: u64,
     /// The totals of the cycles written, for the summary of a run that ended in a fault.
-    written: TimingCounters,
+    written: VerdictTotals,
 }
 
 impl SimObserver for Outputs {
@@ -90,13 +92,7 @@ impl SimObserver for Outputs {
             log.write_cycle(&logged)?;
             latency.record_cycle(&logged.stamps);
         }
-        let verdict = record.verdict;
-        let written = &mut self.written;
-        written.cycles += 1;
-        written.deadline_misses += u64::from(verdict.verdict.is_miss());
-        written.late_discarded += u64::from(verdict.late_discarded);
-        written.late_applied += u64::from(verdict.late_applied);
-        written.skipped_ticks += verdict.skipped_ticks;
+        self.written.count(record.verdict);
         Ok(())
     }
 }
@@ -106,7 +102,7 @@ struct Ended {
     /// Cycles completed: those before the end.
     cycles: u64,
     how: &'static str,
-    timing: TimingCounters,
+    timing: VerdictTotals,
     tracking: Option<TrackingMetrics>,
     /// The state the plant ended in (after a fault: the one before the failed sample).
     state: ArmState,
@@ -176,6 +172,11 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
         }
         None => None,
     };
+    for (path, what) in [(&args.csv, "--csv"), (&args.mcap, "--mcap")] {
+        if let Some(path) = path {
+            check_output_file(path, what)?;
+        }
+    }
     let csv = match &args.csv {
         Some(path) => {
             let file = File::create(path).map_err(|e| {
@@ -205,7 +206,7 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
         csv,
         log,
         late_index: 0,
-        written: TimingCounters::default(),
+        written: VerdictTotals::default(),
     };
     let started = Instant::now();
     let result = match latency {
@@ -219,16 +220,17 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
         Ok(outcome) => Some(Ended {
             cycles: outcome.cycles,
             how: match outcome.end {
-                SimEnd::ControllerLost { .. } => "controller_lost",
+                SimEnd::ControllerLost { .. } => PlantEnd::ControllerLost.name(),
+                // As the logger writes a plant that ended without a fault.
                 _ => "completed",
             },
-            timing: outcome.timing,
+            timing: outcome.timing.into(),
             tracking: outcome.tracking,
             state: outcome.final_state,
         }),
         Err(sim::SimError::Diverged(fault)) => Some(Ended {
             cycles: fault.cycle(),
-            how: "diverged",
+            how: PlantEnd::Diverged.name(),
             timing: outputs.written,
             tracking: None,
             state: fault.before(),

@@ -282,8 +282,7 @@ pub fn analyse(
     let mut covered: Option<u64> = None;
     let mut last_timing_cycle: Option<u64> = None;
     let mut stored: Vec<Option<hdrhistogram::Histogram<u64>>> = vec![None; Stage::ALL.len()];
-    let (mut deadline_misses, mut late_discarded, mut late_applied, mut skipped_ticks) =
-        (0, 0, 0, 0);
+    let mut logged = VerdictTotals::default();
     let (mut fallback_hold, mut fallback_zero) = (0, 0);
     let mut states = GapCounter::new(topic::PLANT_STATE, range.first);
     let mut commands = GapCounter::new(topic::CONTROLLER_COMMAND, range.first);
@@ -354,10 +353,7 @@ pub fn analyse(
             since_summary.record_cycle(&timing.stamps);
             worst.record(timing.cycle, &timing.stamps);
             last_timing_cycle = Some(timing.cycle);
-            deadline_misses += u64::from(timing.verdict.verdict.is_miss());
-            late_discarded += u64::from(timing.verdict.late_discarded);
-            late_applied += u64::from(timing.verdict.late_applied);
-            skipped_ticks += timing.verdict.skipped_ticks;
+            logged.count(&timing.verdict);
         }
         if let Some(gaps) = snapshots.as_mut() {
             let commanded = group
@@ -459,12 +455,12 @@ pub fn analyse(
         expected_cycles,
         expected_from,
         tracking: window.result(),
-        deadline_misses,
+        deadline_misses: logged.deadline_misses,
         fallback_hold,
         fallback_zero,
-        late_discarded,
-        late_applied,
-        skipped_ticks,
+        late_discarded: logged.late_discarded,
+        late_applied: logged.late_applied,
+        skipped_ticks: logged.skipped_ticks,
         channels,
         lost_records,
         latency_consistent: latency.iter().all(|check| check.consistent),

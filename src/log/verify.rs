@@ -170,6 +170,27 @@ pub struct VerdictTotals {
     pub skipped_ticks: u64,
 }
 
+impl From<crate::timing::TimingCounters> for VerdictTotals {
+    fn from(counters: crate::timing::TimingCounters) -> Self {
+        Self {
+            deadline_misses: counters.deadline_misses,
+            late_discarded: counters.late_discarded,
+            late_applied: counters.late_applied,
+            skipped_ticks: counters.skipped_ticks,
+        }
+    }
+}
+
+impl VerdictTotals {
+    /// Adds one cycle's verdict: the one way every count of a run is summed from its records.
+    pub fn count(&mut self, verdict: &CycleVerdict) {
+        self.deadline_misses += u64::from(verdict.verdict.is_miss());
+        self.late_discarded += u64::from(verdict.late_discarded);
+        self.late_applied += u64::from(verdict.late_applied);
+        self.skipped_ticks += verdict.skipped_ticks;
+    }
+}
+
 /// The outcome of re-checking a log's verdicts.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct VerdictCheck {
@@ -373,15 +394,8 @@ impl VerdictChecker {
         }
         let recomputed = machine.end_cycle(record.verdict.wait_end_ns);
         check.checked += 1;
-        for (totals, verdict) in [
-            (&mut check.logged, &logged),
-            (&mut check.recomputed, &recomputed),
-        ] {
-            totals.deadline_misses += u64::from(verdict.verdict.is_miss());
-            totals.late_discarded += u64::from(verdict.late_discarded);
-            totals.late_applied += u64::from(verdict.late_applied);
-            totals.skipped_ticks += verdict.skipped_ticks;
-        }
+        check.logged.count(&logged);
+        check.recomputed.count(&recomputed);
         let off_grid = (self.rules.paced && scheduled != grid_ns).then(|| {
             (
                 "scheduled_ns",

@@ -17,6 +17,7 @@ use crate::config::Config;
 use crate::ipc::messages::{CommandMsg, CycleMsg, LateTorqueMsg, SnapshotMsg, StateMsg, kind};
 use crate::ipc::{self, IpcSetupError, RunNames, Services};
 use crate::latency::{CycleStamps, LatencyHistograms, PercentileSummary};
+use crate::log::verify::VerdictTotals;
 use crate::log::{LogWriteError, LoggedCommandOutput, LoggedCycle};
 use crate::metrics::TrackingMetrics;
 use crate::process::{ProcessInfo, termination_requested};
@@ -320,10 +321,7 @@ struct Joiner<'a, S: CycleSink> {
     cycles_logged: u64,
     commands_logged: u64,
     without_command: u64,
-    misses: u64,
-    late: u64,
-    late_applied: u64,
-    skipped_ticks: u64,
+    verdicts: VerdictTotals,
     snapshots_logged: u64,
     /// The first write failure: the cycle and why. Nothing is written after it.
     write_failed: Option<(u64, LogWriteError)>,
@@ -346,10 +344,7 @@ impl<'a, S: CycleSink> Joiner<'a, S> {
             cycles_logged: 0,
             commands_logged: 0,
             without_command: 0,
-            misses: 0,
-            late: 0,
-            late_applied: 0,
-            skipped_ticks: 0,
+            verdicts: VerdictTotals::default(),
             snapshots_logged: 0,
             write_failed: None,
         }
@@ -413,10 +408,7 @@ impl<S: CycleSink> Joiner<'_, S> {
         }
         self.histograms.record_cycle(&stamps);
         let verdict = cycle.verdict();
-        self.misses += u64::from(verdict.verdict.is_miss());
-        self.late += u64::from(verdict.late_discarded);
-        self.late_applied += u64::from(verdict.late_applied);
-        self.skipped_ticks += verdict.skipped_ticks;
+        self.verdicts.count(&verdict);
         self.cycles_logged += 1;
         let mut joined = *cycle;
         joined.stamps = stamps;
@@ -489,10 +481,10 @@ pub fn run<S: CycleSink>(config: &Config, names: &RunNames, sink: &mut S) -> Log
             snapshots_logged: joiner.snapshots_logged,
             cycles_without_command: joiner.without_command,
             lost_records: lost,
-            deadline_misses: joiner.misses,
-            late_torques: joiner.late,
-            late_applied: joiner.late_applied,
-            skipped_ticks: joiner.skipped_ticks,
+            deadline_misses: joiner.verdicts.deadline_misses,
+            late_torques: joiner.verdicts.late_discarded,
+            late_applied: joiner.verdicts.late_applied,
+            skipped_ticks: joiner.verdicts.skipped_ticks,
             latency_us,
             tracking: joiner.window.result(),
             run_ended: end.ended,
