@@ -472,24 +472,30 @@ fn minus_zero_is_the_zero_point_and_a_diverged_point_counts_the_cycles_it_ran() 
     }
 }
 
+/// A 50 ms transport delay, applied, with no stop: the arm diverges within the first second.
+const DIVERGING: [&str; 6] = [
+    "--latency",
+    "fixed:50000",
+    "--set",
+    "loop.late=apply",
+    "--set",
+    "loop.max_consecutive_misses=0",
+];
+
 #[test]
 fn a_diverged_sim_prints_its_json_exits_1_and_finishes_its_log() {
     let dir = out_dir("sim-diverged");
     let log_path = dir.join("diverged.mcap");
-    let output = anpid(&[
+    let mut args = vec![
         "sim",
         "--json",
         "--mcap",
         log_path.to_str().unwrap(),
         "--set",
         "run.duration_s=1",
-        "--latency",
-        "fixed:50000",
-        "--set",
-        "loop.late=apply",
-        "--set",
-        "loop.max_consecutive_misses=0",
-    ]);
+    ];
+    args.extend(DIVERGING);
+    let output = anpid(&args);
     assert_eq!(output.status.code(), Some(1), "{}", text(&output.stderr));
     let report = json(&output);
     assert_eq!(report["end"], "diverged", "{report:#}");
@@ -514,18 +520,9 @@ fn a_diverged_sim_prints_its_json_exits_1_and_finishes_its_log() {
     // cycles it completed.
     let summary = &anpid::log::read_log(&log_path).unwrap().metadata["summary"];
     let duration = format!("run.duration_s={}", (cycle - 1) as f64 * 0.001);
-    let cut = json(&anpid(&[
-        "sim",
-        "--json",
-        "--set",
-        &duration,
-        "--latency",
-        "fixed:50000",
-        "--set",
-        "loop.late=apply",
-        "--set",
-        "loop.max_consecutive_misses=0",
-    ]));
+    let mut args = vec!["sim", "--json", "--set", &duration];
+    args.extend(DIVERGING);
+    let cut = json(&anpid(&args));
     assert_eq!(cut["samples"], cycle);
     let shown = |values: &Value| {
         let values: Vec<f64> = serde_json::from_value(values.clone()).unwrap();
