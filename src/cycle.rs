@@ -93,6 +93,7 @@ impl PlantFault {
         }
     }
 
+    /// The state the plant stays in.
     pub fn before(&self) -> ArmState {
         match *self {
             Self::NonFiniteTorque { before, .. } | Self::Diverged { before, .. } => before,
