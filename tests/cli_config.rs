@@ -1,6 +1,8 @@
 //! The real `anpid` binary on good and bad configurations: every rejection names the problem
 //! and exits with code 2 before anything runs.
 
+mod common;
+
 use std::path::PathBuf;
 use std::process::{Command, Output};
 
@@ -12,9 +14,7 @@ fn anpid(args: &[&str]) -> Output {
 }
 
 fn write_config(name: &str, text: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("anpid-cli-config-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let path = dir.join(name);
+    let path = common::scratch_dir("configs").join(name);
     std::fs::write(&path, text).unwrap();
     path
 }
@@ -134,7 +134,7 @@ fn every_shipped_config_runs_through_the_binary() {
 
 #[test]
 fn sim_json_and_csv_carry_the_metrics_and_every_sample() {
-    let csv = std::env::temp_dir().join(format!("anpid-sim-{}.csv", std::process::id()));
+    let csv = common::scratch_root().join("sim.csv");
     let output = anpid(&[
         "sim",
         "--config",
@@ -294,7 +294,7 @@ fn absurd_values_are_rejected_before_anything_runs() {
             "(0, 1]",
         ),
     ];
-    let out = std::env::temp_dir().join(format!("anpid-cli-config-runs-{}", std::process::id()));
+    let out = common::scratch_root().join("runs-never-created");
     for (assignment, key, detail) in &cases {
         let output = anpid(&["sim", "--set", assignment]);
         assert_rejected(&output, &["--set", key, detail]);

@@ -16,9 +16,7 @@ mod common;
 const ROOT: &str = env!("CARGO_MANIFEST_DIR");
 
 fn out_dir(test: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("anpid-contract-{test}-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+    common::scratch_dir(test)
 }
 
 fn anpid(args: &[&str]) -> Output {

@@ -15,8 +15,7 @@ fn the_example_serves_as_the_controller_process_and_matches_the_simulation() {
     let Some(example) = common::example_binary() else {
         return;
     };
-    let dir = std::env::temp_dir().join(format!("anpid-custom-process-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::scratch_dir("custom-process");
     let run_id = format!("custom{}", std::process::id());
     let settings = [
         "--set",

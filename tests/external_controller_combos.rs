@@ -42,10 +42,7 @@ const ANPID: &str = env!("CARGO_BIN_EXE_anpid");
 const LIVE_CLIENT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/python/live_client.py");
 
 fn out_dir(test: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("anpid-ext-{test}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+    common::out_dir(test)
 }
 
 fn anpid(args: &[&str]) -> Output {

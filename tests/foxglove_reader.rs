@@ -5,6 +5,8 @@
 //! Needs `npm ci` in `tests/foxglove` (`.ci/run` does it). Without it the test fails under CI
 //! (`CI` set) and is skipped, loudly, elsewhere.
 
+mod common;
+
 use std::path::Path;
 use std::process::Command;
 
@@ -22,7 +24,7 @@ fn foxglove_reader_opens_and_decodes_every_channel() {
         eprintln!("SKIPPED: run `npm ci` in {} for this test", dir.display());
         return;
     }
-    let log = std::env::temp_dir().join(format!("anpid-foxglove-{}.mcap", std::process::id()));
+    let log = common::scratch_root().join("foxglove.mcap");
     let sim = Command::new(env!("CARGO_BIN_EXE_anpid"))
         .args(["sim", "--set", "run.duration_s=2", "--mcap"])
         .arg(&log)

@@ -19,9 +19,7 @@ mod common;
 const CLIENT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/python/live_client.py");
 
 fn out_dir(test: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("anpid-live-{test}-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+    common::scratch_dir(test)
 }
 
 fn start_run(dir: &Path, port: u16, extra: &[&str]) -> Child {

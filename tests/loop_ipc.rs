@@ -2,15 +2,15 @@
 //! its own run id (iceoryx2 domain and service names), so these tests run in parallel with each
 //! other and with any other run on the machine. They assert counts and equality, never latency.
 
+mod common;
+
 use std::path::PathBuf;
 use std::process::{Command, Output};
 
 use serde_json::Value;
 
 fn out_dir(test: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("anpid-loop-{test}-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+    common::scratch_dir(test)
 }
 
 fn anpid(args: &[&str]) -> Output {

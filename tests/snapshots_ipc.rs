@@ -14,10 +14,7 @@ use serde_json::Value;
 mod common;
 
 fn out_dir(test: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("anpid-snap-{test}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+    common::out_dir(test)
 }
 
 fn anpid(args: &[&str], env: &[(&str, &str)]) -> Output {

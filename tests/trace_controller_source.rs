@@ -21,9 +21,7 @@ fn anpid(args: &[&str]) -> Output {
 
 /// A short lockstep run with the example as its controller process: its log.
 fn external_log(example: &std::path::Path) -> (PathBuf, PathBuf) {
-    let dir = std::env::temp_dir().join(format!("anpid-trace-source-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::out_dir("trace-source");
     let command = format!("{} serve", example.display());
     let output = anpid(&[
         "run",

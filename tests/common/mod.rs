@@ -5,15 +5,58 @@
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
+use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
 pub const ANPID: &str = env!("CARGO_BIN_EXE_anpid");
 
-/// A fresh, empty directory for one test's runs.
+/// This test process's scratch directory, `$TMPDIR/anpid-tests/<parent pid>-<pid>`. The first
+/// call removes what ended test processes left there, except those of a `cargo test` still
+/// running (a parent named `cargo`): the files of a failed test stay until the next run, and
+/// runs never pile up in the temporary directory.
+pub fn scratch_root() -> &'static Path {
+    static ROOT: OnceLock<PathBuf> = OnceLock::new();
+    ROOT.get_or_init(|| {
+        let alive = |pid: u32| Path::new(&format!("/proc/{pid}")).exists();
+        let a_running_cargo = |pid: u32| {
+            std::fs::read_to_string(format!("/proc/{pid}/comm"))
+                .is_ok_and(|name| name.trim_end() == "cargo")
+        };
+        let all = std::env::temp_dir().join("anpid-tests");
+        for entry in std::fs::read_dir(&all).into_iter().flatten().flatten() {
+            let Some((parent, pid)) = entry.file_name().to_str().and_then(|name| {
+                let (parent, pid) = name.split_once('-')?;
+                Some((parent.parse::<u32>().ok()?, pid.parse::<u32>().ok()?))
+            }) else {
+                continue;
+            };
+            if !alive(pid) && !a_running_cargo(parent) {
+                // Another test process may be removing it at the same time.
+                let _ = std::fs::remove_dir_all(entry.path());
+            }
+        }
+        let root = all.join(format!(
+            "{}-{}",
+            std::os::unix::process::parent_id(),
+            std::process::id()
+        ));
+        std::fs::create_dir_all(&root).expect("the test scratch directory can be created");
+        root
+    })
+}
+
+/// `name` in this test process's [`scratch_root`], created if missing.
+pub fn scratch_dir(name: &str) -> PathBuf {
+    let dir = scratch_root().join(name);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// A fresh, empty directory for one test's runs, in [`scratch_root`].
 pub fn out_dir(test: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("anpid-test-{test}-{}", std::process::id()));
+    let dir = scratch_root().join(test);
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     dir
