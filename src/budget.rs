@@ -29,7 +29,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 use crate::config::{Config, LatePolicy};
 use crate::cycle::ControllerSide;
-use crate::latency_model::{Latency, Trace, TracePercentiles};
+use crate::latency_model::{Latency, Trace, TraceNote, TracePercentiles};
 use crate::metrics::TrackingMetrics;
 use crate::sim::{self, CycleRecord, ObserverError, SimError, SimObserver, SimulatedTimeline};
 use crate::table1::Contender;
@@ -124,6 +124,8 @@ pub struct BudgetReport {
     pub resolution: f64,
     pub controllers: Vec<ControllerBudget>,
     pub trace: Option<TracePercentiles>,
+    /// How the points use the trace when it was recorded at another rate, or is shorter.
+    pub trace_notes: Vec<TraceNote>,
 }
 
 /// Why a budget could not be computed.
@@ -345,9 +347,12 @@ pub fn run(request: &BudgetRequest) -> Result<BudgetReport, BudgetError> {
         points[controller].insert(value.to_bits(), point);
     }
 
-    let trace = match &request.sweep {
-        Sweep::Trace { trace, .. } => Some(trace.percentiles()),
-        Sweep::Fixed(_) => None,
+    let (trace, trace_notes) = match &request.sweep {
+        Sweep::Trace { trace, .. } => (
+            Some(trace.percentiles()),
+            trace.notes(request.config.period_ns(), request.config.cycles()),
+        ),
+        Sweep::Fixed(_) => (None, Vec::new()),
     };
     let resolution = match &trace {
         Some(p) if p.p999_us > 0.0 => request.resolution_us / p.p999_us,
@@ -469,5 +474,6 @@ pub fn run(request: &BudgetRequest) -> Result<BudgetReport, BudgetError> {
         resolution,
         controllers,
         trace,
+        trace_notes,
     })
 }

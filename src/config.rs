@@ -582,12 +582,25 @@ fn line_of_key(text: &str, dotted: &str) -> Option<usize> {
     section_line.filter(|_| !key.is_empty())
 }
 
-/// Parses a `--set` right-hand side as a TOML value, or takes it as a bare string.
-fn parse_override_value(raw: &str) -> toml::Value {
-    toml::from_str::<toml::Table>(&format!("value = {raw}"))
+/// Parses a `--set` right-hand side as a TOML value, or takes it as a bare string. A number
+/// TOML cannot hold is refused here: taken as a string it would be reported as a string.
+fn parse_override_value(raw: &str) -> Result<toml::Value, String> {
+    if let Some(value) = toml::from_str::<toml::Table>(&format!("value = {raw}"))
         .ok()
         .and_then(|mut table| table.remove("value"))
-        .unwrap_or_else(|| toml::Value::String(raw.to_owned()))
+    {
+        return Ok(value);
+    }
+    if raw.parse::<f64>().is_ok() {
+        return Err(format!(
+            "`{}` is not a TOML number: an integer lies in [{}, {}], a float has a digit on \
+             each side of its point, and infinity and NaN are written inf and nan",
+            excerpt(raw),
+            i64::MIN,
+            i64::MAX
+        ));
+    }
+    Ok(toml::Value::String(raw.to_owned()))
 }
 
 fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<String, ConfigError> {
@@ -613,7 +626,8 @@ fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<String, C
             .as_table_mut()
             .ok_or_else(|| fail(&format!("`{}` is a value, not a section", excerpt(section))))?;
     }
-    cursor.insert(leaf.to_string(), parse_override_value(raw.trim()));
+    let value = parse_override_value(raw.trim()).map_err(|reason| fail(&reason))?;
+    cursor.insert(leaf.to_string(), value);
     Ok(path.to_owned())
 }
 

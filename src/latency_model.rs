@@ -73,7 +73,7 @@ pub enum LatencyParseError {
         name: &'static str,
         value: String,
     },
-    #[error("latency model `{model}`: {name} = {value} {reason}")]
+    #[error("latency model `{model}`: {name} = {} {reason}", crate::config::ranges::number(*.value))]
     OutOfRange {
         model: String,
         name: &'static str,
@@ -264,10 +264,47 @@ pub enum TraceError {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Trace {
     pub path: PathBuf,
+    /// The recorded run's sample period (ns).
+    pub recorded_period_ns: u64,
     /// wake − scheduled per cycle (ns, 0 if the plant woke early).
     pub wake_late_ns: Vec<u64>,
     /// torque_received − scheduled per cycle; None: torque k never arrived.
     pub arrival_ns: Vec<Option<u64>>,
+}
+
+/// How a run uses a trace recorded under other conditions than its own.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+#[serde(tag = "note", rename_all = "snake_case")]
+pub enum TraceNote {
+    /// Recorded at another rate: the offsets keep their size in time.
+    OtherRate { recorded_hz: f64, run_hz: f64 },
+    /// The run has more cycles than the trace, which wraps around.
+    Wraps { trace_cycles: u64, run_cycles: u64 },
+}
+
+impl std::fmt::Display for TraceNote {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::OtherRate {
+                recorded_hz,
+                run_hz,
+            } => write!(
+                f,
+                "the trace was recorded at {} Hz and this run is at {} Hz: its offsets keep \
+                 their size in µs, not their fraction of a period",
+                crate::config::ranges::number(*recorded_hz),
+                crate::config::ranges::number(*run_hz)
+            ),
+            Self::Wraps {
+                trace_cycles,
+                run_cycles,
+            } => write!(
+                f,
+                "the trace holds {trace_cycles} cycles and this run {run_cycles}: cycle k takes \
+                 the trace's cycle k mod {trace_cycles}"
+            ),
+        }
+    }
 }
 
 /// Percentiles of a trace's arrival offsets (µs), over the torques that arrived.
@@ -335,9 +372,28 @@ impl Trace {
         }
         Ok(Self {
             path: log.path.clone(),
+            recorded_period_ns: log.config.period_ns(),
             wake_late_ns,
             arrival_ns,
         })
+    }
+
+    /// What a run of `cycles` samples of `period_ns` should say about how it uses this trace.
+    pub fn notes(&self, period_ns: u64, cycles: u64) -> Vec<TraceNote> {
+        let mut notes = Vec::new();
+        if period_ns != self.recorded_period_ns {
+            notes.push(TraceNote::OtherRate {
+                recorded_hz: 1e9 / self.recorded_period_ns as f64,
+                run_hz: 1e9 / period_ns as f64,
+            });
+        }
+        if cycles > self.len() as u64 {
+            notes.push(TraceNote::Wraps {
+                trace_cycles: self.len() as u64,
+                run_cycles: cycles,
+            });
+        }
+        notes
     }
 
     /// Reads the log at `path` and takes its trace.
@@ -417,6 +473,14 @@ fn scaled(ns: u64, scale: f64) -> u64 {
 }
 
 impl Latency {
+    /// [`Trace::notes`] of a trace model; nothing for the others.
+    pub fn trace_notes(&self, period_ns: u64, cycles: u64) -> Vec<TraceNote> {
+        match &self.delay {
+            Delay::Trace { trace, .. } => trace.notes(period_ns, cycles),
+            _ => Vec::new(),
+        }
+    }
+
     /// The model of a parsed spec; a trace is loaded from its file.
     pub fn from_spec(spec: &LatencySpec, seed: u64) -> Result<Self, TraceError> {
         let delay = match &spec.law {

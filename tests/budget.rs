@@ -260,6 +260,37 @@ fn the_trace_of_an_at_arrival_ipc_run_reproduces_its_verdicts_and_final_state() 
     let cli = anpid(&args);
     assert!(cli.status.success(), "{}", text(&cli.stderr));
     assert_eq!(json(&cli)["deadline_misses"], misses);
+    assert_eq!(json(&cli)["trace_notes"], serde_json::json!([]));
+
+    // At another rate, and longer than the trace: both said.
+    let other = anpid(&[
+        "sim",
+        "--config",
+        run_config.to_str().unwrap(),
+        "--latency",
+        &latency,
+        "--set",
+        "run.ts_s=0.0005",
+        "--set",
+        "run.duration_s=1",
+    ]);
+    assert!(other.status.success(), "{}", text(&other.stderr));
+    let other = text(&other.stdout);
+    assert!(
+        other.contains(
+            "note: the trace was recorded at 1000 Hz and this run is at 2000 Hz: its offsets \
+             keep their size in µs"
+        ),
+        "{other}"
+    );
+    let trace_cycles = log.timing.len();
+    assert!(
+        other.contains(&format!(
+            "note: the trace holds {trace_cycles} cycles and this run 2001: cycle k takes the \
+             trace's cycle k mod {trace_cycles}"
+        )),
+        "{other}"
+    );
 
     // And the budget on that trace.
     let budget = anpid(&[
@@ -281,6 +312,7 @@ fn the_trace_of_an_at_arrival_ipc_run_reproduces_its_verdicts_and_final_state() 
     assert!(budget.status.success(), "{}", text(&budget.stderr));
     let answer = json(&budget);
     assert!(answer["trace"]["p999_us"].as_f64().unwrap() > 0.0);
+    assert_eq!(answer["trace_notes"], serde_json::json!([]));
     let apid = &answer["controllers"]["apid"];
     assert!(apid["budget_scale"].is_f64(), "{apid:#}");
     assert!(apid["budget_us"].is_null());

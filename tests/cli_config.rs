@@ -259,6 +259,13 @@ fn absurd_values_are_rejected_before_anything_runs() {
             "[1, 1000]",
         ),
         ("run.ts_s=1e-9".into(), "run.ts_s", "[1e-6, 1] s"),
+        (
+            "noise.seed=99999999999999999999".into(),
+            "noise.seed",
+            "`99999999999999999999` is not a TOML number",
+        ),
+        ("arm.l1=.5".into(), "arm.l1", "`.5` is not a TOML number"),
+        ("arm.l1=NaN".into(), "arm.l1", "written inf and nan"),
         ("noise.sigma=1e308".into(), "noise.sigma", "[0, 10000] N m"),
         (
             "run.duration_s=1e300".into(),

@@ -299,6 +299,7 @@ fn report_json(report: &BudgetReport, bound: f64) -> Value {
         "resolution_us": report.resolution_us,
         "divergence_bound_m": bound,
         "trace": report.trace,
+        "trace_notes": report.trace_notes.iter().map(ToString::to_string).collect::<Vec<_>>(),
         "controllers": controllers,
     })
 }
@@ -361,6 +362,9 @@ fn print_text(report: &BudgetReport, config: &Config, bound: f64, trace_path: Op
             p.p999_us,
             p.max_us
         );
+    }
+    for note in &report.trace_notes {
+        println!("note: {note}");
     }
     let unit = if report.trace.is_some() {
         "scale"

@@ -209,6 +209,9 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
         written: VerdictTotals::default(),
     };
     let started = Instant::now();
+    let trace_notes = latency.as_ref().map_or_else(Vec::new, |latency| {
+        latency.trace_notes(config.period_ns(), config.cycles())
+    });
     let result = match latency {
         Some(model) => sim::run_on(&config, &mut SimulatedTimeline::new(model), &mut outputs),
         None => sim::run_with(&config, &mut outputs),
@@ -286,6 +289,7 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
             "longest_miss_streak": outcome.timing.longest_miss_streak,
             "end": end_name,
             "lost_at_cycle": lost_at,
+            "trace_notes": trace_notes.iter().map(ToString::to_string).collect::<Vec<_>>(),
         });
         if let Some(tracking) = tracking {
             object["x"] = tracking["x"].clone();
@@ -317,6 +321,9 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
                 t.late_applied,
                 t.longest_miss_streak
             );
+        }
+        for note in &trace_notes {
+            println!("note: {note}");
         }
         println!(
             "wall time {:.3} s, {:.0}x faster than real time",
