@@ -312,7 +312,16 @@ fn the_trace_of_an_at_arrival_ipc_run_reproduces_its_verdicts_and_final_state() 
     assert!(budget.status.success(), "{}", text(&budget.stderr));
     let answer = json(&budget);
     assert!(answer["trace"]["p999_us"].as_f64().unwrap() > 0.0);
-    assert_eq!(answer["trace_notes"], serde_json::json!([]));
+    // The budget runs 1001 cycles: a diverged run's shorter trace wraps, and says so.
+    let expected_notes = if trace_cycles >= 1001 {
+        serde_json::json!([])
+    } else {
+        serde_json::json!([format!(
+            "the trace holds {trace_cycles} cycles and this run 1001: cycle k takes the trace's \
+             cycle k mod {trace_cycles}"
+        )])
+    };
+    assert_eq!(answer["trace_notes"], expected_notes);
     let apid = &answer["controllers"]["apid"];
     assert!(apid["budget_scale"].is_f64(), "{apid:#}");
     assert!(apid["budget_us"].is_null());
