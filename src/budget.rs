@@ -360,14 +360,19 @@ pub fn run(request: &BudgetRequest) -> Result<BudgetReport, BudgetError> {
         None => request.resolution_us,
     };
 
-    // The first brackets: [last good swept, first bad swept] for the budget and the cliff.
+    // The first brackets: [last good, first bad] for the budget and the cliff, along the
+    // reference and then the swept values, so that a first swept point that already fails is
+    // bracketed from the reference (0) rather than passed over.
+    let ladder: Vec<f64> = std::iter::once(0.0)
+        .chain(values.iter().copied().filter(|&value| value != 0.0))
+        .collect();
     let reference = |c: usize, points: &[BTreeMap<u64, Point>]| points[c][&0f64.to_bits()];
     let mut budget_brackets: Vec<Option<Bracket>> = Vec::new();
     let mut cliff_brackets: Vec<Option<Bracket>> = Vec::new();
     let mut open = Vec::new();
     for c in 0..configs.len() {
         let zero = reference(c, &points);
-        let swept: Vec<&Point> = values.iter().map(|v| &points[c][&v.to_bits()]).collect();
+        let swept: Vec<&Point> = ladder.iter().map(|v| &points[c][&v.to_bits()]).collect();
         let first_bad = swept
             .iter()
             .position(|p| !within(p, &zero, request.tolerance));
@@ -451,7 +456,7 @@ pub fn run(request: &BudgetRequest) -> Result<BudgetReport, BudgetError> {
             } else if let Some(b) = budget_brackets[c] {
                 Some(b.good)
             } else {
-                values.last().copied()
+                ladder.last().copied()
             };
             let cliff = match cliff_brackets[c] {
                 Some(b) => Some(b.bad),

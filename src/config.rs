@@ -584,23 +584,54 @@ fn line_of_key(text: &str, dotted: &str) -> Option<usize> {
 
 /// Parses a `--set` right-hand side as a TOML value, or takes it as a bare string. A number
 /// TOML cannot hold is refused here: taken as a string it would be reported as a string.
-fn parse_override_value(raw: &str) -> Result<toml::Value, String> {
-    if let Some(value) = toml::from_str::<toml::Table>(&format!("value = {raw}"))
-        .ok()
-        .and_then(|mut table| table.remove("value"))
+fn parse_override_value(key: &str, raw: &str) -> Result<toml::Value, String> {
+    if raw.contains(['\n', '\r']) {
+        // `value = 1\nother = 2` would parse, and the second line would be dropped unseen.
+        return Err("the value holds a line break: one --set sets one value".to_owned());
+    }
+    if let Ok(mut table) = toml::from_str::<toml::Table>(&format!("value = {raw}"))
+        && table.len() == 1
+        && let Some(value) = table.remove("value")
     {
         return Ok(value);
     }
     if raw.parse::<f64>().is_ok() {
         return Err(format!(
-            "`{}` is not a TOML number: an integer lies in [{}, {}], a float has a digit on \
-             each side of its point, and infinity and NaN are written inf and nan",
+            "`{}` is not a TOML number: {} (a string is quoted: --set '{}=\"{}\"')",
             excerpt(raw),
-            i64::MIN,
-            i64::MAX
+            why_not_a_toml_number(raw),
+            excerpt(key),
+            excerpt(raw)
         ));
     }
     Ok(toml::Value::String(raw.to_owned()))
+}
+
+/// Why text that Rust reads as an `f64` is not a TOML number.
+fn why_not_a_toml_number(raw: &str) -> String {
+    let unsigned = raw.trim_start_matches(['+', '-']);
+    let mantissa = unsigned.split(['e', 'E']).next().unwrap_or_default();
+    if unsigned.eq_ignore_ascii_case("nan") || unsigned.to_ascii_lowercase().starts_with("inf") {
+        "infinity and NaN are written inf and nan".to_owned()
+    } else if mantissa.starts_with('.') || mantissa.ends_with('.') {
+        "a float has a digit on each side of its point".to_owned()
+    } else if mantissa.len() > 1
+        && mantissa.starts_with('0')
+        && mantissa.as_bytes()[1].is_ascii_digit()
+    {
+        "a TOML number has no leading zeros".to_owned()
+    } else if unsigned.bytes().all(|b| b.is_ascii_digit()) {
+        format!(
+            "an integer lies in [{}, {}] (a float is written with a point or an exponent, \
+             e.g. 1e20)",
+            i64::MIN,
+            i64::MAX
+        )
+    } else if raw.parse::<f64>().is_ok_and(f64::is_infinite) {
+        format!("it is beyond the largest float, {:e}", f64::MAX)
+    } else {
+        "TOML cannot read it as a number".to_owned()
+    }
 }
 
 fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<String, ConfigError> {
@@ -626,7 +657,7 @@ fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<String, C
             .as_table_mut()
             .ok_or_else(|| fail(&format!("`{}` is a value, not a section", excerpt(section))))?;
     }
-    let value = parse_override_value(raw.trim()).map_err(|reason| fail(&reason))?;
+    let value = parse_override_value(path, raw.trim()).map_err(|reason| fail(&reason))?;
     cursor.insert(leaf.to_string(), value);
     Ok(path.to_owned())
 }

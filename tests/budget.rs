@@ -655,3 +655,53 @@ fn a_trace_with_lost_records_is_refused_rather_than_replayed_as_torques_that_nev
         "{error}"
     );
 }
+
+#[test]
+fn a_first_swept_point_that_already_fails_is_bracketed_from_the_reference() {
+    // cPID diverges at 50 ms: the budget and the cliff lie between 0 and it, not "within up to
+    // 50 ms, does not diverge".
+    let args = [
+        "budget",
+        "--controller",
+        "cpid",
+        "--fixed",
+        "50000",
+        "--set",
+        "run.duration_s=2",
+        "--set",
+        "metrics.window_start_s=1",
+        "--set",
+        "metrics.window_end_s=2",
+    ];
+    let output = anpid(&[&args[..], &["--json"]].concat());
+    assert!(output.status.success(), "{}", text(&output.stderr));
+    let cpid = &json(&output)["controllers"]["cpid"];
+    let points = cpid["points"].as_array().unwrap();
+    let last = points.last().unwrap();
+    assert_eq!(last["latency_us"], 50000.0);
+    assert_eq!(last["diverged"], true, "{cpid:#}");
+    let budget = cpid["budget_us"].as_f64().unwrap();
+    let cliff = cpid["cliff_us"].as_f64().expect("a cliff below 50 ms");
+    assert!(
+        0.0 < budget && budget < cliff && cliff < 50000.0,
+        "{cpid:#}"
+    );
+    // Bisected to the default 100 µs.
+    let diverged_at = |value: f64| {
+        points
+            .iter()
+            .find(|p| p["latency_us"] == value)
+            .map(|p| p["diverged"] == true)
+    };
+    assert_eq!(diverged_at(cliff), Some(true));
+    assert!(
+        points
+            .iter()
+            .any(|p| p["diverged"] == false && p["latency_us"].as_f64().unwrap() >= cliff - 100.0),
+        "{cpid:#}"
+    );
+    let text_output = anpid(&args);
+    let printed = text(&text_output.stdout);
+    assert!(printed.contains("(reference)"), "{printed}");
+    assert!(!printed.contains("does not diverge"), "{printed}");
+}

@@ -262,10 +262,26 @@ fn absurd_values_are_rejected_before_anything_runs() {
         (
             "noise.seed=99999999999999999999".into(),
             "noise.seed",
-            "`99999999999999999999` is not a TOML number",
+            "`99999999999999999999` is not a TOML number: an integer lies in",
         ),
-        ("arm.l1=.5".into(), "arm.l1", "`.5` is not a TOML number"),
+        (
+            "arm.l1=.5".into(),
+            "arm.l1",
+            "`.5` is not a TOML number: a float has a digit on each side of its point",
+        ),
         ("arm.l1=NaN".into(), "arm.l1", "written inf and nan"),
+        ("arm.l1=010".into(), "arm.l1", "no leading zeros"),
+        ("arm.l1=1e400".into(), "arm.l1", "beyond the largest float"),
+        (
+            "run.scenario=007".into(),
+            "run.scenario",
+            "a string is quoted: --set 'run.scenario=\"007\"'",
+        ),
+        (
+            "arm.l1=0.3\nrun.duration_s=0.5".into(),
+            "arm.l1",
+            "line break",
+        ),
         ("noise.sigma=1e308".into(), "noise.sigma", "[0, 10000] N m"),
         (
             "run.duration_s=1e300".into(),

@@ -391,7 +391,13 @@ fn print_text(report: &BudgetReport, config: &Config, bound: f64, trace_path: Op
             } else {
                 ms(p.value)
             };
-            let mark = if p.swept { "" } else { " (bisection)" };
+            let mark = if p.swept {
+                ""
+            } else if p.value == 0.0 {
+                " (reference)"
+            } else {
+                " (bisection)"
+            };
             match p.tracking {
                 Some(m) => println!(
                     "  {:>12} {:>7} {:>11.4e} {:>11.4e} {:>11.4e} {:>11.4e} {:>9.2} {:>9.2}{mark}",
