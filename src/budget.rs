@@ -350,7 +350,7 @@ pub fn run(request: &BudgetRequest) -> Result<BudgetReport, BudgetError> {
     let (trace, trace_notes) = match &request.sweep {
         Sweep::Trace { trace, .. } => (
             Some(trace.percentiles()),
-            trace.notes(request.config.period_ns(), request.config.cycles()),
+            trace.notes(request.config.run.ts_s, request.config.cycles()),
         ),
         Sweep::Fixed(_) => (None, Vec::new()),
     };

@@ -264,8 +264,10 @@ pub enum TraceError {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Trace {
     pub path: PathBuf,
-    /// The recorded run's sample period (ns).
-    pub recorded_period_ns: u64,
+    /// The recorded run's sample period (s).
+    pub recorded_ts_s: f64,
+    /// Whether the recorded run was paced (a free-running one has no period of its own).
+    pub recorded_paced: bool,
     /// wake − scheduled per cycle (ns, 0 if the plant woke early).
     pub wake_late_ns: Vec<u64>,
     /// torque_received − scheduled per cycle; None: torque k never arrived.
@@ -278,6 +280,9 @@ pub struct Trace {
 pub enum TraceNote {
     /// Recorded at another rate: the offsets keep their size in time.
     OtherRate { recorded_hz: f64, run_hz: f64 },
+    /// Recorded free-running (`loop.paced = false`): its offsets are from ticks as fast as the
+    /// loop went, not from a period.
+    FreeRunning,
     /// The run has more cycles than the trace, which wraps around.
     Wraps { trace_cycles: u64, run_cycles: u64 },
 }
@@ -295,6 +300,11 @@ impl std::fmt::Display for TraceNote {
                 crate::config::ranges::number(*recorded_hz),
                 crate::config::ranges::number(*run_hz)
             ),
+            Self::FreeRunning => write!(
+                f,
+                "the trace's run was free-running (loop.paced = false): its offsets are from \
+                 ticks as fast as the loop went, taken as they are"
+            ),
             Self::Wraps {
                 trace_cycles,
                 run_cycles,
@@ -304,6 +314,17 @@ impl std::fmt::Display for TraceNote {
                  the trace's cycle k mod {trace_cycles}"
             ),
         }
+    }
+}
+
+impl TraceNote {
+    /// The note for `--json`: its fields, and the sentence as `text`.
+    pub fn to_json(&self) -> serde_json::Value {
+        let mut value = serde_json::to_value(self).unwrap_or_default();
+        if let Some(object) = value.as_object_mut() {
+            object.insert("text".to_owned(), self.to_string().into());
+        }
+        value
     }
 }
 
@@ -372,19 +393,24 @@ impl Trace {
         }
         Ok(Self {
             path: log.path.clone(),
-            recorded_period_ns: log.config.period_ns(),
+            recorded_ts_s: log.config.run.ts_s,
+            recorded_paced: log.config.loop_.paced,
             wake_late_ns,
             arrival_ns,
         })
     }
 
-    /// What a run of `cycles` samples of `period_ns` should say about how it uses this trace.
-    pub fn notes(&self, period_ns: u64, cycles: u64) -> Vec<TraceNote> {
+    /// What a run of `cycles` samples of `ts_s` should say about how it uses this trace.
+    pub fn notes(&self, ts_s: f64, cycles: u64) -> Vec<TraceNote> {
         let mut notes = Vec::new();
-        if period_ns != self.recorded_period_ns {
+        // Compared as the plant's clock sees them: whole ns.
+        let period_ns = |ts: f64| (ts * 1e9).round() as u64;
+        if !self.recorded_paced {
+            notes.push(TraceNote::FreeRunning);
+        } else if period_ns(ts_s) != period_ns(self.recorded_ts_s) {
             notes.push(TraceNote::OtherRate {
-                recorded_hz: 1e9 / self.recorded_period_ns as f64,
-                run_hz: 1e9 / period_ns as f64,
+                recorded_hz: 1.0 / self.recorded_ts_s,
+                run_hz: 1.0 / ts_s,
             });
         }
         if cycles > self.len() as u64 {
@@ -474,9 +500,9 @@ fn scaled(ns: u64, scale: f64) -> u64 {
 
 impl Latency {
     /// [`Trace::notes`] of a trace model; nothing for the others.
-    pub fn trace_notes(&self, period_ns: u64, cycles: u64) -> Vec<TraceNote> {
+    pub fn trace_notes(&self, ts_s: f64, cycles: u64) -> Vec<TraceNote> {
         match &self.delay {
-            Delay::Trace { trace, .. } => trace.notes(period_ns, cycles),
+            Delay::Trace { trace, .. } => trace.notes(ts_s, cycles),
             _ => Vec::new(),
         }
     }
@@ -577,6 +603,60 @@ impl LatencyModel for Latency {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn trace_of(ts_s: f64, paced: bool, cycles: usize) -> Trace {
+        Trace {
+            path: PathBuf::from("t.mcap"),
+            recorded_ts_s: ts_s,
+            recorded_paced: paced,
+            wake_late_ns: vec![0; cycles],
+            arrival_ns: vec![Some(1000); cycles],
+        }
+    }
+
+    #[test]
+    fn a_trace_notes_another_rate_a_free_run_and_a_wrap_and_nothing_else() {
+        let third = 1.0 / 3000.0;
+        assert_eq!(trace_of(third, true, 3001).notes(third, 3001), vec![]);
+        // The same period in whole ns is the same rate.
+        assert_eq!(
+            trace_of(third, true, 3001).notes(0.000333333333, 3001),
+            vec![]
+        );
+        assert_eq!(
+            trace_of(third, true, 3001).notes(1e-3, 1001),
+            vec![TraceNote::OtherRate {
+                recorded_hz: 1.0 / third,
+                run_hz: 1000.0
+            }]
+        );
+        assert_eq!(
+            trace_of(1e-3, false, 500).notes(1e-3, 1001),
+            vec![
+                TraceNote::FreeRunning,
+                TraceNote::Wraps {
+                    trace_cycles: 500,
+                    run_cycles: 1001
+                }
+            ]
+        );
+        let json = TraceNote::Wraps {
+            trace_cycles: 500,
+            run_cycles: 1001,
+        }
+        .to_json();
+        assert_eq!(json["note"], "wraps");
+        assert_eq!(json["trace_cycles"], 500);
+        assert!(json["text"].as_str().unwrap().contains("k mod 500"));
+        assert!(
+            TraceNote::OtherRate {
+                recorded_hz: 1.0 / third,
+                run_hz: 1000.0
+            }
+            .to_string()
+            .contains("recorded at 3000 Hz")
+        );
+    }
 
     #[test]
     fn parses_every_model() {

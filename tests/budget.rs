@@ -316,10 +316,15 @@ fn the_trace_of_an_at_arrival_ipc_run_reproduces_its_verdicts_and_final_state() 
     let expected_notes = if trace_cycles >= 1001 {
         serde_json::json!([])
     } else {
-        serde_json::json!([format!(
-            "the trace holds {trace_cycles} cycles and this run 1001: cycle k takes the trace's \
-             cycle k mod {trace_cycles}"
-        )])
+        serde_json::json!([{
+            "note": "wraps",
+            "trace_cycles": trace_cycles,
+            "run_cycles": 1001,
+            "text": format!(
+                "the trace holds {trace_cycles} cycles and this run 1001: cycle k takes the \
+                 trace's cycle k mod {trace_cycles}"
+            ),
+        }])
     };
     assert_eq!(answer["trace_notes"], expected_notes);
     let apid = &answer["controllers"]["apid"];

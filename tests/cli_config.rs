@@ -436,3 +436,205 @@ fn a_log_that_does_not_exist_or_is_a_directory_is_bad_input() {
         assert_rejected(&output, &["is a directory"]);
     }
 }
+
+/// `path` as the command line takes it.
+fn arg(path: &std::path::Path) -> &str {
+    path.to_str().expect("scratch paths are UTF-8")
+}
+
+#[test]
+fn sim_refuses_an_output_that_is_an_input_or_the_other_output_and_writes_nothing() {
+    let dir = common::out_dir("sim_same_file_outputs");
+    let trace = dir.join("trace.mcap");
+    let made = anpid(&["sim", "--set", "run.duration_s=0.5", "--mcap", arg(&trace)]);
+    assert_eq!(made.status.code(), Some(0), "{made:?}");
+    let original = std::fs::read(&trace).unwrap();
+    let victim = dir.join("victim.mcap");
+    std::fs::write(&victim, &original).unwrap();
+    let hard_link = dir.join("hard.mcap");
+    std::fs::hard_link(&victim, &hard_link).unwrap();
+    let symlink = dir.join("sym.mcap");
+    std::os::unix::fs::symlink("victim.mcap", &symlink).unwrap();
+    let dotted = dir.join(".").join("victim.mcap");
+    let config = write_config(
+        "sim_same_file.toml",
+        &std::fs::read_to_string("config/default.toml").unwrap(),
+    );
+    let config_text = std::fs::read(&config).unwrap();
+    let latency = |log: &std::path::Path| format!("trace:{},scale=1", log.display());
+    let deadline = ["--set", "loop.mode=\"deadline\""];
+
+    for (input, output, option) in [
+        (&victim, &victim, "--mcap"),
+        (&victim, &victim, "--csv"),
+        (&symlink, &victim, "--mcap"),
+        (&victim, &symlink, "--csv"),
+        (&victim, &hard_link, "--mcap"),
+        (&victim, &dotted, "--mcap"),
+    ] {
+        let mut args = vec!["sim"];
+        args.extend(deadline);
+        let model = latency(input);
+        args.extend(["--latency", &model, option, arg(output)]);
+        let output = anpid(&args);
+        assert_rejected(
+            &output,
+            &[
+                &format!("{option} "),
+                "is the same file as the trace log",
+                "nothing was written",
+            ],
+        );
+        assert_eq!(std::fs::read(&victim).unwrap(), original, "{args:?}");
+    }
+    for option in ["--csv", "--mcap"] {
+        let output = anpid(&["sim", "--config", arg(&config), option, arg(&config)]);
+        assert_rejected(&output, &["is the same file as the config file"]);
+        assert_eq!(std::fs::read(&config).unwrap(), config_text);
+    }
+
+    // Two outputs into one file: an existing one, a new one, one through a dangling symlink.
+    let new = dir.join("same.x");
+    let dangling = dir.join("dangling");
+    std::os::unix::fs::symlink("target.x", &dangling).unwrap();
+    for (csv, mcap) in [
+        (&victim, &hard_link),
+        (&new, &new),
+        (&dir.join("target.x"), &dangling),
+    ] {
+        let output = anpid(&["sim", "--csv", arg(csv), "--mcap", arg(mcap)]);
+        assert_rejected(&output, &["are the same file", "nothing was written"]);
+    }
+    assert_eq!(std::fs::read(&victim).unwrap(), original);
+    assert!(!new.exists() && !dir.join("target.x").exists());
+    let mut names: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|entry| entry.unwrap().file_name().into_string().unwrap())
+        .collect();
+    names.sort();
+    assert_eq!(
+        names,
+        [
+            "dangling",
+            "hard.mcap",
+            "sym.mcap",
+            "trace.mcap",
+            "victim.mcap"
+        ]
+    );
+
+    // Distinct files are fine.
+    let output = anpid(&[
+        "sim",
+        "--set",
+        "run.duration_s=0.1",
+        "--csv",
+        arg(&dir.join("run.csv")),
+        "--mcap",
+        arg(&dir.join("run.mcap")),
+    ]);
+    assert_eq!(output.status.code(), Some(0), "{output:?}");
+}
+
+#[test]
+fn run_refuses_an_out_that_is_a_file_and_outputs_that_are_inputs_before_anything_runs() {
+    let dir = common::out_dir("run_out_is_a_file");
+    let file = dir.join("victim.mcap");
+    let original = b"a recorded log".to_vec();
+    std::fs::write(&file, &original).unwrap();
+    let output = anpid(&["run", "--out", arg(&file), "--duration", "0.01"]);
+    assert_rejected(
+        &output,
+        &[&format!(
+            "--out {} is a file, not a directory",
+            file.display()
+        )],
+    );
+    let below = file.join("deeper");
+    let output = anpid(&["run", "--out", arg(&below), "--duration", "0.01"]);
+    assert_rejected(
+        &output,
+        &[&format!(
+            "--out {}: {} is a file, not a directory",
+            below.display(),
+            file.display()
+        )],
+    );
+    assert_eq!(std::fs::read(&file).unwrap(), original);
+
+    // The output files of a run may not be its config or gate file, nor each other.
+    let runs = dir.join("runs");
+    let config = write_config(
+        "run_same_file.toml",
+        &std::fs::read_to_string("config/default.toml").unwrap(),
+    );
+    let config_text = std::fs::read(&config).unwrap();
+    let gate = dir.join("gate.toml");
+    std::fs::write(&gate, "[gates]\n").unwrap();
+    let histogram = dir.join("hist.txt");
+    for (extra, expected) in [
+        (
+            vec!["--config", arg(&config), "--hist-cyclictest", arg(&config)],
+            "--hist-cyclictest",
+        ),
+        (
+            vec!["--gate", arg(&gate), "--junit", arg(&gate)],
+            "is the same file as the gate file",
+        ),
+        (
+            vec![
+                "--gate",
+                arg(&gate),
+                "--junit",
+                arg(&histogram),
+                "--hist-cyclictest",
+                arg(&histogram),
+            ],
+            "are the same file",
+        ),
+    ] {
+        let mut args = vec!["run", "--out", arg(&runs), "--duration", "0.01"];
+        args.extend(&extra);
+        let output = anpid(&args);
+        assert_rejected(&output, &[expected, "nothing was written"]);
+    }
+    assert_eq!(std::fs::read(&config).unwrap(), config_text);
+    assert_eq!(std::fs::read(&gate).unwrap(), b"[gates]\n");
+    assert!(!histogram.exists());
+    assert!(!runs.exists(), "nothing may be created");
+}
+
+#[test]
+fn report_refuses_an_output_that_is_its_log_or_its_gate_file() {
+    let dir = common::out_dir("report-outputs");
+    let log = dir.join("sim.mcap");
+    let made = anpid(&[
+        "sim",
+        "--set",
+        "run.duration_s=0.2",
+        "--mcap",
+        log.to_str().unwrap(),
+    ]);
+    assert!(
+        made.status.success(),
+        "{}",
+        String::from_utf8_lossy(&made.stderr)
+    );
+    let before = std::fs::read(&log).unwrap();
+    let gate = dir.join("gate.toml");
+    std::fs::write(&gate, "[gate]\n").unwrap();
+    let log_text = log.to_str().unwrap();
+    for flag in ["--csv", "--hist-cyclictest"] {
+        let output = anpid(&["report", log_text, flag, log_text]);
+        assert_rejected(&output, &[flag, "is the same file as the log"]);
+    }
+    let gate_text = gate.to_str().unwrap();
+    let output = anpid(&["report", log_text, "--gate", gate_text, "--junit", log_text]);
+    assert_rejected(&output, &["--junit", "is the same file as the log"]);
+    let output = anpid(&[
+        "report", log_text, "--gate", gate_text, "--junit", gate_text,
+    ]);
+    assert_rejected(&output, &["--junit", "the gate file"]);
+    assert_eq!(std::fs::read(&log).unwrap(), before, "the log is untouched");
+    assert_eq!(std::fs::read_to_string(&gate).unwrap(), "[gate]\n");
+}

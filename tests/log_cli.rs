@@ -1,5 +1,6 @@
 //! The log subcommands through the real `anpid` binary: sim → replay/resim, recovery of a
-//! truncated file, and clear errors (never a panic) on unusable input.
+//! truncated file, replay of a log that lost records (recorded, corrupted and recovered for
+//! real), and clear errors (never a panic) on unusable input.
 
 mod common;
 
@@ -139,6 +140,20 @@ fn a_sim_log_replays_and_resimulates_bit_exact() {
     let result: serde_json::Value = serde_json::from_slice(&replay.stdout).unwrap();
     assert_eq!(result["exact"], true);
     assert_eq!(result["compared"], 2001);
+    assert_eq!(result["incomplete"], false, "{result}");
+    assert_eq!(result["stopped_at"], serde_json::Value::Null, "{result}");
+    assert_eq!(
+        result["stopped_reason"],
+        serde_json::Value::Null,
+        "{result}"
+    );
+    assert_eq!(result["not_compared_cycles"], 0, "{result}");
+    assert_eq!(result["expected_cycles"], 2001, "{result}");
+    let text_out = anpid(&["replay", log]);
+    assert_eq!(
+        text(&text_out.stdout),
+        "replay of the controller commands: 2001 cycles compared, 0 mismatched\nbit-exact\n"
+    );
 
     let resim = anpid(&["replay", log, "--resim", "--json"]);
     assert!(
@@ -261,11 +276,460 @@ fn a_log_cut_at_60_percent_is_recovered() {
         .unwrap_or_else(|| panic!("no message count in {stdout:?}"));
     assert!(messages > 0, "{stdout}");
 
-    let replay = anpid(&["replay", recovered.to_str().unwrap(), "--json"]);
-    assert!(replay.status.success(), "{}", text(&replay.stderr));
-    let result: serde_json::Value = serde_json::from_slice(&replay.stdout).unwrap();
-    assert_eq!(result["exact"], true);
-    assert!(result["compared"].as_u64().unwrap() > 0);
+    // The recovered first half has no summary and lacks the plan's last cycles: `report` calls
+    // it incomplete, and `replay` compares what it holds and says what it lacks, exit 1.
+    let log = recovered.to_str().unwrap();
+    let report = anpid(&["report", log, "--json"]);
+    assert_eq!(report.status.code(), Some(1), "{}", text(&report.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&report.stdout).unwrap();
+    let gaps = &report["channels"][0]["first_gaps"];
+    let first_lost = gaps[0][0].as_u64().unwrap_or_else(|| panic!("{report}"));
+    assert_eq!(gaps, &serde_json::json!([[first_lost, 2000]]), "{report}");
+    let last = first_lost - 1;
+    for resim in [false, true] {
+        let mut args = vec!["replay", log];
+        if resim {
+            args.push("--resim");
+        }
+        let out = anpid(&args);
+        let stdout = text(&out.stdout);
+        assert_eq!(
+            out.status.code(),
+            Some(1),
+            "{args:?}: {stdout}{}",
+            text(&out.stderr)
+        );
+        assert!(
+            stdout.contains(&format!(
+                "stopped at cycle {first_lost}: the log ends after cycle {last} and has no summary \
+                 (the run did not finish its log): it lacks cycles {first_lost}–2000 of the 2001 planned"
+            )),
+            "{args:?}: {stdout}"
+        );
+        assert!(
+            stdout.contains(&format!(
+                "INCOMPLETE: the {first_lost} cycles compared are bit-exact, but {} of the 2001 cycles the log should hold were not compared ({first_lost}–2000)",
+                2001 - first_lost
+            )),
+            "{args:?}: {stdout}"
+        );
+        assert_no_plain_bit_exact(&stdout);
+        args.push("--json");
+        let out = anpid(&args);
+        assert_eq!(out.status.code(), Some(1), "{args:?}");
+        let result: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(result["exact"], false, "{result}");
+        assert_eq!(result["incomplete"], true, "{result}");
+        assert_eq!(result["mismatched_cycles"], 0, "{result}");
+        assert_eq!(result["compared"], first_lost, "{result}");
+        assert_eq!(result["stopped_at"], first_lost, "{result}");
+        assert_eq!(result["expected_from"], "plan", "{result}");
+        assert_eq!(
+            result["not_compared"],
+            serde_json::json!([[first_lost, 2000]]),
+            "{result}"
+        );
+        assert!(
+            result["stopped_reason"]
+                .as_str()
+                .unwrap()
+                .contains("has no summary"),
+            "{result}"
+        );
+    }
+    // A slice inside what the log holds is checked whole.
+    let to = (last / 2).to_string();
+    let out = anpid(&["replay", log, "--from-cycle", "10", "--to-cycle", &to]);
+    let stdout = text(&out.stdout);
+    assert_eq!(out.status.code(), Some(0), "{stdout}{}", text(&out.stderr));
+    assert!(stdout.lines().any(|line| line == "bit-exact"), "{stdout}");
+    assert!(stdout.contains("the log has no summary"), "{stdout}");
+    // Past its last cycle: bad input, one sentence.
+    let beyond = (last + 1).to_string();
+    let out = anpid(&["replay", log, "--from-cycle", &beyond]);
+    assert_eq!(out.status.code(), Some(2), "{}", text(&out.stdout));
+    let stderr = text(&out.stderr);
+    assert!(
+        stderr.contains(&format!(
+            "--from-cycle {beyond} is beyond the log, whose last cycle is {last}"
+        )),
+        "{stderr}"
+    );
+    assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
+}
+
+/// No line of a replay's text says a bare `bit-exact` (the verdict on a whole, complete log).
+fn assert_no_plain_bit_exact(stdout: &str) {
+    assert!(
+        !stdout.lines().any(|line| line.trim() == "bit-exact"),
+        "an incomplete log is not called bit-exact: {stdout}"
+    );
+}
+
+/// A copy of `log` with 16 bytes overwritten in the middle of its middle chunk's compressed
+/// data (the review's `dd`), recovered by `anpid recover` into `out` (exit 1: the chunk is
+/// dropped). Returns the cycles the recovered log lacks, as `anpid report` lists them.
+fn corrupt_and_recover(log: &Path, out: &Path) -> (u64, u64) {
+    let mut bytes = std::fs::read(log).unwrap();
+    let summary = mcap::Summary::read(&bytes)
+        .unwrap()
+        .expect("a finished log has a summary");
+    let chunks = &summary.chunk_indexes;
+    let middle = &chunks[chunks.len() / 2];
+    let at = (middle.compressed_data_offset().unwrap() + middle.compressed_size / 2) as usize;
+    bytes[at..at + 16].copy_from_slice(b"XXXXXXXXXXXXXXXX");
+    let damaged = out.with_extension("damaged.mcap");
+    std::fs::write(&damaged, &bytes).unwrap();
+    let recover = anpid(&["recover", damaged.to_str().unwrap(), out.to_str().unwrap()]);
+    assert_eq!(
+        recover.status.code(),
+        Some(1),
+        "{}{}",
+        text(&recover.stdout),
+        text(&recover.stderr)
+    );
+    let report = anpid(&["report", out.to_str().unwrap(), "--json"]);
+    assert_eq!(report.status.code(), Some(1), "{}", text(&report.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&report.stdout).unwrap();
+    let gaps = &report["channels"][0]["first_gaps"];
+    assert_eq!(gaps.as_array().map(Vec::len), Some(1), "one gap: {report}");
+    let gap = (gaps[0][0].as_u64().unwrap(), gaps[0][1].as_u64().unwrap());
+    for channel in report["channels"].as_array().unwrap().iter().take(3) {
+        assert_eq!(
+            channel["first_gaps"],
+            serde_json::json!([[gap.0, gap.1]]),
+            "every per-cycle channel lost the chunk's cycles: {report}"
+        );
+    }
+    assert!(gap.0 > 0 && gap.1 < 2000, "a gap in the middle: {gap:?}");
+    (gap.0, gap.1)
+}
+
+/// The first cycle after `after` with a controller snapshot (every `every` cycles).
+fn snapshot_after(after: u64, every: u64) -> u64 {
+    (after / every + 1) * every
+}
+
+/// `replay` and `replay --resim` of a 2001-cycle log that lacks `gap` (snapshots every
+/// `every` cycles): each compares up to the gap, takes up again at the first snapshot it can
+/// (`replay` needs the snapshot's state; `--resim` the cycle before's timing too), says where
+/// and why in a sentence, never a bare "bit-exact", and exits 1; the JSON carries it all.
+fn assert_replays_incomplete_around(log: &Path, gap: (u64, u64), every: u64) {
+    let (a, b) = gap;
+    for resim in [false, true] {
+        let resumed = snapshot_after(if resim { b + 1 } else { b }, every);
+        assert!(resumed <= 2000, "the log has a snapshot after the gap");
+        let compared = a + 2001 - resumed;
+        let mut args = vec!["replay", log.to_str().unwrap()];
+        if resim {
+            args.push("--resim");
+        }
+        let out = anpid(&args);
+        let stdout = text(&out.stdout);
+        assert_eq!(
+            out.status.code(),
+            Some(1),
+            "{args:?}: {stdout}{}",
+            text(&out.stderr)
+        );
+        assert!(
+            stdout.contains(&format!(
+                "stopped at cycle {a}: the log lacks cycles {a}–{b} (lost records; `anpid report` lists them); \
+                 taken up again at the controller snapshot of cycle {resumed}"
+            )),
+            "{args:?}: {stdout}"
+        );
+        assert!(
+            stdout.contains(&format!(
+                "INCOMPLETE: the {compared} cycles compared are bit-exact, but {} of the 2001 cycles the log should hold were not compared ({a}–{})",
+                resumed - a,
+                resumed - 1
+            )),
+            "{args:?}: {stdout}"
+        );
+        assert_no_plain_bit_exact(&stdout);
+
+        args.push("--json");
+        let out = anpid(&args);
+        assert_eq!(out.status.code(), Some(1), "{args:?}");
+        let result: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(result["exact"], false, "{result}");
+        assert_eq!(result["incomplete"], true, "{result}");
+        assert_eq!(result["mismatched_cycles"], 0, "{result}");
+        assert_eq!(result["compared"], compared, "{result}");
+        assert_eq!(result["stopped_at"], a, "{result}");
+        assert!(
+            result["stopped_reason"]
+                .as_str()
+                .unwrap()
+                .contains(&format!("the log lacks cycles {a}–{b}")),
+            "{result}"
+        );
+        assert_eq!(
+            result["resumed_at"],
+            serde_json::json!([resumed]),
+            "{result}"
+        );
+        assert_eq!(
+            result["not_compared"],
+            serde_json::json!([[a, resumed - 1]]),
+            "{result}"
+        );
+        assert_eq!(result["not_compared_cycles"], resumed - a, "{result}");
+        assert_eq!(result["expected_cycles"], 2001, "{result}");
+        assert_eq!(result["expected_from"], "plant", "{result}");
+    }
+}
+
+/// The hostile review's case on a real three-process run: a corrupt chunk in the middle of its
+/// log, salvaged by `anpid recover`. The original replays bit-exact (exit 0); the recovered
+/// copy is compared around the gap and called incomplete, exit 1, in text and JSON.
+#[test]
+fn a_run_log_recovered_around_a_corrupt_chunk_replays_incomplete_with_exit_1() {
+    let (output, report, dir) =
+        common::run("replay-gap-run", &["--rate", "1000", "--duration", "2"]);
+    assert_eq!(report["status"], "ok", "{}", common::output_text(&output));
+    let log = dir.join("run.mcap");
+    for resim in [false, true] {
+        let mut args = vec!["replay", log.to_str().unwrap(), "--json"];
+        if resim {
+            args.push("--resim");
+        }
+        let out = anpid(&args);
+        assert_eq!(out.status.code(), Some(0), "{}", common::output_text(&out));
+        let result: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(result["exact"], true, "{result}");
+        assert_eq!(result["incomplete"], false, "{result}");
+        assert_eq!(result["compared"], 2001, "{result}");
+    }
+    let recovered = dir.join("recovered.mcap");
+    let gap = corrupt_and_recover(&log, &recovered);
+    assert_replays_incomplete_around(&recovered, gap, 1000);
+}
+
+/// The same on an `anpid sim` log with a snapshot every 0.3 s, and its slices: one the log lost
+/// whole, or past its end, is bad input (exit 2, one sentence); one that starts after the gap
+/// but before the snapshot the replay takes up at leaves its first cycles uncompared (exit 1);
+/// one from that snapshot on is bit-exact (exit 0).
+#[test]
+fn a_sim_log_recovered_around_a_corrupt_chunk_is_incomplete_and_its_slices_say_what_they_hold() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("sim.mcap");
+    sim_log_with(&path, &["--set", "log.snapshot_interval_s=0.3"]);
+    let recovered = dir.path().join("recovered.mcap");
+    let (a, b) = corrupt_and_recover(&path, &recovered);
+    assert_replays_incomplete_around(&recovered, (a, b), 300);
+    let log = recovered.to_str().unwrap();
+
+    let (from, to) = ((a + 1).to_string(), b.to_string());
+    for resim in [false, true] {
+        let mut args = vec!["replay", log, "--from-cycle", &from, "--to-cycle", &to];
+        if resim {
+            args.push("--resim");
+        }
+        let out = anpid(&args);
+        assert_eq!(
+            out.status.code(),
+            Some(2),
+            "{args:?}: {}",
+            text(&out.stdout)
+        );
+        let stderr = text(&out.stderr);
+        assert!(
+            stderr.contains(&format!(
+                "the log holds no record of cycles {from}–{to}, so the slice has nothing to compare"
+            )),
+            "{stderr}"
+        );
+        assert_eq!(stderr.trim().lines().count(), 1, "one sentence: {stderr}");
+    }
+
+    // From just after the gap: nothing can be compared before the next snapshot.
+    let resumed = snapshot_after(b + 1, 300);
+    let (from, to) = ((b + 1).to_string(), (resumed - 1).to_string());
+    let out = anpid(&[
+        "replay",
+        log,
+        "--from-cycle",
+        &from,
+        "--to-cycle",
+        &to,
+        "--json",
+    ]);
+    assert_eq!(out.status.code(), Some(1), "{}", text(&out.stderr));
+    let result: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(result["compared"], 0, "{result}");
+    assert_eq!(result["incomplete"], true, "{result}");
+    assert_eq!(
+        result["not_compared"],
+        serde_json::json!([[b + 1, resumed - 1]]),
+        "{result}"
+    );
+    assert!(
+        result["stopped_reason"]
+            .as_str()
+            .unwrap()
+            .contains(&format!("the log lacks cycles {a}–{b}")),
+        "{result}"
+    );
+    let out = anpid(&["replay", log, "--from-cycle", &from, "--to-cycle", &to]);
+    assert!(
+        text(&out.stdout).contains("INCOMPLETE: nothing was compared"),
+        "{}",
+        text(&out.stdout)
+    );
+
+    // From the snapshot on, the slice holds every cycle.
+    let from = resumed.to_string();
+    for resim in [false, true] {
+        let mut args = vec!["replay", log, "--from-cycle", &from, "--json"];
+        if resim {
+            args.push("--resim");
+        }
+        let out = anpid(&args);
+        assert_eq!(
+            out.status.code(),
+            Some(0),
+            "{args:?}: {}",
+            text(&out.stdout)
+        );
+        let result: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(result["exact"], true, "{result}");
+        assert_eq!(result["compared"], 2001 - resumed, "{result}");
+        assert_eq!(result["stopped_at"], serde_json::Value::Null, "{result}");
+    }
+
+    let out = anpid(&["replay", log, "--from-cycle", "2001"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(
+        text(&out.stderr).contains("--from-cycle 2001 is beyond the log, whose last cycle is 2000"),
+        "{}",
+        text(&out.stderr)
+    );
+}
+
+/// A foreign controller cannot be restored from a snapshot: `replay --controller-cmd` of a
+/// recovered log stops at the gap for good, says so, and exits 1.
+#[test]
+fn an_external_replay_stops_at_a_gap_for_good_and_exits_1() {
+    let Some(example) = common::example_binary() else {
+        return;
+    };
+    let command = format!("{} serve", example.display());
+    let (output, report, dir) = common::run(
+        "replay-gap-external",
+        &[
+            "--mode",
+            "lockstep",
+            "--duration",
+            "2",
+            "--controller-cmd",
+            &command,
+        ],
+    );
+    assert_eq!(report["status"], "ok", "{}", common::output_text(&output));
+    let recovered = dir.join("recovered.mcap");
+    let (a, b) = corrupt_and_recover(&dir.join("run.mcap"), &recovered);
+    for resim in [false, true] {
+        let mut args = vec![
+            "replay",
+            recovered.to_str().unwrap(),
+            "--controller-cmd",
+            &command,
+            "--json",
+        ];
+        if resim {
+            args.push("--resim");
+        }
+        let out = anpid(&args);
+        assert_eq!(out.status.code(), Some(1), "{}", common::output_text(&out));
+        let result: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(result["compared"], a, "{result}");
+        assert_eq!(result["incomplete"], true, "{result}");
+        assert_eq!(result["stopped_at"], a, "{result}");
+        assert_eq!(result["resumed_at"], serde_json::json!([]), "{result}");
+        assert_eq!(
+            result["not_compared"],
+            serde_json::json!([[a, 2000]]),
+            "{result}"
+        );
+        let reason = result["stopped_reason"].as_str().unwrap();
+        assert!(
+            reason.contains(&format!("the log lacks cycles {a}–{b}"))
+                && reason.contains("cannot be taken up again"),
+            "{result}"
+        );
+    }
+}
+
+/// A log that lost one command record: `replay` goes on past it (the controller saw the
+/// state) but does not count it compared, names it, and exits 1; `--resim`, which compares
+/// the plant states, all there, is bit-exact.
+#[test]
+fn a_lost_command_record_is_named_and_replay_exits_1() {
+    use anpid::config::Config;
+    use anpid::latency::LatencyHistograms;
+    use anpid::log::{LoggedCycle, McapLogWriter, RunMetadata, RunSummary};
+
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("lost-command.mcap");
+    let config = Config::load(None, &["run.duration_s=1".to_owned()]).unwrap();
+    let mut writer = McapLogWriter::create(&path, &RunMetadata::new(&config)).unwrap();
+    let outcome = anpid::sim::run_with(
+        &config,
+        &mut |record: &anpid::sim::CycleRecord<'_>| -> Result<(), anpid::sim::ObserverError> {
+            let mut cycle = LoggedCycle::in_process(record);
+            if record.sample.cycle == 321 {
+                cycle.command = None;
+            }
+            writer.write_cycle(&cycle)?;
+            Ok(())
+        },
+    )
+    .unwrap();
+    let summary = RunSummary {
+        cycles_planned: outcome.cycles,
+        cycles_completed: Some(outcome.cycles),
+        cycles_logged: outcome.cycles,
+        plant_end: Some("completed".to_owned()),
+        ..RunSummary::default()
+    };
+    writer.finish(&summary, &LatencyHistograms::new()).unwrap();
+    let log = path.to_str().unwrap();
+
+    let out = anpid(&["replay", log]);
+    let stdout = text(&out.stdout);
+    assert_eq!(out.status.code(), Some(1), "{stdout}{}", text(&out.stderr));
+    assert!(
+        stdout.contains("not compared for want of their command records (lost; `anpid report` lists them): cycles 321 (1 in all)"),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains("INCOMPLETE: the 1000 cycles compared are bit-exact, but 1 of the 1001 cycles the log should hold were not compared (321)"),
+        "{stdout}"
+    );
+    assert_no_plain_bit_exact(&stdout);
+    let out = anpid(&["replay", log, "--json"]);
+    let result: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(result["exact"], false, "{result}");
+    assert_eq!(
+        result["stopped_at"],
+        serde_json::Value::Null,
+        "it went on: {result}"
+    );
+    assert_eq!(
+        result["missing_records"],
+        serde_json::json!({"record": "command", "cycles": 1, "first": [[321, 321]]}),
+        "{result}"
+    );
+    assert_eq!(
+        result["not_compared"],
+        serde_json::json!([[321, 321]]),
+        "{result}"
+    );
+
+    let out = anpid(&["replay", log, "--resim"]);
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stdout));
 }
 
 #[test]

@@ -411,8 +411,15 @@ fn a_killed_writer_s_complete_chunks_are_salvaged() {
     assert_eq!(out.status.code(), Some(1));
     assert!(stdout.contains("has no footer"), "{stdout}");
     assert!(stdout.contains("an unknown number of"), "{stdout}");
+    // What was salvaged has no summary and lacks the rest of the plan: replay compares what it
+    // holds, calls the log incomplete and exits 1.
     let replay = anpid(&["replay", path_str(&output)]);
-    assert_eq!(replay.status.code(), Some(0), "{}", text(&replay.stderr));
+    assert_eq!(replay.status.code(), Some(1), "{}", text(&replay.stderr));
+    let replayed = text(&replay.stdout);
+    assert!(
+        replayed.contains("has no summary") && replayed.contains("INCOMPLETE"),
+        "{replayed}"
+    );
 }
 
 /// A writer killed just after a whole chunk reached the file: no unfinished tail, and the
@@ -445,11 +452,12 @@ fn a_failed_recovery_leaves_no_half_written_output() {
     let dir = tempfile::tempdir().unwrap();
     let input = dir.path().join("sim.mcap");
     sim_log(&input, &[]);
-    // The output's directory does not exist: nothing can be created, nothing is left behind.
+    // The output's directory does not exist: bad input, refused before any work, nothing is
+    // left behind.
     let output: PathBuf = dir.path().join("missing").join("out.mcap");
     let out = anpid(&["recover", path_str(&input), path_str(&output)]);
-    assert_eq!(out.status.code(), Some(1), "{}", text(&out.stderr));
-    assert!(text(&out.stderr).contains("cannot create a temporary file"));
+    assert_eq!(out.status.code(), Some(2), "{}", text(&out.stderr));
+    assert!(text(&out.stderr).contains("missing does not exist"));
     assert!(!output.exists());
 }
 
@@ -622,4 +630,77 @@ fn fifos_are_refused_and_a_symlinked_output_is_replaced_at_its_target() {
         std::fs::read(&target).unwrap()[..mcap::MAGIC.len()],
         *mcap::MAGIC
     );
+}
+
+/// The names of the entries of `dir`, sorted.
+fn entries(dir: &Path) -> Vec<String> {
+    let mut names: Vec<_> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|entry| entry.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    names
+}
+
+#[test]
+fn a_missing_input_or_an_output_in_a_missing_directory_exits_2_before_any_work() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("sim.mcap");
+    sim_log(&input, &[]);
+    let original = std::fs::read(&input).unwrap();
+    let missing = dir.path().join("missing.mcap");
+    let output = dir.path().join("out.mcap");
+    let previous = b"an earlier recovery".to_vec();
+    std::fs::write(&output, &previous).unwrap();
+    let no_dir = dir.path().join("no-such-dir");
+    let in_no_dir = no_dir.join("x.mcap");
+
+    for (from, to, expected) in [
+        (
+            &missing,
+            &output,
+            format!("log {} does not exist", missing.display()),
+        ),
+        (
+            &input,
+            &in_no_dir,
+            format!(
+                "the output {}: {} does not exist",
+                in_no_dir.display(),
+                no_dir.display()
+            ),
+        ),
+    ] {
+        let out = anpid(&["recover", path_str(from), path_str(to)]);
+        let stderr = text(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{stderr}");
+        assert_eq!(stderr.trim_end(), format!("anpid: error: {expected}"));
+        assert!(!stderr.contains("recover-tmp"), "{stderr}");
+        assert!(out.stdout.is_empty());
+        assert_eq!(std::fs::read(&input).unwrap(), original);
+        assert_eq!(std::fs::read(&output).unwrap(), previous);
+        assert!(!no_dir.exists());
+        assert_eq!(entries(dir.path()), ["out.mcap", "sim.mcap"]);
+    }
+
+    // A directory this process may not write into (root may write anywhere).
+    // SAFETY: geteuid has no preconditions.
+    if unsafe { libc::geteuid() } != 0 {
+        use std::os::unix::fs::PermissionsExt;
+        let locked = dir.path().join("locked");
+        std::fs::create_dir(&locked).unwrap();
+        std::fs::set_permissions(&locked, std::fs::Permissions::from_mode(0o500)).unwrap();
+        let out = anpid(&[
+            "recover",
+            path_str(&input),
+            path_str(&locked.join("x.mcap")),
+        ]);
+        let stderr = text(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{stderr}");
+        assert!(stderr.contains("cannot create a file in"), "{stderr}");
+        assert!(!stderr.contains("recover-tmp"), "{stderr}");
+        assert_eq!(stderr.lines().count(), 1, "{stderr}");
+        std::fs::set_permissions(&locked, std::fs::Permissions::from_mode(0o700)).unwrap();
+        assert!(entries(&locked).is_empty());
+    }
 }

@@ -11,7 +11,7 @@ use crate::cli::{BadInput, check_input_file};
 use anpid::budget::{self, BudgetReport, BudgetRequest, ControllerBudget, Point, Sweep};
 use anpid::config::{Config, LatePolicy};
 use anpid::control::ControllerKind;
-use anpid::latency_model::{MAX_OFFSET_US, MAX_SCALE, Trace};
+use anpid::latency_model::{MAX_OFFSET_US, MAX_SCALE, Trace, TraceNote};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Late {
@@ -299,7 +299,7 @@ fn report_json(report: &BudgetReport, bound: f64) -> Value {
         "resolution_us": report.resolution_us,
         "divergence_bound_m": bound,
         "trace": report.trace,
-        "trace_notes": report.trace_notes.iter().map(ToString::to_string).collect::<Vec<_>>(),
+        "trace_notes": report.trace_notes.iter().map(TraceNote::to_json).collect::<Vec<_>>(),
         "controllers": controllers,
     })
 }

@@ -3,8 +3,12 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use crate::cli::BadInput;
-use anpid::log::{ByteRange, DataCrc, LossSource, RecoverReport, SummaryState, recover};
+use std::io::ErrorKind;
+
+use crate::cli::{BadInput, check_distinct_files, check_input_file, check_output_file};
+use anpid::log::{
+    ByteRange, DataCrc, LossSource, RecoverError, RecoverReport, SummaryState, recover,
+};
 
 #[derive(Debug, clap::Args)]
 pub struct RecoverArgs {
@@ -21,12 +25,37 @@ pub struct RecoverArgs {
 
 /// Exit 0 when nothing was lost, 1 when anything was (or may have been), 2 on unusable input.
 pub fn run(args: &RecoverArgs) -> anyhow::Result<ExitCode> {
-    let report = recover(&args.broken, &args.out).map_err(|error| {
-        if error.is_bad_input() {
-            anyhow::Error::new(BadInput(error.to_string()))
-        } else {
-            anyhow::Error::new(error)
+    // Before any work, as every command checks its files: BROKEN readable, OUT not BROKEN by
+    // any path, OUT creatable in a directory that exists.
+    check_input_file(&args.broken, "log")?;
+    check_distinct_files(
+        &[("the input", Some(&args.broken))],
+        &[("the output", Some(&args.out))],
+    )?;
+    check_output_file(&args.out, "the output")?;
+    let report = recover(&args.broken, &args.out).map_err(|error| match error {
+        // The temporary file's name (tempfile adds it to the error) is of no use to the user.
+        RecoverError::CreateTemporary { dir, source } => {
+            let sentence = format!(
+                "the output {}: cannot create a file in {}: {}",
+                args.out.display(),
+                dir.display(),
+                source.kind()
+            );
+            if matches!(
+                source.kind(),
+                ErrorKind::PermissionDenied
+                    | ErrorKind::ReadOnlyFilesystem
+                    | ErrorKind::NotFound
+                    | ErrorKind::NotADirectory
+            ) {
+                anyhow::Error::new(BadInput(sentence))
+            } else {
+                anyhow::anyhow!(sentence)
+            }
         }
+        error if error.is_bad_input() => anyhow::Error::new(BadInput(error.to_string())),
+        error => anyhow::Error::new(error),
     })?;
     if args.json {
         let mut object = serde_json::to_value(&report)?;

@@ -45,18 +45,52 @@ pub struct ReplayArgs {
     pub slice: SliceArgs,
 }
 
+/// Inclusive cycle ranges as text: `601–999, 1500`, with `, …` when more were not listed.
+fn ranges_text(ranges: &[(u64, u64)], listed_all: bool) -> String {
+    let mut text: Vec<String> = ranges
+        .iter()
+        .map(|&(a, b)| {
+            if a == b {
+                a.to_string()
+            } else {
+                format!("{a}–{b}")
+            }
+        })
+        .collect();
+    if !listed_all {
+        text.push("…".to_owned());
+    }
+    text.join(", ")
+}
+
 fn print_comparison(what: &str, report: &ComparisonReport, json: bool) -> anyhow::Result<()> {
+    let expected = &report.expected;
+    let listed_all = report
+        .not_compared
+        .iter()
+        .map(|(a, b)| b - a + 1)
+        .sum::<u64>()
+        == report.not_compared_cycles;
     if json {
         println!(
             "{}",
             serde_json::to_string_pretty(&json!({
                 "check": what,
-                "exact": report.is_exact(),
+                "exact": report.is_verified(),
+                "incomplete": !report.is_complete(),
                 "compared": report.compared,
                 "mismatched_cycles": report.mismatched_cycles,
                 "first_mismatch": report.first_mismatch,
                 "stopped_at": report.stopped_at,
+                "stopped_reason": report.stopped_reason(),
+                "stops": report.stops,
+                "resumed_at": report.stops.iter().filter_map(|s| s.resumed_at).collect::<Vec<_>>(),
+                "missing_records": report.holes,
                 "started_at": report.started_at,
+                "expected_cycles": report.expected_cycles(),
+                "expected_from": expected.from,
+                "not_compared_cycles": report.not_compared_cycles,
+                "not_compared": report.not_compared,
             }))?
         );
         return Ok(());
@@ -71,8 +105,20 @@ fn print_comparison(what: &str, report: &ComparisonReport, json: bool) -> anyhow
             report.started_at
         );
     }
-    match &report.first_mismatch {
-        Some(m) => println!(
+    for stop in &report.stops {
+        println!("{}", stop.sentence());
+    }
+    if let Some(holes) = &report.holes {
+        let all = holes.first.iter().map(|(a, b)| b - a + 1).sum::<u64>() == holes.cycles;
+        println!(
+            "not compared for want of their {} records (lost; `anpid report` lists them): cycles {} ({} in all)",
+            holes.record,
+            ranges_text(&holes.first, all),
+            holes.cycles
+        );
+    }
+    if let Some(m) = &report.first_mismatch {
+        println!(
             "first mismatch: cycle {} {}: logged {:e} (0x{:016x}), recomputed {:e} (0x{:016x})",
             m.cycle,
             m.field,
@@ -80,11 +126,64 @@ fn print_comparison(what: &str, report: &ComparisonReport, json: bool) -> anyhow
             m.logged.to_bits(),
             m.recomputed,
             m.recomputed.to_bits()
+        );
+    }
+    if expected.from == "plant" && expected.cycles < expected.planned {
+        let ended = match expected.plant_end.as_deref() {
+            Some(end) if end != "completed" => format!("ended `{end}`"),
+            _ => "stopped".to_owned(),
+        };
+        println!(
+            "note: the run {ended} after {} of its {} planned cycles (the plant's count, in the log's summary); the check covers the cycles it ran",
+            expected.cycles, expected.planned
+        );
+    } else if expected.from == "plan" && report.is_complete() {
+        println!(
+            "note: the log has no summary (the run did not finish its log), but it holds every cycle the check covers"
+        );
+    }
+    let not_compared = format!(
+        "{} of the {} cycles {} were not compared ({})",
+        report.not_compared_cycles,
+        report.expected_cycles(),
+        if report.first == 0 && report.end == expected.cycles {
+            "the log should hold"
+        } else {
+            "of the slice"
+        },
+        ranges_text(&report.not_compared, listed_all)
+    );
+    match (report.is_complete(), report.first_mismatch.is_some()) {
+        (true, false) if report.compared > 0 => println!("bit-exact"),
+        (true, false) => println!("nothing to compare"),
+        (true, true) => {}
+        (false, false) if report.compared > 0 => println!(
+            "INCOMPLETE: the {} cycles compared are bit-exact, but {not_compared}",
+            report.compared
         ),
-        None if report.compared > 0 => println!("bit-exact"),
-        None => println!("nothing to compare"),
+        (false, false) => println!("INCOMPLETE: nothing was compared: {not_compared}"),
+        (false, true) => println!("INCOMPLETE as well: {not_compared}"),
     }
     Ok(())
+}
+
+/// A slice the log lost whole is bad input: there is nothing in it to compare.
+fn check_slice_holds_cycles(
+    log: &mut anpid::log::LogStream,
+    range: anpid::log::CycleRange,
+) -> anyhow::Result<()> {
+    if range.is_all() || replay::holds_cycles(log, range).map_err(read_error)? {
+        return Ok(());
+    }
+    let cycles = if range.last == u64::MAX {
+        format!("from cycle {} on", range.first)
+    } else {
+        format!("of cycles {}–{}", range.first, range.last)
+    };
+    Err(anyhow::Error::new(crate::cli::BadInput(format!(
+        "{}: the log holds no record {cycles}, so the slice has nothing to compare (lost records; `anpid report` lists them)",
+        log.path().display()
+    ))))
 }
 
 fn metrics_json(metrics: &Option<TrackingMetrics>) -> serde_json::Value {
@@ -100,6 +199,9 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<ExitCode> {
     }
     let mut log = open_log_input(&args.log)?;
     let range = slice_input(&mut log, &args.slice)?;
+    if !args.what_if {
+        check_slice_holds_cycles(&mut log, range)?;
+    }
     let choice = if args.controller.is_some() {
         replay::ControllerChoice::Builtin
     } else {
@@ -185,7 +287,7 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<ExitCode> {
         ("replay of the controller commands", report)
     };
     print_comparison(what, &report, args.json)?;
-    Ok(exactness(&report, true))
+    Ok(exactness(&report))
 }
 
 /// `replay --controller-cmd CMD` (with --resim or without): through an external process, from
@@ -197,6 +299,7 @@ fn external(args: &ReplayArgs, command: &str) -> anyhow::Result<ExitCode> {
         .context("cannot create a directory for the replay")?;
     let mut stream = open_log_input(&args.log)?;
     let range = slice_input(&mut stream, &args.slice)?;
+    check_slice_holds_cycles(&mut stream, range)?;
     // Any command may be checked against any log; a different one is worth a word.
     match &stream.config.run.controller_cmd {
         Some(logged) if logged != command => eprintln!(
@@ -240,12 +343,13 @@ fn external(args: &ReplayArgs, command: &str) -> anyhow::Result<ExitCode> {
         )
     };
     print_comparison(what, &report, args.json)?;
-    // Nothing compared proves nothing about the external controller.
-    Ok(exactness(&report, report.compared > 0))
+    Ok(exactness(&report))
 }
 
-fn exactness(report: &ComparisonReport, enough: bool) -> ExitCode {
-    if report.is_exact() && enough {
+/// Exit 0 only when every cycle the log (or the slice) should hold was compared and matched:
+/// a mismatch, a log that lacks cycles the check needs, or nothing compared, exit 1.
+fn exactness(report: &ComparisonReport) -> ExitCode {
+    if report.is_verified() {
         ExitCode::SUCCESS
     } else {
         ExitCode::from(crate::cli::EXIT_FAILURE)

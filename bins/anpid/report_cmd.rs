@@ -203,6 +203,17 @@ fn print_text(log: &LogStream, report: &LogReport) {
 }
 
 pub fn run(args: &ReportArgs) -> anyhow::Result<ExitCode> {
+    crate::cli::check_distinct_files(
+        &[
+            ("the log", Some(&args.log)),
+            ("the gate file", args.gates.gate.as_deref()),
+        ],
+        &[
+            ("--csv", args.csv.as_deref()),
+            ("--junit", args.gates.junit.as_deref()),
+            ("--hist-cyclictest", args.gates.hist_cyclictest.as_deref()),
+        ],
+    )?;
     let mut outputs = args
         .gates
         .prepare(Err("a log does not hold (gate `anpid run --baseline`)"))?;

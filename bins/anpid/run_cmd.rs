@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 
-use crate::cli::{BadInput, ConfigArgs};
+use crate::cli::{BadInput, ConfigArgs, check_distinct_files, check_output_dir};
 use anpid::config::LoopMode;
 use anpid::ipc::{self, RunNames, Services};
 use anpid::process::{self, launcher, launcher::LaunchObserver};
@@ -204,6 +204,19 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
             BadInput(format!("log.live_addr: {error}{cause}"))
         })?;
     }
+    // Before anything is created: --out can hold the run directory (created, parents
+    // included, when missing), and no output file is an input or another output.
+    check_output_dir(&args.out, "--out")?;
+    check_distinct_files(
+        &[
+            ("the config file", args.config.config.as_deref()),
+            ("the gate file", args.gates.gate.as_deref()),
+        ],
+        &[
+            ("--junit", args.gates.junit.as_deref()),
+            ("--hist-cyclictest", args.gates.hist_cyclictest.as_deref()),
+        ],
+    )?;
     // Runs whose processes all died (kill -9, a crash) leave shared memory nothing else removes.
     let cleaned = ipc::remove_dead_runs().context("cannot clean up after dead runs")?;
     if !args.json && !cleaned.removed.is_empty() {

@@ -177,6 +177,24 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
             check_output_file(path, what)?;
         }
     }
+    // No output may be an input (the trace log, the config file) or the other output.
+    let trace = args
+        .latency
+        .as_deref()
+        .and_then(|text| match LatencySpec::parse(text).ok()?.law {
+            DelayLaw::Trace { path, .. } => Some(path),
+            _ => None,
+        });
+    crate::cli::check_distinct_files(
+        &[
+            ("the trace log", trace.as_deref()),
+            ("the config file", args.config.config.as_deref()),
+        ],
+        &[
+            ("--csv", args.csv.as_deref()),
+            ("--mcap", args.mcap.as_deref()),
+        ],
+    )?;
     let csv = match &args.csv {
         Some(path) => {
             let file = File::create(path).map_err(|e| {
@@ -210,7 +228,7 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
     };
     let started = Instant::now();
     let trace_notes = latency.as_ref().map_or_else(Vec::new, |latency| {
-        latency.trace_notes(config.period_ns(), config.cycles())
+        latency.trace_notes(config.run.ts_s, config.cycles())
     });
     let result = match latency {
         Some(model) => sim::run_on(&config, &mut SimulatedTimeline::new(model), &mut outputs),
@@ -289,7 +307,10 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
             "longest_miss_streak": outcome.timing.longest_miss_streak,
             "end": end_name,
             "lost_at_cycle": lost_at,
-            "trace_notes": trace_notes.iter().map(ToString::to_string).collect::<Vec<_>>(),
+            "trace_notes": trace_notes
+                .iter()
+                .map(latency_model::TraceNote::to_json)
+                .collect::<Vec<_>>(),
         });
         if let Some(tracking) = tracking {
             object["x"] = tracking["x"].clone();

@@ -27,7 +27,9 @@ use crate::control::ControllerOutput;
 use crate::cycle::PlantSample;
 use crate::ipc::messages::{CommandMsg, HelloMsg, StateMsg, kind};
 use crate::ipc::{self, Ipc, IpcSetupError, Qos, RunNames, Services};
-use crate::log::replay::{ComparisonReport, ResimError, logged_output};
+use crate::log::replay::{
+    ComparisonReport, ExpectedCycles, FOREIGN_NOT_RESUMED, Lack, ResimError, logged_output,
+};
 use crate::log::{CycleRange, LogContents, LogStream, LoggedCommandOutput};
 use crate::process::launcher::{self, Spawned};
 use crate::reference::ReferenceSample;
@@ -394,7 +396,10 @@ impl LoopController for InTheLoop<'_> {
 /// Replays `log` through `shell_command`, working in `work_dir` (created; it receives the
 /// configuration the controller reads and the controller's output, `controller.log`). The
 /// states go through from cycle 0 (a foreign controller has no snapshot to start from) up to
-/// the end of `range`; the commands of `range` are compared.
+/// the end of `range`; the commands of `range` are compared. A lost state record stops the
+/// comparison for good (the foreign controller cannot be taken up again after it), a lost
+/// command record leaves its cycle uncompared; the report says where and why, and when the log
+/// ends before the cycles it should hold.
 pub fn replay_through(
     log: &LogContents,
     range: CycleRange,
@@ -407,20 +412,39 @@ pub fn replay_through(
         shell_command,
         work_dir,
     )?;
-    let mut report = ComparisonReport::new();
+    let expected_cycles = ExpectedCycles::of(&log.metadata, &log.config);
+    let mut report = ComparisonReport::covering(range, expected_cycles.clone(), 0);
     let mut commands = log.commands.iter().peekable();
-    for (expected, state) in (0u64..).zip(&log.states) {
+    let mut stopped = false;
+    let mut expected = 0u64;
+    for state in &log.states {
         let k = state.sample.cycle;
         if k > range.last {
             break;
         }
         if k != expected {
-            report.stopped_at = Some(expected);
+            let has_records = log
+                .commands
+                .iter()
+                .any(|c| (expected..k).contains(&c.cycle))
+                || log.timing.iter().any(|t| (expected..k).contains(&t.cycle));
+            report.stop(
+                expected,
+                Lack::Cycles {
+                    first: expected,
+                    last: k - 1,
+                    record: has_records.then_some("plant state"),
+                },
+                FOREIGN_NOT_RESUMED,
+            );
+            stopped = true;
             break;
         }
+        expected += 1;
         let reply = controller.step(&state.sample)?;
         while commands.next_if(|c| c.cycle < k).is_some() {}
         let Some(logged) = commands.next_if(|c| c.cycle == k) else {
+            report.hole(k, "command");
             continue;
         };
         if k < range.first {
@@ -432,6 +456,32 @@ pub fn replay_through(
         };
         report.compare_command(k, &logged_output(logged), &recomputed);
     }
+    if !stopped && expected < report.end {
+        // The log lacks the states from `expected` on, past the end of the slice or for good.
+        let next = log
+            .states
+            .iter()
+            .map(|s| s.sample.cycle)
+            .find(|&c| c >= expected);
+        let lack = match next {
+            Some(next) => Lack::Cycles {
+                first: expected,
+                last: next - 1,
+                record: None,
+            },
+            None => Lack::End {
+                last_logged: (log.states.iter().map(|s| s.sample.cycle))
+                    .chain(log.commands.iter().map(|c| c.cycle))
+                    .chain(log.timing.iter().map(|t| t.cycle))
+                    .max(),
+                from: expected,
+                to: report.end - 1,
+                expected: expected_cycles,
+            },
+        };
+        report.stop(expected, lack, "");
+    }
+    report.finish();
     controller.finish()?;
     Ok(report)
 }
