@@ -704,3 +704,31 @@ fn a_missing_input_or_an_output_in_a_missing_directory_exits_2_before_any_work()
         assert!(entries(&locked).is_empty());
     }
 }
+
+#[test]
+fn a_footer_pointing_past_the_file_is_named_corrupt_with_exit_2() {
+    let dir = common::out_dir("footer-past-the-end");
+    let good = dir.join("good.mcap");
+    sim_log(&good, &["run.duration_s=0.5"]);
+    let mut bytes = std::fs::read(&good).unwrap();
+    // The footer's summary offset: 8 magic, 4 CRC, 8 summary-offset start, then it.
+    let at = bytes.len() - 28;
+    bytes[at..at + 8].copy_from_slice(&u64::MAX.to_le_bytes());
+    let broken = dir.join("broken.mcap");
+    std::fs::write(&broken, &bytes).unwrap();
+    let latency = format!("trace:{}", broken.display());
+    for args in [
+        vec!["report", path_str(&broken)],
+        vec!["replay", path_str(&broken)],
+        vec!["sim", "--latency", &latency],
+    ] {
+        let output = anpid(&args);
+        let stderr = text(&output.stderr);
+        assert_eq!(output.status.code(), Some(2), "{args:?}: {stderr}");
+        assert_eq!(stderr.lines().count(), 1, "{stderr}");
+        assert!(
+            stderr.contains("is corrupt") && stderr.contains("past the end of the"),
+            "{args:?}: {stderr}"
+        );
+    }
+}

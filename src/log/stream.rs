@@ -88,6 +88,7 @@ pub struct LogStream {
     /// Every metadata record by name.
     pub metadata: BTreeMap<String, BTreeMap<String, String>>,
     period_ns: u64,
+    file_length: u64,
 }
 
 impl LogStream {
@@ -137,6 +138,16 @@ impl LogStream {
                     reader.notify_read(read);
                 }
                 SummaryReadEvent::SeekRequest(to) => {
+                    // A damaged footer or summary may point anywhere: beyond the file, or past
+                    // what a seek can reach (EINVAL).
+                    if let SeekFrom::Start(offset) = to
+                        && offset > file_length
+                    {
+                        return Err(corrupt(format!(
+                            "its footer or summary points to byte {offset}, past the end of the \
+                             {file_length}-byte file; `anpid recover` salvages the chunks"
+                        )));
+                    }
                     reader.notify_seeked(file.seek(to).map_err(io_error)?);
                 }
             }
@@ -176,6 +187,7 @@ impl LogStream {
             config: Config::default(),
             metadata: BTreeMap::new(),
             period_ns: 1,
+            file_length,
         };
         let indexes = stream.summary.metadata_indexes.clone();
         for index in &indexes {
@@ -316,6 +328,19 @@ impl LogStream {
                 detail: format!("a record index claims {length} bytes at offset {offset}"),
             });
         }
+        if offset
+            .checked_add(length)
+            .is_none_or(|end| end > self.file_length)
+        {
+            return Err(LogReadError::Corrupt {
+                path: self.path.clone(),
+                detail: format!(
+                    "a record index points to {length} bytes at offset {offset}, past the end \
+                     of the {}-byte file",
+                    self.file_length
+                ),
+            });
+        }
         self.file.seek(SeekFrom::Start(offset)).map_err(io_error)?;
         let mut bytes = vec![0u8; length as usize];
         self.file.read_exact(&mut bytes).map_err(io_error)?;
@@ -407,6 +432,16 @@ impl Records<'_> {
                 "the chunk at offset {} claims {} bytes",
                 index.chunk_start_offset,
                 index.chunk_length.max(index.uncompressed_size)
+            )));
+        }
+        if index
+            .chunk_start_offset
+            .checked_add(index.chunk_length)
+            .is_none_or(|end| end > self.stream.file_length)
+        {
+            return Err(self.corrupt(format!(
+                "the chunk index points to {} bytes at offset {}, past the end of the file",
+                index.chunk_length, index.chunk_start_offset
             )));
         }
         self.compressed.resize(index.chunk_length as usize, 0);
