@@ -184,24 +184,23 @@ fn a_sim_log_replays_and_resimulates_bit_exact() {
     assert_eq!(rows, 2001 + 1);
 }
 
-#[test]
-fn a_replay_of_an_altered_log_names_the_cycle_and_exits_1() {
+/// A complete 1 s `sim` log at `path` whose records of cycle 321 `edit` altered.
+fn sim_log_with_cycle_321_edited(
+    path: &std::path::Path,
+    edit: impl Fn(&mut anpid::log::LoggedCycle),
+) {
     use anpid::config::Config;
     use anpid::latency::LatencyHistograms;
     use anpid::log::{LoggedCycle, McapLogWriter, RunMetadata, RunSummary};
 
-    let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("altered.mcap");
     let config = Config::load(None, &["run.duration_s=1".to_owned()]).unwrap();
-    let mut writer = McapLogWriter::create(&path, &RunMetadata::new(&config)).unwrap();
+    let mut writer = McapLogWriter::create(path, &RunMetadata::new(&config)).unwrap();
     let outcome = anpid::sim::run_with(
         &config,
         &mut |record: &anpid::sim::CycleRecord<'_>| -> Result<(), anpid::sim::ObserverError> {
             let mut cycle = LoggedCycle::in_process(record);
-            if let Some(command) = cycle.command.as_mut()
-                && record.sample.cycle == 321
-            {
-                command.output.tau.x = f64::from_bits(command.output.tau.x.to_bits() - 1);
+            if record.sample.cycle == 321 {
+                edit(&mut cycle);
             }
             writer.write_cycle(&cycle)?;
             Ok(())
@@ -216,6 +215,17 @@ fn a_replay_of_an_altered_log_names_the_cycle_and_exits_1() {
         ..RunSummary::default()
     };
     writer.finish(&summary, &LatencyHistograms::new()).unwrap();
+}
+
+#[test]
+fn a_replay_of_an_altered_log_names_the_cycle_and_exits_1() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("altered.mcap");
+    sim_log_with_cycle_321_edited(&path, |cycle| {
+        if let Some(command) = cycle.command.as_mut() {
+            command.output.tau.x = f64::from_bits(command.output.tau.x.to_bits() - 1);
+        }
+    });
 
     let out = anpid(&["replay", path.to_str().unwrap()]);
     let stdout = text(&out.stdout);
@@ -667,34 +677,9 @@ fn an_external_replay_stops_at_a_gap_for_good_and_exits_1() {
 /// the plant states, all there, is bit-exact.
 #[test]
 fn a_lost_command_record_is_named_and_replay_exits_1() {
-    use anpid::config::Config;
-    use anpid::latency::LatencyHistograms;
-    use anpid::log::{LoggedCycle, McapLogWriter, RunMetadata, RunSummary};
-
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("lost-command.mcap");
-    let config = Config::load(None, &["run.duration_s=1".to_owned()]).unwrap();
-    let mut writer = McapLogWriter::create(&path, &RunMetadata::new(&config)).unwrap();
-    let outcome = anpid::sim::run_with(
-        &config,
-        &mut |record: &anpid::sim::CycleRecord<'_>| -> Result<(), anpid::sim::ObserverError> {
-            let mut cycle = LoggedCycle::in_process(record);
-            if record.sample.cycle == 321 {
-                cycle.command = None;
-            }
-            writer.write_cycle(&cycle)?;
-            Ok(())
-        },
-    )
-    .unwrap();
-    let summary = RunSummary {
-        cycles_planned: outcome.cycles,
-        cycles_completed: Some(outcome.cycles),
-        cycles_logged: outcome.cycles,
-        plant_end: Some("completed".to_owned()),
-        ..RunSummary::default()
-    };
-    writer.finish(&summary, &LatencyHistograms::new()).unwrap();
+    sim_log_with_cycle_321_edited(&path, |cycle| cycle.command = None);
     let log = path.to_str().unwrap();
 
     let out = anpid(&["replay", log]);
