@@ -337,4 +337,11 @@ fn sigint_to_the_launcher_stops_the_run_and_finishes_the_log() {
     );
     let replayed: Value = serde_json::from_slice(&replay.stdout).unwrap();
     assert_eq!(replayed["compared"], completed, "{replayed:#}");
+    // Stopped before its plan: the log says so, not "completed".
+    let report_text = anpid(&["report", log.to_str().unwrap()]);
+    let report_text = String::from_utf8_lossy(&report_text.stdout);
+    assert!(
+        report_text.contains("the run did NOT complete its plan: it ended with `stopped`"),
+        "{report_text}"
+    );
 }

@@ -85,9 +85,16 @@ impl McapSink {
             cycles_planned: s.cycles_planned,
             cycles_completed: s.cycles_completed,
             cycles_logged: s.cycles_logged,
-            plant_end: s
-                .cycles_completed
-                .map(|_| s.plant_end.map_or("completed", |end| end.name()).to_owned()),
+            // A plant that ended for none of its own reasons either ran its plan or was asked
+            // to stop (an interrupt): "completed" for the latter would contradict the counts.
+            plant_end: s.cycles_completed.map(|completed| {
+                match s.plant_end {
+                    Some(end) => end.name(),
+                    None if completed >= s.cycles_planned => "completed",
+                    None => "stopped",
+                }
+                .to_owned()
+            }),
             deadline_misses: s.deadline_misses,
             late_discarded: s.late_torques,
             late_applied: s.late_applied,
