@@ -5,6 +5,7 @@
 mod common;
 
 use std::path::Path;
+use std::process::Output;
 
 use common::{anpid, text};
 
@@ -52,6 +53,23 @@ fn set_build_metadata(path: &Path, key: &str, value: &str) {
 
 /// A log whose `build` metadata says another physics version: `replay --resim` refuses it with
 /// one clear sentence and a non-zero exit; command replay still works.
+/// `anpid replay ARGS…`, with `--resim` when `resim`, asserted to exit with `code`.
+fn replay_exits(args: &[&str], resim: bool, code: i32) -> Output {
+    let mut all = vec!["replay"];
+    all.extend_from_slice(args);
+    if resim {
+        all.push("--resim");
+    }
+    let out = anpid(&all);
+    assert_eq!(
+        out.status.code(),
+        Some(code),
+        "{all:?}: {}",
+        common::output_text(&out)
+    );
+    out
+}
+
 #[test]
 fn resim_of_a_log_from_another_physics_version_fails_clearly() {
     let dir = tempfile::tempdir().unwrap();
@@ -306,7 +324,7 @@ fn a_log_cut_at_60_percent_is_recovered() {
         assert_eq!(
             out.status.code(),
             Some(1),
-            "{args:?}: {stdout}{}",
+            "resim {resim}: {stdout}{}",
             text(&out.stderr)
         );
         assert!(
@@ -314,14 +332,14 @@ fn a_log_cut_at_60_percent_is_recovered() {
                 "stopped at cycle {first_lost}: the log ends after cycle {last} and has no summary \
                  (the run did not finish its log): it lacks cycles {first_lost}–2000 of the 2001 planned"
             )),
-            "{args:?}: {stdout}"
+            "resim {resim}: {stdout}"
         );
         assert!(
             stdout.contains(&format!(
                 "INCOMPLETE: the {first_lost} cycles compared are bit-exact, but {} of the 2001 cycles the log should hold were not compared ({first_lost}–2000)",
                 2001 - first_lost
             )),
-            "{args:?}: {stdout}"
+            "resim {resim}: {stdout}"
         );
         assert_no_plain_bit_exact(&stdout);
         args.push("--json");
@@ -439,7 +457,7 @@ fn assert_replays_incomplete_around(log: &Path, gap: (u64, u64), every: u64) {
         assert_eq!(
             out.status.code(),
             Some(1),
-            "{args:?}: {stdout}{}",
+            "resim {resim}: {stdout}{}",
             text(&out.stderr)
         );
         assert!(
@@ -447,7 +465,7 @@ fn assert_replays_incomplete_around(log: &Path, gap: (u64, u64), every: u64) {
                 "stopped at cycle {a}: the log lacks cycles {a}–{b} (lost records; `anpid report` lists them); \
                  taken up again at the controller snapshot of cycle {resumed}"
             )),
-            "{args:?}: {stdout}"
+            "resim {resim}: {stdout}"
         );
         assert!(
             stdout.contains(&format!(
@@ -455,7 +473,7 @@ fn assert_replays_incomplete_around(log: &Path, gap: (u64, u64), every: u64) {
                 resumed - a,
                 resumed - 1
             )),
-            "{args:?}: {stdout}"
+            "resim {resim}: {stdout}"
         );
         assert_no_plain_bit_exact(&stdout);
 
@@ -501,12 +519,7 @@ fn a_run_log_recovered_around_a_corrupt_chunk_replays_incomplete_with_exit_1() {
     assert_eq!(report["status"], "ok", "{}", common::output_text(&output));
     let log = dir.join("run.mcap");
     for resim in [false, true] {
-        let mut args = vec!["replay", log.to_str().unwrap(), "--json"];
-        if resim {
-            args.push("--resim");
-        }
-        let out = anpid(&args);
-        assert_eq!(out.status.code(), Some(0), "{}", common::output_text(&out));
+        let out = replay_exits(&[log.to_str().unwrap(), "--json"], resim, 0);
         let result: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
         assert_eq!(result["exact"], true, "{result}");
         assert_eq!(result["incomplete"], false, "{result}");
@@ -533,17 +546,7 @@ fn a_sim_log_recovered_around_a_corrupt_chunk_is_incomplete_and_its_slices_say_w
 
     let (from, to) = ((a + 1).to_string(), b.to_string());
     for resim in [false, true] {
-        let mut args = vec!["replay", log, "--from-cycle", &from, "--to-cycle", &to];
-        if resim {
-            args.push("--resim");
-        }
-        let out = anpid(&args);
-        assert_eq!(
-            out.status.code(),
-            Some(2),
-            "{args:?}: {}",
-            text(&out.stdout)
-        );
+        let out = replay_exits(&[log, "--from-cycle", &from, "--to-cycle", &to], resim, 2);
         let stderr = text(&out.stderr);
         assert!(
             stderr.contains(&format!(
@@ -592,17 +595,7 @@ fn a_sim_log_recovered_around_a_corrupt_chunk_is_incomplete_and_its_slices_say_w
     // From the snapshot on, the slice holds every cycle.
     let from = resumed.to_string();
     for resim in [false, true] {
-        let mut args = vec!["replay", log, "--from-cycle", &from, "--json"];
-        if resim {
-            args.push("--resim");
-        }
-        let out = anpid(&args);
-        assert_eq!(
-            out.status.code(),
-            Some(0),
-            "{args:?}: {}",
-            text(&out.stdout)
-        );
+        let out = replay_exits(&[log, "--from-cycle", &from, "--json"], resim, 0);
         let result: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
         assert_eq!(result["exact"], true, "{result}");
         assert_eq!(result["compared"], 2001 - resumed, "{result}");
@@ -782,18 +775,7 @@ fn a_slice_replays_resimulates_and_reports_through_the_cli() {
     let log = path.to_str().unwrap();
     let slice = ["--from-cycle", "1500", "--to-cycle", "1799", "--json"];
     for resim in [false, true] {
-        let mut args = vec!["replay", log];
-        if resim {
-            args.push("--resim");
-        }
-        args.extend(slice);
-        let out = anpid(&args);
-        assert!(
-            out.status.success(),
-            "{}{}",
-            text(&out.stdout),
-            text(&out.stderr)
-        );
+        let out = replay_exits(&[&[log][..], &slice[..]].concat(), resim, 0);
         let result: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
         assert_eq!(result["exact"], true, "{result}");
         assert_eq!(result["compared"], 300);
