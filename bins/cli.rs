@@ -87,35 +87,24 @@ pub fn default_sigpipe() {
 #[error("{0}")]
 pub struct BadInput(pub String);
 
-/// Checks that `path`, named on the command line as `what` (e.g. "log"), is a file this process
-/// can open for reading: a missing file, a directory or a refused permission is bad input
-/// (exit code 2), unlike an I/O error while reading it later (exit code 1).
+/// Checks that `path`, named on the command line as `what` (e.g. "log"), is a regular file this
+/// process can open for reading ([`anpid::input_file::open`], the check every reader of an
+/// input makes): a missing file, a directory, a FIFO, a device, a /proc file or a refused
+/// permission is bad input (exit code 2), unlike an I/O error while reading it later (exit
+/// code 1).
 pub fn check_input_file(path: &std::path::Path, what: &str) -> Result<(), BadInput> {
+    use anpid::input_file::InputFileError;
     let shown = path.display();
-    let metadata = std::fs::metadata(path).map_err(|error| {
-        BadInput(match error.kind() {
-            std::io::ErrorKind::NotFound => format!("{what} {shown} does not exist"),
-            std::io::ErrorKind::PermissionDenied => {
-                format!("{what} {shown} is not accessible: permission denied")
-            }
-            _ => format!("cannot access {what} {shown}: {error}"),
-        })
-    })?;
-    if metadata.is_dir() {
-        return Err(BadInput(format!(
-            "{what} {shown} is a directory, not a file"
-        )));
-    }
-    // Non-blocking: opening a FIFO for reading would otherwise wait for a writer.
-    use std::os::unix::fs::OpenOptionsExt as _;
-    let mut options = std::fs::OpenOptions::new();
-    options.read(true).custom_flags(libc::O_NONBLOCK);
-    options.open(path).map(drop).map_err(|error| {
-        BadInput(match error.kind() {
-            std::io::ErrorKind::PermissionDenied => {
-                format!("{what} {shown} is not readable: permission denied")
-            }
-            _ => format!("cannot open {what} {shown}: {error}"),
+    anpid::input_file::open(path).map(drop).map_err(|error| {
+        BadInput(match &error {
+            InputFileError::Open { source, .. } => match source.kind() {
+                std::io::ErrorKind::NotFound => format!("{what} {shown} does not exist"),
+                std::io::ErrorKind::PermissionDenied => {
+                    format!("{what} {shown} is not readable: permission denied")
+                }
+                _ => format!("cannot open {what} {shown}: {source}"),
+            },
+            other => format!("{what} {other}"),
         })
     })
 }

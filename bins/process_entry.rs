@@ -111,6 +111,7 @@ pub fn plant(args: &PlantArgs) -> anyhow::Result<ExitCode> {
 pub fn controller(args: &ProcessArgs) -> anyhow::Result<ExitCode> {
     let options = args.options();
     let config = options.load_config()?;
+    config.check_real_time()?;
     let names = options.names()?;
     start();
     let run = controller_loop::run(&config, &names);
@@ -175,6 +176,7 @@ fn log_to(
 pub fn logger(args: &ProcessArgs) -> anyhow::Result<ExitCode> {
     let options = args.options();
     let config = options.load_config()?;
+    config.check_real_time()?;
     let names = options.names()?;
     start();
     let (run, finished) = match &options.out {

@@ -311,7 +311,8 @@ pub fn run(request: &BudgetRequest) -> Result<BudgetReport, BudgetError> {
             if let Contender::Builtin(kind) = contender {
                 config.run.controller = *kind;
             }
-            config.loop_.max_consecutive_misses = 0;
+            config.loop_.max_consecutive_misses = Some(0);
+            config.loop_.controller_lost_after_ms = None;
             config
         })
         .collect();

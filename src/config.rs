@@ -195,8 +195,12 @@ pub struct LoopSettings {
     /// Deadline of torque_k after tick k, as a fraction of Ts (deadline mode).
     pub deadline_fraction: f64,
     pub fallback: Fallback,
-    /// Consecutive deadline misses after which the controller is declared lost.
-    pub max_consecutive_misses: u32,
+    /// Consecutive deadline misses after which the controller is declared lost. One limit
+    /// with `controller_lost_after_ms`: at most one of the two is set, and
+    /// [`Self::miss_limit`] resolves them (absent both: 50 ms at every rate).
+    pub max_consecutive_misses: Option<u32>,
+    /// The same limit as a time: the controller is lost after this many ms of misses in a row.
+    pub controller_lost_after_ms: Option<f64>,
     /// Lockstep: how long the plant waits for a torque before ending the run with an error.
     pub watchdog_ms: u64,
     /// Sleep to tick − spin_us, then spin to the tick (0 = sleep only).
@@ -222,6 +226,30 @@ impl LoopSettings {
         self.mode == LoopMode::Deadline && self.paced
     }
 
+    /// The controller-lost limit in cycles of `ts_s` seconds, and which key set it.
+    pub fn miss_limit(&self, ts_s: f64) -> MissLimit {
+        let (after_ms, source) = match (self.max_consecutive_misses, self.controller_lost_after_ms)
+        {
+            (Some(cycles), _) => {
+                return MissLimit {
+                    cycles: u64::from(cycles),
+                    source: MissLimitSource::Cycles,
+                };
+            }
+            (None, Some(ms)) => (ms, MissLimitSource::Time { ms }),
+            (None, None) => (
+                DEFAULT_CONTROLLER_LOST_AFTER_MS,
+                MissLimitSource::DefaultTime {
+                    ms: DEFAULT_CONTROLLER_LOST_AFTER_MS,
+                },
+            ),
+        };
+        MissLimit {
+            cycles: cycles_in(after_ms, ts_s),
+            source,
+        }
+    }
+
     /// `actuation`, or the mode's default when it is absent.
     pub fn resolved_actuation(&self) -> ActuationMode {
         self.actuation.unwrap_or(if self.deadline_mode() {
@@ -232,6 +260,66 @@ impl LoopSettings {
     }
 }
 
+/// The controller-lost limit when neither key is set: 50 cycles at 1 kHz, 500 at 10 kHz.
+pub const DEFAULT_CONTROLLER_LOST_AFTER_MS: f64 = 50.0;
+
+/// The controller-lost limit, resolved ([`LoopSettings::miss_limit`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MissLimit {
+    /// Misses in a row that end the run; 0 never ends it.
+    pub cycles: u64,
+    pub source: MissLimitSource,
+}
+
+/// Which key gave the controller-lost limit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum MissLimitSource {
+    /// `loop.max_consecutive_misses`.
+    Cycles,
+    /// `loop.controller_lost_after_ms`.
+    Time { ms: f64 },
+    /// Neither key: the default time.
+    DefaultTime { ms: f64 },
+}
+
+impl std::fmt::Display for MissLimit {
+    /// E.g. `loop.max_consecutive_misses = 50` or
+    /// `loop.controller_lost_after_ms = 50 ms (the default), 500 cycles`.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.source {
+            MissLimitSource::Cycles => write!(f, "loop.max_consecutive_misses = {}", self.cycles),
+            MissLimitSource::Time { ms } => write!(
+                f,
+                "loop.controller_lost_after_ms = {} ms, {} cycles",
+                ranges::number(ms),
+                self.cycles
+            ),
+            MissLimitSource::DefaultTime { ms } => write!(
+                f,
+                "loop.controller_lost_after_ms = {} ms (the default), {} cycles",
+                ranges::number(ms),
+                self.cycles
+            ),
+        }
+    }
+}
+
+/// The periods of `ts_s` seconds that make up `ms`, rounded up (0 → 0; never 0 for a positive
+/// time): a time that is a whole number of periods, within rounding, is that number.
+fn cycles_in(ms: f64, ts_s: f64) -> u64 {
+    if ms <= 0.0 || ts_s <= 0.0 {
+        return 0;
+    }
+    let periods = ms * 1e-3 / ts_s;
+    let nearest = periods.round();
+    let cycles = if (periods - nearest).abs() <= 1e-9 * nearest.max(1.0) {
+        nearest
+    } else {
+        periods.ceil()
+    };
+    (cycles as u64).max(1)
+}
+
 impl Default for LoopSettings {
     fn default() -> Self {
         Self {
@@ -239,7 +327,8 @@ impl Default for LoopSettings {
             mode: LoopMode::Deadline,
             deadline_fraction: 0.5,
             fallback: Fallback::Hold,
-            max_consecutive_misses: 50,
+            max_consecutive_misses: None,
+            controller_lost_after_ms: None,
             watchdog_ms: 2000,
             spin_us: 0,
             overrun: Overrun::Skip,
@@ -374,6 +463,9 @@ pub enum ConfigError {
     },
     #[error("config file {path} is a directory, not a file")]
     IsDirectory { path: PathBuf },
+    /// A FIFO, a device or a /proc file: only a regular file is read.
+    #[error("config file {0}")]
+    NotAFile(crate::input_file::InputFileError),
     #[error(
         "{origin} is larger than {limit} MiB: a configuration is a few KiB of TOML (is it the right file?)",
         limit = ranges::MAX_CONFIG_BYTES >> 20
@@ -400,6 +492,9 @@ pub enum ConfigError {
     },
     #[error("unknown built-in scenario `{0}` (expected one of {names})", names = builtin_names())]
     UnknownBuiltin(String),
+    /// A layout of the processes that cannot make progress ([`crate::layout`]).
+    #[error(transparent)]
+    Layout(#[from] crate::layout::LayoutRefusal),
 }
 
 /// A 1-based line and column in a configuration text.
@@ -527,29 +622,74 @@ fn parse_error(origin: &str, text: &str, error: &toml::de::Error) -> ConfigError
     }
 }
 
+/// How the origin of a built-in configuration starts (`built-in default.toml`).
+const BUILTIN_ORIGIN: &str = "built-in ";
+
 /// Where a configuration came from, so that errors can point at it.
 #[derive(Debug, Clone, Default)]
 struct Source {
     origin: String,
     text: String,
-    overridden: Vec<String>,
 }
 
 impl Source {
-    /// `file:line` of a key, `--set` if an override set it, or `default`.
-    fn locate(&self, key: &str) -> String {
+    /// `file:line` of a key, or `(default value)`.
+    fn locate_in_text(&self, key: &str) -> Option<String> {
         // `rbf.widths[2]` and `reference.lead_in[0][1]` live on the line of their array.
         let key = key.split_once('[').map_or(key, |(base, _)| base);
-        if self
-            .overridden
-            .iter()
-            .any(|set| key == set || key.starts_with(&format!("{set}.")))
-        {
-            return "--set".into();
+        line_of_key(&self.text, key).map(|line| format!("{}:{line}", self.origin))
+    }
+
+    /// Where the validation failure (`key`, `reason`) of the configuration with `overrides`
+    /// comes from: the `--set`s it depends on, found as the overrides without which the same
+    /// failure does not occur (`validate_with` validates the text with a subset of them), so
+    /// that a rule tying keys together (the path within the arm's workspace, the window's
+    /// order) names the `--set` that broke it whichever key it reports; with the file line
+    /// of `key` beside them when a file of the user's sets it. Else the file line of `key`,
+    /// or the file with `(default value)`.
+    fn locate(
+        &self,
+        key: &str,
+        reason: &str,
+        overrides: &[String],
+        validate_with: impl Fn(&[String]) -> Result<Result<(), Invalid>, ConfigError>,
+    ) -> String {
+        let same_failure = |subset: &[String]| {
+            matches!(
+                validate_with(subset),
+                Ok(Err(Invalid { key: k, reason: r })) if k == key && r == reason
+            )
+        };
+        let mut culprits: Vec<&String> = (0..overrides.len())
+            .filter(|&skipped| {
+                let others: Vec<String> = overrides
+                    .iter()
+                    .enumerate()
+                    .filter(|&(index, _)| index != skipped)
+                    .map(|(_, assignment)| assignment.clone())
+                    .collect();
+                !same_failure(&others)
+            })
+            .map(|culprit| &overrides[culprit])
+            .collect();
+        // Several overrides that each suffice to break it (none alone is needed).
+        if culprits.is_empty() && !overrides.is_empty() && !same_failure(&[]) {
+            culprits = overrides.iter().collect();
         }
-        match line_of_key(&self.text, key) {
-            Some(line) => format!("{}:{line}", self.origin),
-            None => format!("{} (default value)", self.origin),
+        let in_text = self.locate_in_text(key);
+        if culprits.is_empty() {
+            return in_text.unwrap_or_else(|| format!("{} (default value)", self.origin));
+        }
+        let sets = culprits
+            .iter()
+            .map(|assignment| format!("--set {}", excerpt(assignment)))
+            .collect::<Vec<_>>()
+            .join(", ");
+        match in_text {
+            Some(line) if !self.origin.starts_with(BUILTIN_ORIGIN) => {
+                format!("{sets} (with {line})")
+            }
+            _ => sets,
         }
     }
 }
@@ -666,20 +806,21 @@ fn decode(origin: &str, text: &str) -> Result<Config, ConfigError> {
     toml::from_str::<Config>(text).map_err(|error| parse_error(origin, text, &error))
 }
 
-/// Reads at most [`ranges::MAX_CONFIG_BYTES`] (+1, to tell a larger file) of a file that must
-/// be UTF-8: a device such as /dev/zero or a huge file is refused instead of filling memory.
+/// Reads at most [`ranges::MAX_CONFIG_BYTES`] (+1, to tell a larger file) of a regular file
+/// ([`crate::input_file::open`]) that must be UTF-8: a huge file is refused instead of filling
+/// memory, a FIFO or a device such as /dev/zero before it is read.
 fn read_config_file(path: &Path) -> Result<String, ConfigError> {
     use std::io::Read as _;
     let read_error = |source| ConfigError::Read {
         path: path.to_owned(),
         source,
     };
-    let file = std::fs::File::open(path).map_err(read_error)?;
-    if file.metadata().map_err(read_error)?.is_dir() {
-        return Err(ConfigError::IsDirectory {
-            path: path.to_owned(),
-        });
-    }
+    use crate::input_file::InputFileError;
+    let file = crate::input_file::open(path).map_err(|error| match error {
+        InputFileError::Open { path, source } => ConfigError::Read { path, source },
+        InputFileError::Directory { path } => ConfigError::IsDirectory { path },
+        other => ConfigError::NotAFile(other),
+    })?;
     let mut bytes = Vec::new();
     file.take(ranges::MAX_CONFIG_BYTES + 1)
         .read_to_end(&mut bytes)
@@ -747,7 +888,7 @@ impl Config {
             .iter()
             .find(|(builtin, _)| *builtin == name)
             .ok_or_else(|| ConfigError::UnknownBuiltin(excerpt(name)))?;
-        Self::from_text(&format!("built-in {name}.toml"), text, overrides)
+        Self::from_text(&format!("{BUILTIN_ORIGIN}{name}.toml"), text, overrides)
     }
 
     /// Reads `path` (or the built-in default), applies the overrides in order, and validates.
@@ -761,7 +902,7 @@ impl Config {
             }
             None => {
                 let (_, text) = BUILTIN_FILES[0];
-                Self::from_text("built-in default.toml", text, overrides)
+                Self::from_text(&format!("{BUILTIN_ORIGIN}default.toml"), text, overrides)
             }
         }
     }
@@ -774,12 +915,27 @@ impl Config {
                 origin: origin.to_owned(),
             });
         }
+        let config = Self::resolve(origin, text, overrides)?;
+        config.validate().map_err(|Invalid { key, reason }| {
+            let location = Source {
+                origin: origin.to_owned(),
+                text: text.to_owned(),
+            }
+            .locate(&key, &reason, overrides, |subset| {
+                Self::resolve(origin, text, subset).map(|config| config.validate())
+            });
+            ConfigError::Invalid {
+                key,
+                reason,
+                location,
+            }
+        })?;
+        Ok(config)
+    }
+
+    /// The text parsed and the overrides applied in order, not yet validated.
+    fn resolve(origin: &str, text: &str, overrides: &[String]) -> Result<Self, ConfigError> {
         let mut config = decode(origin, text)?;
-        let mut source = Source {
-            origin: origin.to_owned(),
-            text: text.to_owned(),
-            overridden: Vec::new(),
-        };
         if !overrides.is_empty() {
             // Overrides apply to the resolved configuration, so that a key left at its default
             // in the file (or a whole missing section) can be set too.
@@ -790,9 +946,7 @@ impl Config {
                 excerpt: None,
             })?;
             for assignment in overrides {
-                source
-                    .overridden
-                    .push(apply_override(&mut table, assignment)?);
+                apply_override(&mut table, assignment)?;
                 config =
                     Config::deserialize(table.clone()).map_err(|error| ConfigError::Override {
                         assignment: excerpt(assignment),
@@ -800,14 +954,6 @@ impl Config {
                     })?;
             }
         }
-        config.validate().map_err(|Invalid { key, reason }| {
-            let location = source.locate(&key);
-            ConfigError::Invalid {
-                key,
-                reason,
-                location,
-            }
-        })?;
         Ok(config)
     }
 
@@ -853,7 +999,9 @@ impl Config {
 
     /// The real-time loop's own limits, beyond what [`Self::validate`] checks for every
     /// runner: `late = "apply"` lives in simulated time only (the real-time plant would have
-    /// to integrate sample k only at tick k+1 to apply a late torque from its arrival).
+    /// to integrate sample k only at tick k+1 to apply a late torque from its arrival); and
+    /// a layout of the processes that cannot make progress ([`crate::layout::Layout::refusal`])
+    /// is refused before anything starts.
     pub fn check_real_time(&self) -> Result<(), ConfigError> {
         if self.loop_.late == LatePolicy::Apply {
             return Err(ConfigError::Invalid {
@@ -863,6 +1011,9 @@ impl Config {
                     .into(),
                 location: "the configuration of this run".into(),
             });
+        }
+        if let Some(refusal) = crate::layout::Layout::of(self).refusal() {
+            return Err(refusal.into());
         }
         Ok(())
     }
@@ -976,7 +1127,19 @@ impl Config {
 
         let l = &self.loop_;
         LOOP_DEADLINE_FRACTION.check(l.deadline_fraction)?;
-        LOOP_MAX_CONSECUTIVE_MISSES.check_integer(l.max_consecutive_misses.into())?;
+        if let Some(cycles) = l.max_consecutive_misses {
+            LOOP_MAX_CONSECUTIVE_MISSES.check_integer(cycles.into())?;
+        }
+        if let Some(ms) = l.controller_lost_after_ms {
+            LOOP_CONTROLLER_LOST_AFTER_MS.check(ms)?;
+            if l.max_consecutive_misses.is_some() {
+                return Err(invalid(
+                    "loop.controller_lost_after_ms",
+                    "is the same limit as loop.max_consecutive_misses (a time instead of a \
+                     count of cycles): set one of them, not both",
+                ));
+            }
+        }
         LOOP_WATCHDOG_MS.check_integer(l.watchdog_ms.into())?;
         LOOP_SPIN_US.check_integer(l.spin_us.into())?;
         LOOP_CONNECT_TIMEOUT_MS.check_integer(l.connect_timeout_ms.into())?;
@@ -1297,6 +1460,75 @@ mod tests {
     }
 
     #[test]
+    fn the_controller_lost_limit_is_one_limit_given_as_a_count_or_a_time() {
+        let limit = |sets: &[&str], rate_hz: f64| {
+            let mut overrides: Vec<String> = sets.iter().map(|s| (*s).to_owned()).collect();
+            overrides.push(format!("run.ts_s={}", 1.0 / rate_hz));
+            let config = Config::from_text("test", "", &overrides).unwrap();
+            config.loop_.miss_limit(config.run.ts_s)
+        };
+        // The default is 50 ms at every rate: the old 50 cycles at 1 kHz.
+        assert_eq!(limit(&[], 1000.0).cycles, 50);
+        assert_eq!(limit(&[], 10_000.0).cycles, 500);
+        assert_eq!(limit(&[], 3000.0).cycles, 150);
+        assert_eq!(limit(&[], 50_000.0).cycles, 2500);
+        assert!(matches!(
+            limit(&[], 1000.0).source,
+            MissLimitSource::DefaultTime { ms } if ms == 50.0
+        ));
+        // A time that is not a whole number of periods is rounded up; a positive one is never 0.
+        assert_eq!(
+            limit(&["loop.controller_lost_after_ms=2.5"], 1000.0).cycles,
+            3
+        );
+        assert_eq!(
+            limit(&["loop.controller_lost_after_ms=1e-6"], 1000.0).cycles,
+            1
+        );
+        // Either key replaces the default; 0 in either disables the stop.
+        let count = limit(&["loop.max_consecutive_misses=7"], 10_000.0);
+        assert_eq!((count.cycles, count.source), (7, MissLimitSource::Cycles));
+        assert_eq!(limit(&["loop.max_consecutive_misses=0"], 1000.0).cycles, 0);
+        assert_eq!(
+            limit(&["loop.controller_lost_after_ms=0"], 1000.0).cycles,
+            0
+        );
+        assert_eq!(
+            limit(&["loop.max_consecutive_misses=7"], 1000.0).to_string(),
+            "loop.max_consecutive_misses = 7"
+        );
+        assert_eq!(
+            limit(&["loop.controller_lost_after_ms=20"], 1000.0).to_string(),
+            "loop.controller_lost_after_ms = 20 ms, 20 cycles"
+        );
+        assert_eq!(
+            limit(&[], 10_000.0).to_string(),
+            "loop.controller_lost_after_ms = 50 ms (the default), 500 cycles"
+        );
+        // Both at once are refused, as is a negative time.
+        for both in [
+            &[
+                "loop.max_consecutive_misses=5",
+                "loop.controller_lost_after_ms=5",
+            ][..],
+            &[
+                "loop.max_consecutive_misses=0",
+                "loop.controller_lost_after_ms=0",
+            ][..],
+        ] {
+            let overrides: Vec<String> = both.iter().map(|s| (*s).to_owned()).collect();
+            let error = Config::from_text("test", "", &overrides)
+                .unwrap_err()
+                .to_string();
+            assert!(error.contains("set one of them, not both"), "{error}");
+        }
+        let error = Config::from_text("test", "", &["loop.controller_lost_after_ms=-1".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(error.contains("loop.controller_lost_after_ms"), "{error}");
+    }
+
+    #[test]
     fn overrides_set_any_key() {
         let config = Config::builtin("case2_circle").unwrap();
         let text = config.to_toml();
@@ -1469,7 +1701,10 @@ mod tests {
         let error = Config::from_text("w.toml", "", &["rbf.widths=[1.0, 0.0, 6.0, 6.0]".into()])
             .unwrap_err()
             .to_string();
-        assert!(error.starts_with("--set: rbf.widths[1]:"), "{error}");
+        assert!(
+            error.starts_with("--set rbf.widths=[1.0, 0.0, 6.0, 6.0]: rbf.widths[1]:"),
+            "{error}"
+        );
     }
 
     #[test]
@@ -1518,9 +1753,10 @@ mod tests {
         std::fs::write(&exactly, vec![b'#'; ranges::MAX_CONFIG_BYTES as usize]).unwrap();
         Config::load(Some(&exactly), &[]).unwrap();
 
-        // A device that never ends stops at the limit.
+        // A device that never ends is refused before it is read.
         let error = Config::load(Some(Path::new("/dev/zero")), &[]).unwrap_err();
-        assert!(matches!(error, ConfigError::TooLarge { .. }), "{error}");
+        assert!(matches!(error, ConfigError::NotAFile(_)), "{error}");
+        assert!(error.to_string().contains("character device"), "{error}");
 
         let error = Config::load(Some(dir.path()), &[]).unwrap_err();
         assert!(matches!(error, ConfigError::IsDirectory { .. }), "{error}");

@@ -390,6 +390,9 @@ pub struct GateFile {
     pub thresholds: Vec<Threshold>,
 }
 
+/// The largest gate file read: a gate file is a few lines.
+pub const MAX_GATE_FILE_BYTES: u64 = 1 << 20;
+
 /// Why a gate file is unusable (bad input: exit code 2).
 #[derive(Debug, thiserror::Error)]
 pub enum GateFileError {
@@ -399,6 +402,15 @@ pub enum GateFileError {
         #[source]
         source: std::io::Error,
     },
+    /// A FIFO, a device, a directory or a /proc file: only a regular file is read.
+    #[error("the gate file {0}")]
+    NotAFile(crate::input_file::InputFileError),
+    #[error(
+        "the gate file {path} is larger than {limit} MiB: a gate file is a few lines of TOML \
+         (is it the right file?)",
+        limit = MAX_GATE_FILE_BYTES >> 20
+    )]
+    TooLarge { path: PathBuf },
     #[error("{origin} is not valid TOML: {message}")]
     Parse { origin: String, message: String },
     #[error(
@@ -463,10 +475,26 @@ fn flatten(table: &toml::Table, prefix: &str, out: &mut Vec<(String, toml::Value
 impl GateFile {
     /// Reads and parses a gate file.
     pub fn load(path: &Path) -> Result<Self, GateFileError> {
-        let text = std::fs::read_to_string(path).map_err(|source| GateFileError::Read {
+        use std::io::Read as _;
+        let read_error = |source| GateFileError::Read {
             path: path.to_owned(),
             source,
+        };
+        let file = crate::input_file::open(path).map_err(|error| match error {
+            crate::input_file::InputFileError::Open { path, source } => {
+                GateFileError::Read { path, source }
+            }
+            other => GateFileError::NotAFile(other),
         })?;
+        let mut text = String::new();
+        file.take(MAX_GATE_FILE_BYTES + 1)
+            .read_to_string(&mut text)
+            .map_err(read_error)?;
+        if text.len() as u64 > MAX_GATE_FILE_BYTES {
+            return Err(GateFileError::TooLarge {
+                path: path.to_owned(),
+            });
+        }
         Self::parse(&path.display().to_string(), &text)
     }
 

@@ -171,6 +171,23 @@ pub fn stage_sample(
     })
 }
 
+/// The wake stamp of the cycle before, for the period stage: known only when that cycle was
+/// recorded, so that a gap in the records (a log that lost some) makes no period of its own.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct PreviousWake(Option<(u64, u64)>);
+
+impl PreviousWake {
+    /// The previous cycle's wake stamp if it was `cycle − 1`.
+    pub fn before(&self, cycle: u64) -> Option<u64> {
+        self.0
+            .and_then(|(previous, wake_ns)| (previous + 1 == cycle).then_some(wake_ns))
+    }
+
+    pub fn set(&mut self, cycle: u64, wake_ns: u64) {
+        self.0 = Some((cycle, wake_ns));
+    }
+}
+
 /// One histogram per [`Stage`], fed one [`CycleStamps`] per cycle.
 ///
 /// Stages whose stamps are missing (0) or out of order are not recorded but counted, per stage
@@ -182,8 +199,8 @@ pub struct LatencyHistograms {
     histograms: [Histogram<u64>; STAGE_COUNT],
     missing: [u64; STAGE_COUNT],
     clock_order_violations: [u64; STAGE_COUNT],
-    /// Wake stamp of the previous cycle (0 if it had none); `None` before the first cycle.
-    previous_wake_ns: Option<u64>,
+    /// Wake stamp of the previous cycle (0 if it had none).
+    previous_wake: PreviousWake,
 }
 
 impl std::fmt::Debug for LatencyHistograms {
@@ -224,18 +241,19 @@ impl LatencyHistograms {
             histograms,
             missing: [0; STAGE_COUNT],
             clock_order_violations: [0; STAGE_COUNT],
-            previous_wake_ns: None,
+            previous_wake: PreviousWake::default(),
         }
     }
 
     /// Records every stage of one cycle. **RT-safe**: no allocation, lock or syscall.
-    pub fn record_cycle(&mut self, stamps: &CycleStamps) {
+    pub fn record_cycle(&mut self, cycle: u64, stamps: &CycleStamps) {
+        let previous_wake_ns = self.previous_wake.before(cycle);
         for stage in Stage::ALL {
-            if let Some(sample) = stage_sample(stage, self.previous_wake_ns, stamps) {
+            if let Some(sample) = stage_sample(stage, previous_wake_ns, stamps) {
                 self.record_sample(stage, sample);
             }
         }
-        self.previous_wake_ns = Some(stamps.wake_ns);
+        self.previous_wake.set(cycle, stamps.wake_ns);
     }
 
     fn record_sample(&mut self, stage: Stage, sample: StageSample) {
@@ -635,11 +653,11 @@ mod tests {
     #[test]
     fn every_stage_is_computed_from_the_stamps() {
         let mut hists = LatencyHistograms::new();
-        hists.record_cycle(&complete_cycle(1_000_000));
+        hists.record_cycle(0, &complete_cycle(1_000_000));
         assert_eq!(hists.histogram(Stage::Period).len(), 0);
         assert_eq!(hists.missing(Stage::Period), 0);
         hists.reset();
-        hists.record_cycle(&complete_cycle(1_001_000));
+        hists.record_cycle(1, &complete_cycle(1_001_000));
 
         assert_eq!(only_value(hists.histogram(Stage::WakeLate)), 500);
         assert_eq!(only_value(hists.histogram(Stage::Period)), 1_000);
@@ -656,8 +674,8 @@ mod tests {
     #[test]
     fn a_long_period_is_recorded_within_precision() {
         let mut hists = LatencyHistograms::new();
-        hists.record_cycle(&complete_cycle(1_000_000));
-        hists.record_cycle(&complete_cycle(2_000_123));
+        hists.record_cycle(0, &complete_cycle(1_000_000));
+        hists.record_cycle(1, &complete_cycle(2_000_123));
         let period = hists.histogram(Stage::Period);
         assert!(period.equivalent(period.max(), 1_000_123));
     }
@@ -669,7 +687,7 @@ mod tests {
             torque_received_ns: 0,
             ..complete_cycle(1_000_000)
         };
-        hists.record_cycle(&lost_torque);
+        hists.record_cycle(0, &lost_torque);
         assert_eq!(hists.histogram(Stage::TorqueTransfer).len(), 0);
         assert_eq!(hists.histogram(Stage::RoundTrip).len(), 0);
         assert_eq!(hists.missing(Stage::TorqueTransfer), 1);
@@ -677,13 +695,13 @@ mod tests {
         assert_eq!(hists.histogram(Stage::Compute).len(), 1);
         assert_eq!(hists.missing(Stage::Compute), 0);
 
-        hists.record_cycle(&CycleStamps::default());
+        hists.record_cycle(1, &CycleStamps::default());
         for stage in Stage::ALL {
             assert!(hists.missing(stage) >= 1, "{}", stage.name());
         }
         // The period after a cycle without wake stamp is missing too, not a double period.
-        hists.record_cycle(&complete_cycle(3_000_000));
-        hists.record_cycle(&complete_cycle(3_001_000));
+        hists.record_cycle(2, &complete_cycle(3_000_000));
+        hists.record_cycle(3, &complete_cycle(3_001_000));
         let period = hists.histogram(Stage::Period);
         assert_eq!(only_value(period), 1_000);
         assert_eq!(hists.missing(Stage::Period), 2);
@@ -703,7 +721,7 @@ mod tests {
             state_received_ns: 1_000_600,
             ..complete_cycle(1_000_000)
         };
-        hists.record_cycle(&reordered);
+        hists.record_cycle(0, &reordered);
         assert_eq!(hists.histogram(Stage::StateTransfer).len(), 0);
         assert_eq!(hists.clock_order_violations(Stage::StateTransfer), 1);
         assert_eq!(hists.histogram(Stage::Compute).len(), 1);
@@ -713,11 +731,14 @@ mod tests {
     #[test]
     fn values_beyond_a_minute_are_clamped_not_dropped() {
         let mut hists = LatencyHistograms::new();
-        hists.record_cycle(&CycleStamps {
-            scheduled_ns: 1,
-            wake_ns: 1 + 100 * 1_000_000_000,
-            ..CycleStamps::default()
-        });
+        hists.record_cycle(
+            0,
+            &CycleStamps {
+                scheduled_ns: 1,
+                wake_ns: 1 + 100 * 1_000_000_000,
+                ..CycleStamps::default()
+            },
+        );
         let wake_late = hists.histogram(Stage::WakeLate);
         assert_eq!(wake_late.len(), 1);
         assert!(wake_late.equivalent(wake_late.max(), HIGHEST_TRACKABLE_NS));
@@ -726,7 +747,7 @@ mod tests {
     #[test]
     fn summaries_are_in_microseconds() {
         let mut hists = LatencyHistograms::new();
-        hists.record_cycle(&complete_cycle(1_000_000));
+        hists.record_cycle(0, &complete_cycle(1_000_000));
         let wake_late = hists.summary(Stage::WakeLate);
         assert_eq!(
             wake_late,
@@ -765,20 +786,20 @@ mod tests {
     fn add_merges_and_reset_clears_but_keeps_the_period_going() {
         let mut total = LatencyHistograms::new();
         let mut interval = LatencyHistograms::new();
-        interval.record_cycle(&complete_cycle(1_000_000));
-        interval.record_cycle(&CycleStamps::default());
+        interval.record_cycle(0, &complete_cycle(1_000_000));
+        interval.record_cycle(1, &CycleStamps::default());
         total.add(&interval);
         total.add(&interval);
         assert_eq!(total.histogram(Stage::WakeLate).len(), 2);
         assert_eq!(total.missing(Stage::WakeLate), 2);
 
-        interval.record_cycle(&complete_cycle(2_000_000));
+        interval.record_cycle(2, &complete_cycle(2_000_000));
         interval.reset();
         for stage in Stage::ALL {
             assert_eq!(interval.histogram(stage).len(), 0);
             assert_eq!(interval.missing(stage), 0);
         }
-        interval.record_cycle(&complete_cycle(2_001_000));
+        interval.record_cycle(3, &complete_cycle(2_001_000));
         assert_eq!(only_value(interval.histogram(Stage::Period)), 1_000);
     }
 
@@ -796,7 +817,7 @@ mod tests {
     #[test]
     fn percentile_table_lists_every_stage() {
         let mut hists = LatencyHistograms::new();
-        hists.record_cycle(&complete_cycle(1_000_000));
+        hists.record_cycle(0, &complete_cycle(1_000_000));
         let table = percentile_table(&hists);
         assert!(table.lines().next().expect("header").contains("p99.99"));
         for stage in Stage::ALL {

@@ -36,7 +36,8 @@ pub enum RunStatus {
     Diverged,
     /// The controller sent its abort marker (it stopped on a signal, or gave up).
     ControllerAborted,
-    /// `loop.max_consecutive_misses` deadline misses in a row.
+    /// The controller-lost limit's deadline misses in a row (`loop.max_consecutive_misses` or
+    /// `loop.controller_lost_after_ms`).
     ControllerLost,
     /// Lockstep: no torque within `loop.watchdog_ms`.
     Watchdog,
@@ -168,6 +169,10 @@ pub struct LogCheck {
     pub recomputed: crate::log::verify::VerdictTotals,
     /// Why the log could not be checked at all.
     pub unreadable: Option<String>,
+    /// The cycles whose wake-up dropped grid ticks (from the stamps; not stored in the report,
+    /// the log has them).
+    #[serde(skip)]
+    pub stalls: Vec<crate::layout::Stall>,
 }
 
 impl LogCheck {
@@ -276,6 +281,84 @@ pub struct RunReport {
     /// The controller's snapshots (`log.snapshot_interval_s`), when it took any.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub snapshots: Option<SnapshotReport>,
+    /// What hurts in the run's layout (a starved logger, no CPU left free), one sentence each.
+    #[serde(default)]
+    pub warnings: Vec<String>,
+    /// The machine's real-time settings as read at the start, the run's layout, and the
+    /// skipped ticks the RT throttle explains.
+    #[serde(default)]
+    pub rt: Option<RtSystemReport>,
+}
+
+impl RtSystemReport {
+    /// The RT throttle line, and what it explains of the run's `skipped_ticks`.
+    pub fn render(&self, skipped_ticks: u64) -> String {
+        let mut out = String::new();
+        match self.system.throttle {
+            Some(throttle) => {
+                let _ = write!(
+                    out,
+                    "RT throttle: sched_rt_runtime_us {} of sched_rt_period_us {}",
+                    throttle.runtime_us, throttle.period_us
+                );
+                match throttle.gap_ns() {
+                    Some(gap) => {
+                        let _ = writeln!(
+                            out,
+                            " (up to {:.1} ms per period taken from busy real-time tasks)",
+                            gap as f64 / 1e6
+                        );
+                    }
+                    None => out.push_str(" (no throttle)\n"),
+                }
+            }
+            None => {
+                out.push_str("RT throttle: unknown (the /proc/sys/kernel files are unreadable)\n")
+            }
+        }
+        if let Some(a) = &self.throttle_attribution {
+            let _ = writeln!(
+                out,
+                "{} of the {skipped_ticks} skipped ticks ({} of {} stalls, each at most {:.1} ms) coincide with the RT throttle: a SCHED_FIFO busy-wait on the plant's CPU leaves it to other tasks only when the kernel throttles real-time tasks",
+                a.skipped_ticks, a.stalls, self.stalls, a.gap_ms
+            );
+        }
+        out
+    }
+}
+
+/// What the machine's scheduler allowed the run, read by the launcher before it started.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub struct RtSystem {
+    /// `/proc/sys/kernel/sched_rt_runtime_us` and `sched_rt_period_us`; None: unreadable.
+    pub throttle: Option<crate::layout::RtThrottle>,
+    /// The CPUs the run may use (the launcher's affinity mask).
+    pub cpus: Vec<usize>,
+}
+
+impl RtSystem {
+    /// Reads the throttle and the affinity mask.
+    pub fn read() -> Self {
+        Self {
+            throttle: crate::rt::read_rt_throttle(),
+            cpus: core_affinity::get_core_ids()
+                .map(|ids| ids.into_iter().map(|core| core.id).collect())
+                .unwrap_or_default(),
+        }
+    }
+}
+
+/// The report's RT section: the machine's settings, the run's layout, and the stalls of the
+/// plant the RT throttle explains (recomputable: the stalls are in the log's stamps).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RtSystemReport {
+    #[serde(flatten)]
+    pub system: RtSystem,
+    pub layout: crate::layout::Layout,
+    /// Stalls (cycles whose wake-up dropped ticks) in the log.
+    pub stalls: u64,
+    /// The stalls and skipped ticks that coincide with the RT throttle; None: it explains none.
+    pub throttle_attribution: Option<crate::layout::ThrottleAttribution>,
 }
 
 /// What became of the controller's snapshots: published by the controller, written by the
@@ -311,6 +394,8 @@ pub struct RunEnd<'a> {
     pub errors: Vec<String>,
     /// The run overran its time limit or a process could not start.
     pub launcher_failed: bool,
+    /// The machine's RT settings read before the run.
+    pub system: RtSystem,
 }
 
 /// The status and the exit code of a run, by the documented precedence.
@@ -438,6 +523,19 @@ impl RunReport {
         }
         errors.dedup();
         let (status, exit_code) = decide_status(&end, &errors);
+        let layout = crate::layout::Layout::of(config);
+        let stalls: &[crate::layout::Stall] =
+            end.log_check.as_ref().map_or(&[], |check| &check.stalls);
+        let rt = RtSystemReport {
+            system: end.system.clone(),
+            layout,
+            stalls: stalls.len() as u64,
+            throttle_attribution: crate::layout::attribute_to_throttle(
+                &layout,
+                end.system.throttle,
+                stalls,
+            ),
+        };
         let counts = Counts::of(plant, end.log_check.as_ref());
         Self {
             run_id: end.run_id.to_owned(),
@@ -458,11 +556,14 @@ impl RunReport {
             deadline_misses: counts.deadline_misses,
             late_torques: counts.late_torques,
             skipped_ticks: counts.skipped_ticks,
+            // Counted from the log when it could be read; else the logger's own count, with
+            // what it received but could not write (a full disk).
             lost_records: end
                 .log_check
                 .as_ref()
+                .filter(|check| check.unreadable.is_none())
                 .map(|c| c.lost_records)
-                .or(logger.map(|l| l.lost_records.total))
+                .or(logger.map(|l| l.lost_records.total + l.records_not_written))
                 .unwrap_or(0),
             log_write_failed_at: logger.and_then(|l| l.log_write_failed_at),
             verdicts_checked: end.log_check.as_ref().is_some_and(LogCheck::passed),
@@ -498,6 +599,8 @@ impl RunReport {
                     logged: logger.map_or(0, |l| l.snapshots_logged),
                     not_published: s.unpublished(),
                 }),
+            warnings: layout.warnings(&end.system.cpus),
+            rt: Some(rt),
         }
     }
 
@@ -660,6 +763,12 @@ impl RunReport {
             for instance in &load.description.instances {
                 let _ = writeln!(out, "  {}", instance.command_line);
             }
+        }
+        if let Some(rt) = &self.rt {
+            out.push_str(&rt.render(self.skipped_ticks));
+        }
+        for warning in &self.warnings {
+            let _ = writeln!(out, "warning: {warning}");
         }
         for error in &self.errors {
             let _ = writeln!(out, "error: {error}");

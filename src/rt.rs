@@ -783,6 +783,31 @@ pub fn parse_steal_ticks(proc_stat: &str) -> Option<u64> {
     aggregate.split_whitespace().nth(STEAL_COLUMN)?.parse().ok()
 }
 
+/// Where the kernel keeps its real-time throttle.
+pub const SCHED_RT_RUNTIME_US: &str = "/proc/sys/kernel/sched_rt_runtime_us";
+/// See [`SCHED_RT_RUNTIME_US`].
+pub const SCHED_RT_PERIOD_US: &str = "/proc/sys/kernel/sched_rt_period_us";
+
+/// The kernel's RT throttle (`sched_rt_runtime_us` of every `sched_rt_period_us`), `None` when
+/// either file is unreadable.
+pub fn read_rt_throttle() -> Option<crate::layout::RtThrottle> {
+    let read = |path: &str| std::fs::read_to_string(path).ok();
+    parse_rt_throttle(&read(SCHED_RT_RUNTIME_US)?, &read(SCHED_RT_PERIOD_US)?)
+}
+
+/// The throttle from the two files' text.
+pub fn parse_rt_throttle(runtime: &str, period: &str) -> Option<crate::layout::RtThrottle> {
+    Some(crate::layout::RtThrottle {
+        runtime_us: runtime.trim().parse().ok()?,
+        period_us: period.trim().parse().ok()?,
+    })
+}
+
+/// Writes `sched_rt_runtime_us` (root only): `-1` lifts the throttle.
+pub fn write_rt_runtime_us(runtime_us: i64) -> io::Result<()> {
+    std::fs::write(SCHED_RT_RUNTIME_US, format!("{runtime_us}\n"))
+}
+
 /// The 1, 5 and 15 minute load averages from `/proc/loadavg`.
 pub fn loadavg() -> Option<[f64; 3]> {
     parse_loadavg(&std::fs::read_to_string("/proc/loadavg").ok()?)
@@ -1155,6 +1180,19 @@ btime 1700000000
         assert_eq!(parse_steal_ticks("cpu0 1 2 3 4 5 6 7 8 9 10\n"), None);
         assert_eq!(parse_steal_ticks("cpu  1 2 3 4 5 6 7\n"), None);
         assert_eq!(parse_steal_ticks(""), None);
+    }
+
+    #[test]
+    fn rt_throttle_parses_the_two_files() {
+        let throttle = parse_rt_throttle("950000\n", "1000000\n").expect("parses");
+        assert_eq!(throttle.runtime_us, 950_000);
+        assert_eq!(throttle.period_us, 1_000_000);
+        assert_eq!(
+            parse_rt_throttle("-1\n", "1000000").map(|t| t.gap_ns()),
+            Some(None)
+        );
+        assert_eq!(parse_rt_throttle("x", "1000000"), None);
+        assert_eq!(parse_rt_throttle("950000", ""), None);
     }
 
     #[test]

@@ -68,7 +68,7 @@ pub fn no_observer(_: &CycleRecord<'_>) -> Result<(), ObserverError> {
 pub enum SimEnd {
     /// Every planned cycle ran.
     Completed,
-    /// `loop.max_consecutive_misses` misses in a row at this cycle (it was still integrated).
+    /// [`crate::config::LoopSettings::miss_limit`] misses in a row at this cycle (it was still integrated).
     ControllerLost { cycle: u64 },
     /// The timeline had no cycle `cycle` (the end of a log, or a gap in it).
     TimelineEnded { cycle: u64 },
@@ -183,6 +183,29 @@ pub fn tracking_window(config: &Config) -> TrackingWindow {
         config.metrics.window_end_s,
         config.run.ts_s,
     )
+}
+
+/// A metric window that holds no sample of the run: a run shorter than its window's start.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("the metric window [{start_s}, {end_s}] s holds no sample of the {duration_s} s run")]
+pub struct EmptyWindow {
+    pub start_s: f64,
+    pub end_s: f64,
+    pub duration_s: f64,
+}
+
+/// Whether the metric window of `config` holds a sample of its run, its first sample found
+/// as the metrics find it (rounded to a sample): the check of every tool that compares
+/// tracking (`budget`, `replay --what-if`); `sim` reports the same case in its output.
+pub fn check_tracking_window(config: &Config) -> Result<(), EmptyWindow> {
+    if tracking_window(config).first_sample() < config.cycles() {
+        return Ok(());
+    }
+    Err(EmptyWindow {
+        start_s: config.metrics.window_start_s,
+        end_s: config.metrics.window_end_s,
+        duration_s: config.run.duration_s,
+    })
 }
 
 /// `x − x_d` at the sample, from the plant's joints, the configured kinematics and the

@@ -37,7 +37,7 @@
 //!   `max(scheduled, wake)`: the verdict is about the controller, the actuation about physics.
 //! * **Fallback.** `hold` keeps the torque in force; `zero` switches to zero torque. At cycle 0
 //!   the torque in force is zero.
-//! * **Lost.** `loop.max_consecutive_misses` misses in a row (exactly that many) end the run:
+//! * **Lost.** `loop.max_consecutive_misses` (or `loop.controller_lost_after_ms` in periods) misses in a row (exactly that many) end the run:
 //!   the controller is lost. That cycle is still integrated (with the fallback) and logged.
 //!   0 disables the stop.
 //! * **Lockstep** waits for every torque, bounded by the watchdog (`loop.watchdog_ms` after the
@@ -163,8 +163,8 @@ pub struct TimingRules {
     /// Lockstep: how long after the state's publication the plant waits for a torque.
     pub watchdog_ns: u64,
     pub fallback: Fallback,
-    /// 0: the controller is never declared lost.
-    pub max_consecutive_misses: u32,
+    /// 0: the controller is never declared lost ([`crate::config::LoopSettings::miss_limit`]).
+    pub max_consecutive_misses: u64,
     pub overrun: Overrun,
     pub actuation: ActuationMode,
     pub late: LatePolicy,
@@ -184,7 +184,7 @@ impl TimingRules {
             deadline_ns: config.deadline_ns(),
             watchdog_ns: config.loop_.watchdog_ms.saturating_mul(1_000_000),
             fallback: config.loop_.fallback,
-            max_consecutive_misses: config.loop_.max_consecutive_misses,
+            max_consecutive_misses: config.loop_.miss_limit(config.run.ts_s).cycles,
             overrun: config.loop_.overrun,
             actuation: config.loop_.resolved_actuation(),
             late: config.loop_.late,
@@ -576,7 +576,7 @@ impl TimingMachine {
             self.streak = 0;
         }
         self.counters.longest_miss_streak = self.counters.longest_miss_streak.max(self.streak);
-        let limit = u64::from(self.rules.max_consecutive_misses);
+        let limit = self.rules.max_consecutive_misses;
         let controller_lost = limit > 0 && verdict.is_miss() && self.streak == limit;
         let skipped_ticks = self.ticks_to_skip();
         self.counters.skipped_ticks += skipped_ticks;

@@ -358,8 +358,12 @@ fn zero_consecutive_misses_stays_valid() {
 
 #[test]
 fn huge_endless_and_odd_config_files_are_refused_with_a_short_message() {
+    // A device is not read at all (it used to be read up to the size limit).
     let output = anpid(&["sim", "--config", "/dev/zero"]);
-    assert_rejected(&output, &["/dev/zero", "larger than 1 MiB"]);
+    assert_rejected(
+        &output,
+        &["config file /dev/zero is a character device, not a regular file"],
+    );
 
     // One 100 MB line: refused after reading 1 MiB, without quoting it.
     let dir = tempfile::tempdir().unwrap();
@@ -637,4 +641,73 @@ fn report_refuses_an_output_that_is_its_log_or_its_gate_file() {
     assert_rejected(&output, &["--junit", "the gate file"]);
     assert_eq!(std::fs::read(&log).unwrap(), before, "the log is untouched");
     assert_eq!(std::fs::read_to_string(&gate).unwrap(), "[gate]\n");
+}
+
+/// A validation error that a `--set` caused names that `--set` (assignment and all), even when
+/// the rule it broke reports another key: the path leaving the workspace (reported on
+/// `reference`) after `--set reference.radius` or `--set arm.l1`, the window's order
+/// (reported on `metrics.window_end_s`) after `--set metrics.window_start_s`. It used to be
+/// blamed on "built-in default.toml (default value)" or on the `--config` file.
+#[test]
+fn an_error_caused_by_a_set_names_that_set() {
+    for (set, key) in [
+        ("reference.radius=0.5", "reference"),
+        ("arm.l1=0.05", "reference"),
+        ("metrics.window_start_s=30", "metrics.window_end_s"),
+    ] {
+        let output = anpid(&["sim", "--set", "noise.sigma=0", "--set", set]);
+        assert_rejected(&output, &[&format!("--set {set}: {key}: ")]);
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(!stderr.contains("default.toml"), "{stderr}");
+        assert!(
+            !stderr.contains("noise.sigma"),
+            "an innocent --set: {stderr}"
+        );
+    }
+    // With a configuration file that sets the other key of the rule: the --set, and the line.
+    let path = write_config(
+        "window.toml",
+        "[metrics]\nwindow_start_s = 5.0\nwindow_end_s = 10.0\n",
+    );
+    let output = anpid(&[
+        "sim",
+        "--config",
+        path.to_str().unwrap(),
+        "--set",
+        "metrics.window_start_s=20",
+    ]);
+    assert_rejected(
+        &output,
+        &[
+            "--set metrics.window_start_s=20 (with ",
+            "window.toml:3): metrics.window_end_s: must not be before",
+        ],
+    );
+    // Both --sets of a rule broken together are named.
+    let output = anpid(&[
+        "sim",
+        "--set",
+        "metrics.window_end_s=1",
+        "--set",
+        "metrics.window_start_s=2",
+    ]);
+    assert_rejected(
+        &output,
+        &["--set metrics.window_end_s=1, --set metrics.window_start_s=2: metrics.window_end_s"],
+    );
+    // An error of the file itself is still the file's, beside an unrelated --set.
+    let path = write_config(
+        "reversed.toml",
+        "[metrics]\nwindow_start_s = 20.0\nwindow_end_s = 10.0\n",
+    );
+    let output = anpid(&[
+        "sim",
+        "--config",
+        path.to_str().unwrap(),
+        "--set",
+        "noise.sigma=0",
+    ]);
+    assert_rejected(&output, &["reversed.toml:3: metrics.window_end_s"]);
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(!stderr.contains("--set"), "{stderr}");
 }

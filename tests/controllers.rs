@@ -257,7 +257,7 @@ fn the_example_controller_has_a_latency_budget() {
     assert_eq!(ours.contender.name(), "jt_pid");
     // Its zero-latency point is the plain simulation of the same controller.
     let mut deadline = config.clone();
-    deadline.loop_.max_consecutive_misses = 0;
+    deadline.loop_.max_consecutive_misses = Some(0);
     let plain =
         anpid::sim::run_custom(&deadline, Box::new(JacobianTransposePid::new(&deadline))).unwrap();
     assert_eq!(ours.reference.tracking, plain.tracking);

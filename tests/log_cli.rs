@@ -874,3 +874,100 @@ fn a_slice_that_is_reversed_or_beyond_the_log_exits_2_with_a_sentence() {
         assert!(!stderr.contains("panicked"));
     }
 }
+
+/// `anpid ARGS`, killed (and the test failed) if it has not ended within 60 s: a command that
+/// opens a FIFO for reading waits for a writer forever.
+fn anpid_within_a_minute(args: &[&str]) -> Output {
+    use std::time::{Duration, Instant};
+    let mut child = std::process::Command::new(common::ANPID)
+        .args(args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let started = Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if started.elapsed() > Duration::from_secs(60) {
+            child.kill().unwrap();
+            child.wait().unwrap();
+            panic!("anpid {} hung for 60 s", args.join(" "));
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    child.wait_with_output().unwrap()
+}
+
+fn make_fifo(path: &Path) {
+    let name = std::ffi::CString::new(path.to_str().unwrap()).unwrap();
+    // SAFETY: `name` is a valid NUL-terminated path that outlives the call.
+    assert_eq!(unsafe { libc::mkfifo(name.as_ptr(), 0o600) }, 0);
+}
+
+/// Every command that reads a file (a log, a trace, a configuration, a gate file) refuses one
+/// that is not a regular file, at once, with exit 2 and one sentence naming it and what it is:
+/// a FIFO (which made them all wait forever for a writer), a character device (`/dev/zero`
+/// was called "empty"), a /proc file (which gave exit 1 "Invalid argument (os error 22)") and
+/// a directory.
+#[test]
+fn inputs_that_are_not_regular_files_exit_2_at_once_naming_what_they_are() {
+    let dir = tempfile::tempdir().unwrap();
+    let fifo = dir.path().join("log.fifo");
+    make_fifo(&fifo);
+    let good = dir.path().join("good.mcap");
+    sim_log(&good);
+    let good = good.to_str().unwrap();
+    let directory = dir.path().join("a-directory");
+    std::fs::create_dir(&directory).unwrap();
+    let recovered = dir.path().join("out.mcap");
+    let recovered = recovered.to_str().unwrap();
+
+    for (file, what) in [
+        (
+            fifo.to_str().unwrap(),
+            "is a FIFO (named pipe), not a regular file",
+        ),
+        ("/dev/zero", "is a character device, not a regular file"),
+        ("/proc/self/status", "is not a regular file on disk"),
+        (directory.to_str().unwrap(), "is a directory"),
+    ] {
+        let trace = format!("trace:{file}");
+        let commands: Vec<Vec<&str>> = vec![
+            vec!["report", file],
+            vec!["replay", file],
+            vec!["replay", file, "--resim"],
+            vec!["replay", file, "--what-if"],
+            vec!["replay", file, "--controller-cmd", "true"],
+            vec!["recover", file, recovered],
+            vec!["sim", "--latency", &trace],
+            vec!["budget", "--trace", file],
+            vec!["sim", "--config", file],
+            vec!["budget", "--config", file],
+            vec!["report", good, "--gate", file],
+        ];
+        for args in commands {
+            let out = anpid_within_a_minute(&args);
+            let stderr = text(&out.stderr);
+            let shown = args.join(" ");
+            assert_eq!(out.status.code(), Some(2), "anpid {shown}: {stderr}");
+            assert_eq!(stderr.lines().count(), 1, "anpid {shown}: {stderr}");
+            assert!(
+                stderr.contains(file) && stderr.contains(what),
+                "anpid {shown}: {stderr}"
+            );
+            assert!(
+                out.stdout.is_empty(),
+                "anpid {shown}: {}",
+                text(&out.stdout)
+            );
+        }
+    }
+    use std::os::unix::fs::FileTypeExt as _;
+    assert!(
+        std::fs::symlink_metadata(&fifo)
+            .unwrap()
+            .file_type()
+            .is_fifo(),
+        "the FIFO is left as it was"
+    );
+    assert!(!Path::new(recovered).exists(), "nothing was recovered");
+}

@@ -86,7 +86,8 @@ fn write_log(
             let k = record.sample.cycle;
             let mut cycle = LoggedCycle::in_process(record);
             (self.edit)(&mut cycle);
-            self.interval.record_cycle(&cycle.stamps);
+            self.interval
+                .record_cycle(cycle.sample.cycle, &cycle.stamps);
             self.writer.write_cycle(&cycle)?;
             if (k + 1).is_multiple_of(500) {
                 self.writer

@@ -732,3 +732,162 @@ fn a_footer_pointing_past_the_file_is_named_corrupt_with_exit_2() {
         );
     }
 }
+
+/// The footer and the end magic: a footer record (9 + 20 bytes), then 8 bytes of magic.
+const FOOTER_AND_MAGIC: usize = 9 + 20 + 8;
+
+/// A log whose only damage is at its very end (the footer cut, zeroed or pushed back by
+/// inserted bytes) still holds its data-end record, whose CRC proves the data section whole,
+/// and its statistics record: every message is recovered, the loss is counted from those
+/// statistics (none), and recover exits 0 instead of "an unknown number of messages was lost".
+#[test]
+fn a_log_damaged_only_in_its_footer_recovers_whole_with_exit_0() {
+    let original = original();
+    let bytes = &original.bytes;
+    let length = bytes.len();
+    let mut zeroed = bytes.clone();
+    zeroed[length - FOOTER_AND_MAGIC..].fill(0);
+    let mut inserted = bytes[..length - FOOTER_AND_MAGIC].to_vec();
+    inserted.extend(std::iter::repeat_n(0u8, 5000));
+    inserted.extend(&bytes[length - FOOTER_AND_MAGIC..]);
+    for (name, damaged) in [
+        ("cut-37", bytes[..length - FOOTER_AND_MAGIC].to_vec()),
+        ("cut-100", bytes[..length - 100].to_vec()),
+        ("zeroed", zeroed),
+        ("inserted", inserted),
+    ] {
+        let input = original.dir.path().join(format!("{name}.mcap"));
+        std::fs::write(&input, &damaged).unwrap();
+        let output = original.dir.path().join(format!("{name}-out.mcap"));
+        let (code, report) = recover_json(&input, &output);
+        assert_eq!(code, Some(0), "{name}: {report}");
+        assert_eq!(report["complete"], true, "{name}: {report}");
+        assert_eq!(
+            counts(&report, "salvaged"),
+            original.everything,
+            "{name}: {report}"
+        );
+        assert_eq!(report["lost_messages"], 0, "{name}");
+        assert_eq!(report["loss_fully_counted"], true, "{name}");
+        assert_eq!(
+            report["loss_source"], "statistics_record",
+            "{name}: {report}"
+        );
+        assert_eq!(report["data_crc"], "verified", "{name}");
+        assert!(report["unfinished_tail"].is_null(), "{name}: {report}");
+
+        let out = anpid(&["recover", path_str(&input), path_str(&output)]);
+        let stdout = text(&out.stdout);
+        assert_eq!(out.status.code(), Some(0), "{name}: {stdout}");
+        assert!(!stdout.contains("unknown number"), "{name}: {stdout}");
+        assert!(!stdout.contains("killed"), "{name}: {stdout}");
+        assert!(
+            stdout.contains("nothing was lost") && stdout.contains("statistics record"),
+            "{name}: {stdout}"
+        );
+        let replay = anpid(&["replay", path_str(&output)]);
+        assert_eq!(
+            replay.status.code(),
+            Some(0),
+            "{name}: {}",
+            text(&replay.stderr)
+        );
+    }
+}
+
+/// Footer damage does not hide other damage: with a chunk corrupted as well, the data
+/// section's CRC fails, the unchecked statistics are not taken, and the loss is reported
+/// (exit 1); and a log cut inside its data section is still an unfinished one.
+#[test]
+fn a_cut_footer_does_not_hide_a_corrupt_chunk_or_a_cut_data_section() {
+    let original = original();
+    let bytes = &original.bytes;
+    let length = bytes.len();
+    let middle = &original.summary.chunk_indexes[original.summary.chunk_indexes.len() / 2];
+    let lost = chunk_messages(bytes, &original.summary, middle);
+    let mut corrupt = bytes[..length - FOOTER_AND_MAGIC].to_vec();
+    let at = (middle.chunk_start_offset + middle.chunk_length / 2) as usize;
+    corrupt[at] ^= 0x10;
+    let input = original.dir.path().join("corrupt.mcap");
+    std::fs::write(&input, &corrupt).unwrap();
+    let (code, report) = recover_json(&input, &original.dir.path().join("out.mcap"));
+    assert_eq!(code, Some(1), "{report}");
+    assert_eq!(report["complete"], false);
+    assert_eq!(report["data_crc"], "mismatch", "{report}");
+    assert_ne!(report["loss_source"], "statistics_record", "{report}");
+    assert_eq!(report["dropped_chunks"].as_array().unwrap().len(), 1);
+    assert!(
+        report["lost_messages"].as_u64().unwrap() >= lost.values().sum::<u64>(),
+        "{report}"
+    );
+    assert_eq!(
+        counts(&report, "salvaged"),
+        subtract(&original.everything, &lost)
+    );
+
+    // The statistics record altered (its total no longer the sum of its channel counts): not
+    // taken, though the data section's CRC still proves every message there.
+    // The summary section, record by record from where the footer says it starts.
+    let u64_at = |at: usize| u64::from_le_bytes(bytes[at..at + 8].try_into().unwrap());
+    let mut found = u64_at(length - FOOTER_AND_MAGIC + 9) as usize;
+    while bytes[found] != 0x0b {
+        found += 9 + u64_at(found + 1) as usize;
+        assert!(found < length - FOOTER_AND_MAGIC, "no statistics record");
+    }
+    let mut altered = bytes[..length - FOOTER_AND_MAGIC].to_vec();
+    altered[found + 9] ^= 0x01;
+    let input = original.dir.path().join("altered.mcap");
+    std::fs::write(&input, &altered).unwrap();
+    let (_, report) = recover_json(&input, &original.dir.path().join("out2.mcap"));
+    assert_ne!(report["loss_source"], "statistics_record", "{report}");
+    assert_eq!(counts(&report, "salvaged"), original.everything);
+}
+
+/// One flipped byte in the leading MCAP magic: recover reads past it, as it reads past other
+/// garbage, salvages every message (the data CRC checked with the right magic) and says so;
+/// the readers name the damage and point at recover.
+#[test]
+fn a_flipped_byte_in_the_leading_magic_is_read_past() {
+    let original = original();
+    for position in [0, 1, 7] {
+        let mut damaged = original.bytes.clone();
+        damaged[position] ^= 0x04;
+        let input = original.dir.path().join(format!("magic-{position}.mcap"));
+        std::fs::write(&input, &damaged).unwrap();
+        let output = original
+            .dir
+            .path()
+            .join(format!("magic-{position}-out.mcap"));
+        let (code, report) = recover_json(&input, &output);
+        assert_eq!(code, Some(0), "byte {position}: {report}");
+        assert_eq!(counts(&report, "salvaged"), original.everything);
+        assert_eq!(report["data_crc"], "verified", "{report}");
+        assert!(report["damaged_magic"].is_string(), "{report}");
+        let out = anpid(&["recover", path_str(&input), path_str(&output)]);
+        let stdout = text(&out.stdout);
+        assert_eq!(out.status.code(), Some(0), "{stdout}");
+        assert!(stdout.contains("not the MCAP magic"), "{stdout}");
+        let replay = anpid(&["replay", path_str(&output)]);
+        assert_eq!(replay.status.code(), Some(0), "{}", text(&replay.stderr));
+
+        let report = anpid(&["report", path_str(&input)]);
+        let stderr = text(&report.stderr);
+        assert_eq!(report.status.code(), Some(2), "{stderr}");
+        assert!(
+            stderr.contains("damaged MCAP magic") && stderr.contains("anpid recover"),
+            "{stderr}"
+        );
+    }
+    // The magic damaged and a chunk too: read past the one, the other's loss reported.
+    let mut both = original.bytes.clone();
+    both[3] ^= 0x01;
+    let middle = &original.summary.chunk_indexes[original.summary.chunk_indexes.len() / 2];
+    both[(middle.chunk_start_offset + middle.chunk_length / 2) as usize] ^= 0x10;
+    let input = original.dir.path().join("both.mcap");
+    std::fs::write(&input, &both).unwrap();
+    let (code, report) = recover_json(&input, &original.dir.path().join("both-out.mcap"));
+    assert_eq!(code, Some(1), "{report}");
+    assert_eq!(report["dropped_chunks"].as_array().unwrap().len(), 1);
+    let lost = chunk_messages(&original.bytes, &original.summary, middle);
+    assert_eq!(counts(&report, "lost"), lost, "{report}");
+}

@@ -7,8 +7,11 @@ mod common;
 
 use std::path::Path;
 use std::process::Command;
+use std::time::Duration;
 
-use common::{ANPID, anpid, child_pid, finish, kill, out_dir, run, run_dir, start_long_run, text};
+use common::{
+    ANPID, anpid, child_pid, finish, kill, out_dir, run, run_dir, sibling, start_long_run, text,
+};
 use serde_json::Value;
 
 /// Applies the rule of the timing issue to every logged cycle, from its logged stamps alone:
@@ -153,7 +156,15 @@ fn interrupted(test: &str, target: &str, signal: libc::c_int, code: i32) {
     // The log is finished (it has its footer) and replays bit for bit.
     let log = dir.join("run.mcap");
     let replay = anpid(&["replay", log.to_str().unwrap(), "--json"]);
-    assert_eq!(replay.status.code(), Some(0), "{}", text(&replay.stderr));
+    // Replay prints why it did not compare everything on stdout: show it, with the run's
+    // report (a log that lost records says so there).
+    assert_eq!(
+        replay.status.code(),
+        Some(0),
+        "replay: {}{}\nrun report: {report:#}",
+        text(&replay.stdout),
+        text(&replay.stderr)
+    );
     let replayed: Value = serde_json::from_slice(&replay.stdout).unwrap();
     assert_eq!(replayed["exact"], true);
     assert_eq!(replayed["compared"], completed, "{replayed:#}");
@@ -210,4 +221,157 @@ fn a_non_finite_state_reaches_the_report_as_the_real_error() {
     let stdout = text(&analysis.stdout);
     assert_eq!(analysis.status.code(), Some(1), "{stdout}");
     assert!(stdout.contains("diverged"), "{stdout}");
+}
+
+/// The pids of the run's three processes.
+fn process_pids(dir: &std::path::Path) -> Vec<i32> {
+    ["plant", "controller", "logger"]
+        .iter()
+        .filter_map(|name| child_pid(dir, name))
+        .collect()
+}
+
+/// The log's summary and its replay, once every process of the run has exited.
+fn replay_after_exit(dir: &std::path::Path) -> (Value, std::process::Output) {
+    assert!(
+        common::eventually(Duration::from_secs(30), || process_pids(dir).is_empty()),
+        "the run's processes outlived their launcher by 30 s"
+    );
+    let log = dir.join("run.mcap");
+    let analysis = anpid(&["report", log.to_str().unwrap(), "--json"]);
+    let report: Value = serde_json::from_slice(&analysis.stdout)
+        .unwrap_or_else(|_| panic!("report: {}", text(&analysis.stderr)));
+    let replay = anpid(&["replay", log.to_str().unwrap(), "--json"]);
+    (report, replay)
+}
+
+#[test]
+fn sigkill_to_the_launcher_leaves_a_finished_log_of_every_cycle_the_plant_ran() {
+    // The children get SIGTERM at once (PR_SET_PDEATHSIG): the logger must still take the
+    // plant's end marker. Three times: a race lost once in 9 runs before.
+    for attempt in 0..3 {
+        let (mut child, dir) = start_long_run(&format!("launcher-kill-{attempt}"), &[]);
+        kill(child.id() as i32, libc::SIGKILL);
+        let _ = child.wait();
+        let (report, replay) = replay_after_exit(&dir);
+        assert_eq!(
+            report["expected_from"], "plant",
+            "attempt {attempt}: {report:#}"
+        );
+        let completed = report["expected_cycles"].as_u64().unwrap();
+        assert!(completed > 0, "{report:#}");
+        assert_eq!(
+            report["lost_records"], 0,
+            "attempt {attempt}: the log lost records, so it cannot show that the logger took \
+             everything the plant sent: {report:#}"
+        );
+        assert_eq!(
+            replay.status.code(),
+            Some(0),
+            "attempt {attempt}: {}",
+            text(&replay.stdout)
+        );
+        let replayed: Value = serde_json::from_slice(&replay.stdout).unwrap();
+        assert_eq!(replayed["compared"], completed, "{replayed:#}");
+    }
+}
+
+#[test]
+fn sigkill_to_the_plant_ends_the_run_promptly_and_counts_no_unrun_cycle_as_lost() {
+    let (child, dir) = start_long_run("plant-kill", &[]);
+    kill(child_pid(&dir, "plant").unwrap(), libc::SIGKILL);
+    let (output, report) = finish(child);
+    assert_eq!(output.status.code(), Some(1), "{report:#}");
+    assert_eq!(report["succeeded"], false);
+    let errors = report["errors"].to_string();
+    assert!(errors.contains("plant: killed by signal 9"), "{report:#}");
+    // The others were told to stop at once, not left to find out by their own timeouts.
+    assert!(!errors.contains("the plant is gone"), "{report:#}");
+    for peer in ["controller", "logger"] {
+        assert_eq!(
+            report["exits"][peer]["stopped_by_launcher"], true,
+            "{report:#}"
+        );
+    }
+    // What the plant never ran was never produced: the log lost nothing it was sent.
+    let (analysis, _) = replay_after_exit(&dir);
+    assert_eq!(analysis["expected_from"], "last_record", "{analysis:#}");
+    assert_eq!(analysis["lost_records"], 0, "{analysis:#}");
+    assert_eq!(report["lost_records"], 0, "{report:#}");
+}
+
+#[test]
+fn sigterm_while_waiting_to_connect_exits_143_without_an_error() {
+    for process in ["plant", "controller", "logger"] {
+        let out = out_dir(&format!("hand-{process}"));
+        let run_id = format!("hand{}x{process}", std::process::id());
+        let child = Command::new(sibling(&format!("anpid-{process}")))
+            .args(["--run-id", &run_id, "--out"])
+            .arg(&out)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(500));
+        kill(child.id() as i32, libc::SIGTERM);
+        let output = child.wait_with_output().unwrap();
+        assert_eq!(
+            output.status.code(),
+            Some(143),
+            "{process}: {}{}",
+            text(&output.stdout),
+            text(&output.stderr)
+        );
+        assert!(
+            !text(&output.stderr).contains("error"),
+            "{process}: {}",
+            text(&output.stderr)
+        );
+        let summary: Value = serde_json::from_str(
+            &std::fs::read_to_string(out.join(format!("{process}.json"))).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(summary["interrupted"], true, "{summary:#}");
+        assert_eq!(summary["error"], Value::Null, "{summary:#}");
+    }
+}
+
+#[test]
+fn a_signal_right_after_the_start_ends_the_run_at_once_with_no_false_error() {
+    for (attempt, delay_ms) in [20u64, 50, 200].into_iter().enumerate() {
+        let out = out_dir(&format!("early-term-{attempt}"));
+        let child = Command::new(ANPID)
+            .args(["run", "--json", "--duration", "3", "--out"])
+            .arg(&out)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(delay_ms));
+        kill(child.id() as i32, libc::SIGTERM);
+        let (output, report) = finish(child);
+        assert_eq!(output.status.code(), Some(143), "{report:#}");
+        assert_eq!(report["status"], "interrupted", "{report:#}");
+        let errors = report["errors"].to_string();
+        assert!(
+            !errors.contains("did not connect"),
+            "a false connect error: {report:#}"
+        );
+        // Every process stopped because it was asked to, none by the 2 s escalation: their
+        // summaries say interrupted, with no error of their own.
+        for peer in ["plant", "controller", "logger"] {
+            if let Some(code) = report["exits"][peer]["code"].as_i64() {
+                assert!(code == 0 || code == 143, "{peer}: {report:#}");
+            }
+        }
+        let dir = run_dir(&out);
+        if dir.join("run.mcap").exists() && report["cycles_completed"] == 0 {
+            let replay = anpid(&["replay", dir.join("run.mcap").to_str().unwrap()]);
+            let stdout = text(&replay.stdout);
+            assert!(
+                !stdout.contains("3001 of the 3001"),
+                "the log claims cycles the run never ran: {stdout}"
+            );
+        }
+    }
 }

@@ -179,6 +179,11 @@ pub fn render_ratios(floor: &Floor, report: &RunReport) -> String {
 
 pub fn run(args: &BaselineArgs) -> anyhow::Result<ExitCode> {
     let config = args.config.load(&[])?;
+    // The ping-pong waits as the loop does: a layout where one side starves the other cannot
+    // be measured either.
+    if let Some(refusal) = anpid::layout::Layout::of(&config).refusal() {
+        return Err(BadInput(refusal.to_string()).into());
+    }
     if args.pong {
         let names = RunNames::new(args.run_id.as_deref().unwrap_or("manual"))
             .map_err(|e| BadInput(e.to_string()))?;

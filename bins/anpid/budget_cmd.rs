@@ -165,16 +165,12 @@ fn request(args: &BudgetArgs) -> anyhow::Result<BudgetRequest> {
     let mut overrides = args.overrides.clone();
     overrides.push(format!("loop.late={late}"));
     let config = Config::load(args.config.as_deref(), &overrides)?;
-    // The window's first sample, found as the metrics find it (rounded to a sample).
-    let window = anpid::sim::tracking_window(&config);
-    if window.first_sample() >= config.cycles() {
-        return Err(BadInput(format!(
-            "the metric window [{}, {}] s holds no sample of the {} s run: budget compares \
-             tracking over that window, so set metrics.window_start_s within run.duration_s",
-            config.metrics.window_start_s, config.metrics.window_end_s, config.run.duration_s
+    anpid::sim::check_tracking_window(&config).map_err(|empty| {
+        BadInput(format!(
+            "{empty}: budget compares tracking over that window, so set \
+             metrics.window_start_s within run.duration_s"
         ))
-        .into());
-    }
+    })?;
     if let Some(dir) = args
         .plot
         .as_ref()

@@ -20,6 +20,7 @@ mod report_cmd;
 mod run_cmd;
 mod sim_cmd;
 mod table1_cmd;
+mod tune_cmd;
 
 use std::process::ExitCode;
 
@@ -54,6 +55,9 @@ enum Command {
     Run(run_cmd::RunArgs),
     /// Measure the machine's floor: timer wake lateness and raw iceoryx2 ping-pong.
     Baseline(baseline_cmd::BaselineArgs),
+    /// Try the CPU placements and wait strategies this machine allows at a rate, rank them by
+    /// measured runs, and write the best as a configuration.
+    Tune(tune_cmd::TuneArgs),
     /// The controller contract of this build: services, message layouts, layout hashes.
     Contract(contract_cmd::ContractArgs),
 
@@ -89,6 +93,7 @@ fn main() -> ExitCode {
         Command::Recover(args) => recover_cmd::run(&args),
         Command::Run(args) => run_cmd::run(&args),
         Command::Baseline(args) => baseline_cmd::run(&args),
+        Command::Tune(args) => tune_cmd::run(&args),
         Command::Clean(args) => clean_cmd::run(&args),
         Command::Contract(args) => contract_cmd::run(&args),
         Command::Budget(args) => budget_cmd::run(&args),

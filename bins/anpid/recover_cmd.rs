@@ -130,7 +130,19 @@ fn print_report(report: &RecoverReport, args: &RecoverArgs) {
             skipped.reason
         );
     }
-    if !report.finished {
+    if let Some(found) = &report.damaged_magic {
+        println!(
+            "{} starts with {found}, not the MCAP magic: a damaged magic, read past",
+            args.broken.display()
+        );
+    }
+    if !report.finished && report.data_crc != DataCrc::Absent {
+        println!(
+            "{} has no valid footer, though its writer finished its data section (the data-end \
+             record is there): its footer or the end of its summary section is damaged",
+            args.broken.display()
+        );
+    } else if !report.finished {
         println!(
             "{} has no footer: its writer never finished (killed?)",
             args.broken.display()
@@ -160,6 +172,7 @@ fn print_report(report: &RecoverReport, args: &RecoverArgs) {
     }
     let source = match report.loss_source {
         LossSource::Statistics => "counted by the input's summary statistics",
+        LossSource::StatisticsRecord => "counted by the input's statistics record",
         LossSource::MessageIndexes => "counted by the dropped chunks' message indexes",
     };
     if !report.lost.is_empty() {
@@ -227,13 +240,20 @@ fn print_report(report: &RecoverReport, args: &RecoverArgs) {
         println!("note: {note}");
     }
     if report.is_complete() {
-        println!(
-            "nothing was lost: the input was finished, every chunk is intact{}",
-            if report.loss_source == LossSource::Statistics {
-                " and the counts match its summary statistics"
-            } else {
-                ""
+        let how = match (report.loss_source, report.finished) {
+            (LossSource::Statistics, _) => {
+                "the input was finished, every chunk is intact and the counts match its summary \
+                 statistics"
             }
-        );
+            (LossSource::StatisticsRecord, _) => {
+                "every chunk is intact, the data section's CRC verifies and the counts match the \
+                 input's statistics record"
+            }
+            (LossSource::MessageIndexes, true) => "the input was finished, every chunk is intact",
+            (LossSource::MessageIndexes, false) => {
+                "every chunk is intact and the data section's CRC verifies"
+            }
+        };
+        println!("nothing was lost: {how}");
     }
 }

@@ -232,6 +232,22 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<ExitCode> {
         }
         let config = replay::changed_config(&log, &overrides)
             .map_err(|e| crate::cli::BadInput(e.to_string()))?;
+        // Both columns are tracking over the metric window: a run shorter than its window has
+        // none to compare (as `budget` refuses it).
+        anpid::sim::check_tracking_window(&log.config).map_err(|empty| {
+            crate::cli::BadInput(format!(
+                "{}: {empty}: --what-if compares tracking over that window, so this run has \
+                 none to compare",
+                args.log.display()
+            ))
+        })?;
+        anpid::sim::check_tracking_window(&config).map_err(|empty| {
+            crate::cli::BadInput(format!(
+                "the what-if run ({}): {empty}: --what-if compares tracking over that window, \
+                 so set metrics.window_start_s within run.duration_s",
+                overrides.join(", ")
+            ))
+        })?;
         let logged = replay::logged_tracking(&mut log).map_err(read_error)?;
         let changed = replay::what_if(&config).context("what-if re-simulation")?;
         if args.json {

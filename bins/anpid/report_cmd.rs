@@ -89,6 +89,12 @@ fn print_text(log: &LogStream, report: &LogReport) {
             "  {:<22} {:>10} present, {:>8} missing, {:>6} duplicated",
             channel.topic, channel.present, channel.missing, channel.duplicates
         );
+        if channel.never_sent > 0 {
+            print!(
+                ", {} never sent by the controller (not lost)",
+                channel.never_sent
+            );
+        }
         if channel.first_gaps.is_empty() {
             println!();
         } else {

@@ -90,7 +90,7 @@ impl SimObserver for Outputs {
         }
         if let Some((log, latency)) = self.log.as_mut() {
             log.write_cycle(&logged)?;
-            latency.record_cycle(&logged.stamps);
+            latency.record_cycle(logged.sample.cycle, &logged.stamps);
         }
         self.written.count(record.verdict);
         Ok(())
@@ -352,10 +352,20 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
         );
     }
     if let SimEnd::ControllerLost { cycle } = outcome.end {
+        let limit = config.loop_.miss_limit(config.run.ts_s);
+        // The default is named by the count key, as before the time key existed (at 1 kHz the
+        // default is the old 50 cycles, and this line is unchanged).
+        let limit_key = match limit.source {
+            anpid::config::MissLimitSource::Time { ms } => format!(
+                "loop.controller_lost_after_ms = {} ms",
+                anpid::config::ranges::number(ms)
+            ),
+            _ => "loop.max_consecutive_misses".to_owned(),
+        };
         eprintln!(
             "anpid: the controller was lost at cycle {cycle}: {} deadline misses in a row \
-             (loop.max_consecutive_misses; 0 disables the stop)",
-            config.loop_.max_consecutive_misses
+             ({}; 0 disables the stop)",
+            limit.cycles, limit_key
         );
         return Ok(ExitCode::from(anpid::report::exit_code::FAILED));
     }

@@ -460,7 +460,14 @@ pub const LOOP_MAX_CONSECUTIVE_MISSES: KeyRange = KeyRange::integer(
     0,
     1_000_000_000,
     "",
-    "0 = never declare the controller lost",
+    "0 = never declare the controller lost; or loop.controller_lost_after_ms",
+);
+pub const LOOP_CONTROLLER_LOST_AFTER_MS: KeyRange = KeyRange::real(
+    "loop.controller_lost_after_ms",
+    0.0,
+    DAY_MS as f64,
+    "ms",
+    "0 = never; default 50 ms (a count of periods, rounded up)",
 );
 pub const LOOP_WATCHDOG_MS: KeyRange = KeyRange::integer(
     "loop.watchdog_ms",
@@ -616,6 +623,7 @@ pub const ALL: &[&KeyRange] = &[
     &METRICS_WINDOW_END_S,
     &LOOP_DEADLINE_FRACTION,
     &LOOP_MAX_CONSECUTIVE_MISSES,
+    &LOOP_CONTROLLER_LOST_AFTER_MS,
     &LOOP_WATCHDOG_MS,
     &LOOP_SPIN_US,
     &LOOP_CONNECT_TIMEOUT_MS,
@@ -767,6 +775,9 @@ mod tests {
         }
         // The points of a multistep are checked one by one against the point row too.
         used.insert("reference.<point>".into());
+        // The controller-lost limit is unset in every shipped file (its default applies).
+        used.insert(LOOP_MAX_CONSECUTIVE_MISSES.key.into());
+        used.insert(LOOP_CONTROLLER_LOST_AFTER_MS.key.into());
         for row in ALL {
             assert!(used.contains(row.key), "row {} matches no key", row.key);
         }

@@ -278,6 +278,12 @@ pub enum IpcSetupError {
 }
 
 impl IpcSetupError {
+    /// A termination signal ended the wait for a service: the process was asked to stop, it
+    /// did not fail.
+    pub fn is_interruption(&self) -> bool {
+        matches!(self, Self::Interrupted { .. })
+    }
+
     /// True when the service is not ready yet: it does not exist, or its creator has not
     /// finished creating it (iceoryx2's `HangsInCreation`, which a creator descheduled by a heavy
     /// load shows for a while). These are the only failures worth waiting out; a creator that
@@ -789,16 +795,18 @@ pub fn listener(factory: &EventFactory) -> Result<Listener<Ipc>, IpcSetupError> 
     ))
 }
 
-/// Longest single event wait inside [`receive_until`]: a termination request is seen at least
-/// this often, whether or not the signal interrupts the wait.
-const EVENT_WAIT_SLICE: Duration = Duration::from_millis(10);
-
 /// Waits for the next sample on `subscriber` until `deadline_ns` (CLOCK_MONOTONIC), with the
 /// configured strategy. Returns the sample's value, or None at the deadline — or earlier, once
 /// termination is requested (`crate::process::termination_requested`; callers tell the two
 /// apart with it).
 ///
-/// Real-time path: no allocation; syscalls are the clock, `sched_yield` and the event wait.
+/// The event wait ends at the deadline within the timer's resolution: it polls the listener's
+/// file descriptor with a nanosecond timeout ([`wait_readable`]), never iceoryx2's
+/// `Listener::timed_wait`, whose socket receive timeout the kernel counts in scheduler ticks
+/// (4 ms at HZ = 250) and which truncates a remaining time under 1 µs to "no timeout".
+///
+/// Real-time path: no allocation; syscalls are the clock, `sched_yield`, `ppoll` and the
+/// listener's non-blocking drain.
 pub fn receive_until<T: std::fmt::Debug + ZeroCopySend + Copy>(
     subscriber: &Subscriber<Ipc, T, ()>,
     listener: &Listener<Ipc>,
@@ -820,10 +828,45 @@ pub fn receive_until<T: std::fmt::Debug + ZeroCopySend + Copy>(
                 unsafe { libc::sched_yield() };
             }
             WaitStrategy::Event => {
-                let remaining = Duration::from_nanos(deadline_ns - now).min(EVENT_WAIT_SLICE);
-                // A failed wait is retried by the loop; the deadline still bounds it.
-                let _ = listener.timed_wait(|_| {}, remaining);
+                // Consume what is pending first: iceoryx2's notifier sends no wake-up while the
+                // listener's state still says "notified", so a stale state would leave the poll
+                // below deaf to this cycle's sample. The drain may take the wake-up of a sample
+                // already queued: look again before blocking.
+                let _ = listener.try_wait(|_| {});
+                if let Some(sample) = subscriber.receive()? {
+                    return Ok(Some(*sample));
+                }
+                let remaining_ns = deadline_ns.saturating_sub(crate::rt::now_ns());
+                if remaining_ns == 0 {
+                    continue;
+                }
+                // A failed or interrupted wait is retried by the loop; the deadline bounds it.
+                let _ = wait_readable(listener, remaining_ns.min(EVENT_WAIT_SLICE_NS));
             }
         }
     }
+}
+
+/// Longest single event wait inside [`receive_until`]: a termination request is seen at least
+/// this often, whether or not the signal interrupts the wait.
+const EVENT_WAIT_SLICE_NS: u64 = 10_000_000;
+
+/// Blocks until `listener` has a notification or `timeout_ns` (> 0) has passed: `ppoll` on its
+/// file descriptor, whose timeout is a high-resolution timer (nanoseconds, no tick rounding).
+/// Returns whether the descriptor became readable. The notification is not consumed.
+pub fn wait_readable(listener: &Listener<Ipc>, timeout_ns: u64) -> rustix::io::Result<bool> {
+    // SAFETY: the descriptor belongs to `listener`, which iceoryx2 keeps open for the port's
+    // whole life; the borrow below ends before this function returns, while `listener` is
+    // borrowed.
+    let fd =
+        unsafe { std::os::fd::BorrowedFd::borrow_raw(listener.file_descriptor().native_handle()) };
+    let mut fds = [rustix::event::PollFd::from_borrowed_fd(
+        fd,
+        rustix::event::PollFlags::IN,
+    )];
+    let timeout = rustix::event::Timespec {
+        tv_sec: (timeout_ns / 1_000_000_000) as i64,
+        tv_nsec: (timeout_ns % 1_000_000_000) as i64,
+    };
+    Ok(rustix::event::poll(&mut fds, Some(&timeout))? > 0)
 }

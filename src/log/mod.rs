@@ -223,6 +223,17 @@ pub fn build_description() -> BTreeMap<String, String> {
     ])
 }
 
+/// Opens a log for reading through the one input check ([`crate::input_file::open`]): a file
+/// that cannot be opened is [`LogReadError::Io`], one that is not a regular file
+/// [`LogReadError::NotAFile`].
+fn open_input(path: &std::path::Path) -> Result<std::fs::File, LogReadError> {
+    use crate::input_file::InputFileError;
+    crate::input_file::open(path).map_err(|error| match error {
+        InputFileError::Open { path, source } => LogReadError::Io { path, source },
+        other => LogReadError::NotAFile(other),
+    })
+}
+
 /// Host name, kernel, architecture, CPU model and count, as far as they can be read.
 pub fn machine_description() -> BTreeMap<String, String> {
     let mut machine = BTreeMap::new();

@@ -1,7 +1,7 @@
 //! [`read_log`]: the whole log in memory, CRC-checked, per-cycle channels in cycle order.
 
 use std::collections::{BTreeMap, HashMap};
-use std::fs::File;
+
 use std::path::{Path, PathBuf};
 
 use mcap::records::Record;
@@ -25,10 +25,18 @@ pub enum LogReadError {
         path: PathBuf,
         source: std::io::Error,
     },
+    /// Not a regular file (a FIFO, a device, a directory, a /proc file).
+    #[error(transparent)]
+    NotAFile(crate::input_file::InputFileError),
     #[error("{path} is empty, not an MCAP log")]
     Empty { path: PathBuf },
     #[error("{path} is not an MCAP file (no MCAP magic at its start)")]
     NotMcap { path: PathBuf },
+    #[error(
+        "{path} starts with a damaged MCAP magic (one or two of its first 8 bytes changed); \
+         `anpid recover {path} OUT.mcap` salvages it"
+    )]
+    DamagedMagic { path: PathBuf },
     #[error(
         "{path} is truncated: it has no footer, so the writer never finished (killed?); \
          `anpid recover {path} OUT.mcap` salvages the complete chunks"
@@ -413,14 +421,27 @@ impl Collected {
     }
 }
 
+/// Checks that the log starts and ends as a finished MCAP file ([`scan::shape`]); leaves it
+/// positioned at its start.
+pub(super) fn check_shape(
+    path: &Path,
+    file: &mut (impl std::io::Read + std::io::Seek),
+) -> Result<(), LogReadError> {
+    let path = path.to_owned();
+    match scan::shape(file) {
+        Err(source) => Err(LogReadError::Io { path, source }),
+        Ok(FileShape::Empty) => Err(LogReadError::Empty { path }),
+        Ok(FileShape::NotMcap) => Err(LogReadError::NotMcap { path }),
+        Ok(FileShape::DamagedMagic) => Err(LogReadError::DamagedMagic { path }),
+        Ok(FileShape::Unfinished) => Err(LogReadError::Truncated { path }),
+        Ok(FileShape::Complete) => Ok(()),
+    }
+}
+
 /// Reads a complete anpid log, validating every CRC. A file without a footer is reported as
 /// [`LogReadError::Truncated`]: run [`super::recover`] on it first.
 pub fn read_log(path: &Path) -> Result<LogContents, LogReadError> {
-    let file = File::open(path).map_err(|source| LogReadError::Io {
-        path: path.to_owned(),
-        source,
-    })?;
-    read_log_from(path, file)
+    read_log_from(path, super::open_input(path)?)
 }
 
 /// [`read_log`] of a log already in memory; `path` names it in errors and in
@@ -438,24 +459,7 @@ fn read_log_from(
         source,
     };
     let file_length = file.seek(std::io::SeekFrom::End(0)).map_err(io_error)?;
-    match scan::shape(&mut file).map_err(io_error)? {
-        FileShape::Empty => {
-            return Err(LogReadError::Empty {
-                path: path.to_owned(),
-            });
-        }
-        FileShape::NotMcap => {
-            return Err(LogReadError::NotMcap {
-                path: path.to_owned(),
-            });
-        }
-        FileShape::Unfinished => {
-            return Err(LogReadError::Truncated {
-                path: path.to_owned(),
-            });
-        }
-        FileShape::Complete => {}
-    }
+    check_shape(path, &mut file)?;
     let mut collected = Collected {
         channels: HashMap::new(),
         topics_seen: Vec::new(),

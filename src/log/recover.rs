@@ -41,6 +41,9 @@ pub enum RecoverError {
     Empty { path: PathBuf },
     #[error("{path} is not an MCAP file (no MCAP magic at its start)")]
     NotMcap { path: PathBuf },
+    #[error(transparent)]
+    InputNotAFile(crate::input_file::InputFileError),
+    /// The output exists and is not a regular file (renaming over it would replace it).
     #[error("{path} is not a regular file")]
     NotAFile { path: PathBuf },
     #[error(
@@ -84,6 +87,7 @@ impl RecoverError {
             Self::Empty { .. }
                 | Self::NotMcap { .. }
                 | Self::NotAFile { .. }
+                | Self::InputNotAFile(_)
                 | Self::SameFile { .. }
                 | Self::OutputIsDirectory { .. }
         )
@@ -157,6 +161,11 @@ pub enum DataCrc {
 pub enum LossSource {
     /// The input's summary statistics minus what was salvaged: exact.
     Statistics,
+    /// The statistics record of a summary section the footer does not vouch for (the footer is
+    /// damaged or cut, or the summary's CRC fails), taken because its fields exactly fill its
+    /// length, its channel counts add up to its total, and the data section's CRC verifies:
+    /// exact as well.
+    StatisticsRecord,
     /// The message indexes of the dropped chunks, plus messages on undefined channels.
     MessageIndexes,
 }
@@ -191,6 +200,9 @@ pub struct RecoverReport {
     /// Messages whose channel (or its schema) no surviving record defines: not copied, and
     /// counted in [`Self::lost`].
     pub undefined_channel_messages: u64,
+    /// The input's first 8 bytes in hex, when they are not the MCAP magic (read past, as the
+    /// magic it should be: the data CRC is checked with the right one).
+    pub damaged_magic: Option<String>,
     /// Inconsistencies found on the way (conflicting definitions, counts above the statistics).
     pub notes: Vec<String>,
 }
@@ -213,10 +225,11 @@ impl RecoverReport {
         dropped + skipped + self.unfinished_tail.as_ref().map_or(0, |t| t.range.len())
     }
 
-    /// Nothing was lost: the input was finished, every chunk intact, nothing skipped outside
-    /// its summary section, and the counts agree with its statistics where it has them.
+    /// Nothing was lost: the input was finished (or its data section's CRC verifies: only its
+    /// summary section or footer is damaged), every chunk intact, nothing skipped outside its
+    /// summary section, and the counts agree with its statistics where it has them.
     pub fn is_complete(&self) -> bool {
-        self.finished
+        (self.finished || self.data_crc == DataCrc::Verified)
             && self.dropped_chunks.is_empty()
             && self.skipped.iter().all(|s| s.in_summary_section)
             && self.unfinished_tail.is_none()
@@ -239,19 +252,14 @@ pub fn recover(broken: &Path, out: &Path) -> Result<RecoverReport, RecoverError>
         path: broken.to_owned(),
         source,
     };
-    // Checked before opening: opening a FIFO would block until something writes to it.
-    if !std::fs::metadata(broken).map_err(read_error)?.is_file() {
-        return Err(RecoverError::NotAFile {
-            path: broken.to_owned(),
-        });
-    }
-    let input = File::open(broken).map_err(read_error)?;
+    // The one input check: a FIFO, a device or a /proc file is refused before it is read.
+    let input = crate::input_file::open(broken).map_err(|error| match error {
+        crate::input_file::InputFileError::Open { path, source } => {
+            RecoverError::Read { path, source }
+        }
+        other => RecoverError::InputNotAFile(other),
+    })?;
     let input_metadata = input.metadata().map_err(read_error)?;
-    if !input_metadata.is_file() {
-        return Err(RecoverError::NotAFile {
-            path: broken.to_owned(),
-        });
-    }
     // An existing OUT is replaced where it really is: through a symlink, its target.
     let mut destination = out.to_owned();
     // Following symlinks: a symlink, a hard link or /proc/self/fd/N all share the inode.
@@ -279,7 +287,7 @@ pub fn recover(broken: &Path, out: &Path) -> Result<RecoverReport, RecoverError>
         }
     }
     let mut source = FileSource::new(input, input_metadata.len());
-    check_shape(&mut source, broken).map_err(read_error)??;
+    let damaged_magic = check_shape(&mut source, broken).map_err(read_error)??;
 
     let dir = match destination.parent() {
         Some(parent) if !parent.as_os_str().is_empty() => parent.to_owned(),
@@ -303,7 +311,7 @@ pub fn recover(broken: &Path, out: &Path) -> Result<RecoverReport, RecoverError>
         source,
     };
     let output = BufWriter::new(temporary.as_file().try_clone().map_err(flush_error)?);
-    let (report, output) = salvage(&mut source, broken, output, out)?;
+    let (report, output) = salvage(&mut source, damaged_magic, broken, output, out)?;
     let file = output
         .into_inner()
         .map_err(|e| flush_error(e.into_error()))?;
@@ -326,14 +334,20 @@ pub fn recover_bytes<W: Write + Seek>(
 ) -> Result<(RecoverReport, W), RecoverError> {
     let name = Path::new("(memory)");
     let mut source = SliceSource(input);
-    check_shape(&mut source, name).map_err(|source| RecoverError::Read {
+    let damaged_magic = check_shape(&mut source, name).map_err(|source| RecoverError::Read {
         path: name.to_owned(),
         source,
     })??;
-    salvage(&mut source, name, output, name)
+    salvage(&mut source, damaged_magic, name, output, name)
 }
 
-fn check_shape(source: &mut impl Source, path: &Path) -> io::Result<Result<(), RecoverError>> {
+/// Whether the input is MCAP at all: Ok(None) when it starts with the MCAP magic, Ok(Some(the
+/// bytes found)) when its magic is damaged ([`scan::is_damaged_magic`]) but the rest is read
+/// as MCAP, as garbage elsewhere is read past.
+fn check_shape(
+    source: &mut impl Source,
+    path: &Path,
+) -> io::Result<Result<Option<[u8; 8]>, RecoverError>> {
     let length = source.len();
     if length == 0 {
         return Ok(Err(RecoverError::Empty {
@@ -341,12 +355,23 @@ fn check_shape(source: &mut impl Source, path: &Path) -> io::Result<Result<(), R
         }));
     }
     let magic = mcap::MAGIC.len();
-    if length < magic as u64 || source.bytes(0, magic)? != mcap::MAGIC {
+    if length < magic as u64 {
         return Ok(Err(RecoverError::NotMcap {
             path: path.to_owned(),
         }));
     }
-    Ok(Ok(()))
+    let start: [u8; 8] = source.bytes(0, magic)?.try_into().unwrap_or_default();
+    if start[..] == *mcap::MAGIC {
+        return Ok(Ok(None));
+    }
+    let ends_with_magic =
+        length >= 2 * magic as u64 && source.bytes(length - magic as u64, magic)? == mcap::MAGIC;
+    if scan::is_damaged_magic(&start) || ends_with_magic {
+        return Ok(Ok(Some(start)));
+    }
+    Ok(Err(RecoverError::NotMcap {
+        path: path.to_owned(),
+    }))
 }
 
 /// Random access to the input.
@@ -640,10 +665,16 @@ struct Salvage<'s, S: Source, W: Write + Seek> {
     late_channels: Option<HashSet<u16>>,
     /// Channels that only a summary section failing its CRC defined.
     unverified_channels: BTreeSet<u16>,
+    /// The input's first 8 bytes, when they are not the MCAP magic.
+    damaged_magic: Option<[u8; 8]>,
+    /// The first statistics record met walking a summary section that the footer did not
+    /// vouch for (see [`statistics_fill_their_length`]).
+    walked_statistics: Option<records::Statistics>,
 }
 
 fn salvage<S: Source, W: Write + Seek>(
     source: &mut S,
+    damaged_magic: Option<[u8; 8]>,
     input_name: &Path,
     output: W,
     output_name: &Path,
@@ -686,6 +717,8 @@ fn salvage<S: Source, W: Write + Seek>(
         data_end_at: None,
         late_channels: None,
         unverified_channels: BTreeSet::new(),
+        damaged_magic,
+        walked_statistics: None,
     };
     let ending = salvage.read_ending().map_err(|e| match e {
         Failure::Io(e) => read_error(e),
@@ -834,7 +867,16 @@ impl<S: Source, W: Write + Seek> Salvage<'_, S, W> {
     }
 
     fn crc(&mut self, start: u64, end: u64) -> io::Result<u32> {
-        let mut hasher = crc32fast::Hasher::new();
+        self.crc_continuing(crc32fast::Hasher::new(), start, end)
+    }
+
+    /// The CRC of what `hasher` has seen, then of bytes `start..end`.
+    fn crc_continuing(
+        &mut self,
+        mut hasher: crc32fast::Hasher,
+        start: u64,
+        end: u64,
+    ) -> io::Result<u32> {
         let mut at = start;
         while at < end {
             let block = (end - at).min(FILE_WINDOW_BYTES as u64);
@@ -855,7 +897,18 @@ impl<S: Source, W: Write + Seek> Salvage<'_, S, W> {
         if saved == 0 {
             return Ok(DataCrc::NotRecorded);
         }
-        Ok(if self.crc(0, data_end_at)? == saved {
+        // A damaged magic is counted as the magic it should be: the CRC then says whether
+        // anything else before the data end is damaged.
+        let magic = mcap::MAGIC.len() as u64;
+        let calculated = match self.damaged_magic {
+            None => self.crc(0, data_end_at)?,
+            Some(_) => {
+                let mut hasher = crc32fast::Hasher::new();
+                hasher.update(mcap::MAGIC);
+                self.crc_continuing(hasher, magic, data_end_at)?
+            }
+        };
+        Ok(if calculated == saved {
             DataCrc::Verified
         } else {
             DataCrc::Mismatch
@@ -1335,6 +1388,13 @@ impl<S: Source, W: Write + Seek> Salvage<'_, S, W> {
                         if in_summary && self.out.schemas.contains_key(&header.id) => {}
                     Ok(Record::Channel(channel))
                         if in_summary && self.out.channels.contains_key(&channel.id) => {}
+                    Ok(Record::Statistics(statistics)) if in_summary => {
+                        if self.walked_statistics.is_none()
+                            && statistics_fill_their_length(&statistics, end - body_at)
+                        {
+                            self.walked_statistics = Some(statistics);
+                        }
+                    }
                     Ok(record) => {
                         if let (true, Record::Channel(channel)) = (in_summary, &record) {
                             self.unverified_channels.insert(channel.id);
@@ -1354,7 +1414,26 @@ impl<S: Source, W: Write + Seek> Salvage<'_, S, W> {
         tail: Option<SkippedRange>,
         data_crc: DataCrc,
     ) -> RecoverReport {
+        let walked_statistics = self.walked_statistics.take();
         let out = &self.out;
+        // The summary's statistics when its CRC verified; else a statistics record found
+        // walking it, when the data section's own CRC proves every record before it intact
+        // and the record claims no fewer messages on a channel than were salvaged.
+        let statistics = match (ending.statistics.clone(), walked_statistics) {
+            (Some(statistics), _) => Some((statistics, LossSource::Statistics)),
+            (None, Some(statistics))
+                if data_crc == DataCrc::Verified
+                    && statistics
+                        .channel_message_counts
+                        .iter()
+                        .all(|(id, &count)| {
+                            out.salvaged.get(id).copied().unwrap_or(0) <= count
+                        }) =>
+            {
+                Some((statistics, LossSource::StatisticsRecord))
+            }
+            _ => None,
+        };
         let mut dropped = std::mem::take(&mut self.dropped);
         for (chunk, index) in dropped.iter_mut().zip(&self.dropped_indexes) {
             if !index.is_empty() {
@@ -1376,64 +1455,66 @@ impl<S: Source, W: Write + Seek> Salvage<'_, S, W> {
                 unverified.join(", ")
             ));
         }
-        let (lost, loss_source, loss_fully_counted, lost_metadata, lost_attachments) = match &ending
-            .statistics
-        {
-            Some(statistics) => {
-                let mut lost = BTreeMap::new();
-                for (&channel_id, &count) in &statistics.channel_message_counts {
-                    let got = out.salvaged.get(&channel_id).copied().unwrap_or(0);
-                    if count > got {
-                        lost.insert(channel_id, count - got);
-                    } else if got > count {
-                        notes.push(format!(
-                            "{} holds {got} messages, more than the {count} of the input's \
+        let (lost, loss_source, loss_fully_counted, lost_metadata, lost_attachments) =
+            match &statistics {
+                Some((statistics, source)) => {
+                    let mut lost = BTreeMap::new();
+                    for (&channel_id, &count) in &statistics.channel_message_counts {
+                        let got = out.salvaged.get(&channel_id).copied().unwrap_or(0);
+                        if count > got {
+                            lost.insert(channel_id, count - got);
+                        } else if got > count {
+                            notes.push(format!(
+                                "{} holds {got} messages, more than the {count} of the input's \
                                  statistics",
-                            out.topic(channel_id)
-                        ));
+                                out.topic(channel_id)
+                            ));
+                        }
                     }
-                }
-                let salvaged_total: u64 = out.salvaged.values().sum();
-                let counted: u64 = statistics.channel_message_counts.values().sum();
-                // Statistics without per-channel counts still give the total.
-                let uncounted = statistics
-                    .message_count
-                    .saturating_sub(salvaged_total.max(counted));
-                let mut lost = out.by_topic(&lost);
-                if uncounted > 0 {
-                    lost.insert("(channel not counted)".to_owned(), uncounted);
-                }
-                (
-                    lost,
-                    LossSource::Statistics,
-                    true,
-                    Some(u64::from(statistics.metadata_count).saturating_sub(out.metadata)),
-                    Some(u64::from(statistics.attachment_count).saturating_sub(out.attachments)),
-                )
-            }
-            None => {
-                let mut lost = out.undefined.clone();
-                for index in &self.dropped_indexes {
-                    for (&channel_id, &count) in index {
-                        *lost.entry(channel_id).or_default() += count;
+                    let salvaged_total: u64 = out.salvaged.values().sum();
+                    let counted: u64 = statistics.channel_message_counts.values().sum();
+                    // Statistics without per-channel counts still give the total.
+                    let uncounted = statistics
+                        .message_count
+                        .saturating_sub(salvaged_total.max(counted));
+                    let mut lost = out.by_topic(&lost);
+                    if uncounted > 0 {
+                        lost.insert("(channel not counted)".to_owned(), uncounted);
                     }
+                    (
+                        lost,
+                        *source,
+                        true,
+                        Some(u64::from(statistics.metadata_count).saturating_sub(out.metadata)),
+                        Some(
+                            u64::from(statistics.attachment_count).saturating_sub(out.attachments),
+                        ),
+                    )
                 }
-                let fully_counted = dropped.iter().all(|c| c.indexed_messages.is_some())
-                    && skipped.iter().all(|s| s.in_summary_section)
-                    && tail.is_none()
-                    && ending.finished;
-                (
-                    out.by_topic(&lost),
-                    LossSource::MessageIndexes,
-                    fully_counted,
-                    None,
-                    None,
-                )
-            }
-        };
+                None => {
+                    let mut lost = out.undefined.clone();
+                    for index in &self.dropped_indexes {
+                        for (&channel_id, &count) in index {
+                            *lost.entry(channel_id).or_default() += count;
+                        }
+                    }
+                    // A data section whose CRC verifies was read whole, footer or not.
+                    let fully_counted = dropped.iter().all(|c| c.indexed_messages.is_some())
+                        && skipped.iter().all(|s| s.in_summary_section)
+                        && tail.as_ref().is_none_or(|tail| tail.in_summary_section)
+                        && (ending.finished || data_crc == DataCrc::Verified);
+                    (
+                        out.by_topic(&lost),
+                        LossSource::MessageIndexes,
+                        fully_counted,
+                        None,
+                        None,
+                    )
+                }
+            };
         let (tail, skipped) = match tail {
-            // A finished file's damage is not an unfinished tail.
-            Some(tail) if ending.finished => {
+            // A finished file's damage, or damage past its data end, is not an unfinished tail.
+            Some(tail) if ending.finished || tail.in_summary_section => {
                 let mut skipped = skipped;
                 skipped.push(tail);
                 (None, skipped)
@@ -1458,9 +1539,34 @@ impl<S: Source, W: Write + Seek> Salvage<'_, S, W> {
             lost_metadata,
             lost_attachments,
             undefined_channel_messages: out.undefined.values().sum(),
+            damaged_magic: self.damaged_magic.map(|bytes| {
+                bytes
+                    .iter()
+                    .map(|byte| format!("{byte:02x}"))
+                    .collect::<Vec<_>>()
+                    .join(" ")
+            }),
             notes,
         }
     }
+}
+
+/// The body of a statistics record before its channel counts: message count u64, schema count
+/// u16, channel, attachment, metadata and chunk counts u32, start and end time u64.
+const STATISTICS_FIXED_BYTES: u64 = 8 + 2 + 4 * 4 + 8 + 8;
+
+/// A statistics record found by walking carries no CRC: it counts only if its fields exactly
+/// fill its `length`, its channel counts add up to its message count, and it counts no more
+/// channels than it says there are.
+fn statistics_fill_their_length(statistics: &records::Statistics, length: u64) -> bool {
+    let entries = statistics.channel_message_counts.len() as u64;
+    let total = statistics
+        .channel_message_counts
+        .values()
+        .try_fold(0u64, |sum, &count| sum.checked_add(count));
+    length == STATISTICS_FIXED_BYTES + 4 + 10 * entries
+        && total == Some(statistics.message_count)
+        && entries <= u64::from(statistics.channel_count)
 }
 
 /// The serialized length of a string map: its byte length (u32), then each key and value

@@ -8,8 +8,8 @@ use super::verify::{VerdictCheck, VerdictChecker, VerdictTotals};
 use super::{CycleRange, CycleRecords, LogReadError, LogStream, topic};
 use crate::cycle::TorqueSource;
 use crate::latency::{
-    CycleStamps, LatencyHistograms, PercentileSummary, Stage, StageSample, add_clamped,
-    decode_v2_deflate, new_latency_histogram, stage_sample,
+    CycleStamps, LatencyHistograms, PercentileSummary, PreviousWake, Stage, StageSample,
+    add_clamped, decode_v2_deflate, new_latency_histogram, stage_sample,
 };
 use crate::metrics::TrackingMetrics;
 
@@ -25,6 +25,9 @@ pub struct ChannelGaps {
     pub duplicates: u64,
     /// The first missing ranges, inclusive.
     pub first_gaps: Vec<(u64, u64)>,
+    /// Commands the controller never sent (`/controller/command` only): cycles without a
+    /// command whose plant took none, on time or late. Not lost: there was nothing to log.
+    pub never_sent: u64,
 }
 
 /// Counts one channel's records as they stream past, in cycle order.
@@ -42,6 +45,7 @@ impl GapCounter {
                 missing: 0,
                 duplicates: 0,
                 first_gaps: Vec::new(),
+                never_sent: 0,
             },
             next_expected: first,
         }
@@ -69,6 +73,129 @@ impl GapCounter {
                 gaps.first_gaps.push((self.next_expected, end - 1));
             }
         }
+        self.gaps
+    }
+}
+
+/// Which missing commands were lost: a cycle without its command lost it only when the
+/// command existed, and the plant's own records say so: it took the command on time (the
+/// cycle's timing record has a receive stamp) or late (a later cycle's late-torque record names
+/// it). A cycle whose timing record is missing too counts as lost (nothing says the command was
+/// not sent). What remains is a command the controller never sent (it was stopped, dead, or
+/// skipped the state), not a record the log lost. The one rule of the logger's count and of
+/// the log's analysis.
+#[derive(Debug, Default)]
+pub struct CommandLoss {
+    pub lost: u64,
+    /// The first lost ranges, inclusive, in the order found.
+    pub first_lost: Vec<(u64, u64)>,
+    /// Cycles without a command whose plant took none so far, as inclusive ranges by start:
+    /// a later late-torque record can still show that the command was sent.
+    unseen: std::collections::BTreeMap<u64, u64>,
+}
+
+impl CommandLoss {
+    /// The commands of `first..=last` are lost.
+    pub fn lose(&mut self, first: u64, last: u64) {
+        self.lost += last - first + 1;
+        let listed = self.first_lost.len();
+        match self.first_lost.last_mut() {
+            Some((_, end)) if *end + 1 == first => *end = last,
+            _ if listed < LISTED_GAPS => self.first_lost.push((first, last)),
+            _ => {}
+        }
+    }
+
+    /// Cycle `cycle` has no command; `taken_on_time`: whether its timing record shows a torque
+    /// received (None: no timing record either).
+    pub fn without_command(&mut self, cycle: u64, taken_on_time: Option<bool>) {
+        if taken_on_time != Some(false) {
+            self.lose(cycle, cycle);
+            return;
+        }
+        match self.unseen.last_entry() {
+            Some(mut range) if *range.get() + 1 == cycle => *range.get_mut() = cycle,
+            _ => {
+                self.unseen.insert(cycle, cycle);
+            }
+        }
+    }
+
+    /// A late-torque record showed that the command of `cycle` was sent: if the cycle was
+    /// counted without its command, the command was lost.
+    pub fn sent_late(&mut self, cycle: u64) {
+        let Some((&start, &end)) = self.unseen.range(..=cycle).next_back() else {
+            return;
+        };
+        if end < cycle {
+            return;
+        }
+        self.unseen.remove(&start);
+        if start < cycle {
+            self.unseen.insert(start, cycle - 1);
+        }
+        if cycle < end {
+            self.unseen.insert(cycle + 1, end);
+        }
+        self.lose(cycle, cycle);
+    }
+
+    /// Commands the controller never sent.
+    pub fn never_sent(&self) -> u64 {
+        self.unseen.iter().map(|(start, end)| end - start + 1).sum()
+    }
+}
+
+/// Counts the `/controller/command` records by [`CommandLoss`].
+struct CommandCounter {
+    gaps: ChannelGaps,
+    next_cycle: u64,
+    loss: CommandLoss,
+}
+
+impl CommandCounter {
+    fn new(first: u64) -> Self {
+        Self {
+            gaps: GapCounter::new(topic::CONTROLLER_COMMAND, first).gaps,
+            next_cycle: first,
+            loss: CommandLoss::default(),
+        }
+    }
+
+    /// One group of records, in cycle order.
+    fn feed(&mut self, group: &CycleRecords) {
+        for (late, _) in &group.late_torques {
+            self.loss.sent_late(late.cycle);
+        }
+        if !group.has_cycle() {
+            return;
+        }
+        let cycle = group.cycle;
+        if cycle > self.next_cycle {
+            // Nothing at all was logged of these cycles.
+            self.loss.lose(self.next_cycle, cycle - 1);
+        }
+        if group.command.is_some() {
+            self.gaps.present += 1;
+            self.gaps.duplicates += group.duplicate_commands;
+        } else {
+            let taken = group
+                .timing
+                .as_ref()
+                .map(|timing| timing.verdict.torque_received_ns.is_some());
+            self.loss.without_command(cycle, taken);
+        }
+        self.next_cycle = self.next_cycle.max(cycle + 1);
+    }
+
+    fn finish(mut self, end: u64) -> ChannelGaps {
+        if end > self.next_cycle {
+            self.loss.lose(self.next_cycle, end - 1);
+        }
+        self.gaps.missing = self.loss.lost;
+        self.gaps.never_sent = self.loss.never_sent();
+        self.gaps.first_gaps = std::mem::take(&mut self.loss.first_lost);
+        self.gaps.first_gaps.sort_unstable();
         self.gaps
     }
 }
@@ -120,7 +247,7 @@ pub struct WorstCycle {
 #[derive(Debug, Default)]
 struct WorstCycles {
     worst: [Option<(u64, u64, u64)>; Stage::ALL.len()],
-    previous_wake_ns: Option<u64>,
+    previous_wake: PreviousWake,
     first_scheduled_ns: Option<u64>,
 }
 
@@ -129,7 +256,7 @@ impl WorstCycles {
         let first = *self.first_scheduled_ns.get_or_insert(stamps.scheduled_ns);
         for stage in Stage::ALL {
             if let Some(StageSample::Value(value)) =
-                stage_sample(stage, self.previous_wake_ns, stamps)
+                stage_sample(stage, self.previous_wake.before(cycle), stamps)
             {
                 let slot = &mut self.worst[stage.index()];
                 if slot.is_none_or(|(_, worst, _)| value > worst) {
@@ -137,7 +264,7 @@ impl WorstCycles {
                 }
             }
         }
-        self.previous_wake_ns = Some(stamps.wake_ns);
+        self.previous_wake.set(cycle, stamps.wake_ns);
     }
 
     fn of(&self, stage: Stage) -> Option<WorstCycle> {
@@ -167,7 +294,8 @@ pub struct LogReport {
     /// Cycles the run should have logged: the plant's count from its end marker when the log
     /// has it, else the configuration's plan.
     pub expected_cycles: u64,
-    /// Where `expected_cycles` came from: `plant` or `plan`.
+    /// Where `expected_cycles` came from: `plant` (its end marker), `last_record` (a finished
+    /// log without the plant's end marker: the plant died) or `plan` (no summary).
     pub expected_from: &'static str,
     pub tracking: Option<TrackingMetrics>,
     pub deadline_misses: u64,
@@ -204,6 +332,9 @@ pub struct LogReport {
     pub counters: CounterCheck,
     #[serde(skip)]
     pub recomputed_latency: LatencyHistograms,
+    /// Every cycle whose wake-up dropped grid ticks, from its stamps (what the RT throttle may
+    /// explain, [`crate::layout::attribute_to_throttle`]).
+    pub stalls: Vec<crate::layout::Stall>,
 }
 
 impl LogReport {
@@ -266,12 +397,16 @@ pub fn analyse(
     visit: &mut Visitor<'_>,
 ) -> Result<LogReport, ReportError> {
     let whole = range.is_all();
+    // How many cycles the run should have logged: the plant's count from its end marker; else,
+    // when the logger finished its log without that marker (the plant died), the cycles up to
+    // the last record — what the plant never ran was never produced, not lost; else (no
+    // summary at all) the plan.
     let (run_cycles, expected_from) = match summary_number(stream, "cycles_completed") {
-        Some(completed) => (completed, "plant"),
-        None => (stream.config.cycles(), "plan"),
+        Some(completed) => (Some(completed), "plant"),
+        None if stream.run_summary().is_some() => (None, "last_record"),
+        None => (Some(stream.config.cycles()), "plan"),
     };
-    let end = run_cycles.min(range.last.saturating_add(1));
-    let expected_cycles = end.saturating_sub(range.first);
+    let mut last_cycle_seen: Option<u64> = None;
     let config = stream.config.clone();
 
     let mut recomputed = LatencyHistograms::new();
@@ -283,9 +418,10 @@ pub fn analyse(
     let mut last_timing_cycle: Option<u64> = None;
     let mut stored: Vec<Option<hdrhistogram::Histogram<u64>>> = vec![None; Stage::ALL.len()];
     let mut logged = VerdictTotals::default();
+    let mut stalls = Vec::new();
     let (mut fallback_hold, mut fallback_zero) = (0, 0);
     let mut states = GapCounter::new(topic::PLANT_STATE, range.first);
-    let mut commands = GapCounter::new(topic::CONTROLLER_COMMAND, range.first);
+    let mut commands = CommandCounter::new(range.first);
     let mut timings = GapCounter::new(topic::CYCLE_TIMING, range.first);
     let mut checker = VerdictChecker::new(&config, range.first);
     if let Some(before) = range.first.checked_sub(1) {
@@ -305,6 +441,9 @@ pub fn analyse(
     let mut records = stream.records(range);
     for group in records.by_ref() {
         let group = group?;
+        if group.has_cycle() {
+            last_cycle_seen = last_cycle_seen.max(Some(group.cycle));
+        }
         for summary in &group.latency_summaries {
             if !whole {
                 break;
@@ -342,18 +481,28 @@ pub fn analyse(
                 TorqueSource::Controller => {}
             }
         }
+        commands.feed(&group);
         if let Some(command) = &group.command {
-            commands.feed(command.cycle, group.duplicate_commands);
             window.record(command.cycle, command.output.e.into());
         }
         if let Some(timing) = &group.timing {
             any_cycle = true;
             timings.feed(timing.cycle, group.duplicate_timing);
-            recomputed.record_cycle(&timing.stamps);
-            since_summary.record_cycle(&timing.stamps);
+            recomputed.record_cycle(timing.cycle, &timing.stamps);
+            since_summary.record_cycle(timing.cycle, &timing.stamps);
             worst.record(timing.cycle, &timing.stamps);
             last_timing_cycle = Some(timing.cycle);
             logged.count(&timing.verdict);
+            if timing.verdict.skipped_ticks > 0 {
+                stalls.push(crate::layout::Stall {
+                    cycle: timing.cycle,
+                    late_ns: timing
+                        .verdict
+                        .wake_ns
+                        .saturating_sub(timing.verdict.scheduled_ns),
+                    skipped_ticks: timing.verdict.skipped_ticks,
+                });
+            }
         }
         if let Some(gaps) = snapshots.as_mut() {
             let commanded = group
@@ -380,6 +529,10 @@ pub fn analyse(
         });
     }
     let verdicts = checker.finish();
+    let run_cycles =
+        run_cycles.unwrap_or_else(|| last_cycle_seen.map_or(range.first, |last| last + 1));
+    let end = run_cycles.min(range.last.saturating_add(1));
+    let expected_cycles = end.saturating_sub(range.first);
     let stored_summaries_cover =
         covered.filter(|&covered| last_timing_cycle.is_some_and(|last| last + 1 > covered));
     let mut latency = Vec::with_capacity(Stage::ALL.len());
@@ -471,6 +624,7 @@ pub fn analyse(
         slice: (!whole).then(|| (range.first, end.saturating_sub(1))),
         messages,
         recomputed_latency: recomputed,
+        stalls,
     })
 }
 

@@ -95,10 +95,23 @@ pub(super) fn for_each_record<E>(
     Ok(())
 }
 
+/// Whether a file's first 8 bytes are the MCAP magic with one or two bytes changed: an MCAP
+/// file whose magic is damaged (`recover` reads past it), not a file of another format.
+pub(super) fn is_damaged_magic(start: &[u8; 8]) -> bool {
+    let differing = start
+        .iter()
+        .zip(mcap::MAGIC)
+        .filter(|(found, expected)| found != expected)
+        .count();
+    (1..=2).contains(&differing)
+}
+
 /// How the file starts and ends: used to name the problem before scanning.
 pub(super) enum FileShape {
     Empty,
     NotMcap,
+    /// Starts with the MCAP magic damaged ([`is_damaged_magic`]).
+    DamagedMagic,
     /// Starts with the magic but does not end with it: the writer never finished.
     Unfinished,
     Complete,
@@ -120,7 +133,11 @@ pub(super) fn shape(input: &mut (impl Read + Seek)) -> std::io::Result<FileShape
     input.read_exact(&mut start)?;
     if start[..] != *mcap::MAGIC {
         input.seek(SeekFrom::Start(0))?;
-        return Ok(FileShape::NotMcap);
+        return Ok(if is_damaged_magic(&start) {
+            FileShape::DamagedMagic
+        } else {
+            FileShape::NotMcap
+        });
     }
     let mut end = [0u8; 8];
     let shape = if length >= 2 * magic_length {

@@ -17,7 +17,7 @@ use mcap::sans_io::summary_reader::{SummaryReadEvent, SummaryReader};
 
 use super::proto::anpid as pb;
 use super::reader::{Decoded, Decoders, Topic};
-use super::scan::{self, FileShape, MAX_UNCOMPRESSED_CHUNK_BYTES, RECORD_PREFIX_BYTES};
+use super::scan::{self, MAX_UNCOMPRESSED_CHUNK_BYTES, RECORD_PREFIX_BYTES};
 use super::{
     LogReadError, LoggedAttachment, LoggedCommand, LoggedSnapshot, LoggedState, LoggedTiming,
     metadata, topic,
@@ -103,25 +103,8 @@ impl LogStream {
             path: path.to_owned(),
             detail,
         };
-        let mut file = File::open(path).map_err(io_error)?;
-        match scan::shape(&mut file).map_err(io_error)? {
-            FileShape::Empty => {
-                return Err(LogReadError::Empty {
-                    path: path.to_owned(),
-                });
-            }
-            FileShape::NotMcap => {
-                return Err(LogReadError::NotMcap {
-                    path: path.to_owned(),
-                });
-            }
-            FileShape::Unfinished => {
-                return Err(LogReadError::Truncated {
-                    path: path.to_owned(),
-                });
-            }
-            FileShape::Complete => {}
-        }
+        let mut file = super::open_input(path)?;
+        super::reader::check_shape(path, &mut file)?;
         let file_length = file.seek(SeekFrom::End(0)).map_err(io_error)?;
         let mut reader = SummaryReader::new_with_options(
             mcap::sans_io::summary_reader::SummaryReaderOptions::default()

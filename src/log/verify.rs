@@ -368,9 +368,13 @@ impl VerdictChecker {
             let streak = logged
                 .miss_streak
                 .saturating_sub(u64::from(logged.verdict.is_miss()));
-            let in_force = match self.previous {
-                Some(previous) => previous.switches.last(),
-                None => self.in_force_before_first.unwrap_or_default(),
+            // The torque in force at the start of the record's sample is the first of its
+            // switches (offset 0): across a gap, the record's own claim, like the streak.
+            // What was in force at the last record before the gap may have changed in it.
+            let in_force = match (self.previous, record.verdict.switches.as_slice().first()) {
+                (Some(_), Some(&first)) => first,
+                (Some(previous), None) => previous.switches.last(),
+                (None, _) => self.in_force_before_first.unwrap_or_default(),
             };
             machine.resume_at(record.cycle, record.stamps.scheduled_ns, streak, in_force);
         } else if record.cycle == 0 {

@@ -153,7 +153,13 @@ pub fn serve<C: StepController>(config: &Config, names: &RunNames, controller: C
     let (info, result) = match rt::apply_rt_settings(&config.rt.controller) {
         Ok(report) => {
             let info = ProcessInfo::new(&report);
-            (info, run_loop(config, names, controller, &mut counters))
+            // A signal while waiting for the plant asked the controller to stop: not a failure.
+            let result =
+                run_loop(config, names, controller, &mut counters).or_else(|error| match error {
+                    ControllerError::Ipc(ipc) if ipc.is_interruption() => Ok(()),
+                    error => Err(error),
+                });
+            (info, result)
         }
         Err(error) => (ProcessInfo::without_rt(), Err(error.into())),
     };

@@ -367,6 +367,7 @@ pub fn check_log(path: &Path, plant: Option<&crate::process::plant::PlantSummary
         counter_difference: None,
         recomputed: Default::default(),
         unreadable: Some(why),
+        stalls: Vec::new(),
     };
     let mut log = match crate::log::LogStream::open(path) {
         Ok(log) => log,
@@ -374,6 +375,15 @@ pub fn check_log(path: &Path, plant: Option<&crate::process::plant::PlantSummary
     };
     let report = match analyse(&mut log, crate::log::CycleRange::ALL, &mut |_| Ok(())) {
         Ok(report) => report,
+        // A run stopped before its first cycle has nothing to log: an empty log is its truth.
+        Err(crate::log::report::ReportError::NoCycles { .. })
+            if plant.is_some_and(|plant| plant.cycles_completed == 0) =>
+        {
+            return LogCheck {
+                unreadable: None,
+                ..unreadable(String::new())
+            };
+        }
         Err(error) => return unreadable(process::error_chain(&error)),
     };
     let recomputed = report.verdicts.recomputed;
@@ -422,6 +432,7 @@ pub fn check_log(path: &Path, plant: Option<&crate::process::plant::PlantSummary
         counter_difference,
         recomputed,
         unreadable: None,
+        stalls: report.stalls,
     }
 }
 
@@ -436,6 +447,7 @@ pub fn run(
 ) -> Result<RunReport, LaunchError> {
     let exe = std::env::current_exe().map_err(LaunchError::Executable)?;
     let machine = MachineSampler::start();
+    let system = crate::report::RtSystem::read();
     let mut errors = Vec::new();
     let mut launcher_failed = false;
     let mut peers: Vec<Peer> = Vec::new();
@@ -475,6 +487,7 @@ pub fn run(
     );
     let started = Instant::now();
     let mut stopping_since: Option<Instant> = None;
+    let mut rest_told_to_stop = false;
     let mut logger_ended_at: Option<Instant> = None;
     let mut last_progress = Instant::now();
     while peers
@@ -509,6 +522,20 @@ pub fn run(
         let logger_far_ahead = logger_ended_at.is_some_and(|at| at.elapsed() >= LOGGER_AHEAD_GRACE);
         let one_ended_early = (failed || logger_far_ahead) && peers[0].status.is_none();
         let interrupted = process::termination_requested();
+        // A plant killed by a signal sent no end marker, and a run interrupted has no use for
+        // the wait: once the plant is gone, the others are told to finish at once (the logger
+        // still drains what the plant sent before it stops).
+        let plant_gone_for_good = peers[0].status.is_some_and(|status| {
+            use std::os::unix::process::ExitStatusExt as _;
+            status.signal().is_some() || interrupted
+        });
+        if plant_gone_for_good && !rest_told_to_stop {
+            rest_told_to_stop = true;
+            for peer in peers.iter_mut().skip(1) {
+                signal(peer, libc::SIGTERM);
+            }
+            stopping_since.get_or_insert_with(Instant::now);
+        }
         let overdue = started.elapsed() >= give_up;
         if (one_ended_early || interrupted || overdue || launcher_failed)
             && stopping_since.is_none()
@@ -552,6 +579,14 @@ pub fn run(
         if let Some(spawned) = peer.child.as_mut() {
             spawned.drain();
             piped.insert(peer.name, std::mem::take(&mut spawned.summary_bytes));
+        }
+    }
+    // A process output file left empty (a full disk, a process that never started) holds
+    // nothing to read: it goes, so that the run directory has no empty files.
+    for peer in &peers {
+        let path = dir.join(format!("{}.log", peer.name));
+        if std::fs::metadata(&path).is_ok_and(|m| m.len() == 0) {
+            let _ = std::fs::remove_file(&path);
         }
     }
     let summary_of = |name: &str| piped.get(name).map_or(&[][..], Vec::as_slice);
@@ -604,6 +639,7 @@ pub fn run(
         machine: machine.finish(),
         errors,
         launcher_failed,
+        system,
     });
     Ok(report)
 }
@@ -616,5 +652,6 @@ pub fn write_report(dir: &Path, report: &RunReport) -> Result<(), LaunchError> {
         path: path.clone(),
         source: std::io::Error::other(e),
     })?;
-    std::fs::write(&path, text).map_err(|source| LaunchError::Write { path, source })
+    process::write_whole_file(&path, text.as_bytes())
+        .map_err(|source| LaunchError::Write { path, source })
 }

@@ -17,6 +17,7 @@ use crate::config::Config;
 use crate::ipc::messages::{CommandMsg, CycleMsg, LateTorqueMsg, SnapshotMsg, StateMsg, kind};
 use crate::ipc::{self, IpcSetupError, RunNames, Services};
 use crate::latency::{CycleStamps, LatencyHistograms, PercentileSummary};
+use crate::log::report::CommandLoss;
 use crate::log::verify::VerdictTotals;
 use crate::log::{LogWriteError, LoggedCommandOutput, LoggedCycle};
 use crate::metrics::TrackingMetrics;
@@ -31,6 +32,9 @@ pub struct McapSink {
     interval: LatencyHistograms,
     summary_every: u64,
     next_summary_cycle: u64,
+    /// One past the last cycle written: where the last summary's interval ends (not the count
+    /// of cycles written, which a gap makes smaller).
+    end_cycle: u64,
     live: Option<crate::log::live::LiveFeed>,
 }
 
@@ -58,6 +62,7 @@ impl McapSink {
             interval: LatencyHistograms::new(),
             summary_every,
             next_summary_cycle: summary_every,
+            end_cycle: 0,
             live: None,
         })
     }
@@ -78,7 +83,7 @@ impl McapSink {
             .histogram(crate::latency::Stage::WakeLate)
             .is_empty()
         {
-            let log_time = writer.log_time_ns(s.cycles_logged);
+            let log_time = writer.log_time_ns(self.end_cycle);
             writer.write_latency_summary(log_time, &self.interval)?;
         }
         let mut summary = crate::log::RunSummary {
@@ -121,7 +126,7 @@ impl CycleSink for McapSink {
         cycle: &CycleMsg,
         command: Option<&CommandMsg>,
     ) -> Result<(), LogWriteError> {
-        self.interval.record_cycle(&cycle.stamps);
+        self.interval.record_cycle(cycle.cycle, &cycle.stamps);
         let logged = LoggedCycle {
             sample: cycle.sample(),
             actuation: cycle.actuation(),
@@ -133,6 +138,7 @@ impl CycleSink for McapSink {
             verdict: cycle.verdict(),
         };
         self.writer.write_cycle(&logged)?;
+        self.end_cycle = self.end_cycle.max(cycle.cycle + 1);
         if let Some(live) = &mut self.live {
             live.offer_cycle(&logged);
         }
@@ -144,7 +150,9 @@ impl CycleSink for McapSink {
                 live.offer_latency(log_time, &self.interval);
             }
             self.interval.reset();
-            self.next_summary_cycle += self.summary_every;
+            // The next interval boundary after this cycle (a gap may have passed several).
+            self.next_summary_cycle =
+                (cycle.cycle + 1) / self.summary_every * self.summary_every + self.summary_every;
         }
         Ok(())
     }
@@ -219,6 +227,9 @@ pub struct LoggerSummary {
     pub snapshots_logged: u64,
     /// Cycles whose command never reached the logger.
     pub cycles_without_command: u64,
+    /// Of those, the commands the controller never sent (not lost: [`CommandLoss`]).
+    #[serde(default)]
+    pub commands_never_sent: u64,
     pub lost_records: LostRecords,
     /// Sums of the received verdict records.
     pub deadline_misses: u64,
@@ -236,6 +247,10 @@ pub struct LoggerSummary {
     /// The first cycle whose record could not be written (a full disk, say); logging stopped
     /// there while the logger went on counting.
     pub log_write_failed_at: Option<u64>,
+    /// Records received from that cycle on that the log does not hold (the records of the chunk
+    /// being written when it failed are not counted: `anpid recover` says what it salvages).
+    #[serde(default)]
+    pub records_not_written: u64,
     /// The plant's state after the last cycle, from its end marker.
     #[serde(with = "crate::lossless::option_array")]
     pub final_q: Option<[f64; 2]>,
@@ -328,8 +343,14 @@ struct Joiner<'a, S: CycleSink> {
     cycles_logged: u64,
     commands_logged: u64,
     without_command: u64,
+    /// Which of the cycles without a command lost it ([`CommandLoss`]).
+    command_loss: CommandLoss,
+    /// Cycles not yet written whose command a late-torque record showed was sent.
+    sent_late_ahead: std::collections::BTreeSet<u64>,
     verdicts: VerdictTotals,
     snapshots_logged: u64,
+    /// Records received after the first write failure, which the log does not hold.
+    records_not_written: u64,
     /// The first write failure: the cycle and why. Nothing is written after it.
     write_failed: Option<(u64, LogWriteError)>,
 }
@@ -351,8 +372,11 @@ impl<'a, S: CycleSink> Joiner<'a, S> {
             cycles_logged: 0,
             commands_logged: 0,
             without_command: 0,
+            command_loss: CommandLoss::default(),
+            sent_late_ahead: std::collections::BTreeSet::new(),
             verdicts: VerdictTotals::default(),
             snapshots_logged: 0,
+            records_not_written: 0,
             write_failed: None,
         }
     }
@@ -371,6 +395,8 @@ impl<S: CycleSink> Joiner<'_, S> {
                     .filter(|_| finished || self.newest_cycle >= self.next_emit + JOIN_LAG);
                 match skip {
                     Some(first) if first > self.next_emit => {
+                        // Nothing of these cycles reached the logger.
+                        self.command_loss.lose(self.next_emit, first - 1);
                         self.next_emit = first;
                         continue;
                     }
@@ -410,10 +436,14 @@ impl<S: CycleSink> Joiner<'_, S> {
             }
             self.window.record(cycle.cycle, command.output().e.into());
             self.commands_logged += 1;
+            self.sent_late_ahead.remove(&cycle.cycle);
         } else {
             self.without_command += 1;
+            let taken = self.sent_late_ahead.remove(&cycle.cycle)
+                || cycle.verdict().torque_received_ns.is_some();
+            self.command_loss.without_command(cycle.cycle, Some(taken));
         }
-        self.histograms.record_cycle(&stamps);
+        self.histograms.record_cycle(cycle.cycle, &stamps);
         let verdict = cycle.verdict();
         self.verdicts.count(&verdict);
         self.cycles_logged += 1;
@@ -424,18 +454,29 @@ impl<S: CycleSink> Joiner<'_, S> {
         {
             self.write_failed = Some((cycle.cycle, error));
         }
+        if self.write_failed.is_some() {
+            // The state and timing records, and the command.
+            self.records_not_written += 2 + u64::from(command.is_some());
+        }
     }
 
     fn late_torque(&mut self, late: &LateTorqueMsg) {
+        if late.cycle < self.next_emit {
+            self.command_loss.sent_late(late.cycle);
+        } else {
+            self.sent_late_ahead.insert(late.cycle);
+        }
         if self.write_failed.is_none()
             && let Err(error) = self.sink.late_torque(late)
         {
             self.write_failed = Some((late.received_in_cycle, error));
         }
+        self.records_not_written += u64::from(self.write_failed.is_some());
     }
 
     fn snapshot(&mut self, snapshot: &SnapshotMsg) {
         if self.write_failed.is_some() {
+            self.records_not_written += 1;
             return;
         }
         match self.sink.snapshot(snapshot) {
@@ -457,20 +498,39 @@ pub fn run<S: CycleSink>(config: &Config, names: &RunNames, sink: &mut S) -> Log
     let result = match rt_error {
         Some(error) => Err(error),
         None => drain_loop(config, names, &mut joiner, &mut continuity, &mut end),
-    };
+    }
+    // A signal while waiting for the plant asked the logger to stop: not a failure.
+    .or_else(|error| match error {
+        LoggerError::Ipc(ipc) if ipc.is_interruption() => Ok(()),
+        error => Err(error),
+    });
     joiner.emit_ready(true);
     let write_failed = joiner.write_failed.take();
     let log_write_failed_at = write_failed.as_ref().map(|(cycle, _)| *cycle);
     let error = result
         .err()
         .or(write_failed.map(|(cycle, source)| LoggerError::Sink { cycle, source }));
+    // Records the logger never received after the last cycle it wrote (the plant completed
+    // them): their commands too.
+    if let Some(completed) = end.completed
+        && completed > joiner.next_emit
+    {
+        joiner.command_loss.lose(joiner.next_emit, completed - 1);
+        joiner.next_emit = completed;
+    }
+    // A gap in the command channel is not a loss by itself: the controller may never have
+    // sent those commands ([`CommandLoss`] decides from the plant's records).
     let lost = LostRecords {
         state: continuity[0].lost,
-        command: continuity[1].lost,
+        command: joiner.command_loss.lost,
         cycle: continuity[2].lost,
         late_torque: continuity[3].lost,
         snapshot: continuity[4].lost,
-        total: continuity.iter().map(|c| c.lost).sum(),
+        total: continuity[0].lost
+            + joiner.command_loss.lost
+            + continuity[2].lost
+            + continuity[3].lost
+            + continuity[4].lost,
     };
     let latency_us = joiner
         .histograms
@@ -487,6 +547,7 @@ pub fn run<S: CycleSink>(config: &Config, names: &RunNames, sink: &mut S) -> Log
             commands_logged: joiner.commands_logged,
             snapshots_logged: joiner.snapshots_logged,
             cycles_without_command: joiner.without_command,
+            commands_never_sent: joiner.command_loss.never_sent(),
             lost_records: lost,
             deadline_misses: joiner.verdicts.deadline_misses,
             late_torques: joiner.verdicts.late_discarded,
@@ -500,6 +561,7 @@ pub fn run<S: CycleSink>(config: &Config, names: &RunNames, sink: &mut S) -> Log
             interrupted: termination_requested() && !end.ended,
             signal: crate::process::termination_signal().filter(|_| !end.ended),
             log_write_failed_at,
+            records_not_written: joiner.records_not_written,
             final_q: end.final_state.map(|(q, _)| q),
             final_dq: end.final_state.map(|(_, dq)| dq),
             error: error.as_ref().map(|e| crate::process::error_chain(e)),
@@ -560,6 +622,13 @@ fn receive_error(channel: &'static str) -> impl Fn(iceoryx2::port::ReceiveError)
     move |source| LoggerError::Receive { channel, source }
 }
 
+/// After a termination signal, the logger stops once the plant has sent nothing for this long
+/// (it is gone, or not running the loop)...
+const TERMINATION_SILENCE: Duration = Duration::from_millis(200);
+/// ...or this long after the signal, whichever comes first, if the plant's end marker has not
+/// come by then.
+const TERMINATION_DRAIN_LIMIT: Duration = Duration::from_secs(1);
+
 fn drain_loop<S: CycleSink>(
     config: &Config,
     names: &RunNames,
@@ -592,6 +661,7 @@ fn drain_loop<S: CycleSink>(
     let mut owed = SnapshotsOwed::new(config);
     let mut end_seen_at: Option<Instant> = None;
     let mut final_pass_done = false;
+    let mut terminated_at: Option<Instant> = None;
     loop {
         let mut received_any = false;
         while let Some(sample) = states.receive().map_err(receive_error("state"))? {
@@ -664,6 +734,17 @@ fn drain_loop<S: CycleSink>(
                 return Ok(());
             }
         } else if termination_requested() {
+            // A signal to everyone at once (a dead launcher's, a Ctrl-C to the group) reaches
+            // the plant too, which then ends the run with its end marker: wait for it, so that
+            // the log holds every cycle the plant ran, unless the plant is silent or it takes
+            // longer than a plant told to stop needs.
+            let asked_at = *terminated_at.get_or_insert_with(Instant::now);
+            if last_record.elapsed() < TERMINATION_SILENCE
+                && asked_at.elapsed() < TERMINATION_DRAIN_LIMIT
+            {
+                std::thread::sleep(Duration::from_millis(1));
+                continue;
+            }
             // Take what is already in the buffers before stopping.
             if !final_pass_done {
                 final_pass_done = true;

@@ -114,6 +114,24 @@ pub const SUMMARY_FD_VAR: &str = "ANPID_SUMMARY_FD";
 /// Writes a process's summary as JSON where the launcher expects it: to the launcher's pipe
 /// (when started by `anpid run`) and to `dir/<process>.json`. Both are attempted; the first
 /// error is returned.
+/// Writes `bytes` as `path`, whole or not at all: into a temporary file beside it, renamed over
+/// `path` once complete, so that a full disk leaves no empty or partial file behind (the
+/// temporary file is removed on failure).
+pub fn write_whole_file(path: &std::path::Path, bytes: &[u8]) -> std::io::Result<()> {
+    use std::io::Write as _;
+    let dir = path
+        .parent()
+        .filter(|dir| !dir.as_os_str().is_empty())
+        .unwrap_or(std::path::Path::new("."));
+    let mut file = tempfile::Builder::new()
+        .prefix(".anpid-")
+        .tempfile_in(dir)?;
+    file.write_all(bytes)?;
+    file.as_file().sync_data()?;
+    file.persist(path).map_err(|error| error.error)?;
+    Ok(())
+}
+
 pub fn write_summary<T: Serialize>(
     dir: Option<&std::path::Path>,
     process: &str,
@@ -134,7 +152,7 @@ pub fn write_summary<T: Serialize>(
     }
     if let Some(dir) = dir {
         let written = std::fs::create_dir_all(dir)
-            .and_then(|()| std::fs::write(dir.join(format!("{process}.json")), &text));
+            .and_then(|()| write_whole_file(&dir.join(format!("{process}.json")), text.as_bytes()));
         result = result.and(written);
     }
     result

@@ -76,6 +76,9 @@ pub enum PlantError {
         "the controller did not connect within {timeout_ms} ms: no handshake on `{service}` (a controller publishes one anpid::HelloMsg.v1 before anything else; see docs/controller-contract.md)"
     )]
     NoHandshake { service: String, timeout_ms: u64 },
+    /// A termination signal arrived before the run started: not a failure.
+    #[error("interrupted while waiting for the {waiting_for} to connect")]
+    Interrupted { waiting_for: &'static str },
     #[error("controller refused at connect: {0}")]
     Contract(#[from] crate::ipc::contract::ContractMismatch),
     #[error(
@@ -83,9 +86,13 @@ pub enum PlantError {
     )]
     Watchdog { cycle: u64, watchdog_ms: u64 },
     #[error(
-        "controller lost: {misses} consecutive deadline misses up to cycle {cycle} (limit loop.max_consecutive_misses)"
+        "controller lost: {misses} consecutive deadline misses up to cycle {cycle} (limit {limit})"
     )]
-    ControllerLost { cycle: u64, misses: u64 },
+    ControllerLost {
+        cycle: u64,
+        misses: u64,
+        limit: crate::config::MissLimit,
+    },
     #[error("the controller aborted at cycle {cycle}")]
     ControllerAborted { cycle: u64 },
     #[error("the controller sent torque for cycle {got} while the plant is at cycle {expected}")]
@@ -148,6 +155,8 @@ impl PlantError {
             | Self::ConnectTimeout { .. }
             | Self::NoHandshake { .. }
             | Self::Contract(_) => PlantEnd::SetupFailed,
+            // Not an end of its own: `run` counts it as a stop on request.
+            Self::Interrupted { .. } => PlantEnd::SetupFailed,
             Self::ControllerLost { .. } => PlantEnd::ControllerLost,
             Self::ControllerAborted { .. } => PlantEnd::ControllerAborted,
             Self::Watchdog { .. } => PlantEnd::Watchdog,
@@ -220,7 +229,15 @@ pub fn run(config: &Config, names: &RunNames, expect_logger: bool) -> PlantRun {
     for _ in 0..8 {
         let _ = std::hint::black_box(copy.actuate_whole([0.0; 2]));
     }
-    let result = run_loop(config, names, expect_logger, &mut plant, &mut counters);
+    // A signal before the first cycle asked the plant to stop: it did, and did not fail.
+    let result =
+        run_loop(config, names, expect_logger, &mut plant, &mut counters).or_else(|error| {
+            match error {
+                PlantError::Interrupted { .. } => Ok(()),
+                PlantError::Ipc(ipc) if ipc.is_interruption() => Ok(()),
+                error => Err(error),
+            }
+        });
     let state = plant.state();
     let elapsed_s = (counters.last_wake.saturating_sub(counters.first_wake)) as f64 / 1e9;
     let timing = counters.timing;
@@ -300,7 +317,12 @@ fn run_loop(
     let command_listener = ipc::listener(&services.command_event)?;
     let hello_subscriber = ipc::subscriber(&services.hello, 2)?;
 
-    wait_for_peers(config, names, &services, &hello_subscriber, expect_logger)?;
+    match wait_for_peers(config, names, &services, &hello_subscriber, expect_logger) {
+        // Asked to stop before the start: the loop below stops before its first cycle, and the
+        // end marker tells whoever did connect that the run ended after 0 cycles.
+        Err(PlantError::Interrupted { .. }) => {}
+        other => other?,
+    }
     // Connect now, not on the first transfer of the loop: mapping a peer's segment costs ~1 ms.
     {
         use iceoryx2::port::update_connections::UpdateConnections;
@@ -484,6 +506,7 @@ fn run_loop(
                 return Err(PlantError::ControllerLost {
                     cycle: k,
                     misses: verdict.miss_streak,
+                    limit: config.loop_.miss_limit(config.run.ts_s),
                 });
             }
         }
@@ -543,8 +566,13 @@ fn wait_for_peers(
         // First, so that a refused controller is reported as such even when the launcher is
         // already stopping the run because that controller exited.
         take_hello(hello, &mut greeted)?;
+        if termination_requested() {
+            return Err(PlantError::Interrupted {
+                waiting_for: if greeted { "logger" } else { "controller" },
+            });
+        }
         if !greeted {
-            if started.elapsed() >= timeout || termination_requested() {
+            if started.elapsed() >= timeout {
                 return Err(PlantError::NoHandshake {
                     service: names.hello(),
                     timeout_ms: config.loop_.connect_timeout_ms,
@@ -562,7 +590,7 @@ fn wait_for_peers(
         if ready {
             return Ok(());
         }
-        if started.elapsed() >= timeout || termination_requested() {
+        if started.elapsed() >= timeout {
             return Err(PlantError::ConnectTimeout {
                 timeout_ms: config.loop_.connect_timeout_ms,
                 with_logger: expect_logger,

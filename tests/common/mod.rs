@@ -164,6 +164,11 @@ pub fn start_long_run(test: &str, extra: &[&str]) -> (Child, PathBuf) {
     }
 }
 
+/// The binaries next to `anpid` (`anpid-plant` …).
+pub fn sibling(name: &str) -> PathBuf {
+    Path::new(ANPID).with_file_name(name)
+}
+
 pub fn kill(pid: i32, signal: libc::c_int) {
     // SAFETY: kill has no memory-safety preconditions.
     unsafe { libc::kill(pid, signal) };
