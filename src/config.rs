@@ -774,6 +774,30 @@ fn why_not_a_toml_number(raw: &str) -> String {
     }
 }
 
+/// The two keys of the one controller-lost limit.
+const MISS_LIMIT_KEYS: [&str; 2] = ["max_consecutive_misses", "controller_lost_after_ms"];
+
+/// An override of one form of the controller-lost limit replaces the limit a file (or a log's
+/// stored configuration) gave in the other form: they are one limit. Both forms overridden
+/// stay, for validation to refuse.
+fn forget_the_other_miss_limit(table: &mut toml::Table, overrides: &[String]) {
+    let overridden = |key: &str| {
+        overrides.iter().any(|assignment| {
+            assignment
+                .split_once('=')
+                .is_some_and(|(path, _)| path.trim() == format!("loop.{key}"))
+        })
+    };
+    let [cycles, time] = MISS_LIMIT_KEYS.map(overridden);
+    if cycles == time {
+        return;
+    }
+    let other = MISS_LIMIT_KEYS[usize::from(cycles)];
+    if let Some(toml::Value::Table(loop_table)) = table.get_mut("loop") {
+        loop_table.remove(other);
+    }
+}
+
 fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<String, ConfigError> {
     let fail = |reason: &str| ConfigError::Override {
         assignment: excerpt(assignment),
@@ -945,6 +969,7 @@ impl Config {
                 message: one_line(&error.to_string()),
                 excerpt: None,
             })?;
+            forget_the_other_miss_limit(&mut table, overrides);
             for assignment in overrides {
                 apply_override(&mut table, assignment)?;
                 config =
@@ -1522,6 +1547,19 @@ mod tests {
                 .to_string();
             assert!(error.contains("set one of them, not both"), "{error}");
         }
+        // A file's limit in one form is replaced by a --set of the other (a log's stored
+        // configuration under `replay --what-if --set`); both in the file are refused.
+        let file = "[loop]\nmax_consecutive_misses = 50\n";
+        let config =
+            Config::from_text("f.toml", file, &["loop.controller_lost_after_ms=20".into()])
+                .unwrap();
+        assert_eq!(config.loop_.max_consecutive_misses, None);
+        assert_eq!(config.loop_.miss_limit(config.run.ts_s).cycles, 20);
+        let both = "[loop]\nmax_consecutive_misses = 50\ncontroller_lost_after_ms = 20\n";
+        let error = Config::from_text("f.toml", both, &[])
+            .unwrap_err()
+            .to_string();
+        assert!(error.contains("set one of them, not both"), "{error}");
         let error = Config::from_text("test", "", &["loop.controller_lost_after_ms=-1".into()])
             .unwrap_err()
             .to_string();

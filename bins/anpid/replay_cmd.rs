@@ -137,6 +137,11 @@ fn print_comparison(what: &str, report: &ComparisonReport, json: bool) -> anyhow
             "note: the run {ended} after {} of its {} planned cycles (the plant's count, in the log's summary); the check covers the cycles it ran",
             expected.cycles, expected.planned
         );
+    } else if expected.from == "last_record" {
+        println!(
+            "note: the plant's end marker never reached the logger (the plant died, or stopped before the logger connected): the check covers the {} cycles up to the log's last record",
+            expected.cycles
+        );
     } else if expected.from == "plan" && report.is_complete() {
         println!(
             "note: the log has no summary (the run did not finish its log), but it holds every cycle the check covers"

@@ -110,6 +110,9 @@ pub mod metadata {
     pub const LOAD: &str = "load";
     /// The key of the resolved TOML in the `config` record.
     pub const CONFIG_TOML_KEY: &str = "toml";
+    /// The `summary` key that says the logger stopped because the plant had gone silent
+    /// without its end marker (`true`): the log then holds all the plant produced.
+    pub const PLANT_WENT_SILENT: &str = "plant_went_silent";
 }
 
 /// Everything logged about one cycle k: produced alike by the in-process runner and the logger

@@ -61,7 +61,9 @@ pub struct Mismatch {
 #[derive(Debug, Clone, PartialEq, Eq, Serialize)]
 pub struct ExpectedCycles {
     pub cycles: u64,
-    /// `plant` (the summary's count) or `plan` (no summary).
+    /// `plant` (the summary's count, from the plant's end marker), `last_record` (a summary
+    /// without that count: the plant's end marker never reached the logger, so the cycles up
+    /// to the last record are all the log was sent) or `plan` (no summary).
     pub from: &'static str,
     /// The configuration's plan.
     pub planned: u64,
@@ -70,10 +72,12 @@ pub struct ExpectedCycles {
 }
 
 impl ExpectedCycles {
-    /// From a log's metadata records and configuration.
+    /// From a log's metadata records and configuration; `last_logged` finds the last cycle
+    /// with a record, asked only for a summary without the plant's count.
     pub fn of(
         metadata: &std::collections::BTreeMap<String, std::collections::BTreeMap<String, String>>,
         config: &Config,
+        last_logged: impl FnOnce() -> Option<u64>,
     ) -> Self {
         let summary = metadata.get(super::metadata::SUMMARY);
         let planned = config.cycles();
@@ -88,6 +92,18 @@ impl ExpectedCycles {
                 planned,
                 plant_end,
             },
+            None if summary.is_some_and(|s| {
+                s.get(super::metadata::PLANT_WENT_SILENT)
+                    .is_some_and(|v| v == "true")
+            }) =>
+            {
+                Self {
+                    cycles: last_logged().map_or(0, |last| last + 1),
+                    from: "last_record",
+                    planned,
+                    plant_end,
+                }
+            }
             None => Self {
                 cycles: planned,
                 from: "plan",
@@ -119,6 +135,10 @@ pub enum Lack {
     /// A torque of `cycle`, whose command the log lacks, reaches the plant here
     /// (`replay --resim` taken up again after a gap).
     LostTorque { cycle: u64 },
+    /// Cycle `cycle` has no command and the plant took none for it: the controller skipped
+    /// its state (it fell more than its buffer behind) or the command was lost on its way,
+    /// so the controller's state after it is unknown.
+    NoCommand { cycle: u64 },
 }
 
 fn cycles_text(first: u64, last: u64) -> String {
@@ -164,6 +184,12 @@ impl std::fmt::Display for Lack {
                         expected.cycles,
                         cycles_text(*from, *to)
                     )
+                } else if expected.from == "last_record" {
+                    write!(
+                        f,
+                        " (the plant's end marker never reached the logger): it lacks {}",
+                        cycles_text(*from, *to)
+                    )
                 } else {
                     write!(
                         f,
@@ -176,6 +202,12 @@ impl std::fmt::Display for Lack {
             Self::LostTorque { cycle } => write!(
                 f,
                 "the torque of cycle {cycle}, whose command the log lacks, reaches the plant there"
+            ),
+            Self::NoCommand { cycle } => write!(
+                f,
+                "cycle {cycle} has no command and the plant took none: the controller skipped its \
+                 state (it fell behind) or the command never arrived, so its state after it is \
+                 unknown"
             ),
         }
     }
@@ -744,7 +776,10 @@ pub fn replay_commands(
     range: CycleRange,
 ) -> Result<ComparisonReport, ReplayError> {
     let (mut controller, start) = controller_for(stream, range)?;
-    let expected_cycles = ExpectedCycles::of(&stream.metadata, &stream.config);
+    let metadata = stream.metadata.clone();
+    let config = stream.config.clone();
+    let expected_cycles =
+        ExpectedCycles::of(&metadata, &config, || stream.last_cycle().ok().flatten());
     let mut report = ComparisonReport::covering(range, expected_cycles.clone(), start);
     let config = stream.config.clone();
     let mut expected = start;
@@ -786,9 +821,21 @@ pub fn replay_commands(
             lost = false;
             expected = k;
         }
+        let logged = group.command.filter(|c| c.cycle == k);
+        let taken_on_time = group
+            .timing
+            .as_ref()
+            .is_some_and(|timing| timing.verdict.torque_received_ns.is_some());
+        if logged.is_none() && !taken_on_time {
+            // Stepping on a state the controller may never have processed would compare the
+            // rest against a controller that is not the one that ran.
+            report.stop(k, Lack::NoCommand { cycle: k }, no_snapshot_after(range));
+            lost = true;
+            continue;
+        }
         expected += 1;
         let published = LoggedCommandOutput::published(&controller.step(&state.sample));
-        let Some(logged) = group.command.filter(|c| c.cycle == k) else {
+        let Some(logged) = logged else {
             report.hole(k, "command");
             continue;
         };
@@ -992,7 +1039,10 @@ pub fn resimulate(
     } else {
         None
     };
-    let expected = ExpectedCycles::of(&stream.metadata, &stream.config);
+    let metadata = stream.metadata.clone();
+    let expected = ExpectedCycles::of(&metadata, &stream.config.clone(), || {
+        stream.last_cycle().ok().flatten()
+    });
     let mut report = ComparisonReport::covering(range, expected.clone(), start);
     let config = stream.config.clone();
     let mut after_gap = false;
@@ -1058,7 +1108,10 @@ pub fn resimulate_with(
     controller: impl LoopController,
 ) -> Result<ComparisonReport, ResimError> {
     check_physics_version(stream)?;
-    let expected = ExpectedCycles::of(&stream.metadata, &stream.config);
+    let metadata = stream.metadata.clone();
+    let expected = ExpectedCycles::of(&metadata, &stream.config.clone(), || {
+        stream.last_cycle().ok().flatten()
+    });
     let mut report = ComparisonReport::covering(range, expected.clone(), 0);
     if let Some(at) = resimulate_from(stream, range, controller, None, &mut report)? {
         let after = AfterGap::scan(stream, at, range.last, |g| g.timing.is_some(), None)?;

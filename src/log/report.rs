@@ -397,15 +397,7 @@ pub fn analyse(
     visit: &mut Visitor<'_>,
 ) -> Result<LogReport, ReportError> {
     let whole = range.is_all();
-    // How many cycles the run should have logged: the plant's count from its end marker; else,
-    // when the logger finished its log without that marker (the plant died), the cycles up to
-    // the last record — what the plant never ran was never produced, not lost; else (no
-    // summary at all) the plan.
-    let (run_cycles, expected_from) = match summary_number(stream, "cycles_completed") {
-        Some(completed) => (Some(completed), "plant"),
-        None if stream.run_summary().is_some() => (None, "last_record"),
-        None => (Some(stream.config.cycles()), "plan"),
-    };
+    let metadata = stream.metadata.clone();
     let mut last_cycle_seen: Option<u64> = None;
     let config = stream.config.clone();
 
@@ -529,9 +521,10 @@ pub fn analyse(
         });
     }
     let verdicts = checker.finish();
-    let run_cycles =
-        run_cycles.unwrap_or_else(|| last_cycle_seen.map_or(range.first, |last| last + 1));
-    let end = run_cycles.min(range.last.saturating_add(1));
+    // What the plant never ran was never produced, not lost ([`ExpectedCycles`]).
+    let expected = crate::log::replay::ExpectedCycles::of(&metadata, &config, || last_cycle_seen);
+    let expected_from = expected.from;
+    let end = expected.cycles.min(range.last.saturating_add(1));
     let expected_cycles = end.saturating_sub(range.first);
     let stored_summaries_cover =
         covered.filter(|&covered| last_timing_cycle.is_some_and(|last| last + 1 > covered));

@@ -412,7 +412,9 @@ pub fn replay_through(
         shell_command,
         work_dir,
     )?;
-    let expected_cycles = ExpectedCycles::of(&log.metadata, &log.config);
+    let expected_cycles = ExpectedCycles::of(&log.metadata, &log.config, || {
+        log.states.last().map(|state| state.sample.cycle)
+    });
     let mut report = ComparisonReport::covering(range, expected_cycles.clone(), 0);
     let mut commands = log.commands.iter().peekable();
     let mut stopped = false;

@@ -111,6 +111,10 @@ impl McapSink {
             extra: BTreeMap::from([
                 ("lost_records".to_owned(), s.lost_records.total.to_string()),
                 ("run_ended".to_owned(), s.run_ended.to_string()),
+                (
+                    crate::log::metadata::PLANT_WENT_SILENT.to_owned(),
+                    s.plant_went_silent.to_string(),
+                ),
             ]),
         };
         if let Some(live) = live {
@@ -240,6 +244,10 @@ pub struct LoggerSummary {
     pub tracking: Option<TrackingMetrics>,
     /// The plant's end marker arrived and said the run ended normally.
     pub run_ended: bool,
+    /// No end marker came and the logger stopped once the plant had sent nothing for a while:
+    /// the plant died (or never ran), so nothing after the last record was produced.
+    #[serde(default)]
+    pub plant_went_silent: bool,
     /// Why the plant ended the run early, from its end marker.
     pub plant_end: Option<crate::process::plant::PlantEnd>,
     pub interrupted: bool,
@@ -556,6 +564,7 @@ pub fn run<S: CycleSink>(config: &Config, names: &RunNames, sink: &mut S) -> Log
             latency_us,
             tracking: joiner.window.result(),
             run_ended: end.ended,
+            plant_went_silent: end.plant_went_silent && !end.ended,
             plant_end: end.reason,
             // A signal after the plant's end marker cut nothing short.
             interrupted: termination_requested() && !end.ended,
@@ -575,6 +584,9 @@ pub fn run<S: CycleSink>(config: &Config, names: &RunNames, sink: &mut S) -> Log
 #[derive(Debug, Default, Clone, Copy)]
 struct EndMarker {
     ended: bool,
+    /// The logger stopped because the plant had gone silent (dead, or never started), not
+    /// while it was still sending: what came after the last record was never produced.
+    plant_went_silent: bool,
     reason: Option<crate::process::plant::PlantEnd>,
     completed: Option<u64>,
     final_state: Option<([f64; 2], [f64; 2])>,
@@ -739,12 +751,12 @@ fn drain_loop<S: CycleSink>(
             // the log holds every cycle the plant ran, unless the plant is silent or it takes
             // longer than a plant told to stop needs.
             let asked_at = *terminated_at.get_or_insert_with(Instant::now);
-            if last_record.elapsed() < TERMINATION_SILENCE
-                && asked_at.elapsed() < TERMINATION_DRAIN_LIMIT
-            {
+            let silent = last_record.elapsed() >= TERMINATION_SILENCE;
+            if !silent && asked_at.elapsed() < TERMINATION_DRAIN_LIMIT {
                 std::thread::sleep(Duration::from_millis(1));
                 continue;
             }
+            end.plant_went_silent = silent;
             // Take what is already in the buffers before stopping.
             if !final_pass_done {
                 final_pass_done = true;
@@ -752,6 +764,7 @@ fn drain_loop<S: CycleSink>(
             }
             return Ok(());
         } else if last_record.elapsed() >= silence_limit {
+            end.plant_went_silent = true;
             return Err(LoggerError::PlantSilent {
                 last_cycle,
                 waited_ms: silence_limit.as_millis() as u64,

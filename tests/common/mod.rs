@@ -96,13 +96,29 @@ pub fn run(test: &str, extra: &[&str]) -> (Output, Value, PathBuf) {
     run_with_env(test, extra, &[])
 }
 
+/// The controller-lost limit of the runs these helpers start, unless a test sets its own: two
+/// tests' runs share CPU 0 under SCHED_FIFO, so a controller may wait for the other run's
+/// plant for tens of ms, which the default (50 ms) would end as `controller_lost`. These runs
+/// are not about that limit (`controller_stall.rs` is).
+fn lenient_controller_lost(extra: &[&str]) -> Vec<String> {
+    let sets_a_limit = extra.iter().any(|arg| {
+        arg.contains("loop.max_consecutive_misses") || arg.contains("loop.controller_lost_after_ms")
+    });
+    if sets_a_limit {
+        Vec::new()
+    } else {
+        vec!["--set".into(), "loop.controller_lost_after_ms=2000".into()]
+    }
+}
+
 pub fn run_with_env(test: &str, extra: &[&str], env: &[(&str, &str)]) -> (Output, Value, PathBuf) {
     let out = out_dir(test);
     let mut command = Command::new(ANPID);
     command
         .args(["run", "--json", "--out"])
         .arg(&out)
-        .args(extra);
+        .args(extra)
+        .args(lenient_controller_lost(extra));
     for (key, value) in env {
         command.env(key, value);
     }
@@ -134,6 +150,7 @@ pub fn start_long_run(test: &str, extra: &[&str]) -> (Child, PathBuf) {
         .args(["run", "--json", "--duration", "30", "--out"])
         .arg(&out)
         .args(extra)
+        .args(lenient_controller_lost(extra))
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
