@@ -139,6 +139,8 @@ fn a_300_ms_controller_stop_at_1_khz_ends_the_run_at_exactly_the_default_limit()
             && errors.contains("loop.controller_lost_after_ms = 50 ms (the default), 50 cycles"),
         "{report:#}"
     );
+    // The 50 commands the stopped controller never sent are not records the log lost.
+    assert_eq!(report["lost_records"], 0, "{report:#}");
     // The plant's clock went on: the 50 misses took 50 periods, not 50 tick-rounded waits of
     // several ticks each (what the host steals from the plant skips a few ticks at most).
     let streak = longest_miss_streak(&out);

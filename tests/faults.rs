@@ -314,4 +314,22 @@ fn a_full_disk_is_reported_on_stdout_as_log_write_failed_at_a_cycle() {
         "{}",
         text(&output.stderr)
     );
+    // What the logger received but could not write is counted: the state, timing and command
+    // records of every cycle from the failure on (at least).
+    let failed_at = failed_at.unwrap();
+    let lost = report["lost_records"].as_u64().unwrap();
+    assert!(
+        lost >= 2 * (3001 - failed_at - 1),
+        "{lost} lost records for a log that stops at cycle {failed_at}: {report:#}"
+    );
+    // No empty or partial file is left behind: each is whole or absent.
+    for entry in std::fs::read_dir(common::run_dir(&out)).unwrap() {
+        let entry = entry.unwrap();
+        let name = entry.file_name().to_string_lossy().into_owned();
+        assert!(
+            !name.starts_with(".anpid-"),
+            "a temporary file was left: {name}"
+        );
+        assert!(entry.metadata().unwrap().len() > 0, "{name} was left empty");
+    }
 }

@@ -375,3 +375,40 @@ fn a_signal_right_after_the_start_ends_the_run_at_once_with_no_false_error() {
         }
     }
 }
+
+#[test]
+fn a_logger_stopped_500_ms_leaves_a_gap_that_is_lost_records_and_nothing_else() {
+    // With a 64-sample buffer the logger loses the cycles of most of its stop; across that gap
+    // the verdicts and the latency summaries must still check, and the log must be called
+    // incomplete (records lost), not cut short or inconsistent.
+    let (child, dir) = start_long_run("logger-gap", &["--set", "loop.logger_buffer=64"]);
+    let logger = child_pid(&dir, "logger").unwrap();
+    kill(logger, libc::SIGSTOP);
+    std::thread::sleep(Duration::from_millis(500));
+    kill(logger, libc::SIGCONT);
+    std::thread::sleep(Duration::from_millis(500));
+    kill(child_pid(&dir, "plant").unwrap(), libc::SIGTERM);
+    let (_, report) = finish(child);
+    assert!(
+        report["lost_records"].as_u64().unwrap() > 0,
+        "the logger's stop lost nothing, so the gap this test is for never happened: {report:#}"
+    );
+    assert_eq!(report["status"], "log_incomplete", "{report:#}");
+    let errors = report["errors"].to_string();
+    assert!(!errors.contains("disagree"), "{report:#}");
+    let log = dir.join("run.mcap");
+    let analysis = anpid(&["report", log.to_str().unwrap(), "--json"]);
+    let checked: Value = serde_json::from_slice(&analysis.stdout).unwrap();
+    assert_eq!(checked["verdicts"]["disagreements"], 0, "{checked:#}");
+    assert_eq!(checked["latency_consistent"], true, "{checked:#}");
+    assert_eq!(
+        checked["stored_summaries_cover"],
+        Value::Null,
+        "{checked:#}"
+    );
+    assert_eq!(checked["expected_from"], "plant", "{checked:#}");
+    let text_report = text(&anpid(&["report", log.to_str().unwrap()]).stdout);
+    assert!(!text_report.contains("MISMATCH"), "{text_report}");
+    assert!(!text_report.contains("cut short"), "{text_report}");
+    assert!(text_report.contains("INCOMPLETE"), "{text_report}");
+}
