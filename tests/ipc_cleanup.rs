@@ -321,13 +321,10 @@ fn sigterm_ends_the_wait_for_a_plant_that_never_comes() {
         unsafe { libc::kill(child.0[0].id() as libc::pid_t, libc::SIGTERM) };
         let output = child.0.pop().unwrap().wait_with_output().unwrap();
         let stderr = String::from_utf8_lossy(&output.stderr);
-        assert!(!output.status.success(), "{process}: {stderr}");
-        assert!(
-            stderr.contains(&format!(
-                "interrupted while waiting for service `anpid/{run_id}/state`"
-            )),
-            "{process}: {stderr}"
-        );
+        // Asked to stop, it stopped: 128 + SIGTERM, as a process interrupted in its loop,
+        // and no error of its own.
+        assert_eq!(output.status.code(), Some(143), "{process}: {stderr}");
+        assert!(!stderr.contains("error"), "{process}: {stderr}");
     }
 }
 

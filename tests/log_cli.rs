@@ -184,7 +184,25 @@ fn a_sim_log_replays_and_resimulates_bit_exact() {
     assert_eq!(result["exact"], true);
     assert_eq!(result["compared"], 2001);
 
-    let what_if = anpid(&["replay", log, "--what-if", "--controller", "cpid", "--json"]);
+    // What-if compares tracking over the metric window: a log whose window is in its run.
+    let windowed = dir.path().join("windowed.mcap");
+    sim_log_with(
+        &windowed,
+        &[
+            "--set",
+            "metrics.window_start_s=1",
+            "--set",
+            "metrics.window_end_s=2",
+        ],
+    );
+    let what_if = anpid(&[
+        "replay",
+        windowed.to_str().unwrap(),
+        "--what-if",
+        "--controller",
+        "cpid",
+        "--json",
+    ]);
     assert!(what_if.status.success(), "{}", text(&what_if.stderr));
     let result: serde_json::Value = serde_json::from_slice(&what_if.stdout).unwrap();
     assert_eq!(result["what_if"]["controller"], "cpid");

@@ -393,7 +393,8 @@ fn a_logger_stopped_500_ms_leaves_a_gap_that_is_lost_records_and_nothing_else() 
         report["lost_records"].as_u64().unwrap() > 0,
         "the logger's stop lost nothing, so the gap this test is for never happened: {report:#}"
     );
-    assert_eq!(report["status"], "log_incomplete", "{report:#}");
+    // Stopped by the SIGTERM above: interrupted outranks the lost records in the status.
+    assert_eq!(report["status"], "interrupted", "{report:#}");
     let errors = report["errors"].to_string();
     assert!(!errors.contains("disagree"), "{report:#}");
     let log = dir.join("run.mcap");

@@ -75,6 +75,8 @@ impl Drop for ThrottleGuard {
 }
 
 /// `[done/total] what` on one line of a terminal (redrawn), else one line per step on stderr.
+/// Not indicatif: off a terminal it draws nothing, and a tune run in CI or under `nohup` should
+/// still leave a line per measured layout in its log.
 struct Progress {
     total: usize,
     done: usize,

@@ -278,10 +278,11 @@ pub enum IpcSetupError {
 }
 
 impl IpcSetupError {
-    /// A termination signal ended the wait for a service: the process was asked to stop, it
-    /// did not fail.
+    /// A termination signal ended the setup: the wait for a service, or a call into iceoryx2
+    /// that the signal interrupted (`EventOpenError::Interrupt`, an `EINTR`). The process was
+    /// asked to stop; it did not fail.
     pub fn is_interruption(&self) -> bool {
-        matches!(self, Self::Interrupted { .. })
+        matches!(self, Self::Interrupted { .. }) || crate::process::termination_requested()
     }
 
     /// True when the service is not ready yet: it does not exist, or its creator has not
