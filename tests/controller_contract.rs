@@ -196,6 +196,11 @@ fn a_deadline_run_with_the_python_controller_reports_compute_time_and_misses() {
             "1",
             "--controller-cmd",
             &command,
+            // An interpreter warming up (imports, its first allocations) can stall for more
+            // than the default 50 ms, which would end the run as controller_lost: this test is
+            // about the report's compute time and misses, not that limit.
+            "--set",
+            "loop.controller_lost_after_ms=2000",
         ],
     );
     assert_eq!(report["cycles_completed"], 1001, "{report:#}");
