@@ -98,6 +98,22 @@ impl Candidate {
         overrides
     }
 
+    /// `plant 1 event, controller 1 yield, logger 0, spin_us 0`, and whether the RT throttle
+    /// was lifted for it.
+    pub fn describe(&self) -> String {
+        format!(
+            "{}, logger {}, spin_us {}{}",
+            self.pairing.describe(),
+            self.logger_cpu,
+            self.spin_us,
+            if self.lift_throttle {
+                ", with the RT throttle lifted (kernel.sched_rt_runtime_us = -1)"
+            } else {
+                ""
+            }
+        )
+    }
+
     /// Whether it is the layout `config` already has.
     pub fn is_layout_of(&self, config: &Config) -> bool {
         Pairing::of(config) == Some(self.pairing)

@@ -301,15 +301,8 @@ pub fn run(args: &TuneArgs) -> anyhow::Result<ExitCode> {
             dir: dir.display().to_string(),
         };
         progress.step(&format!(
-            "run {}, logger {}, spin {} us{}: {} misses, {} lost, {}",
-            candidate.pairing.describe(),
-            candidate.logger_cpu,
-            candidate.spin_us,
-            if candidate.lift_throttle {
-                ", throttle lifted"
-            } else {
-                ""
-            },
+            "run {}: {} misses, {} lost, {}",
+            candidate.describe(),
             outcome.deadline_misses,
             outcome.lost_records,
             outcome.status.name()
@@ -388,23 +381,11 @@ pub fn run(args: &TuneArgs) -> anyhow::Result<ExitCode> {
     };
     let c = &winner.candidate;
     if c.is_layout_of(&base) {
-        println!(
-            "the default layout wins: {}, logger {}, spin_us {}",
-            c.pairing.describe(),
-            c.logger_cpu,
-            c.spin_us
-        );
+        println!("the default layout wins: {}", c.describe());
     } else {
         println!(
-            "winner: {}, logger {}, spin_us {}{} ({} misses, round trip p99 {})",
-            c.pairing.describe(),
-            c.logger_cpu,
-            c.spin_us,
-            if c.lift_throttle {
-                ", with the RT throttle lifted (sysctl kernel.sched_rt_runtime_us=-1)"
-            } else {
-                ""
-            },
+            "winner: {} ({} misses, round trip p99 {})",
+            c.describe(),
             winner.deadline_misses,
             winner
                 .round_trip_us
@@ -414,16 +395,9 @@ pub fn run(args: &TuneArgs) -> anyhow::Result<ExitCode> {
     if let Some(path) = &args.write {
         let config = config_of(args, &c.overrides(), None)?;
         let mut text = format!(
-            "# anpid tune --rate {} winner: {}, logger {}, spin_us {}{}\n",
+            "# anpid tune --rate {} winner: {}\n",
             args.rate,
-            c.pairing.describe(),
-            c.logger_cpu,
-            c.spin_us,
-            if c.lift_throttle {
-                " (measured with kernel.sched_rt_runtime_us = -1)"
-            } else {
-                ""
-            }
+            c.describe()
         );
         text.push_str(&config.to_toml());
         std::fs::write(path, text).with_context(|| format!("cannot write {}", path.display()))?;
