@@ -153,6 +153,18 @@ fn spawn(name: &'static str, exe: &Path, dir: &Path, run_id: &str) -> Result<Spa
         .arg(dir.join("config.toml"))
         .args(["--run-id", run_id, "--out"])
         .arg(dir);
+    // SAFETY: the closure runs in the child between fork and exec and only calls sigemptyset,
+    // sigaddset and sigprocmask, which are async-signal-safe; it takes no lock and allocates
+    // nothing.
+    unsafe {
+        command.pre_exec(|| {
+            // A stop asked for before the process has its handler (a Ctrl-C right after `anpid
+            // run` starts) waits, blocked, until `install_termination_handler` takes it, instead
+            // of killing the process before it can write its summary. The mask survives exec.
+            process::block_termination_signals();
+            Ok(())
+        });
+    }
     spawn_command(name, command, dir)
 }
 

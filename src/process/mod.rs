@@ -44,6 +44,32 @@ pub fn install_termination_handler() {
             libc::signal(signal, handler);
         }
     }
+    // The launcher starts its processes with these signals blocked
+    // ([`block_termination_signals`]): one that came before the handler is delivered now.
+    set_termination_signals_blocked(false);
+}
+
+/// Blocks [`TERMINATION_SIGNALS`] in the calling thread. Async-signal-safe (for a `pre_exec`).
+pub fn block_termination_signals() {
+    set_termination_signals_blocked(true);
+}
+
+fn set_termination_signals_blocked(blocked: bool) {
+    // SAFETY: `set` is a local sigset_t that sigemptyset initialises before use; sigaddset and
+    // sigprocmask only read and write it and the thread's mask, and are async-signal-safe.
+    unsafe {
+        let mut set: libc::sigset_t = std::mem::zeroed();
+        libc::sigemptyset(&mut set);
+        for signal in TERMINATION_SIGNALS {
+            libc::sigaddset(&mut set, signal);
+        }
+        let how = if blocked {
+            libc::SIG_BLOCK
+        } else {
+            libc::SIG_UNBLOCK
+        };
+        libc::sigprocmask(how, &set, std::ptr::null_mut());
+    }
 }
 
 /// True once a termination signal arrived. Real-time safe (one atomic load).
