@@ -161,8 +161,16 @@ fn a_300_ms_controller_stop_with_the_limit_off_is_one_miss_per_period() {
         "stall-no-limit",
         &["--set", "loop.max_consecutive_misses=0"],
     );
-    assert_eq!(report["status"], "ok", "{report:#}");
-    assert_eq!(output.status.code(), Some(0), "{report:#}");
+    // The torque held through the whole stop can throw the arm until it diverges after it:
+    // physics, not the clock. Anything else ended the run for another reason.
+    let status = report["status"].as_str().unwrap_or_default();
+    assert!(status == "ok" || status == "diverged", "{report:#}");
+    assert_eq!(
+        output.status.code(),
+        Some(if status == "ok" { 0 } else { 1 }),
+        "{report:#}"
+    );
+    let completed = count(&report, "cycles_completed");
     let stop_ms = stop.as_millis() as u64;
     // Every period of the stop is a missed cycle of its own: the streak spans the stop (and
     // any time the controller takes to catch up after it), with few skipped ticks inside it.
@@ -182,7 +190,14 @@ fn a_300_ms_controller_stop_with_the_limit_off_is_one_miss_per_period() {
         streak.misses,
         streak.first
     );
-    assert_eq!(count(&report, "cycles_completed"), 4001, "{report:#}");
+    // The streak ended before the run did: it is the whole stop, not one cut short.
+    assert!(
+        streak.first + streak.misses < completed,
+        "the run ended inside the streak (cycle {completed}): {report:#}"
+    );
+    if status == "ok" {
+        assert_eq!(completed, 4001, "{report:#}");
+    }
 }
 
 #[test]
