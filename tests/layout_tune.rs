@@ -9,6 +9,17 @@ use std::process::Command;
 
 use common::{anpid, out_dir, sibling, text};
 
+/// A spinning plant on CPU 0 beside the logger, the controller on CPU 1: a layout that works
+/// but starves the logger.
+const STARVED_LOGGER: &[&str] = &[
+    "--set",
+    "loop.plant_wait=\"spin\"",
+    "--set",
+    "rt.controller.cpu=1",
+    "--set",
+    "rt.logger.cpu=0",
+];
+
 fn assert_refused(output: &std::process::Output, wait: &str) {
     let stderr = text(&output.stderr);
     assert_eq!(output.status.code(), Some(2), "stderr: {stderr}");
@@ -85,18 +96,7 @@ fn the_hand_started_processes_and_baseline_refuse_it_too() {
 fn a_starved_logger_is_warned_about_and_the_rt_throttle_is_in_the_report() {
     let (output, report, dir) = common::run(
         "warned-layout",
-        &[
-            "--rate",
-            "1000",
-            "--duration",
-            "0.5",
-            "--set",
-            "loop.plant_wait=\"spin\"",
-            "--set",
-            "rt.controller.cpu=1",
-            "--set",
-            "rt.logger.cpu=0",
-        ],
+        &[&["--rate", "1000", "--duration", "0.5"][..], STARVED_LOGGER].concat(),
     );
     let warnings = report["warnings"].as_array().expect("warnings");
     assert_eq!(warnings.len(), 1, "{warnings:?}: {}", text(&output.stderr));
@@ -127,21 +127,22 @@ fn a_starved_logger_is_warned_about_and_the_rt_throttle_is_in_the_report() {
         serde_json::from_str(&std::fs::read_to_string(dir.join("report.json")).unwrap()).unwrap();
     assert_eq!(saved["warnings"], report["warnings"]);
     // The printed report shows them.
-    let output = anpid(&[
-        "run",
-        "--rate",
-        "1000",
-        "--duration",
-        "0.2",
-        "--out",
-        out_dir("warned-layout-text").to_str().unwrap(),
-        "--set",
-        "loop.plant_wait=\"spin\"",
-        "--set",
-        "rt.controller.cpu=1",
-        "--set",
-        "rt.logger.cpu=0",
-    ]);
+    let out = out_dir("warned-layout-text");
+    let output = anpid(
+        &[
+            &[
+                "run",
+                "--rate",
+                "1000",
+                "--duration",
+                "0.2",
+                "--out",
+                out.to_str().unwrap(),
+            ][..],
+            STARVED_LOGGER,
+        ]
+        .concat(),
+    );
     let stdout = text(&output.stdout);
     assert!(
         stdout.contains("warning: the logger shares CPU 0 with the plant"),
