@@ -855,6 +855,41 @@ fn a_sliced_report_of_a_run_with_latency_recomputes_every_verdict() {
     }
 }
 
+/// With `loop.fallback = "zero"` a miss switches to zero torque at the deadline, but only away
+/// from a torque that is not zero already: the recomputation needs the commands' values, and
+/// takes them from the logged commands (it used to pass zeros and so disagreed on every miss).
+#[test]
+fn a_zero_fallback_log_recomputes_every_verdict_whole_and_sliced() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("zero.mcap");
+    sim_log_with(
+        &path,
+        &["--latency", "normal:450,200", "--set", "loop.fallback=zero"],
+    );
+    let log = path.to_str().unwrap();
+    for slice in [vec![], vec!["--from-cycle", "700", "--to-cycle", "1500"]] {
+        let mut args = vec!["report", log, "--json"];
+        args.extend(&slice);
+        let out = anpid(&args);
+        assert!(
+            out.status.success(),
+            "{slice:?}: {}{}",
+            text(&out.stdout),
+            text(&out.stderr)
+        );
+        let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let misses = report["deadline_misses"].as_u64().unwrap();
+        assert!(
+            misses > 100,
+            "{slice:?}: too few misses to see the rule: {report}"
+        );
+        assert_eq!(
+            report["verdicts"]["disagreements"], 0,
+            "{slice:?}: {report}"
+        );
+    }
+}
+
 #[test]
 fn a_slice_that_is_reversed_or_beyond_the_log_exits_2_with_a_sentence() {
     let dir = tempfile::tempdir().unwrap();

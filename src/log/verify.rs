@@ -4,6 +4,7 @@
 //! the decisions back.
 
 use std::cell::Cell;
+use std::collections::BTreeMap;
 use std::rc::Rc;
 
 use serde::Serialize;
@@ -302,7 +303,13 @@ pub struct VerdictChecker {
     in_force_before_first: Option<Switch>,
     expected_late_index: Option<u64>,
     arrivals: Vec<LoggedArrival>,
+    /// The logged commands not yet taken, by cycle: a zero fallback switches only away from a
+    /// torque in force that is not zero already, so the recomputation needs the values.
+    command_tau: BTreeMap<u64, [f64; 2]>,
 }
+
+/// Commands the plant never took stay in [`VerdictChecker::command_tau`]; it keeps this many.
+const COMMANDS_KEPT: usize = 1 << 16;
 
 impl VerdictChecker {
     /// A checker for a log of `config` whose records start at cycle `first` (0: the whole log).
@@ -325,6 +332,7 @@ impl VerdictChecker {
             in_force_before_first: None,
             expected_late_index: (first == 0).then_some(0),
             arrivals: Vec::new(),
+            command_tau: BTreeMap::new(),
         }
     }
 
@@ -343,6 +351,15 @@ impl VerdictChecker {
             let expected = *self.expected_late_index.get_or_insert(*index);
             self.check.late_records_missing += index.saturating_sub(expected);
             self.expected_late_index = Some(expected.max(index + 1));
+        }
+        if let Some(command) = &group.command {
+            let tau = command.output.tau;
+            self.command_tau.insert(command.cycle, [tau[0], tau[1]]);
+            if self.command_tau.len() > COMMANDS_KEPT
+                && let Some((&oldest, _)) = self.command_tau.first_key_value()
+            {
+                self.command_tau.remove(&oldest);
+            }
         }
         let Some(record) = &group.timing else {
             return;
@@ -385,16 +402,27 @@ impl VerdictChecker {
         machine.begin_cycle(scheduled, wake, record.stamps.state_published_ns);
         arrivals_of(group, &mut self.arrivals);
         for taken in &self.arrivals {
+            // The values enter a verdict only through the zero fallback (no switch to zero from
+            // zero): the logged command, else the value the plant logged switching to it.
+            let logged_switch = || {
+                (record.verdict.switches.as_slice().iter())
+                    .find(|s| s.command_cycle == Some(taken.cycle))
+                    .map(|s| s.tau)
+            };
+            let tau = (self.command_tau.get(&taken.cycle).copied())
+                .or_else(logged_switch)
+                .unwrap_or([0.0; 2]);
             let arrival = Arrival {
                 cycle: taken.cycle,
                 received_ns: taken.received_ns,
-                // The torque values do not enter a verdict; switches are compared without them.
-                tau: [0.0; 2],
+                tau,
                 valid: taken.valid,
             };
             if let ArrivalOutcome::Future = machine.arrival(&arrival) {
                 break;
             }
+            // Commands come in cycle order: none up to this one is taken any more.
+            self.command_tau = self.command_tau.split_off(&(taken.cycle + 1));
         }
         let recomputed = machine.end_cycle(record.verdict.wait_end_ns);
         check.checked += 1;
