@@ -4,14 +4,9 @@
 mod common;
 
 use std::path::PathBuf;
-use std::process::{Command, Output};
+use std::process::Output;
 
-fn anpid(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_anpid"))
-        .args(args)
-        .output()
-        .expect("the anpid binary starts")
-}
+use common::anpid;
 
 fn write_config(name: &str, text: &str) -> PathBuf {
     let path = common::scratch_dir("configs").join(name);

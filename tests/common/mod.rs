@@ -62,8 +62,29 @@ pub fn out_dir(test: &str) -> PathBuf {
     dir
 }
 
+/// Runs `anpid ARGS…`. With `ANPID_RECORD_OUTCOMES=FILE` each call's arguments, exit code
+/// and stderr are appended to FILE as one JSON line, scratch paths written `$SCRATCH`:
+/// `scripts/snapshot.sh` keeps the bad-input matrix of one build this way, to compare with
+/// another's.
 pub fn anpid(args: &[&str]) -> Output {
-    Command::new(ANPID).args(args).output().expect("anpid runs")
+    let output = Command::new(ANPID).args(args).output().expect("anpid runs");
+    if let Some(file) = std::env::var_os("ANPID_RECORD_OUTCOMES") {
+        let scratch = scratch_root().to_string_lossy().into_owned();
+        let unscratched = |text: &str| text.replace(&scratch, "$SCRATCH");
+        let line = serde_json::json!({
+            "args": args.iter().map(|arg| unscratched(arg)).collect::<Vec<_>>(),
+            "code": output.status.code(),
+            "stderr": unscratched(&text(&output.stderr)),
+        });
+        use std::io::Write;
+        let mut record = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(file)
+            .expect("the outcome record opens");
+        writeln!(record, "{line}").expect("the outcome record is written");
+    }
+    output
 }
 
 pub fn text(bytes: &[u8]) -> String {
