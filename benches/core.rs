@@ -6,11 +6,11 @@ use std::hint::black_box;
 use criterion::{Criterion, criterion_group, criterion_main};
 use nalgebra::Vector2;
 
-use anpid::arm::{ArmParams, ArmState, TorqueSwitch};
 use anpid::config::Config;
-use anpid::control::rbf::{RbfActivations, RbfParams};
-use anpid::control::{ControllerKind, ControllerParams, FlexiblePid, SensorSample};
-use anpid::reference::ReferenceSpec;
+use anpid::model::arm::{ArmParams, ArmState, TorqueSwitch};
+use anpid::model::control::rbf::{RbfActivations, RbfParams};
+use anpid::model::control::{ControllerKind, ControllerParams, FlexiblePid, SensorSample};
+use anpid::model::reference::ReferenceSpec;
 use anpid::sim;
 
 fn controller_steps(c: &mut Criterion) {

@@ -5,14 +5,14 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anpid::config::{Config, ConfigError};
-use anpid::control::ControllerKind;
-use anpid::errors::error_sentence;
+use anpid::model::control::ControllerKind;
+use anpid::model::errors::error_sentence;
 use anpid::process::ProcessOptions;
 
 /// Exit code for a configuration or command-line value that was rejected before anything ran.
-pub const EXIT_BAD_INPUT: u8 = anpid::report::exit_code::BAD_INPUT;
+pub const EXIT_BAD_INPUT: u8 = anpid::analysis::run_report::exit_code::BAD_INPUT;
 /// Exit code for a run that started and failed.
-pub const EXIT_FAILURE: u8 = anpid::report::exit_code::FAILED;
+pub const EXIT_FAILURE: u8 = anpid::analysis::run_report::exit_code::FAILED;
 
 /// `--config`, `--controller` and `--set`, the same for every binary.
 #[derive(Debug, Clone, Default, clap::Args)]
@@ -51,10 +51,12 @@ pub fn is_bad_input(error: &anyhow::Error) -> bool {
         cause.downcast_ref::<ConfigError>().is_some()
             || cause.downcast_ref::<BadInput>().is_some()
             || cause.downcast_ref::<anpid::ipc::BadRunIdError>().is_some()
-            || cause.downcast_ref::<anpid::gate::GateFileError>().is_some()
             || cause
-                .downcast_ref::<anpid::load::LoadError>()
-                .is_some_and(anpid::load::LoadError::is_bad_input)
+                .downcast_ref::<anpid::analysis::gate::GateFileError>()
+                .is_some()
+            || cause
+                .downcast_ref::<anpid::platform::load::LoadError>()
+                .is_some_and(anpid::platform::load::LoadError::is_bad_input)
     })
 }
 
@@ -88,25 +90,27 @@ pub fn default_sigpipe() {
 pub struct BadInput(pub String);
 
 /// Checks that `path`, named on the command line as `what` (e.g. "log"), is a regular file this
-/// process can open for reading ([`anpid::input_file::open`], the check every reader of an
+/// process can open for reading ([`anpid::config::input_file::open`], the check every reader of an
 /// input makes): a missing file, a directory, a FIFO, a device, a /proc file or a refused
 /// permission is bad input (exit code 2), unlike an I/O error while reading it later (exit
 /// code 1).
 pub fn check_input_file(path: &std::path::Path, what: &str) -> Result<(), BadInput> {
-    use anpid::input_file::InputFileError;
+    use anpid::config::input_file::InputFileError;
     let shown = path.display();
-    anpid::input_file::open(path).map(drop).map_err(|error| {
-        BadInput(match &error {
-            InputFileError::Open { source, .. } => match source.kind() {
-                std::io::ErrorKind::NotFound => format!("{what} {shown} does not exist"),
-                std::io::ErrorKind::PermissionDenied => {
-                    format!("{what} {shown} is not readable: permission denied")
-                }
-                _ => format!("cannot open {what} {shown}: {source}"),
-            },
-            other => format!("{what} {other}"),
+    anpid::config::input_file::open(path)
+        .map(drop)
+        .map_err(|error| {
+            BadInput(match &error {
+                InputFileError::Open { source, .. } => match source.kind() {
+                    std::io::ErrorKind::NotFound => format!("{what} {shown} does not exist"),
+                    std::io::ErrorKind::PermissionDenied => {
+                        format!("{what} {shown} is not readable: permission denied")
+                    }
+                    _ => format!("cannot open {what} {shown}: {source}"),
+                },
+                other => format!("{what} {other}"),
+            })
         })
-    })
 }
 
 /// Checks, before anything is created, that `path` (named on the command line as `what`) can

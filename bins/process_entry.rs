@@ -14,9 +14,10 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 
+use anpid::log::summaries::ProcessInfo;
+use anpid::platform::signals;
 use anpid::process::{
-    self, ProcessInfo, ProcessOptions, controller as controller_loop, logger as logger_loop,
-    plant as plant_loop,
+    self, ProcessOptions, controller as controller_loop, logger as logger_loop, plant as plant_loop,
 };
 
 use crate::cli::{EXIT_FAILURE, ProcessArgs};
@@ -49,7 +50,7 @@ fn start() {
     // SAFETY: ignoring SIGPIPE has no preconditions; writes to a closed pipe then fail with
     // EPIPE, which every write here tolerates.
     unsafe { libc::signal(libc::SIGPIPE, libc::SIG_IGN) };
-    process::install_termination_handler();
+    signals::install_termination_handler();
 }
 
 /// Prints the RT warnings and writes the summary; then the exit code: 1 when the run ended in an
@@ -68,9 +69,9 @@ fn finish<T: serde::Serialize>(
     if let Err(error) = process::write_summary(options.out.as_deref(), name, summary) {
         warn!("anpid-{name}: error: cannot write the summary: {error}");
     }
-    match process::termination_signal() {
+    match signals::termination_signal() {
         _ if failed => ExitCode::from(EXIT_FAILURE),
-        Some(signal) if interrupted => ExitCode::from(process::interrupted_exit_code(signal)),
+        Some(signal) if interrupted => ExitCode::from(signals::interrupted_exit_code(signal)),
         _ => ExitCode::SUCCESS,
     }
 }
@@ -145,7 +146,7 @@ fn log_to(
     std::fs::create_dir_all(dir)
         .with_context(|| format!("cannot create the directory {}", dir.display()))?;
     let path = dir.join("run.mcap");
-    let live = anpid::log::live::LiveFeed::start(config)?;
+    let live = anpid::tools::live::LiveFeed::start(config)?;
     if let Some(live) = &live {
         println!("anpid-logger: live view on ws://{}", live.address());
     }

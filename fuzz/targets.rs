@@ -8,10 +8,9 @@ use std::io::Cursor;
 use std::path::Path;
 
 use anpid::config::{BUILTIN_FILES, Config};
-use anpid::latency::LatencyHistograms;
-use anpid::log::{
-    LoggedCycle, McapLogWriter, RunMetadata, RunSummary, read_log_bytes, recover_bytes,
-};
+use anpid::log::{LoggedCycle, McapLogWriter, RunMetadata, RunSummary, read_log_bytes};
+use anpid::platform::latency::LatencyHistograms;
+use anpid::tools::recover::recover_bytes;
 
 use super::harness::Target;
 

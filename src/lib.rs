@@ -1,38 +1,39 @@
 //! anpid: a real-time control-loop testbed for the neural flexible PID of Nguyet & Ba.
 //!
-//! Layering, from the bottom up:
-//! - the pure core: [`arm`], [`control`], [`reference`], [`noise`], [`metrics`] — no I/O, no
-//!   clock, no allocation in any `step`;
-//! - [`config`]: the TOML schema, `--set` overrides and validation;
-//! - [`cycle`]: the plant side and the controller side of one cycle, shared by the in-process
-//!   runner ([`sim`]) and the IPC processes;
-//! - the runtime: [`rt`] (clocks, sleeping, RT setup), [`latency`] (histograms).
+//! The layers, from the bottom up; each uses only the layers above it in this list:
+//! 1. [`model`] — the pure core: arm, controllers, references, noise, metrics;
+//! 2. [`wire`] — the message layouts on shared memory and the memory their channels map;
+//! 3. [`config`] — the TOML schema, `--set` overrides, validation, the process layout rules;
+//! 4. [`timing`] — the timing rules of one cycle (the timing machine, the two sides of a cycle);
+//! 5. [`platform`] — clocks, sleeping, real-time setup, signals, latency histograms, load;
+//! 6. [`ipc`] — the iceoryx2 services, filling and reading the messages, the controller contract;
+//! 7. [`log`] — what a run leaves: the MCAP log format (codec, reader, writer, stream, scan) and
+//!    the processes' summaries;
+//! 8. [`sim`] — the in-process runner (simulated time) and its latency models;
+//! 9. [`analysis`] — report, verify, replay, budget, gates, Table 1, the machine's floor;
+//! 10. [`tools`] — recover, plots, the live view, layout tuning;
+//! 11. [`process`] — the process runtime: plant, controller, logger, launcher.
+//!
+//! No layer uses one below it in this list: `tests/layers.rs` checks it.
 
-pub mod arm;
-pub mod budget;
-pub mod budget_plot;
+pub mod model;
+
+pub mod wire;
+
 pub mod config;
-pub mod control;
-pub mod cycle;
-pub mod cyclictest;
-pub mod errors;
-pub mod floor;
-pub mod gate;
-pub mod input_file;
-pub mod ipc;
-pub mod latency;
-pub mod latency_model;
-pub mod layout;
-pub mod load;
-pub mod log;
-pub mod lossless;
-pub mod metrics;
-pub mod noise;
-pub mod process;
-pub mod reference;
-pub mod report;
-pub mod rt;
-pub mod sim;
-pub mod table1;
+
 pub mod timing;
-pub mod tune;
+
+pub mod platform;
+
+pub mod ipc;
+
+pub mod log;
+
+pub mod sim;
+
+pub mod analysis;
+
+pub mod tools;
+
+pub mod process;

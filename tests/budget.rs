@@ -7,9 +7,9 @@ use std::process::Output;
 use serde_json::Value;
 
 use anpid::config::Config;
-use anpid::cycle::{ControllerSide, PlantSide};
-use anpid::latency_model::{Latency, Trace};
+use anpid::sim::latency_model::{Latency, Trace};
 use anpid::sim::{self, CycleRecord, ObserverError, SimEnd, SimulatedTimeline};
+use anpid::timing::cycle::{ControllerSide, PlantSide};
 
 mod common;
 
@@ -238,7 +238,7 @@ fn the_trace_of_an_at_arrival_ipc_run_reproduces_its_verdicts_and_final_state() 
     let outcome = outcome.expect("the re-run of the logged cycles");
     let misses = logged.iter().filter(|(_, v)| *v != "on_time").count() as u64;
     assert_eq!(outcome.timing.deadline_misses, misses);
-    let final_state: anpid::report::FinalState =
+    let final_state: anpid::analysis::run_report::FinalState =
         serde_json::from_value(report["final"].clone()).unwrap();
     assert_eq!(<[f64; 2]>::from(outcome.final_state.q), final_state.q);
     assert_eq!(<[f64; 2]>::from(outcome.final_state.dq), final_state.dq);

@@ -396,8 +396,8 @@ fn huge_endless_and_odd_config_files_are_refused_with_a_short_message() {
 #[test]
 fn a_log_with_an_absurd_embedded_config_is_rejected() {
     use anpid::config::Config;
-    use anpid::latency::LatencyHistograms;
     use anpid::log::{McapLogWriter, RunMetadata, RunSummary};
+    use anpid::platform::latency::LatencyHistograms;
 
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("absurd.mcap");

@@ -1,11 +1,11 @@
 //! Closed-loop behaviour of the core: Table 1's ranking, disturbance rejection, determinism.
 
+use anpid::analysis::table1::Table1;
 use anpid::config::Config;
-use anpid::control::ControllerKind;
-use anpid::cycle::{ControllerSide, PlantSide};
-use anpid::metrics::TrackingWindow;
+use anpid::model::control::ControllerKind;
+use anpid::model::metrics::TrackingWindow;
 use anpid::sim;
-use anpid::table1::Table1;
+use anpid::timing::cycle::{ControllerSide, PlantSide};
 
 #[test]
 fn the_table1_ranking_holds_on_all_48_comparisons() {

@@ -5,10 +5,10 @@
 
 use nalgebra::Vector2;
 
+use anpid::analysis::table1::{COLUMNS, Cell, Comparison, Contender, Table1, paper_value};
 use anpid::config::{Config, TABLE1_SCENARIOS};
-use anpid::control::{Controller, ControllerKind, ControllerOutput, SensorSample};
-use anpid::reference::ReferenceSample;
-use anpid::table1::{COLUMNS, Cell, Comparison, Contender, Table1, paper_value};
+use anpid::model::control::{Controller, ControllerKind, ControllerOutput, SensorSample};
+use anpid::model::reference::ReferenceSample;
 
 fn scenario(name: &str, overrides: &[&str]) -> Config {
     let overrides: Vec<String> = overrides.iter().map(|s| s.to_string()).collect();
@@ -235,7 +235,7 @@ fn the_example_controller_runs_in_sim_and_in_a_table() {
 /// built-in one, and a built-in's answer is the same as when it is swept alone.
 #[test]
 fn the_example_controller_has_a_latency_budget() {
-    use anpid::budget::{self, BudgetRequest, Sweep};
+    use anpid::analysis::budget::{self, BudgetRequest, Sweep};
     use jacobian_transpose_pid::JacobianTransposePid;
     let config = scenario("case2_circle", &["loop.late=apply"]);
     let request = |controllers: Vec<Contender>| BudgetRequest {

@@ -6,7 +6,7 @@
 
 use std::process::{Command, Output, Stdio};
 
-use anpid::cyclictest::CyclictestHistogram;
+use anpid::analysis::cyclictest::CyclictestHistogram;
 
 const ANPID: &str = env!("CARGO_BIN_EXE_anpid");
 

@@ -485,7 +485,7 @@ fn the_rust_example_runs_replays_and_resimulates_through_controller_cmd() {
     assert_eq!(report["final"]["q"], serde_json::json!(final_q));
     assert_eq!(report["final"]["dq"], serde_json::json!(final_dq));
     // And every logged torque is the simulation's.
-    let mut side = anpid::cycle::ControllerSide::with_controller(
+    let mut side = anpid::timing::cycle::ControllerSide::with_controller(
         Box::new(jacobian_transpose_pid::JacobianTransposePid::new(&config)),
         config.reference.clone(),
     );

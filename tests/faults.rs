@@ -112,9 +112,10 @@ fn kill_9_of_the_plant_fails_the_run_and_the_log_keeps_what_was_done() {
             "{counted}: {report:#}"
         );
     }
-    let parsed = serde_json::from_value::<anpid::report::RunReport>(report.clone()).unwrap();
+    let parsed =
+        serde_json::from_value::<anpid::analysis::run_report::RunReport>(report.clone()).unwrap();
     // No plant, no measured rate: a gate on it has no value rather than a 0.
-    let metrics = anpid::gate::run_metrics(&parsed);
+    let metrics = anpid::analysis::gate::run_metrics(&parsed);
     assert!(!metrics.values.contains_key("achieved_rate_hz"));
     assert!(metrics.absent.contains_key("achieved_rate_hz"));
     let rendered = parsed.render();

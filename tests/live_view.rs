@@ -307,7 +307,7 @@ fn the_live_view_serves_the_logged_run_over_the_foxglove_protocol() {
     assert_eq!(summary["messages"]["/controller/command"], cycles.len());
     assert_eq!(summary["messages"]["/arm/scene"], cycles.len());
     assert_eq!(summary["scene_entity_ids"], serde_json::json!(["arm"]));
-    let stages: Vec<&str> = anpid::latency::Stage::ALL
+    let stages: Vec<&str> = anpid::platform::latency::Stage::ALL
         .iter()
         .map(|s| s.name())
         .collect();

@@ -7,8 +7,8 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicU64, Ordering};
 
 use anpid::config::Config;
-use anpid::latency::LatencyHistograms;
 use anpid::log::{LoggedCycle, McapLogWriter, RunMetadata, RunSummary};
+use anpid::platform::latency::LatencyHistograms;
 
 struct CountingAllocator;
 

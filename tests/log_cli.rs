@@ -75,7 +75,7 @@ fn resim_of_a_log_from_another_physics_version_fails_clearly() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("sim.mcap");
     sim_log(&path);
-    let older = (anpid::arm::PHYSICS_VERSION - 1).to_string();
+    let older = (anpid::model::arm::PHYSICS_VERSION - 1).to_string();
     set_build_metadata(&path, "physics_version", &older);
     let log = path.to_str().unwrap();
 
@@ -99,11 +99,11 @@ fn resim_of_a_log_from_another_physics_version_fails_clearly() {
 #[test]
 fn replay_of_a_log_from_another_controller_version_fails_clearly_where_the_controller_changed() {
     let dir = tempfile::tempdir().unwrap();
-    let older = (anpid::control::CONTROLLER_VERSION - 1).to_string();
+    let older = (anpid::model::control::CONTROLLER_VERSION - 1).to_string();
     for (controller, reproducible) in [("anpid", false), ("anpid_plus", false), ("cpid", true)] {
         let path = dir.path().join(format!("{controller}.mcap"));
         sim_log_with(&path, &["--controller", controller]);
-        let newer = (anpid::control::CONTROLLER_VERSION + 1).to_string();
+        let newer = (anpid::model::control::CONTROLLER_VERSION + 1).to_string();
         set_build_metadata(&path, "controller_version", &newer);
         let out = anpid(&["replay", path.to_str().unwrap()]);
         assert_eq!(out.status.code(), Some(1), "{}", text(&out.stderr));
@@ -226,8 +226,8 @@ fn sim_log_with_cycle_321_edited(
     edit: impl Fn(&mut anpid::log::LoggedCycle),
 ) {
     use anpid::config::Config;
-    use anpid::latency::LatencyHistograms;
     use anpid::log::{LoggedCycle, McapLogWriter, RunMetadata, RunSummary};
+    use anpid::platform::latency::LatencyHistograms;
 
     let config = Config::load(None, &["run.duration_s=1".to_owned()]).unwrap();
     let mut writer = McapLogWriter::create(path, &RunMetadata::new(&config)).unwrap();

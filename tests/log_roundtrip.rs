@@ -3,16 +3,16 @@
 
 use std::path::Path;
 
+use anpid::analysis::log_report::{LogReport, analyse};
+use anpid::analysis::replay::{replay_commands, resimulate};
 use anpid::config::Config;
-use anpid::latency::LatencyHistograms;
-use anpid::log::replay::{replay_commands, resimulate};
-use anpid::log::report::{LogReport, analyse};
 use anpid::log::{
     CycleRange, CycleRecords, LogStream, LoggedCycle, McapLogWriter, RunMetadata, RunSummary,
     read_log, topic,
 };
+use anpid::platform::latency::LatencyHistograms;
 use anpid::sim::{self, CycleRecord, LatencyModel, ObserverError, SimObserver, SimulatedTimeline};
-use anpid::timing::LateTorque;
+use anpid::timing::machine::LateTorque;
 
 fn open(path: &Path) -> LogStream {
     LogStream::open(path).expect("the log opens")
@@ -184,7 +184,7 @@ fn every_channel_round_trips_bit_for_bit() {
     assert!(log.commands.iter().all(|c| c.used == (c.cycle % 11 != 3)));
     assert_eq!(log.latency_summaries.len(), 5);
     assert!(log.scene_messages >= 100);
-    for stage in anpid::latency::Stage::ALL {
+    for stage in anpid::platform::latency::Stage::ALL {
         for ext in ["hlog", "hgrm"] {
             let name = format!("latency/{}.{ext}", stage.name());
             assert!(log.attachment(&name).is_some(), "attachment {name}");
@@ -229,7 +229,7 @@ fn an_altered_verdict_is_caught_at_its_cycle() {
         |cycle| {
             // Cycle 321 was on time; the log claims it missed.
             if cycle.sample.cycle == 321 {
-                cycle.verdict.verdict = anpid::timing::Verdict::Missed;
+                cycle.verdict.verdict = anpid::timing::machine::Verdict::Missed;
             }
         },
     );
@@ -326,7 +326,7 @@ fn a_log_of_another_physics_version_is_refused_by_the_resimulation() {
     let config = short_config(&[]);
     write_log(&path, &config, |_| false, |_| {});
     let mut log = open(&path);
-    let current = anpid::arm::PHYSICS_VERSION;
+    let current = anpid::model::arm::PHYSICS_VERSION;
     assert_eq!(
         log.metadata["build"]["physics_version"],
         current.to_string(),
@@ -372,7 +372,7 @@ fn every_figure_is_written_for_a_log_with_stamps() {
     let config = short_config(&[]);
     write_log(&path, &config, |_| false, |_| {});
     let mut log = open(&path);
-    let mut collector = anpid::log::plot::PlotCollector::new(&config, 0, u64::MAX);
+    let mut collector = anpid::tools::plot::PlotCollector::new(&config, 0, u64::MAX);
     let report = analyse(&mut log, CycleRange::ALL, &mut |group| {
         collector.feed(group);
         Ok(())
@@ -476,7 +476,7 @@ fn a_controller_snapshot_is_logged_every_interval() {
         assert_eq!(snapshot.controller, "anpid");
         assert_eq!(
             snapshot.state.len(),
-            anpid::control::ControllerState::SNAPSHOT_VALUES
+            anpid::model::control::ControllerState::SNAPSHOT_VALUES
         );
     }
     // The first is the initial (zero) state; a later one has learnt.

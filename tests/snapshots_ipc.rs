@@ -117,7 +117,7 @@ fn a_lockstep_run_logs_the_simulations_snapshots_and_its_slices_start_there() {
     assert!(logged.iter().all(|s| s.1 == "anpid"));
     assert_eq!(
         logged[0].2.len(),
-        anpid::control::ControllerState::SNAPSHOT_VALUES
+        anpid::model::control::ControllerState::SNAPSHOT_VALUES
     );
 
     // lockstep ≡ sim: the same configuration in-process writes the same snapshots, bit for bit.

@@ -10,7 +10,7 @@ use std::process::{Command, Output, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use anpid::load::{CorePlacement, LoadGuard, LoadOptions, LoadSpec, group_exists};
+use anpid::platform::load::{CorePlacement, LoadGuard, LoadOptions, LoadSpec, group_exists};
 
 mod common;
 
@@ -259,7 +259,7 @@ fn a_dropped_guard_stops_and_reaps_its_whole_process_group() {
     )
     .expect("the load starts");
     let group = guard.process_group();
-    let members: Vec<u32> = anpid::load::processes()
+    let members: Vec<u32> = anpid::platform::load::processes()
         .into_iter()
         .filter(|&(_, _, pgid, _)| pgid == group)
         .map(|(pid, ..)| pid)

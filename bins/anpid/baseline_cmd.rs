@@ -10,14 +10,14 @@ use anyhow::{Context, bail};
 use serde::Serialize;
 
 use crate::cli::{BadInput, ConfigArgs};
+use anpid::analysis::cyclictest::{CyclictestOptions, CyclictestRun};
+use anpid::analysis::floor::Floor;
+use anpid::analysis::run_report::RunReport;
 use anpid::config::Config;
-use anpid::cyclictest::{CyclictestOptions, CyclictestRun};
-use anpid::floor::Floor;
 use anpid::ipc::RunNames;
-use anpid::latency::PercentileSummary;
-use anpid::load::{LoadGuard, LoadRecord};
-use anpid::report::RunReport;
-use anpid::rt;
+use anpid::platform::latency::PercentileSummary;
+use anpid::platform::load::{LoadGuard, LoadRecord};
+use anpid::platform::rt;
 
 #[derive(Debug, clap::Args)]
 pub struct BaselineArgs {
@@ -85,13 +85,16 @@ pub fn measure_in_process(config: &Config, rate: f64, duration: f64) -> anyhow::
     } else {
         (period_ns, cycles)
     };
-    let (timer, timer_skipped) =
-        anpid::floor::timer_floor(timer_period, config.loop_.spin_us * 1000, timer_cycles);
+    let (timer, timer_skipped) = anpid::analysis::floor::timer_floor(
+        timer_period,
+        config.loop_.spin_us * 1000,
+        timer_cycles,
+    );
     if let Some(mut go) = child.stdin.take() {
         // A pong that already died shows up as a failed ping-pong below.
         let _ = go.write_all(PONG_GO);
     }
-    let result = anpid::floor::ping(config, &names, period_ns, cycles);
+    let result = anpid::analysis::floor::ping(config, &names, period_ns, cycles);
     let output = child.wait_with_output()?;
     let _ = std::fs::remove_file(&config_file);
     let round_trip = result?;
@@ -155,7 +158,7 @@ pub fn measure(config: &Config, _names: &RunNames) -> anyhow::Result<Floor> {
 /// The loop's percentiles beside the floor's, as ratios.
 pub fn render_ratios(floor: &Floor, report: &RunReport) -> String {
     let mut out = String::from("\nloop vs floor (same RT setup, same run):\n");
-    for row in anpid::floor::compare(floor, &report.latency_us) {
+    for row in anpid::analysis::floor::compare(floor, &report.latency_us) {
         out.push_str(&format!(
             "{:<11} vs {:<19}",
             row.pair.stage, row.pair.reference
@@ -181,7 +184,7 @@ pub fn run(args: &BaselineArgs) -> anyhow::Result<ExitCode> {
     let config = args.config.load(&[])?;
     // The ping-pong waits as the loop does: a layout where one side starves the other cannot
     // be measured either.
-    if let Some(refusal) = anpid::layout::Layout::of(&config).refusal() {
+    if let Some(refusal) = anpid::config::layout::Layout::of(&config).refusal() {
         return Err(BadInput(refusal.to_string()).into());
     }
     if args.pong {
@@ -196,7 +199,7 @@ pub fn run(args: &BaselineArgs) -> anyhow::Result<ExitCode> {
         let report = rt::apply_rt_settings(&config.rt.controller)?;
         println!("{}", report.sched);
         std::io::stdout().flush()?;
-        anpid::floor::pong(&config, &names)?;
+        anpid::analysis::floor::pong(&config, &names)?;
         return Ok(ExitCode::SUCCESS);
     }
     if !args.rate.is_finite() || !(0.0..=1e6).contains(&args.rate) {
@@ -271,7 +274,8 @@ fn cyclictest_options(
         priority: plant.fifo_priority,
         cpu: plant.cpu,
         mlockall: plant.mlockall,
-        cpu_dma_latency_us: (plant.cpu_dma_latency_us != rt::LEAVE_CPU_DMA_LATENCY)
+        cpu_dma_latency_us: (plant.cpu_dma_latency_us
+            != anpid::config::rt_settings::LEAVE_CPU_DMA_LATENCY)
             .then_some(plant.cpu_dma_latency_us),
         buckets: CYCLICTEST_BUCKETS,
     })
@@ -316,7 +320,7 @@ fn compare(args: &BaselineArgs, config: &Config) -> anyhow::Result<ExitCode> {
     let options = if args.cyclictest {
         let options = cyclictest_options(config, args.rate, args.duration)?;
         // A missing cyclictest is found before anything runs.
-        anpid::cyclictest::version().map_err(|error| BadInput(error.to_string()))?;
+        anpid::analysis::cyclictest::version().map_err(|error| BadInput(error.to_string()))?;
         Some(options)
     } else {
         None
@@ -343,7 +347,7 @@ fn compare(args: &BaselineArgs, config: &Config) -> anyhow::Result<ExitCode> {
                     floor = Some(measure_child(config, args.rate, args.duration)?);
                 } else if let Some(options) = &options {
                     let histfile = scratch.join(format!("cyclictest-{round}.hist"));
-                    cyclictest = Some(anpid::cyclictest::run(options, &histfile)?);
+                    cyclictest = Some(anpid::analysis::cyclictest::run(options, &histfile)?);
                 }
             }
             let Some(anpid) = floor else {

@@ -1,4 +1,4 @@
-//! `anpid budget`: the latency budget and the cliff of each controller (see `anpid::budget`).
+//! `anpid budget`: the latency budget and the cliff of each controller (see `anpid::analysis::budget`).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -8,10 +8,10 @@ use anyhow::Context;
 use serde_json::{Value, json};
 
 use crate::cli::{BadInput, check_input_file};
-use anpid::budget::{self, BudgetReport, BudgetRequest, ControllerBudget, Point, Sweep};
+use anpid::analysis::budget::{self, BudgetReport, BudgetRequest, ControllerBudget, Point, Sweep};
 use anpid::config::{Config, LatePolicy};
-use anpid::control::ControllerKind;
-use anpid::latency_model::{MAX_OFFSET_US, MAX_SCALE, Trace, TraceNote};
+use anpid::model::control::ControllerKind;
+use anpid::sim::latency_model::{MAX_OFFSET_US, MAX_SCALE, Trace, TraceNote};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Late {
@@ -121,8 +121,8 @@ fn controllers(text: &str) -> Result<Vec<ControllerKind>, BadInput> {
 }
 
 /// cPID, aPID, anPID, … as the plot labels them.
-fn display(contender: &anpid::table1::Contender) -> String {
-    anpid::budget_plot::contender_label(contender)
+fn display(contender: &anpid::analysis::table1::Contender) -> String {
+    anpid::tools::budget_plot::contender_label(contender)
 }
 
 fn ms(us: f64) -> String {
@@ -196,7 +196,7 @@ fn request(args: &BudgetArgs) -> anyhow::Result<BudgetRequest> {
             let trace = Trace::load(path).map_err(|e| {
                 BadInput(format!(
                     "--trace: {}",
-                    anpid::errors::error_chain_sentence(&e)
+                    anpid::model::errors::error_chain_sentence(&e)
                 ))
             })?;
             if trace.percentiles().max_us == 0.0 {
@@ -231,7 +231,7 @@ fn request(args: &BudgetArgs) -> anyhow::Result<BudgetRequest> {
         config,
         controllers: controllers(args.controller.as_deref().unwrap_or("all"))?
             .into_iter()
-            .map(anpid::table1::Contender::Builtin)
+            .map(anpid::analysis::table1::Contender::Builtin)
             .collect(),
         sweep,
         tolerance,
@@ -241,7 +241,9 @@ fn request(args: &BudgetArgs) -> anyhow::Result<BudgetRequest> {
 }
 
 fn point_json(point: &Point, trace: bool) -> Value {
-    let axis = |pick: fn(&anpid::metrics::TrackingMetrics) -> anpid::metrics::AxisMetrics| {
+    let axis = |pick: fn(
+        &anpid::model::metrics::TrackingMetrics,
+    ) -> anpid::model::metrics::AxisMetrics| {
         point
             .tracking
             .map(|m| {
@@ -434,7 +436,7 @@ pub fn run(args: &BudgetArgs) -> anyhow::Result<ExitCode> {
         print_text(&report, &request.config, bound, args.trace.as_ref());
     }
     if let Some(dir) = &args.plot {
-        let path = anpid::budget_plot::write(&report, dir)
+        let path = anpid::tools::budget_plot::write(&report, dir)
             .with_context(|| format!("cannot plot into {}", dir.display()))?;
         eprintln!("wrote {}", path.display());
     }

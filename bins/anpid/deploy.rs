@@ -1,7 +1,7 @@
 //! The deployment-test options of `anpid run`, `anpid report` and `anpid baseline`: a load
 //! beside the measurement (`--stress`), CI gates (`--gate`, `--junit`) and cyclictest-format
-//! stage histograms (`--hist-cyclictest`). The logic is in the library (`anpid::load`,
-//! `anpid::gate`, `anpid::cyclictest`); this wires it to options, files and the terminal.
+//! stage histograms (`--hist-cyclictest`). The logic is in the library (`anpid::platform::load`,
+//! `anpid::analysis::gate`, `anpid::analysis::cyclictest`); this wires it to options, files and the terminal.
 
 use std::fs::File;
 use std::io::Write;
@@ -11,11 +11,11 @@ use std::time::Duration;
 use anyhow::Context;
 
 use crate::cli::BadInput;
+use anpid::analysis::cyclictest;
+use anpid::analysis::gate::{GateFile, GateReport, Metrics};
 use anpid::config::Config;
-use anpid::cyclictest;
-use anpid::gate::{GateFile, GateReport, Metrics};
-use anpid::load::{CorePlacement, LoadGuard, LoadOptions, LoadSpec};
 use anpid::log::LogContents;
+use anpid::platform::load::{CorePlacement, LoadGuard, LoadOptions, LoadSpec};
 
 /// `--stress SPEC`.
 #[derive(Debug, Clone, Default, clap::Args)]
@@ -35,7 +35,7 @@ impl LoadArgs {
     /// exit 2).
     pub fn check(&self, config: &Config) -> anyhow::Result<()> {
         if let Some(spec) = &self.stress {
-            anpid::load::probe(&anpid::load::plan(spec, &placement(config)))
+            anpid::platform::load::probe(&anpid::platform::load::plan(spec, &placement(config)))
                 .with_context(|| format!("--stress {spec}"))?;
         }
         Ok(())
@@ -57,7 +57,7 @@ impl LoadArgs {
             &placement(config),
             &LoadOptions {
                 dir: dir.to_owned(),
-                safety_timeout: anpid::load::safety_timeout_for(planned),
+                safety_timeout: anpid::platform::load::safety_timeout_for(planned),
             },
         )
         .with_context(|| format!("cannot start the load `--stress {spec}`"))?;

@@ -2,10 +2,10 @@
 
 use std::path::Path;
 
-use anpid::errors::error_chain_sentence;
+use anpid::model::errors::error_chain_sentence;
 
 use crate::cli::{BadInput, check_input_file};
-use anpid::log::replay::{ControllerChoice, SliceErrorOrRead, check_controller_source, slice};
+use anpid::analysis::replay::{ControllerChoice, SliceErrorOrRead, check_controller_source, slice};
 use anpid::log::{CycleRange, LogReadError, LogStream};
 
 /// `--from-cycle A --to-cycle B`: a slice of the log.

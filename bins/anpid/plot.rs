@@ -4,10 +4,10 @@ use std::path::Path;
 
 use anyhow::Context;
 
-use anpid::latency::{PercentileSummary, Stage};
+use anpid::analysis::log_report::LogReport;
 use anpid::log::LogStream;
-use anpid::log::plot::{FloorCurve, PlotCollector};
-use anpid::log::report::LogReport;
+use anpid::platform::latency::{PercentileSummary, Stage};
+use anpid::tools::plot::{FloorCurve, PlotCollector};
 
 /// The floor measured by `anpid run --baseline`, from the `report.json` beside the log.
 fn floor_beside(log: &Path) -> Vec<FloorCurve> {

@@ -6,9 +6,9 @@ use std::process::ExitCode;
 use anyhow::Context;
 use serde_json::json;
 
-use anpid::control::ControllerKind;
-use anpid::log::replay::{self, ComparisonReport};
-use anpid::metrics::TrackingMetrics;
+use anpid::analysis::replay::{self, ComparisonReport};
+use anpid::model::control::ControllerKind;
+use anpid::model::metrics::TrackingMetrics;
 use anpid::process::external_replay;
 
 use crate::log_input::{SliceArgs, open_log_input, read_error, read_log_input, slice_input};

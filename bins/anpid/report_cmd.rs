@@ -6,10 +6,10 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 
-use anpid::latency::percentile_table;
-use anpid::log::plot::PlotCollector;
-use anpid::log::report::{LogReport, ReportError, analyse};
+use anpid::analysis::log_report::{LogReport, ReportError, analyse};
 use anpid::log::{CycleRecords, LogStream, LoggedCycle, columns};
+use anpid::platform::latency::percentile_table;
+use anpid::tools::plot::PlotCollector;
 
 use crate::log_input::{SliceArgs, open_log_input, read_error, slice_input};
 
@@ -278,11 +278,11 @@ pub fn run(args: &ReportArgs) -> anyhow::Result<ExitCode> {
     if outputs.wants_histogram() {
         outputs.write_histogram(&crate::log_input::read_log_input(&args.log)?)?;
     }
-    let verdicts = outputs.evaluate(&anpid::gate::log_metrics(&report))?;
+    let verdicts = outputs.evaluate(&anpid::analysis::gate::log_metrics(&report))?;
     if let Some(verdicts) = &verdicts {
         crate::deploy::print_gates(verdicts, args.json);
     }
-    use anpid::report::exit_code;
+    use anpid::analysis::run_report::exit_code;
     let own = if report.ok() {
         exit_code::OK
     } else {
@@ -290,6 +290,8 @@ pub fn run(args: &ReportArgs) -> anyhow::Result<ExitCode> {
     };
     Ok(ExitCode::from(exit_code::with_gates(
         own,
-        verdicts.as_ref().map(anpid::gate::GateReport::passed),
+        verdicts
+            .as_ref()
+            .map(anpid::analysis::gate::GateReport::passed),
     )))
 }

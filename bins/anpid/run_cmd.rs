@@ -11,6 +11,7 @@ use anyhow::Context;
 use crate::cli::{BadInput, ConfigArgs, check_distinct_files, check_output_dir};
 use anpid::config::LoopMode;
 use anpid::ipc::{self, RunNames, Services};
+use anpid::platform::signals;
 use anpid::process::{self, launcher, launcher::LaunchObserver};
 
 #[derive(Debug, clap::Args)]
@@ -108,11 +109,11 @@ fn loop_overrides(args: &RunArgs) -> Result<Vec<String>, BadInput> {
 struct Progress {
     _node: iceoryx2::node::Node<ipc::Ipc>,
     _services: Services,
-    progress: iceoryx2::port::subscriber::Subscriber<ipc::Ipc, ipc::messages::ProgressMsg, ()>,
+    progress: iceoryx2::port::subscriber::Subscriber<ipc::Ipc, anpid::wire::ProgressMsg, ()>,
     planned: u64,
     last_draw: Instant,
     last_done: u64,
-    latest: ipc::messages::ProgressMsg,
+    latest: anpid::wire::ProgressMsg,
 }
 
 impl Progress {
@@ -127,7 +128,7 @@ impl Progress {
             planned,
             last_draw: Instant::now(),
             last_done: 0,
-            latest: ipc::messages::ProgressMsg::default(),
+            latest: anpid::wire::ProgressMsg::default(),
         })
     }
 
@@ -198,7 +199,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
         .check_real_time()
         .map_err(|e| BadInput(e.to_string()))?;
     if config.log.live {
-        anpid::log::live::check_address(config.log.live_addr).map_err(|error| {
+        anpid::tools::live::check_address(config.log.live_addr).map_err(|error| {
             let cause =
                 std::error::Error::source(&error).map_or(String::new(), |s| format!(": {s}"));
             BadInput(format!("log.live_addr: {error}{cause}"))
@@ -234,12 +235,12 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     args.load.check(&config)?;
     let (names, dir) = launcher::prepare(&args.out, &config)?;
     // From here a Ctrl-C stops the run in order, and the load with it.
-    process::install_termination_handler();
+    signals::install_termination_handler();
     let load = args
         .load
         .start(&config, &dir, planned_duration(&config, args.baseline))?;
     if let Some(guard) = &load {
-        anpid::load::write_run_description(&dir, guard.description())
+        anpid::platform::load::write_run_description(&dir, guard.description())
             .with_context(|| format!("cannot write the load description into {}", dir.display()))?;
     }
 
@@ -247,10 +248,10 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
         match crate::baseline_cmd::measure(&config, &names) {
             Ok(floor) => Some(floor),
             // A Ctrl-C reaches the floor's measuring child too; the load stops with `load`.
-            Err(_) if process::termination_requested() => {
-                let signal = process::termination_signal().unwrap_or(libc::SIGINT);
+            Err(_) if signals::termination_requested() => {
+                let signal = signals::termination_signal().unwrap_or(libc::SIGINT);
                 eprintln!("anpid: interrupted while measuring the floor; nothing ran");
-                return Ok(ExitCode::from(process::interrupted_exit_code(signal)));
+                return Ok(ExitCode::from(signals::interrupted_exit_code(signal)));
             }
             Err(error) => return Err(error),
         }
@@ -289,14 +290,16 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
             output_errors.push(format!("--hist-cyclictest: {error:#}"));
         }
     }
-    match outputs.evaluate(&anpid::gate::run_metrics(&report)) {
+    match outputs.evaluate(&anpid::analysis::gate::run_metrics(&report)) {
         Ok(Some(gates)) => report.record_gates(gates),
         Ok(None) => {}
         Err(error) => output_errors.push(format!("{error:#}")),
     }
     if !output_errors.is_empty() {
         report.errors.extend(output_errors.iter().cloned());
-        report.exit_code = report.exit_code.max(anpid::report::exit_code::FAILED);
+        report.exit_code = report
+            .exit_code
+            .max(anpid::analysis::run_report::exit_code::FAILED);
     }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);

@@ -9,16 +9,16 @@ use anyhow::Context;
 use serde_json::json;
 
 use crate::cli::{BadInput, ConfigArgs, check_input_file, check_output_file};
-use anpid::arm::ArmState;
+use anpid::analysis::verify::VerdictTotals;
 use anpid::config::Config;
-use anpid::latency::LatencyHistograms;
-use anpid::latency_model::{self, DelayLaw, Latency, LatencySpec};
-use anpid::log::verify::VerdictTotals;
+use anpid::log::summaries::PlantEnd;
 use anpid::log::{LoggedCycle, McapLogWriter, RunMetadata, RunSummary, columns};
-use anpid::metrics::TrackingMetrics;
-use anpid::process::plant::PlantEnd;
+use anpid::model::arm::ArmState;
+use anpid::model::metrics::TrackingMetrics;
+use anpid::platform::latency::LatencyHistograms;
+use anpid::sim::latency_model::{self, DelayLaw, Latency, LatencySpec};
 use anpid::sim::{self, CycleRecord, ObserverError, SimEnd, SimObserver, SimulatedTimeline};
-use anpid::timing::LateTorque;
+use anpid::timing::machine::LateTorque;
 
 #[derive(Debug, clap::Args)]
 pub struct SimArgs {
@@ -166,7 +166,7 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
             Some(Latency::from_spec(&spec, seed).map_err(|e| {
                 BadInput(format!(
                     "--latency {text}: {}",
-                    anpid::errors::error_chain_sentence(&e)
+                    anpid::model::errors::error_chain_sentence(&e)
                 ))
             })?)
         }
@@ -213,7 +213,7 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
                 BadInput(format!(
                     "--mcap {}: cannot create it: {}",
                     path.display(),
-                    anpid::errors::error_chain_sentence(&e)
+                    anpid::model::errors::error_chain_sentence(&e)
                 ))
             })?,
             LatencyHistograms::new(),
@@ -271,7 +271,7 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
                     "latency": args.latency,
                     "end": "diverged",
                     "diverged_at_cycle": fault.cycle(),
-                    "error": anpid::errors::error_chain_sentence(&error),
+                    "error": anpid::model::errors::error_chain_sentence(&error),
                 });
                 println!("{}", serde_json::to_string_pretty(&object)?);
             }
@@ -367,7 +367,9 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
              ({}; 0 disables the stop)",
             limit.cycles, limit_key
         );
-        return Ok(ExitCode::from(anpid::report::exit_code::FAILED));
+        return Ok(ExitCode::from(
+            anpid::analysis::run_report::exit_code::FAILED,
+        ));
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -7,8 +7,8 @@ use std::time::Instant;
 use serde_json::json;
 
 use crate::cli::BadInput;
-use anpid::control::ControllerKind;
-use anpid::table1::{Comparison, Contender};
+use anpid::analysis::table1::{Comparison, Contender};
+use anpid::model::control::ControllerKind;
 
 #[derive(Debug, clap::Args)]
 pub struct Table1Args {

@@ -1,5 +1,5 @@
 //! `anpid tune`: measures the layouts this machine allows at a rate and writes the best as a
-//! configuration. What to try and how to rank is the library's ([`anpid::tune`]); this
+//! configuration. What to try and how to rank is the library's ([`anpid::tools::tune`]); this
 //! command measures: the ping-pong floor of every accepted pairing (`anpid baseline` in a
 //! child), then short real runs of the loop (the launcher of `anpid run`) for the promising
 //! ones.
@@ -13,8 +13,9 @@ use anyhow::Context;
 
 use crate::cli::{BadInput, ConfigArgs, check_distinct_files, check_output_dir, check_output_file};
 use anpid::config::Config;
-use anpid::process::{self, launcher};
-use anpid::tune::{self, Candidate, Outcome, Pairing, PairingFloor};
+use anpid::platform::signals;
+use anpid::process::launcher;
+use anpid::tools::tune::{self, Candidate, Outcome, Pairing, PairingFloor};
 
 #[derive(Debug, clap::Args)]
 pub struct TuneArgs {
@@ -53,21 +54,25 @@ struct ThrottleGuard {
 
 impl ThrottleGuard {
     fn lift() -> anyhow::Result<Self> {
-        let original = anpid::rt::read_rt_throttle()
+        let original = anpid::platform::rt::read_rt_throttle()
             .context("cannot read the RT throttle")?
             .runtime_us;
-        anpid::rt::write_rt_runtime_us(-1)
-            .with_context(|| format!("cannot write -1 to {}", anpid::rt::SCHED_RT_RUNTIME_US))?;
+        anpid::platform::rt::write_rt_runtime_us(-1).with_context(|| {
+            format!(
+                "cannot write -1 to {}",
+                anpid::platform::rt::SCHED_RT_RUNTIME_US
+            )
+        })?;
         Ok(Self { original })
     }
 }
 
 impl Drop for ThrottleGuard {
     fn drop(&mut self) {
-        if let Err(error) = anpid::rt::write_rt_runtime_us(self.original) {
+        if let Err(error) = anpid::platform::rt::write_rt_runtime_us(self.original) {
             eprintln!(
                 "anpid tune: error: cannot restore {} to {}: {error}",
-                anpid::rt::SCHED_RT_RUNTIME_US,
+                anpid::platform::rt::SCHED_RT_RUNTIME_US,
                 self.original
             );
         }
@@ -171,7 +176,7 @@ fn config_of(
 
 fn row(outcome: &Outcome, base: &Config, winner: bool) -> String {
     let c = &outcome.candidate;
-    let pick = |s: Option<anpid::latency::PercentileSummary>, f: fn(&_) -> f64| {
+    let pick = |s: Option<anpid::platform::latency::PercentileSummary>, f: fn(&_) -> f64| {
         s.map_or_else(|| "-".to_owned(), |s| format!("{:.1}", f(&s)))
     };
     let rt = outcome.round_trip_us;
@@ -212,13 +217,13 @@ pub fn run(args: &TuneArgs) -> anyhow::Result<ExitCode> {
     let base = config_of(args, &[], None)?;
     base.check_real_time()
         .map_err(|e| BadInput(format!("the configuration to tune: {e}")))?;
-    let cpus: Vec<usize> = anpid::report::RtSystem::read().cpus;
+    let cpus: Vec<usize> = anpid::analysis::run_report::RtSystem::read().cpus;
     if cpus.is_empty() {
         anyhow::bail!("cannot read the CPUs this process may use");
     }
     let started = Instant::now();
     ipc_cleanup()?;
-    process::install_termination_handler();
+    signals::install_termination_handler();
     let (accepted, refused) = tune::pairings(&base, &cpus);
     let base_pairing = Pairing::of(&base);
     println!(
@@ -238,7 +243,7 @@ pub fn run(args: &TuneArgs) -> anyhow::Result<ExitCode> {
     // 1. The floor of every accepted pairing.
     let mut floors = Vec::new();
     for pairing in &accepted {
-        if process::termination_requested() {
+        if signals::termination_requested() {
             break;
         }
         let config = config_of(args, &pairing.overrides(), None)?;
@@ -311,13 +316,13 @@ pub fn run(args: &TuneArgs) -> anyhow::Result<ExitCode> {
         Ok(())
     };
     for candidate in &candidates {
-        if process::termination_requested() {
+        if signals::termination_requested() {
             break;
         }
         run_one(candidate, &mut progress, &mut outcomes)?;
     }
     // 3. With --allow-rt-throttle-change: the two best again, the throttle lifted.
-    if args.allow_rt_throttle_change && !process::termination_requested() {
+    if args.allow_rt_throttle_change && !signals::termination_requested() {
         let mut ranked = outcomes.clone();
         tune::rank(&mut ranked, &base);
         let best: Vec<Candidate> = ranked
@@ -330,7 +335,7 @@ pub fn run(args: &TuneArgs) -> anyhow::Result<ExitCode> {
             .collect();
         let guard = ThrottleGuard::lift()?;
         for candidate in &best {
-            if process::termination_requested() {
+            if signals::termination_requested() {
                 break;
             }
             run_one(candidate, &mut progress, &mut outcomes)?;
@@ -339,9 +344,9 @@ pub fn run(args: &TuneArgs) -> anyhow::Result<ExitCode> {
         candidates.extend(best);
     }
     progress.finish();
-    if let Some(signal) = process::termination_signal() {
+    if let Some(signal) = signals::termination_signal() {
         eprintln!("anpid tune: interrupted; nothing written");
-        return Ok(ExitCode::from(process::interrupted_exit_code(signal)));
+        return Ok(ExitCode::from(signals::interrupted_exit_code(signal)));
     }
 
     let winner = tune::rank(&mut outcomes, &base).cloned();
@@ -377,7 +382,9 @@ pub fn run(args: &TuneArgs) -> anyhow::Result<ExitCode> {
     );
     let Some(winner) = winner else {
         println!("no layout ran clean (status ok with 0 lost records): nothing to recommend");
-        return Ok(ExitCode::from(anpid::report::exit_code::FAILED));
+        return Ok(ExitCode::from(
+            anpid::analysis::run_report::exit_code::FAILED,
+        ));
     };
     let c = &winner.candidate;
     if c.is_layout_of(&base) {

@@ -1,4 +1,4 @@
-//! A controller written against [`anpid::control::Controller`], outside the library: a
+//! A controller written against [`anpid::model::control::Controller`], outside the library: a
 //! task-space PID through the Jacobian transpose,
 //!
 //! ```text
@@ -10,11 +10,11 @@
 
 use nalgebra::Vector2;
 
-use anpid::arm::ArmParams;
 use anpid::config::Config;
-use anpid::control::gain_law::PidGains;
-use anpid::control::{Controller, ControllerOutput, SensorSample, SnapshotLengthError};
-use anpid::reference::ReferenceSample;
+use anpid::model::arm::ArmParams;
+use anpid::model::control::gain_law::PidGains;
+use anpid::model::control::{Controller, ControllerOutput, SensorSample, SnapshotLengthError};
+use anpid::model::reference::ReferenceSample;
 
 #[derive(Debug, Clone)]
 pub struct JacobianTransposePid {

@@ -12,18 +12,18 @@
 //! `anpid run --controller-cmd` (it appends `--run-id ID --config FILE …`).
 //!
 //! The controller lives in its own file (`jacobian_transpose_pid.rs`) and implements
-//! [`anpid::control::Controller`]; the library does the wiring: the plant, the noise, the
+//! [`anpid::model::control::Controller`]; the library does the wiring: the plant, the noise, the
 //! reference, the metrics, the table.
 
 mod jacobian_transpose_pid;
 
-use anpid::budget;
+use anpid::analysis::budget;
+use anpid::analysis::table1::{Comparison, Contender};
 use anpid::config::Config;
-use anpid::control::ControllerKind;
+use anpid::model::control::ControllerKind;
 use anpid::process::ProcessOptions;
 use anpid::process::controller::serve_process;
 use anpid::sim;
-use anpid::table1::{Comparison, Contender};
 use jacobian_transpose_pid::JacobianTransposePid;
 
 const USAGE: &str = "usage: custom_controller sim [SCENARIO] [--set KEY=VALUE]... | \
@@ -68,7 +68,7 @@ fn main() -> Result<std::process::ExitCode, Box<dyn std::error::Error>> {
         );
         // The exit codes of anpid-controller: 1 on an error, 128 + the signal when one cut the
         // run short, else 0.
-        let signal = anpid::process::termination_signal().filter(|_| s.interrupted);
+        let signal = anpid::platform::signals::termination_signal().filter(|_| s.interrupted);
         return Ok(match (&run.error, signal) {
             (Some(error), _) => {
                 eprintln!(
@@ -77,9 +77,9 @@ fn main() -> Result<std::process::ExitCode, Box<dyn std::error::Error>> {
                 );
                 std::process::ExitCode::FAILURE
             }
-            (None, Some(signal)) => {
-                std::process::ExitCode::from(anpid::process::interrupted_exit_code(signal))
-            }
+            (None, Some(signal)) => std::process::ExitCode::from(
+                anpid::platform::signals::interrupted_exit_code(signal),
+            ),
             (None, None) => std::process::ExitCode::SUCCESS,
         });
     }

@@ -200,7 +200,7 @@ pub const MAX_SAMPLES: f64 = 1e9;
 /// the longest run.
 pub const MAX_RK4_STEPS: f64 = 1e10;
 /// The shared memory the state, command and cycle channels may map, estimated by
-/// [`crate::ipc::channels_shm_bytes`]. A fixed bound rather than a share of `/dev/shm`, so that
+/// [`crate::wire::channels_shm_bytes`]. A fixed bound rather than a share of `/dev/shm`, so that
 /// a configuration (and a logged one, replayed elsewhere) gets the same verdict on every
 /// machine; a smaller `/dev/shm` (Docker's default is 64 MB) still fails at start-up, with
 /// iceoryx2's error.
@@ -219,7 +219,7 @@ const fn max_logger_buffer() -> u64 {
     let (mut fits, mut too_deep) = (1u64, 1u64 << 40);
     while too_deep - fits > 1 {
         let middle = fits + (too_deep - fits) / 2;
-        if crate::ipc::channels_shm_bytes(middle as usize) <= LOGGER_SHM_LIMIT_BYTES {
+        if crate::wire::channels_shm_bytes(middle as usize) <= LOGGER_SHM_LIMIT_BYTES {
             fits = middle;
         } else {
             too_deep = middle;
@@ -935,7 +935,7 @@ mod tests {
 
     #[test]
     fn the_deepest_logger_buffer_is_the_last_within_the_shared_memory_limit() {
-        use crate::ipc::channels_shm_bytes;
+        use crate::wire::channels_shm_bytes;
         let deepest = MAX_LOGGER_BUFFER as usize;
         assert!(channels_shm_bytes(deepest) <= LOGGER_SHM_LIMIT_BYTES);
         assert!(channels_shm_bytes(deepest + 1) > LOGGER_SHM_LIMIT_BYTES);

@@ -15,10 +15,10 @@ use std::mem::{align_of, size_of};
 use iceoryx2::prelude::ZeroCopySend;
 use serde::Serialize;
 
-use super::messages::{
-    CommandMsg, CycleMsg, HelloMsg, LateTorqueMsg, ProgressMsg, SnapshotMsg, StateMsg, SwitchMsg,
+use crate::wire::{
+    CommandMsg, CycleMsg, CycleStamps, HelloMsg, LateTorqueMsg, ProgressMsg, SnapshotMsg, StateMsg,
+    SwitchMsg,
 };
-use crate::latency::CycleStamps;
 
 /// The contract's version: bumped with any change of what a controller must do.
 pub const CONTRACT_VERSION: u32 = 1;
@@ -513,7 +513,7 @@ pub fn contract() -> Contract {
 /// The handshake this build's own controller sends.
 pub fn own_hello() -> HelloMsg {
     HelloMsg {
-        magic: super::messages::HELLO_MAGIC,
+        magic: crate::wire::HELLO_MAGIC,
         pid: std::process::id(),
         _reserved: 0,
         state_hash: state().hash_value(),
@@ -553,7 +553,7 @@ pub enum ContractMismatch {
 /// Checks a controller's handshake against this build's contract.
 pub fn check_hello(hello: &HelloMsg) -> Result<(), ContractMismatch> {
     let pid = hello.pid;
-    if hello.magic != super::messages::HELLO_MAGIC {
+    if hello.magic != crate::wire::HELLO_MAGIC {
         return Err(ContractMismatch::Magic {
             pid,
             magic: hello.magic,

@@ -543,7 +543,7 @@ fn open_node_counter(path: &Path, you: u32) -> std::io::Result<File> {
                     .is_ok_and(|meta| meta.uid() == you && meta.mode() & 0o777 == 0o200);
                 if !initialising
                     || started.elapsed() >= NODE_COUNTER_INIT_WAIT
-                    || crate::process::termination_requested()
+                    || crate::platform::signals::termination_requested()
                 {
                     return Err(error);
                 }

@@ -15,43 +15,14 @@
 //! - every `log.snapshot_interval_s` the controller may publish a [`SnapshotMsg`] (to the
 //!   logger): its state before it steps that cycle, where a sliced replay of the log starts.
 
-use iceoryx2::prelude::ZeroCopySend;
-
-use crate::control::ControllerOutput;
-use crate::control::signals::Signals;
-use crate::cycle::{Actuation, PlantSample};
-use crate::latency::CycleStamps;
-use crate::timing::{CycleVerdict, LateTorque, Switch, Switches, TorqueSource, Verdict};
-
-// SAFETY: CycleStamps is #[repr(C)] and holds only u64 fields: no pointers, no padding, valid
-// for every bit pattern, so it may be shared between processes.
-unsafe impl ZeroCopySend for CycleStamps {}
-
-/// What a message stands for.
-pub mod kind {
-    /// A sample of the running loop.
-    pub const SAMPLE: u32 = 0;
-    /// The sender has finished; `cycle` is the number of cycles it completed.
-    pub const END: u32 = 1;
-    /// The sender is giving up; `cycle` is the cycle at which it failed.
-    pub const ABORT: u32 = 2;
-}
-
-/// Plant → controller, logger: the state at tick k.
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[repr(C)]
-#[type_name("anpid::StateMsg.v1")]
-pub struct StateMsg {
-    pub cycle: u64,
-    pub kind: u32,
-    pub _reserved: u32,
-    pub t: f64,
-    pub q: [f64; 2],
-    pub dq: [f64; 2],
-    pub scheduled_ns: u64,
-    pub wake_ns: u64,
-    pub published_ns: u64,
-}
+use crate::model::control::ControllerOutput;
+use crate::timing::cycle::{Actuation, PlantSample};
+use crate::timing::machine::{CycleVerdict, LateTorque, Switch, Switches, TorqueSource, Verdict};
+use crate::wire::{
+    CommandMsg, CycleMsg, CycleStamps, HELLO_NAME_BYTES, LateTorqueMsg, SNAPSHOT_MAX_VALUES,
+    SNAPSHOT_NAME_BYTES, SnapshotMsg, StateMsg, SwitchMsg, WIRE_SWITCHES, command_flags, kind,
+    source,
+};
 
 impl StateMsg {
     pub fn sample(&self) -> PlantSample {
@@ -73,31 +44,6 @@ impl StateMsg {
             ..Self::default()
         }
     }
-}
-
-/// [`CommandMsg::flags`] bits.
-pub mod command_flags {
-    /// The controller's output was not finite: `tau` holds the controller's fallback (zero) and
-    /// the plant treats the command as a miss (deadline mode) or a fault (lockstep).
-    pub const NOT_FINITE: u32 = 1;
-}
-
-/// Controller → plant, logger: τ_k and every internal signal that produced it.
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[repr(C)]
-#[type_name("anpid::CommandMsg.v2")]
-pub struct CommandMsg {
-    pub cycle: u64,
-    pub kind: u32,
-    /// [`command_flags`] bits.
-    pub flags: u32,
-    pub t: f64,
-    /// Every signal of the output, in [`crate::control::signals::SIGNALS`] order (τ first).
-    pub signals: Signals,
-    /// The state's publish stamp, echoed so that the plant can match and time the round trip.
-    pub state_published_ns: u64,
-    pub state_received_ns: u64,
-    pub published_ns: u64,
 }
 
 impl CommandMsg {
@@ -132,26 +78,6 @@ impl CommandMsg {
     pub fn output(&self) -> ControllerOutput {
         ControllerOutput::from_signals(self.t, &self.signals)
     }
-}
-
-/// One torque switch on the wire (see [`Switch`]).
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[repr(C)]
-pub struct SwitchMsg {
-    pub offset_ns: u64,
-    pub tau: [f64; 2],
-    /// [`source`] code.
-    pub source: u32,
-    /// 1 when `command_cycle` is set.
-    pub has_command: u32,
-    pub command_cycle: u64,
-}
-
-/// `TorqueSource` on the wire.
-pub mod source {
-    pub const CONTROLLER: u32 = 0;
-    pub const HOLD: u32 = 1;
-    pub const ZERO: u32 = 2;
 }
 
 pub fn source_code(source: TorqueSource) -> u32 {
@@ -193,41 +119,6 @@ pub fn verdict_from_code(code: u32) -> Option<Verdict> {
         5 => Verdict::Invalid,
         _ => return None,
     })
-}
-
-/// Switches a cycle record carries: the real-time plant never needs more than two (the torque
-/// in force, then the command or the zero fallback).
-pub const WIRE_SWITCHES: usize = 4;
-
-/// Plant → logger: cycle k, complete — the state, what acted when, every stamp, the verdict.
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[repr(C)]
-#[type_name("anpid::CycleMsg.v3")]
-pub struct CycleMsg {
-    pub cycle: u64,
-    pub kind: u32,
-    /// [`source`] code of what the cycle resolved to.
-    pub source: u32,
-    pub t: f64,
-    pub q: [f64; 2],
-    pub dq: [f64; 2],
-    pub noise: [f64; 2],
-    pub stamps: CycleStamps,
-    /// 0 in lockstep.
-    pub deadline_ns: u64,
-    pub wait_end_ns: u64,
-    pub skipped_ticks: u64,
-    pub miss_streak: u64,
-    pub verdict: u32,
-    pub late_discarded: u32,
-    pub late_applied: u32,
-    pub deferred_switches: u32,
-    pub controller_lost: u32,
-    pub switch_count: u32,
-    /// 1 when torque k, as received, was finite and not flagged (or none was received).
-    pub torque_valid: u32,
-    pub _reserved: u32,
-    pub switches: [SwitchMsg; WIRE_SWITCHES],
 }
 
 /// A verdict with more switches than a cycle record carries.
@@ -345,22 +236,6 @@ impl CycleMsg {
     }
 }
 
-/// Plant → logger: a torque that was not on time, received during another cycle's wait (or
-/// its own, after the deadline — then it is also in that cycle's stamps).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
-#[repr(C)]
-#[type_name("anpid::LateTorqueMsg.v1")]
-pub struct LateTorqueMsg {
-    /// The cycle the torque was computed for.
-    pub cycle: u64,
-    pub received_ns: u64,
-    pub received_in_cycle: u64,
-    /// Counts the late torques of the run from 0, so that a lost record shows.
-    pub index: u64,
-    pub valid: u32,
-    pub applied: u32,
-}
-
 impl LateTorqueMsg {
     pub fn new(late: &LateTorque, index: u64) -> Self {
         Self {
@@ -384,53 +259,6 @@ impl LateTorqueMsg {
     }
 }
 
-/// Longest type name a [`HelloMsg`] carries (NUL-padded).
-pub const HELLO_NAME_BYTES: usize = 64;
-
-/// `HelloMsg::magic`: "anpidhi1" as a little-endian u64.
-pub const HELLO_MAGIC: u64 = u64::from_le_bytes(*b"anpidhi1");
-
-/// Controller → plant, once, before the controller opens the state and command services: the
-/// start-up handshake (see `docs/controller-contract.md`). It names the state and command types
-/// the controller was written against and a hash of each one's full layout (field names,
-/// types, offsets; [`crate::ipc::contract`]), so that a controller with another layout is
-/// refused with a sentence naming the difference, where iceoryx2 alone (it matches a type by
-/// name, size and alignment only) would connect it to garbage or leave the plant waiting.
-///
-/// This layout is frozen: a new handshake gets a new type name.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
-#[repr(C)]
-#[type_name("anpid::HelloMsg.v1")]
-pub struct HelloMsg {
-    /// [`HELLO_MAGIC`].
-    pub magic: u64,
-    /// The controller's process id (for messages only).
-    pub pid: u32,
-    pub _reserved: u32,
-    /// [`crate::ipc::contract::MessageLayout::hash`] of the state type the controller reads.
-    pub state_hash: u64,
-    /// The same for the command type it publishes.
-    pub command_hash: u64,
-    /// The state type's iceoryx2 type name, UTF-8, NUL-padded.
-    pub state_type: [u8; HELLO_NAME_BYTES],
-    /// The command type's iceoryx2 type name, UTF-8, NUL-padded.
-    pub command_type: [u8; HELLO_NAME_BYTES],
-}
-
-impl Default for HelloMsg {
-    fn default() -> Self {
-        Self {
-            magic: 0,
-            pid: 0,
-            _reserved: 0,
-            state_hash: 0,
-            command_hash: 0,
-            state_type: [0; HELLO_NAME_BYTES],
-            command_type: [0; HELLO_NAME_BYTES],
-        }
-    }
-}
-
 /// `name` NUL-padded into a [`HelloMsg`] name field (cut at [`HELLO_NAME_BYTES`]).
 pub fn hello_name(name: &str) -> [u8; HELLO_NAME_BYTES] {
     let mut out = [0u8; HELLO_NAME_BYTES];
@@ -444,46 +272,6 @@ pub fn hello_name(name: &str) -> [u8; HELLO_NAME_BYTES] {
 pub fn hello_name_text(name: &[u8; HELLO_NAME_BYTES]) -> String {
     let end = name.iter().position(|b| *b == 0).unwrap_or(name.len());
     String::from_utf8_lossy(&name[..end]).into_owned()
-}
-
-/// Values a [`SnapshotMsg`] carries at most (the built-in controllers need 516).
-pub const SNAPSHOT_MAX_VALUES: usize = 1024;
-
-/// Longest controller name a [`SnapshotMsg`] carries (UTF-8, NUL-padded).
-pub const SNAPSHOT_NAME_BYTES: usize = 32;
-
-/// Controller → logger, optional: the controller's state *before* it steps cycle `cycle`
-/// ([`crate::control::Controller::snapshot`]), every `log.snapshot_interval_s` from cycle 0
-/// ([`crate::config::Config::snapshot_due`]). The logger writes it to `/controller/snapshot`,
-/// where a sliced replay starts. A controller that publishes none is still a valid controller;
-/// its log's slices then replay from cycle 0.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[repr(C)]
-#[type_name("anpid::SnapshotMsg.v1")]
-pub struct SnapshotMsg {
-    /// The cycle whose state the controller had not yet stepped.
-    pub cycle: u64,
-    /// Counts the run's published snapshots from 0, so that a lost one shows.
-    pub index: u64,
-    pub kind: u32,
-    /// Values used in `values` (≤ [`SNAPSHOT_MAX_VALUES`]); the rest are 0.
-    pub len: u32,
-    /// The controller's name ([`crate::control::Controller::name`]), NUL-padded.
-    pub controller: [u8; SNAPSHOT_NAME_BYTES],
-    pub values: [f64; SNAPSHOT_MAX_VALUES],
-}
-
-impl Default for SnapshotMsg {
-    fn default() -> Self {
-        Self {
-            cycle: 0,
-            index: 0,
-            kind: kind::SAMPLE,
-            len: 0,
-            controller: [0; SNAPSHOT_NAME_BYTES],
-            values: [0.0; SNAPSHOT_MAX_VALUES],
-        }
-    }
 }
 
 /// A snapshot with more values than a [`SnapshotMsg`] carries.
@@ -541,23 +329,13 @@ impl SnapshotMsg {
     }
 }
 
-/// Plant → anyone watching: the run so far, about 20 times per second.
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[repr(C)]
-#[type_name("anpid::ProgressMsg.v1")]
-pub struct ProgressMsg {
-    pub cycles_completed: u64,
-    pub deadline_misses: u64,
-    pub late_torques: u64,
-    pub skipped_ticks: u64,
-}
-
 #[cfg(test)]
 mod tests {
     use std::mem::{align_of, offset_of, size_of};
 
     use super::*;
-    use crate::control::signals::SIGNAL_COUNT;
+    use crate::model::control::signals::SIGNAL_COUNT;
+    use crate::wire::ProgressMsg;
 
     #[test]
     fn state_layout() {

@@ -3,6 +3,9 @@
 //! dead runs leave behind.
 //!
 //! Who can reach a run's shared memory, and what remains open, is documented in [`domain`].
+//!
+//! May use: [`crate::model`], [`crate::wire`], [`crate::config`], [`crate::timing`],
+//! [`crate::platform`].
 
 pub mod contract;
 pub mod domain;
@@ -28,11 +31,14 @@ use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use iceoryx2::service::service_name::ServiceNameError;
 
 use crate::config::WaitStrategy;
+use crate::wire::{
+    CommandMsg, CycleMsg, HelloMsg, LateTorqueMsg, MAX_SUBSCRIBERS, PEER_BUFFER,
+    PUBLISHER_MAX_LOANED, ProgressMsg, SUBSCRIBER_MAX_BORROWED, SnapshotMsg, StateMsg,
+};
 use domain::{Domain, NodeCounterError, RuntimeDirError};
 pub use leftovers::{
     CleanReport, RemovedRun, RunCleanupFailure, remove_dead_runs, remove_run_leftovers,
 };
-use messages::{CommandMsg, CycleMsg, HelloMsg, LateTorqueMsg, ProgressMsg, SnapshotMsg, StateMsg};
 
 /// The iceoryx2 service flavour: single-threaded inter-process ports.
 pub type Ipc = ipc::Service;
@@ -109,12 +115,12 @@ impl RunNames {
         self.service("late")
     }
 
-    /// The controller's snapshots (controller → logger, [`messages::SnapshotMsg`], optional).
+    /// The controller's snapshots (controller → logger, [`crate::wire::SnapshotMsg`], optional).
     pub fn snapshot(&self) -> String {
         self.service("snapshot")
     }
 
-    /// The start-up handshake (controller → plant, [`messages::HelloMsg`]).
+    /// The start-up handshake (controller → plant, [`crate::wire::HelloMsg`]).
     pub fn hello(&self) -> String {
         self.service("hello")
     }
@@ -282,7 +288,8 @@ impl IpcSetupError {
     /// that the signal interrupted (`EventOpenError::Interrupt`, an `EINTR`). The process was
     /// asked to stop; it did not fail.
     pub fn is_interruption(&self) -> bool {
-        matches!(self, Self::Interrupted { .. }) || crate::process::termination_requested()
+        matches!(self, Self::Interrupted { .. })
+            || crate::platform::signals::termination_requested()
     }
 
     /// True when the service is not ready yet: it does not exist, or its creator has not
@@ -327,7 +334,7 @@ fn config_for(domain: &Domain, run_id: &str) -> Result<iceoryx2::config::Config,
 }
 
 /// Creates this process's node in the run's domain, joining the run (see [`domain`]). Signal
-/// handling stays with the process (`crate::process::termination_requested`), not with
+/// handling stays with the process (`crate::platform::signals::termination_requested`), not with
 /// iceoryx2.
 pub fn create_node(names: &RunNames, node_name: &str) -> Result<Node<Ipc>, IpcSetupError> {
     iceoryx2::prelude::set_log_level(LogLevel::Error);
@@ -455,61 +462,11 @@ impl Qos {
     }
 }
 
-/// Depth of the plant's and the controller's subscriber buffers: deep enough that a controller
-/// that falls behind processes every state in order instead of skipping one.
-pub const PEER_BUFFER: usize = 64;
-
 /// Depth of the logger's snapshot buffer: a snapshot comes every `log.snapshot_interval_s`
 /// (at least 1 ms), so 64 cover any drain stall of the logger but the longest; a snapshot the
-/// buffer drops shows as a gap in [`messages::SnapshotMsg::index`]. Fixed, so that the channel
+/// buffer drops shows as a gap in [`crate::wire::SnapshotMsg::index`]. Fixed, so that the channel
 /// maps about 1.2 MB (not counted by [`channels_shm_bytes`], which does not grow with it).
 pub const SNAPSHOT_BUFFER: usize = 64;
-
-/// Subscribers per pub-sub channel: the peer process, the logger and one spare.
-pub const MAX_SUBSCRIBERS: usize = 3;
-/// Samples a subscriber may hold at once.
-pub const SUBSCRIBER_MAX_BORROWED: usize = 4;
-/// Samples a publisher may loan at once.
-pub const PUBLISHER_MAX_LOANED: usize = 2;
-
-/// A conservative estimate of the shared memory (bytes) that the state, command, cycle and
-/// late channels map when the logger's buffer is `logger_buffer` samples deep.
-///
-/// iceoryx2 0.10 preallocates each publisher's data segment for
-/// `max_subscribers × (subscriber_max_buffer_size + max_borrowed) + history + max_loaned`
-/// samples of `header + payload` (`required_amount_of_samples_per_data_segment`), and each
-/// subscriber's connection holds queues of sample offsets as deep as the buffer. Measured on
-/// the project VM (iceoryx2 0.10.0, buffer 100 000): 2 067 bytes per buffer slot in all; this
-/// estimate counts 2 328 (16-byte rounding, 16 bytes of bookkeeping per sample, and 24 bytes per
-/// slot for every possible connection).
-pub const fn channels_shm_bytes(logger_buffer: usize) -> u64 {
-    let depth = if logger_buffer > PEER_BUFFER {
-        logger_buffer
-    } else {
-        PEER_BUFFER
-    };
-    let samples = (MAX_SUBSCRIBERS as u64)
-        .saturating_mul((depth as u64).saturating_add(SUBSCRIBER_MAX_BORROWED as u64))
-        .saturating_add(PUBLISHER_MAX_LOANED as u64);
-    let chunks = sample_bytes(size_of::<StateMsg>())
-        + sample_bytes(size_of::<CommandMsg>())
-        + sample_bytes(size_of::<CycleMsg>())
-        + sample_bytes(size_of::<LateTorqueMsg>());
-    // State, command, cycle and late: each may have MAX_SUBSCRIBERS connections as deep as the
-    // buffer.
-    let connection_slot_bytes = 4 * MAX_SUBSCRIBERS as u64 * 24;
-    samples.saturating_mul(chunks).saturating_add(
-        (depth as u64)
-            .saturating_add(SUBSCRIBER_MAX_BORROWED as u64)
-            .saturating_mul(connection_slot_bytes),
-    )
-}
-
-/// Bytes one sample of a `payload`-byte message takes in a data segment, rounded up.
-const fn sample_bytes(payload: usize) -> u64 {
-    let header = size_of::<iceoryx2::service::header::publish_subscribe::Header>();
-    ((header + payload).div_ceil(16) * 16 + 16) as u64
-}
 
 /// The three pub-sub services plus their wake-up events.
 pub struct Services {
@@ -697,7 +654,7 @@ impl Services {
             else {
                 return Err(error);
             };
-            if crate::process::termination_requested() {
+            if crate::platform::signals::termination_requested() {
                 return Err(IpcSetupError::Interrupted {
                     service,
                     run_id: names.run_id.clone(),
@@ -798,7 +755,7 @@ pub fn listener(factory: &EventFactory) -> Result<Listener<Ipc>, IpcSetupError> 
 
 /// Waits for the next sample on `subscriber` until `deadline_ns` (CLOCK_MONOTONIC), with the
 /// configured strategy. Returns the sample's value, or None at the deadline — or earlier, once
-/// termination is requested (`crate::process::termination_requested`; callers tell the two
+/// termination is requested (`crate::platform::signals::termination_requested`; callers tell the two
 /// apart with it).
 ///
 /// The event wait ends at the deadline within the timer's resolution: it polls the listener's
@@ -818,8 +775,8 @@ pub fn receive_until<T: std::fmt::Debug + ZeroCopySend + Copy>(
         if let Some(sample) = subscriber.receive()? {
             return Ok(Some(*sample));
         }
-        let now = crate::rt::now_ns();
-        if now >= deadline_ns || crate::process::termination_requested() {
+        let now = crate::platform::rt::now_ns();
+        if now >= deadline_ns || crate::platform::signals::termination_requested() {
             return Ok(None);
         }
         match strategy {
@@ -837,7 +794,7 @@ pub fn receive_until<T: std::fmt::Debug + ZeroCopySend + Copy>(
                 if let Some(sample) = subscriber.receive()? {
                     return Ok(Some(*sample));
                 }
-                let remaining_ns = deadline_ns.saturating_sub(crate::rt::now_ns());
+                let remaining_ns = deadline_ns.saturating_sub(crate::platform::rt::now_ns());
                 if remaining_ns == 0 {
                     continue;
                 }

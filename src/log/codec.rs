@@ -2,11 +2,12 @@
 //! the writer encodes with these, the reader decodes with them, so the two cannot drift.
 
 use super::proto::anpid as pb;
-use crate::control::ControllerOutput;
-use crate::control::signals::{SIGNAL_COUNT, SIGNALS, Signals};
-use crate::cycle::{Actuation, PlantSample};
-use crate::latency::{CycleStamps, Stage};
-use crate::timing::{CycleVerdict, LateTorque, Switch, Switches, TorqueSource, Verdict};
+use crate::model::control::ControllerOutput;
+use crate::model::control::signals::{SIGNAL_COUNT, SIGNALS, Signals};
+use crate::platform::latency::Stage;
+use crate::timing::cycle::{Actuation, PlantSample};
+use crate::timing::machine::{CycleVerdict, LateTorque, Switch, Switches, TorqueSource, Verdict};
+use crate::wire::CycleStamps;
 
 /// A message that decoded as protobuf but does not have the shape anpid writes.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]

@@ -2,8 +2,8 @@
 //! `anpid report --csv`, derived from the controller's signal list.
 
 use super::LoggedCycle;
-use crate::control::signals::SIGNALS;
-use crate::latency::CycleStamps;
+use crate::model::control::signals::SIGNALS;
+use crate::wire::CycleStamps;
 
 /// Column names, in order. Signal `s` of the controller gives `s_0` and `s_1` (x/y, or joint
 /// 1/2 for τ).

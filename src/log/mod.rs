@@ -14,7 +14,7 @@
 //! | `/arm/scene` | `foxglove.SceneUpdate` | `log.scene_rate_hz`, decimated by cycle |
 //! | `/controller/snapshot` | `anpid.ControllerSnapshot` | every `log.snapshot_interval_s`: the controller's state, where a sliced replay starts |
 //!
-//! With `log.live` the logger also serves these topics while the run goes on ([`live`]).
+//! With `log.live` the logger also serves these topics while the run goes on ([`crate::tools::live`]).
 //!
 //! Every schema is protobuf, described by one self-contained FileDescriptorSet compiled from
 //! `proto/` at build time ([`FILE_DESCRIPTOR_SET`]); every per-cycle message carries the 64-bit
@@ -36,39 +36,35 @@
 //!
 //! The writer closes a chunk (and flushes the file) whenever the log time has advanced by
 //! `log.flush_interval_ms` since the last flush, and once right after the schemas, channels
-//! and metadata: a killed logger loses about one interval, and [`recover`] rebuilds a valid file
+//! and metadata: a killed logger loses about one interval, and [`crate::tools::recover`] rebuilds a valid file
 //! from what survived.
+//!
+//! Beside the log, each process leaves its summary ([`summaries`]).
+//!
+//! May use: [`crate::model`], [`crate::wire`], [`crate::config`], [`crate::timing`],
+//! [`crate::platform`].
 
-mod codec;
+pub(crate) mod codec;
 pub mod columns;
-pub mod live;
-pub mod plot;
-mod reader;
-mod recover;
-pub mod replay;
-pub mod report;
-mod scan;
-mod scene;
-mod stream;
-pub mod verify;
-mod writer;
+pub(crate) mod reader;
+pub(crate) mod scan;
+pub(crate) mod scene;
+pub(crate) mod stream;
+pub mod summaries;
+pub(crate) mod writer;
 
 use std::collections::BTreeMap;
 
-use crate::control::ControllerOutput;
-use crate::cycle::{Actuation, PlantSample};
-use crate::latency::CycleStamps;
-use crate::metrics::TrackingMetrics;
-use crate::timing::CycleVerdict;
+use crate::model::control::ControllerOutput;
+use crate::model::metrics::TrackingMetrics;
+use crate::timing::cycle::{Actuation, PlantSample};
+use crate::timing::machine::CycleVerdict;
+use crate::wire::CycleStamps;
 
 pub use codec::ShapeError;
 pub use reader::{
     LogContents, LogReadError, LoggedAttachment, LoggedCommand, LoggedSnapshot, LoggedState,
     LoggedTiming, join_cycle, read_log, read_log_bytes,
-};
-pub use recover::{
-    ByteRange, DataCrc, DroppedChunk, LossSource, RecoverError, RecoverReport, SkippedRange,
-    SummaryState, recover, recover_bytes,
 };
 pub use stream::{CycleRange, CycleRecords, LogStream, Records};
 pub use writer::{FinishedLog, LogCreateError, LogFinishError, LogWriteError, McapLogWriter};
@@ -106,7 +102,7 @@ pub mod metadata {
     pub const MACHINE: &str = "machine";
     pub const RT: &str = "rt";
     pub const SUMMARY: &str = "summary";
-    /// The load generator that ran beside the run (absent: none did); see `crate::load`.
+    /// The load generator that ran beside the run (absent: none did); see `crate::platform::load`.
     pub const LOAD: &str = "load";
     /// The key of the resolved TOML in the `config` record.
     pub const CONFIG_TOML_KEY: &str = "toml";
@@ -133,38 +129,15 @@ pub struct LoggedCycle {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LoggedCommandOutput {
     pub output: ControllerOutput,
-    /// `ipc::messages::command_flags` bits.
+    /// `crate::wire::command_flags` bits.
     pub flags: u32,
-}
-
-impl LoggedCycle {
-    /// An in-process cycle as the log records it: its stamps are simulated time (ns since the
-    /// run's start) — the tick, the plant's wake-up (= the state's publication) and the
-    /// arrival of torque k — so that `report` re-checks its verdicts like a loop's.
-    pub fn in_process(record: &crate::sim::CycleRecord<'_>) -> Self {
-        let verdict = *record.verdict;
-        Self {
-            sample: *record.sample,
-            actuation: *record.actuation,
-            command: Some(LoggedCommandOutput::published(record.output)),
-            stamps: CycleStamps {
-                scheduled_ns: verdict.scheduled_ns,
-                wake_ns: verdict.wake_ns,
-                state_published_ns: verdict.wake_ns,
-                state_received_ns: 0,
-                torque_published_ns: 0,
-                torque_received_ns: verdict.torque_received_ns.unwrap_or(0),
-            },
-            verdict,
-        }
-    }
 }
 
 impl LoggedCommandOutput {
     /// The command as the controller process publishes it (a non-finite τ becomes a flagged
     /// zero): the in-process runner logs exactly this, so its logs read like a loop's.
     pub fn published(output: &ControllerOutput) -> Self {
-        let message = crate::ipc::messages::CommandMsg::from_output(0, output);
+        let message = crate::wire::CommandMsg::from_output(0, output);
         Self {
             output: message.output(),
             flags: message.flags,
@@ -183,7 +156,7 @@ pub struct RunMetadata {
     /// Per-process real-time outcome, free-form (`rt` record), e.g. `plant.sched_fifo = "ok 80"`.
     pub rt: BTreeMap<String, String>,
     /// The load beside the run (`load` record, written only when not empty), see
-    /// [`crate::load::LoadDescription::to_metadata`].
+    /// [`crate::platform::load::LoadDescription::to_metadata`].
     pub load: BTreeMap<String, String>,
     /// Wall-clock start of the run in seconds since the Unix epoch (the interval logs' base
     /// time).
@@ -217,21 +190,21 @@ pub fn build_description() -> BTreeMap<String, String> {
         ("profile".to_owned(), env!("ANPID_BUILD_PROFILE").to_owned()),
         (
             "physics_version".to_owned(),
-            crate::arm::PHYSICS_VERSION.to_string(),
+            crate::model::arm::PHYSICS_VERSION.to_string(),
         ),
         (
             "controller_version".to_owned(),
-            crate::control::CONTROLLER_VERSION.to_string(),
+            crate::model::control::CONTROLLER_VERSION.to_string(),
         ),
     ])
 }
 
-/// Opens a log for reading through the one input check ([`crate::input_file::open`]): a file
+/// Opens a log for reading through the one input check ([`crate::config::input_file::open`]): a file
 /// that cannot be opened is [`LogReadError::Io`], one that is not a regular file
 /// [`LogReadError::NotAFile`].
 fn open_input(path: &std::path::Path) -> Result<std::fs::File, LogReadError> {
-    use crate::input_file::InputFileError;
-    crate::input_file::open(path).map_err(|error| match error {
+    use crate::config::input_file::InputFileError;
+    crate::config::input_file::open(path).map_err(|error| match error {
         InputFileError::Open { path, source } => LogReadError::Io { path, source },
         other => LogReadError::NotAFile(other),
     })

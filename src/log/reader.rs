@@ -12,10 +12,10 @@ use super::proto::anpid as pb;
 use super::scan::{self, FileShape, ScanError};
 use super::{LoggedCommandOutput, LoggedCycle, metadata, topic};
 use crate::config::{Config, ConfigError};
-use crate::control::ControllerOutput;
-use crate::cycle::{Actuation, PlantSample};
-use crate::latency::CycleStamps;
-use crate::timing::{CycleVerdict, LateTorque, Switch, Switches, Verdict};
+use crate::model::control::ControllerOutput;
+use crate::timing::cycle::{Actuation, PlantSample};
+use crate::timing::machine::{CycleVerdict, LateTorque, Switch, Switches, Verdict};
+use crate::wire::CycleStamps;
 
 /// Why a log could not be read.
 #[derive(Debug, thiserror::Error)]
@@ -27,7 +27,7 @@ pub enum LogReadError {
     },
     /// Not a regular file (a FIFO, a device, a directory, a /proc file).
     #[error(transparent)]
-    NotAFile(crate::input_file::InputFileError),
+    NotAFile(crate::config::input_file::InputFileError),
     #[error("{path} is empty, not an MCAP log")]
     Empty { path: PathBuf },
     #[error("{path} is not an MCAP file (no MCAP magic at its start)")]
@@ -78,7 +78,7 @@ pub struct LoggedCommand {
     pub output: ControllerOutput,
     /// Whether the plant applied it.
     pub used: bool,
-    /// `ipc::messages::command_flags` bits.
+    /// `crate::wire::command_flags` bits.
     pub flags: u32,
 }
 
@@ -215,7 +215,7 @@ pub fn join_cycle(
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(super) enum Topic {
+pub(crate) enum Topic {
     PlantState,
     ControllerCommand,
     CycleTiming,
@@ -227,7 +227,7 @@ pub(super) enum Topic {
 }
 
 impl Topic {
-    pub(super) fn of(name: &str) -> Self {
+    pub(crate) fn of(name: &str) -> Self {
         match name {
             topic::PLANT_STATE => Self::PlantState,
             topic::CONTROLLER_COMMAND => Self::ControllerCommand,
@@ -240,7 +240,7 @@ impl Topic {
         }
     }
 
-    pub(super) fn name(self) -> &'static str {
+    pub(crate) fn name(self) -> &'static str {
         match self {
             Self::PlantState => topic::PLANT_STATE,
             Self::ControllerCommand => topic::CONTROLLER_COMMAND,
@@ -257,7 +257,7 @@ impl Topic {
 /// Decoded messages, reused: prost's `clear` keeps the vectors' capacity, so decoding a
 /// message allocates nothing after the first.
 #[derive(Default)]
-pub(super) struct Decoders {
+pub(crate) struct Decoders {
     state: pb::PlantState,
     command: pb::ControllerCommand,
     timing: pb::CycleTiming,
@@ -267,7 +267,7 @@ pub(super) struct Decoders {
 /// is the largest by far; it is not boxed because a reader holds one `Decoded` at a time and
 /// boxing would allocate per record, which the decoders above exist to avoid.
 #[allow(clippy::large_enum_variant)]
-pub(super) enum Decoded {
+pub(crate) enum Decoded {
     State(LoggedState),
     Command(LoggedCommand),
     Timing(LoggedTiming),
@@ -280,7 +280,7 @@ pub(super) enum Decoded {
 
 impl Decoders {
     /// Decodes one message of `topic`; the error is the reason.
-    pub(super) fn decode(
+    pub(crate) fn decode(
         &mut self,
         topic: Topic,
         publish_time: u64,
@@ -423,7 +423,7 @@ impl Collected {
 
 /// Checks that the log starts and ends as a finished MCAP file ([`scan::shape`]); leaves it
 /// positioned at its start.
-pub(super) fn check_shape(
+pub(crate) fn check_shape(
     path: &Path,
     file: &mut (impl std::io::Read + std::io::Seek),
 ) -> Result<(), LogReadError> {

@@ -11,14 +11,14 @@ use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 const READ_BUFFER_BYTES: usize = 1 << 20;
 
 /// Every record starts with an opcode (u8) and the length of its body (u64).
-pub(super) const RECORD_PREFIX_BYTES: u64 = 9;
+pub(crate) const RECORD_PREFIX_BYTES: u64 = 9;
 
 /// The largest uncompressed chunk either reader accepts. anpid's chunks hold about 1 MiB; a
 /// length field beyond this is taken as damage rather than allocated (the mcap reader zeroes
 /// the whole claimed size before it decompresses).
-pub(super) const MAX_UNCOMPRESSED_CHUNK_BYTES: u64 = 64 << 20;
+pub(crate) const MAX_UNCOMPRESSED_CHUNK_BYTES: u64 = 64 << 20;
 
-pub(super) enum ScanError<E> {
+pub(crate) enum ScanError<E> {
     Io(std::io::Error),
     Mcap(McapError),
     Visit(E),
@@ -28,7 +28,7 @@ pub(super) enum ScanError<E> {
 /// A chunk is CRC-checked before any of its records is emitted. No record or chunk may claim
 /// more than the file's length or [`MAX_UNCOMPRESSED_CHUNK_BYTES`], whichever is larger: the
 /// library allocates what a length field claims before it finds the field to be garbage.
-pub(super) fn options(tolerate_truncation: bool, file_length: u64) -> LinearReaderOptions {
+pub(crate) fn options(tolerate_truncation: bool, file_length: u64) -> LinearReaderOptions {
     let limit = file_length.max(MAX_UNCOMPRESSED_CHUNK_BYTES);
     LinearReaderOptions::default()
         .with_skip_end_magic(tolerate_truncation)
@@ -41,7 +41,7 @@ pub(super) fn options(tolerate_truncation: bool, file_length: u64) -> LinearRead
 
 /// [`mcap::parse_record`], except that an attachment too short for its CRC field is an error
 /// rather than a panic (mcap 0.26 slices `body[header..len - 4]` without checking).
-pub(super) fn parse_record(opcode: u8, body: &[u8]) -> Result<Record<'_>, McapError> {
+pub(crate) fn parse_record(opcode: u8, body: &[u8]) -> Result<Record<'_>, McapError> {
     if opcode == op::ATTACHMENT && !attachment_has_room_for_crc(body) {
         return Err(McapError::UnexpectedEof);
     }
@@ -70,7 +70,7 @@ fn attachment_has_room_for_crc(body: &[u8]) -> bool {
 }
 
 /// Calls `visit` for every record of the input in file order, chunks opened.
-pub(super) fn for_each_record<E>(
+pub(crate) fn for_each_record<E>(
     input: impl Read,
     options: LinearReaderOptions,
     mut visit: impl FnMut(Record<'_>) -> Result<(), E>,
@@ -97,7 +97,7 @@ pub(super) fn for_each_record<E>(
 
 /// Whether a file's first 8 bytes are the MCAP magic with one or two bytes changed: an MCAP
 /// file whose magic is damaged (`recover` reads past it), not a file of another format.
-pub(super) fn is_damaged_magic(start: &[u8; 8]) -> bool {
+pub(crate) fn is_damaged_magic(start: &[u8; 8]) -> bool {
     let differing = start
         .iter()
         .zip(mcap::MAGIC)
@@ -107,7 +107,7 @@ pub(super) fn is_damaged_magic(start: &[u8; 8]) -> bool {
 }
 
 /// How the file starts and ends: used to name the problem before scanning.
-pub(super) enum FileShape {
+pub(crate) enum FileShape {
     Empty,
     NotMcap,
     /// Starts with the MCAP magic damaged ([`is_damaged_magic`]).
@@ -118,7 +118,7 @@ pub(super) enum FileShape {
 }
 
 /// The input's shape; leaves it positioned at its start.
-pub(super) fn shape(input: &mut (impl Read + Seek)) -> std::io::Result<FileShape> {
+pub(crate) fn shape(input: &mut (impl Read + Seek)) -> std::io::Result<FileShape> {
     let length = input.seek(SeekFrom::End(0))?;
     if length == 0 {
         return Ok(FileShape::Empty);

@@ -8,7 +8,7 @@ use super::proto::foxglove::{
     Color, LinePrimitive, Point3, Pose, Quaternion, SceneEntity, SceneUpdate, SpherePrimitive,
     Vector3,
 };
-use crate::arm::ArmParams;
+use crate::model::arm::ArmParams;
 
 const LINK_THICKNESS_M: f64 = 0.01;
 const JOINT_DIAMETER_M: f64 = 0.03;
@@ -63,13 +63,13 @@ fn sphere(diameter: f64, color: Color) -> SpherePrimitive {
 }
 
 /// A reusable scene message: built once, then only its numbers change (no allocation).
-pub(super) struct ArmScene {
+pub(crate) struct ArmScene {
     arm: ArmParams,
     message: SceneUpdate,
 }
 
 impl ArmScene {
-    pub(super) fn new(arm: ArmParams) -> Self {
+    pub(crate) fn new(arm: ArmParams) -> Self {
         let line = LinePrimitive {
             r#type: 0, // LINE_STRIP
             pose: Some(Pose {
@@ -110,7 +110,7 @@ impl ArmScene {
 
     /// The scene for joint angles `q` and reference `x_d` (None: the reference point is hidden,
     /// drawn transparent) at `log_time_ns`.
-    pub(super) fn update(
+    pub(crate) fn update(
         &mut self,
         log_time_ns: u64,
         q: [f64; 2],

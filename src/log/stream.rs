@@ -23,7 +23,7 @@ use super::{
     metadata, topic,
 };
 use crate::config::Config;
-use crate::timing::LateTorque;
+use crate::timing::machine::LateTorque;
 
 /// An inclusive range of cycles.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

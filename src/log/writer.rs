@@ -14,12 +14,12 @@ use prost::Message as _;
 use super::proto::anpid as pb;
 use super::scene::ArmScene;
 use super::{LoggedCycle, RunMetadata, RunSummary, build_description, codec, metadata, topic};
-use crate::cycle::TorqueSource;
-use crate::latency::{
+use crate::platform::latency::{
     IntervalLog, IntervalLogAppendError, IntervalLogStartError, LatencyHistograms, Stage,
     encode_v2_deflate, hgrm,
 };
-use crate::timing::LateTorque;
+use crate::timing::cycle::TorqueSource;
+use crate::timing::machine::LateTorque;
 
 /// Uncompressed chunk size target; chunks also close on every time-based flush.
 const CHUNK_SIZE_BYTES: u64 = 1 << 20;
@@ -46,7 +46,7 @@ pub enum LogWriteError {
     #[error("cannot encode a protobuf message: {0}")]
     Encode(#[from] prost::EncodeError),
     #[error("cannot encode the latency histogram: {0}")]
-    Histogram(#[from] crate::latency::EncodeError),
+    Histogram(#[from] crate::platform::latency::EncodeError),
     #[error("cannot append to the latency interval log: {0}")]
     IntervalLog(#[from] IntervalLogAppendError),
 }
@@ -314,7 +314,7 @@ impl McapLogWriter {
     }
 
     /// Writes one `/controller/snapshot` message: the controller's state before it steps
-    /// cycle k ([`crate::cycle::ControllerSide::snapshot`]), at the log time of cycle k, under
+    /// cycle k ([`crate::timing::cycle::ControllerSide::snapshot`]), at the log time of cycle k, under
     /// the configured controller's name.
     pub fn write_snapshot(&mut self, cycle: u64, state: &[f64]) -> Result<(), LogWriteError> {
         self.snapshot_message
@@ -482,17 +482,20 @@ impl McapLogWriter {
 fn stage_latency(
     name: &str,
     histogram: &hdrhistogram::Histogram<u64>,
-) -> Result<pb::StageLatency, crate::latency::EncodeError> {
+) -> Result<pb::StageLatency, crate::platform::latency::EncodeError> {
     Ok(pb::StageLatency {
         hdr_v2_deflate: encode_v2_deflate(histogram)?,
-        ..stage_percentiles(name, &crate::latency::PercentileSummary::of(histogram))
+        ..stage_percentiles(
+            name,
+            &crate::platform::latency::PercentileSummary::of(histogram),
+        )
     })
 }
 
 /// One stage of a `/latency/summary` message, without the histogram.
-pub(super) fn stage_percentiles(
+pub(crate) fn stage_percentiles(
     name: &str,
-    summary: &crate::latency::PercentileSummary,
+    summary: &crate::platform::latency::PercentileSummary,
 ) -> pb::StageLatency {
     pb::StageLatency {
         name: name.to_owned(),

@@ -4,35 +4,14 @@
 
 use std::time::Duration;
 
-use serde::{Deserialize, Serialize};
-
 use crate::config::Config;
-use crate::cycle::ControllerSide;
-use crate::ipc::messages::{CommandMsg, kind};
 use crate::ipc::{self, IpcSetupError, RunNames, Services};
-use crate::process::{ProcessInfo, termination_requested};
-use crate::rt::{self, RtSetupError};
-
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct ControllerSummary {
-    pub process: ProcessInfo,
-    pub cycles_processed: u64,
-    /// States that never reached the controller (cycle gaps): each one breaks replay there.
-    pub states_skipped: u64,
-    /// Outputs that were not finite and went out as a flagged zero torque.
-    pub non_finite_commands: u64,
-    pub interrupted: bool,
-    pub signal: Option<i32>,
-    pub error: Option<String>,
-    /// The controller's snapshots for the log (`log.snapshot_interval_s`): published, and
-    /// why any due one was not.
-    #[serde(default)]
-    pub snapshots: crate::process::snapshot::SnapshotCounts,
-    /// The shell command of a foreign controller (`anpid run --controller-cmd`); None for the
-    /// built-in one.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub external_command: Option<String>,
-}
+use crate::log::summaries::ControllerSummary;
+use crate::log::summaries::ProcessInfo;
+use crate::platform::rt::{self, RtSetupError};
+use crate::platform::signals::termination_requested;
+use crate::timing::cycle::ControllerSide;
+use crate::wire::{CommandMsg, kind};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ControllerError {
@@ -70,7 +49,7 @@ struct Counters {
     processed: u64,
     skipped: u64,
     non_finite: u64,
-    snapshots: crate::process::snapshot::SnapshotCounts,
+    snapshots: crate::log::summaries::SnapshotCounts,
 }
 
 /// What the controller process runs: one step per state, every state in order. Anything that
@@ -78,7 +57,10 @@ struct Counters {
 pub trait StepController: Clone {
     /// The output for state k. Deterministic (the same states in, the same outputs out) for
     /// the run's log to replay; no I/O, no allocation (it runs on the real-time path).
-    fn step(&mut self, sample: &crate::cycle::PlantSample) -> crate::control::ControllerOutput;
+    fn step(
+        &mut self,
+        sample: &crate::timing::cycle::PlantSample,
+    ) -> crate::model::control::ControllerOutput;
 
     /// The name the controller's snapshots are logged under (`/controller/snapshot`); None,
     /// the default: it publishes none, and slices of its log replay from cycle 0.
@@ -87,13 +69,16 @@ pub trait StepController: Clone {
     }
 
     /// Its state before the next step, into `out` (cleared first) — what its restore reads
-    /// ([`crate::control::Controller::snapshot`]). Called only when [`Self::snapshot_name`] is
+    /// ([`crate::model::control::Controller::snapshot`]). Called only when [`Self::snapshot_name`] is
     /// Some, between a publish and the next state; no allocation within `out`'s capacity.
     fn snapshot(&self, _out: &mut Vec<f64>) {}
 }
 
 impl StepController for ControllerSide {
-    fn step(&mut self, sample: &crate::cycle::PlantSample) -> crate::control::ControllerOutput {
+    fn step(
+        &mut self,
+        sample: &crate::timing::cycle::PlantSample,
+    ) -> crate::model::control::ControllerOutput {
         ControllerSide::step(self, sample)
     }
 
@@ -129,14 +114,14 @@ pub enum ServeError {
 /// of the built-in controller. The caller prints and picks the exit code (`run.error`).
 pub fn serve_process(
     options: &crate::process::ProcessOptions,
-    build: impl FnOnce(&Config) -> Box<dyn crate::control::Controller>,
+    build: impl FnOnce(&Config) -> Box<dyn crate::model::control::Controller>,
 ) -> Result<ControllerRun, ServeError> {
     let config = options.load_config()?;
     let names = options.names().map_err(ServeError::RunId)?;
     // SAFETY: ignoring SIGPIPE has no preconditions; writes to a closed pipe then fail with
     // EPIPE, which the summary write reports.
     unsafe { libc::signal(libc::SIGPIPE, libc::SIG_IGN) };
-    crate::process::install_termination_handler();
+    crate::platform::signals::install_termination_handler();
     let side = ControllerSide::with_controller(build(&config), config.reference.clone());
     let run = serve(&config, &names, side);
     crate::process::write_summary(options.out.as_deref(), "controller", &run.summary)
@@ -171,7 +156,7 @@ pub fn serve<C: StepController>(config: &Config, names: &RunNames, controller: C
             non_finite_commands: counters.non_finite,
             snapshots: counters.snapshots,
             interrupted: termination_requested(),
-            signal: crate::process::termination_signal(),
+            signal: crate::platform::signals::termination_signal(),
             error: result
                 .as_ref()
                 .err()
@@ -187,7 +172,7 @@ pub fn serve<C: StepController>(config: &Config, names: &RunNames, controller: C
 /// real controller's state is untouched.
 fn warm_up<C: StepController>(controller: &C) {
     let mut copy = controller.clone();
-    let mut sample = crate::cycle::PlantSample {
+    let mut sample = crate::timing::cycle::PlantSample {
         q: [0.1, 1.0],
         ..Default::default()
     };
@@ -203,18 +188,10 @@ fn warm_up<C: StepController>(controller: &C) {
 /// may subscribe after the controller started, so the updates repeat until the first state.
 fn connect_before_first_state(
     config: &Config,
-    state_subscriber: &iceoryx2::port::subscriber::Subscriber<
-        ipc::Ipc,
-        crate::ipc::messages::StateMsg,
-        (),
-    >,
+    state_subscriber: &iceoryx2::port::subscriber::Subscriber<ipc::Ipc, crate::wire::StateMsg, ()>,
     command_publisher: &iceoryx2::port::publisher::Publisher<ipc::Ipc, CommandMsg, ()>,
     snapshots: &crate::process::snapshot::SnapshotSender,
-    hello_publisher: &iceoryx2::port::publisher::Publisher<
-        ipc::Ipc,
-        crate::ipc::messages::HelloMsg,
-        (),
-    >,
+    hello_publisher: &iceoryx2::port::publisher::Publisher<ipc::Ipc, crate::wire::HelloMsg, ()>,
 ) -> Result<(), ControllerError> {
     use iceoryx2::port::update_connections::UpdateConnections;
     let hello = crate::ipc::contract::own_hello();
@@ -274,7 +251,7 @@ fn run_loop<C: StepController>(
     // The publisher lives as long as the run: a sample outlives its publisher only in part.
     // (Sent, and sent again until the first state, by `connect_before_first_state`.)
     let hello_publisher = ipc::publisher(&services.hello)?;
-    let state_subscriber = ipc::subscriber(&services.state, ipc::PEER_BUFFER)?;
+    let state_subscriber = ipc::subscriber(&services.state, crate::wire::PEER_BUFFER)?;
     let state_listener = ipc::listener(&services.state_event)?;
     let command_publisher = ipc::publisher(&services.command)?;
     let command_notifier = ipc::notifier(&services.command_event)?;
@@ -380,7 +357,7 @@ fn run_loop<C: StepController>(
 /// ```no_run
 /// # use anpid::process::controller::{ExternalRun, serve};
 /// let run = ExternalRun::from_env().expect("started by anpid run --controller-cmd");
-/// let outcome = serve(&run.config, &run.names, anpid::cycle::ControllerSide::new(&run.config));
+/// let outcome = serve(&run.config, &run.names, anpid::timing::cycle::ControllerSide::new(&run.config));
 /// let _ = anpid::process::write_summary(None, "controller", &outcome.summary);
 /// std::process::exit(i32::from(outcome.error.is_some()));
 /// ```

@@ -3,10 +3,10 @@
 //!
 //! - `anpid replay LOG --controller-cmd CMD` ([`replay_through`]) feeds the logged states
 //!   through it and compares every command it publishes with the logged one bit for bit — the
-//!   foreign counterpart of [`crate::log::replay::replay_commands`];
+//!   foreign counterpart of [`crate::analysis::replay::replay_commands`];
 //! - `anpid replay LOG --resim --controller-cmd CMD` ([`resimulate_through`]) re-runs the
 //!   closed loop with it in the loop, on the logged timeline through the timing machine, and
-//!   compares the plant trajectory — the counterpart of [`crate::log::replay::resimulate`].
+//!   compares the plant trajectory — the counterpart of [`crate::analysis::replay::resimulate`].
 //!
 //! This process plays the plant: it creates the run's services in a fresh domain, starts CMD
 //! exactly as `anpid run --controller-cmd` does (same arguments, environment, process group),
@@ -22,19 +22,19 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 
-use crate::config::WaitStrategy;
-use crate::control::ControllerOutput;
-use crate::cycle::PlantSample;
-use crate::ipc::messages::{CommandMsg, HelloMsg, StateMsg, kind};
-use crate::ipc::{self, Ipc, IpcSetupError, Qos, RunNames, Services};
-use crate::log::replay::{
+use crate::analysis::replay::{
     ComparisonReport, ExpectedCycles, FOREIGN_NOT_RESUMED, Lack, ResimError, logged_output,
 };
+use crate::config::WaitStrategy;
+use crate::ipc::{self, Ipc, IpcSetupError, Qos, RunNames, Services};
 use crate::log::{CycleRange, LogContents, LogStream, LoggedCommandOutput};
+use crate::model::control::ControllerOutput;
+use crate::model::reference::ReferenceSample;
+use crate::platform::rt;
 use crate::process::launcher::{self, Spawned};
-use crate::reference::ReferenceSample;
-use crate::rt;
 use crate::sim::{LoopController, ObserverError};
+use crate::timing::cycle::PlantSample;
+use crate::wire::{CommandMsg, HelloMsg, StateMsg, kind};
 
 /// Why a replay through a foreign controller could not be carried out.
 #[derive(Debug, thiserror::Error)]
@@ -211,14 +211,14 @@ impl ExternalController {
         use iceoryx2::service::port_factory::PortFactory as _;
         let node = ipc::create_node(&self.names, "replay")?;
         let qos = Qos {
-            max_buffer: ipc::PEER_BUFFER,
+            max_buffer: crate::wire::PEER_BUFFER,
             lossless: true,
         };
         let services = Services::create(&node, &self.names, qos)?;
         let link = Link {
             state_publisher: ipc::publisher(&services.state)?,
             state_notifier: ipc::notifier(&services.state_event)?,
-            command_subscriber: ipc::subscriber(&services.command, ipc::PEER_BUFFER)?,
+            command_subscriber: ipc::subscriber(&services.command, crate::wire::PEER_BUFFER)?,
             command_listener: ipc::listener(&services.command_event)?,
             hello_subscriber: ipc::subscriber(&services.hello, 2)?,
             services,
@@ -380,7 +380,7 @@ impl Drop for ExternalController {
 /// reference the tracking error is measured against is the run's own.
 struct InTheLoop<'a> {
     controller: &'a mut ExternalController,
-    reference: crate::reference::ReferenceSpec,
+    reference: crate::model::reference::ReferenceSpec,
 }
 
 impl LoopController for InTheLoop<'_> {
@@ -501,7 +501,7 @@ pub enum ExternalResimError {
 /// from the logged configuration, each cycle's state sent to the process and its command taken
 /// back (lockstep over iceoryx2), and every tick, wake-up, receive stamp and end of wait as the
 /// plant recorded them, through the timing machine — which re-derives every verdict and
-/// fallback, as [`crate::log::replay::resimulate`] does for the built-in controller. Compares
+/// fallback, as [`crate::analysis::replay::resimulate`] does for the built-in controller. Compares
 /// the plant trajectory (q, dq, t, the applied torque) of the cycles of `range` bit for bit;
 /// a foreign controller has no snapshot, so the loop always starts at cycle 0.
 pub fn resimulate_through(
@@ -511,7 +511,7 @@ pub fn resimulate_through(
     work_dir: &Path,
 ) -> Result<ComparisonReport, ExternalResimError> {
     // Before anything starts: a log of other physics cannot be re-simulated bit for bit.
-    crate::log::replay::check_physics_version(stream)?;
+    crate::analysis::replay::check_physics_version(stream)?;
     let mut controller = ExternalController::start(
         &stream.config_toml,
         stream.config.loop_.connect_timeout_ms,
@@ -519,7 +519,7 @@ pub fn resimulate_through(
         work_dir,
     )?;
     let reference = stream.config.reference.clone();
-    let report = crate::log::replay::resimulate_with(
+    let report = crate::analysis::replay::resimulate_with(
         stream,
         range,
         InTheLoop {

@@ -18,12 +18,13 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
+use crate::analysis::log_report::analyse;
+use crate::analysis::run_report::{LogCheck, ProcessExit, RunEnd, RunReport, Summaries};
 use crate::config::Config;
 use crate::ipc::{self, RunNames};
-use crate::log::report::analyse;
-use crate::process::{self, termination_signal};
-use crate::report::{LogCheck, ProcessExit, RunEnd, RunReport, Summaries};
-use crate::rt::MachineSampler;
+use crate::platform::rt::MachineSampler;
+use crate::platform::signals::{self, termination_signal};
+use crate::process;
 
 /// The three processes of a run, in the order they start and stop.
 pub const PROCESSES: [&str; 3] = ["plant", "controller", "logger"];
@@ -161,7 +162,7 @@ fn spawn(name: &'static str, exe: &Path, dir: &Path, run_id: &str) -> Result<Spa
             // A stop asked for before the process has its handler (a Ctrl-C right after `anpid
             // run` starts) waits, blocked, until `install_termination_handler` takes it, instead
             // of killing the process before it can write its summary. The mask survives exec.
-            process::block_termination_signals();
+            signals::block_termination_signals();
             Ok(())
         });
     }
@@ -309,7 +310,7 @@ pub(crate) fn signal_group(child: &Child, signal: libc::c_int) {
 
 /// The plant's completed cycles, for a foreign controller's summary.
 fn summaries_plant_cycles(dir: &Path, piped: &[u8]) -> u64 {
-    read_summary::<crate::process::plant::PlantSummary>(dir, "plant", piped)
+    read_summary::<crate::log::summaries::PlantSummary>(dir, "plant", piped)
         .map_or(0, |p| p.cycles_completed)
 }
 
@@ -319,13 +320,13 @@ fn external_summary(
     shell_command: &str,
     peer: Option<&Peer>,
     plant_cycles: u64,
-) -> crate::process::controller::ControllerSummary {
+) -> crate::log::summaries::ControllerSummary {
     let pid = peer
         .and_then(|p| p.child.as_ref())
         .map_or(0, |s| s.child.id());
     let status = peer.and_then(|p| p.status);
-    crate::process::controller::ControllerSummary {
-        process: crate::process::ProcessInfo {
+    crate::log::summaries::ControllerSummary {
+        process: crate::log::summaries::ProcessInfo {
             pid,
             cpu: None,
             sched: "external".into(),
@@ -368,7 +369,7 @@ fn read_summary<T: serde::de::DeserializeOwned>(
 
 /// Re-checks the run's log with the same analysis as `anpid report`: every verdict from the
 /// stamps, every record accounted for, and the plant's counters against the stamps.
-pub fn check_log(path: &Path, plant: Option<&crate::process::plant::PlantSummary>) -> LogCheck {
+pub fn check_log(path: &Path, plant: Option<&crate::log::summaries::PlantSummary>) -> LogCheck {
     let unreadable = |why: String| LogCheck {
         cycles_logged: 0,
         lost_records: 0,
@@ -388,7 +389,7 @@ pub fn check_log(path: &Path, plant: Option<&crate::process::plant::PlantSummary
     let report = match analyse(&mut log, crate::log::CycleRange::ALL, &mut |_| Ok(())) {
         Ok(report) => report,
         // A run stopped before its first cycle has nothing to log: an empty log is its truth.
-        Err(crate::log::report::ReportError::NoCycles { .. })
+        Err(crate::analysis::log_report::ReportError::NoCycles { .. })
             if plant.is_some_and(|plant| plant.cycles_completed == 0) =>
         {
             return LogCheck {
@@ -450,7 +451,7 @@ pub fn check_log(path: &Path, plant: Option<&crate::process::plant::PlantSummary
 
 /// Runs `config` as three processes in `dir` (from [`prepare`]) and returns the report, also
 /// written to `dir/report.json`. The caller installs the termination handler first
-/// ([`process::install_termination_handler`]) so that a Ctrl-C stops the run in order.
+/// ([`signals::install_termination_handler`]) so that a Ctrl-C stops the run in order.
 pub fn run(
     config: &Config,
     names: &RunNames,
@@ -459,7 +460,7 @@ pub fn run(
 ) -> Result<RunReport, LaunchError> {
     let exe = std::env::current_exe().map_err(LaunchError::Executable)?;
     let machine = MachineSampler::start();
-    let system = crate::report::RtSystem::read();
+    let system = crate::analysis::run_report::RtSystem::read();
     let mut errors = Vec::new();
     let mut launcher_failed = false;
     let mut peers: Vec<Peer> = Vec::new();
@@ -533,7 +534,7 @@ pub fn run(
         }
         let logger_far_ahead = logger_ended_at.is_some_and(|at| at.elapsed() >= LOGGER_AHEAD_GRACE);
         let one_ended_early = (failed || logger_far_ahead) && peers[0].status.is_none();
-        let interrupted = process::termination_requested();
+        let interrupted = signals::termination_requested();
         // A plant killed by a signal sent no end marker, and a run interrupted has no use for
         // the wait: once the plant is gone, the others are told to finish at once (the logger
         // still drains what the plant sent before it stops).
@@ -608,7 +609,7 @@ pub fn run(
             // A controller served by the library ([`crate::process::controller::serve`]) pipes
             // its own summary; the launcher's view stands in for any other.
             Some(shell_command) => Ok(serde_json::from_slice::<
-                crate::process::controller::ControllerSummary,
+                crate::log::summaries::ControllerSummary,
             >(summary_of("controller"))
             .map(|mut summary| {
                 summary.external_command = Some(shell_command.to_owned());

@@ -11,19 +11,19 @@
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
-use serde::{Deserialize, Serialize};
-
+use crate::analysis::log_report::CommandLoss;
+use crate::analysis::verify::VerdictTotals;
 use crate::config::Config;
-use crate::ipc::messages::{CommandMsg, CycleMsg, LateTorqueMsg, SnapshotMsg, StateMsg, kind};
 use crate::ipc::{self, IpcSetupError, RunNames, Services};
-use crate::latency::{CycleStamps, LatencyHistograms, PercentileSummary};
-use crate::log::report::CommandLoss;
-use crate::log::verify::VerdictTotals;
+use crate::log::summaries::ProcessInfo;
+use crate::log::summaries::{LoggerSummary, LostRecords};
 use crate::log::{LogWriteError, LoggedCommandOutput, LoggedCycle};
-use crate::metrics::TrackingMetrics;
-use crate::process::{ProcessInfo, termination_requested};
-use crate::rt::{self, RtSetupError};
+use crate::platform::latency::LatencyHistograms;
+use crate::platform::rt::{self, RtSetupError};
+use crate::platform::signals::termination_requested;
 use crate::sim::tracking_window;
+use crate::wire::CycleStamps;
+use crate::wire::{CommandMsg, CycleMsg, LateTorqueMsg, SnapshotMsg, StateMsg, kind};
 
 /// The log of one IPC run: every joined cycle, every late torque, a latency summary every
 /// `log.summary_interval_s` of run time, and the whole-run histograms at the end.
@@ -35,7 +35,7 @@ pub struct McapSink {
     /// One past the last cycle written: where the last summary's interval ends (not the count
     /// of cycles written, which a gap makes smaller).
     end_cycle: u64,
-    live: Option<crate::log::live::LiveFeed>,
+    live: Option<crate::tools::live::LiveFeed>,
 }
 
 /// Why the log could not be finished.
@@ -53,7 +53,7 @@ impl McapSink {
         config: &Config,
     ) -> Result<Self, crate::log::LogCreateError> {
         let mut run = crate::log::RunMetadata::new(config);
-        run.load = crate::load::run_metadata(path.parent());
+        run.load = crate::platform::load::run_metadata(path.parent());
         let writer = crate::log::McapLogWriter::create(path, &run)?;
         let summary_every =
             ((config.log.summary_interval_s / config.run.ts_s).round() as u64).max(1);
@@ -68,7 +68,7 @@ impl McapSink {
     }
 
     /// Also feeds the live view (`log.live`) with what this sink writes.
-    pub fn with_live(mut self, live: Option<crate::log::live::LiveFeed>) -> Self {
+    pub fn with_live(mut self, live: Option<crate::tools::live::LiveFeed>) -> Self {
         self.live = live;
         self
     }
@@ -80,7 +80,7 @@ impl McapSink {
         let s = &run.summary;
         if !self
             .interval
-            .histogram(crate::latency::Stage::WakeLate)
+            .histogram(crate::platform::latency::Stage::WakeLate)
             .is_empty()
         {
             let log_time = writer.log_time_ns(self.end_cycle);
@@ -204,69 +204,6 @@ impl CycleSink for NoSink {
     }
 }
 
-/// Records missing from each channel (cycle gaps, or index gaps for late torques).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
-pub struct LostRecords {
-    pub state: u64,
-    pub command: u64,
-    pub cycle: u64,
-    pub late_torque: u64,
-    /// Gaps in the controller's snapshot index (snapshots it published that never came).
-    #[serde(default)]
-    pub snapshot: u64,
-    pub total: u64,
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct LoggerSummary {
-    pub process: ProcessInfo,
-    /// The configuration's plan.
-    pub cycles_planned: u64,
-    /// Cycles the plant completed, from its end marker (None: no end marker arrived).
-    pub cycles_completed: Option<u64>,
-    pub cycles_logged: u64,
-    pub commands_logged: u64,
-    /// Controller snapshots written to the log (`/controller/snapshot`).
-    #[serde(default)]
-    pub snapshots_logged: u64,
-    /// Cycles whose command never reached the logger.
-    pub cycles_without_command: u64,
-    /// Of those, the commands the controller never sent (not lost: [`CommandLoss`]).
-    #[serde(default)]
-    pub commands_never_sent: u64,
-    pub lost_records: LostRecords,
-    /// Sums of the received verdict records.
-    pub deadline_misses: u64,
-    pub late_torques: u64,
-    pub late_applied: u64,
-    pub skipped_ticks: u64,
-    pub latency_us: BTreeMap<String, PercentileSummary>,
-    pub tracking: Option<TrackingMetrics>,
-    /// The plant's end marker arrived and said the run ended normally.
-    pub run_ended: bool,
-    /// No end marker came and the logger stopped once the plant had sent nothing for a while:
-    /// the plant died (or never ran), so nothing after the last record was produced.
-    #[serde(default)]
-    pub plant_went_silent: bool,
-    /// Why the plant ended the run early, from its end marker.
-    pub plant_end: Option<crate::process::plant::PlantEnd>,
-    pub interrupted: bool,
-    pub signal: Option<i32>,
-    /// The first cycle whose record could not be written (a full disk, say); logging stopped
-    /// there while the logger went on counting.
-    pub log_write_failed_at: Option<u64>,
-    /// Records received from that cycle on that the log does not hold (the records of the chunk
-    /// being written when it failed are not counted: `anpid recover` says what it salvages).
-    #[serde(default)]
-    pub records_not_written: u64,
-    /// The plant's state after the last cycle, from its end marker.
-    #[serde(with = "crate::lossless::option_array")]
-    pub final_q: Option<[f64; 2]>,
-    #[serde(with = "crate::lossless::option_array")]
-    pub final_dq: Option<[f64; 2]>,
-    pub error: Option<String>,
-}
-
 #[derive(Debug, thiserror::Error)]
 pub enum LoggerError {
     #[error("real-time setup")]
@@ -339,7 +276,7 @@ impl Continuity {
 struct Joiner<'a, S: CycleSink> {
     sink: &'a mut S,
     histograms: LatencyHistograms,
-    window: crate::metrics::TrackingWindow,
+    window: crate::model::metrics::TrackingWindow,
     pending_cycles: BTreeMap<u64, CycleMsg>,
     pending_commands: BTreeMap<u64, CommandMsg>,
     next_emit: u64,
@@ -568,7 +505,7 @@ pub fn run<S: CycleSink>(config: &Config, names: &RunNames, sink: &mut S) -> Log
             plant_end: end.reason,
             // A signal after the plant's end marker cut nothing short.
             interrupted: termination_requested() && !end.ended,
-            signal: crate::process::termination_signal().filter(|_| !end.ended),
+            signal: crate::platform::signals::termination_signal().filter(|_| !end.ended),
             log_write_failed_at,
             records_not_written: joiner.records_not_written,
             final_q: end.final_state.map(|(q, _)| q),
@@ -587,7 +524,7 @@ struct EndMarker {
     /// The logger stopped because the plant had gone silent (dead, or never started), not
     /// while it was still sending: what came after the last record was never produced.
     plant_went_silent: bool,
-    reason: Option<crate::process::plant::PlantEnd>,
+    reason: Option<crate::log::summaries::PlantEnd>,
     completed: Option<u64>,
     final_state: Option<([f64; 2], [f64; 2])>,
 }
@@ -717,7 +654,7 @@ fn drain_loop<S: CycleSink>(
                 joiner.pending_cycles.insert(cycle.cycle, cycle);
             } else {
                 end.ended = cycle.kind == kind::END;
-                end.reason = crate::process::plant::PlantEnd::from_code(cycle.verdict);
+                end.reason = crate::log::summaries::PlantEnd::from_code(cycle.verdict);
                 end.final_state = Some((cycle.q, cycle.dq));
                 end.completed = Some(cycle.cycle);
                 end_seen_at.get_or_insert_with(Instant::now);

@@ -2,6 +2,8 @@
 //! `bins/` only parse options (into [`ProcessOptions`]), call one of these, and print the
 //! summary.
 //!
+//! May use: every layer below it (it is the top one).
+//!
 //! The real-time path of each process is marked `RT path begins` / `RT path ends` in its loop:
 //! inside it there is no allocation, no locking, no formatting and no syscall other than the
 //! iceoryx2 transfer, its event wake-up and the clock.
@@ -16,122 +18,10 @@ pub mod snapshot;
 
 pub use options::{DEFAULT_RUN_ID, ProcessArgsError, ProcessOptions};
 
-use std::sync::atomic::{AtomicI32, Ordering};
-
-use serde::{Deserialize, Serialize};
-
-use crate::rt::RtReport;
-
-/// The first termination signal received (0: none).
-static TERMINATION_SIGNAL: AtomicI32 = AtomicI32::new(0);
-
-extern "C" fn request_termination(signal: libc::c_int) {
-    // Keep the first signal: it is the one that decides the exit code.
-    let _ = TERMINATION_SIGNAL.compare_exchange(0, signal, Ordering::Relaxed, Ordering::Relaxed);
-}
-
-/// The signals that ask a process to finish: SIGINT (Ctrl-C), SIGTERM, SIGHUP (its terminal
-/// closed).
-pub const TERMINATION_SIGNALS: [libc::c_int; 3] = [libc::SIGINT, libc::SIGTERM, libc::SIGHUP];
-
-/// Turns SIGINT, SIGTERM and SIGHUP into a flag that the loops poll, so that every process
-/// finishes its cycle, its files and its report instead of dying mid-write.
-pub fn install_termination_handler() {
-    let handler = request_termination as extern "C" fn(libc::c_int) as libc::sighandler_t;
-    for signal in TERMINATION_SIGNALS {
-        // SAFETY: the handler only does an atomic compare-exchange, which is async-signal-safe.
-        unsafe {
-            libc::signal(signal, handler);
-        }
-    }
-    // The launcher starts its processes with these signals blocked
-    // ([`block_termination_signals`]): one that came before the handler is delivered now.
-    set_termination_signals_blocked(false);
-}
-
-/// Blocks [`TERMINATION_SIGNALS`] in the calling thread. Async-signal-safe (for a `pre_exec`).
-pub fn block_termination_signals() {
-    set_termination_signals_blocked(true);
-}
-
-fn set_termination_signals_blocked(blocked: bool) {
-    // SAFETY: `set` is a local sigset_t that sigemptyset initialises before use; sigaddset and
-    // sigprocmask only read and write it and the thread's mask, and are async-signal-safe.
-    unsafe {
-        let mut set: libc::sigset_t = std::mem::zeroed();
-        libc::sigemptyset(&mut set);
-        for signal in TERMINATION_SIGNALS {
-            libc::sigaddset(&mut set, signal);
-        }
-        let how = if blocked {
-            libc::SIG_BLOCK
-        } else {
-            libc::SIG_UNBLOCK
-        };
-        libc::sigprocmask(how, &set, std::ptr::null_mut());
-    }
-}
-
-/// True once a termination signal arrived. Real-time safe (one atomic load).
-pub fn termination_requested() -> bool {
-    TERMINATION_SIGNAL.load(Ordering::Relaxed) != 0
-}
-
-/// The termination signal received, if any.
-pub fn termination_signal() -> Option<i32> {
-    match TERMINATION_SIGNAL.load(Ordering::Relaxed) {
-        0 => None,
-        signal => Some(signal),
-    }
-}
-
-/// The exit code of a process ended by `signal`: 128 + the signal number (129 SIGHUP,
-/// 130 SIGINT, 143 SIGTERM), the shell convention.
-pub fn interrupted_exit_code(signal: i32) -> u8 {
-    u8::try_from(128 + signal).unwrap_or(u8::MAX)
-}
+use serde::Serialize;
 
 /// An error and its causes as one line, for summaries and `report.json`.
-pub use crate::errors::error_chain_sentence as error_chain;
-
-/// Who a process is and how it was set up, for the run report.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct ProcessInfo {
-    pub pid: u32,
-    pub cpu: Option<usize>,
-    pub sched: String,
-    pub mlockall: bool,
-    pub rt_steps: Vec<String>,
-    pub rt_warnings: Vec<String>,
-}
-
-impl ProcessInfo {
-    /// This process as it is, for a process whose RT setup failed before it ran.
-    pub fn without_rt() -> Self {
-        Self {
-            pid: std::process::id(),
-            cpu: crate::rt::current_cpu(),
-            sched: crate::rt::current_sched(),
-            mlockall: false,
-            rt_steps: Vec::new(),
-            rt_warnings: Vec::new(),
-        }
-    }
-
-    pub fn new(rt: &RtReport) -> Self {
-        Self {
-            pid: std::process::id(),
-            cpu: rt.cpu,
-            sched: rt.sched.clone(),
-            mlockall: rt.mlockall,
-            rt_steps: rt.to_string().lines().map(str::to_owned).collect(),
-            rt_warnings: rt
-                .warnings()
-                .map(|(step, reason)| format!("{step}: {reason}"))
-                .collect(),
-        }
-    }
-}
+pub use crate::model::errors::error_chain_sentence as error_chain;
 
 /// The environment variable that names the file descriptor on which the launcher reads a
 /// process's summary: a pipe, so the summary reaches the report even when the disk is full.

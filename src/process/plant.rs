@@ -2,64 +2,24 @@
 //! sleeps until the machine's tick, publishes state_k, waits until the machine's limit (deadline
 //! or watchdog), stamps and hands every torque it takes to the machine, integrates
 //! [`PlantSide`] with the switches the machine decides, and reports the cycle, its verdict and
-//! every late torque to the logger. The rules themselves are [`crate::timing`]'s.
+//! every late torque to the logger. The rules themselves are [`crate::timing::machine`]'s.
 
 use std::time::Duration;
 
-use serde::{Deserialize, Serialize};
-
 use crate::config::Config;
-use crate::cycle::{PlantFault, PlantSide};
-use crate::ipc::messages::{
-    CommandMsg, CycleMsg, LateTorqueMsg, ProgressMsg, StateMsg, TooManySwitchesError, kind,
-};
+use crate::ipc::messages::TooManySwitchesError;
 use crate::ipc::{self, IpcSetupError, Qos, RunNames, Services};
-use crate::latency::CycleStamps;
-use crate::process::{ProcessInfo, termination_requested};
-use crate::rt::{self, RtSetupError};
-use crate::timing::{Arrival, ArrivalOutcome, TimingCounters, TimingMachine, TimingRules, Verdict};
+use crate::log::summaries::ProcessInfo;
+use crate::log::summaries::{PlantEnd, PlantSummary};
+use crate::platform::rt::{self, RtSetupError};
+use crate::platform::signals::termination_requested;
+use crate::timing::cycle::{PlantFault, PlantSide};
+use crate::timing::machine::{
+    Arrival, ArrivalOutcome, TimingCounters, TimingMachine, TimingRules, Verdict,
+};
+use crate::wire::CycleStamps;
+use crate::wire::{CommandMsg, CycleMsg, LateTorqueMsg, ProgressMsg, StateMsg, kind};
 use iceoryx2::service::port_factory::PortFactory as _;
-
-/// What the plant did, for the run report.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct PlantSummary {
-    pub process: ProcessInfo,
-    pub cycles_planned: u64,
-    pub cycles_completed: u64,
-    pub deadline_misses: u64,
-    pub late_torques: u64,
-    pub longest_miss_streak: u64,
-    /// Ticks of the grid dropped after wake-ups more than a period late (`loop.overrun = skip`).
-    pub skipped_ticks: u64,
-    pub interrupted: bool,
-    /// The signal that interrupted the process, if one did.
-    pub signal: Option<i32>,
-    /// How the run ended when it ended in an error.
-    pub end: Option<PlantEnd>,
-    /// Cycles per second of wall time between the first and the last tick.
-    #[serde(with = "crate::lossless::f64")]
-    pub achieved_rate_hz: f64,
-    pub target_rate_hz: Option<f64>,
-    #[serde(with = "crate::lossless::array")]
-    pub final_q: [f64; 2],
-    #[serde(with = "crate::lossless::array")]
-    pub final_dq: [f64; 2],
-    /// Set when the run ended in an error; the summary is still written.
-    pub error: Option<String>,
-}
-
-/// The kind of end of a plant run that did not complete, for the run's status.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum PlantEnd {
-    RtRequiredFailed,
-    SetupFailed,
-    ControllerLost,
-    ControllerAborted,
-    Watchdog,
-    Diverged,
-    ProtocolError,
-}
 
 /// Why the plant ended the run.
 #[derive(Debug, thiserror::Error)]
@@ -69,7 +29,7 @@ pub enum PlantError {
     #[error(transparent)]
     Ipc(#[from] IpcSetupError),
     #[error("initial state: {0}")]
-    Initial(#[from] crate::arm::UnreachableError),
+    Initial(#[from] crate::model::arm::UnreachableError),
     #[error("the controller{logger} did not connect within {timeout_ms} ms", logger = if *.with_logger { " or the logger" } else { "" })]
     ConnectTimeout { timeout_ms: u64, with_logger: bool },
     #[error(
@@ -109,41 +69,6 @@ pub enum PlantError {
         cycle: u64,
         reason: String,
     },
-}
-
-impl PlantEnd {
-    const ALL: [PlantEnd; 7] = [
-        Self::RtRequiredFailed,
-        Self::SetupFailed,
-        Self::ControllerLost,
-        Self::ControllerAborted,
-        Self::Watchdog,
-        Self::Diverged,
-        Self::ProtocolError,
-    ];
-
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::RtRequiredFailed => "rt_required_failed",
-            Self::SetupFailed => "setup_failed",
-            Self::ControllerLost => "controller_lost",
-            Self::ControllerAborted => "controller_aborted",
-            Self::Watchdog => "watchdog",
-            Self::Diverged => "diverged",
-            Self::ProtocolError => "protocol_error",
-        }
-    }
-
-    /// The code an end marker carries (0: the run completed).
-    pub fn code(end: Option<Self>) -> u32 {
-        end.and_then(|end| Self::ALL.iter().position(|e| *e == end))
-            .map_or(0, |index| index as u32 + 1)
-    }
-
-    pub fn from_code(code: u32) -> Option<Self> {
-        code.checked_sub(1)
-            .and_then(|index| Self::ALL.get(index as usize).copied())
-    }
 }
 
 impl PlantError {
@@ -254,7 +179,7 @@ pub fn run(config: &Config, names: &RunNames, expect_logger: bool) -> PlantRun {
         // Interrupted: a signal cut the plan short. A signal that arrives after the last cycle
         // or after an error (the launcher stops everyone once one process has failed) did not.
         interrupted,
-        signal: crate::process::termination_signal().filter(|_| interrupted),
+        signal: crate::platform::signals::termination_signal().filter(|_| interrupted),
         achieved_rate_hz: if counters.completed > 1 && elapsed_s > 0.0 {
             (counters.completed - 1) as f64 / elapsed_s
         } else {
@@ -287,7 +212,7 @@ fn failed_before_start(config: &Config, info: Option<ProcessInfo>, error: PlantE
             longest_miss_streak: 0,
             skipped_ticks: 0,
             interrupted: termination_requested(),
-            signal: crate::process::termination_signal(),
+            signal: crate::platform::signals::termination_signal(),
             achieved_rate_hz: 0.0,
             target_rate_hz: None,
             final_q: [f64::NAN; 2],
@@ -312,7 +237,7 @@ fn run_loop(
     let cycle_publisher = ipc::publisher(&services.cycle)?;
     let late_publisher = ipc::publisher(&services.late)?;
     let progress_publisher = ipc::publisher(&services.progress)?;
-    let command_subscriber = ipc::subscriber(&services.command, ipc::PEER_BUFFER)?;
+    let command_subscriber = ipc::subscriber(&services.command, crate::wire::PEER_BUFFER)?;
     let state_notifier = ipc::notifier(&services.state_event)?;
     let command_listener = ipc::listener(&services.command_event)?;
     let hello_subscriber = ipc::subscriber(&services.hello, 2)?;
@@ -360,7 +285,7 @@ fn run_loop(
     let fault = TestFault::from_env();
     let end = |kind_code: u32,
                cycle: u64,
-               final_state: crate::arm::ArmState,
+               final_state: crate::model::arm::ArmState,
                reason: Option<PlantEnd>|
      -> Result<(), PlantError> {
         let end_state = StateMsg {
@@ -533,11 +458,7 @@ fn run_loop(
 
 /// Takes the controller's handshake if it has arrived: Ok(true) once an acceptable one did.
 pub fn take_hello(
-    subscriber: &iceoryx2::port::subscriber::Subscriber<
-        ipc::Ipc,
-        crate::ipc::messages::HelloMsg,
-        (),
-    >,
+    subscriber: &iceoryx2::port::subscriber::Subscriber<ipc::Ipc, crate::wire::HelloMsg, ()>,
     accepted: &mut bool,
 ) -> Result<(), PlantError> {
     while let Some(sample) = subscriber
@@ -554,7 +475,7 @@ fn wait_for_peers(
     config: &Config,
     names: &RunNames,
     services: &Services,
-    hello: &iceoryx2::port::subscriber::Subscriber<ipc::Ipc, crate::ipc::messages::HelloMsg, ()>,
+    hello: &iceoryx2::port::subscriber::Subscriber<ipc::Ipc, crate::wire::HelloMsg, ()>,
     expect_logger: bool,
 ) -> Result<(), PlantError> {
     let needed_state_subscribers = if expect_logger { 2 } else { 1 };

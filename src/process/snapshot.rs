@@ -14,31 +14,12 @@
 //! command but no snapshot.
 
 use iceoryx2::port::publisher::Publisher;
-use serde::{Deserialize, Serialize};
 
 use crate::config::Config;
-use crate::ipc::messages::{SNAPSHOT_MAX_VALUES, SnapshotMsg};
 use crate::ipc::{self, Ipc, IpcSetupError};
+use crate::log::summaries::SnapshotCounts;
 use crate::process::controller::StepController;
-
-/// What became of the snapshots the controller owed.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
-pub struct SnapshotCounts {
-    pub published: u64,
-    /// Staged for a cycle whose state never reached the controller (a skipped state).
-    pub skipped_state: u64,
-    /// More values than a [`SnapshotMsg`] carries ([`SNAPSHOT_MAX_VALUES`]).
-    pub too_large: u64,
-    /// The loan or the send failed.
-    pub send_failed: u64,
-}
-
-impl SnapshotCounts {
-    /// Snapshots due that were not published.
-    pub fn unpublished(&self) -> u64 {
-        self.skipped_state + self.too_large + self.send_failed
-    }
-}
+use crate::wire::{SNAPSHOT_MAX_VALUES, SnapshotMsg};
 
 /// The publisher and its preallocated buffer.
 pub struct SnapshotSender {
@@ -150,8 +131,8 @@ impl SnapshotSender {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::control::ControllerKind;
-    use crate::cycle::{ControllerSide, PlantSample};
+    use crate::model::control::ControllerKind;
+    use crate::timing::cycle::{ControllerSide, PlantSample};
 
     /// Staging a built-in controller's snapshot fills the preallocated buffer in place (no
     /// reallocation on the real-time path's edge) and fits a [`SnapshotMsg`].

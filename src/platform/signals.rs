@@ -1,0 +1,74 @@
+//! Termination signals (SIGINT, SIGTERM, SIGHUP) turned into a flag the loops poll, so that
+//! every process finishes its cycle, its files and its report instead of dying mid-write; and
+//! the exit code of a process a signal ended.
+
+use std::sync::atomic::{AtomicI32, Ordering};
+
+/// The first termination signal received (0: none).
+static TERMINATION_SIGNAL: AtomicI32 = AtomicI32::new(0);
+
+extern "C" fn request_termination(signal: libc::c_int) {
+    // Keep the first signal: it is the one that decides the exit code.
+    let _ = TERMINATION_SIGNAL.compare_exchange(0, signal, Ordering::Relaxed, Ordering::Relaxed);
+}
+
+/// The signals that ask a process to finish: SIGINT (Ctrl-C), SIGTERM, SIGHUP (its terminal
+/// closed).
+pub const TERMINATION_SIGNALS: [libc::c_int; 3] = [libc::SIGINT, libc::SIGTERM, libc::SIGHUP];
+
+/// Turns SIGINT, SIGTERM and SIGHUP into a flag that the loops poll, so that every process
+/// finishes its cycle, its files and its report instead of dying mid-write.
+pub fn install_termination_handler() {
+    let handler = request_termination as extern "C" fn(libc::c_int) as libc::sighandler_t;
+    for signal in TERMINATION_SIGNALS {
+        // SAFETY: the handler only does an atomic compare-exchange, which is async-signal-safe.
+        unsafe {
+            libc::signal(signal, handler);
+        }
+    }
+    // The launcher starts its processes with these signals blocked
+    // ([`block_termination_signals`]): one that came before the handler is delivered now.
+    set_termination_signals_blocked(false);
+}
+
+/// Blocks [`TERMINATION_SIGNALS`] in the calling thread. Async-signal-safe (for a `pre_exec`).
+pub fn block_termination_signals() {
+    set_termination_signals_blocked(true);
+}
+
+fn set_termination_signals_blocked(blocked: bool) {
+    // SAFETY: `set` is a local sigset_t that sigemptyset initialises before use; sigaddset and
+    // sigprocmask only read and write it and the thread's mask, and are async-signal-safe.
+    unsafe {
+        let mut set: libc::sigset_t = std::mem::zeroed();
+        libc::sigemptyset(&mut set);
+        for signal in TERMINATION_SIGNALS {
+            libc::sigaddset(&mut set, signal);
+        }
+        let how = if blocked {
+            libc::SIG_BLOCK
+        } else {
+            libc::SIG_UNBLOCK
+        };
+        libc::sigprocmask(how, &set, std::ptr::null_mut());
+    }
+}
+
+/// True once a termination signal arrived. Real-time safe (one atomic load).
+pub fn termination_requested() -> bool {
+    TERMINATION_SIGNAL.load(Ordering::Relaxed) != 0
+}
+
+/// The termination signal received, if any.
+pub fn termination_signal() -> Option<i32> {
+    match TERMINATION_SIGNAL.load(Ordering::Relaxed) {
+        0 => None,
+        signal => Some(signal),
+    }
+}
+
+/// The exit code of a process ended by `signal`: 128 + the signal number (129 SIGHUP,
+/// 130 SIGINT, 143 SIGTERM), the shell convention.
+pub fn interrupted_exit_code(signal: i32) -> u8 {
+    u8::try_from(128 + signal).unwrap_or(u8::MAX)
+}
