@@ -6,7 +6,7 @@
 # old build's logs are what a new build must still report and replay bit for bit).
 # Compare two snapshots with scripts/compare_snapshots.py OLD NEW.
 # The binaries are this checkout's release build (built here); the bad-input matrix is the
-# exit code and message of every `anpid` call in tests/cli_config.rs, recorded by that test.
+# exit code and message of every `anpid` call in tests/it/cli_config.rs, recorded by it.
 set -euo pipefail
 out=$(realpath -m "$1")
 logs=$(realpath -m "${2:-$out/logs}")
@@ -68,6 +68,6 @@ analyse external "$(ls "$logs/external"/*/run.mcap)" \
     --controller-cmd "$(cat "$logs/external/controller_cmd")"
 analyse sim-zero "$logs/sim-zero.mcap"
 
-ANPID_RECORD_OUTCOMES="$out/bad-inputs.jsonl" cargo test --quiet --test cli_config \
+ANPID_RECORD_OUTCOMES="$out/bad-inputs.jsonl" cargo test --quiet --test it cli_config:: \
     >"$out/cli_config-test.log" 2>&1 || echo "cli_config tests failed: $out/cli_config-test.log"
 echo "snapshot in $out (logs in $logs)"

@@ -14,7 +14,7 @@
 //! 10. [`tools`] — recover, plots, the live view, layout tuning;
 //! 11. [`process`] — the process runtime: plant, controller, logger, launcher.
 //!
-//! No layer uses one below it in this list: `tests/layers.rs` checks it.
+//! No layer uses one below it in this list: `tests/it/layers.rs` checks it.
 
 pub mod model;
 

@@ -11,7 +11,7 @@ use std::process::{Command, Output};
 
 use serde_json::Value;
 
-mod common;
+use crate::common;
 
 fn out_dir(test: &str) -> PathBuf {
     common::out_dir(test)

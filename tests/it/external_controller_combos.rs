@@ -10,15 +10,14 @@
 //! packages, or without the built example, the tests fail under CI (`CI` set) and are skipped,
 //! loudly, elsewhere. They assert counts, exit codes and equality, never latency.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 
 use serde_json::Value;
 
-#[path = "../examples/custom_controller/jacobian_transpose_pid.rs"]
-mod jacobian_transpose_pid;
+use crate::jacobian_transpose_pid;
 
 const ROOT: &str = env!("CARGO_MANIFEST_DIR");
 

@@ -5,7 +5,7 @@
 //! plant's clock. Counts only: the bounds compare misses with skipped ticks of the same run,
 //! never a latency.
 
-mod common;
+use crate::common;
 
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};

@@ -1,7 +1,7 @@
 //! The real `anpid` binary on good and bad configurations: every rejection names the problem
 //! and exits with code 2 before anything runs.
 
-mod common;
+use crate::common;
 
 use std::path::PathBuf;
 use std::process::Output;

@@ -2,7 +2,7 @@
 //! truncated file, replay of a log that lost records (recorded, corrupted and recovered for
 //! real), and clear errors (never a panic) on unusable input.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 use std::process::Output;

@@ -4,9 +4,9 @@
 //! tmp directory, `fuzz-crashes/<target>/`.
 
 #[allow(dead_code)]
-#[path = "../fuzz/harness.rs"]
+#[path = "../../fuzz/harness.rs"]
 mod harness;
-#[path = "../fuzz/targets.rs"]
+#[path = "../../fuzz/targets.rs"]
 mod targets;
 
 use std::path::PathBuf;

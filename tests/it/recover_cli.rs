@@ -3,7 +3,7 @@
 //! complete chunks, and reports what was lost with the right exit code. Expected counts come
 //! from the original files' own indexes, read with the mcap crate.
 
-mod common;
+use crate::common;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

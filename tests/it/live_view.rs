@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
-mod common;
+use crate::common;
 
 const CLIENT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/python/live_client.py");
 

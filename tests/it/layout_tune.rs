@@ -3,7 +3,7 @@
 //! kernel's RT throttle settings; and `anpid tune` ranks real runs and writes a configuration
 //! that `anpid run --config` accepts.
 
-mod common;
+use crate::common;
 
 use std::process::Command;
 

@@ -2,7 +2,7 @@
 //! its own run id (iceoryx2 domain and service names), so these tests run in parallel with each
 //! other and with any other run on the machine. They assert counts and equality, never latency.
 
-mod common;
+use crate::common;
 
 use std::path::PathBuf;
 use std::process::{Command, Output};

@@ -26,11 +26,11 @@ fn table(kinds: &[ControllerKind], overrides: &[&str]) -> Table1 {
 /// must keep every bit. Captured on main before the new controllers (646ce57, physics version 2)
 /// and re-captured at physics versions 3 and 4, whose integrators (issue 9) move these values by
 /// at most 1e-13 relative, and at controller version 2 (the network's own `exp`, 5e-14 for
-/// anPID); `tests/closed_loop.rs` checks them against the physics-2 values.
+/// anPID); `tests/it/closed_loop.rs` checks them against the physics-2 values.
 #[test]
 fn the_paper_controllers_keep_every_table1_value_exactly() {
     let saved: serde_json::Value =
-        serde_json::from_str(include_str!("data/table1_before_controllers.json")).unwrap();
+        serde_json::from_str(include_str!("../data/table1_before_controllers.json")).unwrap();
     let now = Table1::compute(2).unwrap();
     let mut compared = 0;
     for name in TABLE1_SCENARIOS {
@@ -203,8 +203,7 @@ fn a_custom_controller_runs_in_sim_and_in_a_comparison() {
 
 /// The example's controller (`examples/custom_controller/`), compiled here as it is there:
 /// it runs in `sim` and beside the built-ins in a comparison.
-#[path = "../examples/custom_controller/jacobian_transpose_pid.rs"]
-mod jacobian_transpose_pid;
+use crate::jacobian_transpose_pid;
 
 #[test]
 fn the_example_controller_runs_in_sim_and_in_a_table() {

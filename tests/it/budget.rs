@@ -11,7 +11,7 @@ use anpid::sim::latency_model::{Latency, Trace};
 use anpid::sim::{self, CycleRecord, ObserverError, SimEnd, SimulatedTimeline};
 use anpid::timing::cycle::{ControllerSide, PlantSide};
 
-mod common;
+use crate::common;
 
 use common::{anpid, out_dir, text};
 

@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 
 use anpid::platform::load::{CorePlacement, LoadGuard, LoadOptions, LoadSpec, group_exists};
 
-mod common;
+use crate::common;
 
 const ANPID: &str = env!("CARGO_BIN_EXE_anpid");
 

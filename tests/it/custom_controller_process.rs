@@ -3,12 +3,11 @@
 //! The run completes every cycle and ends on the very state of the in-process simulation with
 //! the same controller. Its own run id keeps it apart from every other run.
 
-mod common;
+use crate::common;
 
 use std::process::{Command, Stdio};
 
-#[path = "../examples/custom_controller/jacobian_transpose_pid.rs"]
-mod jacobian_transpose_pid;
+use crate::jacobian_transpose_pid;
 
 #[test]
 fn the_example_serves_as_the_controller_process_and_matches_the_simulation() {

@@ -7,7 +7,7 @@
 
 use std::process::Command;
 
-mod common;
+use crate::common;
 
 #[test]
 fn stock_python_readers_decode_the_log() {

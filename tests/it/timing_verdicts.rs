@@ -3,7 +3,7 @@
 //! counters equal the recomputed ones, and a run that was interrupted or lost its logger never
 //! says ok. Real processes and real shared memory; counts and equality only, never latency.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 use std::process::Command;

@@ -5,7 +5,7 @@
 //! The external controller is the Rust example (`examples/custom_controller`, which `cargo
 //! test` builds), served through the library. Its own run id keeps the run apart.
 
-mod common;
+use crate::common;
 
 use std::path::PathBuf;
 use std::process::{Command, Output};

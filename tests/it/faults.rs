@@ -3,7 +3,7 @@
 //! test asserts the defined outcome: exit code, status, log contents, what is left over.
 //! Counts and states only, never latency (the time limits are generous bounds for "it ended").
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 use std::process::Command;

@@ -5,7 +5,7 @@
 //! Needs `npm ci` in `tests/foxglove` (`.ci/run` does it). Without it the test fails under CI
 //! (`CI` set) and is skipped, loudly, elsewhere.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 use std::process::Command;

@@ -32,7 +32,7 @@ fn the_table1_ranking_holds_on_all_48_comparisons() {
 #[test]
 fn table1_stays_within_1e_9_of_the_physics_2_values() {
     let recorded: serde_json::Value =
-        serde_json::from_str(include_str!("data/table1_physics2.json")).expect("fixture parses");
+        serde_json::from_str(include_str!("../data/table1_physics2.json")).expect("fixture parses");
     let table = Table1::compute(2).expect("table1 runs");
     let mut compared = 0;
     for (scenario, row) in &table.cases {
