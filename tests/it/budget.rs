@@ -173,27 +173,31 @@ fn sim_verdicts(
 
 #[test]
 fn the_trace_of_an_at_arrival_ipc_run_reproduces_its_verdicts_and_final_state() {
-    let (_, report, dir) = common::run(
-        "budget-trace",
-        &[
-            "--rate",
-            "1000",
-            "--duration",
-            "1.5",
-            "--set",
-            "loop.deadline_fraction=0.03",
-            "--set",
-            "loop.max_consecutive_misses=0",
-            "--set",
-            "metrics.window_start_s=0.5",
-            "--set",
-            "metrics.window_end_s=1.5",
-        ],
-    );
-    if report["lost_records"] != 0 {
-        eprintln!("the run lost log records on this loaded machine; nothing to compare");
-        return;
-    }
+    let (report, dir) = common::observed("an IPC run's trace", |_| {
+        let (_, report, dir) = common::run(
+            "budget-trace",
+            &[
+                "--rate",
+                "1000",
+                "--duration",
+                "1.5",
+                "--set",
+                "loop.deadline_fraction=0.03",
+                "--set",
+                "loop.max_consecutive_misses=0",
+                "--set",
+                "metrics.window_start_s=0.5",
+                "--set",
+                "metrics.window_end_s=1.5",
+            ],
+        );
+        match report["lost_records"].as_u64() {
+            Some(0) => Ok((report, dir)),
+            lost => Err(format!(
+                "the run lost {lost:?} log records: its trace is incomplete"
+            )),
+        }
+    });
     let log_path = dir.join("run.mcap");
     let log = anpid::log::read_log(&log_path).unwrap();
     assert_eq!(

@@ -81,21 +81,28 @@ fn cyclictest_and_anpid_histograms_read_with_one_parser() {
     // anpid's stages of a real run, from `run --hist-cyclictest` and `report --hist-cyclictest`.
     let out = dir.path().join("runs");
     let from_run = dir.path().join("run.hist");
-    let run = anpid(&[
-        "run",
-        "--duration",
-        "1",
-        "--out",
-        out.to_str().unwrap(),
-        "--hist-cyclictest",
-        from_run.to_str().unwrap(),
-    ]);
-    let run_dir = std::fs::read_dir(&out)
-        .unwrap()
-        .next()
-        .unwrap()
-        .unwrap()
-        .path();
+    let run_dir = crate::common::observed("a sound run's histogram", |_| {
+        let _ = std::fs::remove_dir_all(&out);
+        let run = anpid(&[
+            "run",
+            "--duration",
+            "1",
+            "--out",
+            out.to_str().unwrap(),
+            "--hist-cyclictest",
+            from_run.to_str().unwrap(),
+        ]);
+        let run_dir = std::fs::read_dir(&out)
+            .unwrap()
+            .next()
+            .unwrap()
+            .unwrap()
+            .path();
+        match run.status.success() {
+            true => Ok(run_dir),
+            false => Err(format!("the run failed: {}", text(&run.stderr))),
+        }
+    });
     let log = run_dir.join("run.mcap");
     let from_report = dir.path().join("report.hist");
     let report = anpid(&[
@@ -131,11 +138,9 @@ fn cyclictest_and_anpid_histograms_read_with_one_parser() {
             check["stage"]
         );
     }
-    if run.status.success() {
-        let from_run = CyclictestHistogram::parse(&std::fs::read_to_string(&from_run).unwrap())
-            .expect("the run's histogram parses");
-        assert_eq!(from_run, ours, "run and report write the same histogram");
-    }
+    let from_run = CyclictestHistogram::parse(&std::fs::read_to_string(&from_run).unwrap())
+        .expect("the run's histogram parses");
+    assert_eq!(from_run, ours, "run and report write the same histogram");
 }
 
 #[test]

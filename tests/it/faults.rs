@@ -268,6 +268,49 @@ fn a_non_finite_torque_in_lockstep_ends_the_run_as_diverged() {
     assert_ne!(code, Some(0));
 }
 
+/// The arm's state becomes non-finite for real: gains far past what the arm tolerates
+/// (`controller.k2 = 10000`, inside its range) make the lockstep loop blow up after three
+/// samples, the same cycle `sim` reports. The run ends there as `diverged`, naming the cycle
+/// and the quantity; the log holds every cycle before it, finite.
+#[test]
+fn a_configuration_that_blows_up_the_arm_ends_the_run_as_diverged_at_that_cycle() {
+    let (output, report, dir) = common::run(
+        "diverging-gains",
+        &[
+            "--mode",
+            "lockstep",
+            "--duration",
+            "1",
+            "--set",
+            "controller.k2=10000",
+        ],
+    );
+    assert_failed(&output, &report, "diverged");
+    let sim = common::anpid(&[
+        "sim",
+        "--set",
+        "controller.k2=10000",
+        "--set",
+        "run.duration_s=1",
+        "--json",
+    ]);
+    let sim: Value = serde_json::from_slice(&sim.stdout).unwrap();
+    let cycle = sim["diverged_at_cycle"].as_u64().expect("sim diverges too");
+    assert_eq!(report["cycles_completed"], cycle, "{report:#}");
+    let errors = report["errors"].to_string();
+    assert!(
+        errors.contains(&format!("cycle {cycle}: the arm diverged (q[0] = NaN")),
+        "{errors}"
+    );
+    let read = anpid::log::read_log(&dir.join("run.mcap")).unwrap();
+    assert_eq!(read.states.len() as u64, cycle);
+    assert!(
+        read.states
+            .iter()
+            .all(|s| s.sample.q.iter().chain(&s.sample.dq).all(|v| v.is_finite()))
+    );
+}
+
 /// A 1 MiB tmpfs at `dir` (root may mount; then the test unmounts it even on failure).
 struct Tmpfs(std::path::PathBuf);
 

@@ -3,6 +3,8 @@
 //! rejected before anything runs.
 
 use std::path::Path;
+
+use crate::common;
 use std::process::{Command, Output, Stdio};
 
 const ANPID: &str = env!("CARGO_BIN_EXE_anpid");
@@ -98,49 +100,45 @@ fn run_and_report_gates_agree_and_write_junit() {
     std::fs::write(&gates, GATES).unwrap();
     let junit = dir.path().join("gates.xml");
     let out = dir.path().join("runs");
-    let run = anpid(&[
-        "run",
-        "--duration",
-        "1",
-        "--set",
-        "metrics.window_start_s=0.5",
-        "--gate",
-        gates.to_str().unwrap(),
-        "--junit",
-        junit.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ]);
-    let stdout = text(&run.stdout);
-    let run_dir = std::fs::read_dir(&out)
-        .unwrap()
-        .next()
-        .unwrap()
-        .unwrap()
-        .path();
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(run_dir.join("report.json")).unwrap())
-            .unwrap();
-    let succeeded = report["succeeded"] == true;
-    // A failed run is 1 whatever the gates say; a good one that fails a gate is 3.
-    assert_eq!(
-        run.status.code(),
-        Some(if succeeded { 3 } else { 1 }),
-        "{stdout}{}",
-        text(&run.stderr)
-    );
-    let results = report["gates"]["results"]
-        .as_array()
-        .expect("gates in report.json");
-    if !succeeded {
-        // A run the shared machine broke: the status gate says so, and nothing more is sure.
+    let (run, report, run_dir) = common::observed("a sound run's gates", |_| {
+        let _ = std::fs::remove_dir_all(&out);
+        let run = anpid(&[
+            "run",
+            "--duration",
+            "1",
+            "--set",
+            "metrics.window_start_s=0.5",
+            "--gate",
+            gates.to_str().unwrap(),
+            "--junit",
+            junit.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        let run_dir = std::fs::read_dir(&out)
+            .unwrap()
+            .next()
+            .unwrap()
+            .unwrap()
+            .path();
+        let report: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(run_dir.join("report.json")).unwrap())
+                .unwrap();
+        let results = report["gates"]["results"]
+            .as_array()
+            .expect("gates in report.json");
+        if report["succeeded"] == true {
+            return Ok((run, report, run_dir));
+        }
+        // A run the shared machine broke: 1 whatever the gates say, and the status gate says so.
+        assert_eq!(run.status.code(), Some(1), "{}", text(&run.stderr));
         assert_eq!(results[0]["passed"], false, "{report}");
-        eprintln!(
-            "NOTE: the run failed ({}), gate details not checked",
-            report["errors"]
-        );
-        return;
-    }
+        Err(format!("the run failed: {}", report["errors"]))
+    });
+    let stdout = text(&run.stdout);
+    // A good run that fails a gate is 3.
+    assert_eq!(run.status.code(), Some(3), "{stdout}{}", text(&run.stderr));
+    let results = report["gates"]["results"].as_array().unwrap();
     // The run itself is sound (status ok); only its exit code says a gate failed.
     assert_eq!(report["status"], "ok");
     assert_eq!(report["exit_code"], 3);

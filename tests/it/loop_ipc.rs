@@ -20,18 +20,23 @@ fn anpid(args: &[&str]) -> Output {
         .expect("anpid starts")
 }
 
+/// A run that must succeed; one the shared machine broke (a host stall long enough to lose
+/// the controller, records lost) is run once more, and a second failure fails the test.
 fn run_json(test: &str, extra: &[&str]) -> Value {
-    let dir = out_dir(test);
-    let mut args = vec!["run", "--json", "--out", dir.to_str().unwrap()];
-    args.extend_from_slice(extra);
-    let output = anpid(&args);
-    assert!(
-        output.status.success(),
-        "anpid {args:?} failed:\nstdout: {}\nstderr: {}",
-        String::from_utf8_lossy(&output.stdout),
-        String::from_utf8_lossy(&output.stderr)
-    );
-    serde_json::from_slice(&output.stdout).expect("the report is JSON")
+    crate::common::observed(&format!("a sound run ({test})"), |_| {
+        let dir = out_dir(test);
+        let mut args = vec!["run", "--json", "--out", dir.to_str().unwrap()];
+        args.extend_from_slice(extra);
+        let output = anpid(&args);
+        if output.status.success() {
+            return Ok(serde_json::from_slice(&output.stdout).expect("the report is JSON"));
+        }
+        Err(format!(
+            "anpid {args:?} failed:\nstdout: {}\nstderr: {}",
+            String::from_utf8_lossy(&output.stdout),
+            String::from_utf8_lossy(&output.stderr)
+        ))
+    })
 }
 
 fn sim_final(extra: &[&str]) -> Value {

@@ -683,25 +683,34 @@ fn a_missing_input_or_an_output_in_a_missing_directory_exits_2_before_any_work()
         assert_eq!(entries(dir.path()), ["out.mcap", "sim.mcap"]);
     }
 
-    // A directory this process may not write into (root may write anywhere).
+    // A directory this process may not write into. Root may write anywhere a mode allows, so
+    // as root it is sysfs's top directory, where nobody may create a file.
     // SAFETY: geteuid has no preconditions.
-    if unsafe { libc::geteuid() } != 0 {
+    let root = unsafe { libc::geteuid() } == 0;
+    let locked = if root {
+        std::path::PathBuf::from("/sys")
+    } else {
         use std::os::unix::fs::PermissionsExt;
         let locked = dir.path().join("locked");
         std::fs::create_dir(&locked).unwrap();
         std::fs::set_permissions(&locked, std::fs::Permissions::from_mode(0o500)).unwrap();
-        let out = anpid(&[
-            "recover",
-            path_str(&input),
-            path_str(&locked.join("x.mcap")),
-        ]);
-        let stderr = text(&out.stderr);
-        assert_eq!(out.status.code(), Some(2), "{stderr}");
-        assert!(stderr.contains("cannot create a file in"), "{stderr}");
-        assert!(!stderr.contains("recover-tmp"), "{stderr}");
-        assert_eq!(stderr.lines().count(), 1, "{stderr}");
+        locked
+    };
+    let before = entries(&locked);
+    let out = anpid(&[
+        "recover",
+        path_str(&input),
+        path_str(&locked.join("x.mcap")),
+    ]);
+    let stderr = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    assert!(stderr.contains("cannot create a file in"), "{stderr}");
+    assert!(!stderr.contains("recover-tmp"), "{stderr}");
+    assert_eq!(stderr.lines().count(), 1, "{stderr}");
+    assert_eq!(entries(&locked), before);
+    if !root {
+        use std::os::unix::fs::PermissionsExt;
         std::fs::set_permissions(&locked, std::fs::Permissions::from_mode(0o700)).unwrap();
-        assert!(entries(&locked).is_empty());
     }
 }
 

@@ -161,32 +161,33 @@ fn a_lockstep_run_logs_the_simulations_snapshots_and_its_slices_start_there() {
 
 #[test]
 fn a_deadline_runs_slices_replay_and_resimulate_from_its_snapshots() {
-    let (_, report, run_dir) = run(
-        "deadline",
-        &[
-            "--mode",
+    let (report, run_dir) = common::observed("every snapshot of a deadline run", |_| {
+        let (_, report, run_dir) = run(
             "deadline",
-            "--rate",
-            "1000",
-            "--duration",
-            "2",
-            "--set",
-            EVERY_QUARTER_SECOND,
-            "--set",
-            "loop.max_consecutive_misses=0",
-        ],
-        &[],
-    );
+            &[
+                "--mode",
+                "deadline",
+                "--rate",
+                "1000",
+                "--duration",
+                "2",
+                "--set",
+                EVERY_QUARTER_SECOND,
+                "--set",
+                "loop.max_consecutive_misses=0",
+            ],
+            &[],
+        );
+        match report["lost_records"].as_u64() {
+            Some(0) => Ok((report, run_dir)),
+            lost => Err(format!("the run lost {lost:?} log records")),
+        }
+    });
     assert_eq!(report["cycles_completed"], 2001, "{report:#}");
     let log = run_dir.join("run.mcap");
     let logged = snapshots(&log);
-    if report["lost_records"] == 0 {
-        let cycles: Vec<u64> = logged.iter().map(|s| s.0).collect();
-        assert_eq!(cycles, (0..=2000).step_by(250).collect::<Vec<_>>());
-    } else {
-        // A loaded machine may lose records; no snapshot is ever wrong, only missing.
-        eprintln!("the run lost log records on this machine: {report:#}");
-    }
+    let cycles: Vec<u64> = logged.iter().map(|s| s.0).collect();
+    assert_eq!(cycles, (0..=2000).step_by(250).collect::<Vec<_>>());
     assert!(
         logged.iter().any(|s| s.0 == 500),
         "the snapshot of cycle 500 is there: {:?}",

@@ -89,22 +89,30 @@ fn a_run_under_load_records_the_load_in_the_report_and_the_log() {
     if !stress_ng_present() {
         return;
     }
-    let out = tempfile::tempdir().unwrap();
-    let run = anpid(&[
-        "run",
-        "--duration",
-        "1",
-        "--stress",
-        "cpu",
-        "--baseline",
-        "--json",
-        "--out",
-        out.path().to_str().unwrap(),
-    ]);
-    let dir = only_run_dir(out.path());
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("report.json")).unwrap())
-            .unwrap_or_else(|e| panic!("report.json: {e}\n{}", text(&run.stderr)));
+    let (_out, run, dir, report) = crate::common::observed("a sound run under load", |_| {
+        let out = tempfile::tempdir().unwrap();
+        let run = anpid(&[
+            "run",
+            "--duration",
+            "1",
+            "--stress",
+            "cpu",
+            "--baseline",
+            "--json",
+            "--out",
+            out.path().to_str().unwrap(),
+        ]);
+        let dir = only_run_dir(out.path());
+        let report: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("report.json")).unwrap())
+                .unwrap_or_else(|e| panic!("report.json: {e}\n{}", text(&run.stderr)));
+        if report["succeeded"] == true {
+            Ok((out, run, dir, report))
+        } else {
+            assert_eq!(run.status.code(), Some(1), "{report}");
+            Err(format!("the run failed: {}", report["errors"]))
+        }
+    });
     let load = &report["load"];
     assert_eq!(load["spec"], "cpu", "{load}");
     assert_eq!(load["generator"], "stress-ng");
@@ -133,12 +141,8 @@ fn a_run_under_load_records_the_load_in_the_report_and_the_log() {
             .unwrap()
             > 0
     );
-    if report["succeeded"] == true {
-        assert_eq!(load["lasted"], true, "{load}");
-        assert!(run.status.success(), "{}", text(&run.stderr));
-    } else {
-        assert_eq!(run.status.code(), Some(1), "{report}");
-    }
+    assert_eq!(load["lasted"], true, "{load}");
+    assert!(run.status.success(), "{}", text(&run.stderr));
     // The logger recorded the same load in the MCAP metadata.
     let log = anpid::log::read_log(&dir.join("run.mcap")).expect("the run's log reads");
     let record = &log.metadata[anpid::log::metadata::LOAD];
@@ -399,62 +403,64 @@ fn an_external_controller_runs_under_load_in_both_modes() {
         env!("CARGO_MANIFEST_DIR")
     );
     for (mode, rate, cycles) in [("lockstep", "1000", 1001), ("deadline", "100", 101)] {
-        let out = tempfile::tempdir().unwrap();
-        let run = anpid(&[
-            "run",
-            "--json",
-            "--mode",
-            mode,
-            "--rate",
-            rate,
-            "--duration",
-            "1",
-            "--stress",
-            "cpu",
-            "--controller-cmd",
-            &command,
-            "--out",
-            out.path().to_str().unwrap(),
-        ]);
-        let report: serde_json::Value = serde_json::from_slice(&run.stdout)
-            .unwrap_or_else(|e| panic!("{mode}: no JSON report ({e}): {}", text(&run.stderr)));
-        assert_eq!(report["load"]["spec"], "cpu", "{mode}: {report:#}");
-        assert_eq!(report["controller"], format!("external `{command}`"));
-        assert_eq!(report["processes"]["controller"]["sched"], "external");
-        let dir = only_run_dir(out.path());
-        let log_path = dir.join("run.mcap");
-        let log = anpid::log::read_log(&log_path).expect("the run's log reads");
-        assert_eq!(
-            log.config.run.controller_cmd.as_deref(),
-            Some(command.as_str())
-        );
-        assert_eq!(log.metadata[anpid::log::metadata::LOAD]["spec"], "cpu");
-        let scratch = dir.join("stress-ng-tmp");
-        assert!(processes_mentioning(scratch.to_str().unwrap()).is_empty());
-        if report["succeeded"] != true {
-            // A run the shared machine broke says so; nothing more is sure.
-            assert_eq!(run.status.code(), Some(1), "{mode}: {report:#}");
-            eprintln!("NOTE: {mode} run under load failed: {}", report["errors"]);
-            continue;
-        }
-        assert_eq!(run.status.code(), Some(0), "{mode}: {}", text(&run.stderr));
-        assert_eq!(report["load"]["lasted"], true);
-        assert_eq!(report["cycles_completed"], cycles, "{mode}");
-        assert_eq!(report["lost_records"], 0, "{mode}");
-        let replayed = anpid(&[
-            "replay",
-            log_path.to_str().unwrap(),
-            "--json",
-            "--controller-cmd",
-            &command,
-        ]);
-        assert!(
-            replayed.status.success(),
-            "{mode}: {}",
-            text(&replayed.stderr)
-        );
-        let result: serde_json::Value = serde_json::from_slice(&replayed.stdout).unwrap();
-        assert_eq!(result["exact"], true);
-        assert_eq!(result["compared"], cycles);
+        crate::common::observed(&format!("a sound {mode} run under load"), |_| {
+            let out = tempfile::tempdir().unwrap();
+            let run = anpid(&[
+                "run",
+                "--json",
+                "--mode",
+                mode,
+                "--rate",
+                rate,
+                "--duration",
+                "1",
+                "--stress",
+                "cpu",
+                "--controller-cmd",
+                &command,
+                "--out",
+                out.path().to_str().unwrap(),
+            ]);
+            let report: serde_json::Value = serde_json::from_slice(&run.stdout)
+                .unwrap_or_else(|e| panic!("{mode}: no JSON report ({e}): {}", text(&run.stderr)));
+            assert_eq!(report["load"]["spec"], "cpu", "{mode}: {report:#}");
+            assert_eq!(report["controller"], format!("external `{command}`"));
+            assert_eq!(report["processes"]["controller"]["sched"], "external");
+            let dir = only_run_dir(out.path());
+            let log_path = dir.join("run.mcap");
+            let log = anpid::log::read_log(&log_path).expect("the run's log reads");
+            assert_eq!(
+                log.config.run.controller_cmd.as_deref(),
+                Some(command.as_str())
+            );
+            assert_eq!(log.metadata[anpid::log::metadata::LOAD]["spec"], "cpu");
+            let scratch = dir.join("stress-ng-tmp");
+            assert!(processes_mentioning(scratch.to_str().unwrap()).is_empty());
+            if report["succeeded"] != true {
+                // A run the shared machine broke says so; the rest needs a sound one.
+                assert_eq!(run.status.code(), Some(1), "{mode}: {report:#}");
+                return Err(format!("the run failed: {}", report["errors"]));
+            }
+            assert_eq!(run.status.code(), Some(0), "{mode}: {}", text(&run.stderr));
+            assert_eq!(report["load"]["lasted"], true);
+            assert_eq!(report["cycles_completed"], cycles, "{mode}");
+            assert_eq!(report["lost_records"], 0, "{mode}");
+            let replayed = anpid(&[
+                "replay",
+                log_path.to_str().unwrap(),
+                "--json",
+                "--controller-cmd",
+                &command,
+            ]);
+            assert!(
+                replayed.status.success(),
+                "{mode}: {}",
+                text(&replayed.stderr)
+            );
+            let result: serde_json::Value = serde_json::from_slice(&replayed.stdout).unwrap();
+            assert_eq!(result["exact"], true);
+            assert_eq!(result["compared"], cycles);
+            Ok(())
+        });
     }
 }

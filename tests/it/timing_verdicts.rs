@@ -63,42 +63,42 @@ fn recheck_by_hand(log_path: &Path) -> (u64, u64) {
 }
 
 fn tight_deadline(test: &str, rate: &str, fraction: &str, duration: &str) {
-    let (output, report, dir) = run(
-        test,
-        &[
-            "--rate",
-            rate,
-            "--duration",
-            duration,
-            "--mode",
-            "deadline",
-            "--set",
-            &format!("loop.deadline_fraction={fraction}"),
-            "--set",
-            "loop.max_consecutive_misses=0",
-        ],
-    );
+    let (output, report, dir) = common::observed("every miss of a deadline run, logged", |_| {
+        let (output, report, dir) = run(
+            test,
+            &[
+                "--rate",
+                rate,
+                "--duration",
+                duration,
+                "--mode",
+                "deadline",
+                "--set",
+                &format!("loop.deadline_fraction={fraction}"),
+                "--set",
+                "loop.max_consecutive_misses=0",
+            ],
+        );
+        match report["lost_records"].as_u64() {
+            Some(0) => Ok((output, report, dir)),
+            lost => Err(format!("the run lost {lost:?} log records")),
+        }
+    });
     let (cycles, misses) = recheck_by_hand(&dir.join("run.mcap"));
     assert_eq!(cycles, report["cycles_completed"].as_u64().unwrap());
-    if report["lost_records"] == 0 {
-        assert_eq!(
-            report["deadline_misses"].as_u64().unwrap(),
-            misses,
-            "{report:#}"
-        );
-    }
-    if report["lost_records"] == 0 {
-        assert_eq!(report["verdicts_checked"], true, "{report:#}");
-    }
+    assert_eq!(
+        report["deadline_misses"].as_u64().unwrap(),
+        misses,
+        "{report:#}"
+    );
+    assert_eq!(report["verdicts_checked"], true, "{report:#}");
     // Under a loaded host nearly every cycle can miss, and an arm held on stale torques for
     // hundreds of cycles may diverge: a legitimate end (the run stops at that cycle), not a
     // wrong verdict.
     let expected_status = if report["status"] == "diverged" {
         "diverged"
-    } else if report["lost_records"] == 0 {
-        "ok"
     } else {
-        "log_incomplete"
+        "ok"
     };
     assert_eq!(report["status"], expected_status, "{report:#}");
     assert_eq!(output.status.code() == Some(0), expected_status == "ok");

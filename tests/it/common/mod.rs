@@ -312,3 +312,24 @@ pub fn pd_command(python: &str) -> String {
         env!("CARGO_MANIFEST_DIR")
     )
 }
+
+/// Runs `attempt` — a test's run and the check that it saw what the test is about — up to
+/// twice. An attempt returns `Err(reason)` when the shared machine kept it from observing that
+/// (records lost under load, the run broken for another reason); the second such attempt fails
+/// the test with both reasons. A test never passes having checked less.
+pub fn observed<T>(what: &str, mut attempt: impl FnMut(u32) -> Result<T, String>) -> T {
+    let mut reasons = Vec::new();
+    for number in 1..=2 {
+        match attempt(number) {
+            Ok(value) => return value,
+            Err(reason) => {
+                eprintln!("RETRY: {what}: attempt {number} could not observe it: {reason}");
+                reasons.push(reason);
+            }
+        }
+    }
+    panic!(
+        "{what}: not observed in two attempts: {}",
+        reasons.join("; then ")
+    )
+}
