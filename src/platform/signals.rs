@@ -28,15 +28,17 @@ pub fn install_termination_handler() {
     }
     // The launcher starts its processes with these signals blocked
     // ([`block_termination_signals`]): one that came before the handler is delivered now.
-    set_termination_signals_blocked(false);
+    // Unblocking a valid set in the calling thread cannot fail.
+    let _ = set_termination_signals_blocked(false);
 }
 
-/// Blocks [`TERMINATION_SIGNALS`] in the calling thread. Async-signal-safe (for a `pre_exec`).
-pub fn block_termination_signals() {
-    set_termination_signals_blocked(true);
+/// Blocks [`TERMINATION_SIGNALS`] in the calling thread (and the threads it spawns afterwards,
+/// which inherit the mask). Async-signal-safe and allocation-free (for a `pre_exec`).
+pub fn block_termination_signals() -> std::io::Result<()> {
+    set_termination_signals_blocked(true)
 }
 
-fn set_termination_signals_blocked(blocked: bool) {
+fn set_termination_signals_blocked(blocked: bool) -> std::io::Result<()> {
     // SAFETY: `set` is a local sigset_t that sigemptyset initialises before use; sigaddset and
     // sigprocmask only read and write it and the thread's mask, and are async-signal-safe.
     unsafe {
@@ -50,8 +52,11 @@ fn set_termination_signals_blocked(blocked: bool) {
         } else {
             libc::SIG_UNBLOCK
         };
-        libc::sigprocmask(how, &set, std::ptr::null_mut());
+        if libc::sigprocmask(how, &set, std::ptr::null_mut()) != 0 {
+            return Err(std::io::Error::last_os_error());
+        }
     }
+    Ok(())
 }
 
 /// True once a termination signal arrived. Real-time safe (one atomic load).

@@ -162,8 +162,7 @@ fn spawn(name: &'static str, exe: &Path, dir: &Path, run_id: &str) -> Result<Spa
             // A stop asked for before the process has its handler (a Ctrl-C right after `anpid
             // run` starts) waits, blocked, until `install_termination_handler` takes it, instead
             // of killing the process before it can write its summary. The mask survives exec.
-            signals::block_termination_signals();
-            Ok(())
+            signals::block_termination_signals()
         });
     }
     spawn_command(name, command, dir)

@@ -365,7 +365,10 @@ impl LiveServer {
     /// this thread's policy, affinity and signal mask), the channels and the server.
     fn open(address: SocketAddr, avoid: &AvoidCpus) -> Result<Self, LiveStartError> {
         let placement = leave_real_time(avoid)?;
-        block_termination_signals()?;
+        // SIGINT, SIGTERM and SIGHUP keep going to the logger's own thread, which turns them
+        // into an orderly end of the run; the live view's threads inherit this mask.
+        crate::platform::signals::block_termination_signals()
+            .map_err(LiveStartError::SignalMask)?;
         let runtime = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(1)
             .max_blocking_threads(1)
@@ -614,30 +617,6 @@ fn current_affinity() -> io::Result<Vec<usize>> {
         // SAFETY: `cpu` < CPU_SETSIZE, so the bit is inside `set`.
         .filter(|&cpu| unsafe { libc::CPU_ISSET(cpu, &set) })
         .collect())
-}
-
-/// SIGINT, SIGTERM and SIGHUP keep going to the logger's own thread, which turns them into an
-/// orderly end of the run; the live view's threads inherit this mask.
-fn block_termination_signals() -> Result<(), LiveStartError> {
-    // SAFETY: an all-zero sigset_t is valid storage for sigemptyset to initialise.
-    let mut signals: libc::sigset_t = unsafe { std::mem::zeroed() };
-    // SAFETY: `signals` is valid storage; sigemptyset/sigaddset only write to it, and these
-    // signal numbers are valid.
-    unsafe {
-        libc::sigemptyset(&mut signals);
-        libc::sigaddset(&mut signals, libc::SIGINT);
-        libc::sigaddset(&mut signals, libc::SIGTERM);
-        libc::sigaddset(&mut signals, libc::SIGHUP);
-    }
-    // SAFETY: `signals` is an initialised set; the old mask is not wanted (null).
-    let result = unsafe { libc::pthread_sigmask(libc::SIG_BLOCK, &signals, std::ptr::null_mut()) };
-    if result == 0 {
-        Ok(())
-    } else {
-        Err(LiveStartError::SignalMask(io::Error::from_raw_os_error(
-            result,
-        )))
-    }
 }
 
 #[cfg(test)]
