@@ -430,34 +430,6 @@ pub enum GateFileError {
     Empty { origin: String },
 }
 
-/// The 1-based line of every dotted key of a TOML document.
-fn key_lines(text: &str) -> BTreeMap<String, usize> {
-    fn walk(
-        table: &toml::de::DeTable<'_>,
-        prefix: &str,
-        line_of: &dyn Fn(usize) -> usize,
-        out: &mut BTreeMap<String, usize>,
-    ) {
-        for (key, value) in table {
-            let dotted = if prefix.is_empty() {
-                key.get_ref().to_string()
-            } else {
-                format!("{prefix}.{}", key.get_ref())
-            };
-            out.insert(dotted.clone(), line_of(key.span().start));
-            if let toml::de::DeValue::Table(inner) = value.get_ref() {
-                walk(inner, &dotted, line_of, out);
-            }
-        }
-    }
-    let mut lines = BTreeMap::new();
-    if let Ok(document) = toml::de::DeTable::parse(text) {
-        let line_of = |offset: usize| text[..offset.min(text.len())].matches('\n').count() + 1;
-        walk(document.get_ref(), "", &line_of, &mut lines);
-    }
-    lines
-}
-
 fn flatten(table: &toml::Table, prefix: &str, out: &mut Vec<(String, toml::Value)>) {
     for (key, value) in table {
         let dotted = if prefix.is_empty() {
@@ -504,7 +476,7 @@ impl GateFile {
             origin: origin.to_owned(),
             message: error.to_string().trim_end().to_owned(),
         })?;
-        let lines = key_lines(text);
+        let lines = crate::config::key_lines(text);
         let locate = |key: &str| match lines.get(key) {
             Some(line) => format!("{origin}:{line}"),
             None => origin.to_owned(),

@@ -10,6 +10,7 @@
 //!
 //! May use: [`crate::model`], [`crate::wire`] (the shared memory a logger buffer maps).
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use nalgebra::Vector2;
@@ -703,32 +704,43 @@ impl Source {
     }
 }
 
-/// The 1-based line on which `section.key` is assigned, by a line scan of the TOML text.
+/// The 1-based line on which `section.key` is assigned (toml's spans), else the line of its
+/// section (`rbf.widths[1]`: the `[rbf]` header).
 fn line_of_key(text: &str, dotted: &str) -> Option<usize> {
+    let lines = key_lines(text);
     let (section, key) = dotted.rsplit_once('.').unwrap_or(("", dotted));
-    let mut current = String::new();
-    let mut section_line = None;
-    for (index, raw) in text.lines().enumerate() {
-        let line = raw.trim();
-        if let Some(header) = line.strip_prefix('[') {
-            current = header
-                .trim_end_matches(|c: char| c != ']')
-                .trim_end_matches(']')
-                .trim()
-                .to_owned();
-            if current == section {
-                section_line = Some(index + 1);
+    lines
+        .get(dotted)
+        .or_else(|| lines.get(section).filter(|_| !key.is_empty()))
+        .copied()
+}
+
+/// The 1-based line of every dotted key of a TOML document (none when it does not parse).
+pub fn key_lines(text: &str) -> BTreeMap<String, usize> {
+    fn walk(
+        table: &toml::de::DeTable<'_>,
+        prefix: &str,
+        line_of: &dyn Fn(usize) -> usize,
+        out: &mut BTreeMap<String, usize>,
+    ) {
+        for (key, value) in table {
+            let dotted = if prefix.is_empty() {
+                key.get_ref().to_string()
+            } else {
+                format!("{prefix}.{}", key.get_ref())
+            };
+            out.insert(dotted.clone(), line_of(key.span().start));
+            if let toml::de::DeValue::Table(inner) = value.get_ref() {
+                walk(inner, &dotted, line_of, out);
             }
-            continue;
-        }
-        if let Some((lhs, _)) = line.split_once('=')
-            && current == section
-            && lhs.trim() == key
-        {
-            return Some(index + 1);
         }
     }
-    section_line.filter(|_| !key.is_empty())
+    let mut lines = BTreeMap::new();
+    if let Ok(document) = toml::de::DeTable::parse(text) {
+        let line_of = |offset: usize| text[..offset.min(text.len())].matches('\n').count() + 1;
+        walk(document.get_ref(), "", &line_of, &mut lines);
+    }
+    lines
 }
 
 /// Parses a `--set` right-hand side as a TOML value, or takes it as a bare string. A number

@@ -47,8 +47,8 @@ pub enum ExternalReplayError {
     },
     #[error(transparent)]
     Ipc(#[from] IpcSetupError),
-    #[error("{0}")]
-    Start(String),
+    #[error(transparent)]
+    Start(#[from] launcher::SpawnError),
     #[error("controller refused at connect: {0}")]
     Contract(#[from] crate::ipc::contract::ContractMismatch),
     #[error(

@@ -144,9 +144,25 @@ pub fn prepare(out: &Path, config: &Config) -> Result<(RunNames, PathBuf), Launc
     Ok((names, dir))
 }
 
+/// Why a process of the run could not be started. Its error chain reads as one sentence:
+/// "cannot start the plant process: summary pipe: …".
+#[derive(Debug, thiserror::Error)]
+pub enum SpawnError {
+    #[error("cannot start the {name} process: {step}")]
+    Start {
+        name: &'static str,
+        /// The step that failed: `output pipe`, `summary pipe`, `spawn`.
+        step: &'static str,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("cannot prepare the run's domain for the external controller")]
+    Domain(#[source] ipc::IpcSetupError),
+}
+
 /// Starts `anpid <name>`: the same executable, so the three processes are always of this very
 /// build (the `anpid-<name>` binaries are the same code, for starting by hand).
-fn spawn(name: &'static str, exe: &Path, dir: &Path, run_id: &str) -> Result<Spawned, String> {
+fn spawn(name: &'static str, exe: &Path, dir: &Path, run_id: &str) -> Result<Spawned, SpawnError> {
     let mut command = Command::new(exe);
     command
         .arg(name)
@@ -193,16 +209,10 @@ pub fn external_controller_command(
     names: &RunNames,
     config_path: &Path,
     dir: &Path,
-) -> Result<Command, String> {
-    let why = |e: &ipc::IpcSetupError| {
-        format!(
-            "cannot prepare the run's domain for the external controller: {}",
-            process::error_chain(e)
-        )
-    };
-    names.prepare_domain().map_err(|e| why(&e))?;
-    let prefix = names.prefix().map_err(|e| why(&e))?;
-    let root = names.iceoryx_root().map_err(|e| why(&e))?;
+) -> Result<Command, SpawnError> {
+    names.prepare_domain().map_err(SpawnError::Domain)?;
+    let prefix = names.prefix().map_err(SpawnError::Domain)?;
+    let root = names.iceoryx_root().map_err(SpawnError::Domain)?;
     let mut root_text = root.display().to_string();
     if !root_text.ends_with('/') {
         root_text.push('/');
@@ -239,9 +249,9 @@ pub(crate) fn spawn_command(
     name: &'static str,
     mut command: Command,
     dir: &Path,
-) -> Result<Spawned, String> {
+) -> Result<Spawned, SpawnError> {
     let failed =
-        |what: &str, e: std::io::Error| format!("cannot start the {name} process: {what}: {e}");
+        |step: &'static str, source: std::io::Error| SpawnError::Start { name, step, source };
     let (output, output_writer) = std::io::pipe().map_err(|e| failed("output pipe", e))?;
     let (summary, summary_writer) = std::io::pipe().map_err(|e| failed("summary pipe", e))?;
     let stderr = output_writer
@@ -475,7 +485,7 @@ pub fn run(
         let child = match spawned {
             Ok(child) => Some(child),
             Err(why) => {
-                errors.push(why);
+                errors.push(process::error_chain(&why));
                 launcher_failed = true;
                 None
             }
