@@ -705,23 +705,35 @@ impl Source {
 }
 
 /// The 1-based line on which `section.key` is assigned (toml's spans), else the line of its
-/// section (`rbf.widths[1]`: the `[rbf]` header).
+/// section's table (`rbf.widths[1]`: the `[rbf]` header). A key that is itself a table has no
+/// line of its own here: the value it names is not assigned anywhere.
 fn line_of_key(text: &str, dotted: &str) -> Option<usize> {
-    let lines = key_lines(text);
+    let lines = key_spans(text);
     let (section, key) = dotted.rsplit_once('.').unwrap_or(("", dotted));
-    lines
-        .get(dotted)
-        .or_else(|| lines.get(section).filter(|_| !key.is_empty()))
-        .copied()
+    match lines.get(dotted) {
+        Some(&(line, false)) => Some(line),
+        _ => match lines.get(section) {
+            Some(&(line, true)) if !key.is_empty() => Some(line),
+            _ => None,
+        },
+    }
 }
 
 /// The 1-based line of every dotted key of a TOML document (none when it does not parse).
 pub fn key_lines(text: &str) -> BTreeMap<String, usize> {
+    key_spans(text)
+        .into_iter()
+        .map(|(key, (line, _))| (key, line))
+        .collect()
+}
+
+/// Every dotted key's line, and whether it names a table.
+fn key_spans(text: &str) -> BTreeMap<String, (usize, bool)> {
     fn walk(
         table: &toml::de::DeTable<'_>,
         prefix: &str,
         line_of: &dyn Fn(usize) -> usize,
-        out: &mut BTreeMap<String, usize>,
+        out: &mut BTreeMap<String, (usize, bool)>,
     ) {
         for (key, value) in table {
             let dotted = if prefix.is_empty() {
@@ -729,8 +741,12 @@ pub fn key_lines(text: &str) -> BTreeMap<String, usize> {
             } else {
                 format!("{prefix}.{}", key.get_ref())
             };
-            out.insert(dotted.clone(), line_of(key.span().start));
-            if let toml::de::DeValue::Table(inner) = value.get_ref() {
+            let inner = match value.get_ref() {
+                toml::de::DeValue::Table(inner) => Some(inner),
+                _ => None,
+            };
+            out.insert(dotted.clone(), (line_of(key.span().start), inner.is_some()));
+            if let Some(inner) = inner {
                 walk(inner, &dotted, line_of, out);
             }
         }
