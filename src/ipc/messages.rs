@@ -1,6 +1,5 @@
-//! The shared-memory messages: defined once, used by every process. `#[repr(C)]`, plain values
-//! only (no pointers), and a versioned iceoryx2 type name: iceoryx2 matches types by name and
-//! size but not by field layout, so a layout change must change the name (`.v2`, …).
+//! Filling and reading the shared-memory messages whose layouts [`crate::wire`] defines: from
+//! and into the cycle's samples, commands, verdicts and switches.
 //!
 //! Per cycle k:
 //! - the plant publishes [`StateMsg`] k (to the controller and the logger);
