@@ -304,7 +304,13 @@ fn the_live_view_serves_the_logged_run_over_the_foxglove_protocol() {
             assert_eq!(bits(&state["dq_bits"][joint]), logged.dq[joint].to_bits());
         }
     }
-    assert_eq!(summary["messages"]["/controller/command"], cycles.len());
+    // A cycle's command goes out with its cycle; one the logger wrote without its command (it
+    // came after the lag limit) is in neither the log nor the live view.
+    let with_command = cycles
+        .iter()
+        .filter(|&&cycle| log.commands.iter().any(|c| c.cycle == cycle))
+        .count();
+    assert_eq!(summary["messages"]["/controller/command"], with_command);
     assert_eq!(summary["messages"]["/arm/scene"], cycles.len());
     assert_eq!(summary["scene_entity_ids"], serde_json::json!(["arm"]));
     let stages: Vec<&str> = anpid::platform::latency::Stage::ALL
