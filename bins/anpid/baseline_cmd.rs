@@ -64,8 +64,12 @@ pub fn measure_in_process(config: &Config, rate: f64, duration: f64) -> anyhow::
         (duration * 50_000.0) as u64
     };
     let names = RunNames::unique();
-    let config_file = std::env::temp_dir().join(format!("anpid-baseline-{}.toml", names.run_id));
-    std::fs::write(&config_file, config.to_toml())?;
+    // Removed when dropped, whichever way this function returns.
+    let config_file = tempfile::Builder::new()
+        .prefix("anpid-baseline-")
+        .suffix(".toml")
+        .tempfile()?;
+    std::fs::write(config_file.path(), config.to_toml())?;
     // The pong starts before this process takes its RT setup: a child would inherit the
     // pinning and the FIFO priority and could be starved by a spinning parent. It then blocks
     // on its stdin until the timer floor is measured: a pong polling for the services every
@@ -73,7 +77,7 @@ pub fn measure_in_process(config: &Config, rate: f64, duration: f64) -> anyhow::
     // short) put 2–3 ms into the floor's p99.9 on the project VM.
     let mut child = Command::new(std::env::current_exe()?)
         .args(["baseline", "--pong", "--run-id", &names.run_id, "--config"])
-        .arg(&config_file)
+        .arg(config_file.path())
         .stdin(Stdio::piped())
         .stdout(Stdio::piped())
         .spawn()
@@ -96,7 +100,7 @@ pub fn measure_in_process(config: &Config, rate: f64, duration: f64) -> anyhow::
     }
     let result = anpid::analysis::floor::ping(config, &names, period_ns, cycles);
     let output = child.wait_with_output()?;
-    let _ = std::fs::remove_file(&config_file);
+    drop(config_file);
     let round_trip = result?;
     let pong_sched = String::from_utf8_lossy(&output.stdout).trim().to_owned();
     Ok(Floor {
@@ -115,12 +119,11 @@ pub fn measure_in_process(config: &Config, rate: f64, duration: f64) -> anyhow::
 /// the child's RT setup, PM QoS request included, ends with it).
 pub fn measure_child(config: &Config, rate: f64, duration: f64) -> anyhow::Result<Floor> {
     let exe = std::env::current_exe()?;
-    let config_file = std::env::temp_dir().join(format!(
-        "anpid-floor-{}-{}.toml",
-        std::process::id(),
-        rt::now_ns()
-    ));
-    std::fs::write(&config_file, config.to_toml())?;
+    let config_file = tempfile::Builder::new()
+        .prefix("anpid-floor-")
+        .suffix(".toml")
+        .tempfile()?;
+    std::fs::write(config_file.path(), config.to_toml())?;
     let output = Command::new(exe)
         .args([
             "baseline",
@@ -131,11 +134,11 @@ pub fn measure_child(config: &Config, rate: f64, duration: f64) -> anyhow::Resul
             &rate.to_string(),
             "--config",
         ])
-        .arg(&config_file)
+        .arg(config_file.path())
         .stdin(Stdio::null())
         .output()
         .context("cannot start anpid baseline")?;
-    let _ = std::fs::remove_file(&config_file);
+    drop(config_file);
     if !output.status.success() {
         bail!(
             "anpid baseline failed: {}",
@@ -326,13 +329,11 @@ fn compare(args: &BaselineArgs, config: &Config) -> anyhow::Result<ExitCode> {
         None
     };
     args.load.check(config)?;
-    let scratch = std::env::temp_dir().join(format!(
-        "anpid-baseline-{}-{}",
-        std::process::id(),
-        rt::now_ns()
-    ));
-    std::fs::create_dir_all(&scratch)
-        .with_context(|| format!("cannot create {}", scratch.display()))?;
+    let scratch_dir = tempfile::Builder::new()
+        .prefix("anpid-baseline-")
+        .tempdir()
+        .context("cannot create a temporary directory")?;
+    let scratch = scratch_dir.path().to_path_buf();
     let per_round = args.duration * if args.cyclictest { 3.0 } else { 2.0 } + 5.0;
     let planned = Duration::from_secs_f64(per_round * f64::from(args.repeat));
     let result = (|| {
@@ -386,7 +387,7 @@ fn compare(args: &BaselineArgs, config: &Config) -> anyhow::Result<ExitCode> {
             .collect();
         Ok((rounds, load, load_errors))
     })();
-    let _ = std::fs::remove_dir_all(&scratch);
+    drop(scratch_dir);
     let (rounds, load, load_errors) = result?;
     let comparison = Comparison {
         rate_hz: args.rate,
