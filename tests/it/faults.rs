@@ -201,13 +201,17 @@ fn sigterm_to_the_controller_ends_the_run_at_once_with_its_abort_marker() {
     assert_ne!(output.status.code(), Some(0), "{report:#}");
     assert_eq!(report["succeeded"], false);
     assert_ne!(report["status"], "ok");
-    // The plant ended on the abort marker, not on misses or the watchdog.
-    let misses = report["deadline_misses"].as_u64().unwrap();
-    assert!(misses < 100, "{report:#}");
+    // The plant ended on the abort marker: the miss limit is a million and the
+    // watchdog would say `controller_lost`. (How many misses came before the
+    // signal depends on the host's steal, so their count is not asserted.)
+    assert_eq!(report["status"], "controller_aborted", "{report:#}");
     let completed = report["cycles_completed"].as_u64().unwrap();
     assert!(completed < 30_001, "{report:#}");
     let errors = report["errors"].to_string();
-    assert!(errors.contains("abort"), "{report:#}");
+    assert!(
+        errors.contains("the controller aborted at cycle"),
+        "{report:#}"
+    );
 }
 
 /// The logged record of cycle `k`: (verdict, torque_valid, applied torque).
