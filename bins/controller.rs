@@ -4,15 +4,9 @@ use std::process::ExitCode;
 
 use clap::Parser;
 
-// The options, error line and exit codes of every binary (not all used here).
-#[allow(dead_code)]
-mod cli;
-// Each binary runs one of the three process bodies.
-#[allow(dead_code)]
-#[path = "process_entry.rs"]
-mod entry;
-
-use cli::ProcessArgs;
+use anpid::cli::processes::{self, Console};
+use anpid::cli::{self, ProcessArgs};
+use anpid::platform::signals;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -26,6 +20,15 @@ struct Cli {
 }
 
 fn main() -> ExitCode {
-    cli::default_sigpipe();
-    cli::exit_code("anpid-controller", entry::controller(&Cli::parse().args))
+    signals::default_sigpipe();
+    let args = Cli::parse().args;
+    let (mut out, mut err) = (std::io::stdout(), std::io::stderr());
+    let result = processes::controller(
+        &args,
+        &mut Console {
+            out: &mut out,
+            err: &mut err,
+        },
+    );
+    cli::exit_code("anpid-controller", result, &mut err)
 }

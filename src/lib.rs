@@ -12,7 +12,9 @@
 //! 8. [`sim`] — the in-process runner (simulated time) and its latency models;
 //! 9. [`analysis`] — report, verify, replay, budget, gates, Table 1, the machine's floor;
 //! 10. [`tools`] — recover, plots, the live view, layout tuning;
-//! 11. [`process`] — the process runtime: plant, controller, logger, launcher.
+//! 11. [`process`] — the process runtime: plant, controller, logger, launcher;
+//! 12. [`cli`] — the command line the binaries share: options, file checks, exit codes, the
+//!     process commands.
 //!
 //! No layer uses one below it in this list: `tests/it/layers.rs` checks it.
 
@@ -37,3 +39,5 @@ pub mod analysis;
 pub mod tools;
 
 pub mod process;
+
+pub mod cli;

@@ -9,10 +9,10 @@ use std::time::Duration;
 use anyhow::{Context, bail};
 use serde::Serialize;
 
-use crate::cli::{BadInput, ConfigArgs};
 use anpid::analysis::cyclictest::{CyclictestOptions, CyclictestRun};
 use anpid::analysis::floor::Floor;
 use anpid::analysis::run_report::RunReport;
+use anpid::cli::{BadInput, ConfigArgs};
 use anpid::config::Config;
 use anpid::ipc::RunNames;
 use anpid::platform::latency::PercentileSummary;
@@ -409,7 +409,7 @@ fn compare(args: &BaselineArgs, config: &Config) -> anyhow::Result<ExitCode> {
     Ok(if load_errors.is_empty() {
         ExitCode::SUCCESS
     } else {
-        ExitCode::from(crate::cli::EXIT_FAILURE)
+        ExitCode::from(anpid::cli::EXIT_FAILURE)
     })
 }
 

@@ -7,8 +7,8 @@ use std::sync::Arc;
 use anyhow::Context;
 use serde_json::{Value, json};
 
-use crate::cli::{BadInput, check_input_file};
 use anpid::analysis::budget::{self, BudgetReport, BudgetRequest, ControllerBudget, Point, Sweep};
+use anpid::cli::{BadInput, check_input_file};
 use anpid::config::{Config, LatePolicy};
 use anpid::model::control::ControllerKind;
 use anpid::sim::latency_model::{MAX_OFFSET_US, MAX_SCALE, Trace, TraceNote};

@@ -55,7 +55,7 @@ pub fn run(args: &CleanArgs) -> anyhow::Result<ExitCode> {
         }
     }
     Ok(if incomplete {
-        ExitCode::from(crate::cli::EXIT_FAILURE)
+        ExitCode::from(anpid::cli::EXIT_FAILURE)
     } else {
         ExitCode::SUCCESS
     })

@@ -10,9 +10,9 @@ use std::time::Duration;
 
 use anyhow::Context;
 
-use crate::cli::BadInput;
 use anpid::analysis::cyclictest;
 use anpid::analysis::gate::{GateFile, GateReport, Metrics};
+use anpid::cli::BadInput;
 use anpid::config::Config;
 use anpid::log::LogContents;
 use anpid::platform::load::{CorePlacement, LoadGuard, LoadOptions, LoadSpec};

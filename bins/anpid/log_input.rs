@@ -4,8 +4,8 @@ use std::path::Path;
 
 use anpid::model::errors::error_chain_sentence;
 
-use crate::cli::{BadInput, check_input_file};
 use anpid::analysis::replay::{ControllerChoice, SliceErrorOrRead, check_controller_source, slice};
+use anpid::cli::{BadInput, check_input_file};
 use anpid::log::{CycleRange, LogReadError, LogStream};
 
 /// `--from-cycle A --to-cycle B`: a slice of the log.

@@ -1,11 +1,6 @@
 //! `anpid`: the command-line front end. Subcommands wire the library to files and terminals;
 //! none of them holds control logic.
 
-#[path = "../cli.rs"]
-mod cli;
-#[path = "../process_entry.rs"]
-mod entry;
-
 mod baseline_cmd;
 mod budget_cmd;
 mod clean_cmd;
@@ -25,6 +20,9 @@ mod tune_cmd;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
+
+use anpid::cli::{self, PlantArgs, ProcessArgs, processes};
+use anpid::platform::signals;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -67,17 +65,17 @@ enum Command {
     Clean(clean_cmd::CleanArgs),
     /// The plant process (as `anpid-plant`); `anpid run` starts it this way.
     #[command(hide = true)]
-    Plant(entry::PlantArgs),
+    Plant(PlantArgs),
     /// The controller process (as `anpid-controller`).
     #[command(hide = true)]
-    Controller(cli::ProcessArgs),
+    Controller(ProcessArgs),
     /// The logger process (as `anpid-logger`).
     #[command(hide = true)]
-    Logger(cli::ProcessArgs),
+    Logger(ProcessArgs),
 }
 
 fn main() -> ExitCode {
-    cli::default_sigpipe();
+    signals::default_sigpipe();
     let cli = Cli::parse();
     let command = cli
         .command
@@ -85,6 +83,8 @@ fn main() -> ExitCode {
             Some(run) => run,
             None => unreachable!("`anpid run` parses to the run command"),
         });
+    let (mut out, mut err) = (std::io::stdout(), std::io::stderr());
+    let console = |out, err| processes::Console { out, err };
     let result = match command {
         Command::Sim(args) => sim_cmd::run(&args),
         Command::Table1(args) => table1_cmd::run(&args),
@@ -97,9 +97,9 @@ fn main() -> ExitCode {
         Command::Clean(args) => clean_cmd::run(&args),
         Command::Contract(args) => contract_cmd::run(&args),
         Command::Budget(args) => budget_cmd::run(&args),
-        Command::Plant(args) => entry::plant(&args),
-        Command::Controller(args) => entry::controller(&args),
-        Command::Logger(args) => entry::logger(&args),
+        Command::Plant(args) => processes::plant(&args, &mut console(&mut out, &mut err)),
+        Command::Controller(args) => processes::controller(&args, &mut console(&mut out, &mut err)),
+        Command::Logger(args) => processes::logger(&args, &mut console(&mut out, &mut err)),
     };
-    cli::exit_code("anpid", result)
+    cli::exit_code("anpid", result, &mut err)
 }

@@ -5,7 +5,7 @@ use std::process::ExitCode;
 
 use std::io::ErrorKind;
 
-use crate::cli::{BadInput, check_distinct_files, check_input_file, check_output_file};
+use anpid::cli::{BadInput, check_distinct_files, check_input_file, check_output_file};
 use anpid::tools::recover::{
     ByteRange, DataCrc, LossSource, RecoverError, RecoverReport, SummaryState, recover,
 };

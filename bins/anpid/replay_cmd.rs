@@ -185,7 +185,7 @@ fn check_slice_holds_cycles(
     } else {
         format!("of cycles {}–{}", range.first, range.last)
     };
-    Err(anyhow::Error::new(crate::cli::BadInput(format!(
+    Err(anyhow::Error::new(anpid::cli::BadInput(format!(
         "{}: the log holds no record {cycles}, so the slice has nothing to compare (lost records; `anpid report` lists them)",
         log.path().display()
     ))))
@@ -224,7 +224,7 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<ExitCode> {
             "`replay`"
         };
         replay::check_controller_source(&args.log, &log.config, tool, choice, remedy)
-            .map_err(|e| crate::cli::BadInput(e.to_string()))?;
+            .map_err(|e| anpid::cli::BadInput(e.to_string()))?;
         if let Some(kind) = args.controller {
             log.config.run.controller = kind;
             log.config.run.controller_cmd = None;
@@ -236,18 +236,18 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<ExitCode> {
             overrides.push(format!("run.controller={kind}"));
         }
         let config = replay::changed_config(&log, &overrides)
-            .map_err(|e| crate::cli::BadInput(e.to_string()))?;
+            .map_err(|e| anpid::cli::BadInput(e.to_string()))?;
         // Both columns are tracking over the metric window: a run shorter than its window has
         // none to compare (as `budget` refuses it).
         anpid::sim::check_tracking_window(&log.config).map_err(|empty| {
-            crate::cli::BadInput(format!(
+            anpid::cli::BadInput(format!(
                 "{}: {empty}: --what-if compares tracking over that window, so this run has \
                  none to compare",
                 args.log.display()
             ))
         })?;
         anpid::sim::check_tracking_window(&config).map_err(|empty| {
-            crate::cli::BadInput(format!(
+            anpid::cli::BadInput(format!(
                 "the what-if run ({}): {empty}: --what-if compares tracking over that window, \
                  so set metrics.window_start_s within run.duration_s",
                 overrides.join(", ")
@@ -373,6 +373,6 @@ fn exactness(report: &ComparisonReport) -> ExitCode {
     if report.is_verified() {
         ExitCode::SUCCESS
     } else {
-        ExitCode::from(crate::cli::EXIT_FAILURE)
+        ExitCode::from(anpid::cli::EXIT_FAILURE)
     }
 }

@@ -209,7 +209,7 @@ fn print_text(log: &LogStream, report: &LogReport) {
 }
 
 pub fn run(args: &ReportArgs) -> anyhow::Result<ExitCode> {
-    crate::cli::check_distinct_files(
+    anpid::cli::check_distinct_files(
         &[
             ("the log", Some(&args.log)),
             ("the gate file", args.gates.gate.as_deref()),

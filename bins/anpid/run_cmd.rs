@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 
-use crate::cli::{BadInput, ConfigArgs, check_distinct_files, check_output_dir};
+use anpid::cli::{BadInput, ConfigArgs, check_distinct_files, check_output_dir};
 use anpid::config::LoopMode;
 use anpid::ipc::{self, RunNames, Services};
 use anpid::platform::signals;

@@ -8,8 +8,8 @@ use std::time::Instant;
 use anyhow::Context;
 use serde_json::json;
 
-use crate::cli::{BadInput, ConfigArgs, check_input_file, check_output_file};
 use anpid::analysis::verify::VerdictTotals;
+use anpid::cli::{BadInput, ConfigArgs, check_input_file, check_output_file};
 use anpid::config::Config;
 use anpid::log::summaries::PlantEnd;
 use anpid::log::{LoggedCycle, McapLogWriter, RunMetadata, RunSummary, columns};
@@ -185,7 +185,7 @@ pub fn run(args: &SimArgs) -> anyhow::Result<ExitCode> {
             DelayLaw::Trace { path, .. } => Some(path),
             _ => None,
         });
-    crate::cli::check_distinct_files(
+    anpid::cli::check_distinct_files(
         &[
             ("the trace log", trace.as_deref()),
             ("the config file", args.config.config.as_deref()),

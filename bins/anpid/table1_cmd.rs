@@ -6,8 +6,8 @@ use std::time::Instant;
 
 use serde_json::json;
 
-use crate::cli::BadInput;
 use anpid::analysis::table1::{Comparison, Contender};
+use anpid::cli::BadInput;
 use anpid::model::control::ControllerKind;
 
 #[derive(Debug, clap::Args)]

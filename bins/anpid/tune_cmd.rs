@@ -11,7 +11,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 
-use crate::cli::{BadInput, ConfigArgs, check_distinct_files, check_output_dir, check_output_file};
+use anpid::cli::{BadInput, ConfigArgs, check_distinct_files, check_output_dir, check_output_file};
 use anpid::config::Config;
 use anpid::platform::signals;
 use anpid::process::launcher;

@@ -77,3 +77,18 @@ pub fn termination_signal() -> Option<i32> {
 pub fn interrupted_exit_code(signal: i32) -> u8 {
     u8::try_from(128 + signal).unwrap_or(u8::MAX)
 }
+
+/// Lets a closed output pipe (`anpid report LOG | head`) end the process quietly, as it does
+/// for other command-line tools, instead of panicking inside `println!`.
+pub fn default_sigpipe() {
+    // SAFETY: resetting a signal disposition to its default has no preconditions.
+    unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
+}
+
+/// Makes a write to a closed pipe fail with EPIPE instead of killing the process: for a
+/// process that must finish its files and summary whoever stopped reading its output.
+pub fn ignore_sigpipe() {
+    // SAFETY: ignoring SIGPIPE has no preconditions; writes to a closed pipe then fail with
+    // EPIPE, which the caller tolerates.
+    unsafe { libc::signal(libc::SIGPIPE, libc::SIG_IGN) };
+}

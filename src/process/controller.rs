@@ -118,9 +118,8 @@ pub fn serve_process(
 ) -> Result<ControllerRun, ServeError> {
     let config = options.load_config()?;
     let names = options.names().map_err(ServeError::RunId)?;
-    // SAFETY: ignoring SIGPIPE has no preconditions; writes to a closed pipe then fail with
-    // EPIPE, which the summary write reports.
-    unsafe { libc::signal(libc::SIGPIPE, libc::SIG_IGN) };
+    // A write to a closed pipe fails with EPIPE, which the summary write reports.
+    crate::platform::signals::ignore_sigpipe();
     crate::platform::signals::install_termination_handler();
     let side = ControllerSide::with_controller(build(&config), config.reference.clone());
     let run = serve(&config, &names, side);

@@ -1,88 +1,8 @@
-//! Command-line pieces shared by every binary (`#[path]`-included by each): the configuration
-//! and process options, how an error is printed, and the exit codes.
+//! The checks of the files a command line names, made before anything is created: an input
+//! is a regular file this process can read, an output can be created, and no output is the
+//! same file as an input or as another output. Each failure is [`BadInput`] (exit code 2).
 
 use std::path::PathBuf;
-use std::process::ExitCode;
-
-use anpid::config::{Config, ConfigError};
-use anpid::model::control::ControllerKind;
-use anpid::model::errors::error_sentence;
-use anpid::process::ProcessOptions;
-
-/// Exit code for a configuration or command-line value that was rejected before anything ran.
-pub const EXIT_BAD_INPUT: u8 = anpid::analysis::run_report::exit_code::BAD_INPUT;
-/// Exit code for a run that started and failed.
-pub const EXIT_FAILURE: u8 = anpid::analysis::run_report::exit_code::FAILED;
-
-/// `--config`, `--controller` and `--set`, the same for every binary.
-#[derive(Debug, Clone, Default, clap::Args)]
-pub struct ConfigArgs {
-    /// TOML configuration file [default: the built-in config/default.toml].
-    #[arg(long, short = 'c', value_name = "FILE")]
-    pub config: Option<PathBuf>,
-    /// Controller to run: cpid, apid, anpid, ct, anpid_ff or anpid_plus (overrides
-    /// run.controller).
-    #[arg(long, value_name = "KIND")]
-    pub controller: Option<ControllerKind>,
-    /// Override any configuration key, e.g. --set arm.l1=0.25 (repeatable).
-    #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
-    pub overrides: Vec<String>,
-}
-
-impl ConfigArgs {
-    /// The overrides in the order they apply: `--set` first, then the dedicated options.
-    pub fn all_overrides(&self, extra: &[String]) -> Vec<String> {
-        let mut all = self.overrides.clone();
-        if let Some(kind) = self.controller {
-            all.push(format!("run.controller={kind}"));
-        }
-        all.extend_from_slice(extra);
-        all
-    }
-
-    pub fn load(&self, extra: &[String]) -> Result<Config, ConfigError> {
-        Config::load(self.config.as_deref(), &self.all_overrides(extra))
-    }
-}
-
-/// Whether the error rejects the input (exit code 2) rather than reporting a failed run.
-pub fn is_bad_input(error: &anyhow::Error) -> bool {
-    error.chain().any(|cause| {
-        cause.downcast_ref::<ConfigError>().is_some()
-            || cause.downcast_ref::<BadInput>().is_some()
-            || cause.downcast_ref::<anpid::ipc::BadRunIdError>().is_some()
-            || cause
-                .downcast_ref::<anpid::analysis::gate::GateFileError>()
-                .is_some()
-            || cause
-                .downcast_ref::<anpid::platform::load::LoadError>()
-                .is_some_and(anpid::platform::load::LoadError::is_bad_input)
-    })
-}
-
-/// Prints an error with its causes, as one line, and picks the exit code: 2 when the input was
-/// rejected.
-pub fn report_error(program: &str, error: &anyhow::Error) -> ExitCode {
-    eprintln!("{program}: error: {}", error_sentence(error.chain()));
-    ExitCode::from(if is_bad_input(error) {
-        EXIT_BAD_INPUT
-    } else {
-        EXIT_FAILURE
-    })
-}
-
-/// The exit code of a binary's body: its own on success, else the error reported by
-/// [`report_error`].
-pub fn exit_code(program: &str, result: anyhow::Result<ExitCode>) -> ExitCode {
-    result.unwrap_or_else(|error| report_error(program, &error))
-}
-
-/// Lets a closed output pipe (`anpid report LOG | head`) end the process quietly, as it does
-/// for other command-line tools, instead of panicking inside `println!`.
-pub fn default_sigpipe() {
-    // SAFETY: resetting a signal disposition to its default has no preconditions.
-    unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
-}
 
 /// A command-line value rejected before anything ran (exit code 2).
 #[derive(Debug, thiserror::Error)]
@@ -90,14 +10,14 @@ pub fn default_sigpipe() {
 pub struct BadInput(pub String);
 
 /// Checks that `path`, named on the command line as `what` (e.g. "log"), is a regular file this
-/// process can open for reading ([`anpid::config::input_file::open`], the check every reader of an
+/// process can open for reading ([`crate::config::input_file::open`], the check every reader of an
 /// input makes): a missing file, a directory, a FIFO, a device, a /proc file or a refused
 /// permission is bad input (exit code 2), unlike an I/O error while reading it later (exit
 /// code 1).
 pub fn check_input_file(path: &std::path::Path, what: &str) -> Result<(), BadInput> {
-    use anpid::config::input_file::InputFileError;
+    use crate::config::input_file::InputFileError;
     let shown = path.display();
-    anpid::config::input_file::open(path)
+    crate::config::input_file::open(path)
         .map(drop)
         .map_err(|error| {
             BadInput(match &error {
@@ -333,65 +253,9 @@ pub fn check_distinct_files(
     Ok(())
 }
 
-/// Options every loop process takes besides the configuration.
-#[derive(Debug, Clone, clap::Args)]
-pub struct ProcessArgs {
-    #[command(flatten)]
-    pub config: ConfigArgs,
-    /// Run id shared by the three processes of one run: it names the iceoryx2 domain and
-    /// services, so runs with different ids never meet.
-    #[arg(long, value_name = "ID", default_value = anpid::process::DEFAULT_RUN_ID)]
-    pub run_id: String,
-    /// Directory for this process's JSON summary (the launcher reads it).
-    #[arg(long, value_name = "DIR")]
-    pub out: Option<PathBuf>,
-}
-
-impl ProcessArgs {
-    /// The library's options of the process (the dedicated options become overrides).
-    pub fn options(&self) -> ProcessOptions {
-        ProcessOptions {
-            run_id: self.run_id.clone(),
-            config: self.config.config.clone(),
-            overrides: self.config.all_overrides(&[]),
-            out: self.out.clone(),
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn root() -> std::io::Error {
-        std::io::Error::from_raw_os_error(21)
-    }
-
-    #[test]
-    fn an_anyhow_chain_is_one_line() {
-        let error = anyhow::Error::new(root()).context("while replaying");
-        assert_eq!(
-            error_sentence(error.chain()),
-            format!("while replaying: {}", root())
-        );
-        let multi_line = anyhow::anyhow!("first line\n  second line\n");
-        assert_eq!(error_sentence(multi_line.chain()), "first line second line");
-    }
-
-    #[test]
-    fn input_errors_exit_2_and_run_errors_1() {
-        let config = Config::from_text("x.toml", "", &["arm.l1=-1".into()]).unwrap_err();
-        assert!(is_bad_input(&anyhow::Error::new(config).context("loading")));
-        assert!(is_bad_input(&anyhow::Error::new(BadInput("--rate".into()))));
-        let run_id = ProcessOptions {
-            run_id: "a/b".into(),
-            ..ProcessOptions::default()
-        };
-        assert!(is_bad_input(&anyhow::Error::new(
-            run_id.names().unwrap_err()
-        )));
-        assert!(!is_bad_input(&anyhow::Error::new(root())));
-    }
 
     #[test]
     fn input_files_that_cannot_be_read_are_named() {
@@ -404,37 +268,5 @@ mod tests {
         let file = dir.path().join("present");
         std::fs::write(&file, b"x").unwrap();
         check_input_file(&file, "log").unwrap();
-    }
-
-    #[test]
-    fn the_process_options_are_the_librarys() {
-        use clap::Parser as _;
-        #[derive(clap::Parser)]
-        struct Cli {
-            #[command(flatten)]
-            args: ProcessArgs,
-        }
-        let cli = Cli::parse_from([
-            "p",
-            "--run-id",
-            "r1",
-            "-c",
-            "f.toml",
-            "--set",
-            "a.b=1",
-            "--controller",
-            "ct",
-        ]);
-        let expected = ProcessOptions {
-            run_id: "r1".into(),
-            config: Some("f.toml".into()),
-            overrides: vec!["a.b=1".into(), "run.controller=ct".into()],
-            out: None,
-        };
-        assert_eq!(cli.args.options(), expected);
-        assert_eq!(
-            Cli::parse_from(["p"]).args.options(),
-            ProcessOptions::default()
-        );
     }
 }

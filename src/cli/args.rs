@@ -1,0 +1,112 @@
+//! The options every binary shares: the configuration (`--config`, `--controller`, `--set`)
+//! and the options of a loop process, which become the library's [`ProcessOptions`].
+
+use std::path::PathBuf;
+
+use crate::config::{Config, ConfigError};
+use crate::model::control::ControllerKind;
+use crate::process::ProcessOptions;
+
+/// `--config`, `--controller` and `--set`, the same for every binary.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct ConfigArgs {
+    /// TOML configuration file [default: the built-in config/default.toml].
+    #[arg(long, short = 'c', value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Controller to run: cpid, apid, anpid, ct, anpid_ff or anpid_plus (overrides
+    /// run.controller).
+    #[arg(long, value_name = "KIND")]
+    pub controller: Option<ControllerKind>,
+    /// Override any configuration key, e.g. --set arm.l1=0.25 (repeatable).
+    #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
+    pub overrides: Vec<String>,
+}
+
+impl ConfigArgs {
+    /// The overrides in the order they apply: `--set` first, then the dedicated options.
+    pub fn all_overrides(&self, extra: &[String]) -> Vec<String> {
+        let mut all = self.overrides.clone();
+        if let Some(kind) = self.controller {
+            all.push(format!("run.controller={kind}"));
+        }
+        all.extend_from_slice(extra);
+        all
+    }
+
+    pub fn load(&self, extra: &[String]) -> Result<Config, ConfigError> {
+        Config::load(self.config.as_deref(), &self.all_overrides(extra))
+    }
+}
+
+/// Options every loop process takes besides the configuration.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ProcessArgs {
+    #[command(flatten)]
+    pub config: ConfigArgs,
+    /// Run id shared by the three processes of one run: it names the iceoryx2 domain and
+    /// services, so runs with different ids never meet.
+    #[arg(long, value_name = "ID", default_value = crate::process::DEFAULT_RUN_ID)]
+    pub run_id: String,
+    /// Directory for this process's JSON summary (the launcher reads it).
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+}
+
+impl ProcessArgs {
+    /// The library's options of the process (the dedicated options become overrides).
+    pub fn options(&self) -> ProcessOptions {
+        ProcessOptions {
+            run_id: self.run_id.clone(),
+            config: self.config.config.clone(),
+            overrides: self.config.all_overrides(&[]),
+            out: self.out.clone(),
+        }
+    }
+}
+
+/// The plant's options: the common ones and whether to wait for a logger.
+#[derive(Debug, Clone, clap::Args)]
+pub struct PlantArgs {
+    #[command(flatten)]
+    pub process: ProcessArgs,
+    /// Start without waiting for a logger.
+    #[arg(long)]
+    pub no_logger: bool,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_process_options_are_the_librarys() {
+        use clap::Parser as _;
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            args: ProcessArgs,
+        }
+        let cli = Cli::parse_from([
+            "p",
+            "--run-id",
+            "r1",
+            "-c",
+            "f.toml",
+            "--set",
+            "a.b=1",
+            "--controller",
+            "ct",
+        ]);
+        let expected = ProcessOptions {
+            run_id: "r1".into(),
+            config: Some("f.toml".into()),
+            overrides: vec!["a.b=1".into(), "run.controller=ct".into()],
+            out: None,
+        };
+        assert_eq!(cli.args.options(), expected);
+        assert_eq!(
+            Cli::parse_from(["p"]).args.options(),
+            ProcessOptions::default()
+        );
+    }
+}

@@ -1,0 +1,86 @@
+//! How a command's end becomes its exit code: 0 on success, 1 for a run that started and
+//! failed, 2 for input rejected before anything ran (the classification the README documents),
+//! and the one line an error is printed as.
+
+use std::io::Write;
+use std::process::ExitCode;
+
+use crate::config::ConfigError;
+use crate::model::errors::error_sentence;
+
+use super::files::BadInput;
+
+/// Exit code for a configuration or command-line value that was rejected before anything ran.
+pub const EXIT_BAD_INPUT: u8 = crate::analysis::run_report::exit_code::BAD_INPUT;
+/// Exit code for a run that started and failed.
+pub const EXIT_FAILURE: u8 = crate::analysis::run_report::exit_code::FAILED;
+
+/// Whether the error rejects the input (exit code 2) rather than reporting a failed run.
+pub fn is_bad_input(error: &anyhow::Error) -> bool {
+    error.chain().any(|cause| {
+        cause.downcast_ref::<ConfigError>().is_some()
+            || cause.downcast_ref::<BadInput>().is_some()
+            || cause.downcast_ref::<crate::ipc::BadRunIdError>().is_some()
+            || cause
+                .downcast_ref::<crate::analysis::gate::GateFileError>()
+                .is_some()
+            || cause
+                .downcast_ref::<crate::platform::load::LoadError>()
+                .is_some_and(crate::platform::load::LoadError::is_bad_input)
+    })
+}
+
+/// Writes an error with its causes as one line to `err` and picks the exit code: 2 when the
+/// input was rejected.
+pub fn report_error(program: &str, error: &anyhow::Error, err: &mut dyn Write) -> ExitCode {
+    // Best effort: the reader of stderr may be gone; the exit code still tells.
+    let _ = writeln!(err, "{program}: error: {}", error_sentence(error.chain()));
+    ExitCode::from(if is_bad_input(error) {
+        EXIT_BAD_INPUT
+    } else {
+        EXIT_FAILURE
+    })
+}
+
+/// The exit code of a binary's body: its own on success, else the error written to `err` by
+/// [`report_error`].
+pub fn exit_code(program: &str, result: anyhow::Result<ExitCode>, err: &mut dyn Write) -> ExitCode {
+    result.unwrap_or_else(|error| report_error(program, &error, err))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Config;
+    use crate::process::ProcessOptions;
+
+    fn root() -> std::io::Error {
+        std::io::Error::from_raw_os_error(21)
+    }
+
+    #[test]
+    fn an_anyhow_chain_is_one_line() {
+        let error = anyhow::Error::new(root()).context("while replaying");
+        assert_eq!(
+            error_sentence(error.chain()),
+            format!("while replaying: {}", root())
+        );
+        let multi_line = anyhow::anyhow!("first line\n  second line\n");
+        assert_eq!(error_sentence(multi_line.chain()), "first line second line");
+    }
+
+    #[test]
+    fn input_errors_exit_2_and_run_errors_1() {
+        let config = Config::from_text("x.toml", "", &["arm.l1=-1".into()]).unwrap_err();
+        assert!(is_bad_input(&anyhow::Error::new(config).context("loading")));
+        assert!(is_bad_input(&anyhow::Error::new(BadInput("--rate".into()))));
+        let run_id = ProcessOptions {
+            run_id: "a/b".into(),
+            ..ProcessOptions::default()
+        };
+        assert!(is_bad_input(&anyhow::Error::new(
+            run_id.names().unwrap_err()
+        )));
+        assert!(!is_bad_input(&anyhow::Error::new(root())));
+    }
+}
