@@ -245,7 +245,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     }
 
     let baseline = if args.baseline {
-        match crate::baseline_cmd::measure(&config, &names) {
+        match anpid::process::baseline::measure_for_run(&config) {
             Ok(floor) => Some(floor),
             // A Ctrl-C reaches the floor's measuring child too; the load stops with `load`.
             Err(_) if signals::termination_requested() => {
@@ -253,7 +253,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
                 eprintln!("anpid: interrupted while measuring the floor; nothing ran");
                 return Ok(ExitCode::from(signals::interrupted_exit_code(signal)));
             }
-            Err(error) => return Err(error),
+            Err(error) => return Err(error.into()),
         }
     } else {
         None
@@ -306,7 +306,10 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     } else {
         print!("{}", report.render());
         if let Some(floor) = &baseline {
-            print!("{}", crate::baseline_cmd::render_ratios(floor, &report));
+            print!(
+                "{}",
+                anpid::analysis::floor::compare_text(floor, &report.latency_us)
+            );
         }
         println!("run directory: {}", dir.display());
         if config.loop_.mode == LoopMode::Deadline && report.deadline_misses > 0 {

@@ -247,9 +247,10 @@ pub fn run(args: &TuneArgs) -> anyhow::Result<ExitCode> {
             break;
         }
         let config = config_of(args, &pairing.overrides(), None)?;
-        let measured = crate::baseline_cmd::measure_child(&config, args.rate, args.floor_duration)
-            .map(|floor| floor.pingpong_round_trip_us)
-            .map_err(|e| format!("{e:#}"));
+        let measured =
+            anpid::process::baseline::measure_child(&config, args.rate, args.floor_duration)
+                .map(|floor| floor.pingpong_round_trip_us)
+                .map_err(|e| format!("{:#}", anyhow::Error::from(e)));
         progress.step(&format!(
             "ping-pong {}: {}",
             pairing.describe(),

@@ -100,6 +100,32 @@ pub fn compare(
         .collect()
 }
 
+/// The loop's percentiles beside the floor's, as ratios: the text `anpid run --baseline`
+/// prints after its report.
+pub fn compare_text(floor: &Floor, latency_us: &BTreeMap<String, PercentileSummary>) -> String {
+    let mut out = String::from("\nloop vs floor (same RT setup, same run):\n");
+    for row in compare(floor, latency_us) {
+        out.push_str(&format!(
+            "{:<11} vs {:<19}",
+            row.pair.stage, row.pair.reference
+        ));
+        for (name, pick) in [
+            ("p50", (|s| s.p50) as fn(&PercentileSummary) -> f64),
+            ("p99", |s| s.p99),
+            ("p99.9", |s| s.p999),
+        ] {
+            out.push_str(&format!(
+                "  {name} {:.2}/{:.2} us = {:.2}x",
+                pick(&row.run),
+                pick(&row.floor),
+                row.ratio(pick)
+            ));
+        }
+        out.push('\n');
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -966,6 +966,17 @@ pub enum ResimError {
     SliceStart { cycle: u64, what: &'static str },
 }
 
+impl ResimError {
+    /// The log's read error, if reading the log is what failed (a broken log is the user's
+    /// input; everything else is the re-simulation's), else the error itself.
+    pub fn into_read_error(self) -> Result<LogReadError, Self> {
+        match self {
+            Self::Read(error) | Self::Replay(ReplayError::Read(error)) => Ok(error),
+            other => Err(other),
+        }
+    }
+}
+
 /// Commands before a sliced re-simulation's first cycle kept for torques that arrive late.
 const RESUME_COMMANDS: u64 = 4096;
 

@@ -15,12 +15,33 @@ pub const EXIT_BAD_INPUT: u8 = crate::analysis::run_report::exit_code::BAD_INPUT
 /// Exit code for a run that started and failed.
 pub const EXIT_FAILURE: u8 = crate::analysis::run_report::exit_code::FAILED;
 
+/// Exit code 0 when `ok`, else 1: a command that ran to its end and found what fails.
+pub fn success_if(ok: bool) -> ExitCode {
+    if ok {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(EXIT_FAILURE)
+    }
+}
+
 /// Whether the error rejects the input (exit code 2) rather than reporting a failed run.
 pub fn is_bad_input(error: &anyhow::Error) -> bool {
     error.chain().any(|cause| {
         cause.downcast_ref::<ConfigError>().is_some()
             || cause.downcast_ref::<BadInput>().is_some()
             || cause.downcast_ref::<crate::ipc::BadRunIdError>().is_some()
+            || cause
+                .downcast_ref::<crate::process::baseline::BaselineInputError>()
+                .is_some()
+            || cause
+                .downcast_ref::<crate::analysis::replay_report::WhatIfWindowError>()
+                .is_some()
+            || cause
+                .downcast_ref::<crate::analysis::sim_run::SimFilesError>()
+                .is_some_and(crate::analysis::sim_run::SimFilesError::is_bad_input)
+            || cause
+                .downcast_ref::<crate::process::baseline::BaselineError>()
+                .is_some_and(crate::process::baseline::BaselineError::is_bad_input)
             || cause
                 .downcast_ref::<crate::analysis::gate::GateFileError>()
                 .is_some()

@@ -13,7 +13,7 @@ pub mod files;
 pub mod processes;
 
 pub use args::{ConfigArgs, PlantArgs, ProcessArgs};
-pub use exit::{EXIT_BAD_INPUT, EXIT_FAILURE, exit_code, is_bad_input, report_error};
+pub use exit::{EXIT_BAD_INPUT, EXIT_FAILURE, exit_code, is_bad_input, report_error, success_if};
 pub use files::{
     BadInput, check_distinct_files, check_input_file, check_output_dir, check_output_file,
 };

@@ -497,6 +497,16 @@ pub enum ExternalResimError {
     Resim(#[from] ResimError),
 }
 
+impl ExternalResimError {
+    /// The log's read error, if reading the log is what failed, else the error itself.
+    pub fn into_read_error(self) -> Result<crate::log::LogReadError, Self> {
+        match self {
+            Self::Resim(error) => error.into_read_error().map_err(Self::Resim),
+            other => Err(other),
+        }
+    }
+}
+
 /// Re-simulates the run of `stream` with `shell_command` in the loop: the plant re-integrated
 /// from the logged configuration, each cycle's state sent to the process and its command taken
 /// back (lockstep over iceoryx2), and every tick, wake-up, receive stamp and end of wait as the
@@ -529,4 +539,19 @@ pub fn resimulate_through(
     )?;
     controller.finish()?;
     Ok(report)
+}
+
+/// Any command may check any log; one that is not the controller the log's torques came from
+/// is worth a word (None: it is that one).
+pub fn other_controller_note(logged: &crate::config::Config, command: &str) -> Option<String> {
+    match &logged.run.controller_cmd {
+        Some(cmd) if cmd != command => Some(format!(
+            "the log's torques came from `{cmd}`; checking them with `{command}`"
+        )),
+        None => Some(format!(
+            "the log's torques came from the built-in `{}`; checking them with `{command}`",
+            logged.run.controller
+        )),
+        Some(_) => None,
+    }
 }

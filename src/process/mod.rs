@@ -8,6 +8,7 @@
 //! inside it there is no allocation, no locking, no formatting and no syscall other than the
 //! iceoryx2 transfer, its event wake-up and the clock.
 
+pub mod baseline;
 pub mod controller;
 pub mod external_replay;
 pub mod launcher;
