@@ -21,7 +21,7 @@ pub struct BaselineArgs {
     #[arg(long)]
     pub json: bool,
     #[command(flatten)]
-    pub load: crate::deploy::LoadArgs,
+    pub load: anpid::cli::LoadArgs,
     /// Also run the real cyclictest with the same rate, priority, CPU, memory locking, PM QoS
     /// request and length, one after the other, and print its percentiles beside anpid's.
     #[arg(long)]
@@ -84,7 +84,9 @@ fn compare(
         .tempdir()
         .context("cannot create a temporary directory")?;
     let planned = baseline::planned_duration(request, args.cyclictest);
-    let load = args.load.start(config, scratch.path(), planned)?;
+    let load = args
+        .load
+        .start(config, scratch.path(), planned, &mut std::io::stderr())?;
     let rounds = baseline::compare_rounds(config, request, cyclictest.as_ref(), scratch.path());
     let comparison = Comparison::new(request, rounds?, load.map(|guard| guard.stop()));
     drop(scratch);

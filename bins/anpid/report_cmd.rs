@@ -28,7 +28,7 @@ pub struct ReportArgs {
     #[arg(long)]
     pub json: bool,
     #[command(flatten)]
-    pub gates: crate::deploy::GateArgs,
+    pub gates: anpid::cli::GateArgs,
     #[command(flatten)]
     pub slice: SliceArgs,
 }

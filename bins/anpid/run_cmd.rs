@@ -4,13 +4,11 @@
 use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::time::{Duration, Instant};
 
 use anyhow::Context;
 
-use anpid::cli::{BadInput, ConfigArgs, check_distinct_files, check_output_dir};
-use anpid::config::LoopMode;
-use anpid::ipc::{self, RunNames, Services};
+use anpid::cli::{ConfigArgs, LoopFlags, ModeArg, check_distinct_files, check_output_dir};
+use anpid::ipc::{self, RunNames};
 use anpid::platform::signals;
 use anpid::process::{self, launcher, launcher::LaunchObserver};
 
@@ -45,118 +43,16 @@ pub struct RunArgs {
     #[arg(long, value_name = "CMD")]
     pub controller_cmd: Option<String>,
     #[command(flatten)]
-    pub load: crate::deploy::LoadArgs,
+    pub load: anpid::cli::LoadArgs,
     #[command(flatten)]
-    pub gates: crate::deploy::GateArgs,
+    pub gates: anpid::cli::GateArgs,
 }
 
-#[derive(Debug, Clone, Copy, clap::ValueEnum)]
-pub enum ModeArg {
-    Lockstep,
-    Deadline,
-}
-
-/// The overrides that `--rate`, `--duration` and `--mode` stand for.
-fn loop_overrides(args: &RunArgs) -> Result<Vec<String>, BadInput> {
-    let mut overrides = Vec::new();
-    if let Some(rate) = args.rate {
-        // The period 1/rate must be a valid run.ts_s.
-        let ts = anpid::config::ranges::RUN_TS_S;
-        if rate != 0.0 && !ts.contains(1.0 / rate) {
-            return Err(BadInput(format!(
-                "--rate {rate}: must be 0 (free-running) or a rate whose period is in {}, \
-                 i.e. 1 to 1000000 Hz",
-                ts.describe()
-            )));
-        }
-        if rate == 0.0 {
-            overrides.push("loop.paced=false".into());
-        } else {
-            overrides.push("loop.paced=true".into());
-            overrides.push(format!("run.ts_s={:e}", 1.0 / rate));
-        }
-    }
-    if let Some(duration) = args.duration {
-        if !duration.is_finite() || duration <= 0.0 {
-            return Err(BadInput(format!(
-                "--duration {duration}: must be a positive number of seconds"
-            )));
-        }
-        overrides.push(format!("run.duration_s={duration:e}"));
-    }
-    if let Some(mode) = args.mode {
-        let mode = match mode {
-            ModeArg::Lockstep => "lockstep",
-            ModeArg::Deadline => "deadline",
-        };
-        overrides.push(format!("loop.mode=\"{mode}\""));
-    }
-    if let Some(command) = &args.controller_cmd {
-        overrides.push(format!(
-            "run.controller_cmd={}",
-            toml::Value::String(command.clone())
-        ));
-    }
-    if let Some(address) = args.live {
-        overrides.push("log.live=true".into());
-        overrides.push(format!("log.live_addr=\"{address}\""));
-    }
-    Ok(overrides)
-}
-
-/// Shows cycles, achieved rate and misses from the plant's progress channel, which drops what a
-/// slow reader does not take, so the display never slows the loop.
-struct Progress {
-    _node: iceoryx2::node::Node<ipc::Ipc>,
-    _services: Services,
-    progress: iceoryx2::port::subscriber::Subscriber<ipc::Ipc, anpid::wire::ProgressMsg, ()>,
-    planned: u64,
-    last_draw: Instant,
-    last_done: u64,
-    latest: anpid::wire::ProgressMsg,
-}
-
-impl Progress {
-    fn open(names: &RunNames, planned: u64) -> Option<Self> {
-        let node = ipc::create_node(names, "launcher").ok()?;
-        let services = Services::open(&node, names, Duration::from_millis(20)).ok()?;
-        let progress = ipc::subscriber(&services.progress, 1).ok()?;
-        Some(Self {
-            _node: node,
-            _services: services,
-            progress,
-            planned,
-            last_draw: Instant::now(),
-            last_done: 0,
-            latest: anpid::wire::ProgressMsg::default(),
-        })
-    }
-
-    fn show(&mut self) {
-        while let Ok(Some(sample)) = self.progress.receive() {
-            self.latest = *sample;
-        }
-        let done = self.latest.cycles_completed;
-        // The rate over the last redraw interval: what the loop achieves now.
-        let elapsed = self.last_draw.elapsed().as_secs_f64().max(1e-9);
-        let rate = done.saturating_sub(self.last_done) as f64 / elapsed;
-        self.last_draw = Instant::now();
-        self.last_done = done;
-        let width = 30usize;
-        let filled = ((done as f64 / self.planned.max(1) as f64) * width as f64) as usize;
-        let filled = filled.min(width);
-        print!(
-            "\r[{}{}] {}/{} cycles  {:.0} Hz  {} misses  {} skipped ticks ",
-            "#".repeat(filled),
-            " ".repeat(width - filled),
-            done,
-            self.planned,
-            rate,
-            self.latest.deadline_misses,
-            self.latest.skipped_ticks
-        );
-        let _ = std::io::stdout().flush();
-    }
+/// The progress bar on a terminal, drawn from the plant's progress channel once the plant's
+/// services exist.
+struct ProgressDisplay {
+    enabled: bool,
+    feed: Option<launcher::ProgressFeed>,
 }
 
 impl LaunchObserver for ProgressDisplay {
@@ -164,47 +60,31 @@ impl LaunchObserver for ProgressDisplay {
         if !self.enabled {
             return;
         }
-        if self.progress.is_none() {
-            self.progress = Progress::open(names, planned_cycles);
+        if self.feed.is_none() {
+            self.feed = launcher::ProgressFeed::open(names);
         }
-        if let Some(progress) = self.progress.as_mut() {
-            progress.show();
+        if let Some(feed) = self.feed.as_mut() {
+            print!("{}", feed.bar(planned_cycles));
+            let _ = std::io::stdout().flush();
         }
     }
-}
-
-/// The progress bar on a terminal, opened once the plant's services exist.
-struct ProgressDisplay {
-    enabled: bool,
-    progress: Option<Progress>,
-}
-
-/// How long the load must last: the floor (`--baseline`), the loop, the connection and a
-/// margin. stress-ng's own `--timeout` is a multiple of this, a safety net only.
-fn planned_duration(config: &anpid::config::Config, baseline: bool) -> Duration {
-    let loop_s = if config.loop_.paced {
-        config.cycles() as f64 * config.run.ts_s
-    } else {
-        config.cycles() as f64 * 1e-4
-    };
-    let floor_s = if baseline { 10.0 } else { 0.0 };
-    Duration::from_secs_f64(
-        loop_s.min(1e7) + floor_s + config.loop_.connect_timeout_ms as f64 / 1e3 + 10.0,
-    )
 }
 
 pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
-    let config = args.config.load(&loop_overrides(args)?)?.resolved();
-    config
-        .check_real_time()
-        .map_err(|e| BadInput(e.to_string()))?;
-    if config.log.live {
-        anpid::tools::live::check_address(config.log.live_addr).map_err(|error| {
-            let cause =
-                std::error::Error::source(&error).map_or(String::new(), |s| format!(": {s}"));
-            BadInput(format!("log.live_addr: {error}{cause}"))
-        })?;
-    }
+    let config = args
+        .config
+        .load(
+            &LoopFlags {
+                rate: args.rate,
+                duration: args.duration,
+                mode: args.mode,
+                controller_cmd: args.controller_cmd.clone(),
+                live: args.live,
+            }
+            .overrides()?,
+        )?
+        .resolved();
+    anpid::cli::files::check_launchable(&config)?;
     // Before anything is created: --out can hold the run directory (created, parents
     // included, when missing), and no output file is an input or another output.
     check_output_dir(&args.out, "--out")?;
@@ -236,14 +116,12 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     let (names, dir) = launcher::prepare(&args.out, &config)?;
     // From here a Ctrl-C stops the run in order, and the load with it.
     signals::install_termination_handler();
-    let load = args
-        .load
-        .start(&config, &dir, planned_duration(&config, args.baseline))?;
-    if let Some(guard) = &load {
-        anpid::platform::load::write_run_description(&dir, guard.description())
-            .with_context(|| format!("cannot write the load description into {}", dir.display()))?;
-    }
-
+    let load = args.load.start_for_run(
+        &config,
+        &dir,
+        launcher::planned_duration(&config, args.baseline),
+        &mut std::io::stderr(),
+    )?;
     let baseline = if args.baseline {
         match anpid::process::baseline::measure_for_run(&config) {
             Ok(floor) => Some(floor),
@@ -267,17 +145,15 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     }
     let mut display = ProgressDisplay {
         enabled: !args.json && std::io::stdout().is_terminal(),
-        progress: None,
+        feed: None,
     };
     let mut report = launcher::run(&config, &names, &dir, &mut display)?;
-    let shown = display.progress.is_some();
+    let shown = display.feed.is_some();
     drop(display);
     if shown {
         println!();
     }
-    if let Some(floor) = &baseline {
-        report.baseline = Some(serde_json::to_value(floor)?);
-    }
+    report.baseline.clone_from(&baseline);
     let mut output_errors = Vec::new();
     if let Some(guard) = load {
         report.record_load(guard.stop());
@@ -295,31 +171,11 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
         Ok(None) => {}
         Err(error) => output_errors.push(format!("{error:#}")),
     }
-    if !output_errors.is_empty() {
-        report.errors.extend(output_errors.iter().cloned());
-        report.exit_code = report
-            .exit_code
-            .max(anpid::analysis::run_report::exit_code::FAILED);
-    }
+    report.record_output_errors(&output_errors);
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
-        print!("{}", report.render());
-        if let Some(floor) = &baseline {
-            print!(
-                "{}",
-                anpid::analysis::floor::compare_text(floor, &report.latency_us)
-            );
-        }
-        println!("run directory: {}", dir.display());
-        if config.loop_.mode == LoopMode::Deadline && report.deadline_misses > 0 {
-            println!(
-                "note: {} deadline misses ({:.4} % of cycles) used the `{:?}` fallback",
-                report.deadline_misses,
-                100.0 * report.deadline_misses as f64 / report.cycles_completed.max(1) as f64,
-                config.loop_.fallback
-            );
-        }
+        print!("{}", report.closing_text(&config, &dir));
     }
     if let Some(gates) = &report.gates {
         crate::deploy::print_gates(gates, args.json);

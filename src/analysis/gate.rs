@@ -25,7 +25,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::analysis::floor::{FLOOR_PAIRS, Floor};
+use crate::analysis::floor::FLOOR_PAIRS;
 use crate::analysis::log_report::LogReport;
 use crate::analysis::run_report::RunReport;
 use crate::platform::latency::{PercentileSummary, Stage};
@@ -263,11 +263,7 @@ pub fn run_metrics(report: &RunReport) -> Metrics {
     for (stage, summary) in &report.latency_us {
         metrics.percentiles(|q| stage_metric(stage, q), summary);
     }
-    let floor = report
-        .baseline
-        .as_ref()
-        .and_then(|value| serde_json::from_value::<Floor>(value.clone()).ok());
-    if let Some(floor) = &floor {
+    if let Some(floor) = &report.baseline {
         for comparison in crate::analysis::floor::compare(floor, &report.latency_us) {
             metrics.ratios(comparison.pair.stage, &comparison.run, &comparison.floor);
         }
@@ -278,7 +274,7 @@ pub fn run_metrics(report: &RunReport) -> Metrics {
             (tracking.y.ma, tracking.y.rms),
         );
     }
-    let why_no_floor = if floor.is_some() {
+    let why_no_floor = if report.baseline.is_some() {
         "the floor has no such stage"
     } else {
         "needs a floor: `anpid run --baseline`"

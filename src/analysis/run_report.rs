@@ -270,8 +270,12 @@ pub struct RunReport {
     #[serde(rename = "final")]
     pub final_state: FinalState,
     /// The floor measured before the run (`--baseline`), if asked for.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub baseline: Option<serde_json::Value>,
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        serialize_with = "crate::analysis::json::serialize_sorted"
+    )]
+    pub baseline: Option<crate::analysis::floor::Floor>,
     /// The load generator beside the run (`--stress`), if any.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub load: Option<crate::platform::load::LoadRecord>,
@@ -624,6 +628,39 @@ impl RunReport {
     pub fn record_gates(&mut self, gates: crate::analysis::gate::GateReport) {
         self.exit_code = exit_code::with_gates(self.exit_code, Some(gates.passed()));
         self.gates = Some(gates);
+    }
+
+    /// Output files the run was asked for that could not be written: each an error, and the
+    /// run fails (exit code at least 1) whatever its status.
+    pub fn record_output_errors(&mut self, errors: &[String]) {
+        if errors.is_empty() {
+            return;
+        }
+        self.errors.extend(errors.iter().cloned());
+        self.exit_code = self.exit_code.max(exit_code::FAILED);
+    }
+
+    /// What `anpid run` prints after the loop: the report, the loop beside the floor (with
+    /// `--baseline`), the run directory and, in deadline mode, how often the fallback acted.
+    pub fn closing_text(&self, config: &crate::config::Config, dir: &std::path::Path) -> String {
+        let mut out = self.render();
+        if let Some(floor) = &self.baseline {
+            out.push_str(&crate::analysis::floor::compare_text(
+                floor,
+                &self.latency_us,
+            ));
+        }
+        let _ = writeln!(out, "run directory: {}", dir.display());
+        if config.loop_.mode == crate::config::LoopMode::Deadline && self.deadline_misses > 0 {
+            let _ = writeln!(
+                out,
+                "note: {} deadline misses ({:.4} % of cycles) used the `{:?}` fallback",
+                self.deadline_misses,
+                100.0 * self.deadline_misses as f64 / self.cycles_completed.max(1) as f64,
+                config.loop_.fallback
+            );
+        }
+        out
     }
 
     /// Takes `status` if it comes before the current one in the precedence.

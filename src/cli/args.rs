@@ -7,6 +7,8 @@ use crate::config::{Config, ConfigError};
 use crate::model::control::ControllerKind;
 use crate::process::ProcessOptions;
 
+use super::files::BadInput;
+
 /// `--config`, `--controller` and `--set`, the same for every binary.
 #[derive(Debug, Clone, Default, clap::Args)]
 pub struct ConfigArgs {
@@ -72,6 +74,75 @@ pub struct PlantArgs {
     /// Start without waiting for a logger.
     #[arg(long)]
     pub no_logger: bool,
+}
+
+/// The loop options of `anpid run` (`--rate`, `--duration`, `--mode`, `--controller-cmd`,
+/// `--live`): each stands for configuration keys (`--rate HZ` for `run.ts_s` and
+/// `loop.paced`), so that the configuration checks them as it checks `--set`.
+#[derive(Debug, Clone, Default)]
+pub struct LoopFlags {
+    pub rate: Option<f64>,
+    pub duration: Option<f64>,
+    pub mode: Option<ModeArg>,
+    pub controller_cmd: Option<String>,
+    pub live: Option<std::net::SocketAddr>,
+}
+
+/// `--mode`.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum ModeArg {
+    Lockstep,
+    Deadline,
+}
+
+impl LoopFlags {
+    /// The overrides these options stand for, in the order they apply.
+    pub fn overrides(&self) -> Result<Vec<String>, BadInput> {
+        let mut overrides = Vec::new();
+        if let Some(rate) = self.rate {
+            // The period 1/rate must be a valid run.ts_s.
+            let ts = crate::config::ranges::RUN_TS_S;
+            if rate != 0.0 && !ts.contains(1.0 / rate) {
+                return Err(BadInput(format!(
+                    "--rate {rate}: must be 0 (free-running) or a rate whose period is in {}, \
+                 i.e. 1 to 1000000 Hz",
+                    ts.describe()
+                )));
+            }
+            if rate == 0.0 {
+                overrides.push("loop.paced=false".into());
+            } else {
+                overrides.push("loop.paced=true".into());
+                overrides.push(format!("run.ts_s={:e}", 1.0 / rate));
+            }
+        }
+        if let Some(duration) = self.duration {
+            if !duration.is_finite() || duration <= 0.0 {
+                return Err(BadInput(format!(
+                    "--duration {duration}: must be a positive number of seconds"
+                )));
+            }
+            overrides.push(format!("run.duration_s={duration:e}"));
+        }
+        if let Some(mode) = self.mode {
+            let mode = match mode {
+                ModeArg::Lockstep => "lockstep",
+                ModeArg::Deadline => "deadline",
+            };
+            overrides.push(format!("loop.mode=\"{mode}\""));
+        }
+        if let Some(command) = &self.controller_cmd {
+            overrides.push(format!(
+                "run.controller_cmd={}",
+                toml::Value::String(command.clone())
+            ));
+        }
+        if let Some(address) = self.live {
+            overrides.push("log.live=true".into());
+            overrides.push(format!("log.live_addr=\"{address}\""));
+        }
+        Ok(overrides)
+    }
 }
 
 #[cfg(test)]

@@ -253,6 +253,22 @@ pub fn check_distinct_files(
     Ok(())
 }
 
+/// Checks, before anything starts, that `config` can run as processes: a real-time loop
+/// (no `loop.late = "apply"`), and a live view's address free to listen on.
+pub fn check_launchable(config: &crate::config::Config) -> Result<(), BadInput> {
+    config
+        .check_real_time()
+        .map_err(|e| BadInput(e.to_string()))?;
+    if config.log.live {
+        crate::tools::live::check_address(config.log.live_addr).map_err(|error| {
+            let cause =
+                std::error::Error::source(&error).map_or(String::new(), |s| format!(": {s}"));
+            BadInput(format!("log.live_addr: {error}{cause}"))
+        })?;
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -8,11 +8,13 @@
 //! to the one line printed for it, and the exit code is read from its chain of typed causes.
 
 pub mod args;
+pub mod deploy;
 pub mod exit;
 pub mod files;
 pub mod processes;
 
-pub use args::{ConfigArgs, PlantArgs, ProcessArgs};
+pub use args::{ConfigArgs, LoopFlags, ModeArg, PlantArgs, ProcessArgs};
+pub use deploy::{GateArgs, GateOutputs, LoadArgs};
 pub use exit::{EXIT_BAD_INPUT, EXIT_FAILURE, exit_code, is_bad_input, report_error, success_if};
 pub use files::{
     BadInput, check_distinct_files, check_input_file, check_output_dir, check_output_file,

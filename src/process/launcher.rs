@@ -130,6 +130,86 @@ pub fn run_directory(out: &Path, config: &Config, names: &RunNames) -> PathBuf {
     ))
 }
 
+/// The plant's progress channel as the launcher reads it: a history of one sample that drops
+/// what a slow reader does not take, so a progress display never slows the loop.
+pub struct ProgressFeed {
+    _node: iceoryx2::node::Node<ipc::Ipc>,
+    _services: ipc::Services,
+    progress: iceoryx2::port::subscriber::Subscriber<ipc::Ipc, crate::wire::ProgressMsg, ()>,
+    latest: crate::wire::ProgressMsg,
+    last_draw: Instant,
+    last_done: u64,
+}
+
+impl ProgressFeed {
+    /// Opens the run's progress channel, once the plant's services exist (None: not yet).
+    pub fn open(names: &RunNames) -> Option<Self> {
+        let node = ipc::create_node(names, "launcher").ok()?;
+        let services = ipc::Services::open(&node, names, Duration::from_millis(20)).ok()?;
+        let progress = ipc::subscriber(&services.progress, 1).ok()?;
+        Some(Self {
+            _node: node,
+            _services: services,
+            progress,
+            latest: crate::wire::ProgressMsg::default(),
+            last_draw: Instant::now(),
+            last_done: 0,
+        })
+    }
+
+    /// The progress bar of the newest progress, with the rate achieved since the last bar:
+    /// what the loop achieves now.
+    pub fn bar(&mut self, planned: u64) -> String {
+        let latest = self.latest();
+        let done = latest.cycles_completed;
+        let elapsed = self.last_draw.elapsed().as_secs_f64().max(1e-9);
+        let rate = done.saturating_sub(self.last_done) as f64 / elapsed;
+        (self.last_draw, self.last_done) = (Instant::now(), done);
+        progress_bar(&latest, planned, rate)
+    }
+
+    /// The newest progress the plant published.
+    pub fn latest(&mut self) -> crate::wire::ProgressMsg {
+        while let Ok(Some(sample)) = self.progress.receive() {
+            self.latest = *sample;
+        }
+        self.latest
+    }
+}
+
+/// The progress bar `anpid run` draws on a terminal (redrawn in place: it starts with `\r`).
+pub fn progress_bar(latest: &crate::wire::ProgressMsg, planned: u64, rate_hz: f64) -> String {
+    let width = 30usize;
+    let done = latest.cycles_completed;
+    let filled = ((done as f64 / planned.max(1) as f64) * width as f64) as usize;
+    let filled = filled.min(width);
+    format!(
+        "\r[{}{}] {}/{} cycles  {:.0} Hz  {} misses  {} skipped ticks ",
+        "#".repeat(filled),
+        " ".repeat(width - filled),
+        done,
+        planned,
+        rate_hz,
+        latest.deadline_misses,
+        latest.skipped_ticks
+    )
+}
+
+/// How long a load beside the run must last: the floor (`--baseline`), the loop, the
+/// connection and a margin. stress-ng's own `--timeout` is a multiple of this, a safety net
+/// only.
+pub fn planned_duration(config: &Config, baseline: bool) -> Duration {
+    let loop_s = if config.loop_.paced {
+        config.cycles() as f64 * config.run.ts_s
+    } else {
+        config.cycles() as f64 * 1e-4
+    };
+    let floor_s = if baseline { 10.0 } else { 0.0 };
+    Duration::from_secs_f64(
+        loop_s.min(1e7) + floor_s + config.loop_.connect_timeout_ms as f64 / 1e3 + 10.0,
+    )
+}
+
 /// Creates the run directory and writes the resolved configuration the processes read.
 pub fn prepare(out: &Path, config: &Config) -> Result<(RunNames, PathBuf), LaunchError> {
     let names = RunNames::unique();
