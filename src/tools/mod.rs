@@ -8,4 +8,5 @@ pub mod budget_plot;
 pub mod live;
 pub mod plot;
 pub mod recover;
+pub mod recover_report;
 pub mod tune;
