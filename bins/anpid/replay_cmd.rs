@@ -129,9 +129,9 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<ExitCode> {
     }
     let (what, report) = if args.resim {
         let report =
-            replay::resimulate(&mut log, range).or_else(|error| match error.into_read_error() {
-                Ok(read) => Err(read_error(read)),
-                Err(error) => Err(anyhow::Error::new(error).context("re-simulation")),
+            replay::resimulate(&mut log, range).map_err(|error| match error.into_read_error() {
+                Ok(read) => read_error(read),
+                Err(error) => anyhow::Error::new(error).context("re-simulation"),
             })?;
         ("re-simulation of the plant trajectory", report)
     } else {
@@ -164,10 +164,10 @@ fn external(args: &ReplayArgs, command: &str) -> anyhow::Result<ExitCode> {
     let (what, report) = if args.resim {
         let mut log = stream;
         let report = external_replay::resimulate_through(&mut log, range, command, work.path())
-            .or_else(|error| match error.into_read_error() {
-                Ok(read) => Err(read_error(read)),
-                Err(error) => Err(anyhow::Error::new(error)
-                    .context("re-simulation through the external controller")),
+            .map_err(|error| match error.into_read_error() {
+                Ok(read) => read_error(read),
+                Err(error) => anyhow::Error::new(error)
+                    .context("re-simulation through the external controller"),
             })?;
         (
             "re-simulation of the plant trajectory through the external controller",

@@ -228,7 +228,8 @@ impl WhatIfReport {
             self.what_if.controller.to_string()
         ));
         let [logged, changed] = &self.metrics;
-        let rows: [(&str, fn(&TrackingMetrics) -> f64); 4] = [
+        type Pick = fn(&TrackingMetrics) -> f64;
+        let rows: [(&str, Pick); 4] = [
             ("MA x (m)", |m| m.x.ma),
             ("MA y (m)", |m| m.y.ma),
             ("RMS x (m)", |m| m.x.rms),
