@@ -7,11 +7,6 @@ use std::sync::atomic::{AtomicI32, Ordering};
 /// The first termination signal received (0: none).
 static TERMINATION_SIGNAL: AtomicI32 = AtomicI32::new(0);
 
-extern "C" fn request_termination(signal: libc::c_int) {
-    // Keep the first signal: it is the one that decides the exit code.
-    let _ = TERMINATION_SIGNAL.compare_exchange(0, signal, Ordering::Relaxed, Ordering::Relaxed);
-}
-
 /// The signals that ask a process to finish: SIGINT (Ctrl-C), SIGTERM, SIGHUP (its terminal
 /// closed).
 pub const TERMINATION_SIGNALS: [libc::c_int; 3] = [libc::SIGINT, libc::SIGTERM, libc::SIGHUP];
@@ -19,12 +14,20 @@ pub const TERMINATION_SIGNALS: [libc::c_int; 3] = [libc::SIGINT, libc::SIGTERM, 
 /// Turns SIGINT, SIGTERM and SIGHUP into a flag that the loops poll, so that every process
 /// finishes its cycle, its files and its report instead of dying mid-write.
 pub fn install_termination_handler() {
-    let handler = request_termination as extern "C" fn(libc::c_int) as libc::sighandler_t;
     for signal in TERMINATION_SIGNALS {
-        // SAFETY: the handler only does an atomic compare-exchange, which is async-signal-safe.
-        unsafe {
-            libc::signal(signal, handler);
-        }
+        // Keep the first signal: it is the one that decides the exit code.
+        let request = move || {
+            let _ = TERMINATION_SIGNAL.compare_exchange(
+                0,
+                signal,
+                Ordering::Relaxed,
+                Ordering::Relaxed,
+            );
+        };
+        // SAFETY: the action only does an atomic compare-exchange, which is async-signal-safe
+        // (no allocation, no lock). Registering a termination signal cannot fail: they are
+        // not among the signals signal-hook refuses (SIGKILL, SIGSTOP, SIGILL, SIGFPE, SIGSEGV).
+        let _ = unsafe { signal_hook::low_level::register(signal, request) };
     }
     // The launcher starts its processes with these signals blocked
     // ([`block_termination_signals`]): one that came before the handler is delivered now.
@@ -77,6 +80,9 @@ pub fn termination_signal() -> Option<i32> {
 pub fn interrupted_exit_code(signal: i32) -> u8 {
     u8::try_from(128 + signal).unwrap_or(u8::MAX)
 }
+
+// SIGPIPE's disposition is set with libc: signal-hook registers handlers and has no call that
+// sets a signal to its default or to ignored.
 
 /// Lets a closed output pipe (`anpid report LOG | head`) end the process quietly, as it does
 /// for other command-line tools, instead of panicking inside `println!`.
