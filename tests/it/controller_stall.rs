@@ -2,8 +2,9 @@
 //! is stopped with SIGSTOP for 300 ms and resumed with SIGCONT in a real 1 kHz run. The plant's
 //! torque wait must end at each deadline, so the stall shows as one missed cycle per period
 //! (and ends the run at exactly the controller-lost limit), not as skipped ticks charged to the
-//! plant's clock. Counts only: the bounds compare misses with skipped ticks of the same run,
-//! never a latency.
+//! plant's clock, and the controller answers again as soon as it runs. Counts only: the bounds
+//! compare the streak's misses with the stop as the test measured it, in periods, and the
+//! plant's late waits with its own stalls in the same run, never a latency with a fixed limit.
 
 use crate::common;
 
@@ -15,12 +16,22 @@ use serde_json::Value;
 
 const STOP: Duration = Duration::from_millis(300);
 
+/// How long the controller was stopped, as the test saw it: the real stop lies between
+/// `inner` (from the return of the SIGSTOP to the SIGCONT) and `outer` (from before the SIGSTOP
+/// to the return of the SIGCONT). The two differ by what the loaded VM took from the test
+/// process around its two `kill`s; the test's own sleep may overrun besides, which both include.
+#[derive(Debug, Clone, Copy)]
+struct StopWindow {
+    inner: Duration,
+    outer: Duration,
+}
+
 /// A 4 s run at 1 kHz whose controller is stopped for [`STOP`] after 1.5 s: the report and how
-/// long the controller really was stopped (the test's own sleep may overrun on a loaded VM).
+/// long the controller really was stopped.
 fn run_with_stalled_controller(
     test: &str,
     extra: &[&str],
-) -> (std::process::Output, Value, Duration, std::path::PathBuf) {
+) -> (std::process::Output, Value, StopWindow, std::path::PathBuf) {
     let out = out_dir(test);
     let child = Command::new(ANPID)
         .args(["run", "--json", "--duration", "4", "--out"])
@@ -46,27 +57,66 @@ fn run_with_stalled_controller(
         );
         std::thread::sleep(Duration::from_millis(20));
     };
-    // The loop starts after the handshake; 1.5 s leaves it well inside the 4 s run.
+    // The loop starts after the handshake; 1.5 s leaves it well inside the 4 s run. Nothing
+    // but the two `kill`s and the sleep runs inside the window (no process is started there:
+    // a shell script that ran `sleep $(python3 -c ...)` between its SIGSTOP and SIGCONT stopped
+    // the controller 0.4-0.6 s longer than it meant to on this VM).
     std::thread::sleep(Duration::from_millis(1500));
-    let stopped = Instant::now();
+    let before_stop = Instant::now();
     kill(controller, libc::SIGSTOP);
+    let after_stop = Instant::now();
     std::thread::sleep(STOP);
+    let before_cont = Instant::now();
     kill(controller, libc::SIGCONT);
-    let stop = stopped.elapsed();
+    let stop = StopWindow {
+        inner: before_cont - after_stop,
+        outer: before_stop.elapsed(),
+    };
     let (output, report) = finish(child);
     (output, report, stop, out)
 }
 
 /// The longest streak of missed cycles in the run's log, from `anpid report --csv`: how many
-/// cycles it holds and how many grid ticks the plant skipped inside it (from the scheduled
-/// stamps: a tick-rounded wait per cycle skips several ticks per miss).
+/// cycles it holds and how many grid ticks the plant skipped inside it (a cycle whose wake-up
+/// is late by whole periods makes the plant skip them, `loop.overrun = "skip"`), split by
+/// where the plant lost the time. A wait rounded to the scheduler tick makes every missed wait
+/// end late, several ticks each; what the host takes from the plant comes in a few holes.
 struct Streak {
     first: u64,
     misses: u64,
-    skipped_ticks: u64,
+    /// Ticks skipped after a wait that ended past the next tick by more than the plant's own
+    /// longest stall of the run ([`Streak::own_stall_ns`]): charged to the wait.
+    skipped_after_wait: u64,
+    /// Ticks skipped after a wait that ended past the next tick by no more than the plant's own
+    /// longest stall: the host stretched that wait as it stretched the plant's sleep elsewhere.
+    skipped_after_stretched_wait: u64,
+    /// How many waits of the streak those were.
+    stretched_waits: u64,
+    /// Ticks the plant slept through although its cycle before had ended before the tick: its
+    /// own stall (host steal, a CPU it could not get), not the wait's.
+    skipped_own: u64,
+    /// The plant's longest own stall in the whole run: how late it woke from a sleep that
+    /// followed a cycle which had ended in time (no wait involved).
+    own_stall_ns: u64,
 }
 
-fn longest_miss_streak(out: &std::path::Path) -> Streak {
+impl Streak {
+    fn skipped_ticks(&self) -> u64 {
+        self.skipped_after_wait + self.skipped_after_stretched_wait + self.skipped_own
+    }
+}
+
+/// One cycle of `anpid report --csv`, the columns the streak needs.
+struct CycleRow {
+    cycle: u64,
+    missed: bool,
+    scheduled_ns: u64,
+    wake_ns: u64,
+    deadline_ns: u64,
+    wait_end_ns: u64,
+}
+
+fn cycle_rows(out: &std::path::Path) -> Vec<CycleRow> {
     let dir = common::run_dir(out);
     let csv_path = dir.join("cycles.csv");
     let report = common::anpid(&[
@@ -83,38 +133,81 @@ fn longest_miss_streak(out: &std::path::Path) -> Streak {
     let mut reader = csv::Reader::from_path(&csv_path).unwrap();
     let headers = reader.headers().unwrap().clone();
     let column = |name: &str| headers.iter().position(|h| h == name).unwrap();
-    let (cycle, verdict, scheduled) = (column("cycle"), column("verdict"), column("scheduled_ns"));
-    let period_ns = 1_000_000u64;
-    let mut best = Streak {
-        first: 0,
-        misses: 0,
-        skipped_ticks: 0,
-    };
-    let mut current = Streak {
-        first: 0,
-        misses: 0,
-        skipped_ticks: 0,
-    };
-    let mut previous_scheduled: Option<u64> = None;
-    for record in reader.records() {
-        let record = record.unwrap();
-        let scheduled_ns: u64 = record[scheduled].parse().unwrap();
-        let skipped = previous_scheduled.map_or(0, |previous| {
-            (scheduled_ns - previous).saturating_sub(period_ns) / period_ns
-        });
-        previous_scheduled = Some(scheduled_ns);
-        if record[verdict].starts_with("missed") {
-            if current.misses == 0 {
-                current.first = record[cycle].parse().unwrap();
+    let columns = [
+        "cycle",
+        "verdict",
+        "scheduled_ns",
+        "wake_ns",
+        "deadline_ns",
+        "wait_end_ns",
+    ]
+    .map(column);
+    reader
+        .records()
+        .map(|record| {
+            let record = record.unwrap();
+            let number = |i: usize| record[columns[i]].parse::<u64>().unwrap();
+            CycleRow {
+                cycle: number(0),
+                missed: record[columns[1]].starts_with("missed"),
+                scheduled_ns: number(2),
+                wake_ns: number(3),
+                deadline_ns: number(4),
+                wait_end_ns: number(5),
             }
-            current.misses += 1;
-            current.skipped_ticks += skipped;
-            if current.misses > best.misses {
-                best = Streak { ..current };
+        })
+        .collect()
+}
+
+fn longest_miss_streak(out: &std::path::Path) -> Streak {
+    let rows = cycle_rows(out);
+    let period_ns = 1_000_000u64;
+    // Whether the cycle before row `i` ran past row i's tick (its wait did not end in time).
+    let previous_overran = |i: usize| {
+        i.checked_sub(1)
+            .is_some_and(|p| rows[p].wait_end_ns > rows[i].scheduled_ns)
+    };
+    let own_stall_ns = (0..rows.len())
+        .filter(|&i| !previous_overran(i))
+        .map(|i| rows[i].wake_ns.saturating_sub(rows[i].scheduled_ns))
+        .max()
+        .unwrap_or(0);
+    let empty = |first| Streak {
+        first,
+        misses: 0,
+        skipped_after_wait: 0,
+        skipped_after_stretched_wait: 0,
+        stretched_waits: 0,
+        skipped_own: 0,
+        own_stall_ns,
+    };
+    let mut best = empty(0);
+    let mut current = empty(0);
+    for (i, row) in rows.iter().enumerate() {
+        if !row.missed {
+            current = empty(0);
+            continue;
+        }
+        if current.misses == 0 {
+            current = empty(row.cycle);
+        }
+        current.misses += 1;
+        // The grid ticks this cycle's late wake-up slept through: late because the cycle
+        // before ran past this tick, or because the plant itself did not run at the tick.
+        let skipped = row.wake_ns.saturating_sub(row.scheduled_ns) / period_ns;
+        if skipped > 0 && previous_overran(i) {
+            let previous = &rows[i - 1];
+            if previous.wait_end_ns.saturating_sub(previous.deadline_ns) <= own_stall_ns {
+                current.skipped_after_stretched_wait += skipped;
+                current.stretched_waits += 1;
+            } else {
+                current.skipped_after_wait += skipped;
             }
         } else {
-            current.misses = 0;
-            current.skipped_ticks = 0;
+            current.skipped_own += skipped;
+        }
+        if current.misses > best.misses {
+            best = Streak { ..current };
         }
     }
     best
@@ -146,10 +239,10 @@ fn a_300_ms_controller_stop_at_1_khz_ends_the_run_at_exactly_the_default_limit()
     let streak = longest_miss_streak(&out);
     assert_eq!(streak.misses, 50, "{report:#}");
     assert!(
-        streak.skipped_ticks * 2 < streak.misses,
+        streak.skipped_ticks() * 2 < streak.misses,
         "the stall was charged to the plant's clock: {} skipped ticks inside the {} misses \
          from cycle {}: {report:#}",
-        streak.skipped_ticks,
+        streak.skipped_ticks(),
         streak.misses,
         streak.first
     );
@@ -171,24 +264,55 @@ fn a_300_ms_controller_stop_with_the_limit_off_is_one_miss_per_period() {
         "{report:#}"
     );
     let completed = count(&report, "cycles_completed");
-    let stop_ms = stop.as_millis() as u64;
-    // Every period of the stop is a missed cycle of its own: the streak spans the stop (and
-    // any time the controller takes to catch up after it), with few skipped ticks inside it.
-    // Before the fix: 39 misses and 261 skipped ticks in a 300 ms stop.
+    // The stop in periods of 1 ms: at least `inner`, at most `outer` (see [`StopWindow`]).
+    let (inner, outer) = (
+        stop.inner.as_nanos() as u64 / 1_000_000,
+        stop.outer.as_nanos().div_ceil(1_000_000) as u64,
+    );
     let streak = longest_miss_streak(&out);
-    assert!(
-        streak.misses + streak.skipped_ticks >= stop_ms * 9 / 10,
-        "a {stop_ms} ms stop made a streak of only {} misses and {} skipped ticks: {report:#}",
+    let figures = format!(
+        "a stop of {inner}-{outer} ms: a streak of {} misses from cycle {}; ticks skipped in it: \
+         {} after late waits, {} after {} waits stretched no more than the plant's own longest \
+         stall ({} us), {} after the plant's own late wake-ups",
         streak.misses,
-        streak.skipped_ticks
+        streak.first,
+        streak.skipped_after_wait,
+        streak.skipped_after_stretched_wait,
+        streak.stretched_waits,
+        streak.own_stall_ns / 1000,
+        streak.skipped_own,
+    );
+    eprintln!("{figures}");
+    // Every period of the stop is a missed cycle of its own, or a tick the plant skipped: the
+    // streak covers the stop, less a few periods (a SIGSTOP takes effect when the controller
+    // next runs, and its first missed deadline is half a period after the state it missed).
+    // Before the plant's deadline wait was fixed: 39 misses and 261 skipped ticks in 300 ms.
+    assert!(
+        streak.misses + streak.skipped_ticks() + 5 >= inner,
+        "{figures}: the streak does not cover the stop: {report:#}"
+    );
+    // The controller answers again as soon as it runs: the streak ends within 10 periods of
+    // the SIGCONT (it first works through the stale states its subscriber buffered during the
+    // stop, ~10 us each, oldest first, and the plant discards their torques as late). Not a
+    // host-steal bound: time stolen from CPU 0 after the SIGCONT stalls the plant too, whose
+    // late wake-ups then skip ticks instead of missing more cycles.
+    assert!(
+        streak.misses <= outer + 10,
+        "{figures}: the controller stayed silent after its SIGCONT: {report:#}"
+    );
+    // The plant's clock went on through the stop: its torque wait ends at each deadline. At
+    // most 2 ticks are skipped after waits that ended late, except where the host stretched a
+    // wait no more than it stretched the plant's own sleeps in the same run (under load this
+    // VM leaves the plant unscheduled for 3-10 ms at times, with or without a controller to
+    // wait for). Those must stay a few: a wait rounded to the scheduler tick ends late on
+    // every miss, which no stall of the plant's own can excuse.
+    assert!(
+        streak.skipped_after_wait <= 2,
+        "{figures}: the stall was charged to the plant's clock: {report:#}"
     );
     assert!(
-        streak.skipped_ticks * 2 < streak.misses,
-        "the stall was charged to the plant's clock: {} skipped ticks inside the {} misses \
-         from cycle {} in a {stop_ms} ms stop: {report:#}",
-        streak.skipped_ticks,
-        streak.misses,
-        streak.first
+        streak.stretched_waits * 10 <= streak.misses,
+        "{figures}: too many waits of the streak ended late: {report:#}"
     );
     // The streak ended before the run did: it is the whole stop, not one cut short.
     assert!(
