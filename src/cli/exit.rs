@@ -20,6 +20,9 @@ pub fn is_bad_input(error: &anyhow::Error) -> bool {
     error.chain().any(|cause| {
         cause.downcast_ref::<ConfigError>().is_some()
             || cause.downcast_ref::<BadInput>().is_some()
+            || cause
+                .downcast_ref::<crate::analysis::budget_input::BudgetInputError>()
+                .is_some()
             || cause.downcast_ref::<crate::ipc::BadRunIdError>().is_some()
             || cause
                 .downcast_ref::<crate::analysis::gate::GateFileError>()

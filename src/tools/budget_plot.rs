@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 use plotters::prelude::*;
 
 use crate::analysis::budget::BudgetReport;
+use crate::analysis::budget_report::contender_label;
 use crate::analysis::table1::Contender;
 use crate::model::control::ControllerKind;
 use crate::tools::plot::{FONT_FAMILY, PlotError, figure, register_font};
@@ -34,32 +35,12 @@ fn color(kind: ControllerKind) -> RGBColor {
     }
 }
 
-/// The name of a controller in the budget's output and plot (cPID, aPID, anPID, …).
-pub fn label(kind: ControllerKind) -> &'static str {
-    match kind {
-        ControllerKind::Cpid => "cPID",
-        ControllerKind::Apid => "aPID",
-        ControllerKind::Anpid => "anPID",
-        ControllerKind::Ct => "CT",
-        ControllerKind::AnpidFf => "anPID+ff",
-        ControllerKind::AnpidPlus => "anPID+",
-    }
-}
-
 /// The colour your own controllers get (the built-in ones have theirs).
 const CUSTOM_COLORS: [RGBColor; 3] = [
     RGBColor(23, 190, 207),
     RGBColor(227, 119, 194),
     RGBColor(64, 64, 64),
 ];
-
-/// The name of a built-in controller ([`label`]) or yours, in the budget's output and plot.
-pub fn contender_label(contender: &Contender) -> String {
-    match contender {
-        Contender::Builtin(kind) => label(*kind).to_owned(),
-        Contender::Custom { name, .. } => name.clone(),
-    }
-}
 
 /// A controller's label and colour in the plot.
 type Style = (String, RGBColor);
