@@ -1,5 +1,5 @@
 //! What a run or a log says, recomputed: the log report with every verdict re-checked
-//! ([`log_report`], [`verify`]), bit-exact replay,
+//! ([`log_report`], its text and CSV [`log_report_output`], [`verify`]), bit-exact replay,
 //! re-simulation and what-if runs ([`replay`]), the run report of the three processes
 //! ([`run_report`]) and its gates ([`gate`]), the latency budget ([`budget`], its checked
 //! arguments [`budget_input`] and its JSON and text [`budget_report`]), the paper's Table 1
@@ -15,6 +15,7 @@ pub mod cyclictest;
 pub mod floor;
 pub mod gate;
 pub mod log_report;
+pub mod log_report_output;
 pub mod replay;
 pub mod run_report;
 pub mod table1;
