@@ -23,6 +23,9 @@ pub fn is_bad_input(error: &anyhow::Error) -> bool {
             || cause
                 .downcast_ref::<crate::analysis::budget_input::BudgetInputError>()
                 .is_some()
+            || cause
+                .downcast_ref::<crate::tools::tune::TuneInputError>()
+                .is_some()
             || cause.downcast_ref::<crate::ipc::BadRunIdError>().is_some()
             || cause
                 .downcast_ref::<crate::analysis::gate::GateFileError>()

@@ -1,7 +1,9 @@
 //! `anpid tune`: the layouts a machine allows, and how their measured runs rank.
 //!
-//! The command (bins/anpid/tune_cmd.rs) measures; this module says what to try and how to
-//! rank what was measured, so the rule is written once and tested without a machine:
+//! The command (bins/anpid/tune_cmd.rs) makes the measurements, which need processes, through
+//! a [`Bench`]; this module says what to try, in which order, how to rank what was measured
+//! and how the result reads ([`search`], [`TuneReport`]), so the rule is written once and
+//! tested without a machine:
 //!
 //! 1. every [`Pairing`] (CPU and wait strategy of the plant and of the controller) that
 //!    [`Layout::refusal`] accepts gets its ping-pong floor measured (`anpid baseline`);
@@ -13,12 +15,16 @@
 //!    winner.
 
 use std::cmp::Ordering;
+use std::fmt;
+use std::path::PathBuf;
+use std::time::Instant;
 
 use serde::Serialize;
 
-use crate::analysis::run_report::RunStatus;
+use crate::analysis::run_report::{RunReport, RunStatus};
 use crate::config::layout::Layout;
-use crate::config::{Config, WaitStrategy};
+use crate::config::{Config, ConfigError, WaitStrategy};
+use crate::ipc::IpcSetupError;
 use crate::platform::latency::PercentileSummary;
 
 /// The wait strategies, in the order they are tried.
@@ -273,6 +279,450 @@ pub fn rank<'a>(outcomes: &'a mut [Outcome], base: &Config) -> Option<&'a Outcom
     outcomes.sort_by_key(|o| !o.candidate.is_layout_of(base));
     outcomes.sort_by(compare);
     outcomes.first().filter(|o| o.eligible())
+}
+
+/// What one `anpid tune` measures: the rate, how long each measurement lasts, how many
+/// pairings get real runs, and whether the RT throttle may be lifted for the best two.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct TunePlan {
+    pub rate_hz: f64,
+    pub duration_s: f64,
+    pub floor_duration_s: f64,
+    pub keep: usize,
+    pub lift_throttle: bool,
+}
+
+/// A tune argument rejected before anything was measured.
+#[derive(Debug, thiserror::Error)]
+pub enum TuneInputError {
+    #[error(
+        "--rate {rate}: must be a rate whose period is in {periods}, i.e. 1 to 1000000 Hz \
+         (tune needs a paced loop)"
+    )]
+    Rate { rate: f64, periods: String },
+    #[error("{flag} {value}: must be a number of seconds in (0, 600]")]
+    Duration { flag: &'static str, value: f64 },
+    #[error("--keep 0: at least one pairing must get real runs")]
+    KeepNone,
+    #[error("the configuration to tune: {0}")]
+    NotRealTime(#[source] ConfigError),
+}
+
+/// Why a tune could not start measuring.
+#[derive(Debug, thiserror::Error)]
+pub enum TuneError {
+    #[error("cannot read the CPUs this process may use")]
+    NoCpus,
+    #[error("cannot clean up after dead runs")]
+    Cleanup(#[source] IpcSetupError),
+}
+
+impl TunePlan {
+    /// Checks the numbers, in the order the command names them.
+    pub fn check(&self) -> Result<(), TuneInputError> {
+        let ts = crate::config::ranges::RUN_TS_S;
+        let rate = self.rate_hz;
+        if !rate.is_finite() || rate <= 0.0 || !ts.contains(1.0 / rate) {
+            return Err(TuneInputError::Rate {
+                rate,
+                periods: ts.describe(),
+            });
+        }
+        for (flag, value) in [
+            ("--duration", self.duration_s),
+            ("--floor-duration", self.floor_duration_s),
+        ] {
+            if !value.is_finite() || value <= 0.0 || value > 600.0 {
+                return Err(TuneInputError::Duration { flag, value });
+            }
+        }
+        if self.keep == 0 {
+            return Err(TuneInputError::KeepNone);
+        }
+        Ok(())
+    }
+
+    /// The overrides of a configuration tune runs, after the base's own: the paced rate, a
+    /// layout's, and the run's `duration` (None: the base's).
+    pub fn overrides(&self, layout: &[String], duration: Option<f64>) -> Vec<String> {
+        let mut overrides = vec![
+            "loop.paced=true".to_owned(),
+            format!("run.ts_s={:e}", 1.0 / self.rate_hz),
+        ];
+        overrides.extend_from_slice(layout);
+        if let Some(duration) = duration {
+            overrides.push(format!("run.duration_s={duration:e}"));
+        }
+        overrides
+    }
+
+    /// Checks that `base` (what `anpid run --rate HZ` would run) can run in real time.
+    pub fn check_base(&self, base: &Config) -> Result<(), TuneInputError> {
+        base.check_real_time().map_err(TuneInputError::NotRealTime)
+    }
+}
+
+/// What there is to try on this machine, found before anything is measured.
+#[derive(Debug, Clone)]
+pub struct Survey {
+    /// Its layout is "the default".
+    pub base: Config,
+    /// The CPUs this process may use.
+    pub cpus: Vec<usize>,
+    pub accepted: Vec<Pairing>,
+    /// With the sentence why.
+    pub refused: Vec<(Pairing, String)>,
+}
+
+impl Survey {
+    /// Reads the CPUs, removes what dead runs left (a tune starts many runs) and splits the
+    /// pairings.
+    pub fn new(base: Config) -> Result<Self, TuneError> {
+        let cpus = crate::analysis::run_report::RtSystem::read().cpus;
+        if cpus.is_empty() {
+            return Err(TuneError::NoCpus);
+        }
+        crate::ipc::remove_dead_runs().map_err(TuneError::Cleanup)?;
+        let (accepted, refused) = pairings(&base, &cpus);
+        Ok(Self {
+            base,
+            cpus,
+            accepted,
+            refused,
+        })
+    }
+
+    /// The line that opens a tune.
+    pub fn intro(&self, plan: &TunePlan) -> String {
+        format!(
+            "tune at {} Hz on CPUs {:?}: {} pairings of plant and controller, {} refused as \
+             unable to make progress (a busy-wait starving its peer)",
+            plan.rate_hz,
+            self.cpus,
+            self.accepted.len() + self.refused.len(),
+            self.refused.len()
+        )
+    }
+}
+
+/// The measurements, which need processes: the command makes them (a child `anpid
+/// baseline`, the launcher), this module decides which.
+pub trait Bench {
+    /// Shown `{:#}` for a failed floor (an `anyhow` chain reads as one line so).
+    type Error: fmt::Display;
+    /// Held while the RT throttle is lifted; dropping it restores the throttle.
+    type Lifted;
+    /// The base configuration with `overrides` applied after its own.
+    fn config(&mut self, overrides: &[String]) -> Result<Config, Self::Error>;
+    /// The ping-pong round trip of `config`'s pairing.
+    fn floor(&mut self, config: &Config) -> Result<PercentileSummary, Self::Error>;
+    /// One real run of the loop: its report and its directory.
+    fn run(&mut self, config: &Config) -> Result<(RunReport, PathBuf), Self::Error>;
+    fn lift_throttle(&mut self) -> Result<Self::Lifted, Self::Error>;
+    /// One line of progress: `[###   ] done/total  elapsed  what`.
+    fn progress(&mut self, line: &str);
+    /// A termination was asked for: measure nothing more.
+    fn stop_requested(&self) -> bool;
+}
+
+/// Counts the steps for the progress lines.
+struct Progress {
+    total: usize,
+    done: usize,
+    started: Instant,
+}
+
+impl Progress {
+    fn step(&mut self, what: &str) -> String {
+        self.done += 1;
+        let width = 24;
+        let filled = (self.done * width / self.total.max(1)).min(width);
+        format!(
+            "[{}{}] {}/{} {:>4.0} s  {what}",
+            "#".repeat(filled),
+            " ".repeat(width - filled),
+            self.done,
+            self.total,
+            self.started.elapsed().as_secs_f64()
+        )
+    }
+}
+
+/// What a tune measured, ranked.
+#[derive(Debug, Clone, Serialize)]
+pub struct TuneReport {
+    pub plan: TunePlan,
+    /// By [`rank`]: the winner first, when one ran clean.
+    pub outcomes: Vec<Outcome>,
+    pub winner: bool,
+    /// The base configuration's own layout, when it pins every process.
+    pub default_layout: Option<Candidate>,
+    /// The ping-pong floor of the default pairing.
+    pub base_floor: Option<PercentileSummary>,
+    pub refused: Vec<(Pairing, String)>,
+    pub pairings_measured: usize,
+    /// Pairings not run: their busy-waits leave the logger no CPU.
+    pub starving: usize,
+    pub elapsed_s: f64,
+}
+
+impl Candidate {
+    /// The layout `config` has, when it pins the three processes.
+    pub fn of(config: &Config) -> Option<Self> {
+        Some(Self {
+            pairing: Pairing::of(config)?,
+            logger_cpu: config.rt.logger.cpu?,
+            spin_us: config.loop_.spin_us,
+            lift_throttle: false,
+        })
+    }
+}
+
+fn run_candidate<B: Bench>(
+    bench: &mut B,
+    plan: &TunePlan,
+    candidate: &Candidate,
+    floor: Option<PercentileSummary>,
+    progress: &mut Progress,
+) -> Result<Outcome, B::Error> {
+    let config = bench.config(&plan.overrides(&candidate.overrides(), Some(plan.duration_s)))?;
+    let (report, dir) = bench.run(&config)?;
+    let outcome = Outcome {
+        candidate: *candidate,
+        status: report.status,
+        cycles_completed: report.cycles_completed,
+        cycles_planned: report.cycles_planned,
+        deadline_misses: report.deadline_misses,
+        lost_records: report.lost_records,
+        skipped_ticks: report.skipped_ticks,
+        round_trip_us: report.latency_us.get("round_trip").copied(),
+        floor_round_trip_us: floor,
+        dir: dir.display().to_string(),
+    };
+    let line = progress.step(&format!(
+        "run {}: {} misses, {} lost, {}",
+        candidate.describe(),
+        outcome.deadline_misses,
+        outcome.lost_records,
+        outcome.status.name()
+    ));
+    bench.progress(&line);
+    Ok(outcome)
+}
+
+/// The tune: 1. the floor of every accepted pairing; 2. real runs of the candidates of the
+/// promising ones; 3. with `plan.lift_throttle`, the best two again with the throttle lifted.
+/// Stops measuring at a termination request and returns what it has.
+pub fn search<B: Bench>(
+    plan: &TunePlan,
+    survey: &Survey,
+    bench: &mut B,
+    started: Instant,
+) -> Result<TuneReport, B::Error> {
+    let (base, cpus) = (&survey.base, &survey.cpus);
+    let base_pairing = Pairing::of(base);
+    let throttle_runs = usize::from(plan.lift_throttle) * 2;
+    let planned_runs = plan.keep.saturating_add(1) * cpus.len() * 2;
+    let mut progress = Progress {
+        total: survey.accepted.len() + planned_runs + throttle_runs,
+        done: 0,
+        started,
+    };
+    let mut floors = Vec::new();
+    for pairing in &survey.accepted {
+        if bench.stop_requested() {
+            break;
+        }
+        let config = bench.config(&plan.overrides(&pairing.overrides(), None))?;
+        let measured = bench.floor(&config).map_err(|e| format!("{e:#}"));
+        let line = progress.step(&format!(
+            "ping-pong {}: {}",
+            pairing.describe(),
+            match &measured {
+                Ok(rt) => format!("p99 {:.1} us", rt.p99),
+                Err(why) => format!("failed: {why}"),
+            }
+        ));
+        bench.progress(&line);
+        floors.push(PairingFloor {
+            pairing: *pairing,
+            round_trip_us: measured,
+        });
+    }
+    // Only pairings that leave the logger a CPU get runs (a starved logger loses records, and
+    // a run that loses records never wins).
+    let runnable: Vec<PairingFloor> = floors
+        .iter()
+        .filter(|f| !candidates(base, &f.pairing, cpus).is_empty())
+        .cloned()
+        .collect();
+    let candidates: Vec<Candidate> = promising(&runnable, plan.keep, base_pairing)
+        .iter()
+        .flat_map(|pairing| candidates(base, pairing, cpus))
+        .collect();
+    progress.total = progress.done + candidates.len() + throttle_runs;
+    let floor_of = |pairing: &Pairing| {
+        floors
+            .iter()
+            .find(|f| f.pairing == *pairing)
+            .and_then(|f| f.round_trip_us.clone().ok())
+    };
+    let mut outcomes = Vec::new();
+    for candidate in &candidates {
+        if bench.stop_requested() {
+            break;
+        }
+        let floor = floor_of(&candidate.pairing);
+        outcomes.push(run_candidate(bench, plan, candidate, floor, &mut progress)?);
+    }
+    if plan.lift_throttle && !bench.stop_requested() {
+        let mut ranked = outcomes.clone();
+        rank(&mut ranked, base);
+        let best: Vec<Candidate> = ranked
+            .iter()
+            .take(2)
+            .map(|o| Candidate {
+                lift_throttle: true,
+                ..o.candidate
+            })
+            .collect();
+        let lifted = bench.lift_throttle()?;
+        for candidate in &best {
+            if bench.stop_requested() {
+                break;
+            }
+            let floor = floor_of(&candidate.pairing);
+            outcomes.push(run_candidate(bench, plan, candidate, floor, &mut progress)?);
+        }
+        drop(lifted);
+    }
+    let winner = rank(&mut outcomes, base).is_some();
+    Ok(TuneReport {
+        plan: *plan,
+        outcomes,
+        winner,
+        default_layout: Candidate::of(base),
+        base_floor: base_pairing.and_then(|p| floor_of(&p)),
+        refused: survey.refused.clone(),
+        pairings_measured: floors.len(),
+        starving: floors.len() - runnable.len(),
+        elapsed_s: started.elapsed().as_secs_f64(),
+    })
+}
+
+const HEADER: &str = "  plant       ctrl        log spin kernel   status                misses  miss %  rt p50  rt p99 rt p99.99  floor50 floor99   lost skipped\n  cpu   wait  cpu   wait        us   throttle                                       (us)    (us)     (us)     (us)    (us)";
+
+impl TuneReport {
+    /// The winner: the first outcome, when it ran clean.
+    pub fn winner(&self) -> Option<&Outcome> {
+        self.outcomes.first().filter(|_| self.winner)
+    }
+
+    fn row(&self, outcome: &Outcome, winner: bool) -> String {
+        let c = &outcome.candidate;
+        let pick = |s: Option<PercentileSummary>, f: fn(&PercentileSummary) -> f64| {
+            s.map_or_else(|| "-".to_owned(), |s| format!("{:.1}", f(&s)))
+        };
+        let rt = outcome.round_trip_us;
+        let floor = outcome.floor_round_trip_us;
+        format!(
+            "{:<2}{:<6}{:<7}{:<6}{:<7}{:<4}{:<5}{:<9}{:<18}{:>7} {:>7.3} {:>7} {:>7} {:>8} {:>7} {:>7} {:>6} {:>7}{}",
+            if winner { "*" } else { "" },
+            c.pairing.plant_cpu,
+            wait_name(c.pairing.plant_wait),
+            c.pairing.controller_cpu,
+            wait_name(c.pairing.controller_wait),
+            c.logger_cpu,
+            c.spin_us,
+            if c.lift_throttle { "lifted" } else { "kernel" },
+            outcome.status.name(),
+            outcome.deadline_misses,
+            100.0 * outcome.deadline_misses as f64 / outcome.cycles_completed.max(1) as f64,
+            pick(rt, |s| s.p50),
+            pick(rt, |s| s.p99),
+            pick(rt, |s| s.p9999),
+            pick(floor, |s| s.p50),
+            pick(floor, |s| s.p99),
+            outcome.lost_records,
+            outcome.skipped_ticks,
+            if self.default_layout == Some(*c) {
+                "  (default)"
+            } else {
+                ""
+            }
+        )
+    }
+}
+
+/// The table of every run, the floor, the refusals, and the winner.
+impl fmt::Display for TuneReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let plan = &self.plan;
+        writeln!(f, "{HEADER}")?;
+        for (index, outcome) in self.outcomes.iter().enumerate() {
+            writeln!(f, "{}", self.row(outcome, index == 0 && self.winner))?;
+        }
+        if let Some(floor) = self.base_floor {
+            writeln!(
+                f,
+                "floor (ping-pong of the default pairing, {} s at {} Hz): round trip p50 {:.1} us, p99 {:.1} us, p99.99 {:.1} us",
+                plan.floor_duration_s, plan.rate_hz, floor.p50, floor.p99, floor.p9999
+            )?;
+        }
+        if let Some((_, why)) = self.refused.first() {
+            writeln!(f, "refused, e.g.: {why}")?;
+        }
+        for (pairing, _) in &self.refused {
+            writeln!(f, "refused: {}", pairing.describe())?;
+        }
+        if self.starving > 0 {
+            writeln!(
+                f,
+                "{} pairings not run: their busy-waits leave the logger no CPU of its own",
+                self.starving
+            )?;
+        }
+        writeln!(
+            f,
+            "{} pairings measured, {} runs of {} s, {:.0} s in all",
+            self.pairings_measured,
+            self.outcomes.len(),
+            plan.duration_s,
+            self.elapsed_s
+        )?;
+        let Some(winner) = self.winner() else {
+            return writeln!(
+                f,
+                "no layout ran clean (status ok with 0 lost records): nothing to recommend"
+            );
+        };
+        let c = &winner.candidate;
+        if self.default_layout == Some(*c) {
+            writeln!(f, "the default layout wins: {}", c.describe())
+        } else {
+            writeln!(
+                f,
+                "winner: {} ({} misses, round trip p99 {})",
+                c.describe(),
+                winner.deadline_misses,
+                winner
+                    .round_trip_us
+                    .map_or_else(|| "-".to_owned(), |rt| format!("{:.1} us", rt.p99))
+            )
+        }
+    }
+}
+
+/// The configuration file of the winner `candidate` (its configuration `config`), headed by
+/// the command that found it.
+pub fn winner_file(plan: &TunePlan, candidate: &Candidate, config: &Config) -> String {
+    let mut text = format!(
+        "# anpid tune --rate {} winner: {}\n",
+        plan.rate_hz,
+        candidate.describe()
+    );
+    text.push_str(&config.to_toml());
+    text
 }
 
 #[cfg(test)]
