@@ -4,8 +4,8 @@ use std::process::ExitCode;
 
 use clap::Parser;
 
-use anpid::cli::processes::{self, Console};
-use anpid::cli::{self, ProcessArgs};
+use anpid::cli::ProcessArgs;
+use anpid::cli::processes;
 use anpid::platform::signals;
 
 #[derive(Debug, Parser)]
@@ -23,12 +23,7 @@ fn main() -> ExitCode {
     signals::default_sigpipe();
     let args = Cli::parse().args;
     let (mut out, mut err) = (std::io::stdout(), std::io::stderr());
-    let result = processes::controller(
-        &args,
-        &mut Console {
-            out: &mut out,
-            err: &mut err,
-        },
-    );
-    cli::exit_code("anpid-controller", result, &mut err)
+    processes::exit_code_of("anpid-controller", &mut out, &mut err, |console| {
+        processes::controller(&args, console)
+    })
 }

@@ -4,8 +4,8 @@ use std::process::ExitCode;
 
 use clap::Parser;
 
-use anpid::cli::processes::{self, Console};
-use anpid::cli::{self, PlantArgs};
+use anpid::cli::PlantArgs;
+use anpid::cli::processes;
 use anpid::platform::signals;
 
 #[derive(Debug, Parser)]
@@ -23,12 +23,7 @@ fn main() -> ExitCode {
     signals::default_sigpipe();
     let args = Cli::parse().args;
     let (mut out, mut err) = (std::io::stdout(), std::io::stderr());
-    let result = processes::plant(
-        &args,
-        &mut Console {
-            out: &mut out,
-            err: &mut err,
-        },
-    );
-    cli::exit_code("anpid-plant", result, &mut err)
+    processes::exit_code_of("anpid-plant", &mut out, &mut err, |console| {
+        processes::plant(&args, console)
+    })
 }

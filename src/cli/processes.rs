@@ -31,6 +31,21 @@ pub struct Console<'a> {
     pub err: &'a mut dyn Write,
 }
 
+/// The exit code of a process command: `body` runs with its lines going to `out` and `err`,
+/// and its error, if any, is written to `err` as [`super::exit_code`] writes it.
+pub fn exit_code_of(
+    program: &str,
+    out: &mut dyn Write,
+    err: &mut dyn Write,
+    body: impl FnOnce(&mut Console) -> anyhow::Result<ExitCode>,
+) -> ExitCode {
+    let result = body(&mut Console {
+        out,
+        err: &mut *err,
+    });
+    super::exit_code(program, result, err)
+}
+
 /// A line that never fails the process (the reader may be gone).
 macro_rules! line {
     ($to:expr, $($arg:tt)*) => {{
