@@ -41,7 +41,7 @@ pub fn sim_log(overrides: &[&str]) -> Vec<u8> {
         cycles_planned: outcome.cycles,
         cycles_completed: Some(outcome.cycles),
         cycles_logged: outcome.cycles,
-        plant_end: Some("completed".to_owned()),
+        plant_end: Some(anpid::log::summaries::LoggedEnd::Completed),
         ..RunSummary::default()
     };
     writer

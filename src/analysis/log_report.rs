@@ -321,7 +321,7 @@ pub struct LogReport {
     pub run_completed: bool,
     /// How the plant ended the run, as the log's summary says (`completed`, `diverged`,
     /// `controller_lost`…; None when the log has no summary).
-    pub plant_end: Option<String>,
+    pub plant_end: Option<crate::log::summaries::LoggedEnd>,
     /// Every logged verdict recomputed from the stamps.
     pub verdicts: VerdictCheck,
     /// The slice analysed (`--from-cycle/--to-cycle`, inclusive); None: the whole log. A slice
@@ -592,9 +592,11 @@ pub fn analyse(
     let plant_end = stream
         .run_summary()
         .and_then(|summary| summary.get("plant_end"))
-        .cloned();
+        .map(|word| crate::log::summaries::LoggedEnd::parse(word));
     let run_completed = summary_number(stream, "cycles_completed") == Some(config.cycles())
-        && plant_end.as_deref().is_none_or(|end| end == "completed");
+        && plant_end
+            .as_ref()
+            .is_none_or(crate::log::summaries::LoggedEnd::is_completed);
     Ok(LogReport {
         run_completed,
         plant_end,

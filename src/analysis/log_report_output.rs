@@ -299,8 +299,10 @@ fn ending(f: &mut fmt::Formatter<'_>, report: &LogReport) -> fmt::Result {
             "the run's counters were not compared (records lost, or no summary)"
         )?,
     }
-    match report.plant_end.as_deref() {
-        Some("completed") if report.run_completed => writeln!(f, "the run completed its plan")?,
+    match &report.plant_end {
+        Some(end) if end.is_completed() && report.run_completed => {
+            writeln!(f, "the run completed its plan")?
+        }
         Some(end) => writeln!(
             f,
             "the run did NOT complete its plan: it ended with `{end}` after {} cycles",

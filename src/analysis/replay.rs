@@ -68,7 +68,7 @@ pub struct ExpectedCycles {
     /// The configuration's plan.
     pub planned: u64,
     /// How the plant ended the run, as the summary says (None without a summary).
-    pub plant_end: Option<String>,
+    pub plant_end: Option<crate::log::summaries::LoggedEnd>,
 }
 
 impl ExpectedCycles {
@@ -81,7 +81,9 @@ impl ExpectedCycles {
     ) -> Self {
         let summary = metadata.get(crate::log::metadata::SUMMARY);
         let planned = config.cycles();
-        let plant_end = summary.and_then(|s| s.get("plant_end")).cloned();
+        let plant_end = summary
+            .and_then(|s| s.get("plant_end"))
+            .map(|word| crate::log::summaries::LoggedEnd::parse(word));
         match summary
             .and_then(|s| s.get("cycles_completed"))
             .and_then(|v| v.parse().ok())

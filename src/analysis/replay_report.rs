@@ -120,8 +120,8 @@ impl ComparisonReport {
             ));
         }
         if expected.from == "plant" && expected.cycles < expected.planned {
-            let ended = match expected.plant_end.as_deref() {
-                Some(end) if end != "completed" => format!("ended `{end}`"),
+            let ended = match &expected.plant_end {
+                Some(end) if !end.is_completed() => format!("ended `{end}`"),
                 _ => "stopped".to_owned(),
             };
             line(format!(

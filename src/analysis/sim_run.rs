@@ -8,7 +8,7 @@ use serde::Serialize;
 
 use crate::analysis::verify::VerdictTotals;
 use crate::config::Config;
-use crate::log::summaries::PlantEnd;
+use crate::log::summaries::{LoggedEnd, PlantEnd};
 use crate::log::{
     LogCreateError, LogFinishError, LoggedCycle, McapLogWriter, RunMetadata, RunSummary, columns,
 };
@@ -130,9 +130,9 @@ impl SimFiles {
             Ok(outcome) => Ended {
                 cycles: outcome.cycles,
                 how: match outcome.end {
-                    SimEnd::ControllerLost { .. } => PlantEnd::ControllerLost.name(),
+                    SimEnd::ControllerLost { .. } => LoggedEnd::Plant(PlantEnd::ControllerLost),
                     // As the logger writes a plant that ended without a fault.
-                    _ => "completed",
+                    _ => LoggedEnd::Completed,
                 },
                 totals: outcome.timing.into(),
                 tracking: outcome.tracking,
@@ -140,7 +140,7 @@ impl SimFiles {
             },
             Err(SimError::Diverged(fault)) => Ended {
                 cycles: fault.cycle(),
-                how: PlantEnd::Diverged.name(),
+                how: LoggedEnd::Plant(PlantEnd::Diverged),
                 totals: self.written,
                 tracking: None,
                 state: fault.before(),
@@ -151,7 +151,7 @@ impl SimFiles {
             cycles_planned: config.cycles(),
             cycles_completed: Some(ended.cycles),
             cycles_logged: ended.cycles,
-            plant_end: Some(ended.how.to_owned()),
+            plant_end: Some(ended.how),
             deadline_misses: ended.totals.deadline_misses,
             late_discarded: ended.totals.late_discarded,
             late_applied: ended.totals.late_applied,
@@ -172,7 +172,7 @@ impl SimFiles {
 struct Ended {
     /// Cycles completed: those before the end.
     cycles: u64,
-    how: &'static str,
+    how: LoggedEnd,
     totals: VerdictTotals,
     tracking: Option<TrackingMetrics>,
     /// The state the plant ended in (after a fault: the one before the failed sample).

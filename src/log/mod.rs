@@ -255,7 +255,7 @@ pub struct RunSummary {
     pub cycles_logged: u64,
     /// How the run ended: `completed`, or why the plant stopped early (`diverged`,
     /// `controller_lost`…); None when no end marker reached the log.
-    pub plant_end: Option<String>,
+    pub plant_end: Option<summaries::LoggedEnd>,
     /// Sums of the logged verdict records.
     pub deadline_misses: u64,
     pub late_discarded: u64,
@@ -281,7 +281,7 @@ impl RunSummary {
         }
         map.insert("cycles_logged".into(), self.cycles_logged.to_string());
         if let Some(end) = &self.plant_end {
-            map.insert("plant_end".into(), end.clone());
+            map.insert("plant_end".into(), end.name().to_owned());
         }
         map.insert("deadline_misses".into(), self.deadline_misses.to_string());
         map.insert("late_discarded".into(), self.late_discarded.to_string());

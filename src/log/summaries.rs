@@ -124,6 +124,68 @@ impl PlantEnd {
     }
 }
 
+/// How a run ended, as its log's summary says it (`plant_end`): the plant ran its plan, was
+/// asked to stop, or ended for one of its own reasons. A word this build does not know (a log
+/// of another build) is kept as written.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum LoggedEnd {
+    Completed,
+    /// Asked to stop (an interrupt) before its plan ran out.
+    Stopped,
+    Plant(PlantEnd),
+    Other(String),
+}
+
+impl LoggedEnd {
+    /// How a plant that reached its end marker after `completed` of `planned` cycles ended.
+    pub fn of_plant(end: Option<PlantEnd>, completed: u64, planned: u64) -> Self {
+        match end {
+            Some(end) => Self::Plant(end),
+            // Asked to stop before its plan ran out: "completed" would contradict the counts.
+            None if completed < planned => Self::Stopped,
+            None => Self::Completed,
+        }
+    }
+
+    /// The word the log's summary holds.
+    pub fn parse(word: &str) -> Self {
+        match word {
+            "completed" => Self::Completed,
+            "stopped" => Self::Stopped,
+            other => PlantEnd::ALL
+                .into_iter()
+                .find(|end| end.name() == other)
+                .map_or_else(|| Self::Other(other.to_owned()), Self::Plant),
+        }
+    }
+
+    pub fn name(&self) -> &str {
+        match self {
+            Self::Completed => "completed",
+            Self::Stopped => "stopped",
+            Self::Plant(end) => end.name(),
+            Self::Other(word) => word,
+        }
+    }
+
+    pub fn is_completed(&self) -> bool {
+        *self == Self::Completed
+    }
+}
+
+impl std::fmt::Display for LoggedEnd {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// As the word the log holds (reports print it so).
+impl Serialize for LoggedEnd {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        serializer.serialize_str(self.name())
+    }
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ControllerSummary {
     pub process: ProcessInfo,
@@ -224,5 +286,28 @@ impl SnapshotCounts {
     /// Snapshots due that were not published.
     pub fn unpublished(&self) -> u64 {
         self.skipped_state + self.too_large + self.send_failed
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_logged_end_reads_back_as_written_and_an_unknown_word_is_kept() {
+        let mut ends = vec![LoggedEnd::Completed, LoggedEnd::Stopped];
+        ends.extend(PlantEnd::ALL.map(LoggedEnd::Plant));
+        for end in ends {
+            assert_eq!(LoggedEnd::parse(end.name()), end);
+        }
+        let other = LoggedEnd::parse("exploded");
+        assert_eq!(other, LoggedEnd::Other("exploded".into()));
+        assert_eq!(other.to_string(), "exploded");
+        assert_eq!(
+            LoggedEnd::of_plant(None, 10, 11),
+            LoggedEnd::Stopped,
+            "an interrupted plant did not complete its plan"
+        );
+        assert!(LoggedEnd::of_plant(None, 11, 11).is_completed());
     }
 }

@@ -90,15 +90,8 @@ impl McapSink {
             cycles_planned: s.cycles_planned,
             cycles_completed: s.cycles_completed,
             cycles_logged: s.cycles_logged,
-            // A plant that ended for none of its own reasons either ran its plan or was asked
-            // to stop (an interrupt): "completed" for the latter would contradict the counts.
             plant_end: s.cycles_completed.map(|completed| {
-                match s.plant_end {
-                    Some(end) => end.name(),
-                    None if completed >= s.cycles_planned => "completed",
-                    None => "stopped",
-                }
-                .to_owned()
+                crate::log::summaries::LoggedEnd::of_plant(s.plant_end, completed, s.cycles_planned)
             }),
             deadline_misses: s.deadline_misses,
             late_discarded: s.late_torques,

@@ -247,7 +247,7 @@ fn sim_log_with_cycle_321_edited(
         cycles_planned: outcome.cycles,
         cycles_completed: Some(outcome.cycles),
         cycles_logged: outcome.cycles,
-        plant_end: Some("completed".to_owned()),
+        plant_end: Some(anpid::log::summaries::LoggedEnd::Completed),
         ..RunSummary::default()
     };
     writer.finish(&summary, &LatencyHistograms::new()).unwrap();

@@ -128,7 +128,7 @@ fn write_log(
         cycles_planned: config.cycles(),
         cycles_completed: Some(outcome.cycles),
         cycles_logged: outcome.cycles,
-        plant_end: Some("completed".to_owned()),
+        plant_end: Some(anpid::log::summaries::LoggedEnd::Completed),
         deadline_misses: timing.deadline_misses,
         late_discarded: timing.late_discarded,
         late_applied: timing.late_applied,
