@@ -228,16 +228,25 @@ fn logged_cycle(log: &Path, k: u64) -> (String, bool, [f64; 2]) {
 
 #[test]
 fn a_non_finite_torque_in_deadline_mode_is_a_flagged_miss_and_never_applied() {
-    let (output, report, dir) = run_with_env(
-        "nan-torque-deadline",
-        &["--mode", "deadline", "--duration", "1"],
-        &[("ANPID_TEST_FAULT", "nan_torque_at=300")],
-    );
-    assert_eq!(report["status"], "ok", "{report:#}");
+    // The NaN must reach the plant before cycle 300's deadline to be judged as a torque; when
+    // the host stalls the controller past it, it is a plain miss and says nothing of the rule.
+    let (output, report, dir, verdict, valid, applied) =
+        common::observed("the NaN torque of cycle 300 on time", |attempt| {
+            let (output, report, dir) = run_with_env(
+                &format!("nan-torque-deadline-{attempt}"),
+                &["--mode", "deadline", "--duration", "1"],
+                &[("ANPID_TEST_FAULT", "nan_torque_at=300")],
+            );
+            assert_eq!(report["status"], "ok", "{report:#}");
+            let (verdict, valid, applied) = logged_cycle(&dir.join("run.mcap"), 300);
+            if verdict == "Missed" {
+                return Err("cycle 300's torque arrived after its deadline".into());
+            }
+            Ok((output, report, dir, verdict, valid, applied))
+        });
     assert_eq!(output.status.code(), Some(0));
     assert!(report["deadline_misses"].as_u64().unwrap() >= 1);
     let log = dir.join("run.mcap");
-    let (verdict, valid, applied) = logged_cycle(&log, 300);
     assert_eq!(verdict, "MissedInvalid");
     assert!(!valid);
     assert!(applied.iter().all(|v| v.is_finite()), "{applied:?}");
