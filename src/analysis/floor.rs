@@ -5,6 +5,7 @@
 //! that a run report that carries a floor (`anpid run --baseline`) can be read and gated by the
 //! library.
 
+use crate::platform::clock::{MonotonicClock, TerminationSignal};
 use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
@@ -269,9 +270,15 @@ pub fn ping(
         }
         let deadline = sent + 1_000_000_000;
         loop {
-            let reply =
-                ipc::receive_until(&subscriber, &listener, config.loop_.plant_wait, deadline)
-                    .map_err(|source| PingPongError::Receive { cycle: k, source })?;
+            let reply = ipc::receive_until(
+                &subscriber,
+                &listener,
+                config.loop_.plant_wait,
+                deadline,
+                &MonotonicClock,
+                &TerminationSignal,
+            )
+            .map_err(|source| PingPongError::Receive { cycle: k, source })?;
             match reply {
                 Some(reply) if reply.cycle == k => {
                     histogram.saturating_record((rt::now_ns() - sent).max(1));
@@ -304,6 +311,8 @@ pub fn pong(config: &Config, names: &RunNames) -> Result<(), PingPongError> {
             &listener,
             config.loop_.controller_wait,
             deadline,
+            &MonotonicClock,
+            &TerminationSignal,
         )
         .map_err(|source| PingPongError::Receive {
             cycle: u64::MAX,

@@ -17,10 +17,8 @@ use crate::log::{
 };
 use crate::model::control::signals::SIGNALS;
 use crate::model::metrics::TrackingMetrics;
-use crate::sim::{
-    self, CycleRecord, LoopController, ObserverError, ResumePoint, SimEnd, SimError, TimelineError,
-};
-use crate::timing::cycle::ControllerSide;
+use crate::sim::{self, CycleRecord, ObserverError, ResumePoint, SimEnd, SimError, TimelineError};
+use crate::timing::cycle::{ControllerSide, CycleController};
 
 /// A compared value's name: `t`, or `tau[1]`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -1118,7 +1116,7 @@ fn resim_can_resume(group: &CycleRecords, before: Option<&CycleRecords>) -> bool
 pub fn resimulate_with(
     stream: &mut LogStream,
     range: CycleRange,
-    controller: impl LoopController,
+    controller: impl CycleController,
 ) -> Result<ComparisonReport, ResimError> {
     check_physics_version(stream)?;
     let metadata = stream.metadata.clone();
@@ -1156,7 +1154,7 @@ pub fn check_physics_version(stream: &LogStream) -> Result<(), ResimError> {
 fn resimulate_from(
     stream: &mut LogStream,
     range: CycleRange,
-    controller: impl LoopController,
+    controller: impl CycleController,
     resume: Option<&ResumePoint>,
     report: &mut ComparisonReport,
 ) -> Result<Option<u64>, ResimError> {

@@ -31,6 +31,7 @@ use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use iceoryx2::service::service_name::ServiceNameError;
 
 use crate::config::WaitStrategy;
+use crate::timing::clock::{Clock, StopToken};
 use crate::wire::{
     CommandMsg, CycleMsg, HelloMsg, LateTorqueMsg, MAX_SUBSCRIBERS, PEER_BUFFER,
     PUBLISHER_MAX_LOANED, ProgressMsg, SUBSCRIBER_MAX_BORROWED, SnapshotMsg, StateMsg,
@@ -753,10 +754,41 @@ pub fn listener(factory: &EventFactory) -> Result<Listener<Ipc>, IpcSetupError> 
     ))
 }
 
-/// Waits for the next sample on `subscriber` until `deadline_ns` (CLOCK_MONOTONIC), with the
-/// configured strategy. Returns the sample's value, or None at the deadline — or earlier, once
-/// termination is requested (`crate::platform::signals::termination_requested`; callers tell the two
-/// apart with it).
+/// An iceoryx2 port call on a loop's path that failed, with iceoryx2's own error kept. It reads
+/// as that error's `Debug` text (what every log and report has always shown), and keeps it as a
+/// value rather than as a further cause, so that a chain of causes prints it once.
+#[derive(Debug, thiserror::Error)]
+pub enum TransferFailure {
+    #[error("{0:?}")]
+    Send(iceoryx2::port::SendError),
+    #[error("{0:?}")]
+    Receive(iceoryx2::port::ReceiveError),
+    #[error("{0:?}")]
+    Connect(iceoryx2::port::update_connections::ConnectionFailure),
+}
+
+impl From<iceoryx2::port::SendError> for TransferFailure {
+    fn from(error: iceoryx2::port::SendError) -> Self {
+        Self::Send(error)
+    }
+}
+
+impl From<iceoryx2::port::ReceiveError> for TransferFailure {
+    fn from(error: iceoryx2::port::ReceiveError) -> Self {
+        Self::Receive(error)
+    }
+}
+
+impl From<iceoryx2::port::update_connections::ConnectionFailure> for TransferFailure {
+    fn from(error: iceoryx2::port::update_connections::ConnectionFailure) -> Self {
+        Self::Connect(error)
+    }
+}
+
+/// Waits for the next sample on `subscriber` until `deadline_ns` on `clock` (CLOCK_MONOTONIC in
+/// a real process: the event wait's timeout is real time), with the configured strategy.
+/// Returns the sample's value, or None at the deadline — or earlier, once `stop` says so
+/// (callers tell the two apart with it).
 ///
 /// The event wait ends at the deadline within the timer's resolution: it polls the listener's
 /// file descriptor with a nanosecond timeout ([`wait_readable`]), never iceoryx2's
@@ -770,13 +802,15 @@ pub fn receive_until<T: std::fmt::Debug + ZeroCopySend + Copy>(
     listener: &Listener<Ipc>,
     strategy: WaitStrategy,
     deadline_ns: u64,
+    clock: &impl Clock,
+    stop: &impl StopToken,
 ) -> Result<Option<T>, iceoryx2::port::ReceiveError> {
     loop {
         if let Some(sample) = subscriber.receive()? {
             return Ok(Some(*sample));
         }
-        let now = crate::platform::rt::now_ns();
-        if now >= deadline_ns || crate::platform::signals::termination_requested() {
+        let now = clock.now_ns();
+        if now >= deadline_ns || stop.stop_requested() {
             return Ok(None);
         }
         match strategy {
@@ -794,7 +828,7 @@ pub fn receive_until<T: std::fmt::Debug + ZeroCopySend + Copy>(
                 if let Some(sample) = subscriber.receive()? {
                     return Ok(Some(*sample));
                 }
-                let remaining_ns = deadline_ns.saturating_sub(crate::platform::rt::now_ns());
+                let remaining_ns = deadline_ns.saturating_sub(clock.now_ns());
                 if remaining_ns == 0 {
                     continue;
                 }

@@ -1,4 +1,5 @@
-//! The controller process: waits for state_k, runs [`ControllerSide::step`], publishes τ_k.
+//! The controller process: waits for state_k, runs its [`CycleController`] (a
+//! [`ControllerSide`] for every built-in controller), publishes τ_k.
 //! It processes every state in order, late or not, so that its adaptive state follows exactly
 //! the sequence of states it was given — which is what makes a replay bit-exact.
 
@@ -8,9 +9,10 @@ use crate::config::Config;
 use crate::ipc::{self, IpcSetupError, RunNames, Services};
 use crate::log::summaries::ControllerSummary;
 use crate::log::summaries::ProcessInfo;
+use crate::platform::clock::{MonotonicClock, TerminationSignal};
 use crate::platform::rt::{self, RtSetupError};
-use crate::platform::signals::termination_requested;
-use crate::timing::cycle::ControllerSide;
+use crate::timing::clock::{Clock, StopToken};
+use crate::timing::cycle::{ControllerSide, CycleController, StepError};
 use crate::wire::{CommandMsg, kind};
 
 #[derive(Debug, thiserror::Error)]
@@ -30,12 +32,32 @@ pub enum ControllerError {
     PlantAborted { cycle: u64 },
     #[error("state of cycle {cycle} is not finite (q or dq is NaN or infinite)")]
     NonFiniteState { cycle: u64 },
-    #[error("iceoryx2 {operation} failed at cycle {cycle}: {reason}")]
+    #[error("iceoryx2 {operation} failed at cycle {cycle}: {source}")]
     Transfer {
         operation: &'static str,
         cycle: u64,
-        reason: String,
+        #[source]
+        source: crate::ipc::TransferFailure,
     },
+    #[error("iceoryx2 connect failed at cycle 0: send(hello): {0}")]
+    Hello(#[source] crate::ipc::TransferFailure),
+    #[error("the controller failed at cycle {cycle}")]
+    Step {
+        cycle: u64,
+        #[source]
+        source: StepError,
+    },
+}
+
+fn transfer<E: Into<crate::ipc::TransferFailure>>(
+    operation: &'static str,
+    cycle: u64,
+) -> impl FnOnce(E) -> ControllerError {
+    move |error| ControllerError::Transfer {
+        operation,
+        cycle,
+        source: error.into(),
+    }
 }
 
 pub struct ControllerRun {
@@ -50,45 +72,6 @@ struct Counters {
     skipped: u64,
     non_finite: u64,
     snapshots: crate::log::summaries::SnapshotCounts,
-}
-
-/// What the controller process runs: one step per state, every state in order. Anything that
-/// implements it can be served as the controller process of a run ([`serve`]).
-pub trait StepController: Clone {
-    /// The output for state k. Deterministic (the same states in, the same outputs out) for
-    /// the run's log to replay; no I/O, no allocation (it runs on the real-time path).
-    fn step(
-        &mut self,
-        sample: &crate::timing::cycle::PlantSample,
-    ) -> crate::model::control::ControllerOutput;
-
-    /// The name the controller's snapshots are logged under (`/controller/snapshot`); None,
-    /// the default: it publishes none, and slices of its log replay from cycle 0.
-    fn snapshot_name(&self) -> Option<&str> {
-        None
-    }
-
-    /// Its state before the next step, into `out` (cleared first) — what its restore reads
-    /// ([`crate::model::control::Controller::snapshot`]). Called only when [`Self::snapshot_name`] is
-    /// Some, between a publish and the next state; no allocation within `out`'s capacity.
-    fn snapshot(&self, _out: &mut Vec<f64>) {}
-}
-
-impl StepController for ControllerSide {
-    fn step(
-        &mut self,
-        sample: &crate::timing::cycle::PlantSample,
-    ) -> crate::model::control::ControllerOutput {
-        ControllerSide::step(self, sample)
-    }
-
-    fn snapshot_name(&self) -> Option<&str> {
-        Some(self.controller().name())
-    }
-
-    fn snapshot(&self, out: &mut Vec<f64>) {
-        self.controller().snapshot(out);
-    }
 }
 
 /// The built-in controller process: [`serve`] with the configured controller.
@@ -132,17 +115,24 @@ pub fn serve_process(
 /// in order, the stamps, the command and its notification, the end and abort markers — the
 /// contract of docs/controller-contract.md. The built-in controller process and a user's own
 /// binary started by `anpid run --controller-cmd` (see [`ExternalRun`]) both run this.
-pub fn serve<C: StepController>(config: &Config, names: &RunNames, controller: C) -> ControllerRun {
+pub fn serve(config: &Config, names: &RunNames, controller: impl CycleController) -> ControllerRun {
     let mut counters = Counters::default();
     let (info, result) = match rt::apply_rt_settings(&config.rt.controller) {
         Ok(report) => {
             let info = ProcessInfo::new(&report);
             // A signal while waiting for the plant asked the controller to stop: not a failure.
-            let result =
-                run_loop(config, names, controller, &mut counters).or_else(|error| match error {
-                    ControllerError::Ipc(ipc) if ipc.is_interruption() => Ok(()),
-                    error => Err(error),
-                });
+            let result = run_loop(
+                config,
+                names,
+                controller,
+                &MonotonicClock,
+                &TerminationSignal,
+                &mut counters,
+            )
+            .or_else(|error| match error {
+                ControllerError::Ipc(ipc) if ipc.is_interruption() => Ok(()),
+                error => Err(error),
+            });
             (info, result)
         }
         Err(error) => (ProcessInfo::without_rt(), Err(error.into())),
@@ -154,7 +144,7 @@ pub fn serve<C: StepController>(config: &Config, names: &RunNames, controller: C
             states_skipped: counters.skipped,
             non_finite_commands: counters.non_finite,
             snapshots: counters.snapshots,
-            interrupted: termination_requested(),
+            interrupted: TerminationSignal.stop_requested(),
             signal: crate::platform::signals::termination_signal(),
             error: result
                 .as_ref()
@@ -163,21 +153,6 @@ pub fn serve<C: StepController>(config: &Config, names: &RunNames, controller: C
             external_command: None,
         },
         error: result.err(),
-    }
-}
-
-/// Runs a few steps on a copy before the loop, so that the first real cycle does not pay for
-/// the first calls into libm (lazy symbol binding) and cold caches. The copy is dropped: the
-/// real controller's state is untouched.
-fn warm_up<C: StepController>(controller: &C) {
-    let mut copy = controller.clone();
-    let mut sample = crate::timing::cycle::PlantSample {
-        q: [0.1, 1.0],
-        ..Default::default()
-    };
-    for cycle in 0..8 {
-        sample.cycle = cycle;
-        std::hint::black_box(copy.step(&sample));
     }
 }
 
@@ -191,15 +166,11 @@ fn connect_before_first_state(
     command_publisher: &iceoryx2::port::publisher::Publisher<ipc::Ipc, CommandMsg, ()>,
     snapshots: &crate::process::snapshot::SnapshotSender,
     hello_publisher: &iceoryx2::port::publisher::Publisher<ipc::Ipc, crate::wire::HelloMsg, ()>,
+    stop: &impl StopToken,
 ) -> Result<(), ControllerError> {
     use iceoryx2::port::update_connections::UpdateConnections;
     let hello = crate::ipc::contract::own_hello();
     let mut last_hello: Option<std::time::Instant> = None;
-    let transfer = |reason: String| ControllerError::Transfer {
-        operation: "connect",
-        cycle: 0,
-        reason,
-    };
     let started = std::time::Instant::now();
     let limit = Duration::from_millis(config.loop_.connect_timeout_ms);
     loop {
@@ -208,19 +179,19 @@ fn connect_before_first_state(
         if last_hello.is_none_or(|at| at.elapsed() >= Duration::from_millis(20)) {
             hello_publisher
                 .send_copy(hello)
-                .map_err(|e| transfer(format!("send(hello): {e:?}")))?;
+                .map_err(|e| ControllerError::Hello(e.into()))?;
             last_hello = Some(std::time::Instant::now());
         }
         command_publisher
             .update_connections()
-            .map_err(|e| transfer(format!("{e:?}")))?;
+            .map_err(transfer("connect", 0))?;
         snapshots
             .update_connections()
-            .map_err(|e| transfer(format!("{e:?}")))?;
+            .map_err(transfer("connect", 0))?;
         if state_subscriber
             .has_samples()
-            .map_err(|e| transfer(format!("{e:?}")))?
-            || termination_requested()
+            .map_err(transfer("connect", 0))?
+            || stop.stop_requested()
         {
             return Ok(());
         }
@@ -234,10 +205,12 @@ fn connect_before_first_state(
     }
 }
 
-fn run_loop<C: StepController>(
+fn run_loop(
     config: &Config,
     names: &RunNames,
-    mut controller: C,
+    mut controller: impl CycleController,
+    clock: &impl Clock,
+    stop: &impl StopToken,
     counters: &mut Counters,
 ) -> Result<(), ControllerError> {
     let node = ipc::create_node(names, "controller")?;
@@ -255,7 +228,7 @@ fn run_loop<C: StepController>(
     let command_publisher = ipc::publisher(&services.command)?;
     let command_notifier = ipc::notifier(&services.command_event)?;
     let mut snapshots = crate::process::snapshot::SnapshotSender::new(config, &services.snapshot)?;
-    warm_up(&controller);
+    controller.warm_up();
     let strategy = config.loop_.controller_wait;
     // The first state may take the whole start-up; later ones come every period.
     let first_wait = config.loop_.connect_timeout_ms * 1_000_000;
@@ -266,6 +239,7 @@ fn run_loop<C: StepController>(
         &command_publisher,
         &snapshots,
         &hello_publisher,
+        stop,
     )?;
     snapshots.before_first_state(&controller);
     let mut expected = 0u64;
@@ -275,7 +249,7 @@ fn run_loop<C: StepController>(
     let nan_torque_at = crate::process::test_fault("nan_torque_at");
     // RT path begins: from the first state to the end marker.
     loop {
-        if termination_requested() {
+        if stop.stop_requested() {
             // Stopping cleanly: the abort marker ends the plant's run at once, instead of after
             // `loop.max_consecutive_misses` misses or the watchdog.
             let abort = CommandMsg {
@@ -292,15 +266,18 @@ fn run_loop<C: StepController>(
         } else {
             later_wait
         };
-        let deadline = rt::now_ns() + wait;
-        let received = ipc::receive_until(&state_subscriber, &state_listener, strategy, deadline)
-            .map_err(|e| ControllerError::Transfer {
-            operation: "receive(state)",
-            cycle: expected,
-            reason: format!("{e:?}"),
-        })?;
+        let deadline = clock.now_ns() + wait;
+        let received = ipc::receive_until(
+            &state_subscriber,
+            &state_listener,
+            strategy,
+            deadline,
+            clock,
+            stop,
+        )
+        .map_err(transfer("receive(state)", expected))?;
         let Some(state) = received else {
-            if termination_requested() {
+            if stop.stop_requested() {
                 // The top of the loop sends the abort marker.
                 continue;
             }
@@ -309,7 +286,7 @@ fn run_loop<C: StepController>(
                 waited_ms: wait / 1_000_000,
             });
         };
-        let state_received_ns = rt::now_ns();
+        let state_received_ns = clock.now_ns();
         match state.kind {
             kind::END => return Ok(()),
             kind::ABORT => return Err(ControllerError::PlantAborted { cycle: state.cycle }),
@@ -324,7 +301,13 @@ fn run_loop<C: StepController>(
         }
         expected = state.cycle + 1;
         last_cycle = Some(state.cycle);
-        let mut output = controller.step(&sample);
+        let (mut output, _) =
+            controller
+                .step_cycle(&sample)
+                .map_err(|source| ControllerError::Step {
+                    cycle: state.cycle,
+                    source,
+                })?;
         if nan_torque_at == Some(state.cycle) {
             output.tau.x = f64::NAN;
         }
@@ -332,14 +315,10 @@ fn run_loop<C: StepController>(
         counters.non_finite += u64::from(!command.is_valid());
         command.state_published_ns = state.published_ns;
         command.state_received_ns = state_received_ns;
-        command.published_ns = rt::now_ns();
+        command.published_ns = clock.now_ns();
         command_publisher
             .send_copy(command)
-            .map_err(|e| ControllerError::Transfer {
-                operation: "send(command)",
-                cycle: state.cycle,
-                reason: format!("{e:?}"),
-            })?;
+            .map_err(transfer("send(command)", state.cycle))?;
         let _ = command_notifier.notify();
         counters.processed += 1;
         // RT path edge: the command is out; the snapshot due (if any) goes after it.

@@ -13,6 +13,7 @@
 //! checks its handshake, publishes each state (cycle, t, q, dq; fresh stamps) and waits for its
 //! command, then sends the end marker and reaps the process.
 
+use crate::platform::clock::{MonotonicClock, TerminationSignal};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -32,7 +33,8 @@ use crate::model::control::ControllerOutput;
 use crate::model::reference::ReferenceSample;
 use crate::platform::rt;
 use crate::process::launcher::{self, Spawned};
-use crate::sim::{LoopController, ObserverError};
+use crate::sim::ObserverError;
+use crate::timing::cycle::CycleController;
 use crate::timing::cycle::PlantSample;
 use crate::wire::{CommandMsg, HelloMsg, StateMsg, kind};
 
@@ -71,11 +73,12 @@ pub enum ExternalReplayError {
     Aborted { cycle: u64 },
     #[error("the external controller sent cycle {got} while cycle {expected} was expected")]
     CycleMismatch { expected: u64, got: u64 },
-    #[error("iceoryx2 {operation} failed at cycle {cycle}: {reason}")]
+    #[error("iceoryx2 {operation} failed at cycle {cycle}: {source}")]
     Transfer {
         operation: &'static str,
         cycle: u64,
-        reason: String,
+        #[source]
+        source: crate::ipc::TransferFailure,
     },
 }
 
@@ -89,11 +92,14 @@ fn output_tail(dir: &Path) -> String {
     lines.into_iter().rev().collect::<Vec<_>>().join(" | ")
 }
 
-fn transfer(operation: &'static str, cycle: u64) -> impl FnOnce(String) -> ExternalReplayError {
-    move |reason| ExternalReplayError::Transfer {
+fn transfer<E: Into<crate::ipc::TransferFailure>>(
+    operation: &'static str,
+    cycle: u64,
+) -> impl FnOnce(E) -> ExternalReplayError {
+    move |error| ExternalReplayError::Transfer {
         operation,
         cycle,
-        reason,
+        source: error.into(),
     }
 }
 
@@ -244,7 +250,7 @@ impl ExternalController {
             while let Some(hello) = link
                 .hello_subscriber
                 .receive()
-                .map_err(|e| transfer("receive(hello)", 0)(format!("{e:?}")))?
+                .map_err(transfer("receive(hello)", 0))?
             {
                 crate::ipc::contract::check_hello(&hello)?;
                 greeted = true;
@@ -276,10 +282,10 @@ impl ExternalController {
         use iceoryx2::port::update_connections::UpdateConnections;
         link.state_publisher
             .update_connections()
-            .map_err(|e| transfer("connect", 0)(format!("{e:?}")))?;
+            .map_err(transfer("connect", 0))?;
         link.command_subscriber
             .update_connections()
-            .map_err(|e| transfer("connect", 0)(format!("{e:?}")))?;
+            .map_err(transfer("connect", 0))?;
         Ok(())
     }
 
@@ -298,7 +304,7 @@ impl ExternalController {
         message.published_ns = rt::now_ns();
         link.state_publisher
             .send_copy(message)
-            .map_err(|e| transfer("send(state)", k)(format!("{e:?}")))?;
+            .map_err(transfer("send(state)", k))?;
         let _ = link.state_notifier.notify();
         self.next_cycle = k + 1;
         let deadline = Instant::now() + COMMAND_TIMEOUT;
@@ -309,8 +315,10 @@ impl ExternalController {
                 &link.command_listener,
                 WaitStrategy::Event,
                 slice,
+                &MonotonicClock,
+                &TerminationSignal,
             )
-            .map_err(|e| transfer("receive(command)", k)(format!("{e:?}")))?
+            .map_err(transfer("receive(command)", k))?
             {
                 break reply;
             }
@@ -355,7 +363,7 @@ impl ExternalController {
                 .state_publisher
                 .send_copy(end)
                 .map(drop)
-                .map_err(|e| transfer("send(end)", self.next_cycle)(format!("{e:?}")));
+                .map_err(transfer("send(end)", self.next_cycle));
             let _ = link.state_notifier.notify();
         }
         // The ports stay until the controller has left.
@@ -383,7 +391,7 @@ struct InTheLoop<'a> {
     reference: crate::model::reference::ReferenceSpec,
 }
 
-impl LoopController for InTheLoop<'_> {
+impl CycleController for InTheLoop<'_> {
     fn step_cycle(
         &mut self,
         sample: &PlantSample,

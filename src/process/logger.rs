@@ -18,10 +18,11 @@ use crate::ipc::{self, IpcSetupError, RunNames, Services};
 use crate::log::summaries::ProcessInfo;
 use crate::log::summaries::{LoggerSummary, LostRecords};
 use crate::log::{LogWriteError, LoggedCommandOutput, LoggedCycle};
+use crate::platform::clock::TerminationSignal;
 use crate::platform::latency::LatencyHistograms;
 use crate::platform::rt::{self, RtSetupError};
-use crate::platform::signals::termination_requested;
 use crate::sim::tracking_window;
+use crate::timing::clock::StopToken;
 use crate::wire::CycleStamps;
 use crate::wire::{CommandMsg, CycleMsg, LateTorqueMsg, SnapshotMsg, StateMsg, kind};
 
@@ -435,7 +436,14 @@ pub fn run<S: CycleSink>(config: &Config, names: &RunNames, sink: &mut S) -> Log
     let mut end = EndMarker::default();
     let result = match rt_error {
         Some(error) => Err(error),
-        None => drain_loop(config, names, &mut joiner, &mut continuity, &mut end),
+        None => drain_loop(
+            config,
+            names,
+            &mut joiner,
+            &mut continuity,
+            &mut end,
+            &TerminationSignal,
+        ),
     }
     // A signal while waiting for the plant asked the logger to stop: not a failure.
     .or_else(|error| match error {
@@ -497,7 +505,7 @@ pub fn run<S: CycleSink>(config: &Config, names: &RunNames, sink: &mut S) -> Log
             plant_went_silent: end.plant_went_silent && !end.ended,
             plant_end: end.reason,
             // A signal after the plant's end marker cut nothing short.
-            interrupted: termination_requested() && !end.ended,
+            interrupted: TerminationSignal.stop_requested() && !end.ended,
             signal: crate::platform::signals::termination_signal().filter(|_| !end.ended),
             log_write_failed_at,
             records_not_written: joiner.records_not_written,
@@ -577,6 +585,7 @@ fn drain_loop<S: CycleSink>(
     joiner: &mut Joiner<'_, S>,
     continuity: &mut [Continuity; 5],
     end: &mut EndMarker,
+    stop: &impl StopToken,
 ) -> Result<(), LoggerError> {
     let node = ipc::create_node(names, "logger")?;
     let services = Services::open(
@@ -675,7 +684,7 @@ fn drain_loop<S: CycleSink>(
                 }
                 return Ok(());
             }
-        } else if termination_requested() {
+        } else if stop.stop_requested() {
             // A signal to everyone at once (a dead launcher's, a Ctrl-C to the group) reaches
             // the plant too, which then ends the run with its end marker: wait for it, so that
             // the log holds every cycle the plant ran, unless the plant is silent or it takes

@@ -18,7 +18,7 @@ use iceoryx2::port::publisher::Publisher;
 use crate::config::Config;
 use crate::ipc::{self, Ipc, IpcSetupError};
 use crate::log::summaries::SnapshotCounts;
-use crate::process::controller::StepController;
+use crate::timing::cycle::CycleController;
 use crate::wire::{SNAPSHOT_MAX_VALUES, SnapshotMsg};
 
 /// The publisher and its preallocated buffer.
@@ -71,7 +71,7 @@ impl SnapshotSender {
     }
 
     /// Stages cycle 0's snapshot: before the first state.
-    pub fn before_first_state(&mut self, controller: &impl StepController) {
+    pub fn before_first_state(&mut self, controller: &impl CycleController) {
         if self.cycles > 0 {
             self.stage(0, controller);
         }
@@ -81,7 +81,7 @@ impl SnapshotSender {
     /// `cycle` (the state before that step) and stages the next one if it is due. No
     /// allocation (a controller with more than [`SNAPSHOT_MAX_VALUES`] values grows the buffer
     /// once, and its snapshots are counted too large).
-    pub fn after_command(&mut self, cycle: u64, controller: &impl StepController) {
+    pub fn after_command(&mut self, cycle: u64, controller: &impl CycleController) {
         match self.staged.take() {
             Some(staged) if staged == cycle => self.send(cycle, controller),
             // Staged for a state that never came: that state was skipped.
@@ -94,14 +94,14 @@ impl SnapshotSender {
         }
     }
 
-    fn stage(&mut self, cycle: u64, controller: &impl StepController) {
+    fn stage(&mut self, cycle: u64, controller: &impl CycleController) {
         if controller.snapshot_name().is_some() {
             controller.snapshot(&mut self.buffer);
             self.staged = Some(cycle);
         }
     }
 
-    fn send(&mut self, cycle: u64, controller: &impl StepController) {
+    fn send(&mut self, cycle: u64, controller: &impl CycleController) {
         if self.lose_at == Some(cycle) {
             self.counts.published += 1;
             return;
@@ -148,11 +148,11 @@ mod tests {
                     q: [0.1, 1.0],
                     dq: [0.0; 2],
                 };
-                StepController::step(&mut side, &sample);
+                side.step_cycle(&sample).unwrap();
             }
             let mut buffer = Vec::with_capacity(SNAPSHOT_MAX_VALUES);
             let before = buffer.as_ptr();
-            StepController::snapshot(&side, &mut buffer);
+            CycleController::snapshot(&side, &mut buffer);
             assert_eq!(
                 buffer.as_ptr(),
                 before,

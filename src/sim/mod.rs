@@ -20,7 +20,9 @@ use crate::model::arm::{ArmState, UnreachableError};
 use crate::model::control::ControllerOutput;
 use crate::model::metrics::{TrackingMetrics, TrackingWindow};
 use crate::model::reference::ReferenceSample;
-use crate::timing::cycle::{Actuation, ControllerSide, PlantFault, PlantSample, PlantSide};
+use crate::timing::cycle::{
+    Actuation, ControllerSide, CycleController, PlantFault, PlantSample, PlantSide,
+};
 use crate::timing::machine::{
     Arrival, ArrivalOutcome, CycleVerdict, LateTorque, TimingCounters, TimingMachine, TimingRules,
     Verdict,
@@ -134,51 +136,6 @@ pub enum SimError {
         #[source]
         source: ObserverError,
     },
-}
-
-/// What the loop asks for each cycle's command: the controller side of [`crate::timing::cycle`] (a
-/// built-in controller or yours), or anything else that answers a state with a command — a
-/// foreign controller process in `anpid replay --resim --controller-cmd`
-/// ([`crate::process::external_replay`]).
-pub trait LoopController {
-    /// τ_k and its internals for the state of cycle k, and the reference sample the tracking
-    /// error is measured against. An error ends the run ([`SimError::Controller`]).
-    fn step_cycle(
-        &mut self,
-        sample: &PlantSample,
-    ) -> Result<(ControllerOutput, ReferenceSample), ObserverError>;
-
-    /// The controller's state for the log's snapshots ([`ControllerSide::snapshot`]); a
-    /// controller whose state the loop cannot see writes nothing.
-    fn snapshot(&self, out: &mut Vec<f64>) {
-        out.clear();
-    }
-}
-
-impl LoopController for ControllerSide {
-    fn step_cycle(
-        &mut self,
-        sample: &PlantSample,
-    ) -> Result<(ControllerOutput, ReferenceSample), ObserverError> {
-        Ok(self.step_with_reference(sample))
-    }
-
-    fn snapshot(&self, out: &mut Vec<f64>) {
-        ControllerSide::snapshot(self, out);
-    }
-}
-
-impl<C: LoopController + ?Sized> LoopController for &mut C {
-    fn step_cycle(
-        &mut self,
-        sample: &PlantSample,
-    ) -> Result<(ControllerOutput, ReferenceSample), ObserverError> {
-        (**self).step_cycle(sample)
-    }
-
-    fn snapshot(&self, out: &mut Vec<f64>) {
-        (**self).snapshot(out);
-    }
 }
 
 /// The tracking window of a configuration, in samples.
@@ -415,7 +372,7 @@ pub struct ResumePoint {
 /// Runs `controller` against the configured plant on `timeline`, through the timing machine.
 pub fn run_controller(
     config: &Config,
-    controller: impl LoopController,
+    controller: impl CycleController,
     timeline: &mut dyn Timeline,
     observer: &mut dyn SimObserver,
 ) -> Result<SimOutcome, SimError> {
@@ -425,7 +382,7 @@ pub fn run_controller(
 /// [`run_controller`] from `resume` (None: from cycle 0).
 pub fn run_controller_from(
     config: &Config,
-    mut controller: impl LoopController,
+    mut controller: impl CycleController,
     resume: Option<&ResumePoint>,
     timeline: &mut dyn Timeline,
     observer: &mut dyn SimObserver,

@@ -251,6 +251,94 @@ impl PlantSide {
     }
 }
 
+/// Why a [`CycleController`] could not answer a state: a foreign controller process that
+/// failed or went silent. A built-in controller never fails.
+pub type StepError = Box<dyn std::error::Error + Send + Sync>;
+
+/// The controller side of a cycle, as every runner drives it: `sim` and `table1`
+/// ([`crate::sim`]), the controller process (`crate::process::controller::serve`), `replay`
+/// and `--resim` (`crate::analysis::replay`), and a foreign controller process put in the loop
+/// (`crate::process::external_replay`). [`ControllerSide`] is the one for every
+/// [`Controller`], built-in or yours.
+pub trait CycleController {
+    /// τ_k and its internals for the state of cycle k, and the reference sample the tracking
+    /// error is measured against. Deterministic (the same states in, the same outputs out) for
+    /// the run's log to replay; no I/O, no allocation, when it runs on the real-time path. An
+    /// error ends the run.
+    fn step_cycle(
+        &mut self,
+        sample: &PlantSample,
+    ) -> Result<(ControllerOutput, ReferenceSample), StepError>;
+
+    /// The name the controller's snapshots are logged under (`/controller/snapshot`); None, the
+    /// default: it has no state the runner can see, publishes no snapshot, and slices of its
+    /// log replay from cycle 0.
+    fn snapshot_name(&self) -> Option<&str> {
+        None
+    }
+
+    /// Its state before the next step, into `out` (cleared first): what its restore reads
+    /// ([`Controller::snapshot`]). No allocation within `out`'s capacity.
+    fn snapshot(&self, out: &mut Vec<f64>) {
+        out.clear();
+    }
+
+    /// Steps a copy a few times before a real-time loop starts, so that its first cycle does
+    /// not pay for the first calls into libm (lazy symbol binding) and cold caches. The state
+    /// of `self` is untouched. The default does nothing.
+    fn warm_up(&self) {}
+}
+
+impl<C: CycleController + ?Sized> CycleController for &mut C {
+    fn step_cycle(
+        &mut self,
+        sample: &PlantSample,
+    ) -> Result<(ControllerOutput, ReferenceSample), StepError> {
+        (**self).step_cycle(sample)
+    }
+
+    fn snapshot_name(&self) -> Option<&str> {
+        (**self).snapshot_name()
+    }
+
+    fn snapshot(&self, out: &mut Vec<f64>) {
+        (**self).snapshot(out);
+    }
+
+    fn warm_up(&self) {
+        (**self).warm_up();
+    }
+}
+
+impl CycleController for ControllerSide {
+    fn step_cycle(
+        &mut self,
+        sample: &PlantSample,
+    ) -> Result<(ControllerOutput, ReferenceSample), StepError> {
+        Ok(self.step_with_reference(sample))
+    }
+
+    fn snapshot_name(&self) -> Option<&str> {
+        Some(self.controller().name())
+    }
+
+    fn snapshot(&self, out: &mut Vec<f64>) {
+        ControllerSide::snapshot(self, out);
+    }
+
+    fn warm_up(&self) {
+        let mut copy = self.clone();
+        let mut sample = PlantSample {
+            q: [0.1, 1.0],
+            ..Default::default()
+        };
+        for cycle in 0..8 {
+            sample.cycle = cycle;
+            std::hint::black_box(copy.step(&sample));
+        }
+    }
+}
+
 /// The controller's side of the cycle: the reference and the controller, a built-in one or
 /// yours (any [`Controller`]).
 #[derive(Debug, Clone)]
