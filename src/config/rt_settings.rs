@@ -92,7 +92,8 @@ impl RtSettings {
             if slack == 0 {
                 return Err(RtSettingsError::ZeroTimerSlack);
             }
-            if libc::c_ulong::try_from(slack).is_err() {
+            // The kernel takes an unsigned long, which is a usize on every Linux target.
+            if usize::try_from(slack).is_err() {
                 return Err(RtSettingsError::TimerSlackTooLarge(slack));
             }
         }

@@ -25,15 +25,17 @@ const NANOS_PER_SECOND: u64 = 1_000_000_000;
 
 /// `CLOCK_MONOTONIC` in nanoseconds. **RT-safe** (vDSO clock read, no syscall on x86_64/tsc).
 ///
+/// rustix's raw-syscall backend calls the vDSO's `clock_gettime` as libc does; it looks the
+/// vDSO up on its first call (one `prctl(PR_GET_AUXV)`), which [`apply_rt_settings`] makes
+/// before any loop runs.
+///
 /// Every timestamp in anpid comes from this clock, so stamps taken in different processes on the
 /// same machine are directly comparable.
 #[inline]
 pub fn now_ns() -> u64 {
-    // SAFETY: an all-zero timespec is a valid value of this plain C struct.
-    let mut now: libc::timespec = unsafe { std::mem::zeroed() };
-    // SAFETY: `now` is a valid, writable timespec; CLOCK_MONOTONIC always exists on Linux, so
-    // the call cannot fail and its return value carries no information.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut now) };
+    // CLOCK_MONOTONIC always exists on Linux: rustix's `ClockId` holds only clocks that cannot
+    // fail.
+    let now = rustix::time::clock_gettime(rustix::time::ClockId::Monotonic);
     // The monotonic clock counts from boot, so both fields are non-negative.
     (now.tv_sec as u64) * NANOS_PER_SECOND + now.tv_nsec as u64
 }
@@ -51,22 +53,10 @@ pub fn sleep_until_ns(deadline_ns: u64) {
         return;
     }
     let deadline = timespec_from_ns(deadline_ns);
-    loop {
-        // SAFETY: `deadline` is a valid timespec (tv_nsec < 1e9); the remaining-time pointer may
-        // be null for TIMER_ABSTIME.
-        let result = unsafe {
-            libc::clock_nanosleep(
-                libc::CLOCK_MONOTONIC,
-                libc::TIMER_ABSTIME,
-                &deadline,
-                std::ptr::null_mut(),
-            )
-        };
-        // clock_nanosleep returns the error number instead of setting errno.
-        if result != libc::EINTR {
-            return;
-        }
-    }
+    // `clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, …)`, one syscall per wake-up.
+    while let Err(rustix::io::Errno::INTR) =
+        rustix::thread::clock_nanosleep_absolute(rustix::time::ClockId::Monotonic, &deadline)
+    {}
 }
 
 /// Hybrid wait: sleeps (absolute) until `deadline_ns − spin_ns`, then spins on [`now_ns`] until
@@ -90,26 +80,24 @@ pub fn wait_until_ns(deadline_ns: u64, spin_ns: u64) -> u64 {
     }
 }
 
-fn timespec_from_ns(ns: u64) -> libc::timespec {
-    // SAFETY: an all-zero timespec is a valid value of this plain C struct; zeroing first keeps
-    // any platform-specific padding fields defined.
-    let mut spec: libc::timespec = unsafe { std::mem::zeroed() };
-    // u64 nanoseconds / 1e9 fits in a 64-bit time_t; on 32-bit targets saturate to "far future".
-    spec.tv_sec = libc::time_t::try_from(ns / NANOS_PER_SECOND).unwrap_or(libc::time_t::MAX);
-    // Always < 1e9, which fits every c_long.
-    spec.tv_nsec = (ns % NANOS_PER_SECOND) as libc::c_long;
-    spec
+fn timespec_from_ns(ns: u64) -> rustix::time::Timespec {
+    rustix::time::Timespec {
+        // u64 nanoseconds / 1e9 is below 2^35, which every i64 holds.
+        tv_sec: (ns / NANOS_PER_SECOND) as i64,
+        // Always < 1e9, which fits every c_long.
+        tv_nsec: (ns % NANOS_PER_SECOND) as _,
+    }
 }
 
-/// The CPU the calling thread is running on right now (`sched_getcpu`), `None` if unknown.
+/// The CPU the calling thread is running on right now (`sched_getcpu`); always known on Linux.
 pub fn current_cpu() -> Option<usize> {
-    // SAFETY: sched_getcpu takes no arguments and only reads kernel state.
-    let cpu = unsafe { libc::sched_getcpu() };
-    usize::try_from(cpu).ok()
+    // getcpu cannot fail on Linux (rustix reads it through the vDSO where there is one).
+    Some(rustix::thread::sched_getcpu())
 }
 
 /// The calling thread's scheduling policy, e.g. `"SCHED_FIFO:80"` or `"SCHED_OTHER"`.
 pub fn current_sched() -> String {
+    // libc: rustix has no sched_getscheduler nor sched_getparam.
     // SAFETY: pid 0 means the calling thread; the call only reads kernel state.
     let policy = unsafe { libc::sched_getscheduler(0) };
     if policy < 0 {
@@ -307,6 +295,8 @@ impl From<Result<(), StepFailure>> for Attempt {
 /// library never prints; the caller shows the report (its `Display` gives one line per step).
 pub fn apply_rt_settings(settings: &RtSettings) -> Result<RtReport, RtSetupError> {
     settings.validate()?;
+    // The first clock read looks the vDSO up (see [`now_ns`]): here, not in the loop.
+    now_ns();
     let mut steps = Vec::with_capacity(7);
     let mut conclude = |step: RtStep, requested: String, attempt: Attempt| {
         let result = match attempt {
@@ -443,6 +433,7 @@ fn pin_to_cpu(cpu: usize) -> Result<(), StepFailure> {
 }
 
 fn set_fifo_priority(priority: i32) -> Result<(), StepFailure> {
+    // libc: rustix has no sched_setscheduler.
     // SAFETY: an all-zero sched_param is a valid value of this plain C struct.
     let mut param: libc::sched_param = unsafe { std::mem::zeroed() };
     param.sched_priority = priority;
@@ -458,21 +449,16 @@ fn set_fifo_priority(priority: i32) -> Result<(), StepFailure> {
 }
 
 fn lock_all_memory() -> Result<(), StepFailure> {
-    // SAFETY: mlockall takes only flags and touches no memory of ours.
-    if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } == 0 {
-        Ok(())
-    } else {
-        Err(StepFailure::from_os(
-            "mlockall(MCL_CURRENT|MCL_FUTURE)",
-            io::Error::last_os_error(),
-        ))
-    }
+    use rustix::mm::MlockAllFlags;
+    rustix::mm::mlockall(MlockAllFlags::CURRENT | MlockAllFlags::FUTURE)
+        .map_err(|errno| StepFailure::from_os("mlockall(MCL_CURRENT|MCL_FUTURE)", errno.into()))
 }
 
 /// Bytes of stack left below the current frame of the calling thread, if the OS tells.
 fn stack_headroom_bytes() -> Option<usize> {
     let here = std::hint::black_box(0u8);
     let here_address = std::ptr::addr_of!(here) as usize;
+    // libc: rustix has no pthread calls (the stack bounds are glibc's, not the kernel's).
     // SAFETY: an all-zero pthread_attr_t is valid storage for pthread_getattr_np to fill.
     let mut attributes: libc::pthread_attr_t = unsafe { std::mem::zeroed() };
     // SAFETY: `attributes` is writable storage; pthread_self() is always a valid thread.
@@ -553,6 +539,7 @@ fn prefault_heap(kib: usize) -> Result<(), StepFailure> {
 /// kernel, so a prefaulted heap would be gone again right after being freed.
 #[cfg(target_env = "gnu")]
 fn keep_freed_heap_in_process() -> Result<(), StepFailure> {
+    // libc: mallopt tunes glibc's allocator, which no syscall (so no rustix call) reaches.
     // SAFETY: mallopt only adjusts allocator tunables; these are documented values.
     let trim_disabled = unsafe { libc::mallopt(libc::M_TRIM_THRESHOLD, -1) } == 1;
     // SAFETY: as above.
@@ -575,37 +562,26 @@ fn keep_freed_heap_in_process() -> Result<(), StepFailure> {
 }
 
 fn page_size() -> usize {
-    // SAFETY: sysconf only reads a system constant.
-    let reported = unsafe { libc::sysconf(libc::_SC_PAGESIZE) };
+    // From the auxiliary vector (AT_PAGESZ), as glibc's sysconf(_SC_PAGESIZE) has it.
+    let reported = rustix::param::page_size();
     // 4 KiB is the smallest page on every Linux target, so touching that often is always enough.
-    usize::try_from(reported)
-        .ok()
-        .filter(|&size| size > 0)
-        .unwrap_or(4096)
+    if reported > 0 { reported } else { 4096 }
 }
 
 fn set_timer_slack(slack_ns: u64) -> Result<(), StepFailure> {
-    let slack = libc::c_ulong::try_from(slack_ns).map_err(|_| {
-        StepFailure::plain(format!("{slack_ns} ns does not fit in an unsigned long"))
-    })?;
-    // SAFETY: PR_SET_TIMERSLACK takes one unsigned long; the unused arguments must be zero.
-    let result = unsafe {
-        libc::prctl(
-            libc::PR_SET_TIMERSLACK,
-            slack,
-            0 as libc::c_ulong,
-            0 as libc::c_ulong,
-            0 as libc::c_ulong,
-        )
-    };
-    if result == 0 {
-        Ok(())
-    } else {
-        Err(StepFailure::from_os(
-            &format!("prctl(PR_SET_TIMERSLACK, {slack_ns})"),
-            io::Error::last_os_error(),
-        ))
+    // The kernel takes an unsigned long, which is a usize on every Linux target.
+    if usize::try_from(slack_ns).is_err() {
+        return Err(StepFailure::plain(format!(
+            "{slack_ns} ns does not fit in an unsigned long"
+        )));
     }
+    // prctl(PR_SET_TIMERSLACK, slack_ns); `None` (0) would restore the default slack.
+    rustix::thread::set_current_timer_slack(std::num::NonZeroU64::new(slack_ns)).map_err(|errno| {
+        StepFailure::from_os(
+            &format!("prctl(PR_SET_TIMERSLACK, {slack_ns})"),
+            errno.into(),
+        )
+    })
 }
 
 /// The PM QoS device: a request lives exactly as long as the file descriptor it was written to.
@@ -660,13 +636,10 @@ pub fn cpu_dma_latency_in_force_us() -> Option<i32> {
 
 /// Clock ticks per second of the `/proc/stat` counters (`sysconf(_SC_CLK_TCK)`).
 pub fn clock_ticks_per_second() -> u64 {
-    // SAFETY: sysconf only reads a system constant.
-    let reported = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
+    // From the auxiliary vector (AT_CLKTCK), as glibc's sysconf(_SC_CLK_TCK) has it.
+    let reported = rustix::param::clock_ticks_per_second();
     // USER_HZ is 100 on every Linux architecture that could run this.
-    u64::try_from(reported)
-        .ok()
-        .filter(|&ticks| ticks > 0)
-        .unwrap_or(100)
+    if reported > 0 { reported } else { 100 }
 }
 
 /// Steal ticks of all CPUs together since boot: time the hypervisor ran something else while
