@@ -33,6 +33,7 @@ use std::process::{Child, Command, Stdio};
 use std::str::FromStr;
 use std::time::{Duration, Instant};
 
+use rustix::process::{Pid, Signal, WaitOptions};
 use serde::{Deserialize, Serialize};
 
 /// The load generator's executable, looked up on `PATH`.
@@ -470,7 +471,7 @@ pub fn probe(instances: &[PlannedInstance]) -> Result<String, LoadError> {
 pub struct LoadGuard {
     description: LoadDescription,
     children: Vec<Child>,
-    process_group: libc::pid_t,
+    process_group: i32,
     scratch: PathBuf,
     stopped: bool,
 }
@@ -538,15 +539,17 @@ impl LoadGuard {
                 // One group for every instance: the first one's pid names it.
                 .process_group(guard.process_group);
             // SAFETY: the closure runs in the forked child before exec and only makes two
-            // async-signal-safe syscalls on the calling process, touching no shared memory.
+            // async-signal-safe syscalls on the calling process (rustix's is a raw syscall),
+            // touching no shared memory.
             unsafe {
                 builder.pre_exec(|| {
                     // A load never inherits the launcher's real-time priority (the baseline
                     // takes SCHED_FIFO in-process): it would starve everything else.
+                    // libc: rustix has no sched_setscheduler.
                     let param: libc::sched_param = std::mem::zeroed();
                     libc::sched_setscheduler(0, libc::SCHED_OTHER, &param);
                     // If the launcher dies without stopping the load, stress-ng stops too.
-                    libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                    let _ = rustix::process::set_parent_process_death_signal(Some(Signal::TERM));
                     Ok(())
                 });
             }
@@ -555,7 +558,7 @@ impl LoadGuard {
                 source,
             })?;
             if guard.process_group == 0 {
-                guard.process_group = child.id() as libc::pid_t;
+                guard.process_group = child.id() as i32;
             }
             guard.children.push(child);
             guard.description.instances.push(LoadInstance {
@@ -608,7 +611,7 @@ impl LoadGuard {
     }
 
     /// The process group of every stress-ng process of this load.
-    pub fn process_group(&self) -> libc::pid_t {
+    pub fn process_group(&self) -> i32 {
         self.process_group
     }
 
@@ -644,10 +647,10 @@ impl LoadGuard {
         self.stopped = true;
         let mut killed = false;
         if self.process_group > 0 {
-            signal_group(self.process_group, libc::SIGTERM);
+            signal_group(self.process_group, Signal::TERM);
             if !self.reap_group(STOP_GRACE) {
                 killed = true;
-                signal_group(self.process_group, libc::SIGKILL);
+                signal_group(self.process_group, Signal::KILL);
                 self.reap_group(STOP_GRACE);
             }
         }
@@ -663,15 +666,9 @@ impl LoadGuard {
             for child in &mut self.children {
                 let _ = child.try_wait();
             }
-            loop {
-                // SAFETY: waitpid with WNOHANG on our own process group only reaps children
-                // of this process; a null status pointer is allowed.
-                let reaped = unsafe {
-                    libc::waitpid(-self.process_group, std::ptr::null_mut(), libc::WNOHANG)
-                };
-                if reaped <= 0 {
-                    break;
-                }
+            // waitpid(-group, WNOHANG): only children of this process, none waited for.
+            if let Some(group) = Pid::from_raw(self.process_group) {
+                while let Ok(Some(_)) = rustix::process::waitpgid(group, WaitOptions::NOHANG) {}
             }
             if !group_exists(self.process_group) {
                 return true;
@@ -690,24 +687,27 @@ impl Drop for LoadGuard {
     }
 }
 
-fn signal_group(group: libc::pid_t, signal: libc::c_int) {
-    // SAFETY: kill has no memory-safety preconditions; a negative pid addresses the group this
-    // guard created, which holds only stress-ng processes.
-    unsafe { libc::kill(-group, signal) };
+/// `kill(-group, signal)`: the group this guard created, which holds only stress-ng processes.
+fn signal_group(group: i32, signal: Signal) {
+    if let Some(group) = Pid::from_raw(group) {
+        let _ = rustix::process::kill_process_group(group, signal);
+    }
 }
 
-/// True while any process (zombies included) is in `group`.
-pub fn group_exists(group: libc::pid_t) -> bool {
-    // SAFETY: signal 0 only checks for existence and permission.
-    let result = unsafe { libc::kill(-group, 0) };
-    result == 0 || std::io::Error::last_os_error().raw_os_error() != Some(libc::ESRCH)
+/// True while any process (zombies included) is in `group` (> 0; anything else names no group).
+pub fn group_exists(group: i32) -> bool {
+    let Some(group) = Pid::from_raw(group.max(0)) else {
+        return false;
+    };
+    // kill(-group, 0) only checks for existence and permission.
+    rustix::process::test_kill_process_group(group) != Err(rustix::io::Errno::SRCH)
 }
 
 /// Orphaned stress-ng workers are re-parented to this process rather than to init, so that
 /// [`LoadGuard`] can reap them after a SIGKILL.
 fn become_subreaper() {
-    // SAFETY: PR_SET_CHILD_SUBREAPER takes one integer flag and changes only this process.
-    unsafe { libc::prctl(libc::PR_SET_CHILD_SUBREAPER, 1 as libc::c_ulong) };
+    // prctl(PR_SET_CHILD_SUBREAPER, 1): rustix takes the flag as an optional pid, 1 for "on".
+    let _ = rustix::process::set_child_subreaper(Some(Pid::INIT));
 }
 
 /// `(pid, parent pid, process group, command name)` of one `/proc/<pid>/stat`.
