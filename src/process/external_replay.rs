@@ -21,6 +21,7 @@ use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
+use rustix::process::Signal;
 
 use crate::analysis::replay::{
     ComparisonReport, ExpectedCycles, FOREIGN_NOT_RESUMED, Lack, ResimError, logged_output,
@@ -107,18 +108,18 @@ fn stop(spawned: &mut Spawned) {
     loop {
         spawned.drain();
         if let Ok(Some(_)) = spawned.child.try_wait() {
-            launcher::signal_group(&spawned.child, libc::SIGTERM);
+            launcher::signal_group(&spawned.child, Signal::TERM);
             spawned.drain();
             return;
         }
         let waited = started.elapsed();
         if waited >= Duration::from_secs(2) && signalled.is_none() {
-            launcher::signal_group(&spawned.child, libc::SIGTERM);
-            signalled = Some(libc::SIGTERM);
+            launcher::signal_group(&spawned.child, Signal::TERM);
+            signalled = Some(Signal::TERM);
         }
-        if waited >= Duration::from_secs(5) && signalled == Some(libc::SIGTERM) {
-            launcher::signal_group(&spawned.child, libc::SIGKILL);
-            signalled = Some(libc::SIGKILL);
+        if waited >= Duration::from_secs(5) && signalled == Some(Signal::TERM) {
+            launcher::signal_group(&spawned.child, Signal::KILL);
+            signalled = Some(Signal::KILL);
         }
         std::thread::sleep(Duration::from_millis(5));
     }

@@ -12,11 +12,13 @@
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::{PipeReader, Read, Write};
-use std::os::fd::AsRawFd;
+use std::os::fd::{AsFd, AsRawFd};
 use std::os::unix::process::{CommandExt, ExitStatusExt};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
+
+use rustix::process::{Pid, Signal};
 
 use crate::analysis::log_report::analyse;
 use crate::analysis::run_report::{LogCheck, ProcessExit, RunEnd, RunReport, Summaries};
@@ -107,13 +109,9 @@ impl Spawned {
 /// The summary descriptor in the child: the first one after stdin, stdout and stderr.
 const SUMMARY_FD: i32 = 3;
 
-fn set_nonblocking(fd: i32) -> std::io::Result<()> {
-    // SAFETY: fcntl on a descriptor this process owns (a pipe's read end), with plain flags.
-    let flags = unsafe { libc::fcntl(fd, libc::F_GETFL) };
-    // SAFETY: as above.
-    if flags < 0 || unsafe { libc::fcntl(fd, libc::F_SETFL, flags | libc::O_NONBLOCK) } < 0 {
-        return Err(std::io::Error::last_os_error());
-    }
+fn set_nonblocking(fd: impl AsFd) -> std::io::Result<()> {
+    let flags = rustix::fs::fcntl_getfl(&fd)?;
+    rustix::fs::fcntl_setfl(&fd, flags | rustix::fs::OFlags::NONBLOCK)?;
     Ok(())
 }
 
@@ -348,20 +346,21 @@ pub(crate) fn spawn_command(
         .stdout(output_writer)
         .stderr(stderr);
     // SAFETY: the closure runs in the child between fork and exec and only makes
-    // async-signal-safe calls (dup2, prctl, getppid, _exit); it takes no lock and allocates
-    // nothing.
+    // async-signal-safe calls (dup2, prctl, getppid, _exit; rustix's are raw syscalls); it
+    // takes no lock and allocates nothing.
     unsafe {
         command.pre_exec(move || {
             // The summary pipe on a fixed descriptor (dup2 clears close-on-exec on it).
+            // libc: rustix's dup2 needs the target as an OwnedFd, which descriptor 3 is not here.
             if libc::dup2(summary_fd, SUMMARY_FD) < 0 {
                 return Err(std::io::Error::last_os_error());
             }
             // The kernel sends SIGTERM to the child when the launcher dies...
-            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
-                return Err(std::io::Error::last_os_error());
-            }
+            rustix::process::set_parent_process_death_signal(Some(Signal::TERM))?;
             // ...unless it died already, between fork and prctl.
-            if libc::getppid() as u32 != launcher {
+            if Pid::as_raw(rustix::process::getppid()) as u32 != launcher {
+                // libc: rustix has _exit only in its runtime module, which is not for programs
+                // that have a libc.
                 libc::_exit(1);
             }
             Ok(())
@@ -371,8 +370,8 @@ pub(crate) fn spawn_command(
     // The parent's copies of the write ends must close, or the pipes never reach EOF.
     drop(command);
     drop(summary_writer);
-    set_nonblocking(output.as_raw_fd()).map_err(|e| failed("output pipe", e))?;
-    set_nonblocking(summary.as_raw_fd()).map_err(|e| failed("summary pipe", e))?;
+    set_nonblocking(&output).map_err(|e| failed("output pipe", e))?;
+    set_nonblocking(&summary).map_err(|e| failed("summary pipe", e))?;
     Ok(Spawned {
         child,
         output,
@@ -382,7 +381,7 @@ pub(crate) fn spawn_command(
     })
 }
 
-fn signal(peer: &mut Peer, signal: libc::c_int) {
+fn signal(peer: &mut Peer, signal: Signal) {
     if let (None, Some(spawned)) = (peer.status, peer.child.as_ref()) {
         peer.stopped_by_launcher = true;
         signal_group(&spawned.child, signal);
@@ -391,10 +390,10 @@ fn signal(peer: &mut Peer, signal: libc::c_int) {
 
 /// Signals the process group `child` leads (each child of the launcher leads its own): a
 /// shell wrapper and everything it started.
-pub(crate) fn signal_group(child: &Child, signal: libc::c_int) {
-    // SAFETY: kill has no memory-safety preconditions; the group is led by our own child
-    // (unreaped, or just reaped: a group id is not reused while the group has members).
-    unsafe { libc::kill(-(child.id() as libc::pid_t), signal) };
+pub(crate) fn signal_group(child: &Child, signal: Signal) {
+    // kill(-pid, signal): the group is led by our own child (unreaped, or just reaped: a group
+    // id is not reused while the group has members).
+    let _ = rustix::process::kill_process_group(Pid::from_child(child), signal);
 }
 
 /// The plant's completed cycles, for a foreign controller's summary.
@@ -603,7 +602,7 @@ pub fn run(
                     peer.status = Some(status);
                     if peer.name == "controller" && external.is_some() {
                         // What a shell wrapper left running goes with it.
-                        signal_group(&spawned.child, libc::SIGTERM);
+                        signal_group(&spawned.child, Signal::TERM);
                     }
                 }
             }
@@ -634,7 +633,7 @@ pub fn run(
         if plant_gone_for_good && !rest_told_to_stop {
             rest_told_to_stop = true;
             for peer in peers.iter_mut().skip(1) {
-                signal(peer, libc::SIGTERM);
+                signal(peer, Signal::TERM);
             }
             stopping_since.get_or_insert_with(Instant::now);
         }
@@ -649,18 +648,18 @@ pub fn run(
                 ));
                 launcher_failed = true;
             }
-            signal(&mut peers[0], libc::SIGTERM);
+            signal(&mut peers[0], Signal::TERM);
             stopping_since = Some(Instant::now());
         }
         let stopping_for = stopping_since.map(|since| since.elapsed());
         if stopping_for.is_some_and(|t| t >= Duration::from_secs(2)) {
             for peer in &mut peers {
-                signal(peer, libc::SIGTERM);
+                signal(peer, Signal::TERM);
             }
         }
         if stopping_for.is_some_and(|t| t >= Duration::from_secs(5)) {
             for peer in &mut peers {
-                signal(peer, libc::SIGKILL);
+                signal(peer, Signal::KILL);
             }
         }
         if last_progress.elapsed() >= Duration::from_millis(200) {
