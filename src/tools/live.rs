@@ -52,6 +52,7 @@ use std::thread::JoinHandle;
 use std::time::Duration;
 
 use foxglove::{ChannelBuilder, Context, FoxgloveError, PartialMetadata, RawChannel, Schema};
+use rustix::thread::CpuSet;
 
 use crate::config::Config;
 use crate::log::codec;
@@ -530,12 +531,13 @@ fn send(channel: &RawChannel, message: &impl prost::Message, buffer: &mut Vec<u8
 }
 
 // ---------------------------------------------------------------------------------------------
-// Leaving the real-time setup. libc directly, as in `crate::platform::rt`: core_affinity sets single CPUs
-// only, and no crate in the tree sets a scheduling policy.
+// Leaving the real-time setup. rustix for the CPU sets (core_affinity sets single CPUs only);
+// libc for the scheduling policy and the CPU count, which rustix has no call for.
 // ---------------------------------------------------------------------------------------------
 
 /// Resets the calling thread to `SCHED_OTHER` and moves it off the real-time CPUs.
 fn leave_real_time(avoid: &AvoidCpus) -> Result<ThreadPlacement, LiveStartError> {
+    // libc: rustix has no sched_setscheduler.
     // SAFETY: an all-zero sched_param is a valid value of this plain C struct (priority 0, the
     // only one SCHED_OTHER takes).
     let param: libc::sched_param = unsafe { std::mem::zeroed() };
@@ -581,41 +583,28 @@ fn leave_real_time(avoid: &AvoidCpus) -> Result<ThreadPlacement, LiveStartError>
 
 /// CPUs 0..N of the machine (configured, online or not: the kernel keeps the usable ones).
 fn configured_cpus() -> Vec<usize> {
+    // libc: rustix has no sysconf(_SC_NPROCESSORS_CONF) (glibc counts /sys's cpuN entries).
     // SAFETY: sysconf only reads a system constant.
     let configured = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_CONF) };
     let count = usize::try_from(configured).unwrap_or(1).max(1);
-    (0..count.min(libc::CPU_SETSIZE as usize)).collect()
+    (0..count.min(CpuSet::MAX_CPU)).collect()
 }
 
+/// `sched_setaffinity` of the calling thread; every CPU < [`CpuSet::MAX_CPU`] (from
+/// [`configured_cpus`]).
 fn set_affinity(cpus: &[usize]) -> io::Result<()> {
-    // SAFETY: an all-zero cpu_set_t is the empty set.
-    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    let mut set = CpuSet::new();
     for &cpu in cpus {
-        // SAFETY: `cpu` < CPU_SETSIZE (from configured_cpus), so the bit is inside `set`.
-        unsafe { libc::CPU_SET(cpu, &mut set) };
+        set.set(cpu);
     }
-    // SAFETY: `set` is a valid cpu_set_t of the size passed; pid 0 means the calling thread.
-    let result =
-        unsafe { libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) };
-    if result == 0 {
-        Ok(())
-    } else {
-        Err(io::Error::last_os_error())
-    }
+    rustix::thread::sched_setaffinity(None, &set)?;
+    Ok(())
 }
 
 fn current_affinity() -> io::Result<Vec<usize>> {
-    // SAFETY: an all-zero cpu_set_t is valid storage for sched_getaffinity to fill.
-    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
-    // SAFETY: `set` is writable and of the size passed; pid 0 means the calling thread.
-    let result =
-        unsafe { libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) };
-    if result != 0 {
-        return Err(io::Error::last_os_error());
-    }
-    Ok((0..libc::CPU_SETSIZE as usize)
-        // SAFETY: `cpu` < CPU_SETSIZE, so the bit is inside `set`.
-        .filter(|&cpu| unsafe { libc::CPU_ISSET(cpu, &set) })
+    let set = rustix::thread::sched_getaffinity(None)?;
+    Ok((0..CpuSet::MAX_CPU)
+        .filter(|&cpu| set.is_set(cpu))
         .collect())
 }
 
