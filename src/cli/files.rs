@@ -104,9 +104,10 @@ pub fn check_output_dir(path: &std::path::Path, what: &str) -> Result<(), BadInp
     };
     use std::os::unix::ffi::OsStrExt as _;
     if let Ok(name) = std::ffi::CString::new(existing.as_os_str().as_bytes()) {
-        // SAFETY: `name` is a NUL-terminated string that outlives the call.
-        if unsafe { libc::access(name.as_ptr(), libc::W_OK | libc::X_OK) } != 0 {
-            let error = std::io::Error::last_os_error();
+        use rustix::fs::Access;
+        if let Err(errno) = rustix::fs::access(name.as_c_str(), Access::WRITE_OK | Access::EXEC_OK)
+        {
+            let error = std::io::Error::from(errno);
             return Err(BadInput(if existing == path {
                 format!("{what} {shown} is not writable: {error}")
             } else {

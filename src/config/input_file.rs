@@ -9,6 +9,8 @@ use std::fs::File;
 use std::os::unix::fs::{FileTypeExt as _, OpenOptionsExt as _};
 use std::path::{Path, PathBuf};
 
+use rustix::fs::OFlags;
+
 /// Why a file named as an input cannot be read as one. The messages start with the path, so
 /// that a caller can put what the file is for in front ("log /tmp/x is a FIFO …").
 #[derive(Debug, thiserror::Error)]
@@ -88,7 +90,7 @@ pub fn open(path: &Path) -> Result<File, InputFileError> {
     // becoming this process's controlling terminal.
     let file = std::fs::OpenOptions::new()
         .read(true)
-        .custom_flags(libc::O_NONBLOCK | libc::O_NOCTTY)
+        .custom_flags((OFlags::NONBLOCK | OFlags::NOCTTY).bits() as i32)
         .open(path)
         .map_err(open_error)?;
     let metadata = file.metadata().map_err(open_error)?;

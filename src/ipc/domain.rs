@@ -62,6 +62,9 @@ use std::os::unix::fs::{DirBuilderExt, FileExt, MetadataExt, OpenOptionsExt, Per
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
+/// `open`'s flag refusing a symbolic link as the last component, as `OpenOptions` takes it.
+const O_NOFOLLOW: i32 = rustix::fs::OFlags::NOFOLLOW.bits() as i32;
+
 /// Overrides the per-user directory (absolute path).
 pub const RUNTIME_DIR_ENV: &str = "ANPID_RUNTIME_DIR";
 
@@ -139,8 +142,7 @@ pub enum RuntimeDirError {
 
 /// The effective user id of this process.
 pub(crate) fn effective_uid() -> u32 {
-    // SAFETY: geteuid has no preconditions and cannot fail.
-    unsafe { libc::geteuid() }
+    rustix::process::geteuid().as_raw()
 }
 
 /// The per-user directory, created and checked (see the module documentation).
@@ -380,7 +382,7 @@ fn domain_at(user_dir: &Path, run_file: &Path, prefix: String) -> Domain {
 fn open_run_file(path: &Path) -> std::io::Result<File> {
     std::fs::OpenOptions::new()
         .read(true)
-        .custom_flags(libc::O_NOFOLLOW)
+        .custom_flags(O_NOFOLLOW)
         .open(path)
 }
 
@@ -415,7 +417,7 @@ fn open_or_create_run_file(
             .write(true)
             .create_new(true)
             .mode(0o600)
-            .custom_flags(libc::O_NOFOLLOW)
+            .custom_flags(O_NOFOLLOW)
             .open(&temporary)
             .and_then(|mut file| file.write_all(format!("{hex}\n").as_bytes()));
         if let Err(e) = written {

@@ -781,10 +781,7 @@ pub fn receive_until<T: std::fmt::Debug + ZeroCopySend + Copy>(
         }
         match strategy {
             WaitStrategy::Spin => std::hint::spin_loop(),
-            WaitStrategy::Yield => {
-                // SAFETY: sched_yield has no preconditions.
-                unsafe { libc::sched_yield() };
-            }
+            WaitStrategy::Yield => rustix::thread::sched_yield(),
             WaitStrategy::Event => {
                 // Consume what is pending first: iceoryx2's notifier sends no wake-up while the
                 // listener's state still says "notified", so a stale state would leave the poll
