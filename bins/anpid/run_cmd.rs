@@ -127,7 +127,8 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
             Ok(floor) => Some(floor),
             // A Ctrl-C reaches the floor's measuring child too; the load stops with `load`.
             Err(_) if signals::termination_requested() => {
-                let signal = signals::termination_signal().unwrap_or(libc::SIGINT);
+                let signal =
+                    signals::termination_signal().unwrap_or(rustix::process::Signal::INT.as_raw());
                 eprintln!("anpid: interrupted while measuring the floor; nothing ran");
                 return Ok(ExitCode::from(signals::interrupted_exit_code(signal)));
             }

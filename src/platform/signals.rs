@@ -4,12 +4,18 @@
 
 use std::sync::atomic::{AtomicI32, Ordering};
 
+use rustix::process::Signal;
+
 /// The first termination signal received (0: none).
 static TERMINATION_SIGNAL: AtomicI32 = AtomicI32::new(0);
 
 /// The signals that ask a process to finish: SIGINT (Ctrl-C), SIGTERM, SIGHUP (its terminal
 /// closed).
-pub const TERMINATION_SIGNALS: [libc::c_int; 3] = [libc::SIGINT, libc::SIGTERM, libc::SIGHUP];
+pub const TERMINATION_SIGNALS: [i32; 3] = [
+    Signal::INT.as_raw(),
+    Signal::TERM.as_raw(),
+    Signal::HUP.as_raw(),
+];
 
 /// Turns SIGINT, SIGTERM and SIGHUP into a flag that the loops poll, so that every process
 /// finishes its cycle, its files and its report instead of dying mid-write.
@@ -42,6 +48,8 @@ pub fn block_termination_signals() -> std::io::Result<()> {
 }
 
 fn set_termination_signals_blocked(blocked: bool) -> std::io::Result<()> {
+    // libc: rustix has sigprocmask only in its runtime module (for libc-like runtimes, with the
+    // kernel's sigset rather than libc's), and signal-hook has no mask calls.
     // SAFETY: `set` is a local sigset_t that sigemptyset initialises before use; sigaddset and
     // sigprocmask only read and write it and the thread's mask, and are async-signal-safe.
     unsafe {
@@ -82,7 +90,8 @@ pub fn interrupted_exit_code(signal: i32) -> u8 {
 }
 
 // SIGPIPE's disposition is set with libc: signal-hook registers handlers and has no call that
-// sets a signal to its default or to ignored.
+// sets a signal to its default or to ignored, and rustix has sigaction only in its runtime
+// module (for libc-like runtimes).
 
 /// Lets a closed output pipe (`anpid report LOG | head`) end the process quietly, as it does
 /// for other command-line tools, instead of panicking inside `println!`.
