@@ -237,6 +237,8 @@ struct InFlight {
 }
 
 /// The CPU clock of the calling thread, readable from any thread of the process.
+// libc: rustix has no pthread_getcpuclockid, and its clock_gettime takes only the clocks it
+// names (its thread CPU clock is the caller's, not the fuzzing thread's).
 fn this_thread_cpu_clock() -> libc::clockid_t {
     let mut clock: libc::clockid_t = 0;
     // SAFETY: pthread_self() names the calling thread, alive for the call; `clock` is a valid

@@ -12,6 +12,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use common::{ANPID, child_pid, finish, kill, out_dir};
+use rustix::process::Signal;
 use serde_json::Value;
 
 const STOP: Duration = Duration::from_millis(300);
@@ -63,11 +64,11 @@ fn run_with_stalled_controller(
     // the controller 0.4-0.6 s longer than it meant to on this VM).
     std::thread::sleep(Duration::from_millis(1500));
     let before_stop = Instant::now();
-    kill(controller, libc::SIGSTOP);
+    kill(controller, Signal::STOP);
     let after_stop = Instant::now();
     std::thread::sleep(STOP);
     let before_cont = Instant::now();
-    kill(controller, libc::SIGCONT);
+    kill(controller, Signal::CONT);
     let stop = StopWindow {
         inner: before_cont - after_stop,
         outer: before_stop.elapsed(),

@@ -13,6 +13,7 @@ use common::{
     ANPID, anpid, child_pid, eventually, finish, kill, out_dir, report_of, run_with_env,
     start_long_run, text,
 };
+use rustix::process::Signal;
 use serde_json::Value;
 
 /// The run id: the last two `-` separated parts of the run directory's name.
@@ -59,7 +60,7 @@ fn kill_9_of_the_launcher_stops_the_children_and_the_logger_finishes_the_log() {
         .iter()
         .map(|name| child_pid(&dir, name).unwrap())
         .collect();
-    kill(launcher.id() as i32, libc::SIGKILL);
+    kill(launcher.id() as i32, Signal::KILL);
     let _ = launcher.wait();
     // PR_SET_PDEATHSIG: each child gets SIGTERM when the launcher dies and stops in order.
     assert!(
@@ -84,12 +85,12 @@ fn kill_9_of_the_launcher_stops_the_children_and_the_logger_finishes_the_log() {
 #[test]
 fn kill_9_of_the_plant_fails_the_run_and_the_log_keeps_what_was_done() {
     let (launcher, dir) = start_long_run("plant-kill9", &[]);
-    kill(child_pid(&dir, "plant").unwrap(), libc::SIGKILL);
+    kill(child_pid(&dir, "plant").unwrap(), Signal::KILL);
     let (output, report) = finish(launcher);
     assert_failed(&output, &report, "process_failed");
     assert_eq!(
         report["exits"]["plant"]["signal"],
-        libc::SIGKILL,
+        Signal::KILL.as_raw(),
         "{report:#}"
     );
     let (code, analysis) = analyse(&dir.join("run.mcap"));
@@ -137,13 +138,13 @@ fn kill_9_of_the_plant_fails_the_run_and_the_log_keeps_what_was_done() {
 #[test]
 fn kill_9_of_the_logger_fails_the_run_and_recover_salvages_its_file() {
     let (launcher, dir) = start_long_run("logger-kill9", &[]);
-    kill(child_pid(&dir, "logger").unwrap(), libc::SIGKILL);
+    kill(child_pid(&dir, "logger").unwrap(), Signal::KILL);
     let (output, report) = finish(launcher);
     // What the dead logger lost is the run's defining failure.
     assert_failed(&output, &report, "log_incomplete");
     assert_eq!(
         report["exits"]["logger"]["signal"],
-        libc::SIGKILL,
+        Signal::KILL.as_raw(),
         "{report:#}"
     );
     // The plant was stopped in order: it completed fewer cycles than planned.
@@ -175,12 +176,12 @@ fn kill_9_of_the_controller_in_deadline_mode_fails_the_run() {
         "controller-kill9",
         &["--set", "loop.max_consecutive_misses=50"],
     );
-    kill(child_pid(&dir, "controller").unwrap(), libc::SIGKILL);
+    kill(child_pid(&dir, "controller").unwrap(), Signal::KILL);
     let (output, report) = finish(launcher);
     assert_failed(&output, &report, "process_failed");
     assert_eq!(
         report["exits"]["controller"]["signal"],
-        libc::SIGKILL,
+        Signal::KILL.as_raw(),
         "{report:#}"
     );
     assert!(
@@ -196,7 +197,7 @@ fn sigterm_to_the_controller_ends_the_run_at_once_with_its_abort_marker() {
         // Without the abort marker the plant would only stop after a million misses.
         &["--set", "loop.max_consecutive_misses=1000000"],
     );
-    kill(child_pid(&dir, "controller").unwrap(), libc::SIGTERM);
+    kill(child_pid(&dir, "controller").unwrap(), Signal::TERM);
     let (output, report) = finish(launcher);
     assert_ne!(output.status.code(), Some(0), "{report:#}");
     assert_eq!(report["succeeded"], false);

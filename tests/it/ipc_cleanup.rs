@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
+use rustix::process::{Pid, Signal, kill_process};
 use serde_json::Value;
 
 const ANPID: &str = env!("CARGO_BIN_EXE_anpid");
@@ -317,8 +318,8 @@ fn sigterm_ends_the_wait_for_a_plant_that_never_comes() {
             prefix_of(runtime.path(), &run_id).is_some()
         });
         std::thread::sleep(Duration::from_millis(100));
-        // SAFETY: kill has no memory-safety preconditions; the pid is our unreaped child.
-        unsafe { libc::kill(child.0[0].id() as libc::pid_t, libc::SIGTERM) };
+        // The pid is our unreaped child.
+        let _ = kill_process(Pid::from_child(&child.0[0]), Signal::TERM);
         let output = child.0.pop().unwrap().wait_with_output().unwrap();
         let stderr = String::from_utf8_lossy(&output.stderr);
         // Asked to stop, it stopped: 128 + SIGTERM, as a process interrupted in its loop,

@@ -12,6 +12,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
+use rustix::process::{Pid, Signal, kill_process};
 use serde_json::Value;
 
 const ANPID: &str = env!("CARGO_BIN_EXE_anpid");
@@ -92,8 +93,9 @@ impl Drop for TempUser {
     fn drop(&mut self) {
         // A failed test may leave the other user's run going: end it, by pid, before userdel.
         for pid in processes_of(self.uid) {
-            // SAFETY: kill has no memory-safety preconditions.
-            unsafe { libc::kill(pid, libc::SIGKILL) };
+            if let Some(pid) = Pid::from_raw(pid) {
+                let _ = kill_process(pid, Signal::KILL);
+            }
         }
         let started = Instant::now();
         while !processes_of(self.uid).is_empty() && started.elapsed() < Duration::from_secs(10) {
@@ -136,8 +138,7 @@ impl Drop for Children {
 }
 
 fn running_as_root() -> bool {
-    // SAFETY: geteuid has no preconditions.
-    unsafe { libc::geteuid() == 0 }
+    rustix::process::geteuid().is_root()
 }
 
 fn wait_for(what: &str, limit: Duration, mut done: impl FnMut() -> bool) {

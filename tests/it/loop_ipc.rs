@@ -7,6 +7,7 @@ use crate::common;
 use std::path::PathBuf;
 use std::process::{Command, Output};
 
+use rustix::process::Signal;
 use serde_json::Value;
 
 fn out_dir(test: &str) -> PathBuf {
@@ -315,8 +316,8 @@ fn sigint_to_the_launcher_stops_the_run_and_finishes_the_log() {
         .spawn()
         .unwrap();
     std::thread::sleep(std::time::Duration::from_millis(1500));
-    // SAFETY: kill has no memory-safety preconditions; the pid is our unreaped child.
-    unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
+    // The pid is our unreaped child.
+    common::kill(child.id() as i32, Signal::INT);
     let output = child.wait_with_output().unwrap();
     let report: Value = serde_json::from_slice(&output.stdout).expect("a report despite SIGINT");
     let completed = report["cycles_completed"].as_u64().unwrap();

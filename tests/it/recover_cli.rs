@@ -567,9 +567,12 @@ fn a_damaged_summary_still_defines_the_channels_lost_with_the_first_chunk() {
 }
 
 fn make_fifo(path: &Path) {
-    let name = std::ffi::CString::new(path_str(path)).unwrap();
-    // SAFETY: `name` is a valid NUL-terminated path that outlives the call.
-    assert_eq!(unsafe { libc::mkfifo(name.as_ptr(), 0o600) }, 0);
+    rustix::fs::mkfifoat(
+        rustix::fs::CWD,
+        path,
+        rustix::fs::Mode::from_raw_mode(0o600),
+    )
+    .expect("mkfifo");
 }
 
 #[test]
@@ -685,8 +688,7 @@ fn a_missing_input_or_an_output_in_a_missing_directory_exits_2_before_any_work()
 
     // A directory this process may not write into. Root may write anywhere a mode allows, so
     // as root it is sysfs's top directory, where nobody may create a file.
-    // SAFETY: geteuid has no preconditions.
-    let root = unsafe { libc::geteuid() } == 0;
+    let root = rustix::process::geteuid().is_root();
     let locked = if root {
         std::path::PathBuf::from("/sys")
     } else {

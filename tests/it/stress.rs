@@ -11,6 +11,7 @@ use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use anpid::platform::load::{CorePlacement, LoadGuard, LoadOptions, LoadSpec, group_exists};
+use rustix::process::Signal;
 
 use crate::common;
 
@@ -202,8 +203,8 @@ fn sigint_mid_run_stops_the_load_and_reaps_it() {
         std::thread::sleep(Duration::from_millis(50));
     };
     std::thread::sleep(Duration::from_millis(500));
-    // SAFETY: kill has no memory-safety preconditions; the pid is our own child.
-    unsafe { libc::kill(launcher.id() as libc::pid_t, libc::SIGINT) };
+    // The pid is our own child.
+    common::kill(launcher.id() as i32, Signal::INT);
     let waited = Instant::now();
     let status = loop {
         if let Some(status) = launcher.try_wait().unwrap() {

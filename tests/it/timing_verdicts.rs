@@ -12,6 +12,7 @@ use std::time::Duration;
 use common::{
     ANPID, anpid, child_pid, finish, kill, out_dir, run, run_dir, sibling, start_long_run, text,
 };
+use rustix::process::Signal;
 use serde_json::Value;
 
 /// Applies the rule of the timing issue to every logged cycle, from its logged stamps alone:
@@ -123,7 +124,7 @@ fn a_tight_10_khz_deadline_run_reports_the_misses_its_stamps_show() {
 #[test]
 fn sigterm_to_the_logger_ends_the_run_as_log_incomplete() {
     let (child, dir) = start_long_run("logger-term", &[]);
-    kill(child_pid(&dir, "logger").unwrap(), libc::SIGTERM);
+    kill(child_pid(&dir, "logger").unwrap(), Signal::TERM);
     let (output, report) = finish(child);
     assert_ne!(output.status.code(), Some(0));
     assert_eq!(report["status"], "log_incomplete", "{report:#}");
@@ -140,7 +141,7 @@ fn sigterm_to_the_logger_ends_the_run_as_log_incomplete() {
     assert!(stdout.contains("INCOMPLETE"), "{stdout}");
 }
 
-fn interrupted(test: &str, target: &str, signal: libc::c_int, code: i32) {
+fn interrupted(test: &str, target: &str, signal: Signal, code: i32) {
     let (child, dir) = start_long_run(test, &[]);
     let pid = match target {
         "launcher" => child.id() as i32,
@@ -174,22 +175,22 @@ fn interrupted(test: &str, target: &str, signal: libc::c_int, code: i32) {
 
 #[test]
 fn sigint_to_the_launcher_is_interrupted_with_exit_130() {
-    interrupted("launcher-int", "launcher", libc::SIGINT, 130);
+    interrupted("launcher-int", "launcher", Signal::INT, 130);
 }
 
 #[test]
 fn sigterm_to_the_launcher_is_interrupted_with_exit_143() {
-    interrupted("launcher-term", "launcher", libc::SIGTERM, 143);
+    interrupted("launcher-term", "launcher", Signal::TERM, 143);
 }
 
 #[test]
 fn sighup_to_the_launcher_is_interrupted_with_exit_129() {
-    interrupted("launcher-hup", "launcher", libc::SIGHUP, 129);
+    interrupted("launcher-hup", "launcher", Signal::HUP, 129);
 }
 
 #[test]
 fn sigterm_to_the_plant_is_interrupted_with_exit_143() {
-    interrupted("plant-term", "plant", libc::SIGTERM, 143);
+    interrupted("plant-term", "plant", Signal::TERM, 143);
 }
 
 #[test]
@@ -251,7 +252,7 @@ fn sigkill_to_the_launcher_leaves_a_finished_log_of_every_cycle_the_plant_ran() 
     // plant's end marker. Three times: a race lost once in 9 runs before.
     for attempt in 0..3 {
         let (mut child, dir) = start_long_run(&format!("launcher-kill-{attempt}"), &[]);
-        kill(child.id() as i32, libc::SIGKILL);
+        kill(child.id() as i32, Signal::KILL);
         let _ = child.wait();
         let (report, replay) = replay_after_exit(&dir);
         assert_eq!(
@@ -279,7 +280,7 @@ fn sigkill_to_the_launcher_leaves_a_finished_log_of_every_cycle_the_plant_ran() 
 #[test]
 fn sigkill_to_the_plant_ends_the_run_promptly_and_counts_no_unrun_cycle_as_lost() {
     let (child, dir) = start_long_run("plant-kill", &[]);
-    kill(child_pid(&dir, "plant").unwrap(), libc::SIGKILL);
+    kill(child_pid(&dir, "plant").unwrap(), Signal::KILL);
     let (output, report) = finish(child);
     assert_eq!(output.status.code(), Some(1), "{report:#}");
     assert_eq!(report["succeeded"], false);
@@ -313,7 +314,7 @@ fn sigterm_while_waiting_to_connect_exits_143_without_an_error() {
             .spawn()
             .unwrap();
         std::thread::sleep(Duration::from_millis(500));
-        kill(child.id() as i32, libc::SIGTERM);
+        kill(child.id() as i32, Signal::TERM);
         let output = child.wait_with_output().unwrap();
         assert_eq!(
             output.status.code(),
@@ -348,7 +349,7 @@ fn a_signal_right_after_the_start_ends_the_run_at_once_with_no_false_error() {
             .spawn()
             .unwrap();
         std::thread::sleep(Duration::from_millis(delay_ms));
-        kill(child.id() as i32, libc::SIGTERM);
+        kill(child.id() as i32, Signal::TERM);
         let (output, report) = finish(child);
         assert_eq!(output.status.code(), Some(143), "{report:#}");
         assert_eq!(report["status"], "interrupted", "{report:#}");
@@ -383,11 +384,11 @@ fn a_logger_stopped_500_ms_leaves_a_gap_that_is_lost_records_and_nothing_else() 
     // incomplete (records lost), not cut short or inconsistent.
     let (child, dir) = start_long_run("logger-gap", &["--set", "loop.logger_buffer=64"]);
     let logger = child_pid(&dir, "logger").unwrap();
-    kill(logger, libc::SIGSTOP);
+    kill(logger, Signal::STOP);
     std::thread::sleep(Duration::from_millis(500));
-    kill(logger, libc::SIGCONT);
+    kill(logger, Signal::CONT);
     std::thread::sleep(Duration::from_millis(500));
-    kill(child_pid(&dir, "plant").unwrap(), libc::SIGTERM);
+    kill(child_pid(&dir, "plant").unwrap(), Signal::TERM);
     let (_, report) = finish(child);
     assert!(
         report["lost_records"].as_u64().unwrap() > 0,

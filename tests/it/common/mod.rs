@@ -8,6 +8,7 @@ use std::process::{Child, Command, Output, Stdio};
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
+use rustix::process::{Pid, Signal};
 use serde_json::Value;
 
 pub const ANPID: &str = env!("CARGO_BIN_EXE_anpid");
@@ -207,9 +208,10 @@ pub fn sibling(name: &str) -> PathBuf {
     Path::new(ANPID).with_file_name(name)
 }
 
-pub fn kill(pid: i32, signal: libc::c_int) {
-    // SAFETY: kill has no memory-safety preconditions.
-    unsafe { libc::kill(pid, signal) };
+/// `kill(pid, signal)`, its result ignored (the process may be gone already).
+pub fn kill(pid: i32, signal: Signal) {
+    let pid = Pid::from_raw(pid).expect("a process id, not 0");
+    let _ = rustix::process::kill_process(pid, signal);
 }
 
 /// Waits for the launcher and returns its output and JSON report.
