@@ -41,10 +41,11 @@ pub struct BudgetArgs {
         long,
         value_name = "US,US,...",
         value_delimiter = ',',
+        value_parser = input::fixed_item_us,
         conflicts_with = "trace",
         allow_hyphen_values = true
     )]
-    pub fixed: Option<Vec<String>>,
+    pub fixed: Option<Vec<f64>>,
     /// Sweep scales of this recorded run's arrival offsets instead (an `anpid run` log).
     #[arg(long, value_name = "LOG")]
     pub trace: Option<PathBuf>,
@@ -53,10 +54,11 @@ pub struct BudgetArgs {
         long,
         value_name = "S,S,...",
         value_delimiter = ',',
+        value_parser = input::scale_item,
         requires = "trace",
         allow_hyphen_values = true
     )]
-    pub scale: Option<Vec<String>>,
+    pub scale: Option<Vec<f64>>,
     /// Relative degradation allowed: every tracking metric within (1 + tolerance) × its
     /// zero-latency value.
     #[arg(long, value_name = "FRACTION", default_value = "0.1")]

@@ -76,7 +76,15 @@ enum Command {
 
 fn main() -> ExitCode {
     signals::default_sigpipe();
-    let cli = Cli::parse();
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        // A list item a typed value parser refused is one sentence and exit code 2, as the
+        // command's other bad input; the rest is clap's (usage, help, version).
+        Err(error) => match cli::value_refused(&error) {
+            Some(refusal) => return cli::report_error("anpid", &refusal, &mut std::io::stderr()),
+            None => error.exit(),
+        },
+    };
     let command = cli
         .command
         .unwrap_or_else(|| match Cli::parse_from(["anpid", "run"]).command {

@@ -2,9 +2,11 @@
 //! lists, the controllers, the configuration's mode and metric window, and the trace. Each
 //! refusal is a [`BudgetInputError`], input rejected before anything ran.
 //!
-//! The lists stay hand-parsed rather than clap value parsers: clap would frame each sentence
-//! as "invalid value 'x' for '--fixed <..>'", and the command's one-line errors are part of
-//! its interface.
+//! The number lists (`--fixed`, `--scale`) are clap's: it splits them at commas and parses each
+//! item with [`fixed_item_us`] or [`scale_item`], its typed value parsers. A refusal of theirs
+//! still reaches the user as the command's one sentence, not in clap's frame ("invalid value
+//! 'x' for '--fixed <..>'"): [`crate::cli::value_refused`] finds it in clap's error for the
+//! binary to report as the command's other bad input.
 
 use std::path::{Path, PathBuf};
 
@@ -94,30 +96,37 @@ pub fn resolution_us(text: &str) -> Result<f64, BudgetInputError> {
     number("--resolution", text, 1e-3, MAX_OFFSET_US)
 }
 
-fn list(flag: &'static str, items: &[String], high: f64) -> Result<Vec<f64>, BudgetInputError> {
-    if items.is_empty() {
-        return Err(BudgetInputError::NoValues { flag });
-    }
-    items
-        .iter()
-        .map(|item| number(flag, item, 0.0, high))
-        .collect()
+/// One latency of `--fixed`, µs, in `[0, MAX_OFFSET_US]`: the list's clap value parser.
+pub fn fixed_item_us(text: &str) -> Result<f64, BudgetInputError> {
+    number("--fixed", text, 0.0, MAX_OFFSET_US)
 }
 
-/// `--fixed`: the latencies to sweep, µs, or the default sweep.
-pub fn fixed_us(items: Option<&[String]>) -> Result<Vec<f64>, BudgetInputError> {
-    match items {
-        Some(items) => list("--fixed", items, MAX_OFFSET_US),
-        None => Ok(DEFAULT_SWEEP_US.to_vec()),
+/// One scale of `--scale`, in `[0, MAX_SCALE]`: the list's clap value parser.
+pub fn scale_item(text: &str) -> Result<f64, BudgetInputError> {
+    number("--scale", text, 0.0, MAX_SCALE)
+}
+
+fn list(
+    flag: &'static str,
+    values: Option<&[f64]>,
+    default: &[f64],
+) -> Result<Vec<f64>, BudgetInputError> {
+    match values {
+        None => Ok(default.to_vec()),
+        Some([]) => Err(BudgetInputError::NoValues { flag }),
+        Some(values) => Ok(values.to_vec()),
     }
 }
 
-/// `--scale`: the scales of a trace, or the default ones.
-pub fn scales(items: Option<&[String]>) -> Result<Vec<f64>, BudgetInputError> {
-    match items {
-        Some(items) => list("--scale", items, MAX_SCALE),
-        None => Ok(DEFAULT_SCALES.to_vec()),
-    }
+/// `--fixed`: the latencies to sweep, µs (each one checked by [`fixed_item_us`]), or the default
+/// sweep.
+pub fn fixed_us(values: Option<&[f64]>) -> Result<Vec<f64>, BudgetInputError> {
+    list("--fixed", values, &DEFAULT_SWEEP_US)
+}
+
+/// `--scale`: the scales of a trace (each one checked by [`scale_item`]), or the default ones.
+pub fn scales(values: Option<&[f64]>) -> Result<Vec<f64>, BudgetInputError> {
+    list("--scale", values, &DEFAULT_SCALES)
 }
 
 /// `--controller K[,K...]|all`: built-in controllers, each once, in the order named.
@@ -215,16 +224,20 @@ mod tests {
             "--resolution: 0 is outside [0.001, 1000000000]"
         );
         assert_eq!(
-            fixed_us(Some(&items(&["0", "nan"])))
-                .unwrap_err()
-                .to_string(),
+            fixed_item_us("nan").unwrap_err().to_string(),
             "--fixed: nan is outside [0, 1000000000]"
         );
+        assert_eq!(
+            scale_item(" 2x").unwrap_err().to_string(),
+            "--scale: ` 2x` is not a number"
+        );
+        assert_eq!(scale_item(" 8").unwrap(), 8.0);
         assert_eq!(
             scales(Some(&[])).unwrap_err().to_string(),
             "--scale: no values"
         );
         assert_eq!(fixed_us(None).unwrap(), DEFAULT_SWEEP_US.to_vec());
+        assert_eq!(fixed_us(Some(&[0.0, 5.0])).unwrap(), vec![0.0, 5.0]);
     }
 
     #[test]

@@ -5,8 +5,9 @@
 use std::io::Write;
 use std::process::ExitCode;
 
+use crate::analysis::budget_input::BudgetInputError;
 use crate::config::ConfigError;
-use crate::model::errors::error_sentence;
+use crate::model::errors::{error_chain_sentence, error_sentence};
 
 use super::files::BadInput;
 
@@ -55,6 +56,20 @@ pub fn is_bad_input(error: &anyhow::Error) -> bool {
                 .downcast_ref::<crate::platform::load::LoadError>()
                 .is_some_and(crate::platform::load::LoadError::is_bad_input)
     })
+}
+
+/// The bad input inside a command line clap refused: a value that one of the library's typed
+/// value parsers refused (a [`BudgetInputError`], whose sentence names the flag and the value).
+/// The binary reports it as every other bad input of the command ([`report_error`]: one line,
+/// exit code 2), not in clap's frame ("invalid value 'x' for '--fixed <..>'" and a usage tip).
+/// `None` for everything else clap refuses or answers (usage, help, version), which clap reports
+/// itself (`clap::Error::exit`).
+pub fn value_refused(error: &clap::Error) -> Option<anyhow::Error> {
+    if error.kind() != clap::error::ErrorKind::ValueValidation {
+        return None;
+    }
+    let refusal = std::error::Error::source(error)?.downcast_ref::<BudgetInputError>()?;
+    Some(anyhow::Error::new(BadInput(error_chain_sentence(refusal))))
 }
 
 /// Writes an error with its causes as one line to `err` and picks the exit code: 2 when the
@@ -109,5 +124,40 @@ mod tests {
             run_id.names().unwrap_err()
         )));
         assert!(!is_bad_input(&anyhow::Error::new(root())));
+    }
+
+    #[test]
+    fn a_value_a_typed_parser_refused_is_one_line_of_bad_input() {
+        use clap::Parser as _;
+        #[derive(Debug, clap::Parser)]
+        struct Cli {
+            #[arg(long, value_delimiter = ',', allow_hyphen_values = true,
+                  value_parser = crate::analysis::budget_input::fixed_item_us)]
+            fixed: Vec<f64>,
+            #[arg(long)]
+            threads: Option<usize>,
+        }
+        let parsed = Cli::try_parse_from(["b", "--fixed", "0, 5"]).expect("two numbers");
+        assert_eq!(parsed.fixed, vec![0.0, 5.0]);
+        let refused = |args: &[&str]| {
+            let error = Cli::try_parse_from(args).expect_err("refused");
+            value_refused(&error).map(|refusal| {
+                let mut err = Vec::new();
+                let code = report_error("anpid", &refusal, &mut err);
+                (String::from_utf8(err).unwrap(), code)
+            })
+        };
+        let (text, code) = refused(&["b", "--fixed", "0,abc"]).expect("ours");
+        assert_eq!(text, "anpid: error: --fixed: `abc` is not a number\n");
+        assert_eq!(code, ExitCode::from(EXIT_BAD_INPUT));
+        let (text, _) = refused(&["b", "--fixed", "-1,abc"]).expect("ours");
+        assert_eq!(
+            text,
+            "anpid: error: --fixed: -1 is outside [0, 1000000000]\n"
+        );
+        // clap's own refusals stay clap's.
+        assert!(refused(&["b", "--threads", "x"]).is_none());
+        assert!(refused(&["b", "--bogus"]).is_none());
+        assert!(refused(&["b", "--help"]).is_none());
     }
 }

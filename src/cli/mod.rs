@@ -15,7 +15,9 @@ pub mod processes;
 
 pub use args::{ConfigArgs, LoopFlags, ModeArg, PlantArgs, ProcessArgs};
 pub use deploy::{GateArgs, GateOutputs, LoadArgs};
-pub use exit::{EXIT_BAD_INPUT, EXIT_FAILURE, exit_code, is_bad_input, report_error, success_if};
+pub use exit::{
+    EXIT_BAD_INPUT, EXIT_FAILURE, exit_code, is_bad_input, report_error, success_if, value_refused,
+};
 pub use files::{
     BadInput, check_distinct_files, check_input_file, check_output_dir, check_output_file,
 };

@@ -446,8 +446,21 @@ fn bad_latency_and_budget_input_exits_2_with_one_sentence() {
             "not an MCAP",
         ),
         (
-            vec!["budget", "--trace", "Cargo.toml", "--scale", "-2"],
+            vec!["budget", "--trace", "Cargo.toml", "--scale", "2"],
             "not an MCAP",
+        ),
+        // A list item is refused as clap parses it, before any file is read.
+        (
+            vec!["budget", "--trace", "Cargo.toml", "--scale", "-2"],
+            "--scale: -2 is outside [0, 1000000]",
+        ),
+        (
+            vec!["budget", "--scale", "abc"],
+            "--scale: `abc` is not a number",
+        ),
+        (
+            vec!["budget", "--fixed", "-1,abc"],
+            "--fixed: -1 is outside",
         ),
         (vec!["budget", "--threads", "0"], "--threads"),
     ];
