@@ -5,15 +5,16 @@
 # the analysis commands read; when it does not exist yet, this build records them there (an
 # old build's logs are what a new build must still report and replay bit for bit).
 # Compare two snapshots with scripts/compare_snapshots.py OLD NEW.
-# The binaries are this checkout's release build (built here); the bad-input matrix is the
-# exit code and message of every `anpid` call in tests/it/cli_config.rs, recorded by it.
+# The binaries are this checkout's release build (built here, into $CARGO_TARGET_DIR when set);
+# the bad-input matrix is the exit code and message of every `anpid` call in
+# tests/it/cli_config.rs, recorded by it.
 set -euo pipefail
 out=$(realpath -m "$1")
 logs=$(realpath -m "${2:-$out/logs}")
 root=$(cd "$(dirname "$0")/.." && pwd)
 cd "$root"
 cargo build --release --quiet --bins --examples
-bin=$root/target/release/anpid
+bin=$(realpath -m "${CARGO_TARGET_DIR:-$root/target}")/release/anpid
 mkdir -p "$out"
 
 # Runs `anpid ARGS…` into $out/NAME.{out,err,code}.
