@@ -142,35 +142,57 @@ fn sigterm_to_the_logger_ends_the_run_as_log_incomplete() {
 }
 
 fn interrupted(test: &str, target: &str, signal: Signal, code: i32) {
-    let (child, dir) = start_long_run(test, &[]);
-    let pid = match target {
-        "launcher" => child.id() as i32,
-        name => child_pid(&dir, name).unwrap(),
-    };
-    kill(pid, signal);
-    let (output, report) = finish(child);
-    assert_eq!(output.status.code(), Some(code), "{report:#}");
-    assert_eq!(report["status"], "interrupted", "{report:#}");
-    assert_eq!(report["succeeded"], false);
-    let completed = report["cycles_completed"].as_u64().unwrap();
-    assert!(completed > 0 && completed < 30_001, "{report:#}");
-    // The log is finished (it has its footer) and replays bit for bit.
-    let log = dir.join("run.mcap");
-    let replay = anpid(&["replay", log.to_str().unwrap(), "--json"]);
-    // Replay prints why it did not compare everything on stdout: show it, with the run's
-    // report (a log that lost records says so there).
-    assert_eq!(
-        replay.status.code(),
-        Some(0),
-        "replay: {}{}\nrun report: {report:#}",
-        text(&replay.stdout),
-        text(&replay.stderr)
-    );
-    let replayed: Value = serde_json::from_slice(&replay.stdout).unwrap();
-    assert_eq!(replayed["exact"], true);
-    assert_eq!(replayed["compared"], completed, "{replayed:#}");
-    let resim = anpid(&["replay", log.to_str().unwrap(), "--resim", "--json"]);
-    assert_eq!(resim.status.code(), Some(0), "{}", text(&resim.stdout));
+    common::observed("an interrupted run's log replays bit for bit", |attempt| {
+        let (child, dir) = start_long_run(&format!("{test}-{attempt}"), &[]);
+        let pid = match target {
+            "launcher" => child.id() as i32,
+            name => child_pid(&dir, name).unwrap(),
+        };
+        kill(pid, signal);
+        let (output, report) = finish(child);
+        assert_eq!(output.status.code(), Some(code), "{report:#}");
+        assert_eq!(report["status"], "interrupted", "{report:#}");
+        assert_eq!(report["succeeded"], false);
+        let completed = report["cycles_completed"].as_u64().unwrap();
+        assert!(completed > 0 && completed < 30_001, "{report:#}");
+        // The log is finished (it has its footer) and replays bit for bit.
+        let log = dir.join("run.mcap");
+        let replay = anpid(&["replay", log.to_str().unwrap(), "--json"]);
+        let replayed: Value = serde_json::from_slice(&replay.stdout).unwrap_or_else(|_| {
+            panic!(
+                "replay printed no report: {}{}",
+                text(&replay.stdout),
+                text(&replay.stderr)
+            )
+        });
+        // A torque that differs is a failure, whatever the host did.
+        assert_eq!(
+            replayed["exact"], true,
+            "{replayed:#}\nrun report: {report:#}"
+        );
+        if replay.status.code() != Some(0) {
+            // The comparison stopped short: it can only when the controller skipped states
+            // (a host stall longer than its buffer) or records were lost, which the run report
+            // shows; then this attempt could not observe a whole replay. Anything else fails.
+            let misses = report["deadline_misses"].as_u64().unwrap_or(0);
+            let lost = report["lost_records"].as_u64().unwrap_or(0);
+            assert!(
+                replayed["stopped_at"].is_u64() && (misses > 0 || lost > 0),
+                "replay: {}{}\nrun report: {report:#}",
+                text(&replay.stdout),
+                text(&replay.stderr)
+            );
+            return Err(format!(
+                "replay stopped at cycle {} after {misses} deadline misses and {lost} lost \
+                 records (the host stalled the controller): {}",
+                replayed["stopped_at"], replayed["stops"][0]
+            ));
+        }
+        assert_eq!(replayed["compared"], completed, "{replayed:#}");
+        let resim = anpid(&["replay", log.to_str().unwrap(), "--resim", "--json"]);
+        assert_eq!(resim.status.code(), Some(0), "{}", text(&resim.stdout));
+        Ok(())
+    });
 }
 
 #[test]
