@@ -64,7 +64,7 @@ use crate::wire::CycleStamps;
 pub use codec::ShapeError;
 pub use reader::{
     LogContents, LogReadError, LoggedAttachment, LoggedCommand, LoggedSnapshot, LoggedState,
-    LoggedTiming, join_cycle, read_log, read_log_bytes,
+    LoggedTiming, MessageDecodeError, join_cycle, read_log, read_log_bytes,
 };
 pub use stream::{CycleRange, CycleRecords, LogStream, Records};
 pub use writer::{FinishedLog, LogCreateError, LogFinishError, LogWriteError, McapLogWriter};

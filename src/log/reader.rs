@@ -48,12 +48,13 @@ pub enum LogReadError {
     MissingChannel { path: PathBuf, topic: &'static str },
     #[error("{path} has no `{name}` metadata record: not an anpid log?")]
     MissingMetadata { path: PathBuf, name: &'static str },
-    #[error("{path}: cannot decode message {index} on {topic}: {detail}")]
+    #[error("{path}: cannot decode message {index} on {topic}: {source}")]
     Decode {
         path: PathBuf,
         topic: &'static str,
         index: u64,
-        detail: String,
+        #[source]
+        source: MessageDecodeError,
     },
     #[error("{path}: the logged configuration is not valid: {source}")]
     BadConfig {
@@ -61,6 +62,17 @@ pub enum LogReadError {
         #[source]
         source: ConfigError,
     },
+}
+
+/// Why one message could not be decoded.
+#[derive(Debug, thiserror::Error)]
+pub enum MessageDecodeError {
+    /// Its bytes are not the protobuf message of its channel.
+    #[error(transparent)]
+    Protobuf(#[from] prost::DecodeError),
+    /// It decoded as protobuf but does not have the shape anpid writes.
+    #[error(transparent)]
+    Shape(#[from] ShapeError),
 }
 
 /// One `/plant/state` message.
@@ -279,19 +291,18 @@ pub(crate) enum Decoded {
 }
 
 impl Decoders {
-    /// Decodes one message of `topic`; the error is the reason.
+    /// Decodes one message of `topic`.
     pub(crate) fn decode(
         &mut self,
         topic: Topic,
         publish_time: u64,
         data: &[u8],
-    ) -> Result<Decoded, String> {
+    ) -> Result<Decoded, MessageDecodeError> {
         Ok(match topic {
             Topic::PlantState => {
                 self.state.clear();
-                self.state.merge(data).map_err(|e| e.to_string())?;
-                let (sample, actuation) =
-                    codec::decode_state(&self.state).map_err(|ShapeError(detail)| detail)?;
+                self.state.merge(data)?;
+                let (sample, actuation) = codec::decode_state(&self.state)?;
                 Decoded::State(LoggedState {
                     sample,
                     actuation,
@@ -300,9 +311,8 @@ impl Decoders {
             }
             Topic::ControllerCommand => {
                 self.command.clear();
-                self.command.merge(data).map_err(|e| e.to_string())?;
-                let output = codec::decode_command(&mut self.command)
-                    .map_err(|ShapeError(detail)| detail)?;
+                self.command.merge(data)?;
+                let output = codec::decode_command(&mut self.command)?;
                 Decoded::Command(LoggedCommand {
                     cycle: self.command.cycle,
                     output,
@@ -312,9 +322,8 @@ impl Decoders {
             }
             Topic::CycleTiming => {
                 self.timing.clear();
-                self.timing.merge(data).map_err(|e| e.to_string())?;
-                let (stamps, verdict) =
-                    codec::decode_timing(&self.timing).map_err(|ShapeError(detail)| detail)?;
+                self.timing.merge(data)?;
+                let (stamps, verdict) = codec::decode_timing(&self.timing)?;
                 Decoded::Timing(LoggedTiming {
                     cycle: verdict.cycle,
                     stamps,
@@ -322,14 +331,12 @@ impl Decoders {
                 })
             }
             Topic::LateTorque => {
-                let late = pb::LateTorque::decode(data).map_err(|e| e.to_string())?;
+                let late = pb::LateTorque::decode(data)?;
                 Decoded::Late(codec::decode_late(&late))
             }
-            Topic::LatencySummary => {
-                Decoded::Summary(pb::LatencySummary::decode(data).map_err(|e| e.to_string())?)
-            }
+            Topic::LatencySummary => Decoded::Summary(pb::LatencySummary::decode(data)?),
             Topic::ControllerSnapshot => {
-                let snapshot = pb::ControllerSnapshot::decode(data).map_err(|e| e.to_string())?;
+                let snapshot = pb::ControllerSnapshot::decode(data)?;
                 Decoded::Snapshot(LoggedSnapshot {
                     cycle: snapshot.cycle,
                     controller: snapshot.controller,
@@ -361,7 +368,7 @@ struct Collected {
 struct DecodeFailure {
     topic: Topic,
     index: u64,
-    detail: String,
+    source: MessageDecodeError,
 }
 
 impl Collected {
@@ -382,10 +389,10 @@ impl Collected {
                     .unwrap_or(Topic::Other);
                 let index = self.messages;
                 self.messages += 1;
-                let fail = move |detail: String| DecodeFailure {
+                let fail = move |source| DecodeFailure {
                     topic,
                     index,
-                    detail,
+                    source,
                 };
                 match decoders
                     .decode(topic, header.publish_time, &data)
@@ -489,7 +496,7 @@ fn read_log_from(
             path: path.to_owned(),
             topic: failure.topic.name(),
             index: failure.index,
-            detail: failure.detail,
+            source: failure.source,
         },
     })?;
 

@@ -543,11 +543,11 @@ impl Records<'_> {
         let decoded = self
             .decoders
             .decode(topic, header.publish_time, data)
-            .map_err(|detail| LogReadError::Decode {
+            .map_err(|source| LogReadError::Decode {
                 path: self.stream.path.clone(),
                 topic: topic.name(),
                 index,
-                detail,
+                source,
             })?;
         let period = self.stream.period_ns;
         let group = self
