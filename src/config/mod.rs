@@ -492,12 +492,17 @@ pub enum ConfigError {
         /// The offending part of the line, at most [`ranges::MAX_EXCERPT_CHARS`] characters.
         excerpt: Option<String>,
     },
+    /// The reason is part of the text (and not a source, so that a chain printer does not
+    /// repeat it).
     #[error("--set {assignment}: {reason}")]
-    Override { assignment: String, reason: String },
+    Override {
+        assignment: String,
+        reason: OverrideError,
+    },
     #[error("{location}: {key}: {reason}")]
     Invalid {
         key: String,
-        reason: String,
+        reason: InvalidReason,
         location: String,
     },
     #[error("unknown built-in scenario `{0}` (expected one of {names})", names = builtin_names())]
@@ -505,6 +510,38 @@ pub enum ConfigError {
     /// A layout of the processes that cannot make progress ([`crate::config::layout`]).
     #[error(transparent)]
     Layout(#[from] crate::config::layout::LayoutRefusal),
+}
+
+/// Why one `--set section.key=value` was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum OverrideError {
+    #[error("expected section.key=value")]
+    NoEquals,
+    #[error("the key must be a dotted path such as arm.l1")]
+    NotDotted,
+    #[error("empty key")]
+    EmptyKey,
+    /// `section` (already cut to an excerpt) holds a value, so it cannot hold `key`s.
+    #[error("`{section}` is a value, not a section")]
+    NotASection { section: String },
+    /// `value = 1\nother = 2` would parse, and the second line would be dropped unseen.
+    #[error("the value holds a line break: one --set sets one value")]
+    LineBreak,
+    /// Rust reads `raw` as an `f64` but TOML does not: taken as a string, it would be reported
+    /// as a string.
+    #[error(
+        "`{}` is not a TOML number: {} (a string is quoted: --set '{}=\"{}\"')",
+        excerpt(raw),
+        why_not_a_toml_number(raw),
+        excerpt(key),
+        excerpt(raw)
+    )]
+    NotATomlNumber { key: String, raw: String },
+    /// The configuration with the value does not deserialize (a wrong type, an unknown
+    /// variant): toml's error, shown as one line of bounded length. Boxed: it is large, and
+    /// every `Result<_, ConfigError>` would carry its size.
+    #[error("{}", one_line(&.0.to_string()))]
+    Rejected(#[source] Box<toml::de::Error>),
 }
 
 /// A 1-based line and column in a configuration text.
@@ -536,13 +573,24 @@ fn builtin_names() -> String {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Invalid {
     pub key: String,
-    pub reason: String,
+    pub reason: InvalidReason,
+}
+
+/// Which rule a value breaks.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum InvalidReason {
+    /// A rule of the configuration (a range, a relation between keys), in its own words.
+    #[error("{0}")]
+    Rule(String),
+    /// A rule of [`RtSettings::validate`](rt_settings::RtSettings::validate).
+    #[error(transparent)]
+    RtSettings(#[from] RtSettingsError),
 }
 
 fn invalid(key: &str, reason: impl Into<String>) -> Invalid {
     Invalid {
         key: key.to_owned(),
-        reason: reason.into(),
+        reason: InvalidReason::Rule(reason.into()),
     }
 }
 
@@ -660,14 +708,14 @@ impl Source {
     fn locate(
         &self,
         key: &str,
-        reason: &str,
+        reason: &InvalidReason,
         overrides: &[String],
         validate_with: impl Fn(&[String]) -> Result<Result<(), Invalid>, ConfigError>,
     ) -> String {
         let same_failure = |subset: &[String]| {
             matches!(
                 validate_with(subset),
-                Ok(Err(Invalid { key: k, reason: r })) if k == key && r == reason
+                Ok(Err(Invalid { key: k, reason: r })) if k == key && r == *reason
             )
         };
         let mut culprits: Vec<&String> = (0..overrides.len())
@@ -761,10 +809,9 @@ fn key_spans(text: &str) -> BTreeMap<String, (usize, bool)> {
 
 /// Parses a `--set` right-hand side as a TOML value, or takes it as a bare string. A number
 /// TOML cannot hold is refused here: taken as a string it would be reported as a string.
-fn parse_override_value(key: &str, raw: &str) -> Result<toml::Value, String> {
+fn parse_override_value(key: &str, raw: &str) -> Result<toml::Value, OverrideError> {
     if raw.contains(['\n', '\r']) {
-        // `value = 1\nother = 2` would parse, and the second line would be dropped unseen.
-        return Err("the value holds a line break: one --set sets one value".to_owned());
+        return Err(OverrideError::LineBreak);
     }
     if let Ok(mut table) = toml::from_str::<toml::Table>(&format!("value = {raw}"))
         && table.len() == 1
@@ -773,13 +820,10 @@ fn parse_override_value(key: &str, raw: &str) -> Result<toml::Value, String> {
         return Ok(value);
     }
     if raw.parse::<f64>().is_ok() {
-        return Err(format!(
-            "`{}` is not a TOML number: {} (a string is quoted: --set '{}=\"{}\"')",
-            excerpt(raw),
-            why_not_a_toml_number(raw),
-            excerpt(key),
-            excerpt(raw)
-        ));
+        return Err(OverrideError::NotATomlNumber {
+            key: key.to_owned(),
+            raw: raw.to_owned(),
+        });
     }
     Ok(toml::Value::String(raw.to_owned()))
 }
@@ -836,29 +880,33 @@ fn forget_the_other_miss_limit(table: &mut toml::Table, overrides: &[String]) {
 }
 
 fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<String, ConfigError> {
-    let fail = |reason: &str| ConfigError::Override {
+    let fail = |reason| ConfigError::Override {
         assignment: excerpt(assignment),
-        reason: reason.to_owned(),
+        reason,
     };
     let (path, raw) = assignment
         .split_once('=')
-        .ok_or_else(|| fail("expected section.key=value"))?;
+        .ok_or_else(|| fail(OverrideError::NoEquals))?;
     let path = path.trim();
     let parts: Vec<&str> = path.split('.').collect();
     if parts.iter().any(|part| part.is_empty()) {
-        return Err(fail("the key must be a dotted path such as arm.l1"));
+        return Err(fail(OverrideError::NotDotted));
     }
-    let (leaf, sections) = parts.split_last().ok_or_else(|| fail("empty key"))?;
+    let (leaf, sections) = parts
+        .split_last()
+        .ok_or_else(|| fail(OverrideError::EmptyKey))?;
     let mut cursor = table;
     for section in sections {
         let entry = cursor
             .entry(section.to_string())
             .or_insert_with(|| toml::Value::Table(toml::Table::new()));
-        cursor = entry
-            .as_table_mut()
-            .ok_or_else(|| fail(&format!("`{}` is a value, not a section", excerpt(section))))?;
+        cursor = entry.as_table_mut().ok_or_else(|| {
+            fail(OverrideError::NotASection {
+                section: excerpt(section),
+            })
+        })?;
     }
-    let value = parse_override_value(path, raw.trim()).map_err(|reason| fail(&reason))?;
+    let value = parse_override_value(path, raw.trim()).map_err(fail)?;
     cursor.insert(leaf.to_string(), value);
     Ok(path.to_owned())
 }
@@ -1012,7 +1060,7 @@ impl Config {
                 config =
                     Config::deserialize(table.clone()).map_err(|error| ConfigError::Override {
                         assignment: excerpt(assignment),
-                        reason: one_line(&error.to_string()),
+                        reason: OverrideError::Rejected(Box::new(error)),
                     })?;
             }
         }
@@ -1068,9 +1116,11 @@ impl Config {
         if self.loop_.late == LatePolicy::Apply {
             return Err(ConfigError::Invalid {
                 key: "loop.late".into(),
-                reason: "\"apply\" exists in simulated time only (`anpid sim --latency`, \
-                         `anpid budget`); the real-time plant discards late torques"
-                    .into(),
+                reason: InvalidReason::Rule(
+                    "\"apply\" exists in simulated time only (`anpid sim --latency`, \
+                     `anpid budget`); the real-time plant discards late torques"
+                        .into(),
+                ),
                 location: "the configuration of this run".into(),
             });
         }
@@ -1256,7 +1306,10 @@ impl Config {
                     }
                     RtSettingsError::NegativeCpuDmaLatency(_) => "cpu_dma_latency_us",
                 };
-                invalid(&format!("rt.{name}.{field}"), error.to_string())
+                Invalid {
+                    key: format!("rt.{name}.{field}"),
+                    reason: error.into(),
+                }
             })?;
             let key = |field: &str| format!("rt.{name}.{field}");
             if let Some(cpu) = rt.cpu {
@@ -1673,7 +1726,7 @@ mod tests {
     fn rejection(text: &str, overrides: &[&str]) -> (String, String) {
         let overrides: Vec<String> = overrides.iter().map(|s| s.to_string()).collect();
         match Config::from_text("t.toml", text, &overrides) {
-            Err(ConfigError::Invalid { key, reason, .. }) => (key, reason),
+            Err(ConfigError::Invalid { key, reason, .. }) => (key, reason.to_string()),
             other => panic!("{overrides:?} not rejected by validation: {other:?}"),
         }
     }

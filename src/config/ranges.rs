@@ -7,7 +7,7 @@
 //! into infinities. Keys that hold a `*_ms`, `*_us` or `*_ns` duration are bounded far below
 //! the point where their nanoseconds would overflow a `u64` deadline.
 
-use super::Invalid;
+use super::{Invalid, InvalidReason};
 
 /// The accepted values of one key.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -156,7 +156,7 @@ impl KeyRange {
         };
         Err(Invalid {
             key: key.to_owned(),
-            reason,
+            reason: InvalidReason::Rule(reason),
         })
     }
 
@@ -176,7 +176,10 @@ impl KeyRange {
         } else {
             Err(Invalid {
                 key: key.to_owned(),
-                reason: format!("must be in {} (got {value})", self.describe()),
+                reason: InvalidReason::Rule(format!(
+                    "must be in {} (got {value})",
+                    self.describe()
+                )),
             })
         }
     }
@@ -878,6 +881,7 @@ mod tests {
                     Err(ConfigError::Invalid {
                         key: named, reason, ..
                     }) => {
+                        let reason = reason.to_string();
                         assert_eq!(named, key, "--set {set}: {reason}");
                         // RtSettings::validate words its own rules (priority, zero slack).
                         let own_words = std::ptr::eq(*row, &RT_FIFO_PRIORITY)
