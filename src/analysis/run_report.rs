@@ -379,9 +379,32 @@ pub struct SnapshotReport {
 /// The three summaries as read back from the run directory: each may be missing (the process
 /// died before writing it) or unreadable (the reason is kept).
 pub struct Summaries {
-    pub plant: Result<PlantSummary, String>,
-    pub controller: Result<ControllerSummary, String>,
-    pub logger: Result<LoggerSummary, String>,
+    pub plant: Result<PlantSummary, SummaryReadError>,
+    pub controller: Result<ControllerSummary, SummaryReadError>,
+    pub logger: Result<LoggerSummary, SummaryReadError>,
+}
+
+/// Why a process's summary could not be read back (the report says `NAME: ` before it).
+#[derive(Debug, thiserror::Error)]
+pub enum SummaryReadError {
+    /// What the process piped to the launcher is not its summary.
+    #[error("its summary is unreadable: {0}")]
+    PipeUnreadable(#[source] serde_json::Error),
+    /// It piped nothing and left no summary file.
+    #[error("wrote no summary")]
+    Missing,
+    #[error("cannot read its summary {}: {source}", path.display())]
+    Read {
+        path: std::path::PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("its summary {} is unreadable: {source}", path.display())]
+    FileUnreadable {
+        path: std::path::PathBuf,
+        #[source]
+        source: serde_json::Error,
+    },
 }
 
 /// Everything the launcher knows at the end of a run.
@@ -480,17 +503,18 @@ impl RunReport {
         let logger = summaries.logger.as_ref().ok();
         let mut errors = end.errors.clone();
         let mut processes = BTreeMap::new();
-        let mut note =
-            |name: &str, info: Option<&ProcessInfo>, error: Result<Option<&String>, &String>| {
-                if let Some(info) = info {
-                    processes.insert(name.to_owned(), info.clone());
-                }
-                match error {
-                    Ok(Some(error)) => errors.push(format!("{name}: {error}")),
-                    Ok(None) => {}
-                    Err(why) => errors.push(format!("{name}: {why}")),
-                }
-            };
+        let mut note = |name: &str,
+                        info: Option<&ProcessInfo>,
+                        error: Result<Option<&String>, &SummaryReadError>| {
+            if let Some(info) = info {
+                processes.insert(name.to_owned(), info.clone());
+            }
+            match error {
+                Ok(Some(error)) => errors.push(format!("{name}: {error}")),
+                Ok(None) => {}
+                Err(why) => errors.push(format!("{name}: {why}")),
+            }
+        };
         note(
             "plant",
             plant.map(|p| &p.process),

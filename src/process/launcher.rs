@@ -19,7 +19,9 @@ use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
 use crate::analysis::log_report::analyse;
-use crate::analysis::run_report::{LogCheck, ProcessExit, RunEnd, RunReport, Summaries};
+use crate::analysis::run_report::{
+    LogCheck, ProcessExit, RunEnd, RunReport, Summaries, SummaryReadError,
+};
 use crate::config::Config;
 use crate::ipc::{self, RunNames};
 use crate::platform::rt::MachineSampler;
@@ -442,18 +444,19 @@ fn read_summary<T: serde::de::DeserializeOwned>(
     dir: &Path,
     name: &str,
     piped: &[u8],
-) -> Result<T, String> {
+) -> Result<T, SummaryReadError> {
     if !piped.is_empty() {
-        return serde_json::from_slice(piped)
-            .map_err(|e| format!("its summary is unreadable: {e}"));
+        return serde_json::from_slice(piped).map_err(SummaryReadError::PipeUnreadable);
     }
     let path = dir.join(format!("{name}.json"));
-    let text = std::fs::read_to_string(&path).map_err(|e| match e.kind() {
-        std::io::ErrorKind::NotFound => "wrote no summary".to_owned(),
-        _ => format!("cannot read its summary {}: {e}", path.display()),
-    })?;
-    serde_json::from_str(&text)
-        .map_err(|e| format!("its summary {} is unreadable: {e}", path.display()))
+    let text = match std::fs::read_to_string(&path) {
+        Ok(text) => text,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            return Err(SummaryReadError::Missing);
+        }
+        Err(source) => return Err(SummaryReadError::Read { path, source }),
+    };
+    serde_json::from_str(&text).map_err(|source| SummaryReadError::FileUnreadable { path, source })
 }
 
 /// Re-checks the run's log with the same analysis as `anpid report`: every verdict from the
