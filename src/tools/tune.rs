@@ -201,17 +201,21 @@ pub fn candidates(config: &Config, pairing: &Pairing, cpus: &[usize]) -> Vec<Can
     all
 }
 
-/// A pairing's measured ping-pong floor.
+/// A pairing's measured ping-pong floor; `E` is the bench's error.
 #[derive(Debug, Clone, Serialize)]
-pub struct PairingFloor {
+pub struct PairingFloor<E> {
     pub pairing: Pairing,
-    /// The round trip; `None` when the measurement failed (the reason).
-    pub round_trip_us: Result<PercentileSummary, String>,
+    /// The round trip, or why the measurement failed.
+    pub round_trip_us: Result<PercentileSummary, E>,
 }
 
 /// The `keep` pairings with the lowest ping-pong p99 (failed measurements last), and `base`
 /// whatever its floor.
-pub fn promising(floors: &[PairingFloor], keep: usize, base: Option<Pairing>) -> Vec<Pairing> {
+pub fn promising<E>(
+    floors: &[&PairingFloor<E>],
+    keep: usize,
+    base: Option<Pairing>,
+) -> Vec<Pairing> {
     let mut measured: Vec<(&Pairing, f64)> = floors
         .iter()
         .filter_map(|f| f.round_trip_us.as_ref().ok().map(|rt| (&f.pairing, rt.p99)))
@@ -534,13 +538,13 @@ pub fn search<B: Bench>(
             break;
         }
         let config = bench.config(&plan.overrides(&pairing.overrides(), None))?;
-        let measured = bench.floor(&config).map_err(|e| format!("{e:#}"));
+        let measured = bench.floor(&config);
         let line = progress.step(&format!(
             "ping-pong {}: {}",
             pairing.describe(),
             match &measured {
                 Ok(rt) => format!("p99 {:.1} us", rt.p99),
-                Err(why) => format!("failed: {why}"),
+                Err(why) => format!("failed: {why:#}"),
             }
         ));
         bench.progress(&line);
@@ -551,10 +555,9 @@ pub fn search<B: Bench>(
     }
     // Only pairings that leave the logger a CPU get runs (a starved logger loses records, and
     // a run that loses records never wins).
-    let runnable: Vec<PairingFloor> = floors
+    let runnable: Vec<&PairingFloor<B::Error>> = floors
         .iter()
         .filter(|f| !candidates(base, &f.pairing, cpus).is_empty())
-        .cloned()
         .collect();
     let candidates: Vec<Candidate> = promising(&runnable, plan.keep, base_pairing)
         .iter()
@@ -565,7 +568,7 @@ pub fn search<B: Bench>(
         floors
             .iter()
             .find(|f| f.pairing == *pairing)
-            .and_then(|f| f.round_trip_us.clone().ok())
+            .and_then(|f| f.round_trip_us.as_ref().ok().copied())
     };
     let mut outcomes = Vec::new();
     for candidate in &candidates {
@@ -841,20 +844,20 @@ mod tests {
     fn promising_keeps_the_lowest_p99_and_the_base() {
         let config = Config::load(None, &[]).expect("the built-in default.toml");
         let (accepted, _) = pairings(&config, &[0, 1]);
-        let floors: Vec<PairingFloor> = accepted
+        let floors: Vec<PairingFloor<&str>> = accepted
             .iter()
             .enumerate()
             .map(|(i, p)| PairingFloor {
                 pairing: *p,
                 round_trip_us: if i == 3 {
-                    Err("failed".into())
+                    Err("failed")
                 } else {
                     Ok(summary(100.0 - i as f64))
                 },
             })
             .collect();
         let base = Pairing::of(&config);
-        let kept = promising(&floors, 2, base);
+        let kept = promising(&floors.iter().collect::<Vec<_>>(), 2, base);
         let n = accepted.len();
         assert_eq!(kept[..2], [accepted[n - 1], accepted[n - 2]]);
         assert_eq!(kept.len(), 3);
