@@ -163,8 +163,7 @@ pub fn write(report: &BudgetReport, dir: &Path) -> Result<PathBuf, PlotError> {
             .margin(15)
             .x_label_area_size(50)
             .y_label_area_size(90)
-            .build_cartesian_2d((x_low..x_high).log_scale(), (y_low..y_high).log_scale())
-            .map_err(|e| e.to_string())?;
+            .build_cartesian_2d((x_low..x_high).log_scale(), (y_low..y_high).log_scale())?;
         chart
             .configure_mesh()
             .x_desc(if report.trace.is_some() {
@@ -176,75 +175,59 @@ pub fn write(report: &BudgetReport, dir: &Path) -> Result<PathBuf, PlotError> {
             .label_style((FONT_FAMILY, 15))
             .x_label_formatter(&|v| trim(*v))
             .y_label_formatter(&|v| format!("{v:.1e}"))
-            .draw()
-            .map_err(|e| e.to_string())?;
+            .draw()?;
         for &((_, c), y) in &references {
             let c = *c;
-            chart
-                .draw_series(DashedLineSeries::new(
-                    [(x_low, y), (x_high, y)],
-                    8,
-                    6,
-                    c.mix(0.6).stroke_width(1),
-                ))
-                .map_err(|e| e.to_string())?;
-            chart
-                .draw_series(DashedLineSeries::new(
-                    [
-                        (x_low, y * (1.0 + tolerance)),
-                        (x_high, y * (1.0 + tolerance)),
-                    ],
-                    2,
-                    4,
-                    c.mix(0.6).stroke_width(1),
-                ))
-                .map_err(|e| e.to_string())?;
+            chart.draw_series(DashedLineSeries::new(
+                [(x_low, y), (x_high, y)],
+                8,
+                6,
+                c.mix(0.6).stroke_width(1),
+            ))?;
+            chart.draw_series(DashedLineSeries::new(
+                [
+                    (x_low, y * (1.0 + tolerance)),
+                    (x_high, y * (1.0 + tolerance)),
+                ],
+                2,
+                4,
+                c.mix(0.6).stroke_width(1),
+            ))?;
         }
         // Labelled from the bottom up, one step apart: p50, p99 and p99.9 often lie within a
         // factor of two of each other, and the legend fills the top left.
         for (index, &(name, x)) in percentiles.iter().enumerate() {
-            chart
-                .draw_series(LineSeries::new(
-                    [(x, y_low), (x, y_high)],
-                    RGBColor(120, 120, 120).stroke_width(2),
-                ))
-                .map_err(|e| e.to_string())?;
-            chart
-                .draw_series([Text::new(
-                    format!("recorded {name}"),
-                    (x * 1.03, y_low * 1.12 * 1.35f64.powi(index as i32 + 1)),
-                    (FONT_FAMILY, 15).into_font().color(&RGBColor(90, 90, 90)),
-                )])
-                .map_err(|e| e.to_string())?;
+            chart.draw_series(LineSeries::new(
+                [(x, y_low), (x, y_high)],
+                RGBColor(120, 120, 120).stroke_width(2),
+            ))?;
+            chart.draw_series([Text::new(
+                format!("recorded {name}"),
+                (x * 1.03, y_low * 1.12 * 1.35f64.powi(index as i32 + 1)),
+                (FONT_FAMILY, 15).into_font().color(&RGBColor(90, 90, 90)),
+            )])?;
         }
         for (index, &((name, c), x)) in cliffs.iter().enumerate() {
             let c = *c;
-            chart
-                .draw_series(DashedLineSeries::new(
-                    [(x, y_low), (x, y_high)],
-                    10,
-                    5,
-                    c.stroke_width(2),
-                ))
-                .map_err(|e| e.to_string())?;
-            chart
-                .draw_series([Text::new(
-                    format!("{name} cliff"),
-                    (x * 1.03, y_low * 1.4f64.powi(index as i32 + 1)),
-                    (FONT_FAMILY, 15).into_font().color(&c),
-                )])
-                .map_err(|e| e.to_string())?;
+            chart.draw_series(DashedLineSeries::new(
+                [(x, y_low), (x, y_high)],
+                10,
+                5,
+                c.stroke_width(2),
+            ))?;
+            chart.draw_series([Text::new(
+                format!("{name} cliff"),
+                (x * 1.03, y_low * 1.4f64.powi(index as i32 + 1)),
+                (FONT_FAMILY, 15).into_font().color(&c),
+            )])?;
         }
         for ((name, c), points) in &curves {
             let c = *c;
             chart
-                .draw_series(LineSeries::new(points.iter().copied(), c.stroke_width(3)))
-                .map_err(|e| e.to_string())?
+                .draw_series(LineSeries::new(points.iter().copied(), c.stroke_width(3)))?
                 .label(name.as_str())
                 .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], c.stroke_width(3)));
-            chart
-                .draw_series(points.iter().map(|&p| Circle::new(p, 4, c.filled())))
-                .map_err(|e| e.to_string())?;
+            chart.draw_series(points.iter().map(|&p| Circle::new(p, 4, c.filled())))?;
         }
         chart
             .configure_series_labels()
@@ -253,7 +236,6 @@ pub fn write(report: &BudgetReport, dir: &Path) -> Result<PathBuf, PlotError> {
             .border_style(BLACK)
             .label_font((FONT_FAMILY, 16))
             .draw()
-            .map_err(|e| e.to_string())
     })?;
     Ok(path)
 }

@@ -42,8 +42,12 @@ pub enum PlotError {
         path: PathBuf,
         source: std::io::Error,
     },
-    #[error("cannot draw {path}: {detail}")]
-    Draw { path: PathBuf, detail: String },
+    #[error("cannot draw {path}: {source}")]
+    Draw {
+        path: PathBuf,
+        #[source]
+        source: DrawError,
+    },
     #[error("cannot write {path}: {source}")]
     Write {
         path: PathBuf,
@@ -98,22 +102,25 @@ fn save_png(path: &Path, buffer: &[u8]) -> Result<(), PlotError> {
 
 type Area<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
 
+/// What plotters reports when drawing into the bitmap fails.
+pub type DrawError =
+    DrawingAreaErrorKind<<BitMapBackend<'static> as plotters::backend::DrawingBackend>::ErrorType>;
+
 /// Draws into an RGB buffer with `draw`, then writes it as PNG.
 pub(crate) fn figure(
     path: &Path,
-    draw: impl FnOnce(&Area<'_>) -> Result<(), String>,
+    draw: impl FnOnce(&Area<'_>) -> Result<(), DrawError>,
 ) -> Result<(), PlotError> {
     let mut buffer = vec![0u8; (WIDTH * HEIGHT * 3) as usize];
     {
         let root = BitMapBackend::with_buffer(&mut buffer, (WIDTH, HEIGHT)).into_drawing_area();
         let drawn = root
             .fill(&WHITE)
-            .map_err(|e| e.to_string())
             .and_then(|()| draw(&root))
-            .and_then(|()| root.present().map_err(|e| e.to_string()));
-        drawn.map_err(|detail| PlotError::Draw {
+            .and_then(|()| root.present());
+        drawn.map_err(|source| PlotError::Draw {
             path: path.to_owned(),
-            detail,
+            source,
         })?;
     }
     save_png(path, &buffer)
@@ -425,9 +432,7 @@ impl PlotCollector {
         let t_range = self.axis.range();
         let (w0, w1) = self.window_s;
         figure(path, |root| {
-            let root = root
-                .titled(title, (FONT_FAMILY, 24))
-                .map_err(|e| e.to_string())?;
+            let root = root.titled(title, (FONT_FAMILY, 24))?;
             for (area, (y_label, series)) in root.split_evenly((panels.len(), 1)).iter().zip(panels)
             {
                 let y_range = finite_range(
@@ -439,15 +444,13 @@ impl PlotCollector {
                     .margin(10)
                     .x_label_area_size(35)
                     .y_label_area_size(90)
-                    .build_cartesian_2d(t_range.0..t_range.1, y_range.0..y_range.1)
-                    .map_err(|e| e.to_string())?;
+                    .build_cartesian_2d(t_range.0..t_range.1, y_range.0..y_range.1)?;
                 chart
                     .configure_mesh()
                     .x_desc(format!("t (s)   [{decimation}]"))
                     .y_desc(*y_label)
                     .label_style((FONT_FAMILY, 14))
-                    .draw()
-                    .map_err(|e| e.to_string())?;
+                    .draw()?;
                 if window {
                     let (a, b) = (w0.max(t_range.0), w1.min(t_range.1));
                     if a < b {
@@ -456,8 +459,7 @@ impl PlotCollector {
                             .draw_series([Rectangle::new(
                                 [(a, y_range.0), (b, y_range.1)],
                                 shade.filled(),
-                            )])
-                            .map_err(|e| e.to_string())?
+                            )])?
                             .label(format!("metric window [{w0}, {w1}] s"))
                             .legend(move |(x, y)| {
                                 Rectangle::new([(x, y - 5), (x + 20, y + 5)], shade.filled())
@@ -470,8 +472,7 @@ impl PlotCollector {
                         .draw_series(LineSeries::new(
                             self.envelope(*signal).points(&self.axis),
                             color.stroke_width(2),
-                        ))
-                        .map_err(|e| e.to_string())?
+                        ))?
                         .label(*label)
                         .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], color));
                 }
@@ -480,8 +481,7 @@ impl PlotCollector {
                     .background_style(WHITE.mix(0.8))
                     .border_style(BLACK)
                     .label_font((FONT_FAMILY, 14))
-                    .draw()
-                    .map_err(|e| e.to_string())?;
+                    .draw()?;
             }
             Ok(())
         })
@@ -507,12 +507,10 @@ impl PlotCollector {
             ),
         ];
         figure(path, |root| {
-            let root = root
-                .titled(
-                    &format!("{name}: misses and skipped ticks over time"),
-                    (FONT_FAMILY, 24),
-                )
-                .map_err(|e| e.to_string())?;
+            let root = root.titled(
+                &format!("{name}: misses and skipped ticks over time"),
+                (FONT_FAMILY, 24),
+            )?;
             for (area, (label, counts, color)) in root.split_evenly((2, 1)).iter().zip(&panels) {
                 let highest = counts.iter().copied().max().unwrap_or(0).max(1);
                 let mut chart = ChartBuilder::on(area)
@@ -520,33 +518,27 @@ impl PlotCollector {
                     .margin(10)
                     .x_label_area_size(35)
                     .y_label_area_size(90)
-                    .build_cartesian_2d(t_range.0..t_range.1, 0.0..highest as f64 * 1.1)
-                    .map_err(|e| e.to_string())?;
+                    .build_cartesian_2d(t_range.0..t_range.1, 0.0..highest as f64 * 1.1)?;
                 chart
                     .configure_mesh()
                     .x_desc("t (s)")
                     .y_desc(format!("per {span_ms:.3} ms"))
                     .label_style((FONT_FAMILY, 14))
-                    .draw()
-                    .map_err(|e| e.to_string())?;
+                    .draw()?;
                 let color = *color;
                 let width = self.axis.column_span_s().max(self.axis.ts);
-                chart
-                    .draw_series(counts.iter().enumerate().filter(|(_, c)| **c > 0).map(
-                        |(column, &count)| {
-                            let t = self.axis.column_time(column) - width / 2.0;
-                            Rectangle::new([(t, 0.0), (t + width, count as f64)], color.filled())
-                        },
-                    ))
-                    .map_err(|e| e.to_string())?;
+                chart.draw_series(counts.iter().enumerate().filter(|(_, c)| **c > 0).map(
+                    |(column, &count)| {
+                        let t = self.axis.column_time(column) - width / 2.0;
+                        Rectangle::new([(t, 0.0), (t + width, count as f64)], color.filled())
+                    },
+                ))?;
                 if counts.iter().all(|&c| c == 0) {
-                    chart
-                        .draw_series([Text::new(
-                            "none",
-                            ((t_range.0 + t_range.1) / 2.0, highest as f64 * 0.5),
-                            (FONT_FAMILY, 20),
-                        )])
-                        .map_err(|e| e.to_string())?;
+                    chart.draw_series([Text::new(
+                        "none",
+                        ((t_range.0 + t_range.1) / 2.0, highest as f64 * 0.5),
+                        (FONT_FAMILY, 20),
+                    )])?;
                 }
             }
             Ok(())
@@ -621,15 +613,13 @@ fn latency_histogram(path: &Path, name: &str, report: &LogReport) -> Result<(), 
             .build_cartesian_2d(
                 0.0..(buckets * bucket_us) as f64 * 1.02,
                 (0.8..highest as f64 * 3.0).log_scale(),
-            )
-            .map_err(|e| e.to_string())?;
+            )?;
         chart
             .configure_mesh()
             .x_desc("latency (µs)")
             .y_desc("number of samples (log)")
             .label_style((FONT_FAMILY, 14))
-            .draw()
-            .map_err(|e| e.to_string())?;
+            .draw()?;
         let x_end = (buckets * bucket_us) as f64 * 1.02;
         for (index, (stage, counts)) in curves.iter().enumerate() {
             let color = stage_color(*stage);
@@ -645,18 +635,15 @@ fn latency_histogram(path: &Path, name: &str, report: &LogReport) -> Result<(), 
                 .collect();
             let max = hists.histogram(*stage).max() as f64 / 1e3;
             chart
-                .draw_series(LineSeries::new(points, color.stroke_width(2)))
-                .map_err(|e| e.to_string())?
+                .draw_series(LineSeries::new(points, color.stroke_width(2)))?
                 .label(format!("{} (max {max:.1} µs)", stage.name()))
                 .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], color));
-            chart
-                .draw_series(DashedLineSeries::new(
-                    [(max, 0.8), (max, highest as f64 * 3.0)],
-                    6,
-                    4,
-                    color.stroke_width(1),
-                ))
-                .map_err(|e| e.to_string())?;
+            chart.draw_series(DashedLineSeries::new(
+                [(max, 0.8), (max, highest as f64 * 3.0)],
+                6,
+                4,
+                color.stroke_width(1),
+            ))?;
             // Labels staggered down the log axis, and kept inside the plot at its right edge.
             let label_y = highest as f64 * 1.5 / 2f64.powi(index as i32);
             let label_x = if max > 0.85 * x_end {
@@ -664,13 +651,11 @@ fn latency_histogram(path: &Path, name: &str, report: &LogReport) -> Result<(), 
             } else {
                 max
             };
-            chart
-                .draw_series([Text::new(
-                    format!(" max {max:.0} µs"),
-                    (label_x, label_y),
-                    (FONT_FAMILY, 13).into_font().color(&color),
-                )])
-                .map_err(|e| e.to_string())?;
+            chart.draw_series([Text::new(
+                format!(" max {max:.0} µs"),
+                (label_x, label_y),
+                (FONT_FAMILY, 13).into_font().color(&color),
+            )])?;
         }
         chart
             .configure_series_labels()
@@ -679,7 +664,6 @@ fn latency_histogram(path: &Path, name: &str, report: &LogReport) -> Result<(), 
             .border_style(BLACK)
             .label_font((FONT_FAMILY, 14))
             .draw()
-            .map_err(|e| e.to_string())
     })
 }
 
@@ -766,24 +750,21 @@ fn latency_percentiles(
             .margin(15)
             .x_label_area_size(50)
             .y_label_area_size(90)
-            .build_cartesian_2d((1.0..x_max).log_scale(), (y_min..y_max).log_scale())
-            .map_err(|e| e.to_string())?;
+            .build_cartesian_2d((1.0..x_max).log_scale(), (y_min..y_max).log_scale())?;
         chart
             .configure_mesh()
             .x_desc("percentile (x = 1/(1 - p), log)")
             .y_desc("latency (µs, log)")
             .x_label_formatter(&|x| percentile_label(*x))
             .label_style((FONT_FAMILY, 14))
-            .draw()
-            .map_err(|e| e.to_string())?;
+            .draw()?;
         for (stage, points) in &curves {
             let color = stage_color(*stage);
             chart
                 .draw_series(LineSeries::new(
                     points.iter().copied(),
                     color.stroke_width(2),
-                ))
-                .map_err(|e| e.to_string())?
+                ))?
                 .label(format!("{} (loop)", stage.name()))
                 .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], color));
         }
@@ -795,15 +776,12 @@ fn latency_percentiles(
                     8,
                     5,
                     color.stroke_width(2),
-                ))
-                .map_err(|e| e.to_string())?
+                ))?
                 .label(curve.label.clone())
                 .legend(move |(x, y)| {
                     PathElement::new([(x, y), (x + 8, y)], color.stroke_width(2))
                 });
-            chart
-                .draw_series(points.iter().map(|&p| Circle::new(p, 4, color.filled())))
-                .map_err(|e| e.to_string())?;
+            chart.draw_series(points.iter().map(|&p| Circle::new(p, 4, color.filled())))?;
         }
         chart
             .configure_series_labels()
@@ -812,7 +790,6 @@ fn latency_percentiles(
             .border_style(BLACK)
             .label_font((FONT_FAMILY, 14))
             .draw()
-            .map_err(|e| e.to_string())
     })
 }
 
