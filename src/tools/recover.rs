@@ -476,7 +476,10 @@ const ANCHOR_OPCODES: [u8; 7] = [
 /// A record the walk accepted, not yet applied.
 enum Found {
     /// `damage` None: the chunk's records are in the chunk buffer, CRC-checked and parsed.
-    Chunk { end: u64, damage: Option<String> },
+    Chunk {
+        end: u64,
+        damage: Option<ChunkDamage>,
+    },
     MessageIndex {
         end: u64,
         channel_id: u16,
@@ -484,6 +487,101 @@ enum Found {
     },
     /// Any other record, parsed once already: applied by parsing it again.
     Other { end: u64, opcode: u8 },
+}
+
+/// Why the bytes at `at` are not a sound record: the walk skips from there to the next record
+/// that proves itself (the report's [`SkippedRange::reason`]).
+#[derive(Debug, thiserror::Error)]
+enum Unsound {
+    #[error("the data ends {available} bytes into a record header at byte {at}")]
+    HeaderCut { at: u64, available: u64 },
+    #[error("a chunk at byte {at} was never closed (its writer stopped inside it)")]
+    OpenChunk { at: u64 },
+    #[error(
+        "a record (opcode {opcode:#04x}) at byte {at} claims {length} bytes, past the end of \
+         the data"
+    )]
+    PastTheEnd { at: u64, opcode: u8, length: u64 },
+    #[error("a message index at byte {at} is too short")]
+    ShortMessageIndex { at: u64 },
+    #[error("a message index at byte {at} does not fill its length")]
+    MessageIndexLength { at: u64 },
+    #[error("no record to resynchronise on at byte {at}")]
+    NoAnchor { at: u64 },
+    /// A schema or channel record that does not exactly fill its length (only looked for when
+    /// resynchronising, where the reason is not kept).
+    #[error("no definition record at byte {at}")]
+    NoDefinition { at: u64 },
+    #[error("a header record at byte {at}, after the start")]
+    LateHeader { at: u64 },
+    #[error("a footer record at byte {at}, before the end")]
+    EarlyFooter { at: u64 },
+    #[error(
+        "a record (opcode {opcode:#04x}) at byte {at} claims {length} bytes, more than this \
+         tool reads"
+    )]
+    TooLarge { at: u64, opcode: u8, length: u64 },
+    #[error("a record (opcode {opcode:#04x}) at byte {at} does not parse: {source}")]
+    Parse {
+        at: u64,
+        opcode: u8,
+        #[source]
+        source: McapError,
+    },
+    #[error("unknown record opcode {opcode:#04x} at byte {at}")]
+    UnknownOpcode { at: u64, opcode: u8 },
+    #[error("a metadata record at byte {at} claims {length} bytes, more than this tool reads")]
+    MetadataTooLarge { at: u64, length: u64 },
+    #[error("a metadata record at byte {at} does not fill its length")]
+    MetadataLength { at: u64 },
+    #[error("a metadata record at byte {at} does not parse: {source}")]
+    MetadataParse {
+        at: u64,
+        #[source]
+        source: McapError,
+    },
+    #[error("an attachment at byte {at} does not fill its length")]
+    AttachmentLength { at: u64 },
+    #[error("an attachment at byte {at} has no CRC to prove it")]
+    AttachmentWithoutCrc { at: u64 },
+    #[error("an attachment at byte {at} is damaged: {source}")]
+    AttachmentDamaged {
+        at: u64,
+        #[source]
+        source: McapError,
+    },
+    #[error("the chunk header at byte {at} is inconsistent")]
+    ChunkHeader { at: u64 },
+}
+
+/// Why a chunk whose extent is sound is dropped whole (the report's [`DroppedChunk::reason`]).
+#[derive(Debug, thiserror::Error)]
+enum ChunkDamage {
+    #[error(
+        "it claims {uncompressed_size} bytes uncompressed, more than the \
+         {MAX_UNCOMPRESSED_CHUNK_BYTES} this tool accepts"
+    )]
+    TooLarge { uncompressed_size: u64 },
+    #[error("its zstd data does not decompress: {0}")]
+    Zstd(#[source] io::Error),
+    #[error("it is lz4-compressed: this build reads zstd and uncompressed chunks")]
+    Lz4,
+    #[error("it decompresses to {decompressed} bytes, its header says {uncompressed_size}")]
+    Size {
+        decompressed: usize,
+        uncompressed_size: u64,
+    },
+    #[error("its CRC does not match (recorded {saved:08x}, computed {calculated:08x})")]
+    Crc { saved: u32, calculated: u32 },
+    #[error("its record {index} runs past its end")]
+    RecordPastItsEnd { index: u64 },
+    #[error("its record {index} (opcode {opcode:#04x}) does not parse: {source}")]
+    RecordParse {
+        index: u64,
+        opcode: u8,
+        #[source]
+        source: McapError,
+    },
 }
 
 impl Found {
@@ -987,7 +1085,7 @@ impl<S: Source, W: Write + Seek> Salvage<'_, S, W> {
                                 start: at,
                                 end: anchor,
                             },
-                            reason: problem,
+                            reason: problem.to_string(),
                             in_summary_section: self.data_end_at.is_some(),
                         });
                         self.index_owner = None;
@@ -998,7 +1096,7 @@ impl<S: Source, W: Write + Seek> Salvage<'_, S, W> {
                         self.index_owner = None;
                         return Ok(Some(SkippedRange {
                             range: ByteRange { start: at, end },
-                            reason: problem,
+                            reason: problem.to_string(),
                             in_summary_section: self.data_end_at.is_some(),
                         }));
                     }
@@ -1036,24 +1134,19 @@ impl<S: Source, W: Write + Seek> Salvage<'_, S, W> {
 
     /// Checks the record at `at`: Ok(found) if it is sound, Err(why not). `strict`: only
     /// records that prove their own extent (resynchronisation).
-    fn examine(&mut self, at: u64, end: u64, strict: bool) -> io::Result<Result<Found, String>> {
+    fn examine(&mut self, at: u64, end: u64, strict: bool) -> io::Result<Result<Found, Unsound>> {
         let available = end - at;
         if available < RECORD_PREFIX_BYTES {
-            return Ok(Err(format!(
-                "the data ends {available} bytes into a record header at byte {at}"
-            )));
+            return Ok(Err(Unsound::HeaderCut { at, available }));
         }
         let prefix = self.source.bytes(at, RECORD_PREFIX_BYTES as usize)?;
         let opcode = prefix[0];
         let length = u64_at(prefix, 1);
         if length > available - RECORD_PREFIX_BYTES {
             return Ok(Err(if opcode == op::CHUNK && length == u64::MAX {
-                format!("a chunk at byte {at} was never closed (its writer stopped inside it)")
+                Unsound::OpenChunk { at }
             } else {
-                format!(
-                    "a record (opcode {opcode:#04x}) at byte {at} claims {length} bytes, past \
-                     the end of the data"
-                )
+                Unsound::PastTheEnd { at, opcode, length }
             }));
         }
         let body_at = at + RECORD_PREFIX_BYTES;
@@ -1062,15 +1155,13 @@ impl<S: Source, W: Write + Seek> Salvage<'_, S, W> {
             op::CHUNK => self.examine_chunk(at, body_at, length),
             op::MESSAGE_INDEX => {
                 if length < 6 {
-                    return Ok(Err(format!("a message index at byte {at} is too short")));
+                    return Ok(Err(Unsound::ShortMessageIndex { at }));
                 }
                 let head = self.source.bytes(body_at, 6)?;
                 let channel_id = u16_at(head, 0);
                 let entries_bytes = u64::from(u32_at(head, 2));
                 if entries_bytes + 6 != length || entries_bytes % 16 != 0 {
-                    return Ok(Err(format!(
-                        "a message index at byte {at} does not fill its length"
-                    )));
+                    return Ok(Err(Unsound::MessageIndexLength { at }));
                 }
                 Ok(Ok(Found::MessageIndex {
                     end,
@@ -1084,11 +1175,9 @@ impl<S: Source, W: Write + Seek> Salvage<'_, S, W> {
                 Ok(Ok(Found::Other { end, opcode }))
             }
             op::SCHEMA | op::CHANNEL if strict => self.examine_definition(at, opcode, length),
-            _ if strict => Ok(Err(format!("no record to resynchronise on at byte {at}"))),
-            op::HEADER if at != mcap::MAGIC.len() as u64 => Ok(Err(format!(
-                "a header record at byte {at}, after the start"
-            ))),
-            op::FOOTER => Ok(Err(format!("a footer record at byte {at}, before the end"))),
+            _ if strict => Ok(Err(Unsound::NoAnchor { at })),
+            op::HEADER if at != mcap::MAGIC.len() as u64 => Ok(Err(Unsound::LateHeader { at })),
+            op::FOOTER => Ok(Err(Unsound::EarlyFooter { at })),
             op::HEADER
             | op::SCHEMA
             | op::CHANNEL
@@ -1099,22 +1188,15 @@ impl<S: Source, W: Write + Seek> Salvage<'_, S, W> {
             | op::METADATA_INDEX
             | op::SUMMARY_OFFSET => {
                 if length > MAX_PLAIN_RECORD_BYTES {
-                    return Ok(Err(format!(
-                        "a record (opcode {opcode:#04x}) at byte {at} claims {length} bytes, more \
-                         than this tool reads"
-                    )));
+                    return Ok(Err(Unsound::TooLarge { at, opcode, length }));
                 }
                 let body = self.source.bytes(body_at, length as usize)?;
                 Ok(match scan::parse_record(opcode, body) {
                     Ok(_) => Ok(Found::Other { end, opcode }),
-                    Err(error) => Err(format!(
-                        "a record (opcode {opcode:#04x}) at byte {at} does not parse: {error}"
-                    )),
+                    Err(source) => Err(Unsound::Parse { at, opcode, source }),
                 })
             }
-            _ => Ok(Err(format!(
-                "unknown record opcode {opcode:#04x} at byte {at}"
-            ))),
+            _ => Ok(Err(Unsound::UnknownOpcode { at, opcode })),
         }
     }
 
@@ -1125,10 +1207,10 @@ impl<S: Source, W: Write + Seek> Salvage<'_, S, W> {
         at: u64,
         opcode: u8,
         length: u64,
-    ) -> io::Result<Result<Found, String>> {
+    ) -> io::Result<Result<Found, Unsound>> {
         let body_at = at + RECORD_PREFIX_BYTES;
         if length > MAX_PLAIN_RECORD_BYTES {
-            return Ok(Err(String::new()));
+            return Ok(Err(Unsound::NoDefinition { at }));
         }
         let body = self.source.bytes(body_at, length as usize)?;
         let exact = match scan::parse_record(opcode, body) {
@@ -1149,7 +1231,7 @@ impl<S: Source, W: Write + Seek> Salvage<'_, S, W> {
                 opcode,
             })
         } else {
-            Err(format!("no definition record at byte {at}"))
+            Err(Unsound::NoDefinition { at })
         })
     }
 
@@ -1159,11 +1241,9 @@ impl<S: Source, W: Write + Seek> Salvage<'_, S, W> {
         at: u64,
         body_at: u64,
         length: u64,
-    ) -> io::Result<Result<Found, String>> {
+    ) -> io::Result<Result<Found, Unsound>> {
         if length > MAX_PLAIN_RECORD_BYTES {
-            return Ok(Err(format!(
-                "a metadata record at byte {at} claims {length} bytes, more than this tool reads"
-            )));
+            return Ok(Err(Unsound::MetadataTooLarge { at, length }));
         }
         let body = self.source.bytes(body_at, length as usize)?;
         Ok(match scan::parse_record(op::METADATA, body) {
@@ -1173,12 +1253,8 @@ impl<S: Source, W: Write + Seek> Salvage<'_, S, W> {
                     opcode: op::METADATA,
                 })
             }
-            Ok(_) => Err(format!(
-                "a metadata record at byte {at} does not fill its length"
-            )),
-            Err(error) => Err(format!(
-                "a metadata record at byte {at} does not parse: {error}"
-            )),
+            Ok(_) => Err(Unsound::MetadataLength { at }),
+            Err(source) => Err(Unsound::MetadataParse { at, source }),
         })
     }
 
@@ -1188,12 +1264,8 @@ impl<S: Source, W: Write + Seek> Salvage<'_, S, W> {
         body_at: u64,
         length: u64,
         strict: bool,
-    ) -> io::Result<Result<Found, String>> {
-        let bad = || {
-            Ok(Err(format!(
-                "an attachment at byte {at} does not fill its length"
-            )))
-        };
+    ) -> io::Result<Result<Found, Unsound>> {
+        let bad = || Ok(Err(Unsound::AttachmentLength { at }));
         // log_time, create_time, name (u32 length + bytes), media type (u32 length + bytes),
         // data length u64, data, CRC u32: check the lengths before reading the data.
         let name_at = 16u64;
@@ -1220,16 +1292,14 @@ impl<S: Source, W: Write + Seek> Salvage<'_, S, W> {
         }
         let body = self.source.bytes(body_at, length as usize)?;
         if strict && u32_at(body, body.len() - 4) == 0 {
-            return Ok(Err(format!(
-                "an attachment at byte {at} has no CRC to prove it"
-            )));
+            return Ok(Err(Unsound::AttachmentWithoutCrc { at }));
         }
         Ok(match scan::parse_record(op::ATTACHMENT, body) {
             Ok(_) => Ok(Found::Other {
                 end: body_at + length,
                 opcode: op::ATTACHMENT,
             }),
-            Err(error) => Err(format!("an attachment at byte {at} is damaged: {error}")),
+            Err(source) => Err(Unsound::AttachmentDamaged { at, source }),
         })
     }
 
@@ -1240,12 +1310,8 @@ impl<S: Source, W: Write + Seek> Salvage<'_, S, W> {
         at: u64,
         body_at: u64,
         length: u64,
-    ) -> io::Result<Result<Found, String>> {
-        let inconsistent = || {
-            Ok(Err(format!(
-                "the chunk header at byte {at} is inconsistent"
-            )))
-        };
+    ) -> io::Result<Result<Found, Unsound>> {
+        let inconsistent = || Ok(Err(Unsound::ChunkHeader { at }));
         if length < CHUNK_FIXED_HEADER_BYTES + 8 {
             return inconsistent();
         }
@@ -1271,17 +1337,14 @@ impl<S: Source, W: Write + Seek> Salvage<'_, S, W> {
             return inconsistent();
         }
         let end = body_at + length;
-        let dropped = |reason: String| {
+        let dropped = |reason: ChunkDamage| {
             Ok(Ok(Found::Chunk {
                 end,
                 damage: Some(reason),
             }))
         };
         if uncompressed_size > MAX_UNCOMPRESSED_CHUNK_BYTES {
-            return dropped(format!(
-                "it claims {uncompressed_size} bytes uncompressed, more than the \
-                 {MAX_UNCOMPRESSED_CHUNK_BYTES} this tool accepts"
-            ));
+            return dropped(ChunkDamage::TooLarge { uncompressed_size });
         }
         let data_at = body_at + name_end as u64 + 8;
         let data = self.source.bytes(data_at, compressed_size as usize)?;
@@ -1296,28 +1359,26 @@ impl<S: Source, W: Write + Seek> Salvage<'_, S, W> {
                 };
                 if let Err(error) = decompressor.decompress_to_buffer(data, &mut self.chunk_buffer)
                 {
-                    return dropped(format!("its zstd data does not decompress: {error}"));
+                    return dropped(ChunkDamage::Zstd(error));
                 }
             }
             _ => {
-                return dropped(
-                    "it is lz4-compressed: this build reads zstd and uncompressed chunks"
-                        .to_owned(),
-                );
+                return dropped(ChunkDamage::Lz4);
             }
         }
         if self.chunk_buffer.len() as u64 != uncompressed_size {
-            return dropped(format!(
-                "it decompresses to {} bytes, its header says {uncompressed_size}",
-                self.chunk_buffer.len()
-            ));
+            return dropped(ChunkDamage::Size {
+                decompressed: self.chunk_buffer.len(),
+                uncompressed_size,
+            });
         }
         if saved_crc != 0 {
             let calculated = crc32fast::hash(&self.chunk_buffer);
             if calculated != saved_crc {
-                return dropped(format!(
-                    "its CRC does not match (recorded {saved_crc:08x}, computed {calculated:08x})"
-                ));
+                return dropped(ChunkDamage::Crc {
+                    saved: saved_crc,
+                    calculated,
+                });
             }
         }
         if let Err(problem) = check_chunk_records(&self.chunk_buffer) {
@@ -1361,7 +1422,7 @@ impl<S: Source, W: Write + Seek> Salvage<'_, S, W> {
             } => {
                 self.dropped.push(DroppedChunk {
                     range: ByteRange { start: at, end },
-                    reason,
+                    reason: reason.to_string(),
                     indexed_messages: None,
                 });
                 self.dropped_indexes.push(BTreeMap::new());
@@ -1598,16 +1659,18 @@ fn split_record(records: &[u8]) -> Option<(u8, &[u8], &[u8])> {
 }
 
 /// Every record of a chunk must fit and parse.
-fn check_chunk_records(mut records: &[u8]) -> Result<(), String> {
+fn check_chunk_records(mut records: &[u8]) -> Result<(), ChunkDamage> {
     let mut index = 0u64;
     while !records.is_empty() {
         let Some((opcode, body, rest)) = split_record(records) else {
-            return Err(format!("its record {index} runs past its end"));
+            return Err(ChunkDamage::RecordPastItsEnd { index });
         };
-        if let Err(error) = scan::parse_record(opcode, body) {
-            return Err(format!(
-                "its record {index} (opcode {opcode:#04x}) does not parse: {error}"
-            ));
+        if let Err(source) = scan::parse_record(opcode, body) {
+            return Err(ChunkDamage::RecordParse {
+                index,
+                opcode,
+                source,
+            });
         }
         records = rest;
         index += 1;
