@@ -30,6 +30,9 @@ pub fn is_bad_input(error: &anyhow::Error) -> bool {
         cause.downcast_ref::<ConfigError>().is_some()
             || cause.downcast_ref::<BadInput>().is_some()
             || cause
+                .downcast_ref::<super::files::LaunchRefusal>()
+                .is_some()
+            || cause
                 .downcast_ref::<crate::analysis::budget_input::BudgetInputError>()
                 .is_some()
             || cause

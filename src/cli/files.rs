@@ -1,6 +1,7 @@
 //! The checks of the files a command line names, made before anything is created: an input
 //! is a regular file this process can read, an output can be created, and no output is the
-//! same file as an input or as another output. Each failure is [`BadInput`] (exit code 2).
+//! same file as an input or as another output. Each failure is [`BadInput`] (exit code 2), or
+//! a [`LaunchRefusal`] for a configuration that cannot run as processes (exit code 2 as well).
 
 use std::path::PathBuf;
 
@@ -253,18 +254,35 @@ pub fn check_distinct_files(
     Ok(())
 }
 
+/// Why a configuration cannot run as processes ([`check_launchable`]): input rejected before
+/// anything started (exit code 2).
+#[derive(Debug, thiserror::Error)]
+pub enum LaunchRefusal {
+    /// Not a real-time loop, or a layout of the processes that cannot make progress.
+    #[error(transparent)]
+    RealTime(#[from] crate::config::ConfigError),
+    /// The live view could not listen on `log.live_addr` (taken, or not this machine's).
+    #[error("log.live_addr: {source}{}", cause_of(source))]
+    LiveAddress {
+        #[source]
+        source: crate::tools::live::LiveStartError,
+    },
+}
+
+/// `: CAUSE` of an error with a source, else nothing.
+fn cause_of(error: &dyn std::error::Error) -> String {
+    error
+        .source()
+        .map_or(String::new(), |source| format!(": {source}"))
+}
+
 /// Checks, before anything starts, that `config` can run as processes: a real-time loop
 /// (no `loop.late = "apply"`), and a live view's address free to listen on.
-pub fn check_launchable(config: &crate::config::Config) -> Result<(), BadInput> {
-    config
-        .check_real_time()
-        .map_err(|e| BadInput(e.to_string()))?;
+pub fn check_launchable(config: &crate::config::Config) -> Result<(), LaunchRefusal> {
+    config.check_real_time()?;
     if config.log.live {
-        crate::tools::live::check_address(config.log.live_addr).map_err(|error| {
-            let cause =
-                std::error::Error::source(&error).map_or(String::new(), |s| format!(": {s}"));
-            BadInput(format!("log.live_addr: {error}{cause}"))
-        })?;
+        crate::tools::live::check_address(config.log.live_addr)
+            .map_err(|source| LaunchRefusal::LiveAddress { source })?;
     }
     Ok(())
 }

@@ -17,5 +17,6 @@ pub use args::{ConfigArgs, LoopFlags, ModeArg, PlantArgs, ProcessArgs};
 pub use deploy::{GateArgs, GateOutputs, LoadArgs};
 pub use exit::{EXIT_BAD_INPUT, EXIT_FAILURE, exit_code, is_bad_input, report_error, success_if};
 pub use files::{
-    BadInput, check_distinct_files, check_input_file, check_output_dir, check_output_file,
+    BadInput, LaunchRefusal, check_distinct_files, check_input_file, check_output_dir,
+    check_output_file,
 };
