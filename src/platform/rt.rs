@@ -254,29 +254,53 @@ pub enum RtSetupError {
     #[error("RT step {step} failed and require_rt is set: {reason}")]
     StepFailed {
         step: RtStep,
-        reason: String,
+        #[source]
+        reason: StepFailure,
         /// The OS error number, when the failure came from a syscall.
         os_error: Option<i32>,
     },
 }
 
-struct StepFailure {
-    reason: String,
-    os_error: Option<i32>,
+/// Why one RT step failed (without `require_rt`, the text of a degraded step).
+#[derive(Debug, thiserror::Error)]
+pub enum StepFailure {
+    /// Refused in our own words: a CPU outside the allowed set, a size that does not fit, an
+    /// allocator that will not keep freed memory.
+    #[error("{0}")]
+    Refused(String),
+    /// A system call (`call`, with its arguments) failed.
+    #[error("{call}: {source}")]
+    Os {
+        call: String,
+        #[source]
+        source: io::Error,
+    },
+    /// The heap to prefault could not be reserved.
+    #[error("cannot allocate {kib} KiB: {source}")]
+    Allocation {
+        kib: usize,
+        #[source]
+        source: std::collections::TryReserveError,
+    },
 }
 
 impl StepFailure {
     fn plain(reason: String) -> Self {
-        Self {
-            reason,
-            os_error: None,
-        }
+        Self::Refused(reason)
     }
 
     fn from_os(call: &str, error: io::Error) -> Self {
-        Self {
-            reason: format!("{call}: {error}"),
-            os_error: error.raw_os_error(),
+        Self::Os {
+            call: call.to_owned(),
+            source: error,
+        }
+    }
+
+    /// The OS error number, when the failure came from a syscall.
+    fn os_error(&self) -> Option<i32> {
+        match self {
+            Self::Os { source, .. } => source.raw_os_error(),
+            Self::Refused(_) | Self::Allocation { .. } => None,
         }
     }
 }
@@ -315,12 +339,12 @@ pub fn apply_rt_settings(settings: &RtSettings) -> Result<RtReport, RtSetupError
             Attempt::Failed(failure) if settings.require_rt => {
                 return Err(RtSetupError::StepFailed {
                     step,
-                    reason: failure.reason,
-                    os_error: failure.os_error,
+                    os_error: failure.os_error(),
+                    reason: failure,
                 });
             }
             Attempt::Failed(failure) => RtStepResult::Degraded {
-                reason: failure.reason,
+                reason: failure.to_string(),
             },
         };
         let applied = result == RtStepResult::Applied;
@@ -537,7 +561,7 @@ fn prefault_heap(kib: usize) -> Result<(), StepFailure> {
     let mut buffer: Vec<u8> = Vec::new();
     buffer
         .try_reserve_exact(bytes)
-        .map_err(|error| StepFailure::plain(format!("cannot allocate {kib} KiB: {error}")))?;
+        .map_err(|source| StepFailure::Allocation { kib, source })?;
     let start = buffer.as_mut_ptr();
     for offset in (0..bytes).step_by(page_size()) {
         // SAFETY: offset < capacity; writing (not reading) uninitialised capacity is allowed.
@@ -950,7 +974,7 @@ mod tests {
         match apply_rt_settings(&settings) {
             Err(RtSetupError::StepFailed { step, reason, .. }) => {
                 assert_eq!(step, RtStep::PinCpu);
-                assert!(reason.contains("10000"), "{reason}");
+                assert!(reason.to_string().contains("10000"), "{reason}");
             }
             other => panic!("expected StepFailed, got {other:?}"),
         }
