@@ -407,8 +407,12 @@ pub enum GateFileError {
         limit = MAX_GATE_FILE_BYTES >> 20
     )]
     TooLarge { path: PathBuf },
-    #[error("{origin} is not valid TOML: {message}")]
-    Parse { origin: String, message: String },
+    #[error("{origin} is not valid TOML: {}", source.to_string().trim_end())]
+    Parse {
+        origin: String,
+        #[source]
+        source: toml::de::Error,
+    },
     #[error(
         "{location}: unknown gate threshold `{key}`; a threshold is `<metric>_max`, \
          `<metric>_min` or `status = \"ok\"`, for a metric such as deadline_misses, \
@@ -468,9 +472,9 @@ impl GateFile {
 
     /// Parses gate TOML from `origin` (a path, for messages).
     pub fn parse(origin: &str, text: &str) -> Result<Self, GateFileError> {
-        let table: toml::Table = toml::from_str(text).map_err(|error| GateFileError::Parse {
+        let table: toml::Table = toml::from_str(text).map_err(|source| GateFileError::Parse {
             origin: origin.to_owned(),
-            message: error.to_string().trim_end().to_owned(),
+            source,
         })?;
         let lines = crate::config::key_lines(text);
         let locate = |key: &str| match lines.get(key) {
