@@ -3,7 +3,6 @@
 //! wall time (generous: a loaded debug build, and only hangs should trip it). Failing inputs are saved under the cargo target's
 //! tmp directory, `fuzz-crashes/<target>/`.
 
-#[allow(dead_code)]
 #[path = "../../fuzz/harness.rs"]
 mod harness;
 #[path = "../../fuzz/targets.rs"]
@@ -27,8 +26,15 @@ fn fuzz_target(name: &str) {
         crash_dir: PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("fuzz-crashes"),
         max_saved: 10,
     };
+    // The unmutated seeds keep every invariant: a failure below is the mutation's.
+    for (index, seed) in target.seeds.iter().enumerate() {
+        harness::replay(&target, seed)
+            .unwrap_or_else(|broken| panic!("{name}: seed {index} breaks an invariant: {broken}"));
+    }
     let outcome = harness::fuzz(&target, &campaign);
+    assert_eq!(outcome.target, name);
     assert_eq!(outcome.inputs, INPUTS);
+    assert!(outcome.inputs_per_second() > 0.0, "{name}: no input ran");
     assert_eq!(
         outcome.failures(),
         0,
