@@ -853,9 +853,6 @@ pub fn wait_readable(listener: &Listener<Ipc>, timeout_ns: u64) -> rustix::io::R
         fd,
         rustix::event::PollFlags::IN,
     )];
-    let timeout = rustix::event::Timespec {
-        tv_sec: (timeout_ns / 1_000_000_000) as i64,
-        tv_nsec: (timeout_ns % 1_000_000_000) as i64,
-    };
+    let timeout = crate::platform::rt::timespec_from_ns(timeout_ns);
     Ok(rustix::event::poll(&mut fds, Some(&timeout))? > 0)
 }

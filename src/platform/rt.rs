@@ -80,7 +80,8 @@ pub fn wait_until_ns(deadline_ns: u64, spin_ns: u64) -> u64 {
     }
 }
 
-fn timespec_from_ns(ns: u64) -> rustix::time::Timespec {
+/// Nanoseconds as a rustix `Timespec` (an absolute deadline or a timeout).
+pub fn timespec_from_ns(ns: u64) -> rustix::time::Timespec {
     rustix::time::Timespec {
         // u64 nanoseconds / 1e9 is below 2^35, which every i64 holds.
         tv_sec: (ns / NANOS_PER_SECOND) as i64,
