@@ -99,6 +99,9 @@ struct Streak {
     /// The plant's longest own stall in the whole run: how late it woke from a sleep that
     /// followed a cycle which had ended in time (no wait involved).
     own_stall_ns: u64,
+    /// Ticks the plant skipped outside the streak, where the controller answered in time: what
+    /// the host took from the plant whatever the controller did.
+    skipped_outside: u64,
 }
 
 impl Streak {
@@ -160,9 +163,44 @@ fn cycle_rows(out: &std::path::Path) -> Vec<CycleRow> {
         .collect()
 }
 
+const PERIOD_NS: u64 = 1_000_000;
+
+/// More ticks than this skipped outside the stall (in the ~3.7 s of the run where the
+/// controller answers in time; a quiet host skips none to a few) show a host that took the
+/// plant's CPU for whole periods at a time during this run: a check of the plant's clock that
+/// fails then cannot tell the host's theft from the wait's, and the attempt is run again once.
+const HOST_TOOK_THE_PLANT: u64 = 10;
+
+/// A check of the plant's clock through the stall. When it fails in a run whose host visibly
+/// took the plant's CPU outside the stall as well, the attempt could not observe the stall on
+/// its own: `Err`, and [`common::observed`] runs it once more. Otherwise the failure is the
+/// test's.
+fn clock_check(
+    holds: bool,
+    streak: &Streak,
+    failure: impl FnOnce() -> String,
+) -> Result<(), String> {
+    if holds {
+        return Ok(());
+    }
+    let failure = failure();
+    if streak.skipped_outside > HOST_TOOK_THE_PLANT {
+        Err(format!(
+            "{failure}; the host also took the plant's CPU outside the stall ({} ticks skipped \
+             there, more than {HOST_TOOK_THE_PLANT})",
+            streak.skipped_outside
+        ))
+    } else {
+        panic!(
+            "{failure} ({} ticks skipped outside the stall: a quiet host)",
+            streak.skipped_outside
+        )
+    }
+}
+
 fn longest_miss_streak(out: &std::path::Path) -> Streak {
     let rows = cycle_rows(out);
-    let period_ns = 1_000_000u64;
+    let period_ns = PERIOD_NS;
     // Whether the cycle before row `i` ran past row i's tick (its wait did not end in time).
     let previous_overran = |i: usize| {
         i.checked_sub(1)
@@ -181,6 +219,7 @@ fn longest_miss_streak(out: &std::path::Path) -> Streak {
         stretched_waits: 0,
         skipped_own: 0,
         own_stall_ns,
+        skipped_outside: 0,
     };
     let mut best = empty(0);
     let mut current = empty(0);
@@ -211,6 +250,12 @@ fn longest_miss_streak(out: &std::path::Path) -> Streak {
             best = Streak { ..current };
         }
     }
+    let streak_cycles = best.first..best.first + best.misses;
+    best.skipped_outside = rows
+        .iter()
+        .filter(|row| !streak_cycles.contains(&row.cycle))
+        .map(|row| row.wake_ns.saturating_sub(row.scheduled_ns) / period_ns)
+        .sum();
     best
 }
 
@@ -220,109 +265,134 @@ fn count(report: &Value, key: &str) -> u64 {
         .unwrap_or_else(|| panic!("report has no {key}: {report:#}"))
 }
 
+/// The report's figures a failure message names (the whole report goes to stderr first: a
+/// CI log keeps a failure's last lines).
+fn run_figures(report: &Value) -> String {
+    format!(
+        "status {}, {} cycles, {} skipped ticks in {} stalls, {} lost records",
+        report["status"],
+        report["cycles_completed"],
+        report["skipped_ticks"],
+        report["stalls"],
+        report["lost_records"]
+    )
+}
+
 #[test]
 fn a_300_ms_controller_stop_at_1_khz_ends_the_run_at_exactly_the_default_limit() {
-    let (output, report, _, out) = run_with_stalled_controller("stall-default-limit", &[]);
-    assert_eq!(report["status"], "controller_lost", "{report:#}");
-    assert_eq!(output.status.code(), Some(1), "{report:#}");
-    assert_eq!(report["exit_code"], 1, "{report:#}");
-    // Exactly the streak of the default, 50 ms = 50 cycles at 1 kHz, named as the default.
-    let errors = report["errors"].to_string();
-    assert!(
-        errors.contains("controller lost: 50 consecutive deadline misses")
-            && errors.contains("loop.controller_lost_after_ms = 50 ms (the default), 50 cycles"),
-        "{report:#}"
-    );
-    // The 50 commands the stopped controller never sent are not records the log lost.
-    assert_eq!(report["lost_records"], 0, "{report:#}");
-    // The plant's clock went on: the 50 misses took 50 periods, not 50 tick-rounded waits of
-    // several ticks each (what the host steals from the plant skips a few ticks at most).
-    let streak = longest_miss_streak(&out);
-    assert_eq!(streak.misses, 50, "{report:#}");
-    assert!(
-        streak.skipped_ticks() * 2 < streak.misses,
-        "the stall was charged to the plant's clock: {} skipped ticks inside the {} misses \
-         from cycle {}: {report:#}",
-        streak.skipped_ticks(),
-        streak.misses,
-        streak.first
-    );
+    common::observed("a 300 ms stall ending at the default limit", |attempt| {
+        let (output, report, _, out) =
+            run_with_stalled_controller(&format!("stall-default-limit-{attempt}"), &[]);
+        eprintln!("{report:#}");
+        let figures = run_figures(&report);
+        assert_eq!(report["status"], "controller_lost", "{figures}");
+        assert_eq!(output.status.code(), Some(1), "{figures}");
+        assert_eq!(report["exit_code"], 1, "{figures}");
+        // Exactly the streak of the default, 50 ms = 50 cycles at 1 kHz, named as the default.
+        let errors = report["errors"].to_string();
+        assert!(
+            errors.contains("controller lost: 50 consecutive deadline misses")
+                && errors
+                    .contains("loop.controller_lost_after_ms = 50 ms (the default), 50 cycles"),
+            "{figures}: {errors}"
+        );
+        // The 50 commands the stopped controller never sent are not records the log lost.
+        assert_eq!(report["lost_records"], 0, "{figures}");
+        let streak = longest_miss_streak(&out);
+        assert_eq!(streak.misses, 50, "{figures}");
+        // The plant's clock went on: the 50 misses took 50 periods, not 50 tick-rounded waits of
+        // several ticks each (what the host steals from the plant skips a few ticks at most).
+        clock_check(streak.skipped_ticks() * 2 < streak.misses, &streak, || {
+            format!(
+                "{figures}: the stall was charged to the plant's clock: {} skipped ticks inside \
+                 the {} misses from cycle {}",
+                streak.skipped_ticks(),
+                streak.misses,
+                streak.first
+            )
+        })
+    });
 }
 
 #[test]
 fn a_300_ms_controller_stop_with_the_limit_off_is_one_miss_per_period() {
-    let (output, report, stop, out) = run_with_stalled_controller(
-        "stall-no-limit",
-        &["--set", "loop.max_consecutive_misses=0"],
-    );
-    // The torque held through the whole stop can throw the arm until it diverges after it:
-    // physics, not the clock. Anything else ended the run for another reason.
-    let status = report["status"].as_str().unwrap_or_default();
-    assert!(status == "ok" || status == "diverged", "{report:#}");
-    assert_eq!(
-        output.status.code(),
-        Some(if status == "ok" { 0 } else { 1 }),
-        "{report:#}"
-    );
-    let completed = count(&report, "cycles_completed");
-    // The stop in periods of 1 ms: at least `inner`, at most `outer` (see [`StopWindow`]).
-    let (inner, outer) = (
-        stop.inner.as_nanos() as u64 / 1_000_000,
-        stop.outer.as_nanos().div_ceil(1_000_000) as u64,
-    );
-    let streak = longest_miss_streak(&out);
-    let figures = format!(
-        "a stop of {inner}-{outer} ms: a streak of {} misses from cycle {}; ticks skipped in it: \
-         {} after late waits, {} after {} waits stretched no more than the plant's own longest \
-         stall ({} us), {} after the plant's own late wake-ups",
-        streak.misses,
-        streak.first,
-        streak.skipped_after_wait,
-        streak.skipped_after_stretched_wait,
-        streak.stretched_waits,
-        streak.own_stall_ns / 1000,
-        streak.skipped_own,
-    );
-    eprintln!("{figures}");
-    // Every period of the stop is a missed cycle of its own, or a tick the plant skipped: the
-    // streak covers the stop, less a few periods (a SIGSTOP takes effect when the controller
-    // next runs, and its first missed deadline is half a period after the state it missed).
-    // Before the plant's deadline wait was fixed: 39 misses and 261 skipped ticks in 300 ms.
-    assert!(
-        streak.misses + streak.skipped_ticks() + 5 >= inner,
-        "{figures}: the streak does not cover the stop: {report:#}"
-    );
-    // The controller answers again as soon as it runs: the streak ends within 10 periods of
-    // the SIGCONT (it first works through the stale states its subscriber buffered during the
-    // stop, ~10 us each, oldest first, and the plant discards their torques as late). Not a
-    // host-steal bound: time stolen from CPU 0 after the SIGCONT stalls the plant too, whose
-    // late wake-ups then skip ticks instead of missing more cycles.
-    assert!(
-        streak.misses <= outer + 10,
-        "{figures}: the controller stayed silent after its SIGCONT: {report:#}"
-    );
-    // The plant's clock went on through the stop: its torque wait ends at each deadline. At
-    // most 2 ticks are skipped after waits that ended late, except where the host stretched a
-    // wait no more than it stretched the plant's own sleeps in the same run (under load this
-    // VM leaves the plant unscheduled for 3-10 ms at times, with or without a controller to
-    // wait for). Those must stay a few: a wait rounded to the scheduler tick ends late on
-    // every miss, which no stall of the plant's own can excuse.
-    assert!(
-        streak.skipped_after_wait <= 2,
-        "{figures}: the stall was charged to the plant's clock: {report:#}"
-    );
-    assert!(
-        streak.stretched_waits * 10 <= streak.misses,
-        "{figures}: too many waits of the streak ended late: {report:#}"
-    );
-    // The streak ended before the run did: it is the whole stop, not one cut short.
-    assert!(
-        streak.first + streak.misses < completed,
-        "the run ended inside the streak (cycle {completed}): {report:#}"
-    );
-    if status == "ok" {
-        assert_eq!(completed, 4001, "{report:#}");
-    }
+    common::observed("a 300 ms stall with the limit off", |attempt| {
+        let (output, report, stop, out) = run_with_stalled_controller(
+            &format!("stall-no-limit-{attempt}"),
+            &["--set", "loop.max_consecutive_misses=0"],
+        );
+        eprintln!("{report:#}");
+        let run = run_figures(&report);
+        // The torque held through the whole stop can throw the arm until it diverges after it:
+        // physics, not the clock. Anything else ended the run for another reason.
+        let status = report["status"].as_str().unwrap_or_default();
+        assert!(status == "ok" || status == "diverged", "{run}");
+        assert_eq!(
+            output.status.code(),
+            Some(if status == "ok" { 0 } else { 1 }),
+            "{run}"
+        );
+        let completed = count(&report, "cycles_completed");
+        // The stop in periods of 1 ms: at least `inner`, at most `outer` (see [`StopWindow`]).
+        let (inner, outer) = (
+            stop.inner.as_nanos() as u64 / 1_000_000,
+            stop.outer.as_nanos().div_ceil(1_000_000) as u64,
+        );
+        let streak = longest_miss_streak(&out);
+        let figures = format!(
+            "{run}; a stop of {inner}-{outer} ms: a streak of {} misses from cycle {} ({} ticks skipped outside it); ticks \
+             skipped in it: {} after late waits, {} after {} waits stretched no more than the \
+             plant's own longest stall ({} us), {} after the plant's own late wake-ups",
+            streak.misses,
+            streak.first,
+            streak.skipped_outside,
+            streak.skipped_after_wait,
+            streak.skipped_after_stretched_wait,
+            streak.stretched_waits,
+            streak.own_stall_ns / 1000,
+            streak.skipped_own,
+        );
+        eprintln!("{figures}");
+        // Every period of the stop is a missed cycle of its own, or a tick the plant skipped: the
+        // streak covers the stop, less a few periods (a SIGSTOP takes effect when the controller
+        // next runs, and its first missed deadline is half a period after the state it missed).
+        // Before the plant's deadline wait was fixed: 39 misses and 261 skipped ticks in 300 ms.
+        assert!(
+            streak.misses + streak.skipped_ticks() + 5 >= inner,
+            "{figures}: the streak does not cover the stop"
+        );
+        // The controller answers again as soon as it runs: the streak ends within 10 periods of
+        // the SIGCONT (it first works through the stale states its subscriber buffered during
+        // the stop, ~10 us each, oldest first, and the plant discards their torques as late).
+        // Not a host-steal bound: time stolen from CPU 0 after the SIGCONT stalls the plant too,
+        // whose late wake-ups then skip ticks instead of missing more cycles.
+        assert!(
+            streak.misses <= outer + 10,
+            "{figures}: the controller stayed silent after its SIGCONT"
+        );
+        // The streak ended before the run did: it is the whole stop, not one cut short.
+        assert!(
+            streak.first + streak.misses < completed,
+            "{figures}: the run ended inside the streak (cycle {completed})"
+        );
+        if status == "ok" {
+            assert_eq!(completed, 4001, "{figures}");
+        }
+        // The plant's clock went on through the stop: its torque wait ends at each deadline. At
+        // most 2 ticks are skipped after waits that ended late, except where the host stretched
+        // a wait no more than it stretched the plant's own sleeps in the same run (under load
+        // this VM leaves the plant unscheduled for 3-10 ms at times, with or without a
+        // controller to wait for). Those must stay a few: a wait rounded to the scheduler tick
+        // ends late on every miss, which no stall of the plant's own can excuse.
+        clock_check(streak.skipped_after_wait <= 2, &streak, || {
+            format!("{figures}: the stall was charged to the plant's clock")
+        })?;
+        clock_check(
+            streak.stretched_waits * 10 <= streak.misses,
+            &streak,
+            || format!("{figures}: too many waits of the streak ended late"),
+        )
+    });
 }
 
 #[test]
