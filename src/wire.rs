@@ -108,8 +108,10 @@ pub mod source {
     pub const ZERO: u32 = 2;
 }
 
-/// Switches a cycle record carries: the real-time plant never needs more than two (the torque
-/// in force, then the command or the zero fallback).
+/// Switches a cycle record carries, and so a sample holds in every runner
+/// (`timing::machine::MAX_SWITCHES`): two without `loop.late = "apply"` (the torque in force,
+/// then the command or the zero fallback); with it, room for two late commands more in one
+/// sample before the next arrival is deferred to the following one.
 pub const WIRE_SWITCHES: usize = 4;
 
 /// Plant → logger: cycle k, complete — the state, what acted when, every stamp, the verdict.

@@ -993,6 +993,7 @@ fn resume_point(
     let commands_from = start.saturating_sub(RESUME_COMMANDS).max(known_from);
     let mut commands = Vec::new();
     let mut before = None;
+    let mut silent_streak = 0;
     let mut at = None;
     for group in stream.records(CycleRange {
         first: commands_from,
@@ -1004,6 +1005,13 @@ fn resume_point(
                 let tau: [f64; 2] = command.output.tau.into();
                 let valid = command.flags == 0 && tau.iter().all(|v| v.is_finite());
                 commands.push((command.cycle, tau, valid));
+            }
+            if let Some(timing) = &group.timing {
+                silent_streak = if timing.verdict.took_a_command() {
+                    0
+                } else {
+                    silent_streak + 1
+                };
             }
             if group.cycle + 1 == start {
                 before = group.timing.map(|t| t.verdict);
@@ -1020,6 +1028,7 @@ fn resume_point(
         sample,
         scheduled_ns: timing.stamps.scheduled_ns,
         miss_streak: before.miss_streak,
+        silent_streak,
         in_force: before.switches.last(),
         commands,
         commands_from,

@@ -202,6 +202,7 @@ struct Counts {
     cycles: u64,
     deadline_misses: u64,
     late_torques: u64,
+    late_applied: u64,
     skipped_ticks: u64,
 }
 
@@ -213,6 +214,7 @@ impl Counts {
                 cycles: plant.cycles_completed,
                 deadline_misses: plant.deadline_misses,
                 late_torques: plant.late_torques,
+                late_applied: plant.late_applied,
                 skipped_ticks: plant.skipped_ticks,
             },
             (None, Some(check)) => Self {
@@ -220,6 +222,7 @@ impl Counts {
                 cycles: check.cycles_logged,
                 deadline_misses: check.recomputed.deadline_misses,
                 late_torques: check.recomputed.late_discarded,
+                late_applied: check.recomputed.late_applied,
                 skipped_ticks: check.recomputed.skipped_ticks,
             },
             (None, None) => Self {
@@ -227,6 +230,7 @@ impl Counts {
                 cycles: 0,
                 deadline_misses: 0,
                 late_torques: 0,
+                late_applied: 0,
                 skipped_ticks: 0,
             },
         }
@@ -252,7 +256,11 @@ pub struct RunReport {
     #[serde(default)]
     pub counted_from: CountedFrom,
     pub deadline_misses: u64,
+    /// Late torques discarded.
     pub late_torques: u64,
+    /// Late torques that acted (`loop.late = "apply"`).
+    #[serde(default)]
+    pub late_applied: u64,
     /// Grid ticks the plant dropped after waking more than a period late (host stalls).
     pub skipped_ticks: u64,
     pub lost_records: u64,
@@ -583,6 +591,7 @@ impl RunReport {
             counted_from: counts.from,
             deadline_misses: counts.deadline_misses,
             late_torques: counts.late_torques,
+            late_applied: counts.late_applied,
             skipped_ticks: counts.skipped_ticks,
             // Counted from the log when it could be read; else the logger's own count, with
             // what it received but could not write (a full disk).
@@ -725,6 +734,13 @@ impl RunReport {
             self.skipped_ticks,
             self.lost_records
         );
+        if self.late_applied > 0 {
+            let _ = writeln!(
+                out,
+                "late torques applied {} (loop.late = \"apply\": each acted from its arrival)",
+                self.late_applied
+            );
+        }
         match self.counted_from {
             CountedFrom::PlantSummary => {}
             CountedFrom::Log => {

@@ -404,9 +404,17 @@ pub fn controller_lost_sentence(config: &Config, cycle: u64) -> String {
         ),
         _ => "loop.max_consecutive_misses".to_owned(),
     };
-    format!(
-        "the controller was lost at cycle {cycle}: {} deadline misses in a row ({}; 0 disables \
-         the stop)",
-        limit.cycles, limit_key
-    )
+    match config.loop_.late {
+        crate::config::LatePolicy::Discard => format!(
+            "the controller was lost at cycle {cycle}: {} deadline misses in a row ({}; 0 \
+             disables the stop)",
+            limit.cycles, limit_key
+        ),
+        crate::config::LatePolicy::Apply => format!(
+            "the controller was lost at cycle {cycle}: no command arrived in {} cycles in a row \
+             ({}; 0 disables the stop; with loop.late = \"apply\" late commands count as \
+             arrived)",
+            limit.cycles, limit_key
+        ),
+    }
 }

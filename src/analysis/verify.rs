@@ -13,7 +13,7 @@ use crate::config::Config;
 use crate::log::{CycleRecords, LogReadError, LoggedState};
 use crate::sim::{Taken, Timeline, TimelineError, Wait};
 use crate::timing::machine::{
-    Arrival, ArrivalOutcome, CycleVerdict, Switch, TimingMachine, TimingRules,
+    Arrival, ArrivalOutcome, CycleVerdict, Streaks, Switch, TimingMachine, TimingRules,
 };
 
 /// One torque the plant took during a cycle's wait, as the log records it.
@@ -395,9 +395,25 @@ impl VerdictChecker {
                 (Some(previous), None) => previous.switches.last(),
                 (None, _) => self.in_force_before_first.unwrap_or_default(),
             };
-            machine.resume_at(record.cycle, record.stamps.scheduled_ns, streak, in_force);
+            // The silent streak is not in the record: its claim is the lost flag, which a
+            // silent cycle raises only one short of the limit.
+            let silent = if logged.controller_lost && !logged.took_a_command() {
+                machine.rules().max_consecutive_misses.saturating_sub(1)
+            } else {
+                0
+            };
+            let before = Streaks {
+                misses: streak,
+                silent,
+            };
+            machine.resume_at(record.cycle, record.stamps.scheduled_ns, before, in_force);
         } else if record.cycle == 0 {
-            machine.resume_at(0, record.stamps.scheduled_ns, 0, Switch::default());
+            machine.resume_at(
+                0,
+                record.stamps.scheduled_ns,
+                Streaks::default(),
+                Switch::default(),
+            );
         }
         let grid_ns = machine.next_scheduled_ns();
         let (scheduled, wake) = (record.stamps.scheduled_ns, record.stamps.wake_ns);

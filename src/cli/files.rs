@@ -277,8 +277,8 @@ fn cause_of(error: &dyn std::error::Error) -> String {
         .map_or(String::new(), |source| format!(": {source}"))
 }
 
-/// Checks, before anything starts, that `config` can run as processes: a real-time loop
-/// (no `loop.late = "apply"`), and a live view's address free to listen on.
+/// Checks, before anything starts, that `config` can run as processes: a layout that can make
+/// progress, and a live view's address free to listen on.
 pub fn check_launchable(config: &crate::config::Config) -> Result<(), LaunchRefusal> {
     config.check_real_time()?;
     if config.log.live {

@@ -168,8 +168,7 @@ pub enum ActuationMode {
 pub enum LatePolicy {
     /// Counted and dropped.
     Discard,
-    /// Transport delay: it still acts from its arrival unless a newer command already did
-    /// (simulated time only).
+    /// Transport delay: it still acts from its arrival unless a newer command already did.
     Apply,
 }
 
@@ -1108,22 +1107,9 @@ impl Config {
     }
 
     /// The real-time loop's own limits, beyond what [`Self::validate`] checks for every
-    /// runner: `late = "apply"` lives in simulated time only (the real-time plant would have
-    /// to integrate sample k only at tick k+1 to apply a late torque from its arrival); and
-    /// a layout of the processes that cannot make progress ([`crate::config::layout::Layout::refusal`])
-    /// is refused before anything starts.
+    /// runner: a layout of the processes that cannot make progress
+    /// ([`crate::config::layout::Layout::refusal`]) is refused before anything starts.
     pub fn check_real_time(&self) -> Result<(), ConfigError> {
-        if self.loop_.late == LatePolicy::Apply {
-            return Err(ConfigError::Invalid {
-                key: "loop.late".into(),
-                reason: InvalidReason::Rule(
-                    "\"apply\" exists in simulated time only (`anpid sim --latency`, \
-                     `anpid budget`); the real-time plant discards late torques"
-                        .into(),
-                ),
-                location: "the configuration of this run".into(),
-            });
-        }
         if let Some(refusal) = crate::config::layout::Layout::of(self).refusal() {
             return Err(refusal.into());
         }

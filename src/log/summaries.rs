@@ -55,7 +55,11 @@ pub struct PlantSummary {
     pub cycles_planned: u64,
     pub cycles_completed: u64,
     pub deadline_misses: u64,
+    /// Late torques discarded.
     pub late_torques: u64,
+    /// Late torques that acted (`loop.late = "apply"`).
+    #[serde(default)]
+    pub late_applied: u64,
     pub longest_miss_streak: u64,
     /// Ticks of the grid dropped after wake-ups more than a period late (`loop.overrun = skip`).
     pub skipped_ticks: u64,

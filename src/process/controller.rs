@@ -247,6 +247,9 @@ fn run_loop(
 
     // Fault injection for the fault tests: a non-finite torque at this cycle.
     let nan_torque_at = crate::process::test_fault("nan_torque_at");
+    // And a slow link's delay: every torque leaves this long after its state came.
+    let delay_torque_ns =
+        crate::process::test_fault("delay_torque_us").map(|us| us.saturating_mul(1000));
     // RT path begins: from the first state to the end marker.
     loop {
         if stop.stop_requested() {
@@ -315,6 +318,9 @@ fn run_loop(
         counters.non_finite += u64::from(!command.is_valid());
         command.state_published_ns = state.published_ns;
         command.state_received_ns = state_received_ns;
+        if let Some(delay_ns) = delay_torque_ns {
+            clock.wait_until_ns(state_received_ns.saturating_add(delay_ns), 0);
+        }
         command.published_ns = clock.now_ns();
         command_publisher
             .send_copy(command)

@@ -505,6 +505,11 @@ pub fn check_log(path: &Path, plant: Option<&crate::log::summaries::PlantSummary
                     recomputed.late_discarded,
                 ),
                 (
+                    "late torques applied",
+                    plant.late_applied,
+                    recomputed.late_applied,
+                ),
+                (
                     "skipped ticks",
                     plant.skipped_ticks,
                     recomputed.skipped_ticks,

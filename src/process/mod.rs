@@ -75,9 +75,9 @@ pub fn write_summary<T: Serialize>(
     result
 }
 
-/// The cycle of a fault injected on purpose for the fault tests: the environment variable
+/// A fault injected on purpose for the fault tests: the environment variable
 /// `ANPID_TEST_FAULT` holds comma-separated `name=K` items (`nan_state_at=K` in the plant,
-/// `nan_torque_at=K` in the controller). Read once, before the loop.
+/// `nan_torque_at=K` and `delay_torque_us=US` in the controller). Read once, before the loop.
 pub fn test_fault(name: &str) -> Option<u64> {
     let spec = std::env::var("ANPID_TEST_FAULT").ok()?;
     spec.split(',').find_map(|item| {

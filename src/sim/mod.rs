@@ -360,6 +360,9 @@ pub struct ResumePoint {
     pub scheduled_ns: u64,
     /// Consecutive misses before the first cycle.
     pub miss_streak: u64,
+    /// Consecutive cycles before the first one whose wait took no command
+    /// ([`crate::timing::machine::TimingMachine::silent_streak`]).
+    pub silent_streak: u64,
     /// The torque in force at the end of the cycle before.
     pub in_force: crate::timing::machine::Switch,
     /// Earlier commands (cycle, τ, valid) that may arrive during the run.
@@ -399,7 +402,10 @@ pub fn run_controller_from(
         machine.resume_at(
             first,
             resume.scheduled_ns,
-            resume.miss_streak,
+            crate::timing::machine::Streaks {
+                misses: resume.miss_streak,
+                silent: resume.silent_streak,
+            },
             resume.in_force,
         );
         for &(cycle, tau, valid) in &resume.commands {

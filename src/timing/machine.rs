@@ -26,8 +26,11 @@
 //!   plant-side preemption after the wait is charged to the controller.
 //! * **Late torques.** A torque that is not on time is late, in whichever cycle's wait it shows
 //!   up (its own, after the deadline, or a later one). With `loop.late = "discard"` it is counted
-//!   and dropped. With `"apply"` (transport delay, simulated time only) it still acts from its
-//!   arrival instant, unless a newer command has already arrived; its own cycle is still a miss.
+//!   and dropped. With `"apply"` (transport delay) it still acts from its arrival instant, unless
+//!   a newer command has already arrived; its own cycle is still a miss. With `"apply"` the wait
+//!   of cycle k takes every arrival before the next tick (and torque k up to its deadline, should
+//!   that lie beyond it), so sample k is integrated once all of its switching instants are known:
+//!   the real-time plant at the start of cycle k + 1, simulated time at once.
 //! * **Actuation.** `whole_sample`: the cycle's resolved torque (the on-time command, else the
 //!   fallback) acts over the whole sample. `at_arrival`: the command of cycle k acts from
 //!   `a_k = received − scheduled` into the sample (the physical delay since the tick, the plant's
@@ -38,8 +41,10 @@
 //! * **Fallback.** `hold` keeps the torque in force; `zero` switches to zero torque. At cycle 0
 //!   the torque in force is zero.
 //! * **Lost.** `loop.max_consecutive_misses` (or `loop.controller_lost_after_ms` in periods) misses in a row (exactly that many) end the run:
-//!   the controller is lost. That cycle is still integrated (with the fallback) and logged.
-//!   0 disables the stop.
+//!   the controller is lost. With `late = "apply"` late commands still act, so the count is of
+//!   cycles in a row whose wait took no command at all ([`TimingMachine::silent_streak`]): the
+//!   controller is lost when it is silent, not when it is merely late. That cycle is still
+//!   integrated (with the fallback) and logged. 0 disables the stop.
 //! * **Lockstep** waits for every torque, bounded by the watchdog (`loop.watchdog_ms` after the
 //!   state's publication); every torque acts over its whole sample, so the trajectory is the one
 //!   of `anpid sim`. A non-finite or flagged torque ends a lockstep run: a fallback would break
@@ -75,11 +80,12 @@ pub struct Switch {
     pub command_cycle: Option<u64>,
 }
 
-/// How many switches one sample holds. The real-time plant needs at most two (the torque in
-/// force, then the command or the fallback); only `late = "apply"` in simulated time can need
-/// more. An arrival that finds the list full takes effect at the start of the next sample
-/// (counted in [`CycleVerdict::deferred_switches`]), so the rule stays exact and defined.
-pub const MAX_SWITCHES: usize = 16;
+/// How many switches one sample holds: as many as a cycle record carries, in every runner, so
+/// that a re-simulation of a real run decides as the plant did. Without `late = "apply"` a
+/// sample needs at most two (the torque in force, then the command or the fallback). An
+/// arrival that finds the list full takes effect at the start of the next sample (counted in
+/// [`CycleVerdict::deferred_switches`]), so the rule stays exact and defined.
+pub const MAX_SWITCHES: usize = crate::wire::WIRE_SWITCHES;
 
 /// The piecewise-constant torque of one sample, in time order, the first at offset 0.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -315,7 +321,8 @@ pub struct CycleVerdict {
     pub skipped_ticks: u64,
     /// Consecutive misses up to and including this cycle.
     pub miss_streak: u64,
-    /// This cycle made the streak reach `max_consecutive_misses`: the run ends after it.
+    /// This cycle made the streak that loses the controller (the miss streak, or with
+    /// `late = "apply"` the silent streak, [`TimingMachine::silent_streak`]) reach `max_consecutive_misses`: the run ends after it.
     pub controller_lost: bool,
     pub switches: Switches,
 }
@@ -344,6 +351,15 @@ struct Open {
     deferred: u32,
 }
 
+/// The streaks before a cycle the machine takes up at ([`TimingMachine::resume_at`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Streaks {
+    /// Deadline misses in a row.
+    pub misses: u64,
+    /// Cycles in a row whose wait took no command ([`TimingMachine::silent_streak`]).
+    pub silent: u64,
+}
+
 /// The timing rules with their state: feed it one cycle at a time.
 ///
 /// ```text
@@ -365,6 +381,7 @@ pub struct TimingMachine {
     cycle: u64,
     counters: TimingCounters,
     streak: u64,
+    silent_streak: u64,
     /// The torque acting at the end of the last sample.
     in_force: Switch,
     /// The newest command that has acted (for `late = "apply"`).
@@ -373,6 +390,23 @@ pub struct TimingMachine {
     deferred: Option<Switch>,
     switches: Switches,
     open: Open,
+}
+
+impl CycleVerdict {
+    /// Whether this cycle's wait took a command of the controller, on time or late: the rule
+    /// of the silent streak, readable from the record alone.
+    pub fn took_a_command(&self) -> bool {
+        took_a_command(
+            self.torque_received_ns,
+            self.late_discarded,
+            self.late_applied,
+        )
+    }
+}
+
+/// A wait took a command when it took torque k (on time or not) or a late one of any cycle.
+fn took_a_command(torque_received_ns: Option<u64>, late_discarded: u32, late_applied: u32) -> bool {
+    torque_received_ns.is_some() || late_discarded > 0 || late_applied > 0
 }
 
 impl TimingMachine {
@@ -386,6 +420,7 @@ impl TimingMachine {
             cycle: 0,
             counters: TimingCounters::default(),
             streak: 0,
+            silent_streak: 0,
             in_force: Switch::default(),
             newest_applied: None,
             deferred: None,
@@ -407,6 +442,14 @@ impl TimingMachine {
         self.counters
     }
 
+    /// Consecutive cycles up to and including the last completed one whose wait took no
+    /// command at all, neither torque k nor a late one ([`CycleVerdict::took_a_command`]):
+    /// with `late = "apply"`, the streak that loses the controller. Not in the cycle record:
+    /// recomputable from the records before.
+    pub fn silent_streak(&self) -> u64 {
+        self.silent_streak
+    }
+
     /// The torque acting at the end of the last completed sample.
     pub fn torque_in_force(&self) -> Switch {
         self.in_force
@@ -424,13 +467,14 @@ impl TimingMachine {
 
     /// Continues at `cycle`, scheduled at `scheduled_ns`, after a stretch the machine did not
     /// see (a re-check of a log with lost records): the history it cannot recompute — the miss
-    /// streak before the cycle and the torque in force — is taken as given.
-    pub fn resume_at(&mut self, cycle: u64, scheduled_ns: u64, streak: u64, in_force: Switch) {
+    /// and silent streaks before the cycle and the torque in force — is taken as given.
+    pub fn resume_at(&mut self, cycle: u64, scheduled_ns: u64, before: Streaks, in_force: Switch) {
         self.cycle = cycle;
         self.anchor_cycle = cycle;
         self.anchor_ns = scheduled_ns;
         self.anchor_skipped = self.counters.skipped_ticks;
-        self.streak = streak;
+        self.streak = before.misses;
+        self.silent_streak = before.silent;
         self.in_force = in_force;
         self.deferred = None;
         self.newest_applied = in_force.command_cycle;
@@ -576,8 +620,20 @@ impl TimingMachine {
             self.streak = 0;
         }
         self.counters.longest_miss_streak = self.counters.longest_miss_streak.max(self.streak);
+        let torque_received_ns = open.current.map(|(received, _, _)| received);
+        self.silent_streak =
+            if took_a_command(torque_received_ns, open.late_discarded, open.late_applied) {
+                0
+            } else {
+                self.silent_streak + 1
+            };
         let limit = self.rules.max_consecutive_misses;
-        let controller_lost = limit > 0 && verdict.is_miss() && self.streak == limit;
+        let controller_lost = limit > 0
+            && verdict.is_miss()
+            && match self.rules.late {
+                LatePolicy::Discard => self.streak == limit,
+                LatePolicy::Apply => self.silent_streak == limit,
+            };
         let skipped_ticks = self.ticks_to_skip();
         self.counters.skipped_ticks += skipped_ticks;
         self.counters.late_discarded += u64::from(open.late_discarded);
@@ -591,7 +647,7 @@ impl TimingMachine {
             wake_ns: open.wake_ns,
             deadline_ns: open.deadline_ns,
             wait_end_ns,
-            torque_received_ns: open.current.map(|(received, _, _)| received),
+            torque_received_ns,
             torque_valid: open.current.is_none_or(|(_, _, valid)| valid),
             verdict,
             source,

@@ -432,3 +432,30 @@ fn both_forms_of_the_controller_lost_limit_at_once_are_refused() {
     );
     assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
 }
+
+#[test]
+fn with_late_apply_a_stopped_controller_is_lost_once_silent_for_the_limit() {
+    let (output, report, _, out) =
+        run_with_stalled_controller("stall-late-apply", &["--set", "loop.late=apply"]);
+    eprintln!("{report:#}");
+    let figures = run_figures(&report);
+    assert_eq!(report["status"], "controller_lost", "{figures}");
+    assert_eq!(output.status.code(), Some(1), "{figures}");
+    // Late commands count as arrived: what ends the run is 50 cycles in which none came.
+    let errors = report["errors"].to_string();
+    assert!(
+        errors.contains("controller lost: no command arrived in 50 consecutive cycles")
+            && errors.contains("loop.controller_lost_after_ms = 50 ms (the default), 50 cycles"),
+        "{figures}: {errors}"
+    );
+    assert_eq!(report["lost_records"], 0, "{figures}");
+    assert_eq!(report["log_check"]["verdict_disagreements"], 0, "{figures}");
+    // The run ends in the stop's streak: the last 50 cycles took nothing.
+    let streak = longest_miss_streak(&out);
+    assert!(streak.misses >= 50, "{figures}");
+    assert_eq!(
+        streak.first + streak.misses,
+        count(&report, "cycles_completed"),
+        "{figures}"
+    );
+}

@@ -24,6 +24,7 @@ mod fuzz;
 mod gates;
 mod ipc_cleanup;
 mod ipc_security;
+mod late_apply;
 mod layers;
 mod layout_tune;
 mod live_view;

@@ -6,7 +6,7 @@
 //! [`super::shm::ShmPlantPorts`]), the time a [`Clock`] and the stop request a [`StopToken`],
 //! so that a test runs this very loop on a scripted clock.
 
-use crate::config::Config;
+use crate::config::{Config, LatePolicy, LoopMode};
 use crate::ipc::TransferFailure;
 use crate::log::summaries::PlantEnd;
 use crate::timing::clock::{Clock, StopToken};
@@ -100,8 +100,12 @@ pub fn run_cycles(
     };
     // Leave the peers a few periods to settle before the first tick.
     let t0 = clock.now_ns() + (10 * period).max(2_000_000);
-    let mut machine = TimingMachine::new(TimingRules::from_config(config), t0);
+    let rules = TimingRules::from_config(config);
+    let apply_late = rules.mode == LoopMode::Deadline && rules.late == LatePolicy::Apply;
+    let mut machine = TimingMachine::new(rules, t0);
     let mut late_index = 0u64;
+    // A torque taken at or after the next tick (`late = "apply"`), for the next cycle's wait.
+    let mut carried: Option<(CommandMsg, u64)> = None;
 
     // RT path begins: from the first tick to the last cycle record.
     let outcome = (|| -> Result<(), PlantError> {
@@ -130,20 +134,56 @@ pub fn run_cycles(
                 .map_err(transfer("send(state)", k))?;
 
             let limit = machine.begin_cycle(scheduled, wake, state.published_ns);
+            // With late = "apply" the wait goes on after torque k or the deadline, to the next
+            // tick: every arrival in the sample is stamped before the sample is integrated.
+            let next_tick = apply_late.then(|| machine.following_tick_ns());
             let mut taken: Option<CommandMsg> = None;
-            let wait_end = loop {
-                let received = ports
-                    .receive_command(limit, clock, stop)
-                    .map_err(transfer("receive(command)", k))?;
-                // The stamp is taken when the plant looked: whatever the wait did before.
-                let received_ns = clock.now_ns();
-                let Some(command) = received else {
-                    break received_ns;
+            // When the wait for torque k ended: torque k taken, or the limit reached.
+            let mut wait_end = None;
+            loop {
+                let (command, received_ns) = match carried.take() {
+                    Some(carried) => carried,
+                    None => {
+                        let until = match (wait_end, next_tick) {
+                            (Some(_), Some(next_tick)) => next_tick,
+                            _ => limit,
+                        };
+                        let received = ports
+                            .receive_command(until, clock, stop)
+                            .map_err(transfer("receive(command)", k))?;
+                        // The stamp is taken when the plant looked: whatever the wait did
+                        // before.
+                        let received_ns = clock.now_ns();
+                        match received {
+                            Some(command) => (command, received_ns),
+                            None if wait_end.is_none() && next_tick.is_some() => {
+                                wait_end = Some(received_ns);
+                                if stop.stop_requested() {
+                                    break;
+                                }
+                                continue;
+                            }
+                            None => {
+                                wait_end.get_or_insert(received_ns);
+                                break;
+                            }
+                        }
+                    }
                 };
                 if command.kind != kind::SAMPLE {
                     return Err(PlantError::ControllerAborted {
                         cycle: command.cycle,
                     });
+                }
+                // At or after the next tick, a torque belongs to the next cycle's wait, but
+                // torque k up to its deadline (the rule of simulated time).
+                if let Some(next_tick) = next_tick
+                    && received_ns >= next_tick
+                    && !(command.cycle == k && wait_end.is_none() && received_ns <= limit)
+                {
+                    carried = Some((command, received_ns));
+                    wait_end.get_or_insert(received_ns);
+                    break;
                 }
                 let arrival = Arrival {
                     cycle: command.cycle,
@@ -154,7 +194,10 @@ pub fn run_cycles(
                 match machine.arrival(&arrival) {
                     ArrivalOutcome::Current { .. } => {
                         taken = Some(command);
-                        break received_ns;
+                        wait_end.get_or_insert(received_ns);
+                        if next_tick.is_none() {
+                            break;
+                        }
                     }
                     ArrivalOutcome::Late(late) => {
                         ports
@@ -169,7 +212,8 @@ pub fn run_cycles(
                         });
                     }
                 }
-            };
+            }
+            let wait_end = wait_end.unwrap_or(limit);
             // The wait ended early for a stop request: stop before this cycle, which has no
             // verdict (neither on time nor missed).
             if taken.is_none() && wait_end < limit && stop.stop_requested() {
@@ -212,6 +256,13 @@ pub fn run_cycles(
                     deadline_misses: counters.timing.deadline_misses,
                     late_torques: counters.timing.late_discarded,
                     skipped_ticks: counters.timing.skipped_ticks,
+                });
+            }
+            if verdict.controller_lost && apply_late {
+                return Err(PlantError::ControllerSilent {
+                    cycle: k,
+                    silent: machine.silent_streak(),
+                    limit: config.loop_.miss_limit(config.run.ts_s),
                 });
             }
             if verdict.controller_lost {
@@ -282,6 +333,7 @@ mod tests {
     use super::*;
     use crate::ipc::messages::verdict_code;
     use crate::timing::clock::{ScriptedClock, StopAfter};
+    use crate::timing::machine::CycleVerdict;
     use std::collections::VecDeque;
 
     const START_NS: u64 = 1_000_000_000;
@@ -491,5 +543,217 @@ mod tests {
         assert_eq!(clock.waits(), STOP_CYCLE + 1);
         assert_eq!(counters.first_wake, t0);
         assert_eq!(counters.last_wake, t0 + STOP_CYCLE * period);
+    }
+
+    /// A link on the scripted clock with the run's own controller at its far end: state k is
+    /// answered with the controller's real torque, which arrives `delay(k)` after the state
+    /// went out (None: lost on the way).
+    struct LinkPorts {
+        clock: ScriptedClock,
+        controller: crate::timing::cycle::ControllerSide,
+        delay: fn(u64) -> Option<u64>,
+        /// Commands in flight, by (arrival, cycle): simulated time's order.
+        in_flight: Vec<(u64, CommandMsg)>,
+        records: Vec<CycleMsg>,
+        late: Vec<LateTorqueMsg>,
+    }
+
+    impl LinkPorts {
+        fn new(config: &Config, clock: ScriptedClock, delay: fn(u64) -> Option<u64>) -> Self {
+            Self {
+                clock,
+                controller: crate::timing::cycle::ControllerSide::new(config),
+                delay,
+                in_flight: Vec::new(),
+                records: Vec::new(),
+                late: Vec::new(),
+            }
+        }
+    }
+
+    impl PlantPorts for LinkPorts {
+        fn send_state(&mut self, state: StateMsg) -> Result<(), TransferFailure> {
+            if state.kind != kind::SAMPLE {
+                return Ok(());
+            }
+            use crate::timing::cycle::CycleController;
+            let (output, _) = self.controller.step_cycle(&state.sample()).unwrap();
+            if let Some(delay) = (self.delay)(state.cycle) {
+                let command = CommandMsg::from_output(state.cycle, &output);
+                self.in_flight.push((state.published_ns + delay, command));
+                self.in_flight
+                    .sort_by_key(|(at, command)| (*at, command.cycle));
+            }
+            Ok(())
+        }
+
+        fn receive_command(
+            &mut self,
+            limit_ns: u64,
+            _clock: &impl Clock,
+            _stop: &impl StopToken,
+        ) -> Result<Option<CommandMsg>, TransferFailure> {
+            match self.in_flight.first() {
+                Some(&(at, command)) if at <= limit_ns => {
+                    self.in_flight.remove(0);
+                    self.clock.set(at.max(self.clock.now_ns()));
+                    Ok(Some(command))
+                }
+                _ => {
+                    self.clock.set(limit_ns);
+                    Ok(None)
+                }
+            }
+        }
+
+        fn send_late(&mut self, late: LateTorqueMsg) -> Result<(), TransferFailure> {
+            self.late.push(late);
+            Ok(())
+        }
+
+        fn send_cycle(&mut self, record: CycleMsg) -> Result<(), TransferFailure> {
+            self.records.push(record);
+            Ok(())
+        }
+
+        fn send_progress(&mut self, _progress: ProgressMsg) {}
+    }
+
+    /// Offsets that put torques in their own sample before and after the deadline, in the
+    /// next one beside a newer one (three switches in a sample), two samples on behind a newer
+    /// one (discarded), and lose five in a row.
+    fn jittery_link(k: u64) -> Option<u64> {
+        match k {
+            20..=24 => None,
+            _ => {
+                Some([1_900_000, 1_200_000, 300_000, 700_000, 2_600_000, 1_500_000][k as usize % 6])
+            }
+        }
+    }
+
+    /// The same offsets as a latency model of simulated time.
+    struct SameLink(fn(u64) -> Option<u64>);
+
+    impl crate::sim::LatencyModel for SameLink {
+        fn arrival_offset_ns(&mut self, cycle: u64) -> Option<u64> {
+            (self.0)(cycle)
+        }
+    }
+
+    fn apply_config(extra: &[&str]) -> Config {
+        let mut overrides = vec![
+            "run.duration_s=0.2".to_string(),
+            "loop.mode=deadline".to_string(),
+            "loop.late=apply".to_string(),
+        ];
+        overrides.extend(extra.iter().map(|s| s.to_string()));
+        Config::load(None, &overrides).unwrap()
+    }
+
+    fn run_over_link(
+        config: &Config,
+        delay: fn(u64) -> Option<u64>,
+    ) -> (Result<(), PlantError>, LinkPorts, PlantSide) {
+        let clock = ScriptedClock::at(START_NS);
+        let mut ports = LinkPorts::new(config, clock.clone(), delay);
+        let mut plant = PlantSide::new(config).unwrap();
+        let mut counters = PlantCounters::default();
+        let outcome = run_cycles(
+            config,
+            &mut plant,
+            &mut ports,
+            &clock,
+            &StopAfter::never(),
+            TestFault::default(),
+            &mut counters,
+        );
+        (outcome, ports, plant)
+    }
+
+    #[test]
+    fn with_late_apply_the_plant_loop_decides_every_sample_as_simulated_time_does() {
+        let config = apply_config(&[]);
+        let (outcome, ports, plant) = run_over_link(&config, jittery_link);
+        assert!(outcome.is_ok(), "{outcome:?}");
+
+        let mut simulated = Vec::new();
+        let mut observer =
+            |record: &crate::sim::CycleRecord<'_>| -> Result<(), crate::sim::ObserverError> {
+                simulated.push(*record.verdict);
+                Ok(())
+            };
+        let sim = crate::sim::run_controller(
+            &config,
+            crate::timing::cycle::ControllerSide::new(&config),
+            &mut crate::sim::SimulatedTimeline::new(SameLink(jittery_link)),
+            &mut observer,
+        )
+        .unwrap();
+
+        let cycles = config.cycles() as usize;
+        assert_eq!(ports.records.len(), cycles + 1, "every cycle and the end");
+        assert_eq!(simulated.len(), cycles);
+        let t0 = START_NS + 10 * config.period_ns();
+        for (record, sim) in ports.records.iter().zip(&simulated) {
+            // The grid of simulated time starts at 0, the plant's at its first tick.
+            let mut real = record.verdict();
+            let shift = |ns: u64| ns - t0;
+            real.scheduled_ns = shift(real.scheduled_ns);
+            real.wake_ns = shift(real.wake_ns);
+            real.deadline_ns = real.deadline_ns.map(shift);
+            real.wait_end_ns = shift(real.wait_end_ns);
+            real.torque_received_ns = real.torque_received_ns.map(shift);
+            assert_eq!(real, *sim, "cycle {}", record.cycle);
+        }
+        // The same trajectory, bit for bit.
+        assert_eq!(plant.state().q, sim.final_state.q);
+        assert_eq!(plant.state().dq, sim.final_state.dq);
+        // The link did what it was meant to: late torques acted, older ones behind newer
+        // ones did not, and some samples took more arrivals than one.
+        let counted = |f: fn(&CycleMsg) -> u32| ports.records.iter().map(f).sum::<u32>();
+        let applied = counted(|r| r.late_applied);
+        let discarded = counted(|r| r.late_discarded);
+        let crowded = ports.records.iter().filter(|r| r.switch_count >= 3).count();
+        eprintln!("applied {applied}, discarded {discarded}, samples with 3+ switches {crowded}");
+        assert!(applied > 50 && discarded > 10 && crowded > 10);
+        assert!(ports.late.iter().any(|late| late.applied == 1));
+        assert_eq!(
+            sim.timing.late_applied,
+            u64::from(counted(|r| r.late_applied))
+        );
+        // Five lost torques in a row are not five silent cycles: late ones still came.
+        assert_eq!(sim.end, crate::sim::SimEnd::Completed);
+    }
+
+    /// Every torque 1.3 ms late at 1 kHz, and none after cycle 9.
+    fn late_then_gone(k: u64) -> Option<u64> {
+        (k < 10).then_some(1_300_000)
+    }
+
+    #[test]
+    fn with_late_apply_the_controller_is_lost_when_silent_not_when_late() {
+        let config = apply_config(&["loop.max_consecutive_misses=5"]);
+        let (outcome, ports, _) = run_over_link(&config, late_then_gone);
+        // Every cycle missed its deadline, yet only the silence from cycle 11 on (torque 9
+        // came in cycle 10's wait) loses the controller, at its fifth cycle.
+        match outcome {
+            Err(PlantError::ControllerSilent { cycle, silent, .. }) => {
+                assert_eq!((cycle, silent), (15, 5));
+            }
+            other => panic!("{other:?}"),
+        }
+        let verdicts: Vec<CycleVerdict> = ports.records.iter().map(CycleMsg::verdict).collect();
+        assert!(verdicts[..16].iter().all(|v| v.verdict.is_miss()));
+        assert_eq!(verdicts[15].miss_streak, 16);
+        assert!(verdicts[15].controller_lost && !verdicts[14].controller_lost);
+        assert!(verdicts[1..=10].iter().all(CycleVerdict::took_a_command));
+        // Discarding the same late torques loses it at the fifth miss.
+        let discard = apply_config(&["loop.max_consecutive_misses=5", "loop.late=discard"]);
+        match run_over_link(&discard, late_then_gone).0 {
+            Err(PlantError::ControllerLost { cycle, misses, .. }) => {
+                assert_eq!((cycle, misses), (4, 5));
+            }
+            other => panic!("{other:?}"),
+        }
     }
 }

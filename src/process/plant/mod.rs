@@ -58,6 +58,14 @@ pub enum PlantError {
         misses: u64,
         limit: crate::config::MissLimit,
     },
+    #[error(
+        "controller lost: no command arrived in {silent} consecutive cycles up to cycle {cycle} (limit {limit}; with loop.late = \"apply\" late commands count as arrived)"
+    )]
+    ControllerSilent {
+        cycle: u64,
+        silent: u64,
+        limit: crate::config::MissLimit,
+    },
     #[error("the controller aborted at cycle {cycle}")]
     ControllerAborted { cycle: u64 },
     #[error("the controller sent torque for cycle {got} while the plant is at cycle {expected}")]
@@ -88,7 +96,7 @@ impl PlantError {
             | Self::Contract(_) => PlantEnd::SetupFailed,
             // Not an end of its own: `run` counts it as a stop on request.
             Self::Interrupted { .. } => PlantEnd::SetupFailed,
-            Self::ControllerLost { .. } => PlantEnd::ControllerLost,
+            Self::ControllerLost { .. } | Self::ControllerSilent { .. } => PlantEnd::ControllerLost,
             Self::ControllerAborted { .. } => PlantEnd::ControllerAborted,
             Self::Watchdog { .. } => PlantEnd::Watchdog,
             Self::InvalidTorque { .. } | Self::Diverged(_) => PlantEnd::Diverged,
@@ -144,6 +152,7 @@ pub fn run(config: &Config, names: &RunNames, expect_logger: bool) -> PlantRun {
         cycles_completed: counters.completed,
         deadline_misses: timing.deadline_misses,
         late_torques: timing.late_discarded,
+        late_applied: timing.late_applied,
         longest_miss_streak: timing.longest_miss_streak,
         skipped_ticks: timing.skipped_ticks,
         // Interrupted: a signal cut the plan short. A signal that arrives after the last cycle
@@ -179,6 +188,7 @@ fn failed_before_start(config: &Config, info: Option<ProcessInfo>, error: PlantE
             cycles_completed: 0,
             deadline_misses: 0,
             late_torques: 0,
+            late_applied: 0,
             longest_miss_streak: 0,
             skipped_ticks: 0,
             interrupted: TerminationSignal.stop_requested(),
