@@ -162,11 +162,16 @@ impl fmt::Display for ReportText<'_> {
         }
         writeln!(
             f,
-            "deadline misses: {} (hold {}, zero {}), late torques discarded: {}",
+            "deadline misses: {} (hold {}, zero {}), late torques discarded: {}{}",
             report.deadline_misses,
             report.fallback_hold,
             report.fallback_zero,
-            report.late_discarded
+            report.late_discarded,
+            if report.late_applied > 0 {
+                format!(", applied: {} (each from its arrival)", report.late_applied)
+            } else {
+                String::new()
+            }
         )?;
         channels(f, report)?;
         latency(f, report)?;

@@ -93,6 +93,19 @@ fn late_torques_act_in_a_real_run_and_its_trace_replays_it_bit_for_bit() {
             common::output_text(&replay)
         );
     }
+    // `report` names them, recounted from the log.
+    let shown = anpid(&["report", log_arg]);
+    assert_eq!(
+        shown.status.code(),
+        Some(0),
+        "{}",
+        common::output_text(&shown)
+    );
+    assert!(
+        text(&shown.stdout).contains(&format!("applied: {applied} (each from its arrival)")),
+        "{}",
+        common::output_text(&shown)
+    );
     // Simulated time on the run's own trace: the same misses, the same late torques acting,
     // the same tracking and the same final state, bit for bit (JSON numbers print every bit).
     let latency = format!("trace:{log_arg}");
