@@ -7,13 +7,15 @@
 //! 4. [`timing`] — the timing rules of one cycle (the timing machine, the two sides of a cycle);
 //! 5. [`platform`] — clocks, sleeping, real-time setup, signals, latency histograms, load;
 //! 6. [`ipc`] — the iceoryx2 services, filling and reading the messages, the controller contract;
-//! 7. [`log`] — what a run leaves: the MCAP log format (codec, reader, writer, stream, scan) and
+//! 7. [`link`] — the link to a controller on another host: the shared secret's
+//!    challenge–response;
+//! 8. [`log`] — what a run leaves: the MCAP log format (codec, reader, writer, stream, scan) and
 //!    the processes' summaries;
-//! 8. [`sim`] — the in-process runner (simulated time) and its latency models;
-//! 9. [`analysis`] — report, verify, replay, budget, gates, Table 1, the machine's floor;
-//! 10. [`tools`] — recover, plots, the live view, layout tuning;
-//! 11. [`process`] — the process runtime: plant, controller, logger, launcher;
-//! 12. [`cli`] — the command line the binaries share: options, file checks, exit codes, the
+//! 9. [`sim`] — the in-process runner (simulated time) and its latency models;
+//! 10. [`analysis`] — report, verify, replay, budget, gates, Table 1, the machine's floor;
+//! 11. [`tools`] — recover, plots, the live view, layout tuning;
+//! 12. [`process`] — the process runtime: plant, controller, logger, launcher;
+//! 13. [`cli`] — the command line the binaries share: options, file checks, exit codes, the
 //!     process commands.
 //!
 //! No layer uses one below it in this list: `tests/it/layers.rs` checks it.
@@ -29,6 +31,8 @@ pub mod timing;
 pub mod platform;
 
 pub mod ipc;
+
+pub mod link;
 
 pub mod log;
 
