@@ -31,6 +31,7 @@ mod live_view;
 mod log_cli;
 mod log_roundtrip;
 mod loop_ipc;
+mod network_relay;
 mod python_interop;
 mod recover_cli;
 mod snapshots_ipc;

@@ -1,6 +1,9 @@
 //! Helpers shared by the tests that start real runs: each run gets its own output directory
 //! (and, through `anpid run`, its own run id and iceoryx2 domain), so tests never collide.
 
+pub mod net;
+pub mod relay;
+
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::sync::OnceLock;
