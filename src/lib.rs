@@ -8,7 +8,7 @@
 //! 5. [`platform`] — clocks, sleeping, real-time setup, signals, latency histograms, load;
 //! 6. [`ipc`] — the iceoryx2 services, filling and reading the messages, the controller contract;
 //! 7. [`link`] — the link to a controller on another host: the shared secret's
-//!    challenge–response;
+//!    challenge–response, run tags and sequence numbers;
 //! 8. [`log`] — what a run leaves: the MCAP log format (codec, reader, writer, stream, scan) and
 //!    the processes' summaries;
 //! 9. [`sim`] — the in-process runner (simulated time) and its latency models;
