@@ -1,9 +1,15 @@
-//! The link to a controller on another host (issue 21): who may drive a controller host
-//! ([`auth`]: the shared secret's challenge–response, the secret never on the wire), and what
-//! the network did to the samples ([`sequence`]: run tags and sequence numbers, so that a
-//! duplicate is never acted on twice and a restarted peer's traffic is refused).
+//! The link to a controller on another host (issue 21).
 //!
-//! May use: [`crate::wire`], [`crate::config`], [`crate::timing`] and [`crate::platform`].
+//! - [`auth`]: who may drive a controller host — the shared secret's challenge–response, the
+//!   secret never on the wire;
+//! - [`handshake`]: version, layout and secret agreed before any cycle, or one sentence on
+//!   both ends;
+//! - [`sequence`]: what the network did to the samples — run tags and sequence numbers, so
+//!   that a duplicate is never acted on twice and a restarted peer's traffic is refused.
+//!
+//! May use: [`crate::wire`], [`crate::config`], [`crate::timing`], [`crate::platform`] and
+//! [`crate::ipc`].
 
 pub mod auth;
+pub mod handshake;
 pub mod sequence;

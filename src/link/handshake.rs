@@ -1,0 +1,333 @@
+//! The first words between a workstation and a controller host, before any cycle (issue 21):
+//! the same anpid version and contract layout on both ends, a host free to serve, and both
+//! ends holding the same secret ([`super::auth`]). Every refusal is one sentence, and both
+//! ends print it: the one that refuses sends it to the other.
+//!
+//! ```text
+//!  workstation                                  controller host
+//!   Offer { identity, run id, nonce_w } ──►     busy? another identity? → Refused
+//!                                     ◄──      Challenge { identity, host, controller, nonce_h, proof_h }
+//!   another identity? proof_h wrong? → Refused
+//!   Proof { proof_w }                  ──►     proof_w wrong? → Refused, else serve the run
+//! ```
+//!
+//! Pure: the two sides are state machines over these messages; the transport and the nonces'
+//! source are the caller's.
+
+use serde::{Deserialize, Serialize};
+
+use super::auth::{Challenge as Exchange, Nonce, PROOF_BYTES, Role, Secret};
+
+/// What must be equal on both ends: the program and the messages' layout.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Identity {
+    /// anpid's version and build (e.g. `0.1.0 (16ccf4a)`).
+    pub version: String,
+    /// The contract's layout hash ([`crate::ipc::contract`]).
+    pub layout_hash: u64,
+}
+
+/// Workstation → host: a run asks to be served.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Offer {
+    pub identity: Identity,
+    pub run_id: String,
+    pub nonce: [u8; 32],
+}
+
+/// Host → workstation: the host's side of the proof, and what it will run.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct HostChallenge {
+    pub identity: Identity,
+    /// The host's name (`uname -n`), for the log.
+    pub host_name: String,
+    /// The controller it serves (a built-in's name, or the command of `--controller-cmd`).
+    pub controller: String,
+    pub nonce: [u8; 32],
+    pub proof: Vec<u8>,
+}
+
+/// Either end → the other: why the run will not be served, in one sentence of the sender's.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Refused {
+    pub refusal: Refusal,
+}
+
+/// The host's answer to an offer.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub enum HostAnswer {
+    Challenge(HostChallenge),
+    Refused(Refused),
+}
+
+/// Why a run is not served. The wording names both ends' values; `Display` is the sentence
+/// both ends print.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, thiserror::Error)]
+pub enum Refusal {
+    #[error(
+        "the controller host runs anpid {host} and the workstation anpid {workstation}: both ends must run the same version"
+    )]
+    VersionDiffers { workstation: String, host: String },
+    #[error(
+        "the controller host's message layout (hash {host:016x}) differs from the workstation's ({workstation:016x}): both ends must run the same contract"
+    )]
+    LayoutDiffers { workstation: u64, host: u64 },
+    #[error(
+        "the controller host and the workstation hold different secrets (--secret-file): no run is served without the same secret on both ends"
+    )]
+    SecretsDiffer,
+    #[error(
+        "the controller host is serving run {serving}: it serves one run at a time, try again when that run ends"
+    )]
+    Busy { serving: String },
+}
+
+fn compare(workstation: &Identity, host: &Identity) -> Result<(), Refusal> {
+    if workstation.version != host.version {
+        return Err(Refusal::VersionDiffers {
+            workstation: workstation.version.clone(),
+            host: host.version.clone(),
+        });
+    }
+    if workstation.layout_hash != host.layout_hash {
+        return Err(Refusal::LayoutDiffers {
+            workstation: workstation.layout_hash,
+            host: host.layout_hash,
+        });
+    }
+    Ok(())
+}
+
+/// The workstation's end of one run's handshake.
+#[derive(Debug)]
+pub struct WorkstationSide<'a> {
+    pub secret: &'a Secret,
+    pub identity: Identity,
+    pub run_id: String,
+    pub nonce: Nonce,
+}
+
+impl WorkstationSide<'_> {
+    pub fn offer(&self) -> Offer {
+        Offer {
+            identity: self.identity.clone(),
+            run_id: self.run_id.clone(),
+            nonce: self.nonce.0,
+        }
+    }
+
+    /// The host's answer: the workstation's proof to send (the host proved it holds the
+    /// secret), or why the run ends here — to print, and (unless the host refused) to send.
+    pub fn on_answer(&self, answer: &HostAnswer) -> Result<[u8; PROOF_BYTES], Refusal> {
+        let challenge = match answer {
+            HostAnswer::Refused(refused) => return Err(refused.refusal.clone()),
+            HostAnswer::Challenge(challenge) => challenge,
+        };
+        compare(&self.identity, &challenge.identity)?;
+        let exchange = self.exchange(Nonce(challenge.nonce));
+        exchange
+            .verify(self.secret, Role::Host, &challenge.proof)
+            .map_err(|_| Refusal::SecretsDiffer)?;
+        Ok(exchange.proof(self.secret, Role::Workstation))
+    }
+
+    fn exchange(&self, host_nonce: Nonce) -> Exchange<'_> {
+        Exchange {
+            run_id: &self.run_id,
+            workstation_nonce: self.nonce,
+            host_nonce,
+        }
+    }
+}
+
+/// The controller host's end: it answers offers, one run at a time.
+#[derive(Debug)]
+pub struct HostSide<'a> {
+    pub secret: &'a Secret,
+    pub identity: Identity,
+    pub host_name: String,
+    pub controller: String,
+}
+
+impl HostSide<'_> {
+    /// Answers `offer` with a challenge made of the fresh `nonce`, or refuses it. `serving`:
+    /// the run being served, if one is.
+    pub fn on_offer(&self, offer: &Offer, nonce: Nonce, serving: Option<&str>) -> HostAnswer {
+        if let Some(serving) = serving {
+            return refused(Refusal::Busy {
+                serving: serving.to_owned(),
+            });
+        }
+        if let Err(refusal) = compare(&offer.identity, &self.identity) {
+            return refused(refusal);
+        }
+        let proof = exchange(offer, nonce)
+            .proof(self.secret, Role::Host)
+            .to_vec();
+        HostAnswer::Challenge(HostChallenge {
+            identity: self.identity.clone(),
+            host_name: self.host_name.clone(),
+            controller: self.controller.clone(),
+            nonce: nonce.0,
+            proof,
+        })
+    }
+
+    /// The workstation's proof for `offer` answered with `nonce`: the run may be served, or
+    /// why not (to print and to send).
+    pub fn on_proof(&self, offer: &Offer, nonce: Nonce, proof: &[u8]) -> Result<(), Refusal> {
+        exchange(offer, nonce)
+            .verify(self.secret, Role::Workstation, proof)
+            .map_err(|_| Refusal::SecretsDiffer)
+    }
+}
+
+fn exchange(offer: &Offer, host_nonce: Nonce) -> Exchange<'_> {
+    Exchange {
+        run_id: &offer.run_id,
+        workstation_nonce: Nonce(offer.nonce),
+        host_nonce,
+    }
+}
+
+fn refused(refusal: Refusal) -> HostAnswer {
+    HostAnswer::Refused(Refused { refusal })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn secret(text: &str) -> Secret {
+        Secret::from_file_bytes(text.as_bytes().to_vec()).unwrap()
+    }
+
+    fn identity(version: &str, layout_hash: u64) -> Identity {
+        Identity {
+            version: version.into(),
+            layout_hash,
+        }
+    }
+
+    fn workstation<'a>(secret: &'a Secret, identity: Identity) -> WorkstationSide<'a> {
+        WorkstationSide {
+            secret,
+            identity,
+            run_id: "case2_circle-anpid-1-abc".into(),
+            nonce: Nonce([7; 32]),
+        }
+    }
+
+    fn host<'a>(secret: &'a Secret, identity: Identity) -> HostSide<'a> {
+        HostSide {
+            secret,
+            identity,
+            host_name: "target".into(),
+            controller: "anpid".into(),
+        }
+    }
+
+    const HOST_NONCE: Nonce = Nonce([9; 32]);
+
+    /// The whole exchange; what each end concluded.
+    fn handshake(
+        ws: &WorkstationSide<'_>,
+        host: &HostSide<'_>,
+    ) -> (Result<(), Refusal>, Result<(), Refusal>) {
+        let offer = ws.offer();
+        // Through the wire format: what crosses is JSON.
+        let offer: Offer = serde_json::from_str(&serde_json::to_string(&offer).unwrap()).unwrap();
+        let answer = host.on_offer(&offer, HOST_NONCE, None);
+        let answer: HostAnswer =
+            serde_json::from_str(&serde_json::to_string(&answer).unwrap()).unwrap();
+        let proof = match ws.on_answer(&answer) {
+            Ok(proof) => proof,
+            Err(refusal) => {
+                // The host learns it from the workstation's Refused.
+                return (Err(refusal.clone()), Err(refusal));
+            }
+        };
+        let at_host = host.on_proof(&offer, HOST_NONCE, &proof);
+        (Ok(()), at_host)
+    }
+
+    #[test]
+    fn the_same_version_layout_and_secret_are_served() {
+        let s = secret("0123456789abcdef");
+        let (ws, at_host) = handshake(
+            &workstation(&s, identity("0.1.0 (a)", 1)),
+            &host(&s, identity("0.1.0 (a)", 1)),
+        );
+        assert_eq!((ws, at_host), (Ok(()), Ok(())));
+    }
+
+    #[test]
+    fn each_mismatch_is_one_sentence_on_both_ends() {
+        let s = secret("0123456789abcdef");
+        let other = secret("fedcba9876543210");
+        for (ws, host, sentence) in [
+            (
+                workstation(&s, identity("0.1.0 (a)", 1)),
+                host(&s, identity("0.1.0 (b)", 1)),
+                "the controller host runs anpid 0.1.0 (b) and the workstation anpid 0.1.0 (a): \
+                 both ends must run the same version",
+            ),
+            (
+                workstation(&s, identity("0.1.0 (a)", 1)),
+                host(&s, identity("0.1.0 (a)", 2)),
+                "the controller host's message layout (hash 0000000000000002) differs from the \
+                 workstation's (0000000000000001): both ends must run the same contract",
+            ),
+            (
+                workstation(&s, identity("0.1.0 (a)", 1)),
+                host(&other, identity("0.1.0 (a)", 1)),
+                "the controller host and the workstation hold different secrets \
+                 (--secret-file): no run is served without the same secret on both ends",
+            ),
+        ] {
+            let (at_ws, at_host) = handshake(&ws, &host);
+            assert_eq!(at_ws.unwrap_err().to_string(), sentence);
+            assert_eq!(at_host.unwrap_err().to_string(), sentence);
+        }
+    }
+
+    #[test]
+    fn a_busy_host_refuses_a_second_run() {
+        let s = secret("0123456789abcdef");
+        let ws = workstation(&s, identity("0.1.0 (a)", 1));
+        let answer =
+            host(&s, identity("0.1.0 (a)", 1)).on_offer(&ws.offer(), HOST_NONCE, Some("run-1"));
+        assert_eq!(
+            ws.on_answer(&answer).unwrap_err().to_string(),
+            "the controller host is serving run run-1: it serves one run at a time, try again \
+             when that run ends"
+        );
+    }
+
+    #[test]
+    fn a_host_that_only_echoes_cannot_pass_for_one_that_holds_the_secret() {
+        let s = secret("0123456789abcdef");
+        let ws = workstation(&s, identity("0.1.0 (a)", 1));
+        // A stray host answers with a proof it did not make: the workstation's own bytes.
+        let forged = HostAnswer::Challenge(HostChallenge {
+            identity: identity("0.1.0 (a)", 1),
+            host_name: "stray".into(),
+            controller: "anpid".into(),
+            nonce: ws.nonce.0,
+            proof: vec![0; PROOF_BYTES],
+        });
+        assert_eq!(ws.on_answer(&forged), Err(Refusal::SecretsDiffer));
+        // And a workstation's proof replayed for a fresh nonce is refused by the host.
+        let h = host(&s, identity("0.1.0 (a)", 1));
+        let offer = ws.offer();
+        let HostAnswer::Challenge(challenge) = h.on_offer(&offer, HOST_NONCE, None) else {
+            panic!("refused");
+        };
+        let proof = ws.on_answer(&HostAnswer::Challenge(challenge)).unwrap();
+        assert_eq!(h.on_proof(&offer, HOST_NONCE, &proof), Ok(()));
+        assert_eq!(
+            h.on_proof(&offer, Nonce([10; 32]), &proof),
+            Err(Refusal::SecretsDiffer)
+        );
+    }
+}
