@@ -120,13 +120,11 @@ impl SequenceCheck {
     }
 }
 
-/// The tag of a run on the link: a hash of its run id (FNV-1a, 64 bits), so that a sample of
-/// another run (a controller host restarted mid-run, a second workstation) is told apart
-/// without sending the id with every sample.
+/// The tag of a run on the link: the 64-bit FNV-1a hash of its run id (the contract's hash
+/// function), so that a sample of another run (a controller host restarted mid-run, a second
+/// workstation) is told apart without sending the id with every sample.
 pub fn run_tag(run_id: &str) -> u64 {
-    run_id.bytes().fold(0xcbf2_9ce4_8422_2325, |hash, byte| {
-        (hash ^ u64::from(byte)).wrapping_mul(0x0100_0000_01b3)
-    })
+    crate::ipc::contract::fnv1a(run_id.as_bytes())
 }
 
 #[cfg(test)]
