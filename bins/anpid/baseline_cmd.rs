@@ -29,6 +29,13 @@ pub struct BaselineArgs {
     /// Measure N times (with --cyclictest in alternating order: anpid first in odd rounds).
     #[arg(long, value_name = "N", default_value_t = 1)]
     pub repeat: u32,
+    /// Also measure the floor of the link to the `anpid controller-host` at ENDPOINT
+    /// (PROTOCOL/ADDRESS:PORT): a raw Zenoh ping-pong with the loop's payloads.
+    #[arg(long, value_name = "ENDPOINT")]
+    pub zenoh: Option<String>,
+    /// A Zenoh configuration (JSON5) for --zenoh, e.g. TLS with mutual authentication.
+    #[arg(long, value_name = "FILE", requires = "zenoh")]
+    pub zenoh_config: Option<std::path::PathBuf>,
     /// Internal: be the echoing side of the ping-pong.
     #[arg(long, hide = true)]
     pub pong: bool,
@@ -59,7 +66,33 @@ pub fn run(args: &BaselineArgs) -> anyhow::Result<ExitCode> {
     if args.cyclictest || args.repeat > 1 || args.load.stress.is_some() {
         return compare(args, &request, &config);
     }
-    let floor = baseline::measure_in_process(&config, args.rate, args.duration)?;
+    if let Some(endpoint) = &args.zenoh {
+        anpid::link::session::config(
+            &anpid::link::session::Endpoint::Connect(endpoint.clone()),
+            args.zenoh_config.as_deref(),
+        )
+        .map_err(|e| BadInput(e.to_string()))?;
+    }
+    let mut floor = baseline::measure_in_process(&config, args.rate, args.duration)?;
+    if let Some(endpoint) = &args.zenoh {
+        let period_ns = if args.rate > 0.0 {
+            (1e9 / args.rate).round() as u64
+        } else {
+            0
+        };
+        let histogram = anpid::process::remote::zenoh_ping(
+            endpoint,
+            args.zenoh_config.as_deref(),
+            period_ns,
+            floor.cycles,
+            std::time::Duration::from_millis(config.loop_.connect_timeout_ms),
+        )
+        .with_context(|| format!("the Zenoh ping-pong to {endpoint}"))?;
+        floor.zenoh = Some(anpid::analysis::floor::ZenohFloor {
+            endpoint: endpoint.clone(),
+            round_trip_us: anpid::platform::latency::PercentileSummary::of(&histogram),
+        });
+    }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&floor)?);
     } else {

@@ -10,6 +10,7 @@ mod deploy;
 mod log_input;
 mod plot;
 mod recover_cmd;
+mod remote_cmd;
 mod replay_cmd;
 mod report_cmd;
 mod run_cmd;
@@ -63,6 +64,12 @@ enum Command {
     Budget(budget_cmd::BudgetArgs),
     /// Remove the shared memory of your runs whose processes are all dead.
     Clean(clean_cmd::CleanArgs),
+    /// On the target computer: wait for runs (`anpid run --controller-at`) and serve each with
+    /// the controller, one at a time, until stopped.
+    ControllerHost(remote_cmd::ControllerHostArgs),
+    /// The workstation's end of a remote run (`anpid run --controller-at` starts it).
+    #[command(hide = true)]
+    LinkWorkstation(remote_cmd::LinkWorkstationArgs),
     /// The plant process (as `anpid-plant`); `anpid run` starts it this way.
     #[command(hide = true)]
     Plant(PlantArgs),
@@ -103,6 +110,8 @@ fn main() -> ExitCode {
         Command::Baseline(args) => baseline_cmd::run(&args),
         Command::Tune(args) => tune_cmd::run(&args),
         Command::Clean(args) => clean_cmd::run(&args),
+        Command::ControllerHost(args) => remote_cmd::controller_host(&args),
+        Command::LinkWorkstation(args) => remote_cmd::link_workstation(&args),
         Command::Contract(args) => contract_cmd::run(&args),
         Command::Budget(args) => budget_cmd::run(&args),
         Command::Plant(args) => processes::plant(&args, &mut console(&mut out, &mut err)),

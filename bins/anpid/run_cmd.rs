@@ -42,6 +42,16 @@ pub struct RunArgs {
     /// config path and the service prefix as arguments and in the environment.
     #[arg(long, value_name = "CMD")]
     pub controller_cmd: Option<String>,
+    /// Run the controller on another computer, at the `anpid controller-host` listening on
+    /// ENDPOINT (PROTOCOL/ADDRESS:PORT, e.g. tcp/10.0.0.2:7447). Needs --secret-file.
+    #[arg(long, value_name = "ENDPOINT", conflicts_with = "controller_cmd")]
+    pub controller_at: Option<String>,
+    /// The secret the controller host was started with (with --controller-at).
+    #[arg(long, value_name = "FILE", requires = "controller_at")]
+    pub secret_file: Option<PathBuf>,
+    /// A Zenoh configuration (JSON5) for --controller-at, e.g. TLS with mutual authentication.
+    #[arg(long, value_name = "FILE", requires = "controller_at")]
+    pub zenoh_config: Option<PathBuf>,
     #[command(flatten)]
     pub load: anpid::cli::LoadArgs,
     #[command(flatten)]
@@ -71,20 +81,28 @@ impl LaunchObserver for ProgressDisplay {
 }
 
 pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
-    let config = args
-        .config
-        .load(
-            &LoopFlags {
-                rate: args.rate,
-                duration: args.duration,
-                mode: args.mode,
-                controller_cmd: args.controller_cmd.clone(),
-                live: args.live,
-            }
-            .overrides()?,
-        )?
-        .resolved();
-    anpid::cli::files::check_launchable(&config)?;
+    let mut overrides = LoopFlags {
+        rate: args.rate,
+        duration: args.duration,
+        mode: args.mode,
+        controller_cmd: args.controller_cmd.clone(),
+        live: args.live,
+    }
+    .overrides()?;
+    let mut config = args.config.load(&overrides)?;
+    if late_applies_by_default(args, &config) {
+        overrides.push("loop.late=apply".into());
+        config = args.config.load(&overrides)?;
+    }
+    let config = config.resolved();
+    let secret = remote_secret(args, &config)?;
+    // With --controller-at the controller process here is the link's end, placed as a
+    // foreign controller is (the controller's placement is the host's).
+    let mut launched = config.clone();
+    if args.controller_at.is_some() {
+        launched.run.controller_cmd = Some("anpid link-workstation".into());
+    }
+    anpid::cli::files::check_launchable(&launched)?;
     // Before anything is created: --out can hold the run directory (created, parents
     // included, when missing), and no output file is an input or another output.
     check_output_dir(&args.out, "--out")?;
@@ -114,6 +132,10 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     })?;
     args.load.check(&config)?;
     let (names, dir) = launcher::prepare(&args.out, &config)?;
+    let config = match &secret {
+        Some(secret) => connect_remote(args, config, &names, &dir, secret)?,
+        None => config,
+    };
     // From here a Ctrl-C stops the run in order, and the load with it.
     signals::install_termination_handler();
     let load = args.load.start_for_run(
@@ -190,4 +212,100 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
         return Ok(ExitCode::from(report.exit_code.max(1)));
     }
     Ok(ExitCode::from(report.exit_code))
+}
+
+/// With `--controller-at`, `loop.late` defaults to `apply` in deadline mode (where torques act
+/// from their arrival): over a network transport delay is the normal case. A choice in the
+/// file or `--set` stands; lockstep has no late torques.
+fn late_applies_by_default(args: &RunArgs, config: &anpid::config::Config) -> bool {
+    args.controller_at.is_some()
+        && !args.config.chooses("loop", "late")
+        && config.loop_.resolved_actuation() == anpid::config::ActuationMode::AtArrival
+}
+
+/// The secret of `--controller-at` (checked before anything starts), or None for a run on
+/// this machine.
+fn remote_secret(
+    args: &RunArgs,
+    config: &anpid::config::Config,
+) -> anyhow::Result<Option<anpid::link::auth::Secret>> {
+    let bad = |text: String| anyhow::Error::new(anpid::cli::BadInput(text));
+    match (&args.controller_at, &args.secret_file) {
+        (None, _) if config.run.remote.is_some() => Err(bad(
+            "the configuration's [run.remote] records where a past run's controller ran: give --controller-at ENDPOINT --secret-file FILE to run it on a controller host again, or remove the section"
+                .into(),
+        )),
+        (None, _) => Ok(None),
+        (Some(_), None) => Err(bad(
+            "--controller-at needs --secret-file: a controller host serves only runs that hold its secret"
+                .into(),
+        )),
+        (Some(endpoint), Some(file)) => {
+            anpid::link::session::config(
+                &anpid::link::session::Endpoint::Connect(endpoint.clone()),
+                args.zenoh_config.as_deref(),
+            )
+            .map_err(|e| bad(e.to_string()))?;
+            anpid::link::auth::read_secret_file(file)
+                .map(Some)
+                .map_err(|e| bad(e.to_string()))
+        }
+    }
+}
+
+/// The handshake with the controller host, before any process of the run starts: on
+/// acceptance the configuration records where the controller runs (`[run.remote]`, in the
+/// run directory's config.toml and so in the log); a refusal removes the run directory
+/// again and is the one sentence the host printed too.
+fn connect_remote(
+    args: &RunArgs,
+    mut config: anpid::config::Config,
+    names: &RunNames,
+    dir: &std::path::Path,
+    secret: &anpid::link::auth::Secret,
+) -> anyhow::Result<anpid::config::Config> {
+    let (Some(endpoint), Some(secret_file)) = (&args.controller_at, &args.secret_file) else {
+        return Ok(config);
+    };
+    // Absolute: the link's process reads them from the run's configuration.
+    let absolute = |path: &std::path::Path| std::path::absolute(path).unwrap_or(path.to_owned());
+    let secret_file = absolute(secret_file);
+    let zenoh_file = args.zenoh_config.as_deref().map(absolute);
+    let host = anpid::process::remote::HostAddress {
+        endpoint,
+        zenoh_file: zenoh_file.as_deref(),
+        secret,
+        secret_file: &secret_file,
+    };
+    let timeout = std::time::Duration::from_millis(config.loop_.connect_timeout_ms.max(3000));
+    let accepted = anpid::process::remote::connect(
+        &names.run_id,
+        config.to_toml(),
+        &host,
+        timeout,
+        &anpid::platform::clock::MonotonicClock,
+    );
+    let remote = match accepted {
+        Ok(remote) => remote,
+        Err(error) => {
+            let _ = std::fs::remove_dir_all(dir);
+            return Err(match error {
+                anpid::process::remote::RemoteError::Refused(refusal) => {
+                    anyhow::Error::new(anpid::cli::BadInput(format!(
+                        "the controller host at {endpoint} refused the run: {refusal}"
+                    )))
+                }
+                other => anyhow::Error::new(other)
+                    .context(format!("cannot reach the controller host at {endpoint}")),
+            });
+        }
+    };
+    if let Some(kind) = remote.host_controller_kind {
+        config.run.controller = kind;
+    }
+    config.run.remote = Some(remote);
+    let path = dir.join("config.toml");
+    std::fs::write(&path, config.to_toml())
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(config)
 }

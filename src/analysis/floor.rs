@@ -36,6 +36,17 @@ pub struct Floor {
     /// Every RT step of the measuring (ping) process, one line each.
     #[serde(default)]
     pub ping_rt_steps: Vec<String>,
+    /// `anpid baseline --zenoh ENDPOINT`: the raw Zenoh ping-pong to that controller host,
+    /// the loop's payloads and QoS, at the same rate.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub zenoh: Option<ZenohFloor>,
+}
+
+/// The floor of a link to a controller host.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ZenohFloor {
+    pub endpoint: String,
+    pub round_trip_us: PercentileSummary,
 }
 
 /// A loop stage and the floor measurement it is compared with.
@@ -154,6 +165,7 @@ mod tests {
             ping_sched: String::new(),
             pong_sched: String::new(),
             ping_rt_steps: Vec::new(),
+            zenoh: None,
         };
         let latency = BTreeMap::from([
             ("wake_late".to_owned(), summary(20.0)),

@@ -174,6 +174,13 @@ impl fmt::Display for ReportText<'_> {
             }
         )?;
         channels(f, report)?;
+        if let Some(remote) = &log.config.run.remote {
+            writeln!(
+                f,
+                "{}",
+                crate::analysis::run_report::remote_clock_note(remote)
+            )?;
+        }
         latency(f, report)?;
         verdicts(f, report)?;
         ending(f, report)

@@ -932,10 +932,10 @@ pub fn check_controller_source(
     choice: ControllerChoice,
     remedy: &'static str,
 ) -> Result<(), ExternalControllerLog> {
-    match (&config.run.controller_cmd, choice) {
+    match (config.run.torque_source_command(), choice) {
         (Some(command), ControllerChoice::Logged) => Err(ExternalControllerLog {
             path: path.display().to_string(),
-            command: command.clone(),
+            command: command.to_owned(),
             controller: config.run.controller.to_string(),
             tool,
             remedy,

@@ -677,6 +677,10 @@ impl RunReport {
     /// `--baseline`), the run directory and, in deadline mode, how often the fallback acted.
     pub fn closing_text(&self, config: &crate::config::Config, dir: &std::path::Path) -> String {
         let mut out = self.render();
+        if let Some(remote) = &config.run.remote {
+            out.push_str(&remote_clock_note(remote));
+            out.push('\n');
+        }
         if let Some(floor) = &self.baseline {
             out.push_str(&crate::analysis::floor::compare_text(
                 floor,
@@ -853,4 +857,20 @@ impl RunReport {
         let _ = writeln!(out, "status: {}", self.status.name());
         out
     }
+}
+
+/// How a run whose controller ran on another host reads (`anpid run` and `anpid report`): where
+/// it ran, and that its one-way figures rest on the clock offset measured at connect.
+pub fn remote_clock_note(remote: &crate::config::RemoteController) -> String {
+    let us = |ns: f64| ns / 1e3;
+    format!(
+        "controller on host `{}` at {} (anpid {}): its stamps are on the plant's clock through an offset of {:.1} µs measured at connect ({} exchanges, best round trip {:.1} µs), so state_transfer and torque_transfer are offset-corrected ± {:.1} µs; verdicts and round_trip use the plant's clock alone",
+        remote.host_name,
+        remote.endpoint,
+        remote.host_version,
+        us(remote.clock_offset_ns as f64),
+        remote.clock_exchanges,
+        us(remote.clock_round_trip_ns as f64),
+        us(remote.clock_offset_uncertainty_ns as f64),
+    )
 }

@@ -38,6 +38,30 @@ impl ConfigArgs {
     pub fn load(&self, extra: &[String]) -> Result<Config, ConfigError> {
         Config::load(self.config.as_deref(), &self.all_overrides(extra))
     }
+
+    /// Whether the user chose `section.key` (in the config file or with `--set`), rather
+    /// than leaving it to its default: for defaults that depend on other options (`loop.late`
+    /// with `--controller-at`). A file that cannot be read chose nothing here; loading it
+    /// names its error.
+    pub fn chooses(&self, section: &str, key: &str) -> bool {
+        let dotted = format!("{section}.{key}");
+        let by_set = self.overrides.iter().any(|o| {
+            o.split_once('=')
+                .is_some_and(|(name, _)| name.trim() == dotted)
+        });
+        let in_file = self
+            .config
+            .as_deref()
+            .and_then(|path| std::fs::read_to_string(path).ok())
+            .and_then(|text| text.parse::<toml::Table>().ok())
+            .is_some_and(|table| {
+                table
+                    .get(section)
+                    .and_then(toml::Value::as_table)
+                    .is_some_and(|section| section.contains_key(key))
+            });
+        by_set || in_file
+    }
 }
 
 /// Options every loop process takes besides the configuration.
@@ -148,6 +172,23 @@ impl LoopFlags {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_key_is_chosen_by_the_file_or_by_set_and_not_by_a_default() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("c.toml");
+        std::fs::write(&file, "[loop]\nlate = \"discard\"\n").unwrap();
+        let args = |config: Option<&std::path::Path>, set: &[&str]| ConfigArgs {
+            config: config.map(Into::into),
+            controller: None,
+            overrides: set.iter().map(|s| (*s).to_owned()).collect(),
+        };
+        assert!(args(Some(&file), &[]).chooses("loop", "late"));
+        assert!(!args(Some(&file), &[]).chooses("loop", "mode"));
+        assert!(args(None, &[" loop.late =apply"]).chooses("loop", "late"));
+        assert!(!args(None, &["loop.lateness=1"]).chooses("loop", "late"));
+        assert!(!args(None, &[]).chooses("loop", "late"));
+    }
 
     #[test]
     fn the_process_options_are_the_librarys() {

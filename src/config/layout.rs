@@ -111,7 +111,9 @@ impl Placement {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Layout {
     pub plant: Placement,
-    /// `None`: a foreign controller (`run.controller_cmd`), whose placement is its own.
+    /// `None`: a foreign controller (`run.controller_cmd`), or the end of the link to a
+    /// controller on another host (`run.remote`, whose placement is that host's
+    /// `[rt.controller]`): its placement is its own.
     pub controller: Option<Placement>,
     pub logger: Placement,
 }
@@ -126,10 +128,7 @@ impl Layout {
         };
         Self {
             plant: placement(&config.rt.plant, Some(config.loop_.plant_wait)),
-            controller: config
-                .run
-                .controller_cmd
-                .is_none()
+            controller: (config.run.controller_cmd.is_none() && config.run.remote.is_none())
                 .then(|| placement(&config.rt.controller, Some(config.loop_.controller_wait))),
             logger: placement(&config.rt.logger, None),
         }

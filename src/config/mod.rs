@@ -77,15 +77,64 @@ pub struct RunSettings {
     /// its torques did not come from `controller`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub controller_cmd: Option<String>,
+    /// The controller ran on another host (`anpid run --controller-at`): where, what it was,
+    /// and how its clock relates to the plant's. Written by `anpid run` after the handshake,
+    /// so that the log says where the torques came from.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub remote: Option<RemoteController>,
+}
+
+/// Where a run's controller ran when it ran on another host (`[run.remote]`).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RemoteController {
+    /// The controller host's Zenoh endpoint (`tcp/ADDR:PORT`).
+    pub endpoint: String,
+    /// The secret's file (its path only: the secret itself is never written anywhere).
+    pub secret_file: PathBuf,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub zenoh_config: Option<PathBuf>,
+    /// What the host told in the handshake: its host name and its anpid version.
+    pub host_name: String,
+    pub host_version: String,
+    /// The foreign controller the host served the run with (its `--controller-cmd`); None:
+    /// the run's built-in `run.controller`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub host_controller_cmd: Option<String>,
+    /// The built-in controller the host imposed (its `--controller KIND`), which
+    /// `run.controller` then names; None: the workstation's choice.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub host_controller_kind: Option<ControllerKind>,
+    /// The host's clock minus the plant's (NTP-style, minimum-round-trip filter, at connect),
+    /// within ± `clock_offset_uncertainty_ns`. The controller's stamps in the log are on the
+    /// plant's clock through this offset; verdicts never use them.
+    pub clock_offset_ns: i64,
+    pub clock_offset_uncertainty_ns: u64,
+    /// The round trip of the exchange the offset comes from, and how many were consistent.
+    pub clock_round_trip_ns: u64,
+    pub clock_exchanges: u32,
 }
 
 impl RunSettings {
     /// The controller as reports and gate tables name it: the built-in kind (`anpid`), or
     /// ``external `CMD` `` for a foreign one.
     pub fn controller_label(&self) -> String {
-        match &self.controller_cmd {
+        let local = match self.torque_source_command() {
             Some(command) => format!("external `{command}`"),
             None => self.controller.to_string(),
+        };
+        match &self.remote {
+            Some(remote) => format!("{local} on {} ({})", remote.host_name, remote.endpoint),
+            None => local,
+        }
+    }
+
+    /// The foreign controller the torques came from, wherever it ran: `controller_cmd` here,
+    /// or the controller host's `--controller-cmd`. None: the built-in `controller`.
+    pub fn torque_source_command(&self) -> Option<&str> {
+        match &self.remote {
+            Some(remote) => remote.host_controller_cmd.as_deref(),
+            None => self.controller_cmd.as_deref(),
         }
     }
 }
@@ -100,6 +149,7 @@ impl Default for RunSettings {
             substeps: 10,
             elbow: Elbow::Positive,
             controller_cmd: None,
+            remote: None,
         }
     }
 }
@@ -1135,6 +1185,12 @@ impl Config {
             return Err(invalid(
                 "run.controller_cmd",
                 "must be a non-empty shell command of at most 4096 bytes without NUL",
+            ));
+        }
+        if run.remote.is_some() && run.controller_cmd.is_some() {
+            return Err(invalid(
+                "run.remote",
+                "a run's controller runs either on another host (run.remote) or as run.controller_cmd here, not both",
             ));
         }
         RUN_DURATION_S.check(run.duration_s)?;

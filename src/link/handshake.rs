@@ -33,6 +33,29 @@ pub struct Offer {
     pub identity: Identity,
     pub run_id: String,
     pub nonce: [u8; 32],
+    /// The run's resolved configuration (TOML): the workstation decides the run.
+    #[serde(default)]
+    pub config_toml: String,
+}
+
+/// Workstation → host, after the challenge: its proof, or why it will not go on.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct WorkstationAnswer {
+    pub run_id: String,
+    pub outcome: ProofOrRefusal,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ProofOrRefusal {
+    Proof(Vec<u8>),
+    Refused(Refused),
+}
+
+/// Host → workstation, last: the run is served, or why not.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub enum HostVerdict {
+    Serving,
+    Refused(Refused),
 }
 
 /// Host → workstation: the host's side of the proof, and what it will run.
@@ -41,8 +64,12 @@ pub struct HostChallenge {
     pub identity: Identity,
     /// The host's name (`uname -n`), for the log.
     pub host_name: String,
-    /// The controller it serves (a built-in's name, or the command of `--controller-cmd`).
-    pub controller: String,
+    /// The foreign controller it serves runs with (its `--controller-cmd`); None: a built-in.
+    pub controller_cmd: Option<String>,
+    /// The built-in controller it serves runs with (its `--controller KIND`); None: each
+    /// run's own `run.controller`.
+    #[serde(default)]
+    pub controller_kind: Option<String>,
     pub nonce: [u8; 32],
     pub proof: Vec<u8>,
 }
@@ -113,6 +140,7 @@ impl WorkstationSide<'_> {
             identity: self.identity.clone(),
             run_id: self.run_id.clone(),
             nonce: self.nonce.0,
+            config_toml: String::new(),
         }
     }
 
@@ -146,7 +174,8 @@ pub struct HostSide<'a> {
     pub secret: &'a Secret,
     pub identity: Identity,
     pub host_name: String,
-    pub controller: String,
+    pub controller_cmd: Option<String>,
+    pub controller_kind: Option<String>,
 }
 
 impl HostSide<'_> {
@@ -167,7 +196,8 @@ impl HostSide<'_> {
         HostAnswer::Challenge(HostChallenge {
             identity: self.identity.clone(),
             host_name: self.host_name.clone(),
-            controller: self.controller.clone(),
+            controller_cmd: self.controller_cmd.clone(),
+            controller_kind: self.controller_kind.clone(),
             nonce: nonce.0,
             proof,
         })
@@ -187,6 +217,20 @@ fn exchange(offer: &Offer, host_nonce: Nonce) -> Exchange<'_> {
         run_id: &offer.run_id,
         workstation_nonce: Nonce(offer.nonce),
         host_nonce,
+    }
+}
+
+/// This build's identity: its version and git revision, and the layout hashes of the two
+/// messages the controller reads and writes, combined.
+pub fn own_identity() -> Identity {
+    let hello = crate::ipc::contract::own_hello();
+    Identity {
+        version: format!(
+            "{} ({})",
+            env!("CARGO_PKG_VERSION"),
+            env!("ANPID_GIT_REVISION")
+        ),
+        layout_hash: hello.state_hash ^ hello.command_hash.rotate_left(1),
     }
 }
 
@@ -223,7 +267,8 @@ mod tests {
             secret,
             identity,
             host_name: "target".into(),
-            controller: "anpid".into(),
+            controller_cmd: None,
+            controller_kind: None,
         }
     }
 
@@ -312,7 +357,8 @@ mod tests {
         let forged = HostAnswer::Challenge(HostChallenge {
             identity: identity("0.1.0 (a)", 1),
             host_name: "stray".into(),
-            controller: "anpid".into(),
+            controller_cmd: None,
+            controller_kind: None,
             nonce: ws.nonce.0,
             proof: vec![0; PROOF_BYTES],
         });

@@ -11,5 +11,7 @@
 //! [`crate::ipc`].
 
 pub mod auth;
+pub mod frame;
 pub mod handshake;
 pub mod sequence;
+pub mod session;

@@ -171,6 +171,7 @@ pub fn measure_in_process(
         ping_rt_steps: report.to_string().lines().map(str::to_owned).collect(),
         ping_sched: report.sched,
         pong_sched,
+        zenoh: None,
     })
 }
 
@@ -248,13 +249,26 @@ pub fn floor_text(floor: &Floor) -> String {
         "{:<22} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}\n",
         "(us)", "p50", "p90", "p99", "p99.9", "p99.99", "max"
     ));
+    let zenoh = floor
+        .zenoh
+        .iter()
+        .map(|z| ("zenoh round trip", &z.round_trip_us));
     for (name, s) in [
         ("timer wake-late", &floor.timer_wake_late_us),
         ("iceoryx2 round trip", &floor.pingpong_round_trip_us),
-    ] {
+    ]
+    .into_iter()
+    .chain(zenoh)
+    {
         out.push_str(&format!(
             "{name:<22} {:>9.2} {:>9.2} {:>9.2} {:>9.2} {:>9.2} {:>9.2}\n",
             s.p50, s.p90, s.p99, s.p999, s.p9999, s.max
+        ));
+    }
+    if let Some(zenoh) = &floor.zenoh {
+        out.push_str(&format!(
+            "zenoh round trip: to the controller host at {}, a state's frame out and a command's back\n",
+            zenoh.endpoint
         ));
     }
     out

@@ -553,7 +553,7 @@ pub fn resimulate_through(
 /// Any command may check any log; one that is not the controller the log's torques came from
 /// is worth a word (None: it is that one).
 pub fn other_controller_note(logged: &crate::config::Config, command: &str) -> Option<String> {
-    match &logged.run.controller_cmd {
+    match logged.run.torque_source_command() {
         Some(cmd) if cmd != command => Some(format!(
             "the log's torques came from `{cmd}`; checking them with `{command}`"
         )),

@@ -321,6 +321,44 @@ pub fn external_controller_command(
     Ok(command)
 }
 
+/// Starts the controller of a run served on a controller host (`anpid controller-host`): this
+/// executable's `controller` process, or the foreign `controller_cmd`, on the run's local
+/// services, its output in `controller.log` of `dir`.
+pub fn spawn_remote_controller(
+    names: &RunNames,
+    dir: &Path,
+    config_path: &Path,
+    controller_cmd: Option<&str>,
+) -> Result<Child, SpawnError> {
+    let failed = |step: &'static str, source: std::io::Error| SpawnError::Start {
+        name: "controller",
+        step,
+        source,
+    };
+    let mut command = match controller_cmd {
+        Some(shell_command) => external_controller_command(shell_command, names, config_path, dir)?,
+        None => {
+            let exe = std::env::current_exe().map_err(|e| failed("spawn", e))?;
+            let mut command = Command::new(exe);
+            command
+                .arg("controller")
+                .arg("--config")
+                .arg(config_path)
+                .args(["--run-id", &names.run_id, "--out"])
+                .arg(dir);
+            command
+        }
+    };
+    let log = File::create(dir.join("controller.log")).map_err(|e| failed("output pipe", e))?;
+    let err = log.try_clone().map_err(|e| failed("output pipe", e))?;
+    command
+        .stdin(Stdio::null())
+        .stdout(log)
+        .stderr(err)
+        .process_group(0);
+    command.spawn().map_err(|e| failed("spawn", e))
+}
+
 /// Starts `command` as process `name` of the run: its own process group (a Ctrl-C reaches only
 /// the launcher, and a signal to the group reaches a shell wrapper and its children
 /// together), output to `<name>.log`, summary pipe on descriptor 3, SIGTERM when the launcher
@@ -560,7 +598,17 @@ pub fn run(
     let mut errors = Vec::new();
     let mut launcher_failed = false;
     let mut peers: Vec<Peer> = Vec::new();
-    let external = config.run.controller_cmd.as_deref();
+    // A controller on another host: this executable's end of the link runs in the
+    // controller's place, as a foreign controller does (it reads `[run.remote]`).
+    let link_command = config.run.remote.as_ref().map(|_| {
+        format!(
+            "exec '{}' link-workstation",
+            exe.display().to_string().replace('\'', "'\\''")
+        )
+    });
+    let external = link_command
+        .as_deref()
+        .or(config.run.controller_cmd.as_deref());
     for name in PROCESSES {
         let spawned = match (name, external) {
             ("controller", Some(shell_command)) => {

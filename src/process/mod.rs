@@ -15,6 +15,7 @@ pub mod launcher;
 pub mod logger;
 mod options;
 pub mod plant;
+pub mod remote;
 pub mod snapshot;
 
 pub use options::{DEFAULT_RUN_ID, ProcessArgsError, ProcessOptions};

@@ -34,6 +34,7 @@ mod loop_ipc;
 mod network_relay;
 mod python_interop;
 mod recover_cli;
+mod remote;
 mod snapshots_ipc;
 mod stress;
 mod timing_verdicts;

@@ -31,6 +31,9 @@ pub struct Impairment {
     pub drop: f64,
     /// UDP only: probability that a datagram is forwarded twice.
     pub duplicate: f64,
+    /// UDP only: datagrams of each direction left alone before drops and duplicates begin
+    /// (Zenoh 1.10's UDP session does not open through duplicated handshake datagrams).
+    pub spare_first: u64,
     pub seed: u64,
 }
 
@@ -41,6 +44,7 @@ impl Impairment {
             jitter,
             drop: 0.0,
             duplicate: 0.0,
+            spare_first: 0,
             seed: 1,
         }
     }
@@ -280,13 +284,17 @@ fn datagram(
     units: &mpsc::Sender<(Instant, Vec<u8>)>,
     counters: &Counters,
 ) {
-    if impairment.uniform(direction * 4 + 1, index) < impairment.drop {
+    if index >= impairment.spare_first
+        && impairment.uniform(direction * 4 + 1, index) < impairment.drop
+    {
         counters.dropped.fetch_add(1, Ordering::SeqCst);
         return;
     }
     let now = Instant::now();
     let _ = units.send((now + impairment.hold(direction, index), bytes.to_vec()));
-    if impairment.uniform(direction * 4 + 2, index) < impairment.duplicate {
+    if index >= impairment.spare_first
+        && impairment.uniform(direction * 4 + 2, index) < impairment.duplicate
+    {
         counters.duplicated.fetch_add(1, Ordering::SeqCst);
         let again = now + impairment.hold(direction, index + (1 << 40));
         let _ = units.send((again, bytes.to_vec()));

@@ -1,0 +1,78 @@
+#!/usr/bin/env bash
+# The loop over Zenoh across a veth pair between two network namespaces (issue 21), against
+# the raw Zenoh ping-pong of `anpid baseline --zenoh` on the same pair and the shared-memory
+# loop on one machine, interleaved round by round. Needs root and iproute2; release build.
+#
+#   benches/zenoh-link.sh [ROUNDS] [SECONDS] [RATE...]
+#
+# Prints one JSON line per measurement (round, what, rate, wait, p50/p99 of the round trip in
+# µs, misses, cycles); BENCHMARKS.md holds the figures and the ratios.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+rounds=${1:-3}
+seconds=${2:-10}
+shift 2 || true
+rates=("${@:-1000}")
+anpid=${ANPID:-target/release/anpid}
+[ -x "$anpid" ] || { echo "build first: cargo build --release" >&2; exit 2; }
+
+ws=anpid-bench-ws-$$ host=anpid-bench-host-$$ out=$(mktemp -d)
+cleanup() {
+    [ -n "${host_pid:-}" ] && kill "$host_pid" 2>/dev/null || true
+    ip netns del "$ws" 2>/dev/null || true
+    ip netns del "$host" 2>/dev/null || true
+    rm -rf "$out"
+}
+trap cleanup EXIT
+ip netns add "$ws"
+ip netns add "$host"
+ip -n "$ws" link set lo up
+ip -n "$host" link set lo up
+ip -n "$ws" link add bw$$ type veth peer name bh$$ netns "$host"
+ip -n "$ws" addr add 10.203.0.1/24 dev bw$$
+ip -n "$host" addr add 10.203.0.2/24 dev bh$$
+ip -n "$ws" link set bw$$ up
+ip -n "$host" link set bh$$ up
+
+head -c 32 /dev/urandom | base64 > "$out/secret"
+chmod 600 "$out/secret"
+endpoint=tcp/10.203.0.2:7447
+ip netns exec "$host" "$anpid" controller-host --listen "$endpoint" --secret-file "$out/secret" \
+    --out "$out/served" > "$out/host.log" 2>&1 &
+host_pid=$!
+sleep 1
+
+summary() { # what rate wait json-file
+    python3 - "$@" <<'EOF'
+import json, sys
+what, rate, wait, path, round_ = sys.argv[1:6]
+r = json.load(open(path))
+if what == "zenoh_pingpong":
+    s = r["zenoh"]["round_trip_us"]; misses = None; cycles = s["count"]
+else:
+    s = r["latency_us"]["round_trip"]; misses = r["deadline_misses"]; cycles = r["cycles_completed"]
+print(json.dumps({"round": int(round_), "what": what, "rate": float(rate), "wait": wait,
+                  "p50_us": s["p50"], "p99_us": s["p99"], "misses": misses, "cycles": cycles,
+                  "status": r.get("status"), "rt_count": s.get("count"), "errors": r.get("errors")}))
+EOF
+}
+
+for round in $(seq 1 "$rounds"); do
+    for rate in "${rates[@]}"; do
+        for wait in ${WAITS:-event spin}; do
+            set_wait=()
+            # A spinning plant needs the controller on the other CPU (on one machine).
+            [ "$wait" = spin ] && set_wait=(--set loop.plant_wait=\"spin\" --set rt.controller.cpu=1)
+            ip netns exec "$ws" "$anpid" baseline --json --rate "$rate" --duration "$seconds" \
+                --zenoh "$endpoint" > "$out/floor.json"
+            summary zenoh_pingpong "$rate" "$wait" "$out/floor.json" "$round"
+            ip netns exec "$ws" "$anpid" run --json --mode deadline --rate "$rate" \
+                --duration "$seconds" "${set_wait[@]}" --controller-at "$endpoint" \
+                --secret-file "$out/secret" --out "$out/runs" > "$out/remote.json" || true
+            summary zenoh_loop "$rate" "$wait" "$out/remote.json" "$round"
+            "$anpid" run --json --mode deadline --rate "$rate" --duration "$seconds" \
+                "${set_wait[@]}" --out "$out/runs" > "$out/local.json" || true
+            summary shm_loop "$rate" "$wait" "$out/local.json" "$round"
+        done
+    done
+done

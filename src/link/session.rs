@@ -1,0 +1,198 @@
+//! The Zenoh session of each end, and the key expressions of a run. Isolated by default:
+//! multicast scouting and gossip off, one explicit endpoint (`--listen ADDR` on the controller
+//! host, `--controller-at ADDR` on the workstation), peer mode. A `--zenoh-config` file (JSON5,
+//! Zenoh's own format: TLS with mutual authentication lives there) is read first; the
+//! endpoint and the isolation are set on top of it.
+//!
+//! The loop's samples go out at real-time priority, express (never batched) and blocking on
+//! congestion (a torque is never dropped by the sender: the plant's deadline decides what is
+//! late).
+
+use std::path::Path;
+
+use zenoh::Wait as _;
+
+/// Which way an end reaches the other.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Endpoint {
+    /// The controller host: where it waits for runs.
+    Listen(String),
+    /// The workstation: where the controller host is.
+    Connect(String),
+}
+
+/// Why a session could not be opened.
+#[derive(Debug, thiserror::Error)]
+pub enum SessionError {
+    #[error(
+        "the Zenoh endpoint `{0}` is not PROTOCOL/ADDRESS:PORT (e.g. tcp/10.0.0.2:7447 or tls/target:7447)"
+    )]
+    Endpoint(String),
+    #[error("--zenoh-config {path}: {reason}")]
+    ConfigFile { path: String, reason: String },
+    #[error("the Zenoh configuration refused `{key}`: {reason}")]
+    ConfigKey { key: &'static str, reason: String },
+    #[error("cannot open the Zenoh session on {endpoint}: {reason}")]
+    Open { endpoint: String, reason: String },
+}
+
+fn check_endpoint(endpoint: &str) -> Result<(), SessionError> {
+    let valid = endpoint.split_once('/').is_some_and(|(protocol, address)| {
+        !protocol.is_empty()
+            && address
+                .rsplit_once(':')
+                .is_some_and(|(host, port)| !host.is_empty() && port.parse::<u16>().is_ok())
+    });
+    if valid {
+        Ok(())
+    } else {
+        Err(SessionError::Endpoint(endpoint.to_owned()))
+    }
+}
+
+/// The session's configuration: the file's (if any), then isolation and the endpoint.
+pub fn config(endpoint: &Endpoint, file: Option<&Path>) -> Result<zenoh::Config, SessionError> {
+    let address = match endpoint {
+        Endpoint::Listen(address) | Endpoint::Connect(address) => address,
+    };
+    check_endpoint(address)?;
+    let mut config = match file {
+        Some(path) => zenoh::Config::from_file(path).map_err(|e| SessionError::ConfigFile {
+            path: path.display().to_string(),
+            reason: e.to_string(),
+        })?,
+        None => zenoh::Config::default(),
+    };
+    let endpoints = serde_json::to_string(&[address]).unwrap_or_default();
+    let mut set = |key: &'static str, value: &str| {
+        config
+            .insert_json5(key, value)
+            .map_err(|e| SessionError::ConfigKey {
+                key,
+                reason: e.to_string(),
+            })
+    };
+    set("mode", "\"peer\"")?;
+    set("scouting/multicast/enabled", "false")?;
+    set("scouting/gossip/enabled", "false")?;
+    match endpoint {
+        Endpoint::Listen(_) => {
+            set("listen/endpoints", &endpoints)?;
+            set("connect/endpoints", "[]")?;
+        }
+        Endpoint::Connect(_) => {
+            set("connect/endpoints", &endpoints)?;
+            set("listen/endpoints", "[]")?;
+        }
+    }
+    Ok(config)
+}
+
+/// Opens the session of `endpoint`.
+pub fn open(endpoint: &Endpoint, file: Option<&Path>) -> Result<zenoh::Session, SessionError> {
+    let config = config(endpoint, file)?;
+    zenoh::open(config).wait().map_err(|e| SessionError::Open {
+        endpoint: match endpoint {
+            Endpoint::Listen(a) | Endpoint::Connect(a) => a.clone(),
+        },
+        reason: e.to_string(),
+    })
+}
+
+/// Key expressions.
+pub mod keys {
+    /// The controller host's offer queryable.
+    pub const OFFER: &str = "anpid/host/offer";
+    /// The controller host's proof queryable.
+    pub const PROOF: &str = "anpid/host/proof";
+    /// The controller host's clock: each query answered with its receive and answer stamps.
+    pub const CLOCK: &str = "anpid/host/clock";
+
+    /// The controller host's echo for `anpid baseline --zenoh`: pings under `PING/<id>`,
+    /// each answered under `PONG/<id>`.
+    pub const PING: &str = "anpid/host/ping";
+    pub const PONG: &str = "anpid/host/pong";
+
+    /// Samples of run `run_tag`: `state`, `command` or `hello`.
+    pub fn data(run_tag: u64, what: &str) -> String {
+        format!("anpid/run/{run_tag:016x}/{what}")
+    }
+}
+
+/// A publisher for the loop's samples: real-time priority, never batched, blocking on
+/// congestion.
+pub fn loop_publisher(
+    session: &zenoh::Session,
+    key: String,
+) -> zenoh::Result<zenoh::pubsub::Publisher<'static>> {
+    session
+        .declare_publisher(key)
+        .priority(zenoh::qos::Priority::RealTime)
+        .express(true)
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait()
+}
+
+/// A publisher for the controller's snapshots (8 KiB, about once a second): reliable and
+/// blocking like the loop's samples, but at data priority, behind them.
+pub fn snapshot_publisher(
+    session: &zenoh::Session,
+    key: String,
+) -> zenoh::Result<zenoh::pubsub::Publisher<'static>> {
+    session
+        .declare_publisher(key)
+        .priority(zenoh::qos::Priority::Data)
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_endpoint_must_name_protocol_address_and_port() {
+        for good in ["tcp/10.0.0.2:7447", "tls/target:7447", "tcp/[::1]:7447"] {
+            assert!(check_endpoint(good).is_ok(), "{good}");
+        }
+        for bad in [
+            "10.0.0.2:7447",
+            "tcp/10.0.0.2",
+            "tcp/:7447",
+            "tcp/h:99999",
+            "",
+        ] {
+            assert_eq!(
+                check_endpoint(bad).unwrap_err().to_string(),
+                format!(
+                    "the Zenoh endpoint `{bad}` is not PROTOCOL/ADDRESS:PORT (e.g. tcp/10.0.0.2:7447 or tls/target:7447)"
+                )
+            );
+        }
+    }
+
+    #[test]
+    fn the_session_is_isolated_whatever_the_file_says() {
+        let dir = std::env::temp_dir().join(format!("anpid-zenoh-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("z.json5");
+        std::fs::write(
+            &file,
+            r#"{ scouting: { multicast: { enabled: true } }, connect: { endpoints: ["tcp/1.2.3.4:1"] } }"#,
+        )
+        .unwrap();
+        let config = config(&Endpoint::Listen("tcp/127.0.0.1:7447".into()), Some(&file)).unwrap();
+        let text = format!("{config}");
+        assert!(text.contains("\"tcp/127.0.0.1:7447\""), "{text}");
+        assert!(!text.contains("1.2.3.4"), "{text}");
+        std::fs::write(&file, "{ not json5").unwrap();
+        assert!(config_error(&file).starts_with(&format!("--zenoh-config {}: ", file.display())));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    fn config_error(file: &Path) -> String {
+        config(&Endpoint::Connect("tcp/127.0.0.1:7447".into()), Some(file))
+            .unwrap_err()
+            .to_string()
+    }
+}

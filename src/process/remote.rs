@@ -1,0 +1,978 @@
+//! The controller on another host (issue 21), over Zenoh, without a second loop: each end
+//! bridges the run's iceoryx2 services to the link, so the plant, the logger and the
+//! controller run the code they run on one machine.
+//!
+//! - **Workstation** ([`serve_workstation`]): started by `anpid run --controller-at` in the
+//!   controller's place (as a foreign controller is, so the launcher's supervision, summaries
+//!   and report are the ones of `--controller-cmd`). It proves the secret, then forwards every
+//!   state to the host and every command and the controller's handshake back.
+//! - **Controller host** ([`ControllerHost`]): answers offers, one run at a time; for an
+//!   accepted run it creates the run's services in a domain of its own (so the only path between
+//!   the ends is the link, even on one machine), starts the controller process on them, and
+//!   bridges.
+//!
+//! Every sample carries the run's tag and a sequence number ([`crate::link::sequence`]): a
+//! duplicate is never forwarded twice and a restarted peer's samples are refused.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use zenoh::Wait as _;
+
+use crate::config::{Config, RemoteController, WaitStrategy};
+use crate::ipc::{self, RunNames, Services};
+use crate::link::auth::{self, Nonce, Secret};
+use crate::link::frame;
+use crate::link::handshake::{
+    self, HostAnswer, HostSide, HostVerdict, Offer, ProofOrRefusal, Refusal, Refused,
+    WorkstationAnswer, WorkstationSide,
+};
+use crate::link::sequence::{SequenceCheck, SequenceCounts, run_tag};
+use crate::link::session::{self, Endpoint, keys};
+use crate::timing::clock::{Clock, StopToken};
+use crate::timing::clock_offset::{self, Exchange, OffsetEstimate};
+use crate::wire::{CommandMsg, HelloMsg, SnapshotMsg, StateMsg, kind};
+
+/// Why a remote run could not be bridged.
+#[derive(Debug, thiserror::Error)]
+pub enum RemoteError {
+    #[error(transparent)]
+    Session(#[from] session::SessionError),
+    #[error(
+        "the controller host at {endpoint} did not answer within {waited_ms} ms (is `anpid controller-host` listening there, on the same protocol, and with TLS does it accept this end's certificate?)"
+    )]
+    NoAnswer { endpoint: String, waited_ms: u64 },
+    #[error("the run was refused: {0}")]
+    Refused(Refusal),
+    #[error("the link failed: {reason}")]
+    Link { reason: String },
+    #[error(transparent)]
+    Ipc(#[from] ipc::IpcSetupError),
+    #[error("iceoryx2 {operation} failed")]
+    Transfer {
+        operation: &'static str,
+        #[source]
+        source: ipc::TransferFailure,
+    },
+    #[error("cannot prepare the run on the controller host")]
+    Prepare(#[source] std::io::Error),
+    #[error("the run's configuration from the workstation is not valid here")]
+    Config(#[source] crate::config::ConfigError),
+    #[error("cannot start the controller")]
+    Spawn(#[source] crate::process::launcher::SpawnError),
+    #[error("cannot draw a nonce")]
+    Random(#[source] getrandom::Error),
+    #[error("cannot estimate the controller host's clock offset")]
+    Clock(#[source] crate::timing::clock_offset::OffsetError),
+    #[error("the controller host was stopped")]
+    HostStopped,
+    #[error(
+        "the run's configuration has no [run.remote]: `anpid run --controller-at` starts this end"
+    )]
+    NotRemote,
+    #[error(
+        "the controller host at {endpoint} is not serving run {run_id} (no subscriber for its states after {waited_ms} ms): it may have ended the run or restarted"
+    )]
+    NotServing {
+        endpoint: String,
+        run_id: String,
+        waited_ms: u64,
+    },
+}
+
+fn link_error(e: impl std::fmt::Display) -> RemoteError {
+    RemoteError::Link {
+        reason: e.to_string(),
+    }
+}
+
+fn transfer(operation: &'static str) -> impl FnOnce(ipc::TransferFailure) -> RemoteError {
+    move |source| RemoteError::Transfer { operation, source }
+}
+
+/// One query to the controller host: its first reply's bytes.
+fn ask(
+    session: &zenoh::Session,
+    key: &str,
+    payload: Vec<u8>,
+    endpoint: &str,
+    timeout: Duration,
+) -> Result<Vec<u8>, RemoteError> {
+    let no_answer = || RemoteError::NoAnswer {
+        endpoint: endpoint.to_owned(),
+        waited_ms: timeout.as_millis() as u64,
+    };
+    let started = Instant::now();
+    // The session connects in the background: ask again until the host's queryable answers.
+    while started.elapsed() < timeout {
+        let replies = session
+            .get(key)
+            .payload(payload.clone())
+            .timeout(Duration::from_millis(500))
+            .wait()
+            .map_err(link_error)?;
+        while let Ok(reply) = replies.recv() {
+            if let Ok(sample) = reply.result() {
+                return Ok(sample.payload().to_bytes().into_owned());
+            }
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    Err(no_answer())
+}
+
+/// What the workstation's end did.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct WorkstationOutcome {
+    pub states_sent: u64,
+    pub commands: SequenceCounts,
+}
+
+/// Where the workstation finds the controller host, and what it proves with.
+#[derive(Debug)]
+pub struct HostAddress<'a> {
+    /// The host's Zenoh endpoint (`tcp/ADDR:PORT`).
+    pub endpoint: &'a str,
+    pub zenoh_file: Option<&'a Path>,
+    pub secret: &'a Secret,
+    /// The secret's file, for the record.
+    pub secret_file: &'a Path,
+}
+
+/// Clock exchanges at connect: enough for the minimum-round-trip filter to find a quiet one.
+pub const CLOCK_EXCHANGES: usize = 16;
+
+/// The workstation's side of the handshake, made by `anpid run --controller-at` before any
+/// process of the run starts: the clock exchanges, then the offer, the host's challenge, the
+/// proof and the host's verdict. On `Ok` the host serves run `run_id` (configured by
+/// `config_toml`, the run's own) and waits for its states; the result is what the log records.
+pub fn connect(
+    run_id: &str,
+    config_toml: String,
+    host: &HostAddress<'_>,
+    timeout: Duration,
+    clock: &impl Clock,
+) -> Result<RemoteController, RemoteError> {
+    let endpoint = host.endpoint;
+    let session = session::open(&Endpoint::Connect(endpoint.to_owned()), host.zenoh_file)?;
+    let side = WorkstationSide {
+        secret: host.secret,
+        identity: handshake::own_identity(),
+        run_id: run_id.to_owned(),
+        nonce: auth::fresh_nonce().map_err(RemoteError::Random)?,
+    };
+    // The first answer also proves that the session is up.
+    let mut exchanges = Vec::with_capacity(CLOCK_EXCHANGES);
+    ask(&session, keys::CLOCK, Vec::new(), endpoint, timeout)?;
+    for _ in 0..CLOCK_EXCHANGES {
+        let sent_ns = clock.now_ns();
+        let answer = ask(&session, keys::CLOCK, Vec::new(), endpoint, timeout)?;
+        let received_ns = clock.now_ns();
+        if let Some((remote_received_ns, remote_sent_ns)) = decode_clock(&answer) {
+            exchanges.push(Exchange {
+                sent_ns,
+                remote_received_ns,
+                remote_sent_ns,
+                received_ns,
+            });
+        }
+    }
+    let estimate = clock_offset::estimate(&exchanges).map_err(RemoteError::Clock)?;
+    let offer = Offer {
+        config_toml,
+        ..side.offer()
+    };
+    let answer = ask(&session, keys::OFFER, json(&offer), endpoint, timeout)?;
+    let answer: HostAnswer = serde_json::from_slice(&answer).map_err(link_error)?;
+    let proof = match side.on_answer(&answer) {
+        Ok(proof) => proof,
+        Err(refusal) => {
+            if matches!(answer, HostAnswer::Challenge(_)) {
+                // The host learns why from us, and prints it too.
+                let refused = WorkstationAnswer {
+                    run_id: run_id.to_owned(),
+                    outcome: ProofOrRefusal::Refused(Refused {
+                        refusal: refusal.clone(),
+                    }),
+                };
+                let _ = ask(&session, keys::PROOF, json(&refused), endpoint, timeout);
+            }
+            return Err(RemoteError::Refused(refusal));
+        }
+    };
+    let HostAnswer::Challenge(challenge) = answer else {
+        unreachable!("a proof answers a challenge")
+    };
+    let verdict = ask(
+        &session,
+        keys::PROOF,
+        json(&WorkstationAnswer {
+            run_id: run_id.to_owned(),
+            outcome: ProofOrRefusal::Proof(proof.to_vec()),
+        }),
+        endpoint,
+        timeout,
+    )?;
+    match serde_json::from_slice::<HostVerdict>(&verdict).map_err(link_error)? {
+        HostVerdict::Serving => {}
+        HostVerdict::Refused(refused) => return Err(RemoteError::Refused(refused.refusal)),
+    }
+    Ok(RemoteController {
+        endpoint: endpoint.to_owned(),
+        secret_file: host.secret_file.to_owned(),
+        zenoh_config: host.zenoh_file.map(Path::to_owned),
+        host_name: challenge.host_name,
+        host_version: challenge.identity.version,
+        host_controller_kind: match &challenge.controller_kind {
+            Some(name) => Some(name.parse().map_err(|_| {
+                link_error(format!(
+                    "the controller host serves with an unknown controller `{name}`"
+                ))
+            })?),
+            None => None,
+        },
+        host_controller_cmd: challenge.controller_cmd,
+        clock_offset_ns: estimate.offset_ns,
+        clock_offset_uncertainty_ns: estimate.uncertainty_ns,
+        clock_round_trip_ns: estimate.round_trip_ns,
+        clock_exchanges: estimate.exchanges,
+    })
+}
+
+/// The controller host's clock answer: when it received the query and when it answered.
+fn encode_clock(received_ns: u64, sent_ns: u64) -> Vec<u8> {
+    let mut bytes = received_ns.to_le_bytes().to_vec();
+    bytes.extend_from_slice(&sent_ns.to_le_bytes());
+    bytes
+}
+
+fn decode_clock(bytes: &[u8]) -> Option<(u64, u64)> {
+    let received = u64::from_le_bytes(bytes.get(..8)?.try_into().ok()?);
+    let sent = u64::from_le_bytes(bytes.get(8..16)?.try_into().ok()?);
+    Some((received, sent))
+}
+
+/// The offset `anpid run` measured at connect, as the log holds it.
+pub fn recorded_offset(remote: &RemoteController) -> OffsetEstimate {
+    OffsetEstimate {
+        offset_ns: remote.clock_offset_ns,
+        uncertainty_ns: remote.clock_offset_uncertainty_ns,
+        round_trip_ns: remote.clock_round_trip_ns,
+        exchanges: remote.clock_exchanges,
+    }
+}
+
+/// The workstation's end of run `names` (`anpid link-workstation`, started in the
+/// controller's place once [`connect`] was accepted): bridges the run's services to the
+/// controller host of `config.run.remote` until the plant's end marker has gone over. The
+/// controller's stamps come back on the plant's clock through the offset measured at connect.
+pub fn serve_workstation(
+    names: &RunNames,
+    config: &Config,
+    clock: &impl Clock,
+    stop: &(impl StopToken + Sync),
+) -> Result<WorkstationOutcome, RemoteError> {
+    let remote = config.run.remote.as_ref().ok_or(RemoteError::NotRemote)?;
+    let offset = recorded_offset(remote);
+    let session = session::open(
+        &Endpoint::Connect(remote.endpoint.clone()),
+        remote.zenoh_config.as_deref(),
+    )?;
+    let tag = run_tag(&names.run_id);
+    let commands = session
+        .declare_subscriber(keys::data(tag, "command"))
+        .with(zenoh::handlers::FifoChannel::new(4096))
+        .wait()
+        .map_err(link_error)?;
+    let hellos = session
+        .declare_subscriber(keys::data(tag, "hello"))
+        .wait()
+        .map_err(link_error)?;
+    let snapshots = session
+        .declare_subscriber(keys::data(tag, "snapshot"))
+        .with(zenoh::handlers::FifoChannel::new(
+            crate::ipc::SNAPSHOT_BUFFER,
+        ))
+        .wait()
+        .map_err(link_error)?;
+    let states = session::loop_publisher(&session, keys::data(tag, "state")).map_err(link_error)?;
+    // A state put before the host's subscriber is known here would go nowhere.
+    let connect = Duration::from_millis(config.loop_.connect_timeout_ms.max(1000));
+    let started = Instant::now();
+    loop {
+        let matching = states
+            .matching_status()
+            .wait()
+            .map_err(link_error)?
+            .matching();
+        if matching {
+            break;
+        }
+        if started.elapsed() > connect || stop.stop_requested() {
+            return Err(RemoteError::NotServing {
+                endpoint: remote.endpoint.clone(),
+                run_id: names.run_id.clone(),
+                waited_ms: connect.as_millis() as u64,
+            });
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+
+    // The bridge. States: this thread's iceoryx2 ports → the link. Commands and the handshake:
+    // the link → a thread of their own with its own node (iceoryx2 ports stay in the thread
+    // that made them).
+    let done = Arc::new(AtomicBool::new(false));
+    let back = {
+        let (names, done) = (names.clone(), done.clone());
+        let connect = Duration::from_millis(config.loop_.connect_timeout_ms);
+        std::thread::spawn(move || -> Result<SequenceCounts, RemoteError> {
+            let node = ipc::create_node(&names, "link-back")?;
+            let services = Services::open(&node, &names, connect)?;
+            let command_publisher = ipc::publisher(&services.command)?;
+            let command_notifier = ipc::notifier(&services.command_event)?;
+            let hello_publisher = ipc::publisher(&services.hello)?;
+            let snapshot_publisher = ipc::publisher(&services.snapshot)?;
+            let mut snapshot_check = SequenceCheck::new(tag);
+            let mut check = SequenceCheck::new(tag);
+            // The host repeats the controller's hello until the first state reaches it.
+            let mut hello_forwarded = false;
+            while !done.load(Ordering::SeqCst) {
+                while let Ok(Some(sample)) = hellos.try_recv() {
+                    let bytes = sample.payload().to_bytes();
+                    if let Ok((header, hello)) = frame::decode::<HelloMsg>(&bytes)
+                        && header.run_tag == tag
+                        && !hello_forwarded
+                    {
+                        hello_publisher
+                            .send_copy(hello)
+                            .map_err(|e| transfer("send(hello)")(e.into()))?;
+                        hello_forwarded = true;
+                    }
+                }
+                while let Ok(Some(sample)) = snapshots.try_recv() {
+                    let bytes = sample.payload().to_bytes();
+                    if let Ok((header, snapshot)) = frame::decode::<SnapshotMsg>(&bytes)
+                        && snapshot_check
+                            .admit(header.run_tag, header.sequence)
+                            .is_taken()
+                    {
+                        snapshot_publisher
+                            .send_copy(snapshot)
+                            .map_err(|e| transfer("send(snapshot)")(e.into()))?;
+                    }
+                }
+                let Ok(sample) = commands.recv_timeout(Duration::from_millis(10)) else {
+                    continue;
+                };
+                let Some(sample) = sample else { continue };
+                let bytes = sample.payload().to_bytes();
+                let Ok((header, command)) = frame::decode::<CommandMsg>(&bytes) else {
+                    continue;
+                };
+                if !check.admit(header.run_tag, header.sequence).is_taken() {
+                    continue;
+                }
+                let command = on_plant_clock(command, &offset);
+                command_publisher
+                    .send_copy(command)
+                    .map_err(|e| transfer("send(command)")(e.into()))?;
+                let _ = command_notifier.notify();
+            }
+            Ok(check.counts())
+        })
+    };
+    let node = ipc::create_node(names, "link")?;
+    let services = Services::open(
+        &node,
+        names,
+        Duration::from_millis(config.loop_.connect_timeout_ms),
+    )?;
+    let state_subscriber = ipc::subscriber(&services.state, crate::wire::PEER_BUFFER)?;
+    let state_listener = ipc::listener(&services.state_event)?;
+    let mut frame_bytes = Vec::with_capacity(frame::HEADER_BYTES + size_of::<StateMsg>());
+    let mut sequence = 0u64;
+    let result = loop {
+        let deadline = clock.now_ns() + 20_000_000;
+        let received = ipc::receive_until(
+            &state_subscriber,
+            &state_listener,
+            WaitStrategy::Event,
+            deadline,
+            clock,
+            stop,
+        );
+        let state = match received {
+            Ok(Some(state)) => state,
+            Ok(None) if stop.stop_requested() => break Ok(()),
+            Ok(None) => continue,
+            Err(e) => break Err(transfer("receive(state)")(e.into())),
+        };
+        frame::encode(tag, sequence, &state, &mut frame_bytes);
+        sequence += 1;
+        if let Err(e) = states.put(frame_bytes.clone()).wait() {
+            break Err(link_error(e));
+        }
+        if state.kind != kind::SAMPLE {
+            break Ok(());
+        }
+    };
+    // The controller's last commands may still be on their way.
+    std::thread::sleep(Duration::from_millis(200));
+    done.store(true, Ordering::SeqCst);
+    let commands = back
+        .join()
+        .map_err(|_| link_error("the command thread panicked"))??;
+    result?;
+    Ok(WorkstationOutcome {
+        states_sent: sequence,
+        commands,
+    })
+}
+
+/// A command with the controller host's stamps moved onto the plant's clock (the plant's
+/// own echo, `state_published_ns`, stays as it is; a missing stamp stays missing).
+fn on_plant_clock(mut command: CommandMsg, offset: &OffsetEstimate) -> CommandMsg {
+    let moved = |ns: u64| {
+        if ns == 0 {
+            0
+        } else {
+            offset.to_plant_ns(ns).max(1)
+        }
+    };
+    command.state_received_ns = moved(command.state_received_ns);
+    command.published_ns = moved(command.published_ns);
+    command
+}
+
+/// A handshake message as the JSON that crosses (these types always serialize).
+fn json(value: &impl serde::Serialize) -> Vec<u8> {
+    serde_json::to_vec(value).unwrap_or_default()
+}
+
+/// An error and its causes, as one line.
+fn chain_text(error: &dyn std::error::Error) -> String {
+    let mut text = error.to_string();
+    let mut source = error.source();
+    while let Some(cause) = source {
+        text.push_str(": ");
+        text.push_str(&cause.to_string());
+        source = cause.source();
+    }
+    text
+}
+
+/// What the controller host reports as it goes (the binary prints it, one line each).
+#[derive(Debug, Clone, PartialEq)]
+pub enum HostEvent {
+    Listening {
+        endpoint: String,
+    },
+    Refused {
+        run_id: String,
+        refusal: Refusal,
+    },
+    Serving {
+        run_id: String,
+        local_run_id: String,
+    },
+    Served {
+        run_id: String,
+        states: u64,
+        outcome: String,
+    },
+}
+
+/// The event of a run whose bridge thread `handle` has ended (or is ending): `ended`, or its
+/// error.
+fn served(
+    run_id: String,
+    handle: std::thread::JoinHandle<Result<u64, RemoteError>>,
+) -> Result<HostEvent, RemoteError> {
+    let outcome = handle
+        .join()
+        .map_err(|_| link_error("a run's bridge panicked"))?;
+    Ok(HostEvent::Served {
+        run_id,
+        states: *outcome.as_ref().unwrap_or(&0),
+        outcome: match outcome {
+            Ok(_) => "ended".to_owned(),
+            Err(e) => chain_text(&e),
+        },
+    })
+}
+
+/// The controller host: `anpid controller-host`.
+pub struct ControllerHost<'a> {
+    pub endpoint: String,
+    pub zenoh_file: Option<PathBuf>,
+    pub secret: &'a Secret,
+    /// A foreign controller for every run (`--controller-cmd`).
+    pub controller_cmd: Option<String>,
+    /// A built-in controller for every run (`--controller KIND`); None: each run's own.
+    pub controller_kind: Option<crate::model::control::ControllerKind>,
+    /// Where each served run's directory goes.
+    pub out: PathBuf,
+    /// The host's own `[rt.controller]` (its `--config`): pinning and priority are the
+    /// target's to decide; the workstation decides the rest of the run.
+    pub rt_controller: Option<crate::config::rt_settings::RtSettings>,
+}
+
+impl ControllerHost<'_> {
+    /// Serves runs until `stop`.
+    pub fn serve(
+        &self,
+        stop: &(impl StopToken + Sync),
+        on_event: &mut dyn FnMut(HostEvent),
+    ) -> Result<(), RemoteError> {
+        let session = session::open(
+            &Endpoint::Listen(self.endpoint.clone()),
+            self.zenoh_file.as_deref(),
+        )?;
+        let offers = session
+            .declare_queryable(keys::OFFER)
+            .wait()
+            .map_err(link_error)?;
+        let proofs = session
+            .declare_queryable(keys::PROOF)
+            .wait()
+            .map_err(link_error)?;
+        // Answered on Zenoh's own thread, stamped as the query arrives: the turnaround is what
+        // the offset's uncertainty must not include.
+        let _clock = session
+            .declare_queryable(keys::CLOCK)
+            .callback(|query| {
+                let clock = crate::platform::clock::MonotonicClock;
+                let received_ns = clock.now_ns();
+                let _ = query
+                    .reply(keys::CLOCK, encode_clock(received_ns, clock.now_ns()))
+                    .wait();
+            })
+            .wait()
+            .map_err(link_error)?;
+        // `anpid baseline --zenoh`: every ping answered at once with a command's bytes, on
+        // Zenoh's own thread, as the loop's samples go (real-time priority, express). Only
+        // frames of a state's size are answered, and nothing in them is read.
+        let echo_session = session.clone();
+        let _echo = session
+            .declare_subscriber(format!("{}/*", keys::PING))
+            .callback(move |sample| {
+                if sample.payload().len() != frame::HEADER_BYTES + size_of::<StateMsg>() {
+                    return;
+                }
+                let Some(id) = sample.key_expr().as_str().rsplit('/').next() else {
+                    return;
+                };
+                let mut pong = Vec::new();
+                frame::encode(0, 0, &CommandMsg::default(), &mut pong);
+                let _ = echo_session
+                    .put(format!("{}/{id}", keys::PONG), pong)
+                    .priority(zenoh::qos::Priority::RealTime)
+                    .express(true)
+                    .congestion_control(zenoh::qos::CongestionControl::Block)
+                    .wait();
+            })
+            .wait()
+            .map_err(link_error)?;
+        on_event(HostEvent::Listening {
+            endpoint: self.endpoint.clone(),
+        });
+        let host_name = std::fs::read_to_string("/proc/sys/kernel/hostname")
+            .map(|name| name.trim().to_owned())
+            .unwrap_or_default();
+        let side = HostSide {
+            secret: self.secret,
+            identity: handshake::own_identity(),
+            host_name,
+            controller_cmd: self.controller_cmd.clone(),
+            controller_kind: self.controller_kind.map(|kind| kind.to_string()),
+        };
+        let stopping = Arc::new(AtomicBool::new(false));
+        let mut pending: Option<(Offer, Nonce)> = None;
+        let mut serving: Option<(String, std::thread::JoinHandle<Result<u64, RemoteError>>)> = None;
+        while !stop.stop_requested() {
+            if let Some((run_id, handle)) = serving.take_if(|(_, h)| h.is_finished()) {
+                on_event(served(run_id, handle)?);
+            }
+            if let Ok(Some(query)) = offers.try_recv() {
+                let offer = query
+                    .payload()
+                    .map(|p| p.to_bytes().into_owned())
+                    .and_then(|b| serde_json::from_slice::<Offer>(&b).ok());
+                if let Some(offer) = offer {
+                    let nonce = auth::fresh_nonce().map_err(RemoteError::Random)?;
+                    let answer =
+                        side.on_offer(&offer, nonce, serving.as_ref().map(|(id, _)| id.as_str()));
+                    if let HostAnswer::Refused(refused) = &answer {
+                        on_event(HostEvent::Refused {
+                            run_id: offer.run_id.clone(),
+                            refusal: refused.refusal.clone(),
+                        });
+                    } else {
+                        pending = Some((offer, nonce));
+                    }
+                    let _ = query
+                        .reply(keys::OFFER, serde_json::to_vec(&answer).unwrap_or_default())
+                        .wait();
+                }
+            }
+            if let Ok(Some(query)) = proofs.try_recv() {
+                let answer = query
+                    .payload()
+                    .map(|p| p.to_bytes().into_owned())
+                    .and_then(|b| serde_json::from_slice::<WorkstationAnswer>(&b).ok());
+                let verdict = match (answer, pending.take()) {
+                    (Some(answer), Some((offer, nonce))) if answer.run_id == offer.run_id => {
+                        match answer.outcome {
+                            ProofOrRefusal::Refused(refused) => {
+                                on_event(HostEvent::Refused {
+                                    run_id: offer.run_id.clone(),
+                                    refusal: refused.refusal.clone(),
+                                });
+                                HostVerdict::Refused(refused)
+                            }
+                            ProofOrRefusal::Proof(proof) => {
+                                match side.on_proof(&offer, nonce, &proof) {
+                                    Ok(()) => {
+                                        let local = RunNames::unique();
+                                        on_event(HostEvent::Serving {
+                                            run_id: offer.run_id.clone(),
+                                            local_run_id: local.run_id.clone(),
+                                        });
+                                        let run_id = offer.run_id.clone();
+                                        let handle =
+                                            self.start_run(&session, offer, local, &stopping);
+                                        serving = Some((run_id, handle));
+                                        HostVerdict::Serving
+                                    }
+                                    Err(refusal) => {
+                                        on_event(HostEvent::Refused {
+                                            run_id: offer.run_id.clone(),
+                                            refusal: refusal.clone(),
+                                        });
+                                        HostVerdict::Refused(Refused { refusal })
+                                    }
+                                }
+                            }
+                        }
+                    }
+                    _ => HostVerdict::Refused(Refused {
+                        refusal: Refusal::SecretsDiffer,
+                    }),
+                };
+                let _ = query
+                    .reply(
+                        keys::PROOF,
+                        serde_json::to_vec(&verdict).unwrap_or_default(),
+                    )
+                    .wait();
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        // Stopped: the run being served ends first (its controller aborts, and the abort
+        // reaches the workstation).
+        if let Some((run_id, handle)) = serving.take() {
+            stopping.store(true, Ordering::SeqCst);
+            on_event(served(run_id, handle)?);
+        }
+        Ok(())
+    }
+
+    /// Serves `offer` as local run `local` on a thread of its own: the run's states come
+    /// from the link, its commands go back.
+    fn start_run(
+        &self,
+        session: &zenoh::Session,
+        offer: Offer,
+        local: RunNames,
+        stopping: &Arc<AtomicBool>,
+    ) -> std::thread::JoinHandle<Result<u64, RemoteError>> {
+        let served = ServedRun {
+            session: session.clone(),
+            offer,
+            local,
+            out: self.out.clone(),
+            controller_cmd: self.controller_cmd.clone(),
+            controller_kind: self.controller_kind,
+            rt_controller: self.rt_controller.clone(),
+            stopping: stopping.clone(),
+        };
+        std::thread::spawn(move || serve_run(&served))
+    }
+}
+
+/// A run the controller host accepted, and what serving it needs.
+struct ServedRun {
+    session: zenoh::Session,
+    offer: Offer,
+    local: RunNames,
+    out: PathBuf,
+    controller_cmd: Option<String>,
+    controller_kind: Option<crate::model::control::ControllerKind>,
+    rt_controller: Option<crate::config::rt_settings::RtSettings>,
+    /// Set when the host is stopped.
+    stopping: Arc<AtomicBool>,
+}
+
+/// One accepted run on the controller host; the states forwarded.
+fn serve_run(run: &ServedRun) -> Result<u64, RemoteError> {
+    let (session, offer, local) = (&run.session, &run.offer, &run.local);
+    let tag = run_tag(&offer.run_id);
+    let dir = run.out.join(format!("remote-{}", offer.run_id));
+    std::fs::create_dir_all(&dir).map_err(RemoteError::Prepare)?;
+    let config_path = dir.join("config.toml");
+    let mut config = Config::from_text(
+        &format!("the configuration of run {}", offer.run_id),
+        &offer.config_toml,
+        &[],
+    )
+    .map_err(RemoteError::Config)?;
+    if let Some(rt) = &run.rt_controller {
+        config.rt.controller = rt.clone();
+    }
+    if let Some(kind) = run.controller_kind {
+        config.run.controller = kind;
+    }
+    std::fs::write(&config_path, config.to_toml()).map_err(RemoteError::Prepare)?;
+    let node = ipc::create_node(local, "host")?;
+    let services = Services::create(&node, local, ipc::Qos::for_config(&config))?;
+    let state_publisher = ipc::publisher(&services.state)?;
+    let state_notifier = ipc::notifier(&services.state_event)?;
+    let states = session
+        .declare_subscriber(keys::data(tag, "state"))
+        .with(zenoh::handlers::FifoChannel::new(4096))
+        .wait()
+        .map_err(link_error)?;
+    let mut controller = crate::process::launcher::spawn_remote_controller(
+        local,
+        &dir,
+        &config_path,
+        run.controller_cmd.as_deref(),
+    )
+    .map_err(RemoteError::Spawn)?;
+    let first_state = Arc::new(AtomicBool::new(false));
+    // Commands and the handshake back: a thread with its own node.
+    let done = Arc::new(AtomicBool::new(false));
+    let back = {
+        let (local, done, session) = (local.clone(), done.clone(), session.clone());
+        let first_state = first_state.clone();
+        let connect = Duration::from_millis(config.loop_.connect_timeout_ms);
+        std::thread::spawn(move || -> Result<(), RemoteError> {
+            let node = ipc::create_node(&local, "host-back")?;
+            let services = Services::open(&node, &local, connect)?;
+            let commands = ipc::subscriber(&services.command, crate::wire::PEER_BUFFER)?;
+            let command_listener = ipc::listener(&services.command_event)?;
+            let hellos = ipc::subscriber(&services.hello, 2)?;
+            let snapshots = ipc::subscriber(&services.snapshot, crate::ipc::SNAPSHOT_BUFFER)?;
+            let snapshot_out = session::snapshot_publisher(&session, keys::data(tag, "snapshot"))
+                .map_err(link_error)?;
+            let mut snapshot_sequence = 0u64;
+            let command_out = session::loop_publisher(&session, keys::data(tag, "command"))
+                .map_err(link_error)?;
+            let hello_out =
+                session::loop_publisher(&session, keys::data(tag, "hello")).map_err(link_error)?;
+            let clock = crate::platform::clock::MonotonicClock;
+            let never = crate::timing::clock::StopAfter::never();
+            let mut bytes = Vec::new();
+            let mut sequence = 0u64;
+            // The workstation's end subscribes after the handshake: the hello goes again
+            // every 100 ms until the first state shows that it is there.
+            let mut hello: Option<HelloMsg> = None;
+            let mut hello_sent_ns = 0u64;
+            while !done.load(Ordering::SeqCst) {
+                while let Ok(Some(received)) = hellos.receive() {
+                    hello = Some(*received);
+                    hello_sent_ns = 0;
+                }
+                if let Some(hello) = &hello
+                    && !first_state.load(Ordering::SeqCst)
+                    && clock.now_ns().saturating_sub(hello_sent_ns) > 100_000_000
+                {
+                    frame::encode(tag, 0, hello, &mut bytes);
+                    hello_out.put(bytes.clone()).wait().map_err(link_error)?;
+                    hello_sent_ns = clock.now_ns();
+                }
+                while let Ok(Some(snapshot)) = snapshots.receive() {
+                    frame::encode(tag, snapshot_sequence, &*snapshot, &mut bytes);
+                    snapshot_sequence += 1;
+                    snapshot_out.put(bytes.clone()).wait().map_err(link_error)?;
+                }
+                let deadline = clock.now_ns() + 10_000_000;
+                let received = ipc::receive_until(
+                    &commands,
+                    &command_listener,
+                    WaitStrategy::Event,
+                    deadline,
+                    &clock,
+                    &never,
+                )
+                .map_err(|e| transfer("receive(command)")(e.into()))?;
+                if let Some(command) = received {
+                    frame::encode(tag, sequence, &command, &mut bytes);
+                    sequence += 1;
+                    command_out.put(bytes.clone()).wait().map_err(link_error)?;
+                }
+            }
+            Ok(())
+        })
+    };
+    let mut check = SequenceCheck::new(tag);
+    let mut forwarded = 0u64;
+    // Without a state for this long the workstation is gone (its watchdog is the plant's);
+    // the first state may take the run's start-up as well.
+    let silence = Duration::from_millis(config.loop_.watchdog_ms.max(2000));
+    let start_up = silence + Duration::from_millis(config.loop_.connect_timeout_ms.max(5000));
+    let mut last = Instant::now();
+    let result = loop {
+        if run.stopping.load(Ordering::SeqCst) {
+            // SIGTERM: the controller ends its loop with an abort, which goes back as any
+            // command does.
+            crate::process::launcher::signal_group(&controller, rustix::process::Signal::TERM);
+            break Err(RemoteError::HostStopped);
+        }
+        let sample = match states.recv_timeout(Duration::from_millis(20)) {
+            Ok(Some(sample)) => sample,
+            _ if last.elapsed() > if forwarded == 0 { start_up } else { silence } => {
+                break Err(link_error(format!(
+                    "no state from the workstation for {} ms",
+                    last.elapsed().as_millis()
+                )));
+            }
+            _ => continue,
+        };
+        last = Instant::now();
+        first_state.store(true, Ordering::SeqCst);
+        let bytes = sample.payload().to_bytes();
+        let Ok((header, state)) = frame::decode::<StateMsg>(&bytes) else {
+            continue;
+        };
+        if !check.admit(header.run_tag, header.sequence).is_taken() {
+            continue;
+        }
+        if let Err(e) = state_publisher.send_copy(state) {
+            break Err(transfer("send(state)")(e.into()));
+        }
+        let _ = state_notifier.notify();
+        forwarded += 1;
+        if state.kind != kind::SAMPLE {
+            break Ok(());
+        }
+    };
+    // The controller ends on the end marker; its last command goes back before the bridge.
+    let ended = Instant::now();
+    while ended.elapsed() < Duration::from_secs(2) {
+        if matches!(controller.try_wait(), Ok(Some(_))) {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    crate::process::launcher::signal_group(&controller, rustix::process::Signal::KILL);
+    let _ = controller.wait();
+    // Its last command (an end or an abort) is read before the bridge stops.
+    std::thread::sleep(Duration::from_millis(100));
+    done.store(true, Ordering::SeqCst);
+    let _ = back.join();
+    result.map(|()| forwarded)
+}
+
+/// `anpid baseline --zenoh ENDPOINT`: the floor of the link to a controller host, a raw Zenoh
+/// ping-pong with the loop's payloads (a state's frame out, a command's back) and the loop's
+/// QoS, `cycles` times on a grid of `period_ns` (0: back to back). Round trips in ns.
+pub fn zenoh_ping(
+    endpoint: &str,
+    zenoh_file: Option<&Path>,
+    period_ns: u64,
+    cycles: u64,
+    timeout: Duration,
+) -> Result<hdrhistogram::Histogram<u64>, RemoteError> {
+    let session = session::open(&Endpoint::Connect(endpoint.to_owned()), zenoh_file)?;
+    let nonce = auth::fresh_nonce().map_err(RemoteError::Random)?;
+    let id: String = nonce.0[..8].iter().map(|b| format!("{b:02x}")).collect();
+    let pongs = session
+        .declare_subscriber(format!("{}/{id}", keys::PONG))
+        .with(zenoh::handlers::FifoChannel::new(64))
+        .wait()
+        .map_err(link_error)?;
+    let pings =
+        session::loop_publisher(&session, format!("{}/{id}", keys::PING)).map_err(link_error)?;
+    let no_answer = || RemoteError::NoAnswer {
+        endpoint: endpoint.to_owned(),
+        waited_ms: timeout.as_millis() as u64,
+    };
+    let started = Instant::now();
+    while !pings
+        .matching_status()
+        .wait()
+        .map_err(link_error)?
+        .matching()
+    {
+        if started.elapsed() > timeout {
+            return Err(no_answer());
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let mut ping = Vec::new();
+    frame::encode(0, 0, &StateMsg::default(), &mut ping);
+    let mut histogram = crate::platform::latency::new_latency_histogram();
+    let clock = crate::platform::clock::MonotonicClock;
+    let t0 = clock.now_ns() + 2_000_000;
+    // The first pong can take the subscriber's declaration to reach the host: warm up.
+    for k in 0..cycles + WARM_UP_PINGS {
+        if period_ns > 0 {
+            crate::platform::rt::sleep_until_ns(t0 + k * period_ns);
+        }
+        let sent = clock.now_ns();
+        pings.put(ping.clone()).wait().map_err(link_error)?;
+        match pongs.recv_timeout(timeout) {
+            Ok(Some(_)) => {}
+            _ => return Err(no_answer()),
+        }
+        if k >= WARM_UP_PINGS {
+            let _ = histogram.record(clock.now_ns().saturating_sub(sent).max(1));
+        }
+    }
+    Ok(histogram)
+}
+
+/// Pings before the measured ones.
+const WARM_UP_PINGS: u64 = 20;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_clock_answer_round_trips_and_a_short_one_is_refused() {
+        let bytes = encode_clock(123, u64::MAX);
+        assert_eq!(decode_clock(&bytes), Some((123, u64::MAX)));
+        assert_eq!(decode_clock(&bytes[..15]), None);
+    }
+
+    #[test]
+    fn the_controllers_stamps_move_onto_the_plants_clock_and_a_missing_one_stays_missing() {
+        let offset = OffsetEstimate {
+            offset_ns: 5_000,
+            uncertainty_ns: 100,
+            round_trip_ns: 200,
+            exchanges: 16,
+        };
+        let command = CommandMsg {
+            state_published_ns: 1_000,
+            state_received_ns: 7_000,
+            published_ns: 0,
+            ..CommandMsg::default()
+        };
+        let moved = on_plant_clock(command, &offset);
+        // The plant's own echo is untouched; the host's receive stamp is 5 µs earlier here.
+        assert_eq!(moved.state_published_ns, 1_000);
+        assert_eq!(moved.state_received_ns, 2_000);
+        assert_eq!(moved.published_ns, 0);
+        // A stamp that would fall before the plant's epoch stays a stamp (1), not "missing".
+        let early = CommandMsg {
+            state_received_ns: 10,
+            ..CommandMsg::default()
+        };
+        assert_eq!(on_plant_clock(early, &offset).state_received_ns, 1);
+    }
+}
