@@ -149,7 +149,7 @@ pub struct CycleMsg {
 /// its own, after the deadline — then it is also in that cycle's stamps).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("anpid::LateTorqueMsg.v1")]
+#[type_name("anpid::LateTorqueMsg.v2")]
 pub struct LateTorqueMsg {
     /// The cycle the torque was computed for.
     pub cycle: u64,
@@ -157,8 +157,16 @@ pub struct LateTorqueMsg {
     pub received_in_cycle: u64,
     /// Counts the late torques of the run from 0, so that a lost record shows.
     pub index: u64,
+    /// With `first_arrival`: when the plant published the state of the torque's own cycle.
+    pub state_published_ns: u64,
+    /// With `first_arrival`: when the controller published the torque.
+    pub torque_published_ns: u64,
     pub valid: u32,
     pub applied: u32,
+    /// 1 when this is the first arrival of a torque whose own cycle took none: its round trip
+    /// is counted from this record ([`crate::timing::machine::FirstArrival`]).
+    pub first_arrival: u32,
+    pub _reserved: u32,
 }
 
 /// Longest type name a [`HelloMsg`] carries (NUL-padded).

@@ -10,8 +10,10 @@ use anyhow::Context;
 use anpid::analysis::budget::{self, BudgetRequest, Sweep};
 use anpid::analysis::budget_input as input;
 use anpid::analysis::budget_report::{self, BudgetJson};
+use anpid::analysis::frontier::{self, FrontierRequest};
+use anpid::analysis::frontier_report::{self, FrontierJson};
 use anpid::cli::{BadInput, check_input_file};
-use anpid::config::{Config, LatePolicy};
+use anpid::config::{Config, LatePolicy, TABLE1_SCENARIOS};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Late {
@@ -72,30 +74,27 @@ pub struct BudgetArgs {
     /// Print the result as one JSON object.
     #[arg(long)]
     pub json: bool,
-    /// Draw budget.png (tracking RMS against latency) into this directory.
+    /// Draw budget.png (tracking RMS against latency) into this directory; with --frontier,
+    /// frontier.png (accuracy against latency margin).
     #[arg(long, value_name = "DIR")]
     pub plot: Option<PathBuf>,
+    /// The accuracy–latency frontier: per controller, Table 1 at zero latency (cells below the
+    /// paper's anPID, worst ratio to it) and the budget on each of Table 1's four scenarios,
+    /// in one table.
+    #[arg(long, conflicts_with_all = ["config", "trace"])]
+    pub frontier: bool,
 }
 
 /// The question, its values checked in the order the errors have always come in.
 fn request(args: &BudgetArgs) -> anyhow::Result<BudgetRequest> {
-    let late = match args.late {
-        Late::Apply => LatePolicy::Apply,
-        Late::Discard => LatePolicy::Discard,
-    };
+    let late = late_policy(args.late);
     input::check_overrides(&args.overrides)?;
     input::check_mode(&Config::load(args.config.as_deref(), &args.overrides)?)?;
     let mut overrides = args.overrides.clone();
     overrides.push(input::late_override(late));
     let config = Config::load(args.config.as_deref(), &overrides)?;
     input::check_window(&config)?;
-    if let Some(dir) = args.plot.as_ref().filter(|d| d.exists() && !d.is_dir()) {
-        return Err(BadInput(format!(
-            "--plot {}: not a directory (budget.png is written into a directory)",
-            dir.display()
-        ))
-        .into());
-    }
+    check_plot_dir(args.plot.as_deref())?;
     let tolerance = input::tolerance(&args.tolerance)?;
     let resolution_us = input::resolution_us(&args.resolution)?;
     let sweep = match &args.trace {
@@ -125,7 +124,67 @@ fn request(args: &BudgetArgs) -> anyhow::Result<BudgetRequest> {
     })
 }
 
+/// The frontier question: the budget's arguments but the scenario, checked in the same order.
+fn frontier_request(args: &BudgetArgs) -> anyhow::Result<FrontierRequest> {
+    input::check_overrides(&args.overrides)?;
+    let mut overrides = args.overrides.clone();
+    overrides.push(input::late_override(late_policy(args.late)));
+    // The scenarios as the frontier loads them, their errors the configuration's own (exit 2).
+    for scenario in TABLE1_SCENARIOS {
+        input::check_mode(&Config::builtin_with(scenario, &args.overrides)?)?;
+        input::check_window(&Config::builtin_with(scenario, &overrides)?)?;
+    }
+    check_plot_dir(args.plot.as_deref())?;
+    Ok(FrontierRequest {
+        controllers: input::controllers(args.controller.as_deref().unwrap_or("all"))?,
+        overrides,
+        sweep_us: input::fixed_us(args.fixed.as_deref())?,
+        tolerance: input::tolerance(&args.tolerance)?,
+        resolution_us: input::resolution_us(&args.resolution)?,
+        threads: input::threads(args.threads)?,
+    })
+}
+
+fn run_frontier(args: &BudgetArgs) -> anyhow::Result<ExitCode> {
+    let request = frontier_request(args)?;
+    let report = frontier::run(&request)?;
+    if args.json {
+        let json = FrontierJson::new(&report, &request);
+        println!("{}", serde_json::to_string_pretty(&json)?);
+    } else {
+        print!("{}", frontier_report::text(&report));
+    }
+    if let Some(dir) = &args.plot {
+        let path = anpid::tools::frontier_plot::write(&report, dir)
+            .with_context(|| format!("cannot plot into {}", dir.display()))?;
+        eprintln!("wrote {}", path.display());
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn late_policy(late: Late) -> LatePolicy {
+    match late {
+        Late::Apply => LatePolicy::Apply,
+        Late::Discard => LatePolicy::Discard,
+    }
+}
+
+/// `--plot DIR` must be a directory, or not exist yet.
+fn check_plot_dir(dir: Option<&std::path::Path>) -> anyhow::Result<()> {
+    if let Some(dir) = dir.filter(|d| d.exists() && !d.is_dir()) {
+        return Err(BadInput(format!(
+            "--plot {}: not a directory (the plot is written into a directory)",
+            dir.display()
+        ))
+        .into());
+    }
+    Ok(())
+}
+
 pub fn run(args: &BudgetArgs) -> anyhow::Result<ExitCode> {
+    if args.frontier {
+        return run_frontier(args);
+    }
     let request = request(args)?;
     let report = budget::run(&request)?;
     // The answer first: a plot that cannot be written then loses nothing of the sweep.

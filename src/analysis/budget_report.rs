@@ -83,6 +83,15 @@ pub struct AxisJson {
     pub rms: f64,
 }
 
+impl From<AxisMetrics> for AxisJson {
+    fn from(axis: AxisMetrics) -> Self {
+        Self {
+            ma: axis.ma,
+            rms: axis.rms,
+        }
+    }
+}
+
 /// [`TracePercentiles`], its keys sorted.
 #[derive(Debug, Clone, Copy, Serialize)]
 pub struct TraceJson {
@@ -154,13 +163,7 @@ impl From<TracePercentiles> for TraceJson {
 impl PointJson {
     fn new(point: &Point, trace: bool) -> Self {
         let axis = |pick: fn(&crate::model::metrics::TrackingMetrics) -> AxisMetrics| {
-            point.tracking.map(|m| {
-                let a = pick(&m);
-                AxisJson {
-                    ma: a.ma,
-                    rms: a.rms,
-                }
-            })
+            point.tracking.map(|m| AxisJson::from(pick(&m)))
         };
         Self {
             cycles: point.cycles,

@@ -9,7 +9,7 @@ use crate::log::{CycleRange, CycleRecords, LogReadError, LogStream, topic};
 use crate::model::metrics::TrackingMetrics;
 use crate::platform::latency::{
     LatencyHistograms, PercentileSummary, PreviousWake, Stage, StageSample, add_clamped,
-    decode_v2_deflate, new_latency_histogram, stage_sample,
+    decode_v2_deflate, late_arrival_samples, new_latency_histogram, stage_sample,
 };
 use crate::timing::cycle::TorqueSource;
 use crate::wire::CycleStamps;
@@ -268,6 +268,26 @@ impl WorstCycles {
         self.previous_wake.set(cycle, stamps.wake_ns);
     }
 
+    /// The round trip and torque transfer a late torque carries for its own cycle
+    /// ([`LatencyHistograms::record_late_arrival`]), placed in time by that cycle's state
+    /// stamp (its wake, within µs of its tick).
+    fn record_late(&mut self, late: &crate::timing::machine::LateTorque) {
+        let (Some(first_arrival), Some(first)) = (late.first_arrival, self.first_scheduled_ns)
+        else {
+            return;
+        };
+        for (stage, sample) in late_arrival_samples(late).into_iter().flatten() {
+            let StageSample::Value(value) = sample else {
+                continue;
+            };
+            let slot = &mut self.worst[stage.index()];
+            if slot.is_none_or(|(_, worst, _)| value > worst) {
+                let at = first_arrival.state_published_ns.saturating_sub(first);
+                *slot = Some((late.cycle, value, at));
+            }
+        }
+    }
+
     fn of(&self, stage: Stage) -> Option<WorstCycle> {
         self.worst[stage.index()].map(|(cycle, value_ns, at_ns)| WorstCycle {
             cycle,
@@ -483,6 +503,7 @@ pub fn analyse(
             timings.feed(timing.cycle, group.duplicate_timing);
             recomputed.record_cycle(timing.cycle, &timing.stamps);
             since_summary.record_cycle(timing.cycle, &timing.stamps);
+
             worst.record(timing.cycle, &timing.stamps);
             last_timing_cycle = Some(timing.cycle);
             logged.count(&timing.verdict);
@@ -496,6 +517,13 @@ pub fn analyse(
                     skipped_ticks: timing.verdict.skipped_ticks,
                 });
             }
+        }
+        // After the cycle, as the logger counts them: the round trips that the late torques
+        // of its wait carry (also when its own record was lost).
+        for (late, _) in &group.late_torques {
+            recomputed.record_late_arrival(late);
+            since_summary.record_late_arrival(late);
+            worst.record_late(late);
         }
         if let Some(gaps) = snapshots.as_mut() {
             let commanded = group

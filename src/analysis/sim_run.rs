@@ -194,8 +194,9 @@ impl SimObserver for SimFiles {
     }
 
     fn late_torque(&mut self, late: &LateTorque) -> Result<(), ObserverError> {
-        if let Some((log, _)) = self.log.as_mut() {
+        if let Some((log, latency)) = self.log.as_mut() {
             log.write_late_torque(late, self.late_index)?;
+            latency.record_late_arrival(late);
         }
         self.late_index += 1;
         Ok(())

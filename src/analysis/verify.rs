@@ -12,8 +12,10 @@ use serde::Serialize;
 use crate::config::Config;
 use crate::log::{CycleRecords, LogReadError, LoggedState};
 use crate::sim::{Taken, Timeline, TimelineError, Wait};
+use crate::timing::first_arrival::AwaitedTorques;
 use crate::timing::machine::{
-    Arrival, ArrivalOutcome, CycleVerdict, Streaks, Switch, TimingMachine, TimingRules,
+    Arrival, ArrivalOutcome, CycleVerdict, FirstArrival, Streaks, Switch, TimingMachine,
+    TimingRules,
 };
 
 /// One torque the plant took during a cycle's wait, as the log records it.
@@ -308,6 +310,8 @@ pub struct VerdictChecker {
     /// The logged commands not yet taken, by cycle: a zero fallback switches only away from a
     /// torque in force that is not zero already, so the recomputation needs the values.
     command_tau: BTreeMap<u64, [f64; 2]>,
+    /// Which late torque carries its cycle's round trip, recomputed from the records.
+    awaited: AwaitedTorques,
 }
 
 /// Commands the plant never took stay in [`VerdictChecker::command_tau`]; it keeps this many.
@@ -335,6 +339,7 @@ impl VerdictChecker {
             expected_late_index: (first == 0).then_some(0),
             arrivals: Vec::new(),
             command_tau: BTreeMap::new(),
+            awaited: AwaitedTorques::new(),
         }
     }
 
@@ -354,6 +359,7 @@ impl VerdictChecker {
             self.check.late_records_missing += index.saturating_sub(expected);
             self.expected_late_index = Some(expected.max(index + 1));
         }
+        let first_arrival_mismatch = self.check_first_arrivals(group);
         if let Some(command) = &group.command {
             let tau = command.output.tau;
             self.command_tau.insert(command.cycle, [tau[0], tau[1]]);
@@ -453,8 +459,9 @@ impl VerdictChecker {
                 format!("{grid_ns} (the grid)"),
             )
         });
-        if let Some((field, logged_value, recomputed_value)) =
-            off_grid.or_else(|| compare(&logged, &recomputed))
+        if let Some((field, logged_value, recomputed_value)) = off_grid
+            .or_else(|| compare(&logged, &recomputed))
+            .or(first_arrival_mismatch)
         {
             check.disagreements += 1;
             if check.first_disagreement.is_none() {
@@ -472,6 +479,41 @@ impl VerdictChecker {
             }
         }
         self.previous = Some(record.verdict);
+        self.awaited.end_cycle(
+            record.cycle,
+            record.stamps.state_published_ns,
+            record.verdict.torque_received_ns.is_some(),
+        );
+    }
+
+    /// Whether each late torque of the group says rightly if it carries its cycle's round trip
+    /// (and from which state stamp): the first mismatch. A cycle the checker has no record of
+    /// (before a slice, in a gap) is not judged.
+    fn check_first_arrivals(
+        &mut self,
+        group: &CycleRecords,
+    ) -> Option<(&'static str, String, String)> {
+        let mut mismatch = None;
+        for (late, _) in &group.late_torques {
+            let judged = late.cycle >= self.first && self.awaited.holds(late.cycle);
+            let published = late.first_arrival.map_or(0, |f| f.torque_published_ns);
+            let recomputed = self.awaited.take(late.cycle, published);
+            if judged && recomputed != late.first_arrival && mismatch.is_none() {
+                let describe = |first: Option<FirstArrival>| match first {
+                    Some(f) => format!(
+                        "the round trip of cycle {} (state published at {} ns)",
+                        late.cycle, f.state_published_ns
+                    ),
+                    None => format!("no round trip (a late torque of cycle {})", late.cycle),
+                };
+                mismatch = Some((
+                    "first_arrival",
+                    describe(late.first_arrival),
+                    describe(recomputed),
+                ));
+            }
+        }
+        mismatch
     }
 
     pub fn finish(self) -> VerdictCheck {

@@ -352,8 +352,12 @@ pub fn late_torque() -> MessageLayout {
             field!(LateTorqueMsg, received_ns, NS, P),
             field!(LateTorqueMsg, received_in_cycle, "cycle", P),
             field!(LateTorqueMsg, index, "count from 0", P),
+            field!(LateTorqueMsg, state_published_ns, NS, P),
+            field!(LateTorqueMsg, torque_published_ns, NS, P),
             field!(LateTorqueMsg, valid, "0/1", P),
             field!(LateTorqueMsg, applied, "0/1", P),
+            field!(LateTorqueMsg, first_arrival, "0/1", P),
+            field!(LateTorqueMsg, _reserved, "0", P),
         ],
     )
 }
@@ -461,7 +465,7 @@ pub const SERVICES: [ServiceEntry; 9] = [
     ServiceEntry {
         leaf: "late",
         pattern: "publish_subscribe",
-        payload: "anpid::LateTorqueMsg.v1",
+        payload: "anpid::LateTorqueMsg.v2",
         controller_role: "none",
     },
     ServiceEntry {

@@ -16,7 +16,9 @@
 
 use crate::model::control::ControllerOutput;
 use crate::timing::cycle::{Actuation, PlantSample};
-use crate::timing::machine::{CycleVerdict, LateTorque, Switch, Switches, TorqueSource, Verdict};
+use crate::timing::machine::{
+    CycleVerdict, FirstArrival, LateTorque, Switch, Switches, TorqueSource, Verdict,
+};
 use crate::wire::{
     CommandMsg, CycleMsg, CycleStamps, HELLO_NAME_BYTES, LateTorqueMsg, SNAPSHOT_MAX_VALUES,
     SNAPSHOT_NAME_BYTES, SnapshotMsg, StateMsg, SwitchMsg, WIRE_SWITCHES, command_flags, kind,
@@ -237,13 +239,18 @@ impl CycleMsg {
 
 impl LateTorqueMsg {
     pub fn new(late: &LateTorque, index: u64) -> Self {
+        let first = late.first_arrival;
         Self {
             cycle: late.cycle,
             received_ns: late.received_ns,
             received_in_cycle: late.received_in_cycle,
             index,
+            state_published_ns: first.map_or(0, |f| f.state_published_ns),
+            torque_published_ns: first.map_or(0, |f| f.torque_published_ns),
             valid: u32::from(late.valid),
             applied: u32::from(late.applied),
+            first_arrival: u32::from(first.is_some()),
+            _reserved: 0,
         }
     }
 
@@ -254,6 +261,10 @@ impl LateTorqueMsg {
             received_in_cycle: self.received_in_cycle,
             valid: self.valid != 0,
             applied: self.applied != 0,
+            first_arrival: (self.first_arrival != 0).then_some(FirstArrival {
+                state_published_ns: self.state_published_ns,
+                torque_published_ns: self.torque_published_ns,
+            }),
         }
     }
 }
@@ -389,9 +400,11 @@ mod tests {
 
     #[test]
     fn late_torque_layout() {
-        assert_eq!(size_of::<LateTorqueMsg>(), 40);
+        assert_eq!(size_of::<LateTorqueMsg>(), 64);
         assert_eq!(offset_of!(LateTorqueMsg, index), 24);
-        assert_eq!(offset_of!(LateTorqueMsg, applied), 36);
+        assert_eq!(offset_of!(LateTorqueMsg, torque_published_ns), 40);
+        assert_eq!(offset_of!(LateTorqueMsg, applied), 52);
+        assert_eq!(offset_of!(LateTorqueMsg, first_arrival), 56);
     }
 
     #[test]
@@ -451,7 +464,7 @@ mod tests {
                 "anpid::StateMsg.v1",
                 "anpid::CommandMsg.v2",
                 "anpid::CycleMsg.v3",
-                "anpid::LateTorqueMsg.v1",
+                "anpid::LateTorqueMsg.v2",
                 "anpid::ProgressMsg.v1",
                 "anpid::SnapshotMsg.v1"
             ]

@@ -6,7 +6,9 @@ use crate::model::control::ControllerOutput;
 use crate::model::control::signals::{SIGNAL_COUNT, SIGNALS, Signals};
 use crate::platform::latency::Stage;
 use crate::timing::cycle::{Actuation, PlantSample};
-use crate::timing::machine::{CycleVerdict, LateTorque, Switch, Switches, TorqueSource, Verdict};
+use crate::timing::machine::{
+    CycleVerdict, FirstArrival, LateTorque, Switch, Switches, TorqueSource, Verdict,
+};
 use crate::wire::CycleStamps;
 
 /// A message that decoded as protobuf but does not have the shape anpid writes.
@@ -235,6 +237,7 @@ pub fn decode_timing(m: &pb::CycleTiming) -> Result<(CycleStamps, CycleVerdict),
 // --- /cycle/late_torque -------------------------------------------------------------------------
 
 pub fn encode_late(late: &LateTorque, index: u64) -> pb::LateTorque {
+    let first = late.first_arrival;
     pb::LateTorque {
         cycle: late.cycle,
         received_ns: late.received_ns,
@@ -242,6 +245,9 @@ pub fn encode_late(late: &LateTorque, index: u64) -> pb::LateTorque {
         valid: late.valid,
         applied: late.applied,
         index,
+        first_arrival: first.is_some(),
+        state_published_ns: first.map_or(0, |f| f.state_published_ns),
+        torque_published_ns: first.map_or(0, |f| f.torque_published_ns),
     }
 }
 
@@ -254,6 +260,10 @@ pub fn decode_late(m: &pb::LateTorque) -> (LateTorque, u64) {
             received_in_cycle: m.received_in_cycle,
             valid: m.valid,
             applied: m.applied,
+            first_arrival: m.first_arrival.then_some(FirstArrival {
+                state_published_ns: m.state_published_ns,
+                torque_published_ns: m.torque_published_ns,
+            }),
         },
         m.index,
     )

@@ -6,13 +6,15 @@
 //! the Java/wrk `.hgrm` text, V2-deflate blobs and HdrHistogram interval logs, the formats the
 //! stock HdrHistogram tools and the Python `hdrh` package read.
 //!
-//! Real-time safety: [`LatencyHistograms::record_cycle`] and [`Stage::name`] are **RT-safe** (no
+//! Real-time safety: [`LatencyHistograms::record_cycle`], [`LatencyHistograms::record_late_arrival`]
+//! and [`Stage::name`] are **RT-safe** (no
 //! allocation, lock, formatting or syscall). Everything else allocates or formats.
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::time::{Duration, SystemTime};
 
+use crate::timing::machine::LateTorque;
 use crate::wire::CycleStamps;
 use hdrhistogram::Histogram;
 use hdrhistogram::serialization::interval_log::{
@@ -127,6 +129,23 @@ impl CycleStamps {
     }
 }
 
+/// The stages a late torque's record gives its own cycle when it is that cycle's first arrival
+/// ([`crate::timing::machine::FirstArrival`]): the torque transfer and the round trip, which
+/// that cycle's record could not hold. `None` for any other late torque. **RT-safe**.
+pub fn late_arrival_samples(late: &LateTorque) -> Option<[(Stage, StageSample); 2]> {
+    let first = late.first_arrival?;
+    Some([
+        (
+            Stage::TorqueTransfer,
+            difference(first.torque_published_ns, late.received_ns),
+        ),
+        (
+            Stage::RoundTrip,
+            difference(first.state_published_ns, late.received_ns),
+        ),
+    ])
+}
+
 fn difference(earlier_ns: u64, later_ns: u64) -> StageSample {
     if earlier_ns == 0 || later_ns == 0 {
         StageSample::Missing
@@ -179,6 +198,9 @@ pub struct LatencyHistograms {
     histograms: [Histogram<u64>; STAGE_COUNT],
     missing: [u64; STAGE_COUNT],
     clock_order_violations: [u64; STAGE_COUNT],
+    /// Stages of earlier cycles recorded from a late torque's record
+    /// ([`Self::record_late_arrival`]): each takes one back from `missing`.
+    late_arrivals: [u64; STAGE_COUNT],
     /// Wake stamp of the previous cycle (0 if it had none).
     previous_wake: PreviousWake,
 }
@@ -221,6 +243,7 @@ impl LatencyHistograms {
             histograms,
             missing: [0; STAGE_COUNT],
             clock_order_violations: [0; STAGE_COUNT],
+            late_arrivals: [0; STAGE_COUNT],
             previous_wake: PreviousWake::default(),
         }
     }
@@ -234,6 +257,20 @@ impl LatencyHistograms {
             }
         }
         self.previous_wake.set(cycle, stamps.wake_ns);
+    }
+
+    /// Records the torque transfer and the round trip of a cycle whose torque first reached
+    /// the plant during a later cycle's wait (`late = "apply"`: after the next tick), from the
+    /// late torque's record; that cycle's own record counted both as missing. Without it the
+    /// round trip would hold only the torques that came in time, the slow ones left out.
+    /// A late torque that is not a first arrival records nothing. **RT-safe**.
+    pub fn record_late_arrival(&mut self, late: &LateTorque) {
+        for (stage, sample) in late_arrival_samples(late).into_iter().flatten() {
+            if sample != StageSample::Missing {
+                self.late_arrivals[stage.index()] += 1;
+                self.record_sample(stage, sample);
+            }
+        }
     }
 
     fn record_sample(&mut self, stage: Stage, sample: StageSample) {
@@ -253,9 +290,10 @@ impl LatencyHistograms {
         &self.histograms[stage.index()]
     }
 
-    /// Cycles where this stage was not recorded because a stamp was 0.
+    /// Cycles where this stage was not recorded because a stamp was 0 (and no late torque's
+    /// record gave it later).
     pub fn missing(&self, stage: Stage) -> u64 {
-        self.missing[stage.index()]
+        self.missing[stage.index()].saturating_sub(self.late_arrivals[stage.index()])
     }
 
     /// Cycles where this stage was not recorded because its stamps were out of order.
@@ -271,6 +309,7 @@ impl LatencyHistograms {
         }
         self.missing = [0; STAGE_COUNT];
         self.clock_order_violations = [0; STAGE_COUNT];
+        self.late_arrivals = [0; STAGE_COUNT];
     }
 
     /// Adds `other`'s histograms and counters into `self` (e.g. an interval into the run total).
@@ -281,6 +320,7 @@ impl LatencyHistograms {
         for index in 0..STAGE_COUNT {
             self.missing[index] += other.missing[index];
             self.clock_order_violations[index] += other.clock_order_violations[index];
+            self.late_arrivals[index] += other.late_arrivals[index];
         }
     }
 

@@ -33,8 +33,9 @@ pub struct McapSink {
     interval: LatencyHistograms,
     summary_every: u64,
     next_summary_cycle: u64,
-    /// One past the last cycle written: where the last summary's interval ends (not the count
-    /// of cycles written, which a gap makes smaller).
+    /// One past the last cycle written, or whose wait a written late torque came from: where
+    /// the last summary's interval ends (not the count of cycles written, which a gap makes
+    /// smaller). A summary covers the late torques of the waits before its log time.
     end_cycle: u64,
     live: Option<crate::tools::live::LiveFeed>,
 }
@@ -123,6 +124,7 @@ impl CycleSink for McapSink {
         &mut self,
         cycle: &CycleMsg,
         command: Option<&CommandMsg>,
+        lates: &[LateTorqueMsg],
     ) -> Result<(), LogWriteError> {
         self.interval.record_cycle(cycle.cycle, &cycle.stamps);
         let logged = LoggedCycle {
@@ -136,6 +138,13 @@ impl CycleSink for McapSink {
             verdict: cycle.verdict(),
         };
         self.writer.write_cycle(&logged)?;
+        // Before the interval can close: a late torque's round trip counts in the interval of
+        // the cycle whose wait took it, as the log check recounts it.
+        for late in lates {
+            let late_torque = late.late_torque();
+            self.interval.record_late_arrival(&late_torque);
+            self.writer.write_late_torque(&late_torque, late.index)?;
+        }
         self.end_cycle = self.end_cycle.max(cycle.cycle + 1);
         if let Some(live) = &mut self.live {
             live.offer_cycle(&logged);
@@ -156,8 +165,10 @@ impl CycleSink for McapSink {
     }
 
     fn late_torque(&mut self, late: &LateTorqueMsg) -> Result<(), LogWriteError> {
-        self.writer
-            .write_late_torque(&late.late_torque(), late.index)
+        let late_torque = late.late_torque();
+        self.interval.record_late_arrival(&late_torque);
+        self.end_cycle = self.end_cycle.max(late.received_in_cycle + 1);
+        self.writer.write_late_torque(&late_torque, late.index)
     }
 
     fn snapshot(&mut self, snapshot: &SnapshotMsg) -> Result<(), LogWriteError> {
@@ -170,13 +181,16 @@ impl CycleSink for McapSink {
 }
 
 /// Receives every cycle, joined with its command (None if the command never reached the
-/// logger), in cycle order, and every late torque as it comes.
+/// logger), in cycle order, each with the late torques of its wait.
 pub trait CycleSink {
+    /// One cycle, then the late torques the plant took during its wait (in their order).
     fn write(
         &mut self,
         cycle: &CycleMsg,
         command: Option<&CommandMsg>,
+        lates: &[LateTorqueMsg],
     ) -> Result<(), LogWriteError>;
+    /// A late torque whose cycle was not written (its record was lost).
     fn late_torque(&mut self, late: &LateTorqueMsg) -> Result<(), LogWriteError>;
     /// A controller snapshot, as it comes (`/controller/snapshot`; the log groups it with its
     /// cycle by log time).
@@ -189,7 +203,12 @@ pub trait CycleSink {
 pub struct NoSink;
 
 impl CycleSink for NoSink {
-    fn write(&mut self, _: &CycleMsg, _: Option<&CommandMsg>) -> Result<(), LogWriteError> {
+    fn write(
+        &mut self,
+        _: &CycleMsg,
+        _: Option<&CommandMsg>,
+        _: &[LateTorqueMsg],
+    ) -> Result<(), LogWriteError> {
         Ok(())
     }
 
@@ -286,6 +305,13 @@ struct Joiner<'a, S: CycleSink> {
     command_loss: CommandLoss,
     /// Cycles not yet written whose command a late-torque record showed was sent.
     sent_late_ahead: std::collections::BTreeSet<u64>,
+    /// Late torques not yet written, by the cycle in whose wait the plant took them: a cycle
+    /// is written with its own ([`crate::timing::machine::CycleVerdict::late_records`] says how
+    /// many).
+    pending_late: BTreeMap<u64, Vec<LateTorqueMsg>>,
+    /// One past the newest cycle whose wait a late torque came from (the channel is in order:
+    /// the late torques of every earlier wait have come, or are lost).
+    late_through: u64,
     verdicts: VerdictTotals,
     snapshots_logged: u64,
     /// Records received after the first write failure, which the log does not hold.
@@ -313,6 +339,8 @@ impl<'a, S: CycleSink> Joiner<'a, S> {
             without_command: 0,
             command_loss: CommandLoss::default(),
             sent_late_ahead: std::collections::BTreeSet::new(),
+            pending_late: BTreeMap::new(),
+            late_through: 0,
             verdicts: VerdictTotals::default(),
             snapshots_logged: 0,
             records_not_written: 0,
@@ -336,23 +364,54 @@ impl<S: CycleSink> Joiner<'_, S> {
                     Some(first) if first > self.next_emit => {
                         // Nothing of these cycles reached the logger.
                         self.command_loss.lose(self.next_emit, first - 1);
+                        self.write_orphan_lates(first);
                         self.next_emit = first;
                         continue;
                     }
-                    _ => return,
+                    _ => break,
                 }
             };
             let command = self.pending_commands.get(&cycle.cycle).copied();
             let command_passed = self.commands_through > cycle.cycle;
             let stalled = self.newest_cycle >= cycle.cycle.saturating_add(self.lag_limit);
             if command.is_none() && !finished && !command_passed && !stalled {
-                return;
+                break;
+            }
+            let lates_taken = self.pending_late.get(&cycle.cycle).map_or(0, Vec::len);
+            let lates_complete = lates_taken >= cycle.verdict().late_records() as usize
+                || self.late_through > cycle.cycle;
+            if !lates_complete && !finished && !stalled {
+                break;
             }
             self.pending_cycles.remove(&cycle.cycle);
             self.pending_commands.remove(&cycle.cycle);
-            self.record(&cycle, command.as_ref());
+            let lates = self.pending_late.remove(&cycle.cycle).unwrap_or_default();
+            self.record(&cycle, command.as_ref(), &lates);
             self.next_emit = cycle.cycle + 1;
         }
+        if finished {
+            self.write_orphan_lates(u64::MAX);
+        }
+    }
+
+    /// Writes the late torques taken in the waits of cycles before `before` that will not be
+    /// written (their records were lost).
+    fn write_orphan_lates(&mut self, before: u64) {
+        let kept = self.pending_late.split_off(&before);
+        let orphans = std::mem::replace(&mut self.pending_late, kept);
+        for late in orphans.into_values().flatten() {
+            self.write_late(&late);
+        }
+    }
+
+    fn write_late(&mut self, late: &LateTorqueMsg) {
+        self.histograms.record_late_arrival(&late.late_torque());
+        if self.write_failed.is_none()
+            && let Err(error) = self.sink.late_torque(late)
+        {
+            self.write_failed = Some((late.received_in_cycle, error));
+        }
+        self.records_not_written += u64::from(self.write_failed.is_some());
     }
 
     /// Takes a command from the command channel (in order).
@@ -365,7 +424,7 @@ impl<S: CycleSink> Joiner<'_, S> {
         }
     }
 
-    fn record(&mut self, cycle: &CycleMsg, command: Option<&CommandMsg>) {
+    fn record(&mut self, cycle: &CycleMsg, command: Option<&CommandMsg>, lates: &[LateTorqueMsg]) {
         let mut stamps: CycleStamps = cycle.stamps;
         if let Some(command) = command {
             // A late command's stamps reach only the logger; the plant never saw them.
@@ -383,19 +442,22 @@ impl<S: CycleSink> Joiner<'_, S> {
             self.command_loss.without_command(cycle.cycle, Some(taken));
         }
         self.histograms.record_cycle(cycle.cycle, &stamps);
+        for late in lates {
+            self.histograms.record_late_arrival(&late.late_torque());
+        }
         let verdict = cycle.verdict();
         self.verdicts.count(&verdict);
         self.cycles_logged += 1;
         let mut joined = *cycle;
         joined.stamps = stamps;
         if self.write_failed.is_none()
-            && let Err(error) = self.sink.write(&joined, command)
+            && let Err(error) = self.sink.write(&joined, command, lates)
         {
             self.write_failed = Some((cycle.cycle, error));
         }
         if self.write_failed.is_some() {
-            // The state and timing records, and the command.
-            self.records_not_written += 2 + u64::from(command.is_some());
+            // The state and timing records, the command and the late torques.
+            self.records_not_written += 2 + u64::from(command.is_some()) + lates.len() as u64;
         }
     }
 
@@ -405,12 +467,16 @@ impl<S: CycleSink> Joiner<'_, S> {
         } else {
             self.sent_late_ahead.insert(late.cycle);
         }
-        if self.write_failed.is_none()
-            && let Err(error) = self.sink.late_torque(late)
-        {
-            self.write_failed = Some((late.received_in_cycle, error));
+        self.late_through = self.late_through.max(late.received_in_cycle + 1);
+        if late.received_in_cycle < self.next_emit {
+            // Its cycle was written without it (passed over as stalled).
+            self.write_late(late);
+        } else {
+            self.pending_late
+                .entry(late.received_in_cycle)
+                .or_default()
+                .push(*late);
         }
-        self.records_not_written += u64::from(self.write_failed.is_some());
     }
 
     fn snapshot(&mut self, snapshot: &SnapshotMsg) {
@@ -726,6 +792,7 @@ mod tests {
             &mut self,
             cycle: &CycleMsg,
             command: Option<&CommandMsg>,
+            _: &[LateTorqueMsg],
         ) -> Result<(), LogWriteError> {
             self.0.push((cycle.cycle, command.is_some()));
             Ok(())

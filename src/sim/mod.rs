@@ -393,6 +393,8 @@ pub fn run_controller_from(
     let mut plant = PlantSide::new(config)?;
     let rules = TimingRules::from_config(config);
     let mut machine = TimingMachine::new(rules, 0);
+    // Which late torque carries its cycle's round trip.
+    let mut awaited = crate::timing::first_arrival::AwaitedTorques::new();
     let mut window = tracking_window(config);
     let mut commands = CommandRing::new(resume.map_or(0, |resume| resume.commands_from));
     let mut first = 0;
@@ -474,7 +476,9 @@ pub fn run_controller_from(
                         taken = Some(received_ns);
                     }
                 }
-                ArrivalOutcome::Late(late) => {
+                ArrivalOutcome::Late(mut late) => {
+                    // Simulated time has no publication stamp of its own for a torque.
+                    late.first_arrival = awaited.take(late.cycle, 0);
                     observer
                         .late_torque(&late)
                         .map_err(|source| SimError::Observer { cycle: k, source })?;
@@ -495,6 +499,8 @@ pub fn run_controller_from(
             _ => {}
         }
         let actuation = plant.actuate(&verdict)?;
+        // The state of an in-process cycle is published at the wake (`LoggedCycle::in_process`).
+        awaited.end_cycle(k, verdict.wake_ns, verdict.torque_received_ns.is_some());
         observer
             .cycle(&CycleRecord {
                 sample: &sample,

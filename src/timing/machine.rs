@@ -225,6 +225,21 @@ pub struct LateTorque {
     pub valid: bool,
     /// It acted (`late = "apply"`); otherwise it was discarded.
     pub applied: bool,
+    /// Set by the loop when this is the first arrival of a torque whose own cycle took none:
+    /// its round trip, which that cycle's record could not hold. The machine leaves it unset
+    /// (it never sees the stamps).
+    pub first_arrival: Option<FirstArrival>,
+}
+
+/// The stamps of a torque that first reached the plant after its own cycle's wait had ended,
+/// on the plant's clock: with [`LateTorque::received_ns`] they make the round trip and the
+/// torque transfer of its cycle (`crate::platform::latency::LatencyHistograms::record_late_arrival`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FirstArrival {
+    /// When the plant published the state of the torque's own cycle.
+    pub state_published_ns: u64,
+    /// When the controller published the torque (0: unknown).
+    pub torque_published_ns: u64,
 }
 
 /// What the driver does after handing the machine one arrival.
@@ -393,6 +408,16 @@ pub struct TimingMachine {
 }
 
 impl CycleVerdict {
+    /// How many late-torque records this cycle's wait produced: its late torques, less torque
+    /// k itself when it came after its deadline (counted late, but held in this record).
+    pub fn late_records(&self) -> u32 {
+        let own = u32::from(matches!(
+            self.verdict,
+            Verdict::MissedLate | Verdict::MissedInvalid
+        ));
+        (self.late_discarded + self.late_applied).saturating_sub(own)
+    }
+
     /// Whether this cycle's wait took a command of the controller, on time or late: the rule
     /// of the silent streak, readable from the record alone.
     pub fn took_a_command(&self) -> bool {
@@ -574,6 +599,7 @@ impl TimingMachine {
             received_in_cycle: k,
             valid: arrival.valid,
             applied,
+            first_arrival: None,
         })
     }
 
@@ -816,7 +842,8 @@ mod tests {
                 received_ns: t1 + 10,
                 received_in_cycle: 1,
                 valid: true,
-                applied: false
+                applied: false,
+                first_arrival: None,
             })
         );
         assert_eq!(v1.verdict, Verdict::OnTime);

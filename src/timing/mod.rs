@@ -10,4 +10,5 @@
 pub mod clock;
 pub mod clock_offset;
 pub mod cycle;
+pub mod first_arrival;
 pub mod machine;

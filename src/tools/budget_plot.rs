@@ -43,10 +43,10 @@ const CUSTOM_COLORS: [RGBColor; 3] = [
 ];
 
 /// A controller's label and colour in the plot.
-type Style = (String, RGBColor);
+pub(crate) type Style = (String, RGBColor);
 
 /// [`Style`] of a controller; `custom` counts your controllers so far.
-fn style(contender: &Contender, custom: &mut usize) -> Style {
+pub(crate) fn style(contender: &Contender, custom: &mut usize) -> Style {
     let color = match contender {
         Contender::Builtin(kind) => color(*kind),
         Contender::Custom { .. } => {
@@ -240,7 +240,7 @@ pub fn write(report: &BudgetReport, dir: &Path) -> Result<PathBuf, PlotError> {
     Ok(path)
 }
 
-fn trim(v: f64) -> String {
+pub(crate) fn trim(v: f64) -> String {
     let text = format!("{v:.3}");
     text.trim_end_matches('0').trim_end_matches('.').to_owned()
 }

@@ -727,3 +727,126 @@ fn a_first_swept_point_that_already_fails_is_bracketed_from_the_reference() {
     assert!(printed.contains("(reference)"), "{printed}");
     assert!(!printed.contains("does not diverge"), "{printed}");
 }
+
+/// `budget --frontier` reads its numbers off `table1` and `budget`: each equals what those
+/// commands print on their own, bit for bit, and its counts against the paper are recounted
+/// here from Table 1's cells.
+#[test]
+fn the_frontier_equals_table1_and_budget_run_separately_bit_for_bit() {
+    const CONTROLLERS: &str = "cpid,anpid,anpid_plus";
+    let run = |args: &[&str]| {
+        let output = anpid(args);
+        assert!(
+            output.status.success(),
+            "{args:?}: {}",
+            text(&output.stderr)
+        );
+        json(&output)
+    };
+    let window = &BUDGET_SHORT[..6];
+    let plot_dir = out_dir("frontier-plot");
+    let plot_arg = plot_dir.to_str().unwrap();
+    let mut args = vec![
+        "budget",
+        "--frontier",
+        "--json",
+        "--controller",
+        CONTROLLERS,
+    ];
+    args.extend(BUDGET_SHORT);
+    args.extend(["--plot", plot_arg]);
+    let frontier = run(&args);
+    let png = std::fs::read(plot_dir.join("frontier.png")).unwrap();
+    assert!(png.starts_with(b"\x89PNG"), "frontier.png is no PNG");
+    let mut args = vec!["table1", "--json", "--controllers", CONTROLLERS];
+    args.extend(window);
+    let table1 = run(&args);
+    let scenarios = anpid::config::TABLE1_SCENARIOS;
+    assert_eq!(frontier["scenarios"], serde_json::json!(scenarios));
+    assert_eq!(frontier["late"], "apply");
+    for scenario in scenarios {
+        let file = format!("{}/config/{scenario}.toml", env!("CARGO_MANIFEST_DIR"));
+        let mut args = vec![
+            "budget",
+            "--json",
+            "--config",
+            &file,
+            "--controller",
+            CONTROLLERS,
+        ];
+        args.extend(BUDGET_SHORT);
+        let budget = run(&args);
+        for name in CONTROLLERS.split(',') {
+            let on_frontier = &frontier["controllers"][name]["scenarios"][scenario];
+            for key in ["budget_us", "cliff_us", "budget_open"] {
+                assert_eq!(
+                    on_frontier[key], budget["controllers"][name][key],
+                    "{name} on {scenario}: {key}"
+                );
+            }
+            for axis in ["x", "y"] {
+                assert_eq!(
+                    on_frontier[axis], table1["cases"][scenario][name][axis],
+                    "{name} on {scenario}: {axis}"
+                );
+            }
+        }
+    }
+    for name in CONTROLLERS.split(',') {
+        let (mut below, mut worst) = (0, 0.0f64);
+        for scenario in scenarios {
+            let paper = anpid::analysis::table1::paper_value(
+                scenario,
+                anpid::model::control::ControllerKind::Anpid,
+            )
+            .unwrap();
+            let cell = &table1["cases"][scenario][name];
+            let ours = [("x", "ma"), ("x", "rms"), ("y", "ma"), ("y", "rms")]
+                .map(|(axis, metric)| cell[axis][metric].as_f64().unwrap());
+            for (ours, paper) in ours.into_iter().zip(paper) {
+                below += usize::from(ours < paper);
+                worst = worst.max(ours / paper);
+            }
+        }
+        let row = &frontier["controllers"][name];
+        assert_eq!(row["cells"], 16, "{name}");
+        assert_eq!(row["cells_below_paper"], below, "{name}");
+        assert_eq!(row["worst_ratio_to_paper"].as_f64(), Some(worst), "{name}");
+    }
+    // The text is one table: a header and a row per controller.
+    let mut args = vec!["budget", "--frontier", "--controller", CONTROLLERS];
+    args.extend(BUDGET_SHORT);
+    let output = anpid(&args);
+    assert!(output.status.success(), "{}", text(&output.stderr));
+    let shown = text(&output.stdout);
+    assert_eq!(shown.lines().count(), 2 + 3, "{shown}");
+    assert!(
+        shown.lines().nth(2).unwrap().starts_with("cPID "),
+        "{shown}"
+    );
+}
+
+#[test]
+fn a_frontier_with_a_scenario_file_or_a_bad_plot_directory_is_refused() {
+    let file = format!("{}/config/case1_multistep.toml", env!("CARGO_MANIFEST_DIR"));
+    let output = anpid(&["budget", "--frontier", "--config", &file]);
+    assert_eq!(output.status.code(), Some(2), "{}", text(&output.stderr));
+    let dir = out_dir("frontier-plot-file");
+    std::fs::create_dir_all(&dir).unwrap();
+    let not_a_dir = dir.join("file");
+    std::fs::write(&not_a_dir, "x").unwrap();
+    let mut args = vec![
+        "budget",
+        "--frontier",
+        "--plot",
+        not_a_dir.to_str().unwrap(),
+    ];
+    args.extend(BUDGET_SHORT);
+    assert_bad_input(&args, "not a directory");
+    let mut args = vec!["budget", "--frontier", "--set", "loop.late=discard"];
+    args.extend(BUDGET_SHORT);
+    assert_bad_input(&args, "--late");
+    let mut args = vec!["budget", "--frontier", "--set", "arm.m2=-1"];
+    args.extend(BUDGET_SHORT);
+    assert_bad_input(&args, "arm.m2");
+}

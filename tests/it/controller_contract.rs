@@ -80,7 +80,7 @@ fn the_contract_json_lists_every_message_with_offsets() {
             "anpid::CommandMsg.v2",
             "anpid::HelloMsg.v1",
             "anpid::CycleMsg.v3",
-            "anpid::LateTorqueMsg.v1",
+            "anpid::LateTorqueMsg.v2",
             "anpid::ProgressMsg.v1",
             "anpid::SnapshotMsg.v1"
         ]

@@ -384,10 +384,26 @@ fn a_1_khz_deadline_run_behind_2_ms_each_way_applies_every_late_torque_and_repla
         check["recomputed"]["late_discarded"], discarded,
         "{report:#}"
     );
+    // Every torque came after the next tick, so each round trip is counted from the late
+    // torque that brought it: one per late torque (the link takes none twice; the last few,
+    // still in flight at the end, never came), none shorter than the relay's two delays.
+    let round_trip = &report["latency_us"]["round_trip"];
+    let round_trips = round_trip["count"].as_u64().unwrap();
+    assert_eq!(round_trips, applied + discarded, "{report:#}");
+    assert!(round_trips > cycles / 2, "{report:#}");
+    assert!(round_trip["p50"].as_f64().unwrap() > 3000.0, "{report:#}");
 
     // The run's own trace in simulated time: the same tracking and final state, bit for bit.
     let log = run_dir.join("run.mcap");
     let log = log.to_str().unwrap();
+    // The log's own recount of those round trips agrees with the logger's histograms.
+    let recheck = report_of(&anpid_ok(&["report", log, "--json"]));
+    assert_eq!(recheck["latency_consistent"], true, "{recheck:#}");
+    let recounted = recheck["latency"]
+        .as_array()
+        .and_then(|stages| stages.iter().find(|s| s["stage"] == "round_trip"))
+        .map(|s| s["recomputed"]["count"].clone());
+    assert_eq!(recounted, Some(round_trips.into()), "{recheck:#}");
     let latency = format!("trace:{log}");
     let config_path = run_dir.join("config.toml");
     let sim = anpid_ok(&[

@@ -11,6 +11,7 @@ use crate::ipc::TransferFailure;
 use crate::log::summaries::PlantEnd;
 use crate::timing::clock::{Clock, StopToken};
 use crate::timing::cycle::PlantSide;
+use crate::timing::first_arrival::AwaitedTorques;
 use crate::timing::machine::{
     Arrival, ArrivalOutcome, TimingCounters, TimingMachine, TimingRules, Verdict,
 };
@@ -106,6 +107,8 @@ pub fn run_cycles(
     let mut late_index = 0u64;
     // A torque taken at or after the next tick (`late = "apply"`), for the next cycle's wait.
     let mut carried: Option<(CommandMsg, u64)> = None;
+    // Which late torque carries its cycle's round trip.
+    let mut awaited = AwaitedTorques::new();
 
     // RT path begins: from the first tick to the last cycle record.
     let outcome = (|| -> Result<(), PlantError> {
@@ -199,7 +202,8 @@ pub fn run_cycles(
                             break;
                         }
                     }
-                    ArrivalOutcome::Late(late) => {
+                    ArrivalOutcome::Late(mut late) => {
+                        late.first_arrival = awaited.take(late.cycle, command.published_ns);
                         ports
                             .send_late(LateTorqueMsg::new(&late, late_index))
                             .map_err(transfer("send(late torque)", k))?;
@@ -246,6 +250,7 @@ pub fn run_cycles(
             ports
                 .send_cycle(record)
                 .map_err(transfer("send(cycle)", k))?;
+            awaited.end_cycle(k, state.published_ns, verdict.torque_received_ns.is_some());
             // The counters cover the cycles whose records were sent: a cycle that ended the run
             // before its record (diverged, watchdog, invalid torque) is not in the log either.
             counters.timing = machine.counters();
@@ -530,6 +535,14 @@ mod tests {
         );
         // It waited in the channel: the plant took it when it looked, at cycle 4's wake.
         assert_eq!(late.received_ns, t0 + (LATE_CYCLE + 1) * period);
+        // Cycle 3's wait took no torque: this record carries its round trip.
+        let own = ports.records[LATE_CYCLE as usize].stamps;
+        assert_eq!(late.first_arrival, 1);
+        assert_eq!(late.state_published_ns, own.state_published_ns);
+        assert_eq!(
+            late.torque_published_ns,
+            own.state_published_ns + LATE_REPLY_NS
+        );
         assert_eq!(ports.records[LATE_CYCLE as usize + 1].late_discarded, 1);
         assert_eq!(counters.timing.deadline_misses, 1);
         assert_eq!(counters.timing.late_discarded, 1);
@@ -723,6 +736,42 @@ mod tests {
         );
         // Five lost torques in a row are not five silent cycles: late ones still came.
         assert_eq!(sim.end, crate::sim::SimEnd::Completed);
+        // Every torque that reached the plant gives its cycle one round trip: from the cycle's
+        // own record, or from the first late record of a cycle whose wait took none.
+        let mut histograms = crate::platform::latency::LatencyHistograms::new();
+        let mut arrived = std::collections::BTreeSet::new();
+        for record in &ports.records {
+            histograms.record_cycle(record.cycle, &record.stamps);
+            if record.stamps.torque_received_ns != 0 {
+                arrived.insert(record.cycle);
+            }
+        }
+        for late in &ports.late {
+            histograms.record_late_arrival(&late.late_torque());
+            arrived.insert(late.cycle);
+        }
+        let carried = ports.late.iter().filter(|l| l.first_arrival == 1).count();
+        assert!(carried > 10, "{carried} round trips from late records");
+        let round_trip = crate::platform::latency::Stage::RoundTrip;
+        assert_eq!(histograms.histogram(round_trip).len(), arrived.len() as u64);
+        assert_eq!(
+            histograms.missing(round_trip),
+            ports.records.len() as u64 - arrived.len() as u64
+        );
+        // Each wait sent as many late records as its verdict counts.
+        for record in &ports.records {
+            let sent = ports
+                .late
+                .iter()
+                .filter(|l| l.received_in_cycle == record.cycle)
+                .count();
+            assert_eq!(
+                sent as u32,
+                record.verdict().late_records(),
+                "cycle {}",
+                record.cycle
+            );
+        }
     }
 
     /// Every torque 1.3 ms late at 1 kHz, and none after cycle 9.
