@@ -26,6 +26,7 @@ fn controller_steps(c: &mut Criterion) {
         let sensor = SensorSample {
             q: Vector2::new(-0.6, 1.9),
             dq: Vector2::new(0.4, -0.2),
+            ..Default::default()
         };
         let mut k = 0u64;
         c.bench_function(&format!("controller_step/{kind}"), |b| {

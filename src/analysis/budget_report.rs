@@ -26,6 +26,7 @@ pub fn label(kind: ControllerKind) -> &'static str {
         ControllerKind::Ct => "CT",
         ControllerKind::AnpidFf => "anPID+ff",
         ControllerKind::AnpidPlus => "anPID+",
+        ControllerKind::AnpidLink => "anPID-link",
     }
 }
 

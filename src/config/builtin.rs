@@ -1,7 +1,7 @@
 //! The built-in controllers, built from a configuration.
 
 use super::Config;
-use crate::model::control::{ComputedTorque, Controller, ControllerKind, FlexiblePid};
+use crate::model::control::{AnpidLink, ComputedTorque, Controller, ControllerKind, FlexiblePid};
 
 /// The controller `run.controller` names, with its parameters from `config`.
 pub fn from_config(config: &Config) -> Box<dyn Controller> {
@@ -31,6 +31,12 @@ pub fn kind_from_config(kind: ControllerKind, config: &Config) -> Box<dyn Contro
                 .with_feedforward(plus.feedforward),
             )
         }
+        ControllerKind::AnpidLink => Box::new(AnpidLink::new(
+            config.anpid_link,
+            config.controller.lambda,
+            config.arm,
+            ts,
+        )),
         ControllerKind::Cpid
         | ControllerKind::Apid
         | ControllerKind::Anpid

@@ -19,7 +19,9 @@ use serde::{Deserialize, Serialize};
 use crate::model::arm::{ArmParams, Elbow};
 use crate::model::control::ControllerKind;
 use crate::model::control::rbf::RbfParams;
-use crate::model::control::{AnpidPlusParams, ControllerParams, CtParams, ModelParams};
+use crate::model::control::{
+    AnpidLinkParams, AnpidPlusParams, ControllerParams, CtParams, ModelParams,
+};
 use crate::model::noise::NoiseParams;
 use crate::model::reference::ReferenceSpec;
 use rt_settings::{RtSettings, RtSettingsError};
@@ -481,6 +483,8 @@ pub struct Config {
     pub ct: CtParams,
     /// The parameters of `anpid_plus`.
     pub anpid_plus: AnpidPlusParams,
+    /// The parameters of `anpid_link`.
+    pub anpid_link: AnpidLinkParams,
     pub noise: NoiseParams,
     pub reference: ReferenceSpec,
     pub metrics: MetricsSettings,
@@ -500,6 +504,7 @@ impl Default for Config {
             model: ModelParams::default(),
             ct: CtParams::default(),
             anpid_plus: AnpidPlusParams::default(),
+            anpid_link: AnpidLinkParams::default(),
             noise: NoiseParams::default(),
             reference: ReferenceSpec::case2_circle(),
             metrics: MetricsSettings::default(),
@@ -1383,12 +1388,13 @@ impl Config {
         Ok(())
     }
 
-    /// `[model]`, `[ct]` and `[anpid_plus]`.
+    /// `[model]`, `[ct]`, `[anpid_plus]` and `[anpid_link]`.
     fn validate_controllers_beyond_the_paper(&self) -> Result<(), Invalid> {
         use ranges::*;
         let m = &self.model;
         let c = &self.ct;
         let p = &self.anpid_plus;
+        let l = &self.anpid_link;
         for (range, value) in [
             (MODEL_L1, m.l1),
             (MODEL_L2, m.l2),
@@ -1407,6 +1413,21 @@ impl Config {
             (ANPID_PLUS_ALPHA_W, p.alpha_w),
             (ANPID_PLUS_BETA_W, p.beta_w),
             (ANPID_PLUS_MBAR, p.mbar),
+            (ANPID_LINK_K1, l.k1),
+            (ANPID_LINK_K2, l.k2),
+            (ANPID_LINK_ALPHA0, l.alpha0),
+            (ANPID_LINK_BETA0, l.beta0),
+            (ANPID_LINK_K0_MAX, l.k0_max),
+            (ANPID_LINK_ALPHA_W, l.alpha_w),
+            (ANPID_LINK_BETA_W, l.beta_w),
+            (ANPID_LINK_MBAR, l.mbar),
+            (ANPID_LINK_AGE_WEIGHT, l.age_weight),
+            (ANPID_LINK_DELAY_S, l.delay_s),
+            (ANPID_LINK_HORIZON_MAX_S, l.horizon_max_s),
+            (ANPID_LINK_ACCEL_REF, l.accel_ref),
+            (ANPID_LINK_ACCEL_MEAS, l.accel_meas),
+            (ANPID_LINK_BACKOFF_S, l.backoff_s),
+            (ANPID_LINK_BACKOFF_POWER, l.backoff_power),
         ] {
             range.check(value)?;
         }
@@ -1434,6 +1455,15 @@ impl Config {
         }
         for (input, value) in p.rbf.widths.iter().enumerate() {
             RBF_WIDTHS.check_at(&format!("anpid_plus.rbf.widths[{input}]"), *value)?;
+        }
+        for (input, row) in l.rbf.centers.iter().enumerate() {
+            for (index, value) in row.iter().enumerate() {
+                RBF_CENTERS
+                    .check_at(&format!("anpid_link.rbf.centers[{input}][{index}]"), *value)?;
+            }
+        }
+        for (input, value) in l.rbf.widths.iter().enumerate() {
+            RBF_WIDTHS.check_at(&format!("anpid_link.rbf.widths[{input}]"), *value)?;
         }
         Ok(())
     }

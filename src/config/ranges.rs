@@ -374,6 +374,86 @@ pub const ANPID_PLUS_BETA_W: KeyRange = KeyRange::real(
 );
 pub const ANPID_PLUS_MBAR: KeyRange =
     KeyRange::above("anpid_plus.mbar", 0.0, 1e4, "kg", "M̄ = mbar · I");
+pub const ANPID_LINK_K1: KeyRange =
+    KeyRange::real("anpid_link.k1", 0.0, 1e4, "", "integral weight K1");
+pub const ANPID_LINK_K2: KeyRange =
+    KeyRange::real("anpid_link.k2", 0.0, 1e4, "", "proportional weight K2");
+pub const ANPID_LINK_ALPHA0: KeyRange = KeyRange::real(
+    "anpid_link.alpha0",
+    0.0,
+    1e4,
+    "1/s",
+    "forgetting rate of k0",
+);
+pub const ANPID_LINK_BETA0: KeyRange =
+    KeyRange::real("anpid_link.beta0", 0.0, 1e6, "", "learning rate of k0");
+pub const ANPID_LINK_K0_MAX: KeyRange =
+    KeyRange::real("anpid_link.k0_max", 0.0, 1e6, "", "upper bound of k0");
+pub const ANPID_LINK_ALPHA_W: KeyRange = KeyRange::real(
+    "anpid_link.alpha_w",
+    0.0,
+    1e4,
+    "1/s",
+    "forgetting rate of the weights",
+);
+pub const ANPID_LINK_BETA_W: KeyRange = KeyRange::real(
+    "anpid_link.beta_w",
+    0.0,
+    1e6,
+    "",
+    "learning rate of the weights",
+);
+pub const ANPID_LINK_MBAR: KeyRange =
+    KeyRange::above("anpid_link.mbar", 0.0, 1e4, "kg", "M̄ = mbar · I");
+pub const ANPID_LINK_AGE_WEIGHT: KeyRange = KeyRange::real(
+    "anpid_link.age_weight",
+    0.0,
+    10.0,
+    "",
+    "weight of the measured command age in the delay estimate; 0 = not used",
+);
+pub const ANPID_LINK_DELAY_S: KeyRange = KeyRange::real(
+    "anpid_link.delay_s",
+    0.0,
+    1.0,
+    "s",
+    "fixed part of the delay estimate",
+);
+pub const ANPID_LINK_HORIZON_MAX_S: KeyRange = KeyRange::real(
+    "anpid_link.horizon_max_s",
+    0.0,
+    1.0,
+    "s",
+    "the prediction horizon is the delay estimate clipped to this",
+);
+pub const ANPID_LINK_ACCEL_REF: KeyRange = KeyRange::real(
+    "anpid_link.accel_ref",
+    0.0,
+    2.0,
+    "",
+    "weight of the reference's acceleration in the prediction",
+);
+pub const ANPID_LINK_ACCEL_MEAS: KeyRange = KeyRange::real(
+    "anpid_link.accel_meas",
+    0.0,
+    2.0,
+    "",
+    "weight of the finite-difference acceleration in the prediction",
+);
+pub const ANPID_LINK_BACKOFF_S: KeyRange = KeyRange::real(
+    "anpid_link.backoff_s",
+    0.0,
+    1.0,
+    "s",
+    "delay estimate beyond which K2, the rates and the k0 bound scale down",
+);
+pub const ANPID_LINK_BACKOFF_POWER: KeyRange = KeyRange::real(
+    "anpid_link.backoff_power",
+    0.0,
+    10.0,
+    "",
+    "exponent of the back-off (backoff_s / delay)^power",
+);
 pub const NOISE_SIGMA: KeyRange = KeyRange::real(
     "noise.sigma",
     0.0,
@@ -611,6 +691,21 @@ pub const ALL: &[&KeyRange] = &[
     &ANPID_PLUS_ALPHA_W,
     &ANPID_PLUS_BETA_W,
     &ANPID_PLUS_MBAR,
+    &ANPID_LINK_K1,
+    &ANPID_LINK_K2,
+    &ANPID_LINK_ALPHA0,
+    &ANPID_LINK_BETA0,
+    &ANPID_LINK_K0_MAX,
+    &ANPID_LINK_ALPHA_W,
+    &ANPID_LINK_BETA_W,
+    &ANPID_LINK_MBAR,
+    &ANPID_LINK_AGE_WEIGHT,
+    &ANPID_LINK_DELAY_S,
+    &ANPID_LINK_HORIZON_MAX_S,
+    &ANPID_LINK_ACCEL_REF,
+    &ANPID_LINK_ACCEL_MEAS,
+    &ANPID_LINK_BACKOFF_S,
+    &ANPID_LINK_BACKOFF_POWER,
     &NOISE_SIGMA,
     &NOISE_SEED,
     &REFERENCE_POINT,
@@ -727,7 +822,7 @@ mod tests {
             ["rt", _, field] => format!("rt.<process>.{field}"),
             ["reference", "center" | "from" | "via" | "to"] => "reference.<point>".into(),
             // anpid_plus has a network of its own, bounded as [rbf].
-            ["anpid_plus", "rbf", field] => format!("rbf.{field}"),
+            ["anpid_plus" | "anpid_link", "rbf", field] => format!("rbf.{field}"),
             _ => path.to_owned(),
         }
     }

@@ -283,6 +283,11 @@ pub trait CycleController {
         out.clear();
     }
 
+    /// The transport delay the runner measured for the newest command the plant applied
+    /// ([`SensorSample::command_age_s`]), for the next [`Self::step_cycle`]. A runner that
+    /// does not measure it never calls this, and the age stays 0. The default ignores it.
+    fn set_command_age(&mut self, _age_s: f64) {}
+
     /// Steps a copy a few times before a real-time loop starts, so that its first cycle does
     /// not pay for the first calls into libm (lazy symbol binding) and cold caches. The state
     /// of `self` is untouched. The default does nothing.
@@ -303,6 +308,10 @@ impl<C: CycleController + ?Sized> CycleController for &mut C {
 
     fn snapshot(&self, out: &mut Vec<f64>) {
         (**self).snapshot(out);
+    }
+
+    fn set_command_age(&mut self, age_s: f64) {
+        (**self).set_command_age(age_s);
     }
 
     fn warm_up(&self) {
@@ -326,6 +335,10 @@ impl CycleController for ControllerSide {
         ControllerSide::snapshot(self, out);
     }
 
+    fn set_command_age(&mut self, age_s: f64) {
+        self.command_age_s = age_s;
+    }
+
     fn warm_up(&self) {
         let mut copy = self.clone();
         let mut sample = PlantSample {
@@ -345,6 +358,8 @@ impl CycleController for ControllerSide {
 pub struct ControllerSide {
     controller: Box<dyn Controller>,
     reference: ReferenceSpec,
+    /// [`SensorSample::command_age_s`] for the next step, as the runner last measured it.
+    command_age_s: f64,
 }
 
 impl ControllerSide {
@@ -361,6 +376,7 @@ impl ControllerSide {
         Self {
             controller,
             reference,
+            command_age_s: 0.0,
         }
     }
 
@@ -397,6 +413,7 @@ impl ControllerSide {
         let sensor = SensorSample {
             q: Vector2::from(sample.q),
             dq: Vector2::from(sample.dq),
+            command_age_s: self.command_age_s,
         };
         (
             self.controller.step(&sensor, sample.t, &reference),

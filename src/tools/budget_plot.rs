@@ -15,13 +15,14 @@ use crate::analysis::table1::Contender;
 use crate::model::control::ControllerKind;
 use crate::tools::plot::{FONT_FAMILY, PlotError, figure, register_font};
 
-const COLORS: [RGBColor; 6] = [
+const COLORS: [RGBColor; 7] = [
     RGBColor(214, 39, 40),
     RGBColor(31, 119, 180),
     RGBColor(44, 160, 44),
     RGBColor(255, 127, 14),
     RGBColor(148, 103, 189),
     RGBColor(140, 86, 75),
+    RGBColor(188, 189, 34),
 ];
 
 fn color(kind: ControllerKind) -> RGBColor {
@@ -32,6 +33,7 @@ fn color(kind: ControllerKind) -> RGBColor {
         ControllerKind::Ct => COLORS[3],
         ControllerKind::AnpidFf => COLORS[4],
         ControllerKind::AnpidPlus => COLORS[5],
+        ControllerKind::AnpidLink => COLORS[6],
     }
 }
 

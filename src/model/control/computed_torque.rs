@@ -176,6 +176,7 @@ mod tests {
         let sensor = SensorSample {
             q: Vector2::new(-0.7, 1.6),
             dq: Vector2::new(0.8, -1.3),
+            ..Default::default()
         };
         let reference = ReferenceSample {
             x: arm.forward_kinematics(&sensor.q) + Vector2::new(0.002, -0.001),

@@ -16,6 +16,7 @@ pub mod computed_torque;
 pub mod exp;
 pub mod gain_law;
 pub mod jacobian;
+pub mod link;
 pub mod rbf;
 pub mod signals;
 
@@ -29,6 +30,7 @@ use jacobian::{damped_inverse, jacobian_rate_times_dq};
 use rbf::{RbfActivations, RbfParams, outputs_and_learn};
 
 pub use computed_torque::{ComputedTorque, CtParams, ModelParams};
+pub use link::{AnpidLink, AnpidLinkParams};
 
 /// A task-space controller: one torque per sample from the joint measurement, the time and the
 /// reference (x_d, ẋ_d, ẍ_d).
@@ -132,17 +134,21 @@ pub enum ControllerKind {
     AnpidFf,
     /// The model-free variant beyond the paper, parameters from `[anpid_plus]`.
     AnpidPlus,
+    /// The model-free variant that survives link delay ([`link`]), parameters from
+    /// `[anpid_link]`.
+    AnpidLink,
 }
 
 impl ControllerKind {
     /// Every built-in controller.
-    pub const ALL: [ControllerKind; 6] = [
+    pub const ALL: [ControllerKind; 7] = [
         Self::Cpid,
         Self::Apid,
         Self::Anpid,
         Self::Ct,
         Self::AnpidFf,
         Self::AnpidPlus,
+        Self::AnpidLink,
     ];
 
     /// The paper's three: the rows of its Table 1 and of the ranking check.
@@ -156,6 +162,7 @@ impl ControllerKind {
             Self::Ct => "ct",
             Self::AnpidFf => "anpid_ff",
             Self::AnpidPlus => "anpid_plus",
+            Self::AnpidLink => "anpid_link",
         }
     }
 
@@ -163,13 +170,16 @@ impl ControllerKind {
     pub fn adapts_gains(self) -> bool {
         matches!(
             self,
-            Self::Apid | Self::Anpid | Self::AnpidFf | Self::AnpidPlus
+            Self::Apid | Self::Anpid | Self::AnpidFf | Self::AnpidPlus | Self::AnpidLink
         )
     }
 
     /// Whether the RBF network is on.
     pub fn uses_network(self) -> bool {
-        matches!(self, Self::Anpid | Self::AnpidFf | Self::AnpidPlus)
+        matches!(
+            self,
+            Self::Anpid | Self::AnpidFf | Self::AnpidPlus | Self::AnpidLink
+        )
     }
 
     /// Whether τ gains the feedforward `M̄ J⁺ (ẍ_d − J̇ q̇)` (`anpid_plus`: its own switch).
@@ -386,6 +396,11 @@ impl ControllerState {
 pub struct SensorSample {
     pub q: Vector2<f64>,
     pub dq: Vector2<f64>,
+    /// The transport delay (s) the loop measured for the newest command the plant applied up
+    /// to t_k: `(k − 1 − j) Ts + o`, where command j acted from offset o into sample k − 1 (the
+    /// last switch of that sample that carries a command). 0 at k = 0, with every torque on
+    /// its tick, and wherever the runner does not measure it. Only `anpid_link` reads it.
+    pub command_age_s: f64,
 }
 
 /// The torque of one sample and every internal signal that produced it.
@@ -580,7 +595,7 @@ mod tests {
         let error = "pid".parse::<ControllerKind>().unwrap_err().to_string();
         assert!(error.contains("`pid`"), "{error}");
         assert!(
-            error.contains("cpid, apid, anpid, ct, anpid_ff, anpid_plus"),
+            error.contains("cpid, apid, anpid, ct, anpid_ff, anpid_plus, anpid_link"),
             "{error}"
         );
     }
@@ -601,6 +616,7 @@ mod tests {
         let sensor = SensorSample {
             q: Vector2::new(0.2, 1.2),
             dq: Vector2::new(0.1, -0.3),
+            ..Default::default()
         };
         let reference = ReferenceSample {
             x: Vector2::new(0.3, 0.1),
@@ -622,6 +638,7 @@ mod tests {
         let sensor = SensorSample {
             q: Vector2::new(0.2, 1.2),
             dq: Vector2::new(0.1, 0.0),
+            ..Default::default()
         };
         let reference = ReferenceSample {
             x: Vector2::new(0.3, 0.1),
@@ -649,6 +666,7 @@ mod tests {
         let sensor = SensorSample {
             q: Vector2::new(0.2, 1.2),
             dq: Vector2::zeros(),
+            ..Default::default()
         };
         let reference = ReferenceSample {
             x: Vector2::new(0.3, 0.1),
@@ -676,6 +694,7 @@ mod tests {
         let sensor = SensorSample {
             q,
             dq: Vector2::zeros(),
+            ..Default::default()
         };
         let reference = ReferenceSample {
             x: x - Vector2::new(0.01, 0.0),

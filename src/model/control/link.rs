@@ -1,0 +1,294 @@
+//! `anpid_link`: the model-free flexible PID that survives link delay.
+//!
+//! The structure is the paper's anPID (eqs. 5–9: virtual error, flexible gains, RBF network,
+//! τ = −M̄ J⁺ u with M̄ = mbar·I), with three changes aimed at a command that acts a transport
+//! delay after the state it was computed from:
+//!
+//! 1. **Prediction by the horizon h.** The error the law sees is the one expected when the
+//!    command acts, h seconds on. The task-space state is carried forward from the measured
+//!    velocity and an acceleration that needs no model, the reference's (the arm is meant to
+//!    follow it) blended with a finite difference of the measured velocity:
+//!    `a = c_r ẍ_d + c_m (ẋ_k − ẋ_{k−1})/Ts`,
+//!    `x̂ = x + ẋ h + ½ a h²`, `ẋ̂ = ẋ + a h`; the reference is carried forward by its own
+//!    Taylor series, `x_d⁺ = x_d + ẋ_d h + ½ ẍ_d h²`, `ẋ_d⁺ = ẋ_d + ẍ_d h`; then
+//!    `ê = x̂ − x_d⁺`, `ê̇ = ẋ̂ − ẋ_d⁺`.
+//! 2. **The horizon from the measured age.** `d̂ = w_age · age + delay_s`, where `age` is the
+//!    transport delay the loop measured for the newest command the plant applied
+//!    ([`super::SensorSample::command_age_s`]) and `delay_s` a fixed, configured estimate;
+//!    `h = min(d̂, horizon_max_s)`.
+//! 3. **Back-off beyond the horizon it is tuned for.** With `σ = min(1, (backoff_s/d̂)^p)`
+//!    the base loop and both learning rates scale down when the delay grows past `backoff_s`:
+//!    `K2' = σ K2`, `β0' = σ β0`, `βw' = σ βw`, and k0 is capped at `σ k0_max`, so that a long
+//!    delay leaves a loop as soft as cPID's, which survives it.
+//!
+//! Every term is computed from the measurement, the reference and the configured gains: no
+//! plant model (the `[model]` section is never read).
+
+use nalgebra::Vector2;
+use serde::{Deserialize, Serialize};
+
+use super::gain_law::{adapt_k0, forgetting, pid_gains};
+use super::jacobian::damped_inverse;
+use super::rbf::{self, RbfActivations, RbfParams, outputs_and_learn};
+use super::{
+    Controller, ControllerOutput, ControllerParams, SensorSample, SnapshotLengthError,
+};
+use crate::model::arm::ArmParams;
+use crate::model::reference::ReferenceSample;
+
+/// The parameters of `anpid_link` (`[anpid_link]`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AnpidLinkParams {
+    /// Integral weight of the virtual error.
+    pub k1: f64,
+    /// Proportional weight of the virtual error (before the back-off).
+    pub k2: f64,
+    /// Forgetting rate of the gain law.
+    pub alpha0: f64,
+    /// Learning rate of the gain law (before the back-off).
+    pub beta0: f64,
+    /// Upper bound of k0 (before the back-off).
+    pub k0_max: f64,
+    /// Forgetting rate of the network weights.
+    pub alpha_w: f64,
+    /// Learning rate of the network weights (before the back-off).
+    pub beta_w: f64,
+    /// M̄ = mbar·I, the paper's value.
+    pub mbar: f64,
+    /// Weight of the measured command age in the delay estimate d̂.
+    pub age_weight: f64,
+    /// Fixed part of the delay estimate d̂ (s).
+    pub delay_s: f64,
+    /// The prediction horizon h is d̂ clipped to this (s).
+    pub horizon_max_s: f64,
+    /// Weight c_r of the reference's acceleration in the predicted acceleration.
+    pub accel_ref: f64,
+    /// Weight c_m of the measured (finite-difference) acceleration.
+    pub accel_meas: f64,
+    /// Delay (s) up to which the gains and rates are not scaled down.
+    pub backoff_s: f64,
+    /// Exponent p of the back-off σ = (backoff_s/d̂)^p.
+    pub backoff_power: f64,
+    /// The network's centres and widths, the paper's grid by default.
+    pub rbf: RbfParams,
+}
+
+impl Default for AnpidLinkParams {
+    fn default() -> Self {
+        let paper = ControllerParams::default();
+        Self {
+            k1: paper.k1,
+            k2: 50.0,
+            alpha0: 100.0,
+            beta0: 4_000.0,
+            k0_max: 1e6,
+            alpha_w: paper.alpha_w,
+            beta_w: 100.0,
+            mbar: paper.mbar,
+            age_weight: 1.0,
+            delay_s: 0.0,
+            horizon_max_s: 0.01,
+            accel_ref: 1.0,
+            accel_meas: 0.0,
+            backoff_s: 0.01,
+            backoff_power: 1.0,
+            rbf: RbfParams::default(),
+        }
+    }
+}
+
+/// What `anpid_link` carries from sample to sample. All zero at k = 0.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LinkState {
+    /// ∫ê dt.
+    pub integral: Vector2<f64>,
+    /// Gain-law state per axis.
+    pub k0: Vector2<f64>,
+    /// Network weights, one row of 256 per axis.
+    pub weights: [RbfActivations; 2],
+    /// ẋ of the previous sample, for the finite-difference acceleration.
+    pub dx_prev: Vector2<f64>,
+    /// 1 once `dx_prev` holds a sample (0 at k = 0: no difference yet).
+    pub has_prev: f64,
+}
+
+impl Default for LinkState {
+    fn default() -> Self {
+        Self {
+            integral: Vector2::zeros(),
+            k0: Vector2::zeros(),
+            weights: [RbfActivations::zeros(); 2],
+            dx_prev: Vector2::zeros(),
+            has_prev: 0.0,
+        }
+    }
+}
+
+impl LinkState {
+    /// Values in a snapshot: integral, k0, the weights row by row, ẋ_{k−1}, the flag.
+    pub const SNAPSHOT_VALUES: usize = 4 + 2 * rbf::RBF_NEURONS + 3;
+}
+
+/// The `anpid_link` controller: parameters, the damping λ of J⁺, kinematics and state.
+#[derive(Debug, Clone)]
+pub struct AnpidLink {
+    params: AnpidLinkParams,
+    lambda: f64,
+    kinematics: ArmParams,
+    ts: f64,
+    state: LinkState,
+    activations: RbfActivations,
+}
+
+impl AnpidLink {
+    pub fn new(params: AnpidLinkParams, lambda: f64, kinematics: ArmParams, ts: f64) -> Self {
+        Self {
+            params,
+            lambda,
+            kinematics,
+            ts,
+            state: LinkState::default(),
+            activations: RbfActivations::zeros(),
+        }
+    }
+
+    pub fn state(&self) -> &LinkState {
+        &self.state
+    }
+
+    /// The delay estimate d̂, the horizon h and the back-off σ for a measured age.
+    pub fn schedule(&self, age_s: f64) -> (f64, f64, f64) {
+        let p = &self.params;
+        // A non-finite age (a foreign sample gone wrong) is no delay information at all.
+        let age = if age_s.is_finite() { age_s.max(0.0) } else { 0.0 };
+        let delay = p.age_weight * age + p.delay_s;
+        let horizon = delay.min(p.horizon_max_s);
+        let backoff = if delay > p.backoff_s && delay > 0.0 {
+            (p.backoff_s / delay).powf(p.backoff_power).min(1.0)
+        } else {
+            1.0
+        };
+        (delay, horizon, backoff)
+    }
+}
+
+impl Controller for AnpidLink {
+    fn name(&self) -> &str {
+        "anpid_link"
+    }
+
+    fn step(
+        &mut self,
+        sensor: &SensorSample,
+        t: f64,
+        reference: &ReferenceSample,
+    ) -> ControllerOutput {
+        let p = self.params;
+        let (_, h, sigma) = self.schedule(sensor.command_age_s);
+        let x = self.kinematics.forward_kinematics(&sensor.q);
+        let jacobian = self.kinematics.jacobian(&sensor.q);
+        let dx = jacobian * sensor.dq;
+        let e = x - reference.x;
+        let de = dx - reference.dx;
+
+        // The prediction: measured state and reference, both carried h forward.
+        let measured_accel = if self.state.has_prev != 0.0 {
+            (dx - self.state.dx_prev) / self.ts
+        } else {
+            Vector2::zeros()
+        };
+        let accel = reference.ddx * p.accel_ref + measured_accel * p.accel_meas;
+        let x_hat = x + dx * h + accel * (0.5 * h * h);
+        let dx_hat = dx + accel * h;
+        let x_d = reference.x + reference.dx * h + reference.ddx * (0.5 * h * h);
+        let dx_d = reference.dx + reference.ddx * h;
+        let e_hat = x_hat - x_d;
+        let de_hat = dx_hat - dx_d;
+
+        let k2 = p.k2 * sigma;
+        let integral = self.state.integral;
+        let ev = de_hat + e_hat * k2 + integral * p.k1;
+        let k0 = self.state.k0;
+        let gains = [pid_gains(p.k1, k2, k0.x), pid_gains(p.k1, k2, k0.y)];
+        let u_pid = Vector2::new(
+            gains[0].kp * e_hat.x + gains[0].kd * de_hat.x + gains[0].ki * integral.x,
+            gains[1].kp * e_hat.y + gains[1].kd * de_hat.y + gains[1].ki * integral.y,
+        );
+        let z = [sensor.q.x, sensor.q.y, sensor.dq.x, sensor.dq.y];
+        p.rbf.activations(&z, &mut self.activations);
+        let decay = [0, 1].map(|axis| -p.alpha_w * forgetting(e_hat[axis]));
+        let drive = [0, 1].map(|axis| p.beta_w * sigma * ev[axis]);
+        let u_nn = Vector2::from(outputs_and_learn(
+            &mut self.state.weights,
+            &self.activations,
+            decay,
+            drive,
+            self.ts,
+        ));
+        let u = u_pid + u_nn;
+        let tau = -(damped_inverse(&jacobian, self.lambda) * u) * p.mbar;
+
+        self.state.integral = integral + e_hat * self.ts;
+        let cap = p.k0_max * sigma;
+        let beta0 = p.beta0 * sigma;
+        self.state.k0 = Vector2::new(
+            adapt_k0(k0.x, e_hat.x, ev.x, p.alpha0, beta0, self.ts).clamp(0.0, cap),
+            adapt_k0(k0.y, e_hat.y, ev.y, p.alpha0, beta0, self.ts).clamp(0.0, cap),
+        );
+        self.state.dx_prev = dx;
+        self.state.has_prev = 1.0;
+
+        ControllerOutput {
+            t,
+            tau,
+            x,
+            dx,
+            x_d: reference.x,
+            dx_d: reference.dx,
+            // The measured error, not the predicted one: the log and the runners' divergence
+            // watch read this field as the tracking error of sample k.
+            e,
+            de,
+            ev,
+            k0,
+            gains,
+            u_pid,
+            u_nn,
+        }
+    }
+
+    fn snapshot(&self, out: &mut Vec<f64>) {
+        out.clear();
+        let s = &self.state;
+        out.extend_from_slice(s.integral.as_slice());
+        out.extend_from_slice(s.k0.as_slice());
+        for row in &s.weights {
+            out.extend_from_slice(row.as_slice());
+        }
+        out.extend_from_slice(s.dx_prev.as_slice());
+        out.push(s.has_prev);
+    }
+
+    fn restore(&mut self, values: &[f64]) -> Result<(), SnapshotLengthError> {
+        if values.len() != LinkState::SNAPSHOT_VALUES {
+            return Err(SnapshotLengthError {
+                got: values.len(),
+                expected: LinkState::SNAPSHOT_VALUES,
+            });
+        }
+        let n = rbf::RBF_NEURONS;
+        let rest = 4 + 2 * n;
+        self.state = LinkState {
+            integral: Vector2::new(values[0], values[1]),
+            k0: Vector2::new(values[2], values[3]),
+            weights: [
+                RbfActivations::from_column_slice(&values[4..4 + n]),
+                RbfActivations::from_column_slice(&values[4 + n..rest]),
+            ],
+            dx_prev: Vector2::new(values[rest], values[rest + 1]),
+            has_prev: values[rest + 2],
+        };
+        Ok(())
+    }
+}
