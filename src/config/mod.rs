@@ -1428,6 +1428,9 @@ impl Config {
             (ANPID_LINK_ACCEL_MEAS, l.accel_meas),
             (ANPID_LINK_BACKOFF_S, l.backoff_s),
             (ANPID_LINK_BACKOFF_POWER, l.backoff_power),
+            (ANPID_LINK_EQUALIZE_S, l.equalize_s),
+            (ANPID_LINK_NET_PREDICT, l.net_predict),
+            (ANPID_LINK_BETA_FF, l.beta_ff),
         ] {
             range.check(value)?;
         }

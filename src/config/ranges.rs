@@ -454,6 +454,27 @@ pub const ANPID_LINK_BACKOFF_POWER: KeyRange = KeyRange::real(
     "",
     "exponent of the back-off (backoff_s / delay)^power",
 );
+pub const ANPID_LINK_EQUALIZE_S: KeyRange = KeyRange::real(
+    "anpid_link.equalize_s",
+    0.0,
+    0.06,
+    "s",
+    "total loop delay the torques are held back to; 0 = off",
+);
+pub const ANPID_LINK_NET_PREDICT: KeyRange = KeyRange::real(
+    "anpid_link.net_predict",
+    0.0,
+    2.0,
+    "",
+    "weight of the horizon in the network's input; 0 = the measured joints",
+);
+pub const ANPID_LINK_BETA_FF: KeyRange = KeyRange::real(
+    "anpid_link.beta_ff",
+    0.0,
+    1e6,
+    "",
+    "learning rate of the reference feedforward; 0 = off",
+);
 pub const NOISE_SIGMA: KeyRange = KeyRange::real(
     "noise.sigma",
     0.0,
@@ -706,6 +727,9 @@ pub const ALL: &[&KeyRange] = &[
     &ANPID_LINK_ACCEL_MEAS,
     &ANPID_LINK_BACKOFF_S,
     &ANPID_LINK_BACKOFF_POWER,
+    &ANPID_LINK_EQUALIZE_S,
+    &ANPID_LINK_NET_PREDICT,
+    &ANPID_LINK_BETA_FF,
     &NOISE_SIGMA,
     &NOISE_SEED,
     &REFERENCE_POINT,

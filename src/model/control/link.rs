@@ -70,6 +70,20 @@ pub struct AnpidLinkParams {
     pub backoff_s: f64,
     /// Exponent p of the back-off σ = (backoff_s/d̂)^p.
     pub backoff_power: f64,
+    /// Weight of the horizon in the network's input: ξ is evaluated at `q + w h q̇`,
+    /// `q̇ + w h q̈` (q̈ by finite difference), the joints when the torque acts (0: the
+    /// measured joints, as the paper).
+    pub net_predict: f64,
+    /// Whether the back-off also scales K2 (false: K2 stays, only k0's bound and the rates
+    /// shrink, so that a long delay leaves cPID's loop plus the frozen network).
+    pub backoff_k2: bool,
+    /// Learning rate of the reference feedforward `u_ff = Θ φ`, φ = (ẍ_d⁺, ẋ_d⁺): the same law
+    /// as the network's, `Θ̇ = β_ff e_v φᵀ` (0: off, Θ stays 0).
+    pub beta_ff: f64,
+    /// The total delay (s) the controller equalises the loop to (0: off): each torque is held
+    /// back `n = round((equalize_s − d̂)/Ts)` samples (clipped to [0, 63]), so that for every
+    /// link delay up to `equalize_s` the plant sees the same loop delay.
+    pub equalize_s: f64,
     /// The network's centres and widths, the paper's grid by default.
     pub rbf: RbfParams,
 }
@@ -82,17 +96,21 @@ impl Default for AnpidLinkParams {
             k2: 50.0,
             alpha0: 100.0,
             beta0: 4_000.0,
-            k0_max: 1e6,
+            k0_max: 70.0,
             alpha_w: paper.alpha_w,
             beta_w: 100.0,
             mbar: paper.mbar,
             age_weight: 1.0,
             delay_s: 0.0,
-            horizon_max_s: 0.01,
+            horizon_max_s: 0.04,
             accel_ref: 1.0,
             accel_meas: 0.0,
             backoff_s: 0.01,
             backoff_power: 1.0,
+            equalize_s: 0.008,
+            net_predict: 0.0,
+            beta_ff: 0.0,
+            backoff_k2: true,
             rbf: RbfParams::default(),
         }
     }
@@ -111,7 +129,18 @@ pub struct LinkState {
     pub dx_prev: Vector2<f64>,
     /// 1 once `dx_prev` holds a sample (0 at k = 0: no difference yet).
     pub has_prev: f64,
+    /// q̇ of the previous sample, for the network's predicted input.
+    pub dq_prev: Vector2<f64>,
+    /// The reference feedforward's gains Θ, row by row (2 × 4).
+    pub theta: [[f64; 4]; 2],
+    /// The torques of the last [`HOLD_BACK`] samples, by sample modulo [`HOLD_BACK`].
+    pub held: [[f64; 2]; HOLD_BACK],
+    /// Samples stepped so far (an integer held in a double for the snapshot).
+    pub steps: f64,
 }
+
+/// Samples of torque the equaliser can hold back, plus the current one.
+pub const HOLD_BACK: usize = 64;
 
 impl Default for LinkState {
     fn default() -> Self {
@@ -121,13 +150,18 @@ impl Default for LinkState {
             weights: [RbfActivations::zeros(); 2],
             dx_prev: Vector2::zeros(),
             has_prev: 0.0,
+            dq_prev: Vector2::zeros(),
+            theta: [[0.0; 4]; 2],
+            held: [[0.0; 2]; HOLD_BACK],
+            steps: 0.0,
         }
     }
 }
 
 impl LinkState {
-    /// Values in a snapshot: integral, k0, the weights row by row, ẋ_{k−1}, the flag.
-    pub const SNAPSHOT_VALUES: usize = 4 + 2 * rbf::RBF_NEURONS + 3;
+    /// Values in a snapshot: integral, k0, the weights row by row, ẋ_{k−1}, the flag,
+    /// q̇_{k−1}, Θ row by row, the held torques, the step count.
+    pub const SNAPSHOT_VALUES: usize = 4 + 2 * rbf::RBF_NEURONS + 5 + 8 + 2 * HOLD_BACK + 1;
 }
 
 /// The `anpid_link` controller: parameters, the damping λ of J⁺, kinematics and state.
@@ -157,19 +191,26 @@ impl AnpidLink {
         &self.state
     }
 
-    /// The delay estimate d̂, the horizon h and the back-off σ for a measured age.
-    pub fn schedule(&self, age_s: f64) -> (f64, f64, f64) {
+    /// The samples n the torque is held back, the loop delay d̂ + n Ts, the horizon h and the
+    /// back-off σ for a measured age.
+    pub fn schedule(&self, age_s: f64) -> (usize, f64, f64, f64) {
         let p = &self.params;
         // A non-finite age (a foreign sample gone wrong) is no delay information at all.
         let age = if age_s.is_finite() { age_s.max(0.0) } else { 0.0 };
-        let delay = p.age_weight * age + p.delay_s;
+        let link = p.age_weight * age + p.delay_s;
+        let hold = if p.equalize_s > link {
+            (((p.equalize_s - link) / self.ts).round() as usize).min(HOLD_BACK - 1)
+        } else {
+            0
+        };
+        let delay = link + hold as f64 * self.ts;
         let horizon = delay.min(p.horizon_max_s);
         let backoff = if delay > p.backoff_s && delay > 0.0 {
             (p.backoff_s / delay).powf(p.backoff_power).min(1.0)
         } else {
             1.0
         };
-        (delay, horizon, backoff)
+        (hold, delay, horizon, backoff)
     }
 }
 
@@ -185,7 +226,7 @@ impl Controller for AnpidLink {
         reference: &ReferenceSample,
     ) -> ControllerOutput {
         let p = self.params;
-        let (_, h, sigma) = self.schedule(sensor.command_age_s);
+        let (hold, _, h, sigma) = self.schedule(sensor.command_age_s);
         let x = self.kinematics.forward_kinematics(&sensor.q);
         let jacobian = self.kinematics.jacobian(&sensor.q);
         let dx = jacobian * sensor.dq;
@@ -206,7 +247,7 @@ impl Controller for AnpidLink {
         let e_hat = x_hat - x_d;
         let de_hat = dx_hat - dx_d;
 
-        let k2 = p.k2 * sigma;
+        let k2 = if p.backoff_k2 { p.k2 * sigma } else { p.k2 };
         let integral = self.state.integral;
         let ev = de_hat + e_hat * k2 + integral * p.k1;
         let k0 = self.state.k0;
@@ -215,7 +256,15 @@ impl Controller for AnpidLink {
             gains[0].kp * e_hat.x + gains[0].kd * de_hat.x + gains[0].ki * integral.x,
             gains[1].kp * e_hat.y + gains[1].kd * de_hat.y + gains[1].ki * integral.y,
         );
-        let z = [sensor.q.x, sensor.q.y, sensor.dq.x, sensor.dq.y];
+        let joint_accel = if self.state.has_prev != 0.0 {
+            (sensor.dq - self.state.dq_prev) / self.ts
+        } else {
+            Vector2::zeros()
+        };
+        let lead = p.net_predict * h;
+        let q_hat = sensor.q + sensor.dq * lead;
+        let dq_hat = sensor.dq + joint_accel * lead;
+        let z = [q_hat.x, q_hat.y, dq_hat.x, dq_hat.y];
         p.rbf.activations(&z, &mut self.activations);
         let decay = [0, 1].map(|axis| -p.alpha_w * forgetting(e_hat[axis]));
         let drive = [0, 1].map(|axis| p.beta_w * sigma * ev[axis]);
@@ -226,8 +275,34 @@ impl Controller for AnpidLink {
             drive,
             self.ts,
         ));
-        let u = u_pid + u_nn;
-        let tau = -(damped_inverse(&jacobian, self.lambda) * u) * p.mbar;
+        // The reference feedforward, learnt like the network's weights from the same e_v.
+        let phi = [
+            reference.ddx.x,
+            reference.ddx.y,
+            dx_d.x,
+            dx_d.y,
+        ];
+        let mut u_ff = Vector2::zeros();
+        for (axis, row) in self.state.theta.iter_mut().enumerate() {
+            let mut sum = 0.0;
+            for (gain, regressor) in row.iter_mut().zip(phi) {
+                sum += *gain * regressor;
+                *gain += self.ts * p.beta_ff * sigma * ev[axis] * regressor;
+            }
+            u_ff[axis] = sum;
+        }
+        let u = u_pid + u_nn + u_ff;
+        let computed = -(damped_inverse(&jacobian, self.lambda) * u) * p.mbar;
+        // The equaliser: this sample's torque goes into the ring, the one of `hold` samples
+        // ago comes out (zero before the first samples were computed).
+        let steps = self.state.steps as usize;
+        self.state.held[steps % HOLD_BACK] = computed.into();
+        let tau = if hold <= steps {
+            Vector2::from(self.state.held[(steps - hold) % HOLD_BACK])
+        } else {
+            Vector2::zeros()
+        };
+        self.state.steps += 1.0;
 
         self.state.integral = integral + e_hat * self.ts;
         let cap = p.k0_max * sigma;
@@ -237,6 +312,7 @@ impl Controller for AnpidLink {
             adapt_k0(k0.y, e_hat.y, ev.y, p.alpha0, beta0, self.ts).clamp(0.0, cap),
         );
         self.state.dx_prev = dx;
+        self.state.dq_prev = sensor.dq;
         self.state.has_prev = 1.0;
 
         ControllerOutput {
@@ -268,6 +344,14 @@ impl Controller for AnpidLink {
         }
         out.extend_from_slice(s.dx_prev.as_slice());
         out.push(s.has_prev);
+        out.extend_from_slice(s.dq_prev.as_slice());
+        for row in &s.theta {
+            out.extend_from_slice(row);
+        }
+        for torque in &s.held {
+            out.extend_from_slice(torque);
+        }
+        out.push(s.steps);
     }
 
     fn restore(&mut self, values: &[f64]) -> Result<(), SnapshotLengthError> {
@@ -279,6 +363,15 @@ impl Controller for AnpidLink {
         }
         let n = rbf::RBF_NEURONS;
         let rest = 4 + 2 * n;
+        let ring = rest + 13;
+        let theta = [0, 1].map(|row| {
+            let at = rest + 5 + 4 * row;
+            [values[at], values[at + 1], values[at + 2], values[at + 3]]
+        });
+        let mut held = [[0.0; 2]; HOLD_BACK];
+        for (slot, pair) in held.iter_mut().zip(values[ring..].chunks_exact(2)) {
+            *slot = [pair[0], pair[1]];
+        }
         self.state = LinkState {
             integral: Vector2::new(values[0], values[1]),
             k0: Vector2::new(values[2], values[3]),
@@ -288,6 +381,10 @@ impl Controller for AnpidLink {
             ],
             dx_prev: Vector2::new(values[rest], values[rest + 1]),
             has_prev: values[rest + 2],
+            dq_prev: Vector2::new(values[rest + 3], values[rest + 4]),
+            theta,
+            held,
+            steps: values[ring + 2 * HOLD_BACK],
         };
         Ok(())
     }
