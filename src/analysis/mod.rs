@@ -15,6 +15,8 @@ pub mod cyclictest;
 pub mod floor;
 pub mod gate;
 pub mod json;
+#[cfg(test)]
+mod link_goal;
 pub mod log_report;
 pub mod log_report_output;
 pub mod replay;

@@ -389,3 +389,96 @@ impl Controller for AnpidLink {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn controller(params: AnpidLinkParams) -> AnpidLink {
+        AnpidLink::new(params, 0.01, ArmParams::default(), 1e-3)
+    }
+
+    fn sensor(age_s: f64) -> SensorSample {
+        SensorSample {
+            q: Vector2::new(0.2, 1.2),
+            dq: Vector2::new(0.1, -0.2),
+            command_age_s: age_s,
+        }
+    }
+
+    fn reference() -> ReferenceSample {
+        ReferenceSample {
+            x: Vector2::new(0.3, 0.1),
+            dx: Vector2::new(0.2, 0.0),
+            ddx: Vector2::new(0.0, -1.0),
+        }
+    }
+
+    #[test]
+    fn the_equaliser_holds_every_link_delay_back_to_the_same_loop_delay() {
+        let link = controller(AnpidLinkParams::default());
+        for (age_ms, hold) in [(0.0, 8), (1.0, 7), (3.0, 5), (8.0, 0), (20.0, 0)] {
+            let (n, delay, horizon, _) = link.schedule(age_ms * 1e-3);
+            assert_eq!(n, hold, "{age_ms} ms");
+            assert!((delay - (age_ms * 1e-3).max(8e-3)).abs() < 1e-12, "{age_ms} ms");
+            assert_eq!(horizon, delay.min(0.04));
+        }
+        // The back-off starts beyond backoff_s and halves the gains at twice it.
+        assert_eq!(link.schedule(0.0).3, 1.0);
+        assert!((link.schedule(0.02).3 - 0.5).abs() < 1e-12);
+        // A non-finite age is no information: the configured estimate alone.
+        assert_eq!(link.schedule(f64::NAN), link.schedule(0.0));
+    }
+
+    #[test]
+    fn a_held_torque_comes_out_hold_samples_later_bit_for_bit() {
+        let mut held = controller(AnpidLinkParams::default());
+        let mut direct = controller(AnpidLinkParams {
+            equalize_s: 0.0,
+            ..AnpidLinkParams::default()
+        });
+        let mut direct_taus = Vec::new();
+        for k in 0..20 {
+            let t = k as f64 * 1e-3;
+            // With the age at 8 ms both compute the same torques; the equaliser holds none.
+            let a = held.step(&sensor(8e-3), t, &reference());
+            let b = direct.step(&sensor(8e-3), t, &reference());
+            assert_eq!(a.tau.map(f64::to_bits), b.tau.map(f64::to_bits));
+            direct_taus.push(b.tau);
+        }
+        // At age 0 it holds 8 samples: its torque now is the one computed 8 samples ago.
+        let mut fresh = controller(AnpidLinkParams::default());
+        let mut out = Vec::new();
+        for k in 0..20 {
+            out.push(fresh.step(&sensor(0.0), k as f64 * 1e-3, &reference()).tau);
+        }
+        assert!(out[..8].iter().all(|tau| *tau == Vector2::zeros()));
+        assert!(out[8..].iter().all(|tau| *tau != Vector2::zeros()));
+    }
+
+    #[test]
+    fn a_restored_snapshot_continues_bit_for_bit() {
+        let mut original = controller(AnpidLinkParams {
+            beta_ff: 10.0,
+            net_predict: 0.5,
+            accel_meas: 0.5,
+            ..AnpidLinkParams::default()
+        });
+        let mut restored = original.clone();
+        for k in 0..30 {
+            original.step(&sensor(k as f64 * 1e-4), k as f64 * 1e-3, &reference());
+        }
+        let mut values = Vec::new();
+        original.snapshot(&mut values);
+        assert_eq!(values.len(), LinkState::SNAPSHOT_VALUES);
+        restored.restore(&values).unwrap();
+        assert_eq!(restored.state(), original.state());
+        for k in 30..50 {
+            let t = k as f64 * 1e-3;
+            let a = original.step(&sensor(2e-3), t, &reference());
+            let b = restored.step(&sensor(2e-3), t, &reference());
+            assert_eq!(a.tau.map(f64::to_bits), b.tau.map(f64::to_bits));
+        }
+        assert!(restored.restore(&values[1..]).is_err());
+    }
+}
