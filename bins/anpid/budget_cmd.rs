@@ -24,8 +24,8 @@ pub struct BudgetArgs {
     /// TOML configuration file [default: the built-in config/default.toml].
     #[arg(long, short = 'c', value_name = "FILE")]
     pub config: Option<PathBuf>,
-    /// Controllers, comma-separated (cpid, apid, anpid, ct, anpid_ff, anpid_plus), or all
-    /// [default: all, the six]. Needed, even as `all`, with a --trace of an external
+    /// Controllers, comma-separated (cpid, apid, anpid, ct, anpid_ff, anpid_plus,
+    /// anpid_link), or all [default: all, the seven]. Needed, even as `all`, with a --trace of an external
     /// controller's run.
     #[arg(long, value_name = "K[,K...]|all")]
     pub controller: Option<String>,

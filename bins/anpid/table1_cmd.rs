@@ -18,8 +18,8 @@ pub struct Table1Args {
     /// Worker threads [default: the number of CPUs].
     #[arg(long, value_name = "N")]
     pub threads: Option<usize>,
-    /// Controllers to run, comma-separated: cpid, apid, anpid, ct, anpid_ff, anpid_plus
-    /// [default: cpid,apid,anpid]. The ranking check is about cpid, apid and anpid.
+    /// Controllers to run, comma-separated: cpid, apid, anpid, ct, anpid_ff, anpid_plus,
+    /// anpid_link [default: cpid,apid,anpid]. The ranking check is about cpid, apid and anpid.
     #[arg(long, value_name = "LIST", value_delimiter = ',')]
     pub controllers: Vec<ControllerKind>,
     /// Override a key of every scenario's configuration, e.g. --set arm.m2=5.25 (repeatable).

@@ -52,7 +52,11 @@ fn anpid_link_does_not_read_the_model() {
     let other_model = table(&["model.mass_scale=0.5", "model.m2=1"]);
     for name in TABLE1_SCENARIOS {
         let a = plain.cell(name, LINK).unwrap().values().map(f64::to_bits);
-        let b = other_model.cell(name, LINK).unwrap().values().map(f64::to_bits);
+        let b = other_model
+            .cell(name, LINK)
+            .unwrap()
+            .values()
+            .map(f64::to_bits);
         assert_eq!(a, b, "{name}");
     }
 }
@@ -75,7 +79,10 @@ fn anpid_link_keeps_8_ms_of_budget_and_survives_32_ms_on_every_scenario() {
         .unwrap();
         let link = &report.controllers[0];
         let within = link.budget.unwrap();
-        assert!(within >= 8_000.0, "{name}: within 10 % only up to {within} µs");
+        assert!(
+            within >= 8_000.0,
+            "{name}: within 10 % only up to {within} µs"
+        );
         assert_eq!(link.cliff, None, "{name}: diverges within 32 ms");
     }
 }

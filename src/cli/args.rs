@@ -15,7 +15,7 @@ pub struct ConfigArgs {
     /// TOML configuration file [default: the built-in config/default.toml].
     #[arg(long, short = 'c', value_name = "FILE")]
     pub config: Option<PathBuf>,
-    /// Controller to run: cpid, apid, anpid, ct, anpid_ff or anpid_plus (overrides
+    /// Controller to run: cpid, apid, anpid, ct, anpid_ff, anpid_plus or anpid_link (overrides
     /// run.controller).
     #[arg(long, value_name = "KIND")]
     pub controller: Option<ControllerKind>,

@@ -544,9 +544,7 @@ pub fn measured_command_age_s(
         .rev()
         .find_map(|switch| switch.command_cycle.map(|j| (j, switch.offset_ns)));
     match newest {
-        Some((j, offset_ns)) if j <= cycle => {
-            ((cycle - j) * period_ns + offset_ns) as f64 * 1e-9
-        }
+        Some((j, offset_ns)) if j <= cycle => ((cycle - j) * period_ns + offset_ns) as f64 * 1e-9,
         _ => previous_s + period_ns as f64 * 1e-9,
     }
 }

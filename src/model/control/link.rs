@@ -30,9 +30,7 @@ use serde::{Deserialize, Serialize};
 use super::gain_law::{adapt_k0, forgetting, pid_gains};
 use super::jacobian::damped_inverse;
 use super::rbf::{self, RbfActivations, RbfParams, outputs_and_learn};
-use super::{
-    Controller, ControllerOutput, ControllerParams, SensorSample, SnapshotLengthError,
-};
+use super::{Controller, ControllerOutput, ControllerParams, SensorSample, SnapshotLengthError};
 use crate::model::arm::ArmParams;
 use crate::model::reference::ReferenceSample;
 
@@ -196,7 +194,11 @@ impl AnpidLink {
     pub fn schedule(&self, age_s: f64) -> (usize, f64, f64, f64) {
         let p = &self.params;
         // A non-finite age (a foreign sample gone wrong) is no delay information at all.
-        let age = if age_s.is_finite() { age_s.max(0.0) } else { 0.0 };
+        let age = if age_s.is_finite() {
+            age_s.max(0.0)
+        } else {
+            0.0
+        };
         let link = p.age_weight * age + p.delay_s;
         let hold = if p.equalize_s > link {
             (((p.equalize_s - link) / self.ts).round() as usize).min(HOLD_BACK - 1)
@@ -276,12 +278,7 @@ impl Controller for AnpidLink {
             self.ts,
         ));
         // The reference feedforward, learnt like the network's weights from the same e_v.
-        let phi = [
-            reference.ddx.x,
-            reference.ddx.y,
-            dx_d.x,
-            dx_d.y,
-        ];
+        let phi = [reference.ddx.x, reference.ddx.y, dx_d.x, dx_d.y];
         let mut u_ff = Vector2::zeros();
         for (axis, row) in self.state.theta.iter_mut().enumerate() {
             let mut sum = 0.0;
@@ -420,7 +417,10 @@ mod tests {
         for (age_ms, hold) in [(0.0, 8), (1.0, 7), (3.0, 5), (8.0, 0), (20.0, 0)] {
             let (n, delay, horizon, _) = link.schedule(age_ms * 1e-3);
             assert_eq!(n, hold, "{age_ms} ms");
-            assert!((delay - (age_ms * 1e-3).max(8e-3)).abs() < 1e-12, "{age_ms} ms");
+            assert!(
+                (delay - (age_ms * 1e-3).max(8e-3)).abs() < 1e-12,
+                "{age_ms} ms"
+            );
             assert_eq!(horizon, delay.min(0.04));
         }
         // The back-off starts beyond backoff_s and halves the gains at twice it.
