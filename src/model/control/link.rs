@@ -1,25 +1,26 @@
 //! `anpid_link`: the model-free flexible PID that survives link delay.
 //!
 //! The structure is the paper's anPID (eqs. 5–9: virtual error, flexible gains, RBF network,
-//! τ = −M̄ J⁺ u with M̄ = mbar·I), with three changes aimed at a command that acts a transport
+//! τ = −M̄ J⁺ u with M̄ = mbar·I), with four changes aimed at a command that acts a transport
 //! delay after the state it was computed from:
 //!
-//! 1. **Prediction by the horizon h.** The error the law sees is the one expected when the
-//!    command acts, h seconds on. The task-space state is carried forward from the measured
-//!    velocity and an acceleration that needs no model, the reference's (the arm is meant to
-//!    follow it) blended with a finite difference of the measured velocity:
-//!    `a = c_r ẍ_d + c_m (ẋ_k − ẋ_{k−1})/Ts`,
-//!    `x̂ = x + ẋ h + ½ a h²`, `ẋ̂ = ẋ + a h`; the reference is carried forward by its own
-//!    Taylor series, `x_d⁺ = x_d + ẋ_d h + ½ ẍ_d h²`, `ẋ_d⁺ = ẋ_d + ẍ_d h`; then
-//!    `ê = x̂ − x_d⁺`, `ê̇ = ẋ̂ − ẋ_d⁺`.
-//! 2. **The horizon from the measured age.** `d̂ = w_age · age + delay_s`, where `age` is the
+//! 1. **The delay from the measured age.** `d̂ = w_age · age + delay_s`, where `age` is the
 //!    transport delay the loop measured for the newest command the plant applied
-//!    ([`super::SensorSample::command_age_s`]) and `delay_s` a fixed, configured estimate;
-//!    `h = min(d̂, horizon_max_s)`.
-//! 3. **Back-off beyond the horizon it is tuned for.** With `σ = min(1, (backoff_s/d̂)^p)`
-//!    the base loop and both learning rates scale down when the delay grows past `backoff_s`:
-//!    `K2' = σ K2`, `β0' = σ β0`, `βw' = σ βw`, and k0 is capped at `σ k0_max`, so that a long
-//!    delay leaves a loop as soft as cPID's, which survives it.
+//!    ([`super::SensorSample::command_age_s`]) and `delay_s` a fixed, configured estimate.
+//! 2. **The equaliser.** Each torque is held back `n = round((equalize_s − d̂)/Ts)` samples, so
+//!    that the loop delay `D = d̂ + n Ts` is `equalize_s` for every link delay below it: the
+//!    plant sees the same loop whatever the link does up to there.
+//! 3. **Prediction by the horizon h = min(D, horizon_max_s).** The error the law sees is the
+//!    one expected when the command acts. The task-space state is carried forward from the
+//!    measured velocity and an acceleration that needs no model, the reference's (the arm is
+//!    meant to follow it) blended with a finite difference of the measured velocity:
+//!    `a = c_r ẍ_d + c_m (ẋ_k − ẋ_{k−1})/Ts`, `x̂ = x + ẋ h + ½ a h²`, `ẋ̂ = ẋ + a h`; the
+//!    reference by its own Taylor series, `x_d⁺ = x_d + ẋ_d h + ½ ẍ_d h²`,
+//!    `ẋ_d⁺ = ẋ_d + ẍ_d h`; then `ê = x̂ − x_d⁺`, `ê̇ = ẋ̂ − ẋ_d⁺`.
+//! 4. **Back-off beyond the delay it is tuned for.** With `σ = min(1, (backoff_s/D)^p)` both
+//!    learning rates, the bound of k0 and (`backoff_k2`) K2 scale by σ, so that a long delay
+//!    leaves a loop softer than cPID's, which survives it. k0 is always bounded by `k0_max`:
+//!    the stiffness the loop delay `equalize_s` still carries.
 //!
 //! Every term is computed from the measurement, the reference and the configured gains: no
 //! plant model (the `[model]` section is never read).
