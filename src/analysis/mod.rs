@@ -18,6 +18,8 @@ pub mod frontier;
 pub mod frontier_report;
 pub mod gate;
 pub mod json;
+#[cfg(test)]
+mod link_goal;
 pub mod log_report;
 pub mod log_report_output;
 pub mod replay;
