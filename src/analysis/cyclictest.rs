@@ -16,7 +16,10 @@ use std::process::{Command, Stdio};
 
 use serde::{Deserialize, Serialize};
 
-use crate::platform::latency::{PercentileSummary, Stage, StageSample, stage_sample};
+use crate::platform::latency::{
+    PercentileSummary, Stage, StageSample, late_arrival_samples, stage_sample,
+};
+use crate::timing::machine::LateTorque;
 use crate::wire::CycleStamps;
 
 /// The executable, looked up on `PATH`.
@@ -336,10 +339,13 @@ impl CyclictestHistogram {
 }
 
 /// Each latency stage of a run as one column, from the per-cycle stamps `(cycle, stamps)` in
-/// cycle order: the same stage formulas as every other anpid figure, in whole µs (truncated,
-/// as cyclictest does). Cycles whose stamps do not give a stage are left out of that column.
+/// cycle order and the run's late torques: the same stage formulas as every other anpid figure
+/// (a late torque's record gives its cycle's round trip and torque transfer when it is that
+/// torque's first arrival, [`late_arrival_samples`]), in whole µs (truncated, as cyclictest
+/// does). Cycles whose stamps do not give a stage are left out of that column.
 pub fn stage_histogram<'a>(
     cycles: impl IntoIterator<Item = (u64, &'a CycleStamps)>,
+    lates: impl IntoIterator<Item = &'a LateTorque>,
     bucket_count: usize,
 ) -> CyclictestHistogram {
     let mut samples: Vec<Vec<(u64, u64)>> = vec![Vec::new(); Stage::ALL.len()];
@@ -351,6 +357,13 @@ pub fn stage_histogram<'a>(
             }
         }
         previous_wake_ns = Some(stamps.wake_ns);
+    }
+    for late in lates {
+        for (stage, sample) in late_arrival_samples(late).into_iter().flatten() {
+            if let StageSample::Value(ns) = sample {
+                samples[stage.index()].push((late.cycle, ns / 1000));
+            }
+        }
     }
     CyclictestHistogram {
         columns: samples
@@ -649,7 +662,7 @@ mod tests {
             .map(|(k, s)| (k as u64, s))
             .chain(std::iter::once((3, &missing)))
             .collect();
-        let histogram = stage_histogram(cycles, stage_bucket_count(1_000_000));
+        let histogram = stage_histogram(cycles, [], stage_bucket_count(1_000_000));
         assert_eq!(histogram.columns.len(), 6);
         let wake = &histogram.columns[0];
         assert_eq!(wake.buckets[2], 4, "2.999 µs truncates to 2");

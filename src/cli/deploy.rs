@@ -196,6 +196,7 @@ impl GateOutputs {
             log.timing
                 .iter()
                 .map(|timing| (timing.cycle, &timing.stamps)),
+            log.late_torques.iter().map(|(late, _)| late),
             cyclictest::stage_bucket_count(log.config.period_ns()),
         );
         let comments = cyclictest::stage_comments(&log.path.display().to_string());

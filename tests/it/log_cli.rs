@@ -1027,3 +1027,31 @@ fn inputs_that_are_not_regular_files_exit_2_at_once_naming_what_they_are() {
     );
     assert!(!Path::new(recovered).exists(), "nothing was recovered");
 }
+
+/// `anpid_link` keeps state beyond the paper's (the held torques, the previous velocities, the
+/// step count): its log replays bit for bit, whole, sliced from a snapshot, and re-simulated.
+#[test]
+fn an_anpid_link_log_replays_bit_exact_whole_sliced_and_resimulated() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("link.mcap");
+    sim_log_with(&path, &["--controller", "anpid_link"]);
+    let log = path.to_str().unwrap();
+    for extra in [&[][..], &["--from-cycle", "1500"][..], &["--resim"][..]] {
+        let mut args = vec!["replay", log, "--json"];
+        args.extend(extra);
+        let replay = anpid(&args);
+        assert!(
+            replay.status.success(),
+            "{extra:?}: {}",
+            text(&replay.stderr)
+        );
+        let result: serde_json::Value = serde_json::from_slice(&replay.stdout).unwrap();
+        assert_eq!(result["exact"], true, "{extra:?}: {result}");
+        let expected = if extra.is_empty() || extra[0] == "--resim" {
+            2001
+        } else {
+            501
+        };
+        assert_eq!(result["compared"], expected, "{extra:?}: {result}");
+    }
+}
