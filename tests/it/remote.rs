@@ -173,6 +173,14 @@ impl Remote {
     }
 }
 
+/// A run that never took its first cycle: the plant heard no controller for the logger's
+/// start-up wait. Not the run a test is about; known and open (issue 21: about 1 remote run in
+/// 10 on this VM fails so at start, cause not found yet), so the test retries it.
+fn never_started(report: &Value) -> Option<String> {
+    (report["status"] == "log_incomplete" && report["cycles_completed"] == 0)
+        .then(|| format!("the run never started: {}", report["errors"]))
+}
+
 fn count(report: &Value, key: &str) -> u64 {
     report[key]
         .as_u64()
@@ -354,6 +362,9 @@ fn a_1_khz_deadline_run_behind_2_ms_each_way_applies_every_late_torque_and_repla
             ],
         );
         let report = report_of(&run);
+        if let Some(why) = never_started(&report) {
+            return Err(why);
+        }
         if report["status"] == "diverged" {
             return Err(format!("the arm diverged: {}", report["errors"]));
         }
@@ -526,6 +537,9 @@ fn the_link_going_down_mid_run_loses_the_controller_with_the_log_complete_and_th
         let report = report_of(&output);
         // A loaded host can hold torques long enough for the arm to diverge before the link
         // goes: physics, but not the run this test is about.
+        if let Some(why) = never_started(&report) {
+            return Err(why);
+        }
         if report["status"] == "diverged" {
             return Err(format!("the arm diverged: {}", report["errors"]));
         }
@@ -593,6 +607,9 @@ fn a_controller_host_killed_mid_run_ends_that_run_and_a_restarted_one_serves_the
         let _ = host.child.wait();
         let output = run.wait_with_output().unwrap();
         let report = report_of(&output);
+        if let Some(why) = never_started(&report) {
+            return Err(why);
+        }
         if report["status"] == "diverged" {
             return Err(format!("the arm diverged: {}", report["errors"]));
         }
