@@ -58,11 +58,14 @@ class StateMsg(ctypes.Structure):
         ("scheduled_ns", ctypes.c_uint64),
         ("wake_ns", ctypes.c_uint64),
         ("published_ns", ctypes.c_uint64),
+        # Age (ns) of the last command the plant applied in the previous sample, when it
+        # acted: a latency-aware controller's measured loop delay.
+        ("command_age_ns", ctypes.c_uint64),
     ]
 
     @staticmethod
     def type_name() -> str:
-        return "anpid::StateMsg.v1"
+        return "anpid::StateMsg.v2"
 
 
 class CommandMsg(ctypes.Structure):

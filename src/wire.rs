@@ -50,7 +50,7 @@ pub mod kind {
 /// Plant → controller, logger: the state at tick k.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("anpid::StateMsg.v1")]
+#[type_name("anpid::StateMsg.v2")]
 pub struct StateMsg {
     pub cycle: u64,
     pub kind: u32,
@@ -61,6 +61,9 @@ pub struct StateMsg {
     pub scheduled_ns: u64,
     pub wake_ns: u64,
     pub published_ns: u64,
+    /// [`crate::timing::cycle::PlantSample::command_age_ns`]: how old the newest command
+    /// the plant applied in the previous sample was when it acted.
+    pub command_age_ns: u64,
 }
 
 /// [`CommandMsg::flags`] bits.
@@ -117,7 +120,7 @@ pub const WIRE_SWITCHES: usize = 4;
 /// Plant → logger: cycle k, complete — the state, what acted when, every stamp, the verdict.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("anpid::CycleMsg.v3")]
+#[type_name("anpid::CycleMsg.v4")]
 pub struct CycleMsg {
     pub cycle: u64,
     pub kind: u32,
@@ -143,6 +146,8 @@ pub struct CycleMsg {
     pub torque_valid: u32,
     pub _reserved: u32,
     pub switches: [SwitchMsg; WIRE_SWITCHES],
+    /// The state's [`crate::timing::cycle::PlantSample::command_age_ns`].
+    pub command_age_ns: u64,
 }
 
 /// Plant → logger: a torque that was not on time, received during another cycle's wait (or

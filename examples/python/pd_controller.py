@@ -9,6 +9,12 @@ of the run's [arm] section, g(q) its gravity torque, and x_d, dx_d the run's [re
 the same torques, so its log replays bit for bit (`anpid replay LOG --controller-cmd ...`).
 
 Gains: --kp N/m (default 3000), --kd N s/m (default 150).
+
+--predict: latency compensation from what the contract carries. Each state's `command_age_ns`
+is the loop delay the plant measured (how old the newest command acting on the arm was); the
+controller predicts the end effector forward by it, model-free, x^ = x + dx * age, and acts on
+the error of x^ and of the reference at t + age. Over a link with delay this keeps the loop's
+phase; at zero delay it is the plain PD.
 """
 
 import argparse
@@ -55,12 +61,13 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--kp", type=float, default=3000.0)
     parser.add_argument("--kd", type=float, default=150.0)
+    parser.add_argument("--predict", action="store_true")
     options, _ = parser.parse_known_args()
     run = ac.RunInfo.from_argv_or_env()
     config = run.load_config()
     arm = config["arm"]
     l1, l2, m1, m2, g = arm["l1"], arm["l2"], arm["m1"], arm["m2"], arm["g"]
-    kp, kd = options.kp, options.kd
+    kp, kd, predict = options.kp, options.kd, options.predict
     desired = reference(config.get("reference", {}))
     hold = []
 
@@ -72,14 +79,20 @@ def main():
         x = (l1 * c1 + l2 * c12, l1 * s1 + l2 * s12)
         j = ((-l1 * s1 - l2 * s12, -l2 * s12), (l1 * c1 + l2 * c12, l2 * c12))
         dx = (j[0][0] * dq1 + j[0][1] * dq2, j[1][0] * dq1 + j[1][1] * dq2)
+        age = state.command_age_ns * 1e-9 if predict else 0.0
         if desired is None:
             if not hold:
                 hold.append(x)
             xd, dxd = hold[0], (0.0, 0.0)
+            xa, dxa = xd, dxd
         else:
             xd, dxd = desired(state.t)
-        fx = kp * (xd[0] - x[0]) + kd * (dxd[0] - dx[0])
-        fy = kp * (xd[1] - x[1]) + kd * (dxd[1] - dx[1])
+            xa, dxa = desired(state.t + age) if age > 0.0 else (xd, dxd)
+        # The error acted on: of the state predicted `age` ahead (the logged e stays the
+        # measured one, which the tracking metrics take).
+        xp = (x[0] + dx[0] * age, x[1] + dx[1] * age) if age > 0.0 else x
+        fx = kp * (xa[0] - xp[0]) + kd * (dxa[0] - dx[0])
+        fy = kp * (xa[1] - xp[1]) + kd * (dxa[1] - dx[1])
         gravity1 = (m1 + m2) * g * l1 * c1 + m2 * g * l2 * c12
         gravity2 = m2 * g * l2 * c12
         tau = (j[0][0] * fx + j[1][0] * fy + gravity1, j[0][1] * fx + j[1][1] * fy + gravity2)

@@ -12,6 +12,7 @@ use serde::Serialize;
 use crate::config::Config;
 use crate::log::{CycleRecords, LogReadError, LoggedState};
 use crate::sim::{Taken, Timeline, TimelineError, Wait};
+use crate::timing::cycle::measured_command_age_ns;
 use crate::timing::first_arrival::AwaitedTorques;
 use crate::timing::machine::{
     Arrival, ArrivalOutcome, CycleVerdict, FirstArrival, Streaks, Switch, TimingMachine,
@@ -312,6 +313,9 @@ pub struct VerdictChecker {
     command_tau: BTreeMap<u64, [f64; 2]>,
     /// Which late torque carries its cycle's round trip, recomputed from the records.
     awaited: AwaitedTorques,
+    period_ns: u64,
+    /// The previous cycle's logged state: its cycle and command age.
+    previous_age: Option<(u64, u64)>,
 }
 
 /// Commands the plant never took stay in [`VerdictChecker::command_tau`]; it keeps this many.
@@ -340,6 +344,8 @@ impl VerdictChecker {
             arrivals: Vec::new(),
             command_tau: BTreeMap::new(),
             awaited: AwaitedTorques::new(),
+            period_ns: config.period_ns(),
+            previous_age: None,
         }
     }
 
@@ -360,6 +366,7 @@ impl VerdictChecker {
             self.expected_late_index = Some(expected.max(index + 1));
         }
         let first_arrival_mismatch = self.check_first_arrivals(group);
+        let command_age_mismatch = self.check_command_age(group);
         if let Some(command) = &group.command {
             let tau = command.output.tau;
             self.command_tau.insert(command.cycle, [tau[0], tau[1]]);
@@ -462,6 +469,7 @@ impl VerdictChecker {
         if let Some((field, logged_value, recomputed_value)) = off_grid
             .or_else(|| compare(&logged, &recomputed))
             .or(first_arrival_mismatch)
+            .or(command_age_mismatch)
         {
             check.disagreements += 1;
             if check.first_disagreement.is_none() {
@@ -484,6 +492,27 @@ impl VerdictChecker {
             record.stamps.state_published_ns,
             record.verdict.torque_received_ns.is_some(),
         );
+    }
+
+    /// Whether the group's state carries the command age that the previous cycle's logged
+    /// switches give ([`measured_command_age_ns`]): the age a latency-aware controller was
+    /// given. Judged only right after a logged state and timing record of the cycle before.
+    fn check_command_age(
+        &mut self,
+        group: &CycleRecords,
+    ) -> Option<(&'static str, String, String)> {
+        let state = group.state.as_ref()?;
+        let logged = state.sample.command_age_ns;
+        let before = self.previous_age.replace((state.sample.cycle, logged));
+        let previous = self.previous.as_ref()?;
+        let (cycle, age_before) = before?;
+        if cycle + 1 != state.sample.cycle || previous.cycle != cycle {
+            return None;
+        }
+        let recomputed =
+            measured_command_age_ns(cycle, &previous.switches, self.period_ns, age_before);
+        (recomputed != logged)
+            .then(|| ("command_age_ns", logged.to_string(), recomputed.to_string()))
     }
 
     /// Whether each late torque of the group says rightly if it carries its cycle's round trip

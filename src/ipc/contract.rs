@@ -224,6 +224,12 @@ pub fn state() -> MessageLayout {
             field!(StateMsg, scheduled_ns, NS, P),
             field!(StateMsg, wake_ns, NS, P),
             field!(StateMsg, published_ns, NS, P),
+            field!(
+                StateMsg,
+                command_age_ns,
+                "ns, age of the last command the plant applied in the previous sample",
+                P
+            ),
         ],
     )
 }
@@ -337,6 +343,7 @@ pub fn cycle() -> MessageLayout {
             field!(CycleMsg, torque_valid, "0/1", P),
             field!(CycleMsg, _reserved, "0", P),
             field!(CycleMsg, switches, "torque switches", P),
+            field!(CycleMsg, command_age_ns, "ns, the state's command age", P),
         ],
     )
 }
@@ -435,7 +442,7 @@ pub const SERVICES: [ServiceEntry; 9] = [
     ServiceEntry {
         leaf: "state",
         pattern: "publish_subscribe",
-        payload: "anpid::StateMsg.v1",
+        payload: "anpid::StateMsg.v2",
         controller_role: "subscribe",
     },
     ServiceEntry {
@@ -459,7 +466,7 @@ pub const SERVICES: [ServiceEntry; 9] = [
     ServiceEntry {
         leaf: "cycle",
         pattern: "publish_subscribe",
-        payload: "anpid::CycleMsg.v3",
+        payload: "anpid::CycleMsg.v4",
         controller_role: "none",
     },
     ServiceEntry {
@@ -653,9 +660,9 @@ mod tests {
         let state = state();
         assert_eq!(
             state.canonical,
-            "anpid::StateMsg.v1 size=80 align=8;cycle:u64@0+8;kind:u32@8+4;_reserved:u32@12+4;\
+            "anpid::StateMsg.v2 size=88 align=8;cycle:u64@0+8;kind:u32@8+4;_reserved:u32@12+4;\
              t:f64@16+8;q:[f64; 2]@24+16;dq:[f64; 2]@40+16;scheduled_ns:u64@56+8;\
-             wake_ns:u64@64+8;published_ns:u64@72+8"
+             wake_ns:u64@64+8;published_ns:u64@72+8;command_age_ns:u64@80+8"
         );
         assert_eq!(fnv1a(b""), 0xcbf2_9ce4_8422_2325);
         assert_eq!(fnv1a(b"a"), 0xaf63_dc4c_8601_ec8c);

@@ -32,6 +32,7 @@ impl StateMsg {
             t: self.t,
             q: self.q,
             dq: self.dq,
+            command_age_ns: self.command_age_ns,
         }
     }
 
@@ -42,6 +43,7 @@ impl StateMsg {
             t: sample.t,
             q: sample.q,
             dq: sample.dq,
+            command_age_ns: sample.command_age_ns,
             ..Self::default()
         }
     }
@@ -178,6 +180,7 @@ impl CycleMsg {
             torque_valid: u32::from(verdict.torque_valid),
             _reserved: 0,
             switches: wire,
+            command_age_ns: sample.command_age_ns,
         })
     }
 
@@ -187,6 +190,7 @@ impl CycleMsg {
             t: self.t,
             q: self.q,
             dq: self.dq,
+            command_age_ns: self.command_age_ns,
         }
     }
 
@@ -349,7 +353,7 @@ mod tests {
 
     #[test]
     fn state_layout() {
-        assert_eq!(size_of::<StateMsg>(), 80);
+        assert_eq!(size_of::<StateMsg>(), 88);
         assert_eq!(align_of::<StateMsg>(), 8);
         assert_eq!(offset_of!(StateMsg, cycle), 0);
         assert_eq!(offset_of!(StateMsg, kind), 8);
@@ -359,6 +363,7 @@ mod tests {
         assert_eq!(offset_of!(StateMsg, scheduled_ns), 56);
         assert_eq!(offset_of!(StateMsg, wake_ns), 64);
         assert_eq!(offset_of!(StateMsg, published_ns), 72);
+        assert_eq!(offset_of!(StateMsg, command_age_ns), 80);
     }
 
     #[test]
@@ -395,7 +400,8 @@ mod tests {
         assert_eq!(offset_of!(CycleMsg, switch_count), 172);
         assert_eq!(offset_of!(CycleMsg, torque_valid), 176);
         assert_eq!(offset_of!(CycleMsg, switches), 184);
-        assert_eq!(size_of::<CycleMsg>(), 184 + 4 * 40);
+        assert_eq!(offset_of!(CycleMsg, command_age_ns), 184 + 4 * 40);
+        assert_eq!(size_of::<CycleMsg>(), 184 + 4 * 40 + 8);
     }
 
     #[test]
@@ -461,9 +467,9 @@ mod tests {
         assert_eq!(
             names,
             [
-                "anpid::StateMsg.v1",
+                "anpid::StateMsg.v2",
                 "anpid::CommandMsg.v2",
-                "anpid::CycleMsg.v3",
+                "anpid::CycleMsg.v4",
                 "anpid::LateTorqueMsg.v2",
                 "anpid::ProgressMsg.v1",
                 "anpid::SnapshotMsg.v1"

@@ -81,6 +81,7 @@ pub fn encode_state(sample: &PlantSample, actuation: &Actuation, m: &mut pb::Pla
     set_pair(&mut m.noise, actuation.noise);
     set_pair(&mut m.tau, actuation.tau());
     m.torque_source = source_to_pb(actuation.source) as i32;
+    m.command_age_ns = sample.command_age_ns;
 }
 
 /// The state and what was applied; the switches come from the cycle's timing record.
@@ -90,6 +91,7 @@ pub fn decode_state(m: &pb::PlantState) -> Result<(PlantSample, Actuation), Shap
         t: m.t,
         q: pair("q", &m.q)?,
         dq: pair("dq", &m.dq)?,
+        command_age_ns: m.command_age_ns,
     };
     let tau = pair("tau", &m.tau)?;
     pair("applied_torque", &m.applied_torque)?;

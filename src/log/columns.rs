@@ -36,6 +36,7 @@ pub fn header() -> Vec<String> {
             "deadline_ns",
             "wait_end_ns",
             "late_discarded",
+            "command_age_ns",
         ]
         .map(str::to_owned),
     );
@@ -102,6 +103,7 @@ pub fn row(cycle: &LoggedCycle, out: &mut Vec<String>) {
         cycle.verdict.deadline_ns.unwrap_or(0),
         cycle.verdict.wait_end_ns,
         u64::from(cycle.verdict.late_discarded),
+        cycle.sample.command_age_ns,
     ] {
         out.push(value.to_string());
     }

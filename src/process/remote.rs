@@ -336,19 +336,19 @@ pub fn serve_workstation(
             let snapshot_publisher = ipc::publisher(&services.snapshot)?;
             let mut snapshot_check = SequenceCheck::new(tag);
             let mut check = SequenceCheck::new(tag);
-            // The host repeats the controller's hello until the first state reaches it.
-            let mut hello_forwarded = false;
+            // The host repeats the controller's hello until the first state reaches it, and
+            // each repetition is forwarded: the plant's hello subscriber may connect after the
+            // first one went out, and a publisher that sends nothing more never hands its
+            // history to a subscriber that came later (the local controller resends too).
             while !done.load(Ordering::SeqCst) {
                 while let Ok(Some(sample)) = hellos.try_recv() {
                     let bytes = sample.payload().to_bytes();
                     if let Ok((header, hello)) = frame::decode::<HelloMsg>(&bytes)
                         && header.run_tag == tag
-                        && !hello_forwarded
                     {
                         hello_publisher
                             .send_copy(hello)
                             .map_err(|e| transfer("send(hello)")(e.into()))?;
-                        hello_forwarded = true;
                     }
                 }
                 while let Ok(Some(sample)) = snapshots.try_recv() {

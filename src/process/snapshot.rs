@@ -147,6 +147,7 @@ mod tests {
                     t: cycle as f64 * config.run.ts_s,
                     q: [0.1, 1.0],
                     dq: [0.0; 2],
+                    command_age_ns: 0,
                 };
                 side.step_cycle(&sample).unwrap();
             }

@@ -417,13 +417,6 @@ pub fn run_controller_from(
     let cycles = config.cycles();
     let mut end = SimEnd::Completed;
     let mut snapshot = Vec::new();
-    let period_ns = config.period_ns();
-    // The age of the torque in force when the run takes up; 0 at cycle 0, where none was sent.
-    let mut command_age_s = resume
-        .and_then(|resume| resume.in_force.command_cycle)
-        .map_or(0.0, |j| {
-            (first.saturating_sub(1).saturating_sub(j) * period_ns) as f64 * 1e-9
-        });
     for k in first..cycles {
         let Some((scheduled_ns, wake_ns)) = timeline.start(k, machine.next_scheduled_ns())? else {
             end = SimEnd::TimelineEnded { cycle: k };
@@ -444,7 +437,6 @@ pub fn run_controller_from(
                 .snapshot(k, &snapshot)
                 .map_err(|source| SimError::Observer { cycle: k, source })?;
         }
-        controller.set_command_age(command_age_s);
         let (output, reference) = controller
             .step_cycle(&sample)
             .map_err(|source| SimError::Controller { cycle: k, source })?;
@@ -509,7 +501,6 @@ pub fn run_controller_from(
         let actuation = plant.actuate(&verdict)?;
         // The state of an in-process cycle is published at the wake (`LoggedCycle::in_process`).
         awaited.end_cycle(k, verdict.wake_ns, verdict.torque_received_ns.is_some());
-        command_age_s = measured_command_age_s(k, &verdict.switches, period_ns, command_age_s);
         observer
             .cycle(&CycleRecord {
                 sample: &sample,
@@ -530,29 +521,6 @@ pub fn run_controller_from(
         timing: machine.counters(),
         end,
     })
-}
-
-/// The transport delay (s) of the newest command the plant applied in cycle `cycle`, the age
-/// the next step is given ([`crate::model::control::SensorSample::command_age_s`]): command j
-/// acting from offset o into sample k was `(k − j) Ts + o` on its way. A sample that took no
-/// command ages the previous estimate by a period: the torque in force is one period older.
-/// Computed from the switches alone, which the plant also logs, so that a re-simulation
-/// measures the same age.
-pub fn measured_command_age_s(
-    cycle: u64,
-    switches: &crate::timing::machine::Switches,
-    period_ns: u64,
-    previous_s: f64,
-) -> f64 {
-    let newest = switches
-        .as_slice()
-        .iter()
-        .rev()
-        .find_map(|switch| switch.command_cycle.map(|j| (j, switch.offset_ns)));
-    match newest {
-        Some((j, offset_ns)) if j <= cycle => ((cycle - j) * period_ns + offset_ns) as f64 * 1e-9,
-        _ => previous_s + period_ns as f64 * 1e-9,
-    }
 }
 
 /// Runs the configured scenario and controller in-process on `timeline`.

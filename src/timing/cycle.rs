@@ -31,6 +31,11 @@ pub struct PlantSample {
     pub t: f64,
     pub q: [f64; 2],
     pub dq: [f64; 2],
+    /// The age (ns) of the last command the plant applied in sample k − 1, as it measured it
+    /// from that sample's switches ([`measured_command_age_ns`]): what
+    /// [`SensorSample::command_age_s`] is made of. 0 at k = 0 and whenever every torque acts
+    /// on its own tick (lockstep, no latency).
+    pub command_age_ns: u64,
 }
 
 impl PlantSample {
@@ -113,6 +118,32 @@ fn first_non_finite(state: &ArmState) -> Option<(&'static str, f64)> {
     .find(|(_, value)| !value.is_finite())
 }
 
+/// The age (ns) of the last command applied in sample `cycle` = k (the last of its switches
+/// that carries a command), which the state of cycle k + 1 carries: command j acting from
+/// offset o into sample k was
+/// `(k − j) Ts + o` on its way. A sample whose switches carry no command (the zero fallback,
+/// or a hold) ages the previous value by a period: the torque in force is one period older.
+/// Computed from the switches alone, which the log holds, so that a re-simulation and the log
+/// check measure the same age.
+pub fn measured_command_age_ns(
+    cycle: u64,
+    switches: &Switches,
+    period_ns: u64,
+    previous_ns: u64,
+) -> u64 {
+    let newest = switches
+        .as_slice()
+        .iter()
+        .rev()
+        .find_map(|switch| switch.command_cycle.map(|j| (j, switch.offset_ns)));
+    match newest {
+        Some((j, offset_ns)) if j <= cycle => (cycle - j)
+            .saturating_mul(period_ns)
+            .saturating_add(offset_ns),
+        _ => previous_ns.saturating_add(period_ns),
+    }
+}
+
 /// The plant's side of the cycle: the arm, its state and the noise.
 #[derive(Debug, Clone)]
 pub struct PlantSide {
@@ -123,6 +154,8 @@ pub struct PlantSide {
     substeps: u32,
     state: ArmState,
     cycle: u64,
+    /// [`PlantSample::command_age_ns`] of the current cycle.
+    command_age_ns: u64,
 }
 
 impl PlantSide {
@@ -141,6 +174,7 @@ impl PlantSide {
                 dq: Vector2::zeros(),
             },
             cycle: 0,
+            command_age_ns: 0,
         })
     }
 
@@ -159,12 +193,14 @@ impl PlantSide {
             t: self.cycle as f64 * self.ts,
             q: self.state.q.into(),
             dq: self.state.dq.into(),
+            command_age_ns: self.command_age_ns,
         }
     }
 
     /// Continues at the cycle of `sample` from its logged state (a sliced re-simulation).
     pub fn resume(&mut self, sample: &PlantSample) {
         self.cycle = sample.cycle;
+        self.command_age_ns = sample.command_age_ns;
         self.state = ArmState {
             q: Vector2::from(sample.q),
             dq: Vector2::from(sample.dq),
@@ -240,6 +276,8 @@ impl PlantSide {
             });
         }
         self.state = next;
+        self.command_age_ns =
+            measured_command_age_ns(self.cycle, switches, self.period_ns, self.command_age_ns);
         let actuation = Actuation {
             cycle: self.cycle,
             source,
@@ -283,11 +321,6 @@ pub trait CycleController {
         out.clear();
     }
 
-    /// The transport delay the runner measured for the newest command the plant applied
-    /// ([`SensorSample::command_age_s`]), for the next [`Self::step_cycle`]. A runner that
-    /// does not measure it never calls this, and the age stays 0. The default ignores it.
-    fn set_command_age(&mut self, _age_s: f64) {}
-
     /// Steps a copy a few times before a real-time loop starts, so that its first cycle does
     /// not pay for the first calls into libm (lazy symbol binding) and cold caches. The state
     /// of `self` is untouched. The default does nothing.
@@ -308,10 +341,6 @@ impl<C: CycleController + ?Sized> CycleController for &mut C {
 
     fn snapshot(&self, out: &mut Vec<f64>) {
         (**self).snapshot(out);
-    }
-
-    fn set_command_age(&mut self, age_s: f64) {
-        (**self).set_command_age(age_s);
     }
 
     fn warm_up(&self) {
@@ -335,10 +364,6 @@ impl CycleController for ControllerSide {
         ControllerSide::snapshot(self, out);
     }
 
-    fn set_command_age(&mut self, age_s: f64) {
-        self.command_age_s = age_s;
-    }
-
     fn warm_up(&self) {
         let mut copy = self.clone();
         let mut sample = PlantSample {
@@ -358,8 +383,6 @@ impl CycleController for ControllerSide {
 pub struct ControllerSide {
     controller: Box<dyn Controller>,
     reference: ReferenceSpec,
-    /// [`SensorSample::command_age_s`] for the next step, as the runner last measured it.
-    command_age_s: f64,
 }
 
 impl ControllerSide {
@@ -376,7 +399,6 @@ impl ControllerSide {
         Self {
             controller,
             reference,
-            command_age_s: 0.0,
         }
     }
 
@@ -413,11 +435,83 @@ impl ControllerSide {
         let sensor = SensorSample {
             q: Vector2::from(sample.q),
             dq: Vector2::from(sample.dq),
-            command_age_s: self.command_age_s,
+            command_age_s: sample.command_age_ns as f64 * 1e-9,
         };
         (
             self.controller.step(&sensor, sample.t, &reference),
             reference,
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::timing::machine::Switch;
+
+    const PERIOD: u64 = 1_000_000;
+
+    fn switch(offset_ns: u64, command_cycle: Option<u64>) -> Switch {
+        Switch {
+            offset_ns,
+            tau: [0.0; 2],
+            source: if command_cycle.is_some() {
+                TorqueSource::Controller
+            } else {
+                TorqueSource::Zero
+            },
+            command_cycle,
+        }
+    }
+
+    #[test]
+    fn a_commands_age_is_counted_from_its_own_tick_to_where_it_acted() {
+        // Command 7 acting 250 µs into sample 7: on time, 250 µs old.
+        let on_time = Switches::single(switch(0, Some(6)));
+        let mut late = on_time;
+        late.push_logged(switch(250_000, Some(7)));
+        assert_eq!(measured_command_age_ns(7, &late, PERIOD, 0), 250_000);
+        // Command 4 acting 100 µs into sample 7 (late = apply): 3.1 ms on its way.
+        let mut older = on_time;
+        older.push_logged(switch(100_000, Some(4)));
+        assert_eq!(measured_command_age_ns(7, &older, PERIOD, 0), 3_100_000);
+        // The held command 6 throughout sample 7: a period old.
+        assert_eq!(measured_command_age_ns(7, &on_time, PERIOD, 0), PERIOD);
+        // The last switch that carries a command counts, not a zero fallback after it.
+        let mut zeroed = late;
+        zeroed.push_logged(switch(900_000, None));
+        assert_eq!(measured_command_age_ns(7, &zeroed, PERIOD, 0), 250_000);
+        // No command in the sample: the previous age, a period older.
+        let zero = Switches::single(switch(0, None));
+        assert_eq!(measured_command_age_ns(7, &zero, PERIOD, 400), PERIOD + 400);
+        // A command from the future (a corrupt record) is not an age.
+        let future = Switches::single(switch(0, Some(9)));
+        assert_eq!(
+            measured_command_age_ns(7, &future, PERIOD, 400),
+            PERIOD + 400
+        );
+    }
+
+    #[test]
+    fn the_plant_carries_the_age_into_the_next_state_and_a_resume_takes_it_up() {
+        let config = Config::load(None, &[]).unwrap();
+        let mut plant = PlantSide::new(&config).unwrap();
+        assert_eq!(plant.sample().command_age_ns, 0);
+        let mut switches = Switches::single(switch(0, None));
+        switches.push_logged(switch(300_000, Some(0)));
+        plant
+            .integrate(TorqueSource::Controller, &switches)
+            .unwrap();
+        assert_eq!(plant.sample().command_age_ns, 300_000);
+        // Lockstep: every torque on its tick, age 0.
+        plant.actuate_whole([0.0; 2]).unwrap();
+        assert_eq!(plant.sample().command_age_ns, 0);
+        let logged = PlantSample {
+            command_age_ns: 1_234,
+            ..plant.sample()
+        };
+        let mut resumed = PlantSide::new(&config).unwrap();
+        resumed.resume(&logged);
+        assert_eq!(resumed.sample(), logged);
     }
 }

@@ -76,10 +76,10 @@ fn the_contract_json_lists_every_message_with_offsets() {
     assert_eq!(
         names,
         [
-            "anpid::StateMsg.v1",
+            "anpid::StateMsg.v2",
             "anpid::CommandMsg.v2",
             "anpid::HelloMsg.v1",
-            "anpid::CycleMsg.v3",
+            "anpid::CycleMsg.v4",
             "anpid::LateTorqueMsg.v2",
             "anpid::ProgressMsg.v1",
             "anpid::SnapshotMsg.v1"

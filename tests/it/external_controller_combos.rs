@@ -605,6 +605,83 @@ fn the_python_controller_resimulates_lockstep_and_deadline_runs_bit_for_bit() {
     }
 }
 
+/// The measured loop delay reaches a user's controller through the contract: a deadline run
+/// of the Python controller with `--predict`, which reads each state's `command_age_ns` and
+/// predicts the arm forward by it. Every state after a sample that took a command carries a
+/// positive age (a torque acts only after its state went out), the log check recomputes each
+/// age, the log replays and re-simulates through the controller bit for bit, and the plain PD
+/// on the same states gives other torques: the age is what its torques were made of.
+#[test]
+fn the_python_controller_reads_the_command_age_and_its_log_replays_bit_for_bit() {
+    let _machine = shared();
+    let Some(python) = common::python_with("iceoryx2", "-r python/requirements.txt") else {
+        return;
+    };
+    let plain = common::pd_command(&python);
+    let command = format!("{plain} --predict");
+    let out = out_dir("predict");
+    let output = anpid(&[
+        "run",
+        "--json",
+        "--out",
+        out.to_str().unwrap(),
+        "--mode",
+        "deadline",
+        "--rate",
+        "100",
+        "--duration",
+        "1",
+        "--set",
+        "loop.late=apply",
+        "--controller-cmd",
+        &command,
+    ]);
+    let report = json(&output);
+    assert_eq!(report["succeeded"], true, "{report:#}");
+    assert_eq!(report["cycles_completed"], 101, "{report:#}");
+    assert_eq!(report["lost_records"], 0, "{report:#}");
+    assert_eq!(
+        report["log_check"]["verdict_disagreements"], 0,
+        "{report:#}"
+    );
+    let log_path = run_dir(&out).join("run.mcap");
+    let log = anpid::log::read_log(&log_path).unwrap();
+    assert_eq!((log.states.len(), log.timing.len()), (101, 101));
+    let mut after_a_command = 0;
+    for (before, state) in log.timing.iter().zip(&log.states[1..]) {
+        let took = before
+            .verdict
+            .switches
+            .as_slice()
+            .iter()
+            .any(|switch| switch.command_cycle.is_some());
+        if took {
+            after_a_command += 1;
+            assert!(
+                state.sample.command_age_ns > 0,
+                "cycle {}: a command acted in the sample before, age 0",
+                state.sample.cycle
+            );
+        }
+    }
+    assert!(
+        after_a_command >= 90,
+        "only {after_a_command} of 100 samples took a command: the run could not show the age"
+    );
+    let (replayed, result) = replay(&log_path, &command, &[]);
+    assert_exact(&replayed, &result, 101);
+    let (resimulated, result) = replay(&log_path, &command, &["--resim"]);
+    assert_exact(&resimulated, &result, 101);
+    let (other, result) = replay(&log_path, &plain, &[]);
+    assert_eq!(
+        other.status.code(),
+        Some(1),
+        "{}",
+        common::output_text(&other)
+    );
+    assert_eq!(result["exact"], false, "{result:#}");
+}
+
 /// A command that is not a controller: the re-simulation says why, exit 1, nothing hangs.
 #[test]
 fn a_resim_through_a_command_that_exits_says_so() {

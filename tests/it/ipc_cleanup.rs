@@ -285,7 +285,7 @@ fn a_service_with_another_message_type_fails_at_once_with_the_cause() {
     };
     assert!(
         matches!(&error, IpcSetupError::IncompatibleTypes { service, expected, .. }
-            if *service == names.state() && *expected == "anpid::StateMsg.v1"),
+            if *service == names.state() && *expected == "anpid::StateMsg.v2"),
         "{error:?}"
     );
     let message = error.to_string();

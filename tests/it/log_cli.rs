@@ -1054,4 +1054,48 @@ fn an_anpid_link_log_replays_bit_exact_whole_sliced_and_resimulated() {
         };
         assert_eq!(result["compared"], expected, "{extra:?}: {result}");
     }
+    // Behind 3 ms ± 0.5 ms of modelled transport delay, with late torques applied: each state
+    // carries the age of the command acting on the arm (the log holds it; the log check
+    // recomputes it from the switches), and a plain replay, which feeds the logged states,
+    // gives anpid_link the same ages and so the same torques.
+    let delayed = dir.path().join("link-delayed.mcap");
+    sim_log_with(
+        &delayed,
+        &[
+            "--controller",
+            "anpid_link",
+            "--latency",
+            "normal:3000,500",
+            "--set",
+            "loop.late=apply",
+        ],
+    );
+    let contents = anpid::log::read_log(&delayed).unwrap();
+    let ages: Vec<u64> = contents
+        .states
+        .iter()
+        .map(|s| s.sample.command_age_ns)
+        .collect();
+    assert_eq!(ages.len(), 2001);
+    assert_eq!(ages[0], 0);
+    // No command is younger than the modelled delay's floor (3 ms − 6 σ, clamped at 0, is far
+    // below; a normal draw under 1 ms in 2000 is beyond 4 σ).
+    let young = ages[1..].iter().filter(|&&age| age < 1_000_000).count();
+    assert_eq!(young, 0, "{:?}", &ages[..20]);
+    let report = anpid(&["report", delayed.to_str().unwrap(), "--json"]);
+    let report: serde_json::Value = serde_json::from_slice(&report.stdout).unwrap();
+    assert_eq!(report["verdicts"]["checked"], 2001, "{report:#}");
+    assert_eq!(report["verdicts"]["disagreements"], 0, "{report:#}");
+    for extra in [&[][..], &["--from-cycle", "1500"][..], &["--resim"][..]] {
+        let mut args = vec!["replay", delayed.to_str().unwrap(), "--json"];
+        args.extend(extra);
+        let replay = anpid(&args);
+        let result: serde_json::Value = serde_json::from_slice(&replay.stdout).unwrap();
+        assert_eq!(result["exact"], true, "{extra:?}: {result}");
+        assert!(
+            replay.status.success(),
+            "{extra:?}: {}",
+            text(&replay.stderr)
+        );
+    }
 }

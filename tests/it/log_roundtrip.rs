@@ -246,6 +246,40 @@ fn an_altered_verdict_is_caught_at_its_cycle() {
     assert!(!report.consistent());
 }
 
+/// The command age a state carries is recomputed from the switches of the cycle before: one
+/// nanosecond off is a disagreement at its cycle, and only there.
+#[test]
+fn an_altered_command_age_is_caught_at_its_cycle() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("age.mcap");
+    let config = short_config(&[]);
+    let logged = write_log(
+        &path,
+        &config,
+        |k| k % 11 == 3,
+        |cycle| {
+            if cycle.sample.cycle == 321 {
+                cycle.sample.command_age_ns += 1;
+            }
+        },
+    );
+    // The log's ages are not all zero: each miss leaves the torque in force a period older.
+    let aged = logged
+        .iter()
+        .filter(|c| c.sample.command_age_ns > 0)
+        .count();
+    assert!(aged > 100, "{aged} states with a command age");
+    let report = report_of(&path, CycleRange::ALL);
+    assert_eq!(report.verdicts.disagreements, 1, "{:#?}", report.verdicts);
+    let first = report.verdicts.first_disagreement.clone().unwrap();
+    assert_eq!((first.cycle, first.field.as_str()), (321, "command_age_ns"));
+    let age = logged[321].sample.command_age_ns;
+    assert_eq!(
+        (first.logged, first.recomputed),
+        (age.to_string(), (age - 1).to_string())
+    );
+}
+
 #[test]
 fn a_torque_altered_by_one_ulp_is_caught_at_its_cycle() {
     let dir = tempfile::tempdir().unwrap();

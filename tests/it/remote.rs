@@ -403,6 +403,43 @@ fn a_1_khz_deadline_run_behind_2_ms_each_way_applies_every_late_torque_and_repla
     assert_eq!(round_trips, applied + discarded, "{report:#}");
     assert!(round_trips > cycles / 2, "{report:#}");
     assert!(round_trip["p50"].as_f64().unwrap() > 3000.0, "{report:#}");
+    // The plant measured each command's age as it applied it, and each state carried it to
+    // the controller over the link: none younger than the relay's two shortest delays.
+    let contents = anpid::log::read_log(&run_dir.join("run.mcap")).unwrap();
+    let timing: std::collections::BTreeMap<u64, _> = contents
+        .timing
+        .iter()
+        .map(|t| (t.cycle, &t.verdict))
+        .collect();
+    let mut aged = 0u64;
+    for state in &contents.states {
+        let Some(before) = state
+            .sample
+            .cycle
+            .checked_sub(1)
+            .and_then(|k| timing.get(&k))
+        else {
+            continue;
+        };
+        if before
+            .switches
+            .as_slice()
+            .iter()
+            .any(|s| s.command_cycle.is_some())
+        {
+            aged += 1;
+            assert!(
+                state.sample.command_age_ns >= 3_000_000,
+                "cycle {}: command age {} ns",
+                state.sample.cycle,
+                state.sample.command_age_ns
+            );
+        }
+    }
+    assert!(
+        aged > cycles / 2,
+        "{aged} states after a sample that took a command"
+    );
 
     // The run's own trace in simulated time: the same tracking and final state, bit for bit.
     let log = run_dir.join("run.mcap");

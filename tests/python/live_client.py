@@ -130,12 +130,16 @@ async def run(args):
     ]
     classes = message_classes(channels)
     topics = {channel["id"]: channel["topic"] for channel in channels}
-    # Subscription id = channel id: one subscription per channel.
+    # Subscription id = channel id: one subscription per channel. The server takes a subscribe
+    # message's channels one by one while the logger goes on publishing, so /plant/state comes
+    # last: a state that reaches this client was published once every other channel had its
+    # subscription, and the cycle's command, timing and scene went out with it.
+    ordered = sorted(topics, key=lambda cid: topics[cid] == "/plant/state")
     await ws.send(
         json.dumps(
             {
                 "op": "subscribe",
-                "subscriptions": [{"id": cid, "channelId": cid} for cid in topics],
+                "subscriptions": [{"id": cid, "channelId": cid} for cid in ordered],
             }
         )
     )
