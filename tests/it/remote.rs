@@ -174,8 +174,10 @@ impl Remote {
 }
 
 /// A run that never took its first cycle: the plant heard no controller for the logger's
-/// start-up wait. Not the run a test is about; known and open (issue 21: about 1 remote run in
-/// 10 on this VM fails so at start, cause not found yet), so the test retries it.
+/// start-up wait. Not the run a test is about; known and open (issue 21), so the test retries
+/// it. One cause is fixed (the workstation forwarded only the first of the host's repeated
+/// hellos, which a plant subscriber that connected later never saw); whether another remains
+/// is not known yet.
 fn never_started(report: &Value) -> Option<String> {
     (report["status"] == "log_incomplete" && report["cycles_completed"] == 0)
         .then(|| format!("the run never started: {}", report["errors"]))
@@ -900,8 +902,8 @@ fn ctrl_c_on_the_workstation_interrupts_the_run_and_on_the_host_aborts_it_and_st
     );
 }
 
-#[test]
-fn over_udp_with_loss_and_duplication_the_damage_is_counted_and_no_command_is_taken_twice() {
+/// One run over UDP through a relay that drops and duplicates 1 % of the datagrams each way.
+fn udp_run() -> (Remote, Host, Output) {
     let mut remote = Remote::with_relay(
         "remote-udp",
         Impairment {
@@ -915,7 +917,7 @@ fn over_udp_with_loss_and_duplication_the_damage_is_counted_and_no_command_is_ta
         },
         Relay::udp,
     );
-    let _host = remote.start_host("udp", &[]);
+    let host = remote.start_host("udp", &[]);
     let run = remote
         .run_command(
             "udp",
@@ -935,7 +937,27 @@ fn over_udp_with_loss_and_duplication_the_damage_is_counted_and_no_command_is_ta
         )
         .output()
         .unwrap();
-    let report = report_of(&run);
+    (remote, host, run)
+}
+
+#[test]
+fn over_udp_with_loss_and_duplication_the_damage_is_counted_and_no_command_is_taken_twice() {
+    // Each attempt with its own namespaces, relay and host: the relay spares the first
+    // datagrams of its life only.
+    let (remote, _host, report, run) = common::observed("a UDP run that starts", |_| {
+        let (remote, host, run) = udp_run();
+        // Zenoh's UDP session or the hello through it not coming up (issue 21, open): not the
+        // run this test is about.
+        let stderr = String::from_utf8_lossy(&run.stderr);
+        if stderr.contains("did not answer within") {
+            return Err(format!("the handshake session never opened: {stderr}"));
+        }
+        let report = report_of(&run);
+        if report["cycles_completed"] == 0 && report["status"] != "ok" {
+            return Err(format!("the run never started: {}", report["errors"]));
+        }
+        Ok((remote, host, report, run))
+    });
     assert_eq!(report["status"], "ok", "{}", output_text(&run));
     let cycles = count(&report, "cycles_completed");
     assert_eq!(cycles, 3001, "{report:#}");
