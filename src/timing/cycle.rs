@@ -119,10 +119,9 @@ fn first_non_finite(state: &ArmState) -> Option<(&'static str, f64)> {
 }
 
 /// The age (ns) of the last command applied in sample `cycle` = k (the last of its switches
-/// that carries a command), which the state of cycle k + 1 carries: command j acting from
-/// offset o into sample k was
-/// `(k − j) Ts + o` on its way. A sample whose switches carry no command (the zero fallback,
-/// or a hold) ages the previous value by a period: the torque in force is one period older.
+/// that carries a command, a held one too), which the state of cycle k + 1 carries: command j
+/// acting from offset o into sample k was `(k − j) Ts + o` on its way. A sample whose switches
+/// carry no command (the zero fallback) ages the previous value by a period.
 /// Computed from the switches alone, which the log holds, so that a re-simulation and the log
 /// check measure the same age.
 pub fn measured_command_age_ns(

@@ -100,6 +100,11 @@ impl Remote {
     /// Starts `anpid controller-host` (named [`HOST_NAME`]) with `extra` options and waits
     /// until it listens.
     fn start_host(&mut self, protocol: &str, extra: &[&str]) -> Host {
+        self.start_host_with_fault(protocol, extra, "")
+    }
+
+    /// [`Self::start_host`] with `ANPID_TEST_FAULT=fault` (empty: none) in its environment.
+    fn start_host_with_fault(&mut self, protocol: &str, extra: &[&str], fault: &str) -> Host {
         self.hosts += 1;
         let log = self.dir.join(format!("host-{}.log", self.hosts));
         let output = std::fs::File::create(&log).unwrap();
@@ -121,6 +126,7 @@ impl Remote {
             .arg("--out")
             .arg(self.dir.join("served"))
             .args(extra)
+            .env("ANPID_TEST_FAULT", fault)
             .stdin(Stdio::null())
             .stdout(output.try_clone().unwrap())
             .stderr(output)
@@ -544,6 +550,44 @@ fn a_wrong_secret_and_a_second_run_are_refused_before_any_cycle_with_one_sentenc
     };
     let report = report_of(&first);
     assert_eq!(report["status"], "ok", "{}", output_text(&first));
+
+    // A host of another build: another version, or the same version with another contract
+    // layout. Refused before any cycle, with the sentence naming both ends on both sides.
+    drop(host);
+    let this_build = anpid::link::handshake::own_identity();
+    for (fault, sentence) in [
+        (
+            "other_version=7",
+            format!(
+                "the controller host runs anpid {v}+7 and the workstation anpid {v}: both ends must run the same version",
+                v = this_build.version
+            ),
+        ),
+        (
+            "other_layout=1",
+            format!(
+                "the controller host's message layout (hash {:016x}) differs from the workstation's ({:016x}): both ends must run the same contract",
+                this_build.layout_hash ^ 1,
+                this_build.layout_hash
+            ),
+        ),
+    ] {
+        let other = remote.start_host_with_fault("tcp", &[], fault);
+        let refused = remote.run("other-build", &["--duration", "1"]);
+        assert_eq!(refused.status.code(), Some(2), "{}", output_text(&refused));
+        assert!(
+            text(&refused.stderr).contains(&sentence),
+            "{sentence}\n{}",
+            output_text(&refused)
+        );
+        other.wait_for("refused run ");
+        assert!(other.log_text().contains(&sentence), "{}", other.log_text());
+        drop(other);
+    }
+    let left: Vec<_> = std::fs::read_dir(remote.dir.join("other-build"))
+        .map(|d| d.flatten().collect())
+        .unwrap_or_default();
+    assert!(left.is_empty(), "{left:?}");
 }
 
 #[test]
@@ -625,6 +669,83 @@ fn the_link_going_down_mid_run_loses_the_controller_with_the_log_complete_and_th
     // The host gave the run up and waits again; the next run goes through.
     let next = remote.run("next", &["--mode", "lockstep", "--duration", "1"]);
     assert_eq!(report_of(&next)["status"], "ok", "{}", output_text(&next));
+}
+
+/// In lockstep the plant waits for each command: a link that goes down mid-run is its
+/// watchdog, with the log complete up to the last cycle and every verdict re-checked.
+#[test]
+fn the_link_going_down_mid_lockstep_run_is_the_watchdog_with_the_log_complete() {
+    let mut remote = Remote::new(
+        "remote-lockstep-down",
+        Impairment::delay(Duration::from_micros(200), Duration::ZERO),
+    );
+    let host = remote.start_host("tcp", &[]);
+    let inner = format!("{}i", remote.pair.workstation_link);
+    let ip = |state: &str| {
+        let status = Command::new("ip")
+            .args(["-n", &remote.pair.workstation, "link", "set", &inner, state])
+            .status()
+            .unwrap();
+        assert!(status.success(), "ip link set {inner} {state}");
+    };
+    let (report, run_dir) = common::observed("a lockstep run whose link goes down", |attempt| {
+        let out = format!("lockstep-down-{attempt}");
+        let run = remote.spawn_run(
+            &out,
+            &[
+                "--mode",
+                "lockstep",
+                "--rate",
+                "1000",
+                "--duration",
+                "20",
+                "--set",
+                "loop.watchdog_ms=500",
+            ],
+        );
+        host.wait_for_count("serving run ", attempt as usize);
+        std::thread::sleep(Duration::from_secs(2));
+        ip("down");
+        let output = run.wait_with_output().unwrap();
+        ip("up");
+        host.wait_for_count("served run ", attempt as usize);
+        let report = report_of(&output);
+        if let Some(why) = never_started(&report) {
+            return Err(why);
+        }
+        assert_eq!(report["status"], "watchdog", "{}", output_text(&output));
+        assert_eq!(output.status.code(), Some(1), "{report:#}");
+        Ok((report, common::run_dir(&remote.dir.join(&out))))
+    });
+    let cycles = count(&report, "cycles_completed");
+    assert!(cycles > 100 && cycles < 20001, "{report:#}");
+    assert_eq!(count(&report, "lost_records"), 0, "{report:#}");
+    assert_eq!(
+        report["log_check"]["verdicts_checked"], cycles,
+        "{report:#}"
+    );
+    assert_eq!(
+        report["log_check"]["verdict_disagreements"], 0,
+        "{report:#}"
+    );
+    // Every cycle the plant ran had its command (lockstep waits for it): replay compares them
+    // all, bit for bit (its exit code is the comparison's: 0), and says that the run ended
+    // early and where.
+    let log = run_dir.join("run.mcap");
+    let replay = common::anpid(&["replay", log.to_str().unwrap()]);
+    let replayed = text(&replay.stdout);
+    assert!(
+        replayed.contains(&format!("{cycles} cycles compared, 0 mismatched")),
+        "{replayed}"
+    );
+    assert!(
+        replayed.contains(&format!(
+            "the run ended `watchdog` after {cycles} of its 20001 planned cycles"
+        )),
+        "{}",
+        output_text(&replay)
+    );
+    assert_eq!(replay.status.code(), Some(0), "{}", output_text(&replay));
 }
 
 #[test]
