@@ -212,6 +212,111 @@ impl HostSide<'_> {
     }
 }
 
+/// What the host keeps between a run's offer and its proof: the last offer it challenged and
+/// the nonce it answered with. A query can come twice (a duplicated datagram over UDP, or the
+/// workstation asking again when a reply was lost); the same offer then gets the same
+/// challenge, and the proof of the run being served gets its verdict again, so that a repeated
+/// query never reads as a wrong secret or starts a second run.
+#[derive(Debug, Default)]
+pub struct HostHandshakes {
+    pending: Option<(Offer, Nonce)>,
+}
+
+/// What the host does with a proof.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ProofOutcome {
+    /// Serve this run, and answer [`HostVerdict::Serving`].
+    Serve(Offer),
+    /// Answer this verdict; with `announce`, the host also prints the refusal (a repeated
+    /// query's refusal is not news).
+    Answer {
+        verdict: HostVerdict,
+        announce: bool,
+    },
+}
+
+impl HostHandshakes {
+    /// The answer to `offer` (None: a repeat of the offer of the run being served, whose
+    /// answer went already), with the nonce `fresh` draws for a new offer.
+    pub fn offer<E>(
+        &mut self,
+        side: &HostSide<'_>,
+        offer: Offer,
+        fresh: impl FnOnce() -> Result<Nonce, E>,
+        serving: Option<&str>,
+    ) -> Result<Option<HostAnswer>, E> {
+        let repeated = self
+            .pending
+            .as_ref()
+            .filter(|(challenged, _)| {
+                challenged.run_id == offer.run_id && challenged.nonce == offer.nonce
+            })
+            .map(|&(_, nonce)| nonce);
+        if repeated.is_some() && serving == Some(offer.run_id.as_str()) {
+            return Ok(None);
+        }
+        let nonce = match repeated {
+            Some(nonce) => nonce,
+            None => fresh()?,
+        };
+        let answer = side.on_offer(&offer, nonce, serving);
+        if matches!(answer, HostAnswer::Challenge(_)) {
+            self.pending = Some((offer, nonce));
+        }
+        Ok(Some(answer))
+    }
+
+    /// What to do with the workstation's `answer` to the last challenge (None: unreadable).
+    pub fn proof(
+        &mut self,
+        side: &HostSide<'_>,
+        answer: Option<WorkstationAnswer>,
+        serving: Option<&str>,
+    ) -> ProofOutcome {
+        let refused = |refusal: Refusal, announce: bool| ProofOutcome::Answer {
+            verdict: HostVerdict::Refused(Refused { refusal }),
+            announce,
+        };
+        let (Some(answer), Some((offer, nonce))) = (answer, &self.pending) else {
+            return refused(Refusal::SecretsDiffer, false);
+        };
+        if answer.run_id != offer.run_id {
+            return refused(Refusal::SecretsDiffer, false);
+        }
+        let proven = |proof: &[u8]| side.on_proof(offer, *nonce, proof);
+        if serving == Some(offer.run_id.as_str()) {
+            // The proof of the run being served, again.
+            return match &answer.outcome {
+                ProofOrRefusal::Proof(proof) if proven(proof).is_ok() => ProofOutcome::Answer {
+                    verdict: HostVerdict::Serving,
+                    announce: false,
+                },
+                _ => refused(
+                    Refusal::Busy {
+                        serving: offer.run_id.clone(),
+                    },
+                    false,
+                ),
+            };
+        }
+        match &answer.outcome {
+            ProofOrRefusal::Refused(why) => ProofOutcome::Answer {
+                verdict: HostVerdict::Refused(why.clone()),
+                announce: true,
+            },
+            ProofOrRefusal::Proof(proof) => match proven(proof) {
+                Ok(()) => ProofOutcome::Serve(offer.clone()),
+                Err(refusal) => refused(refusal, true),
+            },
+        }
+    }
+
+    /// The run served has ended: its proof is spent, and shown again it starts nothing.
+    pub fn run_ended(&mut self) {
+        self.pending = None;
+    }
+}
+
 fn exchange(offer: &Offer, host_nonce: Nonce) -> Exchange<'_> {
     Exchange {
         run_id: &offer.run_id,
@@ -301,6 +406,129 @@ mod tests {
         };
         let at_host = host.on_proof(&offer, HOST_NONCE, &proof);
         (Ok(()), at_host)
+    }
+
+    /// Nonces drawn in order 1, 2, 3…, so that a fresh draw shows.
+    fn counting_nonces() -> impl FnMut() -> Result<Nonce, std::convert::Infallible> {
+        let mut next = 0u8;
+        move || {
+            next += 1;
+            Ok(Nonce([next; 32]))
+        }
+    }
+
+    fn proof_for(ws: &WorkstationSide<'_>, answer: &HostAnswer) -> WorkstationAnswer {
+        WorkstationAnswer {
+            run_id: ws.run_id.clone(),
+            outcome: ProofOrRefusal::Proof(ws.on_answer(answer).unwrap().to_vec()),
+        }
+    }
+
+    #[test]
+    fn a_repeated_offer_or_proof_is_answered_as_the_first_and_starts_nothing_more() {
+        let s = secret("0123456789abcdef");
+        let ws = workstation(&s, identity("0.1.0 (a)", 1));
+        let host = host(&s, identity("0.1.0 (a)", 1));
+        let mut handshakes = HostHandshakes::default();
+        let mut nonces = counting_nonces();
+        // The offer twice (a duplicated datagram, or asked again): one challenge.
+        let first = handshakes
+            .offer(&host, ws.offer(), &mut nonces, None)
+            .unwrap();
+        let again = handshakes
+            .offer(&host, ws.offer(), &mut nonces, None)
+            .unwrap();
+        assert_eq!(first, again);
+        let answer = first.unwrap();
+        // The workstation answers the one it got first; the proof holds.
+        let proof = proof_for(&ws, &answer);
+        let served = handshakes.proof(&host, Some(proof.clone()), None);
+        assert_eq!(served, ProofOutcome::Serve(ws.offer()));
+        // Now serving: the proof again gets Serving again and starts no second run; the offer
+        // again gets no answer (its answer went already).
+        let run = ws.run_id.as_str();
+        assert_eq!(
+            handshakes.proof(&host, Some(proof.clone()), Some(run)),
+            ProofOutcome::Answer {
+                verdict: HostVerdict::Serving,
+                announce: false
+            }
+        );
+        assert_eq!(
+            handshakes.offer(&host, ws.offer(), &mut nonces, Some(run)),
+            Ok(None)
+        );
+        // Another workstation meanwhile: busy.
+        let other = WorkstationSide {
+            run_id: "other-run".into(),
+            nonce: Nonce([3; 32]),
+            ..workstation(&s, identity("0.1.0 (a)", 1))
+        };
+        let busy = handshakes.offer(&host, other.offer(), &mut nonces, Some(run));
+        assert!(
+            matches!(
+                busy,
+                Ok(Some(HostAnswer::Refused(Refused {
+                    refusal: Refusal::Busy { .. }
+                })))
+            ),
+            "{busy:?}"
+        );
+        // Once the run has ended its proof is spent: shown again, it starts nothing.
+        handshakes.run_ended();
+        assert_eq!(
+            handshakes.proof(&host, Some(proof), None),
+            ProofOutcome::Answer {
+                verdict: HostVerdict::Refused(Refused {
+                    refusal: Refusal::SecretsDiffer
+                }),
+                announce: false
+            }
+        );
+        // A new offer of the same run id with a new nonce is a new challenge.
+        let fresh = WorkstationSide {
+            nonce: Nonce([8; 32]),
+            ..workstation(&s, identity("0.1.0 (a)", 1))
+        };
+        let answer = handshakes
+            .offer(&host, fresh.offer(), &mut nonces, None)
+            .unwrap()
+            .unwrap();
+        assert_ne!(Some(answer.clone()), again);
+        let proof = proof_for(&fresh, &answer);
+        assert_eq!(
+            handshakes.proof(&host, Some(proof), None),
+            ProofOutcome::Serve(fresh.offer())
+        );
+    }
+
+    #[test]
+    fn a_wrong_proof_is_refused_and_announced() {
+        let s = secret("0123456789abcdef");
+        let wrong = secret("not the host's secret");
+        let ws = workstation(&wrong, identity("0.1.0 (a)", 1));
+        let host = host(&s, identity("0.1.0 (a)", 1));
+        let mut handshakes = HostHandshakes::default();
+        let answer = handshakes
+            .offer(&host, ws.offer(), counting_nonces(), None)
+            .unwrap()
+            .unwrap();
+        // The workstation cannot verify the host's proof with its secret: it refuses.
+        assert_eq!(ws.on_answer(&answer), Err(Refusal::SecretsDiffer));
+        // A forged proof is refused, and the host says so.
+        let forged = WorkstationAnswer {
+            run_id: ws.run_id.clone(),
+            outcome: ProofOrRefusal::Proof(vec![0; PROOF_BYTES]),
+        };
+        assert_eq!(
+            handshakes.proof(&host, Some(forged), None),
+            ProofOutcome::Answer {
+                verdict: HostVerdict::Refused(Refused {
+                    refusal: Refusal::SecretsDiffer
+                }),
+                announce: true
+            }
+        );
     }
 
     #[test]

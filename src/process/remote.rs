@@ -23,7 +23,7 @@ use zenoh::Wait as _;
 
 use crate::config::{Config, RemoteController, WaitStrategy};
 use crate::ipc::{self, RunNames, Services};
-use crate::link::auth::{self, Nonce, Secret};
+use crate::link::auth::{self, Secret};
 use crate::link::frame;
 use crate::link::handshake::{
     self, HostAnswer, HostSide, HostVerdict, Offer, ProofOrRefusal, Refusal, Refused,
@@ -92,6 +92,55 @@ fn transfer(operation: &'static str) -> impl FnOnce(ipc::TransferFailure) -> Rem
     move |source| RemoteError::Transfer { operation, source }
 }
 
+/// How long a Zenoh session may take to reach the controller host before a new one is opened in
+/// its place. Over UDP, a session whose opening lost or doubled a datagram never opens (Zenoh
+/// 1.10 sends its opening once); a new session is a new socket and a new opening.
+const SESSION_TRY: Duration = Duration::from_secs(3);
+
+/// The workstation's end of a run's link: the session and what the bridge declared on it.
+struct WorkstationLink {
+    session: zenoh::Session,
+    commands: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    hellos: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    snapshots:
+        zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    states: zenoh::pubsub::Publisher<'static>,
+}
+
+impl WorkstationLink {
+    fn open(remote: &crate::config::RemoteController, tag: u64) -> Result<Self, RemoteError> {
+        let session = session::open(
+            &Endpoint::Connect(remote.endpoint.clone()),
+            remote.zenoh_config.as_deref(),
+        )?;
+        let commands = session
+            .declare_subscriber(keys::data(tag, "command"))
+            .with(zenoh::handlers::FifoChannel::new(4096))
+            .wait()
+            .map_err(link_error)?;
+        let hellos = session
+            .declare_subscriber(keys::data(tag, "hello"))
+            .wait()
+            .map_err(link_error)?;
+        let snapshots = session
+            .declare_subscriber(keys::data(tag, "snapshot"))
+            .with(zenoh::handlers::FifoChannel::new(
+                crate::ipc::SNAPSHOT_BUFFER,
+            ))
+            .wait()
+            .map_err(link_error)?;
+        let states =
+            session::loop_publisher(&session, keys::data(tag, "state")).map_err(link_error)?;
+        Ok(Self {
+            session,
+            commands,
+            hellos,
+            snapshots,
+            states,
+        })
+    }
+}
+
 /// One query to the controller host: its first reply's bytes.
 fn ask(
     session: &zenoh::Session,
@@ -156,16 +205,37 @@ pub fn connect(
     clock: &impl Clock,
 ) -> Result<RemoteController, RemoteError> {
     let endpoint = host.endpoint;
-    let session = session::open(&Endpoint::Connect(endpoint.to_owned()), host.zenoh_file)?;
+    // The first answer also proves that the session is up; a session that gets none within a
+    // try is given up for a new one.
+    let started = Instant::now();
+    let session = loop {
+        let session = session::open(&Endpoint::Connect(endpoint.to_owned()), host.zenoh_file)?;
+        let left = timeout.saturating_sub(started.elapsed());
+        match ask(
+            &session,
+            keys::CLOCK,
+            Vec::new(),
+            endpoint,
+            left.min(SESSION_TRY),
+        ) {
+            Ok(_) => break session,
+            Err(RemoteError::NoAnswer { .. }) if started.elapsed() < timeout => {}
+            Err(RemoteError::NoAnswer { .. }) => {
+                return Err(RemoteError::NoAnswer {
+                    endpoint: endpoint.to_owned(),
+                    waited_ms: timeout.as_millis() as u64,
+                });
+            }
+            Err(other) => return Err(other),
+        }
+    };
     let side = WorkstationSide {
         secret: host.secret,
         identity: handshake::own_identity(),
         run_id: run_id.to_owned(),
         nonce: auth::fresh_nonce().map_err(RemoteError::Random)?,
     };
-    // The first answer also proves that the session is up.
     let mut exchanges = Vec::with_capacity(CLOCK_EXCHANGES);
-    ask(&session, keys::CLOCK, Vec::new(), endpoint, timeout)?;
     for _ in 0..CLOCK_EXCHANGES {
         let sent_ns = clock.now_ns();
         let answer = ask(&session, keys::CLOCK, Vec::new(), endpoint, timeout)?;
@@ -276,39 +346,37 @@ pub fn serve_workstation(
 ) -> Result<WorkstationOutcome, RemoteError> {
     let remote = config.run.remote.as_ref().ok_or(RemoteError::NotRemote)?;
     let offset = recorded_offset(remote);
-    let session = session::open(
-        &Endpoint::Connect(remote.endpoint.clone()),
-        remote.zenoh_config.as_deref(),
-    )?;
     let tag = run_tag(&names.run_id);
-    let commands = session
-        .declare_subscriber(keys::data(tag, "command"))
-        .with(zenoh::handlers::FifoChannel::new(4096))
-        .wait()
-        .map_err(link_error)?;
-    let hellos = session
-        .declare_subscriber(keys::data(tag, "hello"))
-        .wait()
-        .map_err(link_error)?;
-    let snapshots = session
-        .declare_subscriber(keys::data(tag, "snapshot"))
-        .with(zenoh::handlers::FifoChannel::new(
-            crate::ipc::SNAPSHOT_BUFFER,
-        ))
-        .wait()
-        .map_err(link_error)?;
-    let states = session::loop_publisher(&session, keys::data(tag, "state")).map_err(link_error)?;
-    // A state put before the host's subscriber is known here would go nowhere.
+    // A state put before the host's subscriber is known here would go nowhere. A session
+    // that shows no such subscriber within a try is given up for a new one.
     let connect = Duration::from_millis(config.loop_.connect_timeout_ms.max(1000));
     let started = Instant::now();
-    loop {
-        let matching = states
-            .matching_status()
-            .wait()
-            .map_err(link_error)?
-            .matching();
-        if matching {
-            break;
+    let WorkstationLink {
+        session: _session,
+        commands,
+        hellos,
+        snapshots,
+        states,
+    } = loop {
+        let link = WorkstationLink::open(remote, tag)?;
+        let try_started = Instant::now();
+        let matched = loop {
+            let matching = link
+                .states
+                .matching_status()
+                .wait()
+                .map_err(link_error)?
+                .matching();
+            if matching || started.elapsed() > connect || stop.stop_requested() {
+                break matching;
+            }
+            if try_started.elapsed() > SESSION_TRY {
+                break false;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        };
+        if matched {
+            break link;
         }
         if started.elapsed() > connect || stop.stop_requested() {
             return Err(RemoteError::NotServing {
@@ -317,8 +385,7 @@ pub fn serve_workstation(
                 waited_ms: connect.as_millis() as u64,
             });
         }
-        std::thread::sleep(Duration::from_millis(5));
-    }
+    };
 
     // The bridge. States: this thread's iceoryx2 ports → the link. Commands and the handshake:
     // the link → a thread of their own with its own node (iceoryx2 ports stay in the thread
@@ -589,10 +656,11 @@ impl ControllerHost<'_> {
             controller_kind: self.controller_kind.map(|kind| kind.to_string()),
         };
         let stopping = Arc::new(AtomicBool::new(false));
-        let mut pending: Option<(Offer, Nonce)> = None;
+        let mut handshakes = handshake::HostHandshakes::default();
         let mut serving: Option<(String, std::thread::JoinHandle<Result<u64, RemoteError>>)> = None;
         while !stop.stop_requested() {
             if let Some((run_id, handle)) = serving.take_if(|(_, h)| h.is_finished()) {
+                handshakes.run_ended();
                 on_event(served(run_id, handle)?);
             }
             if let Ok(Some(query)) = offers.try_recv() {
@@ -600,21 +668,23 @@ impl ControllerHost<'_> {
                     .payload()
                     .map(|p| p.to_bytes().into_owned())
                     .and_then(|b| serde_json::from_slice::<Offer>(&b).ok());
+                let serving_id = serving.as_ref().map(|(id, _)| id.as_str());
                 if let Some(offer) = offer {
-                    let nonce = auth::fresh_nonce().map_err(RemoteError::Random)?;
-                    let answer =
-                        side.on_offer(&offer, nonce, serving.as_ref().map(|(id, _)| id.as_str()));
-                    if let HostAnswer::Refused(refused) = &answer {
+                    let run_id = offer.run_id.clone();
+                    let answer = handshakes
+                        .offer(&side, offer, auth::fresh_nonce, serving_id)
+                        .map_err(RemoteError::Random)?;
+                    if let Some(HostAnswer::Refused(refused)) = &answer {
                         on_event(HostEvent::Refused {
-                            run_id: offer.run_id.clone(),
+                            run_id,
                             refusal: refused.refusal.clone(),
                         });
-                    } else {
-                        pending = Some((offer, nonce));
                     }
-                    let _ = query
-                        .reply(keys::OFFER, serde_json::to_vec(&answer).unwrap_or_default())
-                        .wait();
+                    if let Some(answer) = answer {
+                        let _ = query
+                            .reply(keys::OFFER, serde_json::to_vec(&answer).unwrap_or_default())
+                            .wait();
+                    }
                 }
             }
             if let Ok(Some(query)) = proofs.try_recv() {
@@ -622,44 +692,32 @@ impl ControllerHost<'_> {
                     .payload()
                     .map(|p| p.to_bytes().into_owned())
                     .and_then(|b| serde_json::from_slice::<WorkstationAnswer>(&b).ok());
-                let verdict = match (answer, pending.take()) {
-                    (Some(answer), Some((offer, nonce))) if answer.run_id == offer.run_id => {
-                        match answer.outcome {
-                            ProofOrRefusal::Refused(refused) => {
-                                on_event(HostEvent::Refused {
-                                    run_id: offer.run_id.clone(),
-                                    refusal: refused.refusal.clone(),
-                                });
-                                HostVerdict::Refused(refused)
-                            }
-                            ProofOrRefusal::Proof(proof) => {
-                                match side.on_proof(&offer, nonce, &proof) {
-                                    Ok(()) => {
-                                        let local = RunNames::unique();
-                                        on_event(HostEvent::Serving {
-                                            run_id: offer.run_id.clone(),
-                                            local_run_id: local.run_id.clone(),
-                                        });
-                                        let run_id = offer.run_id.clone();
-                                        let handle =
-                                            self.start_run(&session, offer, local, &stopping);
-                                        serving = Some((run_id, handle));
-                                        HostVerdict::Serving
-                                    }
-                                    Err(refusal) => {
-                                        on_event(HostEvent::Refused {
-                                            run_id: offer.run_id.clone(),
-                                            refusal: refusal.clone(),
-                                        });
-                                        HostVerdict::Refused(Refused { refusal })
-                                    }
-                                }
-                            }
-                        }
+                let run_id = answer
+                    .as_ref()
+                    .map(|a| a.run_id.clone())
+                    .unwrap_or_default();
+                let serving_id = serving.as_ref().map(|(id, _)| id.as_str());
+                let verdict = match handshakes.proof(&side, answer, serving_id) {
+                    handshake::ProofOutcome::Serve(offer) => {
+                        let local = RunNames::unique();
+                        on_event(HostEvent::Serving {
+                            run_id: offer.run_id.clone(),
+                            local_run_id: local.run_id.clone(),
+                        });
+                        let run_id = offer.run_id.clone();
+                        let handle = self.start_run(&session, offer, local, &stopping);
+                        serving = Some((run_id, handle));
+                        HostVerdict::Serving
                     }
-                    _ => HostVerdict::Refused(Refused {
-                        refusal: Refusal::SecretsDiffer,
-                    }),
+                    handshake::ProofOutcome::Answer { verdict, announce } => {
+                        if let (true, HostVerdict::Refused(refused)) = (announce, &verdict) {
+                            on_event(HostEvent::Refused {
+                                run_id,
+                                refusal: refused.refusal.clone(),
+                            });
+                        }
+                        verdict
+                    }
                 };
                 let _ = query
                     .reply(

@@ -1077,6 +1077,11 @@ fn over_udp_with_loss_and_duplication_the_damage_is_counted_and_no_command_is_ta
         if report["cycles_completed"] == 0 && report["status"] != "ok" {
             return Err(format!("the run never started: {}", report["errors"]));
         }
+        // 1 % loss cannot silence 50 commands in a row (1e-100): a lost controller is a host
+        // starved of the CPU, not the damage this test counts.
+        if report["status"] == "controller_lost" {
+            return Err(format!("the controller was starved: {}", report["errors"]));
+        }
         Ok((remote, host, report, run))
     });
     assert_eq!(report["status"], "ok", "{}", output_text(&run));

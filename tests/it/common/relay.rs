@@ -190,41 +190,62 @@ impl Relay {
         }
     }
 
-    /// Relays UDP datagrams sent to `listen` to `target`, and the target's answers back to the
-    /// last client that sent one.
+    /// Relays UDP datagrams sent to `listen` to `target`, and the target's answers back, as a
+    /// NAT does: each client address gets a socket of its own towards the target, so that two
+    /// sessions of one workstation (or a session opened again) are two peers to the target, as
+    /// on a real network.
     pub fn udp(listen: SocketAddr, target: SocketAddr, impairment: Impairment) -> Self {
         let near = UdpSocket::bind(listen).unwrap_or_else(|e| panic!("relay {listen}: {e}"));
-        let far = UdpSocket::bind((std::net::Ipv4Addr::UNSPECIFIED, 0)).unwrap();
-        far.connect(target).unwrap();
-        for socket in [&near, &far] {
-            socket.set_read_timeout(Some(POLL)).unwrap();
-        }
+        near.set_read_timeout(Some(POLL)).unwrap();
         let stop = Arc::new(AtomicBool::new(false));
         let to_target = Arc::new(Counters::default());
         let to_client = Arc::new(Counters::default());
-        let client: Arc<Mutex<Option<SocketAddr>>> = Arc::new(Mutex::new(None));
+        // Client i: its address, and its own socket towards the target. A unit on a delay line
+        // is the client's index (4 bytes, little-endian) and then the datagram.
+        let clients: Arc<Mutex<Vec<(SocketAddr, UdpSocket)>>> = Arc::new(Mutex::new(Vec::new()));
+        let split = |unit: &[u8]| -> (usize, Vec<u8>) {
+            let index = u32::from_le_bytes(unit[..4].try_into().unwrap()) as usize;
+            (index, unit[4..].to_vec())
+        };
+        let workers: Arc<Mutex<Vec<JoinHandle<()>>>> = Arc::new(Mutex::new(Vec::new()));
         let mut threads = Vec::new();
         // Client → target.
         let (units, line) = mpsc::channel();
-        let sender = far.try_clone().unwrap();
+        let outgoing = clients.clone();
         threads.push(delay_line(
             stop.clone(),
             line,
             // A datagram the target's socket refuses (nobody listening yet) is lost, like on
             // a network; the line goes on.
-            move |bytes| {
-                let _ = sender.send(bytes);
+            move |unit| {
+                let (index, bytes) = split(unit);
+                if let Some((_, socket)) = outgoing.lock().unwrap().get(index) {
+                    let _ = socket.send(&bytes);
+                }
                 true
             },
             to_target.clone(),
         ));
+        // Target → client.
+        let (back_units, back_line) = mpsc::channel::<(Instant, Vec<u8>)>();
+        let (back_near, incoming) = (near.try_clone().unwrap(), clients.clone());
+        threads.push(delay_line(
+            stop.clone(),
+            back_line,
+            move |unit| {
+                let (index, bytes) = split(unit);
+                if let Some((to, _)) = incoming.lock().unwrap().get(index) {
+                    let _ = back_near.send_to(&bytes, to);
+                }
+                true
+            },
+            to_client.clone(),
+        ));
+        let back_index = Arc::new(AtomicU64::new(0));
         {
-            let (stop, near, client, counters) = (
-                stop.clone(),
-                near.try_clone().unwrap(),
-                client.clone(),
-                to_target.clone(),
-            );
+            let (stop, counters, back_counters) =
+                (stop.clone(), to_target.clone(), to_client.clone());
+            let workers = workers.clone();
             threads.push(std::thread::spawn(move || {
                 let mut buffer = vec![0u8; 65536];
                 let mut index = 0;
@@ -232,37 +253,54 @@ impl Relay {
                     let Ok((n, from)) = near.recv_from(&mut buffer) else {
                         continue;
                     };
-                    *client.lock().unwrap() = Some(from);
-                    datagram(&impairment, 0, index, &buffer[..n], &units, &counters);
-                    index += 1;
-                }
-            }));
-        }
-        // Target → client.
-        let (units, line) = mpsc::channel();
-        let (back, back_client) = (near.try_clone().unwrap(), client.clone());
-        threads.push(delay_line(
-            stop.clone(),
-            line,
-            move |bytes| {
-                if let Some(to) = *back_client.lock().unwrap() {
-                    let _ = back.send_to(bytes, to);
-                }
-                true
-            },
-            to_client.clone(),
-        ));
-        {
-            let (stop, counters) = (stop.clone(), to_client.clone());
-            threads.push(std::thread::spawn(move || {
-                let mut buffer = vec![0u8; 65536];
-                let mut index = 0;
-                while !stop.load(Ordering::SeqCst) {
-                    let Ok(n) = far.recv(&mut buffer) else {
-                        continue;
+                    let client = {
+                        let mut clients = clients.lock().unwrap();
+                        match clients.iter().position(|(address, _)| *address == from) {
+                            Some(client) => client,
+                            None => {
+                                let far =
+                                    UdpSocket::bind((std::net::Ipv4Addr::UNSPECIFIED, 0)).unwrap();
+                                far.connect(target).unwrap();
+                                far.set_read_timeout(Some(POLL)).unwrap();
+                                let client = clients.len();
+                                let reader = far.try_clone().unwrap();
+                                clients.push((from, far));
+                                let (stop, units, counters, back_index) = (
+                                    stop.clone(),
+                                    back_units.clone(),
+                                    back_counters.clone(),
+                                    back_index.clone(),
+                                );
+                                workers.lock().unwrap().push(std::thread::spawn(move || {
+                                    let mut buffer = vec![0u8; 65536];
+                                    let tag = (client as u32).to_le_bytes();
+                                    while !stop.load(Ordering::SeqCst) {
+                                        let Ok(n) = reader.recv(&mut buffer[4..]) else {
+                                            continue;
+                                        };
+                                        buffer[..4].copy_from_slice(&tag);
+                                        let index = back_index.fetch_add(1, Ordering::SeqCst);
+                                        datagram(
+                                            &impairment,
+                                            1,
+                                            index,
+                                            &buffer[..4 + n],
+                                            &units,
+                                            &counters,
+                                        );
+                                    }
+                                }));
+                                client
+                            }
+                        }
                     };
-                    datagram(&impairment, 1, index, &buffer[..n], &units, &counters);
+                    let mut unit = (client as u32).to_le_bytes().to_vec();
+                    unit.extend_from_slice(&buffer[..n]);
+                    datagram(&impairment, 0, index, &unit, &units, &counters);
                     index += 1;
+                }
+                for worker in workers.lock().unwrap().drain(..) {
+                    let _ = worker.join();
                 }
             }));
         }
