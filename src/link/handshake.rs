@@ -326,23 +326,16 @@ fn exchange(offer: &Offer, host_nonce: Nonce) -> Exchange<'_> {
 }
 
 /// This build's identity: its version and git revision, and the layout hashes of the two
-/// messages the controller reads and writes, combined. The fault tests make a build claim
-/// another one (`ANPID_TEST_FAULT`: `other_version=N` appends `+N` to the version,
-/// `other_layout=N` flips the hash's bits in N), as a host of another build would.
+/// messages the controller reads and writes, combined.
 pub fn own_identity() -> Identity {
     let hello = crate::ipc::contract::own_hello();
-    let mut version = format!(
-        "{} ({})",
-        env!("CARGO_PKG_VERSION"),
-        env!("ANPID_GIT_REVISION")
-    );
-    if let Some(other) = crate::process::test_fault("other_version") {
-        version.push_str(&format!("+{other}"));
-    }
-    let layout_hash = hello.state_hash ^ hello.command_hash.rotate_left(1);
     Identity {
-        version,
-        layout_hash: layout_hash ^ crate::process::test_fault("other_layout").unwrap_or(0),
+        version: format!(
+            "{} ({})",
+            env!("CARGO_PKG_VERSION"),
+            env!("ANPID_GIT_REVISION")
+        ),
+        layout_hash: hello.state_hash ^ hello.command_hash.rotate_left(1),
     }
 }
 

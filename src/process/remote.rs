@@ -92,6 +92,19 @@ fn transfer(operation: &'static str) -> impl FnOnce(ipc::TransferFailure) -> Rem
     move |source| RemoteError::Transfer { operation, source }
 }
 
+/// The identity the controller host answers with: this build's
+/// ([`handshake::own_identity`]). The fault tests make a host claim another build
+/// (`ANPID_TEST_FAULT`: `other_version=N` appends `+N` to the version, `other_layout=N` flips
+/// the layout hash's bits in N), as a host of another build would.
+fn host_identity() -> handshake::Identity {
+    let mut identity = handshake::own_identity();
+    if let Some(other) = crate::process::test_fault("other_version") {
+        identity.version.push_str(&format!("+{other}"));
+    }
+    identity.layout_hash ^= crate::process::test_fault("other_layout").unwrap_or(0);
+    identity
+}
+
 /// How long a Zenoh session may take to reach the controller host before a new one is opened in
 /// its place. Over UDP, a session whose opening lost or doubled a datagram never opens (Zenoh
 /// 1.10 sends its opening once); a new session is a new socket and a new opening.
@@ -650,7 +663,7 @@ impl ControllerHost<'_> {
             .unwrap_or_default();
         let side = HostSide {
             secret: self.secret,
-            identity: handshake::own_identity(),
+            identity: host_identity(),
             host_name,
             controller_cmd: self.controller_cmd.clone(),
             controller_kind: self.controller_kind.map(|kind| kind.to_string()),
