@@ -590,13 +590,10 @@ fn a_wrong_secret_and_a_second_run_are_refused_before_any_cycle_with_one_sentenc
     assert!(left.is_empty(), "{left:?}");
 }
 
-#[test]
-fn the_link_going_down_mid_run_loses_the_controller_with_the_log_complete_and_the_next_run_works() {
-    let mut remote = Remote::new(
-        "remote-link-down",
-        Impairment::delay(Duration::from_micros(200), Duration::ZERO),
-    );
-    let host = remote.start_host("tcp", &[]);
+/// Waits for the host to serve `run` (attempt `attempt`), lets it run 2 s, takes the
+/// workstation's end of the veth pair down until the run has ended, and waits for the host to
+/// give the run up.
+fn lose_the_link_mid_run(remote: &Remote, host: &Host, run: Child, attempt: u32) -> Output {
     let inner = format!("{}i", remote.pair.workstation_link);
     let ip = |state: &str| {
         let status = Command::new("ip")
@@ -605,18 +602,42 @@ fn the_link_going_down_mid_run_loses_the_controller_with_the_log_complete_and_th
             .unwrap();
         assert!(status.success(), "ip link set {inner} {state}");
     };
+    host.wait_for_count("serving run ", attempt as usize);
+    std::thread::sleep(Duration::from_secs(2));
+    ip("down");
+    let output = run.wait_with_output().unwrap();
+    ip("up");
+    host.wait_for_count("served run ", attempt as usize);
+    output
+}
+
+/// The log holds every cycle up to the last, and every verdict re-checks from the stamps.
+fn assert_log_complete_and_verdicts_rechecked(report: &Value, cycles: u64) {
+    assert_eq!(count(report, "lost_records"), 0, "{report:#}");
+    assert_eq!(
+        report["log_check"]["verdicts_checked"], cycles,
+        "{report:#}"
+    );
+    assert_eq!(
+        report["log_check"]["verdict_disagreements"], 0,
+        "{report:#}"
+    );
+}
+
+#[test]
+fn the_link_going_down_mid_run_loses_the_controller_with_the_log_complete_and_the_next_run_works() {
+    let mut remote = Remote::new(
+        "remote-link-down",
+        Impairment::delay(Duration::from_micros(200), Duration::ZERO),
+    );
+    let host = remote.start_host("tcp", &[]);
     let (report, run_dir) = common::observed("a deadline run whose link goes down", |attempt| {
         let out = format!("down-{attempt}");
         let run = remote.spawn_run(
             &out,
             &["--mode", "deadline", "--rate", "1000", "--duration", "20"],
         );
-        host.wait_for_count("serving run ", attempt as usize);
-        std::thread::sleep(Duration::from_secs(2));
-        ip("down");
-        let output = run.wait_with_output().unwrap();
-        ip("up");
-        host.wait_for_count("served run ", attempt as usize);
+        let output = lose_the_link_mid_run(&remote, &host, run, attempt);
         let report = report_of(&output);
         // A loaded host can hold torques long enough for the arm to diverge before the link
         // goes: physics, but not the run this test is about.
@@ -638,15 +659,7 @@ fn the_link_going_down_mid_run_loses_the_controller_with_the_log_complete_and_th
     let cycles = count(&report, "cycles_completed");
     assert!(cycles > 1000 && cycles < 20001, "{report:#}");
     // The log holds every cycle up to the last, and every verdict re-checks.
-    assert_eq!(count(&report, "lost_records"), 0, "{report:#}");
-    assert_eq!(
-        report["log_check"]["verdicts_checked"], cycles,
-        "{report:#}"
-    );
-    assert_eq!(
-        report["log_check"]["verdict_disagreements"], 0,
-        "{report:#}"
-    );
+    assert_log_complete_and_verdicts_rechecked(&report, cycles);
     let log = run_dir.join("run.mcap");
     // Replay compares every cycle the controller answered, bit for bit, and says which it
     // could not (those the plant ran without a command, after the link went): INCOMPLETE,
@@ -680,14 +693,6 @@ fn the_link_going_down_mid_lockstep_run_is_the_watchdog_with_the_log_complete() 
         Impairment::delay(Duration::from_micros(200), Duration::ZERO),
     );
     let host = remote.start_host("tcp", &[]);
-    let inner = format!("{}i", remote.pair.workstation_link);
-    let ip = |state: &str| {
-        let status = Command::new("ip")
-            .args(["-n", &remote.pair.workstation, "link", "set", &inner, state])
-            .status()
-            .unwrap();
-        assert!(status.success(), "ip link set {inner} {state}");
-    };
     let (report, run_dir) = common::observed("a lockstep run whose link goes down", |attempt| {
         let out = format!("lockstep-down-{attempt}");
         let run = remote.spawn_run(
@@ -703,12 +708,7 @@ fn the_link_going_down_mid_lockstep_run_is_the_watchdog_with_the_log_complete() 
                 "loop.watchdog_ms=500",
             ],
         );
-        host.wait_for_count("serving run ", attempt as usize);
-        std::thread::sleep(Duration::from_secs(2));
-        ip("down");
-        let output = run.wait_with_output().unwrap();
-        ip("up");
-        host.wait_for_count("served run ", attempt as usize);
+        let output = lose_the_link_mid_run(&remote, &host, run, attempt);
         let report = report_of(&output);
         if let Some(why) = never_started(&report) {
             return Err(why);
@@ -719,15 +719,7 @@ fn the_link_going_down_mid_lockstep_run_is_the_watchdog_with_the_log_complete() 
     });
     let cycles = count(&report, "cycles_completed");
     assert!(cycles > 100 && cycles < 20001, "{report:#}");
-    assert_eq!(count(&report, "lost_records"), 0, "{report:#}");
-    assert_eq!(
-        report["log_check"]["verdicts_checked"], cycles,
-        "{report:#}"
-    );
-    assert_eq!(
-        report["log_check"]["verdict_disagreements"], 0,
-        "{report:#}"
-    );
+    assert_log_complete_and_verdicts_rechecked(&report, cycles);
     // Every cycle the plant ran had its command (lockstep waits for it): replay compares them
     // all, bit for bit (its exit code is the comparison's: 0), and says that the run ended
     // early and where.
