@@ -36,6 +36,9 @@ pub struct BaselineArgs {
     /// A Zenoh configuration (JSON5) for --zenoh, e.g. TLS with mutual authentication.
     #[arg(long, value_name = "FILE", requires = "zenoh")]
     pub zenoh_config: Option<std::path::PathBuf>,
+    /// The controller host's secret, for --zenoh (its echo answers only pings sealed with it).
+    #[arg(long, value_name = "FILE", requires = "zenoh")]
+    pub secret_file: Option<std::path::PathBuf>,
     /// Internal: be the echoing side of the ping-pong.
     #[arg(long, hide = true)]
     pub pong: bool,
@@ -64,17 +67,34 @@ pub fn run(args: &BaselineArgs) -> anyhow::Result<ExitCode> {
     };
     request.check()?;
     if args.cyclictest || args.repeat > 1 || args.load.stress.is_some() {
+        if args.zenoh.is_some() {
+            return Err(BadInput(
+                "--zenoh measures one round of the link alone: give it without --cyclictest, --repeat or --stress".into(),
+            )
+            .into());
+        }
         return compare(args, &request, &config);
     }
-    if let Some(endpoint) = &args.zenoh {
-        anpid::link::session::config(
-            &anpid::link::session::Endpoint::Connect(endpoint.clone()),
-            args.zenoh_config.as_deref(),
-        )
-        .map_err(|e| BadInput(e.to_string()))?;
-    }
+    let secret = match (&args.zenoh, &args.secret_file) {
+        (Some(endpoint), Some(file)) => {
+            anpid::link::session::config(
+                &anpid::link::session::Endpoint::Connect(endpoint.clone()),
+                args.zenoh_config.as_deref(),
+            )
+            .map_err(|e| BadInput(e.to_string()))?;
+            Some(anpid::link::auth::read_secret_file(file).map_err(|e| BadInput(e.to_string()))?)
+        }
+        (Some(_), None) => {
+            return Err(BadInput(
+                "--zenoh needs --secret-file: the controller host's echo answers only pings sealed with its secret"
+                    .into(),
+            )
+            .into());
+        }
+        (None, _) => None,
+    };
     let mut floor = baseline::measure_in_process(&config, args.rate, args.duration)?;
-    if let Some(endpoint) = &args.zenoh {
+    if let (Some(endpoint), Some(secret)) = (&args.zenoh, &secret) {
         let period_ns = if args.rate > 0.0 {
             (1e9 / args.rate).round() as u64
         } else {
@@ -83,11 +103,20 @@ pub fn run(args: &BaselineArgs) -> anyhow::Result<ExitCode> {
         let histogram = anpid::process::remote::zenoh_ping(
             endpoint,
             args.zenoh_config.as_deref(),
+            secret,
             period_ns,
             floor.cycles,
             std::time::Duration::from_millis(config.loop_.connect_timeout_ms),
         )
-        .with_context(|| format!("the Zenoh ping-pong to {endpoint}"))?;
+        .map_err(|e| match e {
+            // A wrong secret is refused input, as it is for `anpid run --controller-at`.
+            anpid::process::remote::RemoteError::PingRefused { .. } => {
+                anyhow::Error::new(BadInput(e.to_string()))
+            }
+            other => {
+                anyhow::Error::new(other).context(format!("the Zenoh ping-pong to {endpoint}"))
+            }
+        })?;
         floor.zenoh = Some(anpid::analysis::floor::ZenohFloor {
             endpoint: endpoint.clone(),
             round_trip_us: anpid::platform::latency::PercentileSummary::of(&histogram),

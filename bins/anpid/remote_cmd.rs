@@ -88,13 +88,14 @@ pub fn link_workstation(_args: &LinkWorkstationArgs) -> anyhow::Result<ExitCode>
     let outcome =
         remote::serve_workstation(&run.names, &run.config, &MonotonicClock, &TerminationSignal)?;
     eprintln!(
-        "link: {} states sent, {} commands taken, {} duplicates, {} overtaken, {} too old, {} from another run",
+        "link: {} states sent, {} commands taken, {} duplicates, {} overtaken, {} too old, {} from another run, {} forged",
         outcome.states_sent,
         outcome.commands.taken,
         outcome.commands.duplicates,
         outcome.commands.overtaken,
         outcome.commands.too_old,
-        outcome.commands.foreign
+        outcome.commands.foreign,
+        outcome.commands.forged
     );
     Ok(ExitCode::SUCCESS)
 }

@@ -115,6 +115,12 @@ pub struct RemoteController {
     /// The round trip of the exchange the offset comes from, and how many were consistent.
     pub clock_round_trip_ns: u64,
     pub clock_exchanges: u32,
+    /// The handshake's two nonces (64 hex digits each), public: with the secret they give the
+    /// run's key on the link (`link::auth::LinkKey`), which the workstation's end derives again.
+    #[serde(default)]
+    pub workstation_nonce: String,
+    #[serde(default)]
+    pub host_nonce: String,
 }
 
 impl RunSettings {

@@ -15,6 +15,11 @@
 //! hold the secret learns nothing it could use and never receives the run. Comparisons are in
 //! constant time (`hmac`'s `verify_slice`).
 //!
+//! Once both have proved it, each derives the run's [`LinkKey`] from the secret and the same
+//! exchange: the key names the run on the link ([`LinkKey::run_tag`], so a party without the
+//! secret cannot even name the run's keys) and seals every sample ([`LinkKey::seal`]), so a
+//! sample forged or altered on the way is refused and counted, with TLS or without.
+//!
 //! Pure: the nonces come in as arguments; [`fresh_nonce`] draws one from the OS.
 
 use hmac::{Hmac, Mac};
@@ -126,6 +131,27 @@ pub fn read_secret_file(path: &std::path::Path) -> Result<Secret, SecretFileErro
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Nonce(pub [u8; NONCE_BYTES]);
 
+impl Nonce {
+    /// The nonce as 64 lower-case hex digits (as the run's record holds it).
+    pub fn to_hex(&self) -> String {
+        self.0.iter().map(|b| format!("{b:02x}")).collect()
+    }
+
+    /// The nonce of [`Self::to_hex`]'s text; None unless it is exactly that.
+    pub fn from_hex(text: &str) -> Option<Self> {
+        let bytes = text.as_bytes();
+        // `from_str_radix` alone would take a sign too.
+        if bytes.len() != 2 * NONCE_BYTES || !bytes.iter().all(u8::is_ascii_hexdigit) {
+            return None;
+        }
+        let mut nonce = [0; NONCE_BYTES];
+        for (byte, pair) in nonce.iter_mut().zip(bytes.chunks_exact(2)) {
+            *byte = u8::from_str_radix(std::str::from_utf8(pair).ok()?, 16).ok()?;
+        }
+        Some(Self(nonce))
+    }
+}
+
 /// A nonce from the operating system's random source.
 pub fn fresh_nonce() -> Result<Nonce, getrandom::Error> {
     let mut bytes = [0; NONCE_BYTES];
@@ -165,12 +191,13 @@ pub struct Challenge<'a> {
 pub struct WrongSecret;
 
 impl Challenge<'_> {
-    fn mac(&self, secret: &Secret, role: Role) -> Hmac<Sha256> {
+    /// `purpose`: a role's tag, or the link key's (which no role's proof can equal).
+    fn mac(&self, secret: &Secret, purpose: &[u8]) -> Hmac<Sha256> {
         // An HMAC takes a key of any length: `new_from_slice` cannot fail.
         let mut mac = <Hmac<Sha256> as Mac>::new_from_slice(&secret.0)
             .unwrap_or_else(|_| unreachable!("HMAC accepts keys of every length"));
         mac.update(DOMAIN);
-        mac.update(role.tag());
+        mac.update(purpose);
         // Length-prefixed: no two run ids give the same bytes with the nonces after them.
         mac.update(&(self.run_id.len() as u64).to_le_bytes());
         mac.update(self.run_id.as_bytes());
@@ -181,14 +208,90 @@ impl Challenge<'_> {
 
     /// `role`'s proof that it holds `secret`.
     pub fn proof(&self, secret: &Secret, role: Role) -> [u8; PROOF_BYTES] {
-        self.mac(secret, role).finalize().into_bytes().into()
+        self.mac(secret, role.tag()).finalize().into_bytes().into()
     }
 
     /// Checks `proof` as `role`'s, in constant time.
     pub fn verify(&self, secret: &Secret, role: Role, proof: &[u8]) -> Result<(), WrongSecret> {
-        self.mac(secret, role)
+        self.mac(secret, role.tag())
             .verify_slice(proof)
             .map_err(|_| WrongSecret)
+    }
+
+    /// The run's key on the link, which both ends derive once the proofs are checked.
+    pub fn link_key(&self, secret: &Secret) -> LinkKey {
+        LinkKey::new(
+            self.mac(secret, b"link key\0")
+                .finalize()
+                .into_bytes()
+                .into(),
+        )
+    }
+}
+
+/// Bytes of a sample's seal (an HMAC-SHA256 tag truncated to 128 bits, as RFC 2104 allows).
+pub const SEAL_BYTES: usize = 16;
+
+/// The key of one run's samples on the link (or of one `baseline --zenoh` echo), derived from
+/// the secret; its `Debug` never shows the key.
+#[derive(Clone)]
+pub struct LinkKey {
+    run_tag: u64,
+    /// HMAC keyed with the link key, the samples' purpose already fed: each seal clones it.
+    samples: Hmac<Sha256>,
+}
+
+impl std::fmt::Debug for LinkKey {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "LinkKey(run tag {:016x})", self.run_tag)
+    }
+}
+
+impl LinkKey {
+    fn new(key: [u8; 32]) -> Self {
+        let keyed = |purpose: &[u8]| {
+            let mut mac = <Hmac<Sha256> as Mac>::new_from_slice(&key)
+                .unwrap_or_else(|_| unreachable!("HMAC accepts keys of every length"));
+            mac.update(purpose);
+            mac
+        };
+        let tag: [u8; 32] = keyed(b"run tag\0").finalize().into_bytes().into();
+        Self {
+            run_tag: u64::from_le_bytes(tag[..8].try_into().unwrap_or([0; 8])),
+            samples: keyed(b"sample\0"),
+        }
+    }
+
+    /// The key of the echo `anpid baseline --zenoh` pings under `id`: the echo answers only
+    /// pings sealed with the host's secret.
+    pub fn for_pings(secret: &Secret, id: &str) -> Self {
+        Challenge {
+            run_id: id,
+            workstation_nonce: Nonce([0; NONCE_BYTES]),
+            host_nonce: Nonce([0; NONCE_BYTES]),
+        }
+        .link_key(secret)
+    }
+
+    /// The run's name on the link (its Zenoh keys and every sample's header): unguessable
+    /// without the secret, and another run's samples carry another.
+    pub fn run_tag(&self) -> u64 {
+        self.run_tag
+    }
+
+    /// The seal of a sample's `bytes`.
+    pub fn seal(&self, bytes: &[u8]) -> [u8; SEAL_BYTES] {
+        let mut mac = self.samples.clone();
+        mac.update(bytes);
+        let tag: [u8; 32] = mac.finalize().into_bytes().into();
+        tag[..SEAL_BYTES].try_into().unwrap_or([0; SEAL_BYTES])
+    }
+
+    /// Whether `seal` is the seal of `bytes`, in constant time.
+    pub fn opens(&self, bytes: &[u8], seal: &[u8]) -> bool {
+        let mut mac = self.samples.clone();
+        mac.update(bytes);
+        seal.len() == SEAL_BYTES && mac.verify_truncated_left(seal).is_ok()
     }
 }
 
@@ -314,5 +417,44 @@ mod tests {
     #[test]
     fn fresh_nonces_differ() {
         assert_ne!(fresh_nonce().unwrap(), fresh_nonce().unwrap());
+    }
+
+    #[test]
+    fn both_ends_derive_one_link_key_that_seals_only_its_own_bytes() {
+        let s = secret("0123456789abcdef");
+        let c = challenge("run-1");
+        let (ours, again) = (c.link_key(&s), c.link_key(&s));
+        assert_eq!(ours.run_tag(), again.run_tag());
+        let seal = ours.seal(b"a state");
+        assert!(again.opens(b"a state", &seal));
+        assert!(!again.opens(b"a statf", &seal), "altered bytes");
+        assert!(!again.opens(b"a state", &seal[..8]), "a short seal");
+        // Another secret, another run or other nonces: another key and another name.
+        let others = [
+            c.link_key(&secret("0123456789abcdeF")),
+            challenge("run-2").link_key(&s),
+            Challenge {
+                host_nonce: Nonce([3; NONCE_BYTES]),
+                ..c
+            }
+            .link_key(&s),
+            LinkKey::for_pings(&s, "run-1"),
+        ];
+        for other in &others {
+            assert_ne!(other.run_tag(), ours.run_tag());
+            assert!(!other.opens(b"a state", &seal));
+        }
+        // The key is no role's proof, and the tag shows nothing of the secret.
+        assert_ne!(&c.proof(&s, Role::Host)[..8], &ours.run_tag().to_le_bytes());
+        assert!(!format!("{ours:?}").contains("0123"));
+    }
+
+    #[test]
+    fn a_nonce_crosses_as_hex_and_nothing_else_reads_as_one() {
+        let nonce = Nonce(std::array::from_fn(|i| i as u8 * 7));
+        assert_eq!(Nonce::from_hex(&nonce.to_hex()), Some(nonce));
+        assert_eq!(Nonce::from_hex(&nonce.to_hex()[2..]), None);
+        assert_eq!(Nonce::from_hex(&"zz".repeat(NONCE_BYTES)), None);
+        assert_eq!(Nonce::from_hex(&"+f".repeat(NONCE_BYTES)), None);
     }
 }

@@ -2,7 +2,10 @@
 //! carries) and the message's own bytes, in the very `#[repr(C)]` layout it has in shared
 //! memory. Both ends run the same contract (the handshake checks the layout hash), so nothing
 //! is re-encoded field by field: one definition of each message, here as on one machine.
+//! The run's [`LinkKey`] seals each frame (its last [`SEAL_BYTES`]): a frame forged or altered
+//! on the way is never decoded.
 
+use crate::link::auth::{LinkKey, SEAL_BYTES};
 use crate::wire::{CommandMsg, HelloMsg, SnapshotMsg, StateMsg};
 
 /// What a frame carries.
@@ -74,21 +77,32 @@ pub enum FrameError {
     OtherKind { expected: Carried, got: Carried },
     #[error("a frame of {got} message bytes where the message has {expected}")]
     Length { expected: usize, got: usize },
+    #[error("a frame of another run (tag {run_tag:016x})")]
+    OtherRun { run_tag: u64 },
+    #[error("a frame whose seal is not this run's key's (forged or altered on the way)")]
+    Forged,
 }
 
-/// `message` as a frame of run `run_tag`, numbered `sequence`, into `out` (cleared first; no
-/// allocation once `out` has the room).
-pub fn encode<T: Plain>(run_tag: u64, sequence: u64, message: &T, out: &mut Vec<u8>) {
+/// Bytes of a frame carrying a `T`.
+pub const fn frame_bytes<T: Plain>() -> usize {
+    HEADER_BYTES + size_of::<T>() + SEAL_BYTES
+}
+
+/// `message` as a frame of `key`'s run, numbered `sequence`, sealed, into `out` (cleared
+/// first; no allocation once `out` has the room).
+pub fn encode<T: Plain>(key: &LinkKey, sequence: u64, message: &T, out: &mut Vec<u8>) {
     let size = size_of::<T>();
     // SAFETY: `T: Plain`: every one of its `size` bytes is initialized (no padding), and the
     // slice borrows `message` for as long as it is read here.
     let bytes = unsafe { std::slice::from_raw_parts((message as *const T).cast::<u8>(), size) };
     out.clear();
-    out.extend_from_slice(&run_tag.to_le_bytes());
+    out.extend_from_slice(&key.run_tag().to_le_bytes());
     out.extend_from_slice(&sequence.to_le_bytes());
     out.extend_from_slice(&(T::CARRIED as u32).to_le_bytes());
     out.extend_from_slice(&(size as u32).to_le_bytes());
     out.extend_from_slice(bytes);
+    let seal = key.seal(out);
+    out.extend_from_slice(&seal);
 }
 
 /// The header of `bytes`, whatever it carries.
@@ -106,22 +120,32 @@ pub fn header(bytes: &[u8]) -> Result<Header, FrameError> {
     })
 }
 
-/// The frame in `bytes` as a `T`, with its header.
-pub fn decode<T: Plain>(bytes: &[u8]) -> Result<(Header, T), FrameError> {
+/// The frame in `bytes` as a `T`, with its header, if it is one of `key`'s run and its seal
+/// is that key's.
+pub fn decode<T: Plain>(key: &LinkKey, bytes: &[u8]) -> Result<(Header, T), FrameError> {
     let header = header(bytes)?;
+    if header.run_tag != key.run_tag() {
+        return Err(FrameError::OtherRun {
+            run_tag: header.run_tag,
+        });
+    }
     if header.carried != T::CARRIED {
         return Err(FrameError::OtherKind {
             expected: T::CARRIED,
             got: header.carried,
         });
     }
-    let body = &bytes[HEADER_BYTES..];
+    let (sealed, seal) = bytes.split_at(bytes.len().saturating_sub(SEAL_BYTES).max(HEADER_BYTES));
+    let body = &sealed[HEADER_BYTES..];
     let length = u32::from_le_bytes(bytes[20..24].try_into().unwrap_or([0; 4])) as usize;
     if body.len() != size_of::<T>() || length != size_of::<T>() {
         return Err(FrameError::Length {
             expected: size_of::<T>(),
             got: body.len(),
         });
+    }
+    if !key.opens(sealed, seal) {
+        return Err(FrameError::Forged);
     }
     // SAFETY: `body` holds exactly size_of::<T>() bytes, read unaligned, and `T: Plain` is
     // valid for every bit pattern.
@@ -162,6 +186,17 @@ mod tests {
         }
     }
 
+    fn key_of(run_id: &str) -> LinkKey {
+        use crate::link::auth::{Challenge, Nonce, Secret};
+        let secret = Secret::from_file_bytes(b"0123456789abcdef".to_vec()).unwrap();
+        Challenge {
+            run_id,
+            workstation_nonce: Nonce([1; 32]),
+            host_nonce: Nonce([2; 32]),
+        }
+        .link_key(&secret)
+    }
+
     #[test]
     fn a_message_crosses_bit_for_bit_and_a_wrong_frame_is_named() {
         let mut state = StateMsg {
@@ -171,32 +206,51 @@ mod tests {
             ..StateMsg::default()
         };
         state.dq = [f64::NAN, 1e300];
+        let key = key_of("run-1");
         let mut frame = Vec::new();
-        encode(7, 9, &state, &mut frame);
-        assert_eq!(frame.len(), HEADER_BYTES + size_of::<StateMsg>());
-        let (head, back) = decode::<StateMsg>(&frame).unwrap();
-        assert_eq!((head.run_tag, head.sequence), (7, 9));
+        encode(&key, 9, &state, &mut frame);
+        assert_eq!(frame.len(), frame_bytes::<StateMsg>());
+        let (head, back) = decode::<StateMsg>(&key, &frame).unwrap();
+        assert_eq!((head.run_tag, head.sequence), (key.run_tag(), 9));
         assert_eq!(back.cycle, 41);
         assert_eq!(back.dq[0].to_bits(), state.dq[0].to_bits());
         assert_eq!(back.q, state.q);
         assert_eq!(
-            decode::<CommandMsg>(&frame).unwrap_err(),
+            decode::<CommandMsg>(&key, &frame).unwrap_err(),
             FrameError::OtherKind {
                 expected: Carried::Command,
                 got: Carried::State
             }
         );
         assert_eq!(
-            decode::<StateMsg>(&frame[..frame.len() - 1]).unwrap_err(),
+            decode::<StateMsg>(&key, &frame[..frame.len() - 1]).unwrap_err(),
             FrameError::Length {
                 expected: size_of::<StateMsg>(),
                 got: size_of::<StateMsg>() - 1
             }
         );
         assert_eq!(
-            decode::<StateMsg>(&frame[..10]).unwrap_err(),
+            decode::<StateMsg>(&key, &frame[..10]).unwrap_err(),
             FrameError::Short { bytes: 10 }
         );
+        // Another run's key: its frames are another run's, whatever they carry.
+        let other = key_of("run-2");
+        assert_eq!(
+            decode::<StateMsg>(&other, &frame).unwrap_err(),
+            FrameError::OtherRun {
+                run_tag: key.run_tag()
+            }
+        );
+        // One bit altered anywhere (the sequence number, the message, the seal): forged.
+        for at in [8, HEADER_BYTES + 3, frame.len() - 1] {
+            let mut altered = frame.clone();
+            altered[at] ^= 1;
+            assert_eq!(
+                decode::<StateMsg>(&key, &altered).unwrap_err(),
+                FrameError::Forged,
+                "byte {at}"
+            );
+        }
         frame[16] = 99;
         assert_eq!(
             header(&frame).unwrap_err(),

@@ -16,7 +16,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::auth::{Challenge as Exchange, Nonce, PROOF_BYTES, Role, Secret};
+use super::auth::{Challenge as Exchange, LinkKey, Nonce, PROOF_BYTES, Role, Secret};
 
 /// What must be equal on both ends: the program and the messages' layout.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -159,6 +159,11 @@ impl WorkstationSide<'_> {
         Ok(exchange.proof(self.secret, Role::Workstation))
     }
 
+    /// The run's key on the link, once the host answered with `host_nonce` and it serves.
+    pub fn link_key(&self, host_nonce: Nonce) -> LinkKey {
+        self.exchange(host_nonce).link_key(self.secret)
+    }
+
     fn exchange(&self, host_nonce: Nonce) -> Exchange<'_> {
         Exchange {
             run_id: &self.run_id,
@@ -210,6 +215,11 @@ impl HostSide<'_> {
             .verify(self.secret, Role::Workstation, proof)
             .map_err(|_| Refusal::SecretsDiffer)
     }
+
+    /// The key of run `offer`, served after a challenge with `nonce`.
+    pub fn link_key(&self, offer: &Offer, nonce: Nonce) -> LinkKey {
+        exchange(offer, nonce).link_key(self.secret)
+    }
 }
 
 /// What the host keeps between a run's offer and its proof: the last offer it challenged and
@@ -225,8 +235,9 @@ pub struct HostHandshakes {
 /// What the host does with a proof.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum ProofOutcome {
-    /// Serve this run, and answer [`HostVerdict::Serving`].
-    Serve(Offer),
+    /// Serve this run, and answer [`HostVerdict::Serving`]; `host_nonce` is the challenge's,
+    /// from which [`HostSide::link_key`] derives the run's key.
+    Serve { offer: Offer, host_nonce: Nonce },
     /// Answer this verdict; with `announce`, the host also prints the refusal (a repeated
     /// query's refusal is not news).
     Answer {
@@ -305,7 +316,10 @@ impl HostHandshakes {
                 announce: true,
             },
             ProofOrRefusal::Proof(proof) => match proven(proof) {
-                Ok(()) => ProofOutcome::Serve(offer.clone()),
+                Ok(()) => ProofOutcome::Serve {
+                    offer: offer.clone(),
+                    host_nonce: *nonce,
+                },
                 Err(refusal) => refused(refusal, true),
             },
         }
@@ -436,7 +450,10 @@ mod tests {
         // The workstation answers the one it got first; the proof holds.
         let proof = proof_for(&ws, &answer);
         let served = handshakes.proof(&host, Some(proof.clone()), None);
-        assert_eq!(served, ProofOutcome::Serve(ws.offer()));
+        assert!(
+            matches!(&served, ProofOutcome::Serve { offer, .. } if *offer == ws.offer()),
+            "{served:?}"
+        );
         // Now serving: the proof again gets Serving again and starts no second run; the offer
         // again gets no answer (its answer went already).
         let run = ws.run_id.as_str();
@@ -489,10 +506,23 @@ mod tests {
             .unwrap();
         assert_ne!(Some(answer.clone()), again);
         let proof = proof_for(&fresh, &answer);
-        assert_eq!(
-            handshakes.proof(&host, Some(proof), None),
-            ProofOutcome::Serve(fresh.offer())
+        let ProofOutcome::Serve { offer, host_nonce } = handshakes.proof(&host, Some(proof), None)
+        else {
+            panic!("the fresh offer's proof is served");
+        };
+        assert_eq!(offer, fresh.offer());
+        // Both ends derive the same key from the exchange served, and not the first one's.
+        let HostAnswer::Challenge(challenge) = &answer else {
+            panic!("{answer:?}")
+        };
+        assert_eq!(host_nonce, Nonce(challenge.nonce));
+        let (ours, theirs) = (
+            fresh.link_key(host_nonce),
+            host.link_key(&offer, host_nonce),
         );
+        assert_eq!(ours.run_tag(), theirs.run_tag());
+        assert!(theirs.opens(b"frame", &ours.seal(b"frame")));
+        assert_ne!(ws.link_key(host_nonce).run_tag(), ours.run_tag());
     }
 
     #[test]

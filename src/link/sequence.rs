@@ -40,6 +40,10 @@ pub struct SequenceCounts {
     pub duplicates: u64,
     pub too_old: u64,
     pub foreign: u64,
+    /// Frames with this run's tag that are not its samples: their seal is not the run's key's
+    /// (forged or altered on the way), or they are malformed.
+    #[serde(default)]
+    pub forged: u64,
     /// Sequence numbers never seen by the end (lost on the link, or still in flight).
     pub missing: u64,
 }
@@ -115,16 +119,17 @@ impl SequenceCheck {
         Admission::Overtaken
     }
 
+    /// Counts a frame that could not be decoded as one of this run's samples.
+    pub fn refuse(&mut self, why: crate::link::frame::FrameError) {
+        match why {
+            crate::link::frame::FrameError::OtherRun { .. } => self.counts.foreign += 1,
+            _ => self.counts.forged += 1,
+        }
+    }
+
     pub fn counts(&self) -> SequenceCounts {
         self.counts
     }
-}
-
-/// The tag of a run on the link: the 64-bit FNV-1a hash of its run id (the contract's hash
-/// function), so that a sample of another run (a controller host restarted mid-run, a second
-/// workstation) is told apart without sending the id with every sample.
-pub fn run_tag(run_id: &str) -> u64 {
-    crate::ipc::contract::fnv1a(run_id.as_bytes())
 }
 
 #[cfg(test)]
@@ -179,15 +184,18 @@ mod tests {
 
     #[test]
     fn another_runs_samples_are_refused_whatever_their_number() {
-        let ours = run_tag("case2_circle-anpid-1234-abcdef");
-        let restarted = run_tag("case2_circle-anpid-1234-abcdeg");
-        assert_ne!(ours, restarted);
+        let (ours, restarted) = (0x5eed_0001, 0x5eed_0002);
         let mut check = SequenceCheck::new(ours);
         assert!(check.admit(ours, 0).is_taken());
         assert_eq!(check.admit(restarted, 1), Admission::ForeignRun);
         assert_eq!(check.admit(restarted, 0), Admission::ForeignRun);
         assert_eq!(check.counts().foreign, 2);
         assert_eq!(check.admit(ours, 1), Admission::Next { skipped: 0 });
+        // Frames that never decoded: another run's are foreign, the rest forged.
+        check.refuse(crate::link::frame::FrameError::OtherRun { run_tag: restarted });
+        check.refuse(crate::link::frame::FrameError::Forged);
+        check.refuse(crate::link::frame::FrameError::Short { bytes: 3 });
+        assert_eq!((check.counts().foreign, check.counts().forged), (3, 2));
     }
 
     #[test]

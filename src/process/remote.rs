@@ -11,8 +11,10 @@
 //!   the ends is the link, even on one machine), starts the controller process on them, and
 //!   bridges.
 //!
-//! Every sample carries the run's tag and a sequence number ([`crate::link::sequence`]): a
-//! duplicate is never forwarded twice and a restarted peer's samples are refused.
+//! Every sample carries the run's tag and a sequence number ([`crate::link::sequence`]) and is
+//! sealed with the run's key ([`crate::link::auth::LinkKey`], derived from the secret by both
+//! ends): a duplicate is never forwarded twice, a restarted peer's samples are refused, and a
+//! sample forged by a party without the secret is refused and counted.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -22,14 +24,14 @@ use std::time::{Duration, Instant};
 use zenoh::Wait as _;
 
 use crate::config::{Config, RemoteController, WaitStrategy};
-use crate::ipc::{self, RunNames, Services};
-use crate::link::auth::{self, Secret};
+use crate::ipc::{self, IpcThreadsafe, RunNames, Services};
+use crate::link::auth::{self, LinkKey, Nonce, Secret};
 use crate::link::frame;
 use crate::link::handshake::{
     self, HostAnswer, HostSide, HostVerdict, Offer, ProofOrRefusal, Refusal, Refused,
     WorkstationAnswer, WorkstationSide,
 };
-use crate::link::sequence::{SequenceCheck, SequenceCounts, run_tag};
+use crate::link::sequence::{SequenceCheck, SequenceCounts};
 use crate::link::session::{self, Endpoint, keys};
 use crate::timing::clock::{Clock, StopToken};
 use crate::timing::clock_offset::{self, Exchange, OffsetEstimate};
@@ -68,6 +70,20 @@ pub enum RemoteError {
     Clock(#[source] crate::timing::clock_offset::OffsetError),
     #[error("the controller host was stopped")]
     HostStopped,
+    #[error(transparent)]
+    SecretFile(#[from] auth::SecretFileError),
+    #[error(
+        "the run's [run.remote] holds no valid handshake nonces (`workstation_nonce`, `host_nonce`): it was not made by `anpid run --controller-at` of this version"
+    )]
+    NoNonces,
+    #[error(
+        "the controller host at {endpoint} answered a ping with a pong not sealed with this secret"
+    )]
+    ForgedPong { endpoint: String },
+    #[error(
+        "the controller host at {endpoint} refused the pings: they are not sealed with its secret (--secret-file differs)"
+    )]
+    PingRefused { endpoint: String },
     #[error(
         "the run's configuration has no [run.remote]: `anpid run --controller-at` starts this end"
     )]
@@ -92,6 +108,140 @@ fn transfer(operation: &'static str) -> impl FnOnce(ipc::TransferFailure) -> Rem
     move |source| RemoteError::Transfer { operation, source }
 }
 
+/// Whether a forwarder takes each sample once ([`SequenceCheck`]) or every copy (the hello,
+/// which the host repeats under one number until the workstation shows it is there).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Checked {
+    Yes,
+    EveryCopy,
+}
+
+/// What a [`Forwarder`] has done so far.
+#[derive(Debug, Default)]
+struct Progress {
+    counts: SequenceCounts,
+    forwarded: u64,
+    last_taken: Option<Instant>,
+    /// A message that ends the stream was forwarded.
+    ended: bool,
+    /// The iceoryx2 side failed; nothing more is forwarded.
+    failure: Option<RemoteError>,
+}
+
+/// The run's ports a forwarder publishes into, and its tally, behind one lock.
+struct ForwardState<T: frame::Plain + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend> {
+    publisher: iceoryx2::port::publisher::Publisher<IpcThreadsafe, T, ()>,
+    notifier: Option<iceoryx2::port::notifier::Notifier<IpcThreadsafe>>,
+    check: SequenceCheck,
+    on_taken: Box<dyn FnMut(T) -> T + Send>,
+    progress: Progress,
+}
+
+/// One direction of the link into this end's iceoryx2 services, done on Zenoh's own thread as
+/// each sample arrives: decode and check it, publish it, wake its reader. No thread of ours
+/// sits between Zenoh and the run's shared memory, so a sample costs no extra wake-up (each one
+/// is tens of µs on a VM). The lock is taken by that thread and by [`Self::progress`] only.
+struct Forwarder<T: frame::Plain + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend> {
+    state: Arc<std::sync::Mutex<ForwardState<T>>>,
+    _subscriber: zenoh::pubsub::Subscriber<()>,
+}
+
+impl<T: frame::Plain + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + Send> Forwarder<T> {
+    /// Forwards the samples of `key_expr` sealed with `link_key` to `publisher` (and wakes
+    /// `notifier`'s listener), each first passed through `on_taken`; `ends` tells the one that
+    /// ends the stream.
+    #[allow(clippy::too_many_arguments)]
+    fn on_arrival(
+        session: &zenoh::Session,
+        key_expr: String,
+        link_key: LinkKey,
+        publisher: iceoryx2::port::publisher::Publisher<IpcThreadsafe, T, ()>,
+        notifier: Option<iceoryx2::port::notifier::Notifier<IpcThreadsafe>>,
+        checked: Checked,
+        on_taken: impl FnMut(T) -> T + Send + 'static,
+        ends: fn(&T) -> bool,
+    ) -> Result<Self, RemoteError>
+    where
+        iceoryx2::port::publisher::Publisher<IpcThreadsafe, T, ()>: Send,
+    {
+        let state = Arc::new(std::sync::Mutex::new(ForwardState {
+            publisher,
+            notifier,
+            check: SequenceCheck::new(link_key.run_tag()),
+            on_taken: Box::new(on_taken),
+            progress: Progress::default(),
+        }));
+        let shared = state.clone();
+        let subscriber = session
+            .declare_subscriber(key_expr)
+            .callback(move |sample| {
+                let Ok(mut guard) = shared.lock() else {
+                    return;
+                };
+                let ForwardState {
+                    publisher,
+                    notifier,
+                    check,
+                    on_taken,
+                    progress,
+                } = &mut *guard;
+                if progress.failure.is_some() {
+                    return;
+                }
+                let bytes = sample.payload().to_bytes();
+                let (header, message) = match frame::decode::<T>(&link_key, &bytes) {
+                    Ok(decoded) => decoded,
+                    Err(why) => {
+                        check.refuse(why);
+                        return;
+                    }
+                };
+                if checked == Checked::Yes
+                    && !check.admit(header.run_tag, header.sequence).is_taken()
+                {
+                    return;
+                }
+                let message = on_taken(message);
+                if let Err(e) = publisher.send_copy(message) {
+                    progress.failure = Some(transfer("send")(e.into()));
+                    return;
+                }
+                if let Some(notifier) = notifier {
+                    let _ = notifier.notify();
+                }
+                progress.forwarded += 1;
+                progress.last_taken = Some(Instant::now());
+                progress.ended |= ends(&message);
+            })
+            .wait()
+            .map_err(link_error)?;
+        Ok(Self {
+            state,
+            _subscriber: subscriber,
+        })
+    }
+
+    /// What it has done so far (a failure is handed over once).
+    fn progress(&self) -> Progress {
+        let Ok(mut guard) = self.state.lock() else {
+            return Progress {
+                failure: Some(link_error("a forwarder panicked")),
+                ..Progress::default()
+            };
+        };
+        let ForwardState {
+            check, progress, ..
+        } = &mut *guard;
+        Progress {
+            counts: check.counts(),
+            forwarded: progress.forwarded,
+            last_taken: progress.last_taken,
+            ended: progress.ended,
+            failure: progress.failure.take(),
+        }
+    }
+}
+
 /// The identity the controller host answers with: this build's
 /// ([`handshake::own_identity`]). The fault tests make a host claim another build
 /// (`ANPID_TEST_FAULT`: `other_version=N` appends `+N` to the version, `other_layout=N` flips
@@ -110,47 +260,21 @@ fn host_identity() -> handshake::Identity {
 /// 1.10 sends its opening once); a new session is a new socket and a new opening.
 const SESSION_TRY: Duration = Duration::from_secs(3);
 
-/// The workstation's end of a run's link: the session and what the bridge declared on it.
+/// The workstation's end of a run's link: the session and the states' publisher.
 struct WorkstationLink {
     session: zenoh::Session,
-    commands: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
-    hellos: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
-    snapshots:
-        zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
     states: zenoh::pubsub::Publisher<'static>,
 }
 
 impl WorkstationLink {
-    fn open(remote: &crate::config::RemoteController, tag: u64) -> Result<Self, RemoteError> {
+    fn open(remote: &crate::config::RemoteController, key: &LinkKey) -> Result<Self, RemoteError> {
         let session = session::open(
             &Endpoint::Connect(remote.endpoint.clone()),
             remote.zenoh_config.as_deref(),
         )?;
-        let commands = session
-            .declare_subscriber(keys::data(tag, "command"))
-            .with(zenoh::handlers::FifoChannel::new(4096))
-            .wait()
+        let states = session::loop_publisher(&session, keys::data(key.run_tag(), "state"))
             .map_err(link_error)?;
-        let hellos = session
-            .declare_subscriber(keys::data(tag, "hello"))
-            .wait()
-            .map_err(link_error)?;
-        let snapshots = session
-            .declare_subscriber(keys::data(tag, "snapshot"))
-            .with(zenoh::handlers::FifoChannel::new(
-                crate::ipc::SNAPSHOT_BUFFER,
-            ))
-            .wait()
-            .map_err(link_error)?;
-        let states =
-            session::loop_publisher(&session, keys::data(tag, "state")).map_err(link_error)?;
-        Ok(Self {
-            session,
-            commands,
-            hellos,
-            snapshots,
-            states,
-        })
+        Ok(Self { session, states })
     }
 }
 
@@ -249,6 +373,7 @@ pub fn connect(
         nonce: auth::fresh_nonce().map_err(RemoteError::Random)?,
     };
     let mut exchanges = Vec::with_capacity(CLOCK_EXCHANGES);
+    let workstation_nonce = side.nonce;
     for _ in 0..CLOCK_EXCHANGES {
         let sent_ns = clock.now_ns();
         let answer = ask(&session, keys::CLOCK, Vec::new(), endpoint, timeout)?;
@@ -321,7 +446,27 @@ pub fn connect(
         clock_offset_uncertainty_ns: estimate.uncertainty_ns,
         clock_round_trip_ns: estimate.round_trip_ns,
         clock_exchanges: estimate.exchanges,
+        workstation_nonce: workstation_nonce.to_hex(),
+        host_nonce: Nonce(challenge.nonce).to_hex(),
     })
+}
+
+/// The run's key on the link, derived again from the secret file and the handshake that
+/// [`connect`] recorded in `remote`.
+pub fn recorded_link_key(run_id: &str, remote: &RemoteController) -> Result<LinkKey, RemoteError> {
+    let secret = auth::read_secret_file(&remote.secret_file)?;
+    let (Some(workstation_nonce), Some(host_nonce)) = (
+        Nonce::from_hex(&remote.workstation_nonce),
+        Nonce::from_hex(&remote.host_nonce),
+    ) else {
+        return Err(RemoteError::NoNonces);
+    };
+    Ok(auth::Challenge {
+        run_id,
+        workstation_nonce,
+        host_nonce,
+    }
+    .link_key(&secret))
 }
 
 /// The controller host's clock answer: when it received the query and when it answered.
@@ -359,19 +504,14 @@ pub fn serve_workstation(
 ) -> Result<WorkstationOutcome, RemoteError> {
     let remote = config.run.remote.as_ref().ok_or(RemoteError::NotRemote)?;
     let offset = recorded_offset(remote);
-    let tag = run_tag(&names.run_id);
+    let key = recorded_link_key(&names.run_id, remote)?;
+    let tag = key.run_tag();
     // A state put before the host's subscriber is known here would go nowhere. A session
     // that shows no such subscriber within a try is given up for a new one.
     let connect = Duration::from_millis(config.loop_.connect_timeout_ms.max(1000));
     let started = Instant::now();
-    let WorkstationLink {
-        session: _session,
-        commands,
-        hellos,
-        snapshots,
-        states,
-    } = loop {
-        let link = WorkstationLink::open(remote, tag)?;
+    let WorkstationLink { session, states } = loop {
+        let link = WorkstationLink::open(remote, &key)?;
         let try_started = Instant::now();
         let matched = loop {
             let matching = link
@@ -400,69 +540,47 @@ pub fn serve_workstation(
         }
     };
 
-    // The bridge. States: this thread's iceoryx2 ports → the link. Commands and the handshake:
-    // the link → a thread of their own with its own node (iceoryx2 ports stay in the thread
-    // that made them).
-    let done = Arc::new(AtomicBool::new(false));
-    let back = {
-        let (names, done) = (names.clone(), done.clone());
-        let connect = Duration::from_millis(config.loop_.connect_timeout_ms);
-        std::thread::spawn(move || -> Result<SequenceCounts, RemoteError> {
-            let node = ipc::create_node(&names, "link-back")?;
-            let services = Services::open(&node, &names, connect)?;
-            let command_publisher = ipc::publisher(&services.command)?;
-            let command_notifier = ipc::notifier(&services.command_event)?;
-            let hello_publisher = ipc::publisher(&services.hello)?;
-            let snapshot_publisher = ipc::publisher(&services.snapshot)?;
-            let mut snapshot_check = SequenceCheck::new(tag);
-            let mut check = SequenceCheck::new(tag);
-            // The host repeats the controller's hello until the first state reaches it, and
-            // each repetition is forwarded: the plant's hello subscriber may connect after the
-            // first one went out, and a publisher that sends nothing more never hands its
-            // history to a subscriber that came later (the local controller resends too).
-            while !done.load(Ordering::SeqCst) {
-                while let Ok(Some(sample)) = hellos.try_recv() {
-                    let bytes = sample.payload().to_bytes();
-                    if let Ok((header, hello)) = frame::decode::<HelloMsg>(&bytes)
-                        && header.run_tag == tag
-                    {
-                        hello_publisher
-                            .send_copy(hello)
-                            .map_err(|e| transfer("send(hello)")(e.into()))?;
-                    }
-                }
-                while let Ok(Some(sample)) = snapshots.try_recv() {
-                    let bytes = sample.payload().to_bytes();
-                    if let Ok((header, snapshot)) = frame::decode::<SnapshotMsg>(&bytes)
-                        && snapshot_check
-                            .admit(header.run_tag, header.sequence)
-                            .is_taken()
-                    {
-                        snapshot_publisher
-                            .send_copy(snapshot)
-                            .map_err(|e| transfer("send(snapshot)")(e.into()))?;
-                    }
-                }
-                let Ok(sample) = commands.recv_timeout(Duration::from_millis(10)) else {
-                    continue;
-                };
-                let Some(sample) = sample else { continue };
-                let bytes = sample.payload().to_bytes();
-                let Ok((header, command)) = frame::decode::<CommandMsg>(&bytes) else {
-                    continue;
-                };
-                if !check.admit(header.run_tag, header.sequence).is_taken() {
-                    continue;
-                }
-                let command = on_plant_clock(command, &offset);
-                command_publisher
-                    .send_copy(command)
-                    .map_err(|e| transfer("send(command)")(e.into()))?;
-                let _ = command_notifier.notify();
-            }
-            Ok(check.counts())
-        })
-    };
+    // Back from the link: commands, the controller's hello and its snapshots, each forwarded
+    // into the run's services as it arrives. The host repeats the hello until the first state
+    // reaches it, and each repetition is forwarded: the plant's hello subscriber may connect
+    // after the first one went out, and a publisher that sends nothing more never hands its
+    // history to a subscriber that came later (the local controller resends too).
+    let back_node = ipc::create_node_as::<IpcThreadsafe>(names, "link-back")?;
+    let back = Services::open(
+        &back_node,
+        names,
+        Duration::from_millis(config.loop_.connect_timeout_ms),
+    )?;
+    let commands = Forwarder::on_arrival(
+        &session,
+        keys::data(tag, "command"),
+        key.clone(),
+        ipc::publisher(&back.command)?,
+        Some(ipc::notifier(&back.command_event)?),
+        Checked::Yes,
+        move |command| on_plant_clock(command, &offset),
+        |_| false,
+    )?;
+    let hellos = Forwarder::on_arrival(
+        &session,
+        keys::data(tag, "hello"),
+        key.clone(),
+        ipc::publisher(&back.hello)?,
+        None,
+        Checked::EveryCopy,
+        |hello: HelloMsg| hello,
+        |_| false,
+    )?;
+    let snapshots = Forwarder::on_arrival(
+        &session,
+        keys::data(tag, "snapshot"),
+        key.clone(),
+        ipc::publisher(&back.snapshot)?,
+        None,
+        Checked::Yes,
+        |snapshot: SnapshotMsg| snapshot,
+        |_| false,
+    )?;
     let node = ipc::create_node(names, "link")?;
     let services = Services::open(
         &node,
@@ -489,7 +607,7 @@ pub fn serve_workstation(
             Ok(None) => continue,
             Err(e) => break Err(transfer("receive(state)")(e.into())),
         };
-        frame::encode(tag, sequence, &state, &mut frame_bytes);
+        frame::encode(&key, sequence, &state, &mut frame_bytes);
         sequence += 1;
         if let Err(e) = states.put(frame_bytes.clone()).wait() {
             break Err(link_error(e));
@@ -500,14 +618,15 @@ pub fn serve_workstation(
     };
     // The controller's last commands may still be on their way.
     std::thread::sleep(Duration::from_millis(200));
-    done.store(true, Ordering::SeqCst);
-    let commands = back
-        .join()
-        .map_err(|_| link_error("the command thread panicked"))??;
+    for forwarder in [commands.progress(), hellos.progress(), snapshots.progress()] {
+        if let Some(failure) = forwarder.failure {
+            return Err(failure);
+        }
+    }
     result?;
     Ok(WorkstationOutcome {
         states_sent: sequence,
-        commands,
+        commands: commands.progress().counts,
     })
 }
 
@@ -632,20 +751,39 @@ impl ControllerHost<'_> {
             .wait()
             .map_err(link_error)?;
         // `anpid baseline --zenoh`: every ping answered at once with a command's bytes, on
-        // Zenoh's own thread, as the loop's samples go (real-time priority, express). Only
-        // frames of a state's size are answered, and nothing in them is read.
+        // Zenoh's own thread, as the loop's samples go (real-time priority, express). Only pings
+        // sealed with this host's secret are answered (each id's key derived once), and the
+        // pong is sealed with the same key and numbered as its ping.
         let echo_session = session.clone();
+        let echo_secret = self.secret.clone();
+        let echo_key: std::sync::Mutex<Option<(String, LinkKey)>> = std::sync::Mutex::new(None);
         let _echo = session
             .declare_subscriber(format!("{}/*", keys::PING))
             .callback(move |sample| {
-                if sample.payload().len() != frame::HEADER_BYTES + size_of::<StateMsg>() {
-                    return;
-                }
                 let Some(id) = sample.key_expr().as_str().rsplit('/').next() else {
                     return;
                 };
-                let mut pong = Vec::new();
-                frame::encode(0, 0, &CommandMsg::default(), &mut pong);
+                let Ok(mut cached) = echo_key.lock() else {
+                    return;
+                };
+                let key = match &*cached {
+                    Some((cached_id, key)) if cached_id == id => key.clone(),
+                    _ => {
+                        let key = LinkKey::for_pings(&echo_secret, id);
+                        *cached = Some((id.to_owned(), key.clone()));
+                        key
+                    }
+                };
+                drop(cached);
+                let bytes = sample.payload().to_bytes();
+                let mut pong = Vec::with_capacity(frame::frame_bytes::<CommandMsg>());
+                match frame::decode::<StateMsg>(&key, &bytes) {
+                    Ok((header, _)) => {
+                        frame::encode(&key, header.sequence, &CommandMsg::default(), &mut pong)
+                    }
+                    // Said, so that a wrong secret is one sentence rather than a time-out.
+                    Err(_) => pong.extend_from_slice(PING_REFUSED),
+                }
                 let _ = echo_session
                     .put(format!("{}/{id}", keys::PONG), pong)
                     .priority(zenoh::qos::Priority::RealTime)
@@ -711,14 +849,15 @@ impl ControllerHost<'_> {
                     .unwrap_or_default();
                 let serving_id = serving.as_ref().map(|(id, _)| id.as_str());
                 let verdict = match handshakes.proof(&side, answer, serving_id) {
-                    handshake::ProofOutcome::Serve(offer) => {
+                    handshake::ProofOutcome::Serve { offer, host_nonce } => {
+                        let key = side.link_key(&offer, host_nonce);
                         let local = RunNames::unique();
                         on_event(HostEvent::Serving {
                             run_id: offer.run_id.clone(),
                             local_run_id: local.run_id.clone(),
                         });
                         let run_id = offer.run_id.clone();
-                        let handle = self.start_run(&session, offer, local, &stopping);
+                        let handle = self.start_run(&session, offer, key, local, &stopping);
                         serving = Some((run_id, handle));
                         HostVerdict::Serving
                     }
@@ -756,12 +895,14 @@ impl ControllerHost<'_> {
         &self,
         session: &zenoh::Session,
         offer: Offer,
+        key: LinkKey,
         local: RunNames,
         stopping: &Arc<AtomicBool>,
     ) -> std::thread::JoinHandle<Result<u64, RemoteError>> {
         let served = ServedRun {
             session: session.clone(),
             offer,
+            key,
             local,
             out: self.out.clone(),
             controller_cmd: self.controller_cmd.clone(),
@@ -777,6 +918,8 @@ impl ControllerHost<'_> {
 struct ServedRun {
     session: zenoh::Session,
     offer: Offer,
+    /// The run's key on the link.
+    key: LinkKey,
     local: RunNames,
     out: PathBuf,
     controller_cmd: Option<String>,
@@ -789,7 +932,8 @@ struct ServedRun {
 /// One accepted run on the controller host; the states forwarded.
 fn serve_run(run: &ServedRun) -> Result<u64, RemoteError> {
     let (session, offer, local) = (&run.session, &run.offer, &run.local);
-    let tag = run_tag(&offer.run_id);
+    let key = &run.key;
+    let tag = key.run_tag();
     let dir = run.out.join(format!("remote-{}", offer.run_id));
     std::fs::create_dir_all(&dir).map_err(RemoteError::Prepare)?;
     let config_path = dir.join("config.toml");
@@ -806,15 +950,25 @@ fn serve_run(run: &ServedRun) -> Result<u64, RemoteError> {
         config.run.controller = kind;
     }
     std::fs::write(&config_path, config.to_toml()).map_err(RemoteError::Prepare)?;
-    let node = ipc::create_node(local, "host")?;
+    let node = ipc::create_node_as::<IpcThreadsafe>(local, "host")?;
     let services = Services::create(&node, local, ipc::Qos::for_config(&config))?;
-    let state_publisher = ipc::publisher(&services.state)?;
-    let state_notifier = ipc::notifier(&services.state_event)?;
-    let states = session
-        .declare_subscriber(keys::data(tag, "state"))
-        .with(zenoh::handlers::FifoChannel::new(4096))
-        .wait()
-        .map_err(link_error)?;
+    let first_state = Arc::new(AtomicBool::new(false));
+    let states = {
+        let first_state = first_state.clone();
+        Forwarder::on_arrival(
+            session,
+            keys::data(tag, "state"),
+            key.clone(),
+            ipc::publisher(&services.state)?,
+            Some(ipc::notifier(&services.state_event)?),
+            Checked::Yes,
+            move |state: StateMsg| {
+                first_state.store(true, Ordering::SeqCst);
+                state
+            },
+            |state| state.kind != kind::SAMPLE,
+        )?
+    };
     let mut controller = crate::process::launcher::spawn_remote_controller(
         local,
         &dir,
@@ -822,11 +976,11 @@ fn serve_run(run: &ServedRun) -> Result<u64, RemoteError> {
         run.controller_cmd.as_deref(),
     )
     .map_err(RemoteError::Spawn)?;
-    let first_state = Arc::new(AtomicBool::new(false));
     // Commands and the handshake back: a thread with its own node.
     let done = Arc::new(AtomicBool::new(false));
     let back = {
-        let (local, done, session) = (local.clone(), done.clone(), session.clone());
+        let (local, done, session, key) =
+            (local.clone(), done.clone(), session.clone(), key.clone());
         let first_state = first_state.clone();
         let connect = Duration::from_millis(config.loop_.connect_timeout_ms);
         std::thread::spawn(move || -> Result<(), RemoteError> {
@@ -860,12 +1014,12 @@ fn serve_run(run: &ServedRun) -> Result<u64, RemoteError> {
                     && !first_state.load(Ordering::SeqCst)
                     && clock.now_ns().saturating_sub(hello_sent_ns) > 100_000_000
                 {
-                    frame::encode(tag, 0, hello, &mut bytes);
+                    frame::encode(&key, 0, hello, &mut bytes);
                     hello_out.put(bytes.clone()).wait().map_err(link_error)?;
                     hello_sent_ns = clock.now_ns();
                 }
                 while let Ok(Some(snapshot)) = snapshots.receive() {
-                    frame::encode(tag, snapshot_sequence, &*snapshot, &mut bytes);
+                    frame::encode(&key, snapshot_sequence, &*snapshot, &mut bytes);
                     snapshot_sequence += 1;
                     snapshot_out.put(bytes.clone()).wait().map_err(link_error)?;
                 }
@@ -880,7 +1034,7 @@ fn serve_run(run: &ServedRun) -> Result<u64, RemoteError> {
                 )
                 .map_err(|e| transfer("receive(command)")(e.into()))?;
                 if let Some(command) = received {
-                    frame::encode(tag, sequence, &command, &mut bytes);
+                    frame::encode(&key, sequence, &command, &mut bytes);
                     sequence += 1;
                     command_out.put(bytes.clone()).wait().map_err(link_error)?;
                 }
@@ -888,13 +1042,11 @@ fn serve_run(run: &ServedRun) -> Result<u64, RemoteError> {
             Ok(())
         })
     };
-    let mut check = SequenceCheck::new(tag);
-    let mut forwarded = 0u64;
     // Without a state for this long the workstation is gone (its watchdog is the plant's);
     // the first state may take the run's start-up as well.
     let silence = Duration::from_millis(config.loop_.watchdog_ms.max(2000));
     let start_up = silence + Duration::from_millis(config.loop_.connect_timeout_ms.max(5000));
-    let mut last = Instant::now();
+    let started = Instant::now();
     let result = loop {
         if run.stopping.load(Ordering::SeqCst) {
             // SIGTERM: the controller ends its loop with an abort, which goes back as any
@@ -902,34 +1054,29 @@ fn serve_run(run: &ServedRun) -> Result<u64, RemoteError> {
             crate::process::launcher::signal_group(&controller, rustix::process::Signal::TERM);
             break Err(RemoteError::HostStopped);
         }
-        let sample = match states.recv_timeout(Duration::from_millis(20)) {
-            Ok(Some(sample)) => sample,
-            _ if last.elapsed() > if forwarded == 0 { start_up } else { silence } => {
-                break Err(link_error(format!(
-                    "no state from the workstation for {} ms",
-                    last.elapsed().as_millis()
-                )));
-            }
-            _ => continue,
-        };
-        last = Instant::now();
-        first_state.store(true, Ordering::SeqCst);
-        let bytes = sample.payload().to_bytes();
-        let Ok((header, state)) = frame::decode::<StateMsg>(&bytes) else {
-            continue;
-        };
-        if !check.admit(header.run_tag, header.sequence).is_taken() {
-            continue;
+        std::thread::sleep(Duration::from_millis(20));
+        let progress = states.progress();
+        if let Some(failure) = progress.failure {
+            break Err(failure);
         }
-        if let Err(e) = state_publisher.send_copy(state) {
-            break Err(transfer("send(state)")(e.into()));
-        }
-        let _ = state_notifier.notify();
-        forwarded += 1;
-        if state.kind != kind::SAMPLE {
+        if progress.ended {
             break Ok(());
         }
+        let quiet = progress.last_taken.unwrap_or(started).elapsed();
+        if quiet
+            > if progress.forwarded == 0 {
+                start_up
+            } else {
+                silence
+            }
+        {
+            break Err(link_error(format!(
+                "no state from the workstation for {} ms",
+                quiet.as_millis()
+            )));
+        }
     };
+    let forwarded = states.progress().forwarded;
     // The controller ends on the end marker; its last command goes back before the bridge.
     let ended = Instant::now();
     while ended.elapsed() < Duration::from_secs(2) {
@@ -949,17 +1096,20 @@ fn serve_run(run: &ServedRun) -> Result<u64, RemoteError> {
 
 /// `anpid baseline --zenoh ENDPOINT`: the floor of the link to a controller host, a raw Zenoh
 /// ping-pong with the loop's payloads (a state's frame out, a command's back) and the loop's
-/// QoS, `cycles` times on a grid of `period_ns` (0: back to back). Round trips in ns.
+/// QoS, `cycles` times on a grid of `period_ns` (0: back to back), sealed with `secret` as the
+/// host's echo requires. Round trips in ns.
 pub fn zenoh_ping(
     endpoint: &str,
     zenoh_file: Option<&Path>,
+    secret: &Secret,
     period_ns: u64,
     cycles: u64,
     timeout: Duration,
 ) -> Result<hdrhistogram::Histogram<u64>, RemoteError> {
     let session = session::open(&Endpoint::Connect(endpoint.to_owned()), zenoh_file)?;
     let nonce = auth::fresh_nonce().map_err(RemoteError::Random)?;
-    let id: String = nonce.0[..8].iter().map(|b| format!("{b:02x}")).collect();
+    let id = nonce.to_hex()[..16].to_owned();
+    let key = LinkKey::for_pings(secret, &id);
     let pongs = session
         .declare_subscriber(format!("{}/{id}", keys::PONG))
         .with(zenoh::handlers::FifoChannel::new(64))
@@ -983,8 +1133,7 @@ pub fn zenoh_ping(
         }
         std::thread::sleep(Duration::from_millis(5));
     }
-    let mut ping = Vec::new();
-    frame::encode(0, 0, &StateMsg::default(), &mut ping);
+    let mut ping = Vec::with_capacity(frame::frame_bytes::<StateMsg>());
     let mut histogram = crate::platform::latency::new_latency_histogram();
     let clock = crate::platform::clock::MonotonicClock;
     let t0 = clock.now_ns() + 2_000_000;
@@ -993,11 +1142,31 @@ pub fn zenoh_ping(
         if period_ns > 0 {
             crate::platform::rt::sleep_until_ns(t0 + k * period_ns);
         }
+        frame::encode(&key, k, &StateMsg::default(), &mut ping);
         let sent = clock.now_ns();
         pings.put(ping.clone()).wait().map_err(link_error)?;
-        match pongs.recv_timeout(timeout) {
-            Ok(Some(_)) => {}
-            _ => return Err(no_answer()),
+        // A pong of an earlier ping (answered after its wait) is not this one's.
+        loop {
+            match pongs.recv_timeout(timeout) {
+                Ok(Some(pong)) => {
+                    let bytes = pong.payload().to_bytes();
+                    match frame::decode::<CommandMsg>(&key, &bytes) {
+                        Ok((header, _)) if header.sequence == k => break,
+                        Ok(_) => {}
+                        Err(_) if *bytes == *PING_REFUSED => {
+                            return Err(RemoteError::PingRefused {
+                                endpoint: endpoint.to_owned(),
+                            });
+                        }
+                        Err(_) => {
+                            return Err(RemoteError::ForgedPong {
+                                endpoint: endpoint.to_owned(),
+                            });
+                        }
+                    }
+                }
+                _ => return Err(no_answer()),
+            }
         }
         if k >= WARM_UP_PINGS {
             let _ = histogram.record(clock.now_ns().saturating_sub(sent).max(1));
@@ -1005,6 +1174,9 @@ pub fn zenoh_ping(
     }
     Ok(histogram)
 }
+
+/// The echo's answer to a ping not sealed with its secret.
+const PING_REFUSED: &[u8] = b"refused: not sealed with this host's secret";
 
 /// Pings before the measured ones.
 const WARM_UP_PINGS: u64 = 20;

@@ -307,6 +307,8 @@ fn a_lockstep_run_across_namespaces_equals_sim_bit_for_bit_and_its_log_says_wher
             "--json",
         ])
         .args(["--rate", "1000", "--duration", "0.5", "--zenoh", &endpoint])
+        .arg("--secret-file")
+        .arg(&remote.secret)
         .output()
         .unwrap();
     let floor = report_of(&baseline);
@@ -528,6 +530,29 @@ fn a_wrong_secret_and_a_second_run_are_refused_before_any_cycle_with_one_sentenc
     );
     host.wait_for("refused run ");
     assert!(host.log_text().contains(sentence), "{}", host.log_text());
+    // The link's floor is the host's to give too: pings under another secret get no echo.
+    let floor = Command::new("ip")
+        .args(["netns", "exec", &remote.pair.workstation, ANPID, "baseline"])
+        .args([
+            "--rate",
+            "1000",
+            "--duration",
+            "0.2",
+            "--zenoh",
+            &format!("tcp/{}:{PORT}", remote.pair.relay_ip_for_workstation()),
+        ])
+        .arg("--secret-file")
+        .arg(&wrong)
+        .output()
+        .unwrap();
+    assert_eq!(floor.status.code(), Some(2), "{}", output_text(&floor));
+    assert!(
+        text(&floor.stderr).contains(
+            "refused the pings: they are not sealed with its secret (--secret-file differs)"
+        ),
+        "{}",
+        output_text(&floor)
+    );
     // Nothing ran: no run directory is left.
     let left: Vec<_> = std::fs::read_dir(remote.dir.join("refused"))
         .map(|d| d.flatten().collect())
