@@ -5,6 +5,9 @@
 #
 #   benches/zenoh-link.sh [ROUNDS] [SECONDS] [RATE...]
 #
+# PREVIOUS=path/to/an/older/anpid adds that build's loop over the same pair to every round (its
+# own controller-host on port 7448: both ends must run one version), the previous-build anchor.
+#
 # Prints one JSON line per measurement (round, what, rate, wait, p50/p99 of the round trip in
 # µs, misses, cycles); BENCHMARKS.md holds the figures and the ratios.
 set -euo pipefail
@@ -19,6 +22,7 @@ anpid=${ANPID:-target/release/anpid}
 ws=anpid-bench-ws-$$ host=anpid-bench-host-$$ out=$(mktemp -d)
 cleanup() {
     [ -n "${host_pid:-}" ] && kill "$host_pid" 2>/dev/null || true
+    [ -n "${previous_host_pid:-}" ] && kill "$previous_host_pid" 2>/dev/null || true
     ip netns del "$ws" 2>/dev/null || true
     ip netns del "$host" 2>/dev/null || true
     rm -rf "$out"
@@ -40,6 +44,12 @@ endpoint=tcp/10.203.0.2:7447
 ip netns exec "$host" "$anpid" controller-host --listen "$endpoint" --secret-file "$out/secret" \
     --out "$out/served" > "$out/host.log" 2>&1 &
 host_pid=$!
+previous=${PREVIOUS:-}
+if [ -n "$previous" ]; then
+    ip netns exec "$host" "$previous" controller-host --listen tcp/10.203.0.2:7448 \
+        --secret-file "$out/secret" --out "$out/served-previous" > "$out/host-previous.log" 2>&1 &
+    previous_host_pid=$!
+fi
 sleep 1
 
 summary() { # what rate wait json-file
@@ -64,12 +74,18 @@ for round in $(seq 1 "$rounds"); do
             # A spinning plant needs the controller on the other CPU (on one machine).
             [ "$wait" = spin ] && set_wait=(--set loop.plant_wait=\"spin\" --set rt.controller.cpu=1)
             ip netns exec "$ws" "$anpid" baseline --json --rate "$rate" --duration "$seconds" \
-                --zenoh "$endpoint" > "$out/floor.json"
+                --zenoh "$endpoint" --secret-file "$out/secret" > "$out/floor.json"
             summary zenoh_pingpong "$rate" "$wait" "$out/floor.json" "$round"
             ip netns exec "$ws" "$anpid" run --json --mode deadline --rate "$rate" \
                 --duration "$seconds" "${set_wait[@]}" --controller-at "$endpoint" \
                 --secret-file "$out/secret" --out "$out/runs" > "$out/remote.json" || true
             summary zenoh_loop "$rate" "$wait" "$out/remote.json" "$round"
+            if [ -n "$previous" ]; then
+                ip netns exec "$ws" "$previous" run --json --mode deadline --rate "$rate" \
+                    --duration "$seconds" "${set_wait[@]}" --controller-at tcp/10.203.0.2:7448 \
+                    --secret-file "$out/secret" --out "$out/runs" > "$out/previous.json" || true
+                summary zenoh_loop_previous "$rate" "$wait" "$out/previous.json" "$round"
+            fi
             "$anpid" run --json --mode deadline --rate "$rate" --duration "$seconds" \
                 "${set_wait[@]}" --out "$out/runs" > "$out/local.json" || true
             summary shm_loop "$rate" "$wait" "$out/local.json" "$round"

@@ -240,7 +240,20 @@ pub fn decode_timing(m: &pb::CycleTiming) -> Result<(CycleStamps, CycleVerdict),
 
 pub fn encode_late(late: &LateTorque, index: u64) -> pb::LateTorque {
     let first = late.first_arrival;
+    let (mut round_trip_us, mut torque_transfer_us) = (0.0, 0.0);
+    for (stage, sample) in crate::platform::latency::late_arrival_samples(late)
+        .into_iter()
+        .flatten()
+    {
+        match stage {
+            Stage::RoundTrip => round_trip_us = sample.micros_or_zero(),
+            Stage::TorqueTransfer => torque_transfer_us = sample.micros_or_zero(),
+            _ => {}
+        }
+    }
     pb::LateTorque {
+        round_trip_us,
+        torque_transfer_us,
         cycle: late.cycle,
         received_ns: late.received_ns,
         received_in_cycle: late.received_in_cycle,
@@ -355,6 +368,47 @@ mod tests {
             }
         }
         found
+    }
+
+    #[test]
+    fn a_first_arrival_record_carries_its_cycles_round_trip_and_decodes_back() {
+        let late = LateTorque {
+            cycle: 7,
+            received_ns: 9_500_000,
+            received_in_cycle: 9,
+            valid: true,
+            applied: true,
+            first_arrival: Some(FirstArrival {
+                state_published_ns: 7_000_000,
+                torque_published_ns: 9_000_000,
+            }),
+        };
+        let m = encode_late(&late, 3);
+        assert_eq!((m.round_trip_us, m.torque_transfer_us), (2500.0, 500.0));
+        assert_eq!(decode_late(&m), (late, 3));
+        // Not a first arrival, or no publication stamp: nothing to show.
+        let plain = encode_late(
+            &LateTorque {
+                first_arrival: None,
+                ..late
+            },
+            4,
+        );
+        assert_eq!((plain.round_trip_us, plain.torque_transfer_us), (0.0, 0.0));
+        let unknown = encode_late(
+            &LateTorque {
+                first_arrival: Some(FirstArrival {
+                    state_published_ns: 7_000_000,
+                    torque_published_ns: 0,
+                }),
+                ..late
+            },
+            5,
+        );
+        assert_eq!(
+            (unknown.round_trip_us, unknown.torque_transfer_us),
+            (2500.0, 0.0)
+        );
     }
 
     #[test]

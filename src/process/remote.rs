@@ -589,7 +589,7 @@ pub fn serve_workstation(
     )?;
     let state_subscriber = ipc::subscriber(&services.state, crate::wire::PEER_BUFFER)?;
     let state_listener = ipc::listener(&services.state_event)?;
-    let mut frame_bytes = Vec::with_capacity(frame::HEADER_BYTES + size_of::<StateMsg>());
+    let mut frame_bytes = Vec::with_capacity(frame::frame_bytes::<StateMsg>());
     let mut sequence = 0u64;
     let result = loop {
         let deadline = clock.now_ns() + 20_000_000;
@@ -976,6 +976,9 @@ fn serve_run(run: &ServedRun) -> Result<u64, RemoteError> {
         run.controller_cmd.as_deref(),
     )
     .map_err(RemoteError::Spawn)?;
+    // The fault tests' forger (`ANPID_TEST_FAULT=forge_commands=1`): every command goes out a
+    // second time, altered.
+    let forge = crate::process::test_fault("forge_commands").is_some();
     // Commands and the handshake back: a thread with its own node.
     let done = Arc::new(AtomicBool::new(false));
     let back = {
@@ -1037,6 +1040,12 @@ fn serve_run(run: &ServedRun) -> Result<u64, RemoteError> {
                     frame::encode(&key, sequence, &command, &mut bytes);
                     sequence += 1;
                     command_out.put(bytes.clone()).wait().map_err(link_error)?;
+                    if forge {
+                        // A copy with its message altered and the seal kept, as a party
+                        // without the key would forge it: refused at the other end.
+                        bytes[frame::HEADER_BYTES] ^= 1;
+                        command_out.put(bytes.clone()).wait().map_err(link_error)?;
+                    }
                 }
             }
             Ok(())

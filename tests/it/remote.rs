@@ -231,7 +231,15 @@ fn a_lockstep_run_across_namespaces_equals_sim_bit_for_bit_and_its_log_says_wher
         "[rt.controller]\ncpu = 1\ntimer_slack_ns = 7\n",
     )
     .unwrap();
-    let host = remote.start_host("tcp", &["--config", host_config.to_str().unwrap()]);
+    // The host also sends every command a second time with its message altered and the seal
+    // kept (`forge_commands`), as a party on the network without the secret would: each copy
+    // is refused as forged (not taken as a duplicate of the real one), and the run stays the
+    // simulation's bit for bit.
+    let host = remote.start_host_with_fault(
+        "tcp",
+        &["--config", host_config.to_str().unwrap()],
+        "forge_commands=1",
+    );
     let run = remote.run("runs", &["--mode", "lockstep", "--duration", "2"]);
     let report = report_of(&run);
     assert_eq!(report["status"], "ok", "{}", output_text(&run));
@@ -269,6 +277,15 @@ fn a_lockstep_run_across_namespaces_equals_sim_bit_for_bit_and_its_log_says_wher
 
     // The same configuration in-process: bit for bit.
     let run_dir = common::run_dir(&remote.dir.join("runs"));
+    let counts = link_counts(&run_dir);
+    let taken = counts(" commands taken");
+    assert!(taken >= 2001, "{taken}");
+    assert_eq!(
+        counts(" forged"),
+        taken,
+        "every forged copy refused as forged"
+    );
+    assert_eq!(counts(" duplicates"), 0);
     let config = run_dir.join("config.toml");
     let sim = anpid_ok(&["sim", "--config", config.to_str().unwrap(), "--json"]);
     assert_eq!(report_of(&sim)["final"], report["final"]);
@@ -1119,19 +1136,8 @@ fn over_udp_with_loss_and_duplication_the_damage_is_counted_and_no_command_is_ta
     // What the link's end took, counted: never more commands than the plant sent states, and
     // a lost state or command is a cycle without a command, a miss like any other.
     let run_dir = common::run_dir(&remote.dir.join("runs"));
-    let link = std::fs::read_to_string(run_dir.join("controller.log")).unwrap();
-    let counts = link
-        .lines()
-        .find_map(|line| line.strip_prefix("link: "))
-        .unwrap_or_else(|| panic!("no link counts in {link}"));
-    let number = |after: &str| -> u64 {
-        counts
-            .split(", ")
-            .find_map(|part| part.strip_suffix(after))
-            .unwrap_or_else(|| panic!("no `{after}` in {counts}"))
-            .parse()
-            .unwrap()
-    };
+    let number = link_counts(&run_dir);
+    let counts = std::fs::read_to_string(run_dir.join("controller.log")).unwrap();
     let taken = number(" commands taken");
     assert!(taken > 0 && taken <= cycles, "{counts}");
     assert_eq!(number(" from another run"), 0, "{counts}");
@@ -1164,4 +1170,23 @@ fn over_udp_with_loss_and_duplication_the_damage_is_counted_and_no_command_is_ta
     assert!(commands.contains(" 0 missing"), "{commands}");
     assert_eq!(present + never_sent, cycles, "{commands}");
     assert!(present <= taken, "{commands} / {counts}");
+}
+
+/// The workstation's link counts of a run (the `link:` line of its `controller.log`), by the
+/// words after each number.
+fn link_counts(run_dir: &Path) -> impl Fn(&str) -> u64 {
+    let link = std::fs::read_to_string(run_dir.join("controller.log")).unwrap();
+    let counts = link
+        .lines()
+        .find_map(|line| line.strip_prefix("link: "))
+        .unwrap_or_else(|| panic!("no link counts in {link}"))
+        .to_owned();
+    move |after: &str| -> u64 {
+        counts
+            .split(", ")
+            .find_map(|part| part.strip_suffix(after))
+            .unwrap_or_else(|| panic!("no `{after}` in {counts}"))
+            .parse()
+            .unwrap()
+    }
 }
