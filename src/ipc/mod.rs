@@ -44,14 +44,6 @@ pub use leftovers::{
 /// The iceoryx2 service flavour: single-threaded inter-process ports.
 pub type Ipc = ipc::Service;
 
-/// The same inter-process ports, usable from any thread (each call behind a mutex): only the
-/// link's ends, which publish from Zenoh's own thread. Same shared memory and layout as [`Ipc`]
-/// (iceoryx2 0.10 differs only in the in-process locking policy), so their peers use `Ipc`.
-pub type IpcThreadsafe = ipc_threadsafe::Service;
-
-/// What every flavour here is.
-pub use iceoryx2::service::Service as Flavour;
-
 /// Everything that names one run's shared-memory objects. Two runs with different ids never
 /// meet: the id names the run's private iceoryx2 domain (see [`domain`]) and is part of every
 /// service name.
@@ -346,14 +338,6 @@ fn config_for(domain: &Domain, run_id: &str) -> Result<iceoryx2::config::Config,
 /// handling stays with the process (`crate::platform::signals::termination_requested`), not with
 /// iceoryx2.
 pub fn create_node(names: &RunNames, node_name: &str) -> Result<Node<Ipc>, IpcSetupError> {
-    create_node_as::<Ipc>(names, node_name)
-}
-
-/// [`create_node`] of another flavour ([`IpcThreadsafe`]).
-pub fn create_node_as<S: Flavour>(
-    names: &RunNames,
-    node_name: &str,
-) -> Result<Node<S>, IpcSetupError> {
     iceoryx2::prelude::set_log_level(LogLevel::Error);
     let domain = domain::join(&names.run_id)?;
     let config = config_for(&domain, &names.run_id)?;
@@ -374,7 +358,7 @@ pub fn create_node_as<S: Flavour>(
         .name(&name)
         .config(&config)
         .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<S>()
+        .create::<Ipc>()
         .map_err(|source| IpcSetupError::Node {
             node: node_name.to_owned(),
             run_id: names.run_id.clone(),
@@ -486,21 +470,21 @@ impl Qos {
 pub const SNAPSHOT_BUFFER: usize = 64;
 
 /// The three pub-sub services plus their wake-up events.
-pub struct Services<S: Flavour = Ipc> {
-    pub state: PortFactory<S, StateMsg, ()>,
-    pub command: PortFactory<S, CommandMsg, ()>,
-    pub cycle: PortFactory<S, CycleMsg, ()>,
+pub struct Services {
+    pub state: PortFactory<Ipc, StateMsg, ()>,
+    pub command: PortFactory<Ipc, CommandMsg, ()>,
+    pub cycle: PortFactory<Ipc, CycleMsg, ()>,
     /// Torques that were not on time (plant → logger).
-    pub late: PortFactory<S, LateTorqueMsg, ()>,
+    pub late: PortFactory<Ipc, LateTorqueMsg, ()>,
     /// Always overflowing: a display must never hold the plant back.
-    pub progress: PortFactory<S, ProgressMsg, ()>,
+    pub progress: PortFactory<Ipc, ProgressMsg, ()>,
     /// The start-up handshake: each controller publishes one [`HelloMsg`] (history 1).
-    pub hello: PortFactory<S, HelloMsg, ()>,
+    pub hello: PortFactory<Ipc, HelloMsg, ()>,
     /// The controller's snapshots, to the logger ([`SNAPSHOT_BUFFER`] deep, the run's
     /// overflow rule).
-    pub snapshot: PortFactory<S, SnapshotMsg, ()>,
-    pub state_event: iceoryx2::service::port_factory::event::PortFactory<S>,
-    pub command_event: iceoryx2::service::port_factory::event::PortFactory<S>,
+    pub snapshot: PortFactory<Ipc, SnapshotMsg, ()>,
+    pub state_event: iceoryx2::service::port_factory::event::PortFactory<Ipc>,
+    pub command_event: iceoryx2::service::port_factory::event::PortFactory<Ipc>,
 }
 
 fn service_name(name: &str) -> Result<ServiceName, IpcSetupError> {
@@ -529,10 +513,7 @@ fn create_failed(service: String) -> impl FnOnce(PublishSubscribeCreateError) ->
     move |source| IpcSetupError::CreateService { service, source }
 }
 
-fn create_event<S: Flavour>(
-    node: &Node<S>,
-    service: String,
-) -> Result<EventFactory<S>, IpcSetupError> {
+fn create_event(node: &Node<Ipc>, service: String) -> Result<EventFactory, IpcSetupError> {
     node.service_builder(&service_name(&service)?)
         .event()
         .max_notifiers(2)
@@ -542,7 +523,7 @@ fn create_event<S: Flavour>(
 }
 
 /// The event half of a channel.
-pub type EventFactory<S = Ipc> = iceoryx2::service::port_factory::event::PortFactory<S>;
+pub type EventFactory = iceoryx2::service::port_factory::event::PortFactory<Ipc>;
 
 /// The name iceoryx2 matches a payload type by.
 fn type_name_of<T: ZeroCopySend>() -> &'static str {
@@ -550,11 +531,11 @@ fn type_name_of<T: ZeroCopySend>() -> &'static str {
     unsafe { <T as ZeroCopySend>::type_name() }
 }
 
-fn open_pubsub<S: Flavour, T: std::fmt::Debug + ZeroCopySend>(
-    node: &Node<S>,
+fn open_pubsub<T: std::fmt::Debug + ZeroCopySend>(
+    node: &Node<Ipc>,
     names: &RunNames,
     service: String,
-) -> Result<PortFactory<S, T, ()>, IpcSetupError> {
+) -> Result<PortFactory<Ipc, T, ()>, IpcSetupError> {
     node.service_builder(&service_name(&service)?)
         .publish_subscribe::<T>()
         .open()
@@ -572,11 +553,11 @@ fn open_pubsub<S: Flavour, T: std::fmt::Debug + ZeroCopySend>(
         })
 }
 
-fn open_event<S: Flavour>(
-    node: &Node<S>,
+fn open_event(
+    node: &Node<Ipc>,
     names: &RunNames,
     service: String,
-) -> Result<EventFactory<S>, IpcSetupError> {
+) -> Result<EventFactory, IpcSetupError> {
     node.service_builder(&service_name(&service)?)
         .event()
         .open()
@@ -590,9 +571,9 @@ fn open_event<S: Flavour>(
 /// How often `Services::open` looks again for services that are not there yet.
 const OPEN_RETRY: Duration = Duration::from_millis(5);
 
-impl<S: Flavour> Services<S> {
+impl Services {
     /// Creates every service with the full QoS. Only the plant calls this.
-    pub fn create(node: &Node<S>, names: &RunNames, qos: Qos) -> Result<Self, IpcSetupError> {
+    pub fn create(node: &Node<Ipc>, names: &RunNames, qos: Qos) -> Result<Self, IpcSetupError> {
         let state = pubsub_builder!(node, names.state(), StateMsg, qos, MAX_SUBSCRIBERS)
             .create()
             .map_err(create_failed(names.state()))?;
@@ -657,7 +638,7 @@ impl<S: Flavour> Services<S> {
     /// ([`IpcSetupError::Interrupted`]); any other failure (another message type, missing
     /// permissions, a corrupted service) is returned at once.
     pub fn open(
-        node: &Node<S>,
+        node: &Node<Ipc>,
         names: &RunNames,
         timeout: Duration,
     ) -> Result<Self, IpcSetupError> {
@@ -693,7 +674,7 @@ impl<S: Flavour> Services<S> {
         }
     }
 
-    fn try_open(node: &Node<S>, names: &RunNames) -> Result<Self, IpcSetupError> {
+    fn try_open(node: &Node<Ipc>, names: &RunNames) -> Result<Self, IpcSetupError> {
         Ok(Self {
             state: open_pubsub(node, names, names.state())?,
             command: open_pubsub(node, names, names.command())?,
@@ -721,9 +702,9 @@ fn port_error<E>(
     }
 }
 
-pub fn publisher<S: Flavour, T: std::fmt::Debug + ZeroCopySend>(
-    factory: &PortFactory<S, T, ()>,
-) -> Result<Publisher<S, T, ()>, IpcSetupError> {
+pub fn publisher<T: std::fmt::Debug + ZeroCopySend>(
+    factory: &PortFactory<Ipc, T, ()>,
+) -> Result<Publisher<Ipc, T, ()>, IpcSetupError> {
     // The service's creator chose overflow or backpressure (see `Qos`); publishers follow it.
     let strategy = if factory.static_config().has_safe_overflow() {
         BackpressureStrategy::DiscardData
@@ -742,10 +723,10 @@ pub fn publisher<S: Flavour, T: std::fmt::Debug + ZeroCopySend>(
         ))
 }
 
-pub fn subscriber<S: Flavour, T: std::fmt::Debug + ZeroCopySend>(
-    factory: &PortFactory<S, T, ()>,
+pub fn subscriber<T: std::fmt::Debug + ZeroCopySend>(
+    factory: &PortFactory<Ipc, T, ()>,
     buffer: usize,
-) -> Result<Subscriber<S, T, ()>, IpcSetupError> {
+) -> Result<Subscriber<Ipc, T, ()>, IpcSetupError> {
     factory
         .subscriber_builder()
         .buffer_size(buffer)
@@ -757,7 +738,7 @@ pub fn subscriber<S: Flavour, T: std::fmt::Debug + ZeroCopySend>(
         ))
 }
 
-pub fn notifier<S: Flavour>(factory: &EventFactory<S>) -> Result<Notifier<S>, IpcSetupError> {
+pub fn notifier(factory: &EventFactory) -> Result<Notifier<Ipc>, IpcSetupError> {
     factory.notifier_builder().create().map_err(port_error(
         &factory.name().to_string(),
         "notifier",
@@ -765,7 +746,7 @@ pub fn notifier<S: Flavour>(factory: &EventFactory<S>) -> Result<Notifier<S>, Ip
     ))
 }
 
-pub fn listener<S: Flavour>(factory: &EventFactory<S>) -> Result<Listener<S>, IpcSetupError> {
+pub fn listener(factory: &EventFactory) -> Result<Listener<Ipc>, IpcSetupError> {
     factory.listener_builder().create().map_err(port_error(
         &factory.name().to_string(),
         "listener",

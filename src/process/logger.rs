@@ -662,12 +662,11 @@ fn drain_loop<S: CycleSink>(
     let depth = config.loop_.logger_buffer;
     // First: the plant starts once the logger's state, command, cycle and late subscribers
     // exist, so the snapshot subscriber, made before them, never misses cycle 0's snapshot.
-    let snapshots =
-        ipc::subscriber::<ipc::Ipc, SnapshotMsg>(&services.snapshot, ipc::SNAPSHOT_BUFFER)?;
-    let states = ipc::subscriber::<ipc::Ipc, StateMsg>(&services.state, depth)?;
-    let commands = ipc::subscriber::<ipc::Ipc, CommandMsg>(&services.command, depth)?;
-    let cycles = ipc::subscriber::<ipc::Ipc, CycleMsg>(&services.cycle, depth)?;
-    let late_torques = ipc::subscriber::<ipc::Ipc, LateTorqueMsg>(&services.late, depth)?;
+    let snapshots = ipc::subscriber::<SnapshotMsg>(&services.snapshot, ipc::SNAPSHOT_BUFFER)?;
+    let states = ipc::subscriber::<StateMsg>(&services.state, depth)?;
+    let commands = ipc::subscriber::<CommandMsg>(&services.command, depth)?;
+    let cycles = ipc::subscriber::<CycleMsg>(&services.cycle, depth)?;
+    let late_torques = ipc::subscriber::<LateTorqueMsg>(&services.late, depth)?;
     let silence_limit = Duration::from_millis(
         config
             .loop_

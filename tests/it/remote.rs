@@ -962,12 +962,15 @@ fn over_mutual_tls_a_run_is_served_and_a_client_without_the_right_certificate_ca
         .args(zenoh(&workstation_config))
         .output()
         .unwrap();
-    assert_eq!(
-        report_of(&served)["status"],
-        "ok",
-        "{}",
-        output_text(&served)
-    );
+    if report_of(&served)["status"] != "ok" {
+        host.wait_for("served run ");
+        panic!(
+            "{}\nhost: {}\nserved: {}",
+            output_text(&served),
+            host.log_text(),
+            served_logs(&remote)
+        );
+    }
     host.wait_for("served run ");
     // A certificate from another CA, and plain TCP: neither gets an answer.
     for (protocol, extra) in [("tls", zenoh(&stray_config).to_vec()), ("tcp", Vec::new())] {
@@ -1189,4 +1192,18 @@ fn link_counts(run_dir: &Path) -> impl Fn(&str) -> u64 {
             .parse()
             .unwrap()
     }
+}
+
+/// What the host's served runs' directories hold (each controller.log), for a failure's message.
+fn served_logs(remote: &Remote) -> String {
+    let mut text = String::new();
+    for run in std::fs::read_dir(remote.dir.join("served"))
+        .into_iter()
+        .flatten()
+        .flatten()
+    {
+        let log = std::fs::read_to_string(run.path().join("controller.log")).unwrap_or_default();
+        text.push_str(&format!("{}:\n{log}\n", run.path().display()));
+    }
+    text
 }
