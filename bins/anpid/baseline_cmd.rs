@@ -33,7 +33,7 @@ pub struct BaselineArgs {
     /// (PROTOCOL/ADDRESS:PORT): a raw Zenoh ping-pong with the loop's payloads.
     #[arg(long, value_name = "ENDPOINT")]
     pub zenoh: Option<String>,
-    /// A Zenoh configuration (JSON5) for --zenoh, e.g. TLS with mutual authentication.
+    /// A Zenoh configuration (JSON5) for --zenoh, e.g. the certificates of quic/ (mutual TLS).
     #[arg(long, value_name = "FILE", requires = "zenoh")]
     pub zenoh_config: Option<std::path::PathBuf>,
     /// The controller host's secret, for --zenoh (its echo answers only pings sealed with it).

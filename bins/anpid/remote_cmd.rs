@@ -13,7 +13,7 @@ use anpid::process::remote::{self, ControllerHost, HostEvent};
 #[derive(Debug, clap::Args)]
 pub struct ControllerHostArgs {
     /// Where to wait for runs, an explicit address: PROTOCOL/ADDRESS:PORT (e.g.
-    /// tcp/10.0.0.2:7447).
+    /// tcp/10.0.0.2:7447, or quic/10.0.0.2:7447 for TLS).
     #[arg(long, value_name = "ENDPOINT")]
     pub listen: String,
     /// The secret a run must prove it holds (owner-only file, 16 bytes or more).
@@ -30,7 +30,8 @@ pub struct ControllerHostArgs {
     /// the workstation decides the rest.
     #[arg(long, short = 'c', value_name = "FILE")]
     pub config: Option<PathBuf>,
-    /// A Zenoh configuration (JSON5) read first, e.g. for TLS with mutual authentication.
+    /// A Zenoh configuration (JSON5) read first, e.g. the certificates of quic/ (TLS 1.3,
+    /// with mutual authentication).
     #[arg(long, value_name = "FILE")]
     pub zenoh_config: Option<PathBuf>,
     /// Where each served run's directory goes.
@@ -39,6 +40,13 @@ pub struct ControllerHostArgs {
 }
 
 pub fn controller_host(args: &ControllerHostArgs) -> anyhow::Result<ExitCode> {
+    // Zenoh's own log (RUST_LOG, e.g. `zenoh=debug`), for diagnosing a link: off unless set.
+    zenoh::try_init_log_from_env();
+    anpid::link::session::config(
+        &anpid::link::session::Endpoint::Listen(args.listen.clone()),
+        args.zenoh_config.as_deref(),
+    )
+    .map_err(|e| anpid::cli::BadInput(e.to_string()))?;
     let secret = auth::read_secret_file(&args.secret_file)
         .map_err(|e| anpid::cli::BadInput(e.to_string()))?;
     let rt_controller = match &args.config {
@@ -83,6 +91,7 @@ pub struct LinkWorkstationArgs {
 }
 
 pub fn link_workstation(_args: &LinkWorkstationArgs) -> anyhow::Result<ExitCode> {
+    zenoh::try_init_log_from_env();
     anpid::platform::signals::install_termination_handler();
     let run = ExternalRun::from_env()?;
     let outcome =

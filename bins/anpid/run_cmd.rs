@@ -43,13 +43,15 @@ pub struct RunArgs {
     #[arg(long, value_name = "CMD")]
     pub controller_cmd: Option<String>,
     /// Run the controller on another computer, at the `anpid controller-host` listening on
-    /// ENDPOINT (PROTOCOL/ADDRESS:PORT, e.g. tcp/10.0.0.2:7447). Needs --secret-file.
+    /// ENDPOINT (PROTOCOL/ADDRESS:PORT, e.g. tcp/10.0.0.2:7447, or quic/… for TLS). Needs
+    /// --secret-file.
     #[arg(long, value_name = "ENDPOINT", conflicts_with = "controller_cmd")]
     pub controller_at: Option<String>,
     /// The secret the controller host was started with (with --controller-at).
     #[arg(long, value_name = "FILE", requires = "controller_at")]
     pub secret_file: Option<PathBuf>,
-    /// A Zenoh configuration (JSON5) for --controller-at, e.g. TLS with mutual authentication.
+    /// A Zenoh configuration (JSON5) for --controller-at, e.g. the certificates of quic/ (TLS
+    /// 1.3, with mutual authentication).
     #[arg(long, value_name = "FILE", requires = "controller_at")]
     pub zenoh_config: Option<PathBuf>,
     #[command(flatten)]
@@ -81,6 +83,10 @@ impl LaunchObserver for ProgressDisplay {
 }
 
 pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
+    // From the start a Ctrl-C only asks: the launcher then ends the run in order, as
+    // `interrupted`, with its report (even before any process started), instead of the
+    // process dying with a half-made run directory.
+    signals::install_termination_handler();
     let mut overrides = LoopFlags {
         rate: args.rate,
         duration: args.duration,
@@ -133,11 +139,24 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     args.load.check(&config)?;
     let (names, dir) = launcher::prepare(&args.out, &config)?;
     let config = match &secret {
-        Some(secret) => connect_remote(args, config, &names, &dir, secret)?,
+        Some(secret) => match connect_remote(args, config, &names, &dir, secret) {
+            Ok(config) => config,
+            // A Ctrl-C while the host is asked: nothing ran, and the run directory is gone.
+            Err(error)
+                if matches!(
+                    error.downcast_ref::<anpid::process::remote::RemoteError>(),
+                    Some(anpid::process::remote::RemoteError::Interrupted)
+                ) =>
+            {
+                let signal =
+                    signals::termination_signal().unwrap_or(rustix::process::Signal::INT.as_raw());
+                eprintln!("anpid: {error:#}");
+                return Ok(ExitCode::from(signals::interrupted_exit_code(signal)));
+            }
+            Err(error) => return Err(error),
+        },
         None => config,
     };
-    // From here a Ctrl-C stops the run in order, and the load with it.
-    signals::install_termination_handler();
     let load = args.load.start_for_run(
         &config,
         &dir,
@@ -284,6 +303,7 @@ fn connect_remote(
         &host,
         timeout,
         &anpid::platform::clock::MonotonicClock,
+        &anpid::platform::clock::TerminationSignal,
     );
     let remote = match accepted {
         Ok(remote) => remote,
@@ -294,6 +314,9 @@ fn connect_remote(
                     anyhow::Error::new(anpid::cli::BadInput(format!(
                         "the controller host at {endpoint} refused the run: {refusal}"
                     )))
+                }
+                interrupted @ anpid::process::remote::RemoteError::Interrupted => {
+                    anyhow::Error::new(interrupted)
                 }
                 other => anyhow::Error::new(other)
                     .context(format!("cannot reach the controller host at {endpoint}")),

@@ -316,7 +316,10 @@ pub struct LogReport {
     /// has it, else the configuration's plan.
     pub expected_cycles: u64,
     /// Where `expected_cycles` came from: `plant` (its end marker), `last_record` (a finished
-    /// log without the plant's end marker: the plant died) or `plan` (no summary).
+    /// log without the plant's end marker: the plant died, or never reached the logger) or
+    /// `plan` (no summary, or no count in it). See [`ExpectedCycles`].
+    ///
+    /// [`ExpectedCycles`]: crate::analysis::replay::ExpectedCycles
     pub expected_from: &'static str,
     pub tracking: Option<TrackingMetrics>,
     pub deadline_misses: u64,

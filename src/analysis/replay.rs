@@ -60,13 +60,17 @@ pub struct Mismatch {
 pub struct ExpectedCycles {
     pub cycles: u64,
     /// `plant` (the summary's count, from the plant's end marker), `last_record` (a summary
-    /// without that count: the plant's end marker never reached the logger, so the cycles up
-    /// to the last record are all the log was sent) or `plan` (no summary).
+    /// without that count: the plant went silent without its end marker, or never reached
+    /// the logger, so the cycles up to the last record are all the log was sent) or `plan`
+    /// (no summary, or one that says neither: e.g. the logger alone was stopped while the
+    /// plant ran on).
     pub from: &'static str,
     /// The configuration's plan.
     pub planned: u64,
     /// How the plant ended the run, as the summary says (None without a summary).
     pub plant_end: Option<crate::log::summaries::LoggedEnd>,
+    /// The log has a summary (with `plan`: one without the plant's count).
+    pub has_summary: bool,
 }
 
 impl ExpectedCycles {
@@ -91,6 +95,7 @@ impl ExpectedCycles {
                 from: "plant",
                 planned,
                 plant_end,
+                has_summary: summary.is_some(),
             },
             None if summary.is_some_and(|s| {
                 s.get(crate::log::metadata::PLANT_WENT_SILENT)
@@ -102,6 +107,7 @@ impl ExpectedCycles {
                     from: "last_record",
                     planned,
                     plant_end,
+                    has_summary: true,
                 }
             }
             None => Self {
@@ -109,6 +115,7 @@ impl ExpectedCycles {
                 from: "plan",
                 planned,
                 plant_end,
+                has_summary: summary.is_some(),
             },
         }
     }
@@ -193,7 +200,12 @@ impl std::fmt::Display for Lack {
                 } else {
                     write!(
                         f,
-                        " and has no summary (the run did not finish its log): it lacks {} of the {} planned",
+                        " and {}: it lacks {} of the {} planned",
+                        if expected.has_summary {
+                            "its summary has no count of the plant's (the logger was stopped before the plant's end marker reached it)"
+                        } else {
+                            "has no summary (the run did not finish its log)"
+                        },
                         cycles_text(*from, *to),
                         expected.planned
                     )
@@ -1233,4 +1245,44 @@ pub fn changed_config(stream: &LogStream, overrides: &[String]) -> Result<Config
 /// The closed loop re-run in-process with `config` (every torque on time): its tracking.
 pub fn what_if(config: &Config) -> Result<Option<TrackingMetrics>, ResimError> {
     Ok(sim::run(config)?.tracking)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::BTreeMap;
+
+    fn summary(pairs: &[(&str, &str)]) -> BTreeMap<String, BTreeMap<String, String>> {
+        let fields = pairs
+            .iter()
+            .map(|(k, v)| ((*k).to_owned(), (*v).to_owned()))
+            .collect();
+        BTreeMap::from([(crate::log::metadata::SUMMARY.to_owned(), fields)])
+    }
+
+    #[test]
+    fn the_cycles_a_log_should_hold_come_from_the_plant_then_its_last_record_then_the_plan() {
+        let config = Config::builtin_with("default", &["run.duration_s=3".into()]).unwrap();
+        let planned = config.cycles();
+        let of = |metadata| ExpectedCycles::of(&metadata, &config, || Some(41));
+        let plant = of(summary(&[("cycles_completed", "7")]));
+        assert_eq!((plant.cycles, plant.from), (7, "plant"));
+        let silent = of(summary(&[("plant_went_silent", "true")]));
+        assert_eq!((silent.cycles, silent.from), (42, "last_record"));
+        // The logger alone was stopped while the plant ran on: how many cycles it ran is not
+        // in the log, which is then measured against the plan.
+        let plan = of(summary(&[("plant_went_silent", "false")]));
+        assert_eq!(
+            (plan.cycles, plan.from, plan.has_summary),
+            (planned, "plan", true)
+        );
+        let nothing =
+            ExpectedCycles::of(&summary(&[("plant_went_silent", "true")]), &config, || None);
+        assert_eq!((nothing.cycles, nothing.from), (0, "last_record"));
+        let unfinished = of(BTreeMap::new());
+        assert_eq!(
+            (unfinished.cycles, unfinished.from, unfinished.has_summary),
+            (planned, "plan", false)
+        );
+    }
 }

@@ -134,10 +134,14 @@ impl ComparisonReport {
                 expected.cycles
             ));
         } else if expected.from == "plan" && self.is_complete() {
-            line(
-                "note: the log has no summary (the run did not finish its log), but it holds every cycle the check covers"
-                    .to_owned(),
-            );
+            line(format!(
+                "note: the log {}, but it holds every cycle the check covers",
+                if expected.has_summary {
+                    "has no count of the plant's (the logger was stopped before the plant's end marker reached it)"
+                } else {
+                    "has no summary (the run did not finish its log)"
+                }
+            ));
         }
         let not_compared = format!(
             "{} of the {} cycles {} were not compared ({})",

@@ -44,6 +44,14 @@ pub use leftovers::{
 /// The iceoryx2 service flavour: single-threaded inter-process ports.
 pub type Ipc = ipc::Service;
 
+/// The same inter-process ports, usable from any thread (each call behind a mutex): only the
+/// link's ends, which publish from Zenoh's own thread. Same shared memory and layout as [`Ipc`]
+/// (iceoryx2 0.10 differs only in the in-process locking policy), so their peers use `Ipc`.
+pub type IpcThreadsafe = ipc_threadsafe::Service;
+
+/// What every flavour here is.
+pub use iceoryx2::service::Service as Flavour;
+
 /// Everything that names one run's shared-memory objects. Two runs with different ids never
 /// meet: the id names the run's private iceoryx2 domain (see [`domain`]) and is part of every
 /// service name.
@@ -338,6 +346,14 @@ fn config_for(domain: &Domain, run_id: &str) -> Result<iceoryx2::config::Config,
 /// handling stays with the process (`crate::platform::signals::termination_requested`), not with
 /// iceoryx2.
 pub fn create_node(names: &RunNames, node_name: &str) -> Result<Node<Ipc>, IpcSetupError> {
+    create_node_as::<Ipc>(names, node_name)
+}
+
+/// [`create_node`] of another flavour ([`IpcThreadsafe`]).
+pub fn create_node_as<S: Flavour>(
+    names: &RunNames,
+    node_name: &str,
+) -> Result<Node<S>, IpcSetupError> {
     iceoryx2::prelude::set_log_level(LogLevel::Error);
     let domain = domain::join(&names.run_id)?;
     let config = config_for(&domain, &names.run_id)?;
@@ -358,7 +374,7 @@ pub fn create_node(names: &RunNames, node_name: &str) -> Result<Node<Ipc>, IpcSe
         .name(&name)
         .config(&config)
         .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<Ipc>()
+        .create::<S>()
         .map_err(|source| IpcSetupError::Node {
             node: node_name.to_owned(),
             run_id: names.run_id.clone(),
@@ -470,21 +486,21 @@ impl Qos {
 pub const SNAPSHOT_BUFFER: usize = 64;
 
 /// The three pub-sub services plus their wake-up events.
-pub struct Services {
-    pub state: PortFactory<Ipc, StateMsg, ()>,
-    pub command: PortFactory<Ipc, CommandMsg, ()>,
-    pub cycle: PortFactory<Ipc, CycleMsg, ()>,
+pub struct Services<S: Flavour = Ipc> {
+    pub state: PortFactory<S, StateMsg, ()>,
+    pub command: PortFactory<S, CommandMsg, ()>,
+    pub cycle: PortFactory<S, CycleMsg, ()>,
     /// Torques that were not on time (plant → logger).
-    pub late: PortFactory<Ipc, LateTorqueMsg, ()>,
+    pub late: PortFactory<S, LateTorqueMsg, ()>,
     /// Always overflowing: a display must never hold the plant back.
-    pub progress: PortFactory<Ipc, ProgressMsg, ()>,
+    pub progress: PortFactory<S, ProgressMsg, ()>,
     /// The start-up handshake: each controller publishes one [`HelloMsg`] (history 1).
-    pub hello: PortFactory<Ipc, HelloMsg, ()>,
+    pub hello: PortFactory<S, HelloMsg, ()>,
     /// The controller's snapshots, to the logger ([`SNAPSHOT_BUFFER`] deep, the run's
     /// overflow rule).
-    pub snapshot: PortFactory<Ipc, SnapshotMsg, ()>,
-    pub state_event: iceoryx2::service::port_factory::event::PortFactory<Ipc>,
-    pub command_event: iceoryx2::service::port_factory::event::PortFactory<Ipc>,
+    pub snapshot: PortFactory<S, SnapshotMsg, ()>,
+    pub state_event: iceoryx2::service::port_factory::event::PortFactory<S>,
+    pub command_event: iceoryx2::service::port_factory::event::PortFactory<S>,
 }
 
 fn service_name(name: &str) -> Result<ServiceName, IpcSetupError> {
@@ -513,7 +529,10 @@ fn create_failed(service: String) -> impl FnOnce(PublishSubscribeCreateError) ->
     move |source| IpcSetupError::CreateService { service, source }
 }
 
-fn create_event(node: &Node<Ipc>, service: String) -> Result<EventFactory, IpcSetupError> {
+fn create_event<S: Flavour>(
+    node: &Node<S>,
+    service: String,
+) -> Result<EventFactory<S>, IpcSetupError> {
     node.service_builder(&service_name(&service)?)
         .event()
         .max_notifiers(2)
@@ -523,7 +542,7 @@ fn create_event(node: &Node<Ipc>, service: String) -> Result<EventFactory, IpcSe
 }
 
 /// The event half of a channel.
-pub type EventFactory = iceoryx2::service::port_factory::event::PortFactory<Ipc>;
+pub type EventFactory<S = Ipc> = iceoryx2::service::port_factory::event::PortFactory<S>;
 
 /// The name iceoryx2 matches a payload type by.
 fn type_name_of<T: ZeroCopySend>() -> &'static str {
@@ -531,11 +550,11 @@ fn type_name_of<T: ZeroCopySend>() -> &'static str {
     unsafe { <T as ZeroCopySend>::type_name() }
 }
 
-fn open_pubsub<T: std::fmt::Debug + ZeroCopySend>(
-    node: &Node<Ipc>,
+fn open_pubsub<S: Flavour, T: std::fmt::Debug + ZeroCopySend>(
+    node: &Node<S>,
     names: &RunNames,
     service: String,
-) -> Result<PortFactory<Ipc, T, ()>, IpcSetupError> {
+) -> Result<PortFactory<S, T, ()>, IpcSetupError> {
     node.service_builder(&service_name(&service)?)
         .publish_subscribe::<T>()
         .open()
@@ -553,11 +572,11 @@ fn open_pubsub<T: std::fmt::Debug + ZeroCopySend>(
         })
 }
 
-fn open_event(
-    node: &Node<Ipc>,
+fn open_event<S: Flavour>(
+    node: &Node<S>,
     names: &RunNames,
     service: String,
-) -> Result<EventFactory, IpcSetupError> {
+) -> Result<EventFactory<S>, IpcSetupError> {
     node.service_builder(&service_name(&service)?)
         .event()
         .open()
@@ -571,9 +590,9 @@ fn open_event(
 /// How often `Services::open` looks again for services that are not there yet.
 const OPEN_RETRY: Duration = Duration::from_millis(5);
 
-impl Services {
+impl<S: Flavour> Services<S> {
     /// Creates every service with the full QoS. Only the plant calls this.
-    pub fn create(node: &Node<Ipc>, names: &RunNames, qos: Qos) -> Result<Self, IpcSetupError> {
+    pub fn create(node: &Node<S>, names: &RunNames, qos: Qos) -> Result<Self, IpcSetupError> {
         let state = pubsub_builder!(node, names.state(), StateMsg, qos, MAX_SUBSCRIBERS)
             .create()
             .map_err(create_failed(names.state()))?;
@@ -638,7 +657,7 @@ impl Services {
     /// ([`IpcSetupError::Interrupted`]); any other failure (another message type, missing
     /// permissions, a corrupted service) is returned at once.
     pub fn open(
-        node: &Node<Ipc>,
+        node: &Node<S>,
         names: &RunNames,
         timeout: Duration,
     ) -> Result<Self, IpcSetupError> {
@@ -674,7 +693,7 @@ impl Services {
         }
     }
 
-    fn try_open(node: &Node<Ipc>, names: &RunNames) -> Result<Self, IpcSetupError> {
+    fn try_open(node: &Node<S>, names: &RunNames) -> Result<Self, IpcSetupError> {
         Ok(Self {
             state: open_pubsub(node, names, names.state())?,
             command: open_pubsub(node, names, names.command())?,
@@ -702,9 +721,9 @@ fn port_error<E>(
     }
 }
 
-pub fn publisher<T: std::fmt::Debug + ZeroCopySend>(
-    factory: &PortFactory<Ipc, T, ()>,
-) -> Result<Publisher<Ipc, T, ()>, IpcSetupError> {
+pub fn publisher<S: Flavour, T: std::fmt::Debug + ZeroCopySend>(
+    factory: &PortFactory<S, T, ()>,
+) -> Result<Publisher<S, T, ()>, IpcSetupError> {
     // The service's creator chose overflow or backpressure (see `Qos`); publishers follow it.
     let strategy = if factory.static_config().has_safe_overflow() {
         BackpressureStrategy::DiscardData
@@ -723,10 +742,10 @@ pub fn publisher<T: std::fmt::Debug + ZeroCopySend>(
         ))
 }
 
-pub fn subscriber<T: std::fmt::Debug + ZeroCopySend>(
-    factory: &PortFactory<Ipc, T, ()>,
+pub fn subscriber<S: Flavour, T: std::fmt::Debug + ZeroCopySend>(
+    factory: &PortFactory<S, T, ()>,
     buffer: usize,
-) -> Result<Subscriber<Ipc, T, ()>, IpcSetupError> {
+) -> Result<Subscriber<S, T, ()>, IpcSetupError> {
     factory
         .subscriber_builder()
         .buffer_size(buffer)
@@ -738,7 +757,7 @@ pub fn subscriber<T: std::fmt::Debug + ZeroCopySend>(
         ))
 }
 
-pub fn notifier(factory: &EventFactory) -> Result<Notifier<Ipc>, IpcSetupError> {
+pub fn notifier<S: Flavour>(factory: &EventFactory<S>) -> Result<Notifier<S>, IpcSetupError> {
     factory.notifier_builder().create().map_err(port_error(
         &factory.name().to_string(),
         "notifier",
@@ -746,7 +765,7 @@ pub fn notifier(factory: &EventFactory) -> Result<Notifier<Ipc>, IpcSetupError> 
     ))
 }
 
-pub fn listener(factory: &EventFactory) -> Result<Listener<Ipc>, IpcSetupError> {
+pub fn listener<S: Flavour>(factory: &EventFactory<S>) -> Result<Listener<S>, IpcSetupError> {
     factory.listener_builder().create().map_err(port_error(
         &factory.name().to_string(),
         "listener",

@@ -1,4 +1,6 @@
-//! The Zenoh session of each end, and the key expressions of a run. Isolated by default:
+//! The Zenoh session of each end, and the key expressions of a run. Transports: `tcp/`,
+//! `quic/` (TLS 1.3, and mutual authentication from a `--zenoh-config` file) and `udp/`; not
+//! Zenoh's `tls/` (see [`SessionError::UnsoundTls`]). Isolated by default:
 //! multicast scouting and gossip off, one explicit endpoint (`--listen ADDR` on the controller
 //! host, `--controller-at ADDR` on the workstation), peer mode. A `--zenoh-config` file (JSON5,
 //! Zenoh's own format: TLS with mutual authentication lives there) is read first; the
@@ -25,9 +27,21 @@ pub enum Endpoint {
 #[derive(Debug, thiserror::Error)]
 pub enum SessionError {
     #[error(
-        "the Zenoh endpoint `{0}` is not PROTOCOL/ADDRESS:PORT (e.g. tcp/10.0.0.2:7447 or tls/target:7447)"
+        "the Zenoh endpoint `{0}` is not PROTOCOL/ADDRESS:PORT (e.g. tcp/10.0.0.2:7447 or quic/target:7447)"
     )]
     Endpoint(String),
+    #[error(
+        "the Zenoh endpoint `{endpoint}`: protocol `{protocol}` is not one of tcp, quic (TLS, and mutual TLS with --zenoh-config), udp"
+    )]
+    Protocol { endpoint: String, protocol: String },
+    /// Zenoh 1.10's `tls/` link reads and writes one rustls connection from two tasks at once
+    /// through an `UnsafeCell` (eclipse-zenoh/zenoh#2557, open): undefined behaviour, seen
+    /// here as a lockstep run whose state never reached the host under load. `quic/` gives
+    /// the same TLS 1.3 with the same certificates, each direction on its own stream.
+    #[error(
+        "the Zenoh endpoint `{0}`: the tls/ transport of Zenoh 1.10 is refused, it reads and writes one TLS connection from two threads at once (eclipse-zenoh/zenoh#2557) and lost samples under load; use quic/ with the same certificates"
+    )]
+    UnsoundTls(String),
     #[error("--zenoh-config {path}: {reason}")]
     ConfigFile { path: String, reason: String },
     #[error("the Zenoh configuration refused `{key}`: {reason}")]
@@ -36,18 +50,28 @@ pub enum SessionError {
     Open { endpoint: String, reason: String },
 }
 
+/// The transports this build carries (Cargo.toml's zenoh features).
+const PROTOCOLS: [&str; 3] = ["tcp", "quic", "udp"];
+
 fn check_endpoint(endpoint: &str) -> Result<(), SessionError> {
-    let valid = endpoint.split_once('/').is_some_and(|(protocol, address)| {
+    let Some((protocol, _)) = endpoint.split_once('/').filter(|(protocol, address)| {
         !protocol.is_empty()
             && address
                 .rsplit_once(':')
                 .is_some_and(|(host, port)| !host.is_empty() && port.parse::<u16>().is_ok())
-    });
-    if valid {
-        Ok(())
-    } else {
-        Err(SessionError::Endpoint(endpoint.to_owned()))
+    }) else {
+        return Err(SessionError::Endpoint(endpoint.to_owned()));
+    };
+    if protocol == "tls" {
+        return Err(SessionError::UnsoundTls(endpoint.to_owned()));
     }
+    if !PROTOCOLS.contains(&protocol) {
+        return Err(SessionError::Protocol {
+            endpoint: endpoint.to_owned(),
+            protocol: protocol.to_owned(),
+        });
+    }
+    Ok(())
 }
 
 /// The session's configuration: the file's (if any), then isolation and the endpoint.
@@ -152,7 +176,7 @@ mod tests {
 
     #[test]
     fn an_endpoint_must_name_protocol_address_and_port() {
-        for good in ["tcp/10.0.0.2:7447", "tls/target:7447", "tcp/[::1]:7447"] {
+        for good in ["tcp/10.0.0.2:7447", "quic/target:7447", "tcp/[::1]:7447"] {
             assert!(check_endpoint(good).is_ok(), "{good}");
         }
         for bad in [
@@ -165,10 +189,26 @@ mod tests {
             assert_eq!(
                 check_endpoint(bad).unwrap_err().to_string(),
                 format!(
-                    "the Zenoh endpoint `{bad}` is not PROTOCOL/ADDRESS:PORT (e.g. tcp/10.0.0.2:7447 or tls/target:7447)"
+                    "the Zenoh endpoint `{bad}` is not PROTOCOL/ADDRESS:PORT (e.g. tcp/10.0.0.2:7447 or quic/target:7447)"
                 )
             );
         }
+        assert_eq!(
+            check_endpoint("ws/h:7447").unwrap_err().to_string(),
+            "the Zenoh endpoint `ws/h:7447`: protocol `ws` is not one of tcp, quic (TLS, and mutual TLS with --zenoh-config), udp"
+        );
+    }
+
+    #[test]
+    fn zenohs_tls_transport_is_refused_for_quic() {
+        let refusal = check_endpoint("tls/10.0.0.2:7447").unwrap_err();
+        assert!(matches!(refusal, SessionError::UnsoundTls(_)));
+        assert!(
+            refusal
+                .to_string()
+                .contains("(eclipse-zenoh/zenoh#2557) and lost samples under load; use quic/"),
+            "{refusal}"
+        );
     }
 
     #[test]

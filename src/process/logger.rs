@@ -511,9 +511,14 @@ pub fn run<S: CycleSink>(config: &Config, names: &RunNames, sink: &mut S) -> Log
             &TerminationSignal,
         ),
     }
-    // A signal while waiting for the plant asked the logger to stop: not a failure.
+    // A signal while waiting for the plant asked the logger to stop: not a failure. No cycle
+    // ran: the plant starts only once the logger's subscribers exist, so the (empty) log holds
+    // all it produced, as when the plant goes silent.
     .or_else(|error| match error {
-        LoggerError::Ipc(ipc) if ipc.is_interruption() => Ok(()),
+        LoggerError::Ipc(ipc) if ipc.is_interruption() => {
+            end.plant_went_silent = true;
+            Ok(())
+        }
         error => Err(error),
     });
     joiner.emit_ready(true);
@@ -662,11 +667,12 @@ fn drain_loop<S: CycleSink>(
     let depth = config.loop_.logger_buffer;
     // First: the plant starts once the logger's state, command, cycle and late subscribers
     // exist, so the snapshot subscriber, made before them, never misses cycle 0's snapshot.
-    let snapshots = ipc::subscriber::<SnapshotMsg>(&services.snapshot, ipc::SNAPSHOT_BUFFER)?;
-    let states = ipc::subscriber::<StateMsg>(&services.state, depth)?;
-    let commands = ipc::subscriber::<CommandMsg>(&services.command, depth)?;
-    let cycles = ipc::subscriber::<CycleMsg>(&services.cycle, depth)?;
-    let late_torques = ipc::subscriber::<LateTorqueMsg>(&services.late, depth)?;
+    let snapshots =
+        ipc::subscriber::<ipc::Ipc, SnapshotMsg>(&services.snapshot, ipc::SNAPSHOT_BUFFER)?;
+    let states = ipc::subscriber::<ipc::Ipc, StateMsg>(&services.state, depth)?;
+    let commands = ipc::subscriber::<ipc::Ipc, CommandMsg>(&services.command, depth)?;
+    let cycles = ipc::subscriber::<ipc::Ipc, CycleMsg>(&services.cycle, depth)?;
+    let late_torques = ipc::subscriber::<ipc::Ipc, LateTorqueMsg>(&services.late, depth)?;
     let silence_limit = Duration::from_millis(
         config
             .loop_

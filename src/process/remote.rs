@@ -24,7 +24,7 @@ use std::time::{Duration, Instant};
 use zenoh::Wait as _;
 
 use crate::config::{Config, RemoteController, WaitStrategy};
-use crate::ipc::{self, RunNames, Services};
+use crate::ipc::{self, IpcThreadsafe, RunNames, Services};
 use crate::link::auth::{self, LinkKey, Nonce, Secret};
 use crate::link::frame;
 use crate::link::handshake::{
@@ -43,7 +43,7 @@ pub enum RemoteError {
     #[error(transparent)]
     Session(#[from] session::SessionError),
     #[error(
-        "the controller host at {endpoint} did not answer within {waited_ms} ms (is `anpid controller-host` listening there, on the same protocol, and with TLS does it accept this end's certificate?)"
+        "the controller host at {endpoint} did not answer within {waited_ms} ms (is `anpid controller-host` listening there, on the same protocol, and over quic/ does it accept this end's certificate?)"
     )]
     NoAnswer { endpoint: String, waited_ms: u64 },
     #[error("the run was refused: {0}")]
@@ -70,6 +70,8 @@ pub enum RemoteError {
     Clock(#[source] crate::timing::clock_offset::OffsetError),
     #[error("the controller host was stopped")]
     HostStopped,
+    #[error("interrupted while connecting to the controller host; nothing ran")]
+    Interrupted,
     #[error(transparent)]
     SecretFile(#[from] auth::SecretFileError),
     #[error(
@@ -108,6 +110,140 @@ fn transfer(operation: &'static str) -> impl FnOnce(ipc::TransferFailure) -> Rem
     move |source| RemoteError::Transfer { operation, source }
 }
 
+/// Whether a forwarder takes each sample once ([`SequenceCheck`]) or every copy (the hello,
+/// which the host repeats under one number until the workstation shows it is there).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Checked {
+    Yes,
+    EveryCopy,
+}
+
+/// What a [`Forwarder`] has done so far.
+#[derive(Debug, Default)]
+struct Progress {
+    counts: SequenceCounts,
+    forwarded: u64,
+    last_taken: Option<Instant>,
+    /// A message that ends the stream was forwarded.
+    ended: bool,
+    /// The iceoryx2 side failed; nothing more is forwarded.
+    failure: Option<RemoteError>,
+}
+
+/// The run's ports a forwarder publishes into, and its tally, behind one lock.
+struct ForwardState<T: frame::Plain + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend> {
+    publisher: iceoryx2::port::publisher::Publisher<IpcThreadsafe, T, ()>,
+    notifier: Option<iceoryx2::port::notifier::Notifier<IpcThreadsafe>>,
+    check: SequenceCheck,
+    on_taken: Box<dyn FnMut(T) -> T + Send>,
+    progress: Progress,
+}
+
+/// One direction of the link into this end's iceoryx2 services, done on Zenoh's own thread as
+/// each sample arrives: decode and check it, publish it, wake its reader. No thread of ours
+/// sits between Zenoh and the run's shared memory, so a sample costs no extra wake-up (each one
+/// is tens of µs on a VM). The lock is taken by that thread and by [`Self::progress`] only.
+struct Forwarder<T: frame::Plain + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend> {
+    state: Arc<std::sync::Mutex<ForwardState<T>>>,
+    _subscriber: zenoh::pubsub::Subscriber<()>,
+}
+
+impl<T: frame::Plain + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + Send> Forwarder<T> {
+    /// Forwards the samples of `key_expr` sealed with `link_key` to `publisher` (and wakes
+    /// `notifier`'s listener), each first passed through `on_taken`; `ends` tells the one that
+    /// ends the stream.
+    #[allow(clippy::too_many_arguments)]
+    fn on_arrival(
+        session: &zenoh::Session,
+        key_expr: String,
+        link_key: LinkKey,
+        publisher: iceoryx2::port::publisher::Publisher<IpcThreadsafe, T, ()>,
+        notifier: Option<iceoryx2::port::notifier::Notifier<IpcThreadsafe>>,
+        checked: Checked,
+        on_taken: impl FnMut(T) -> T + Send + 'static,
+        ends: fn(&T) -> bool,
+    ) -> Result<Self, RemoteError>
+    where
+        iceoryx2::port::publisher::Publisher<IpcThreadsafe, T, ()>: Send,
+    {
+        let state = Arc::new(std::sync::Mutex::new(ForwardState {
+            publisher,
+            notifier,
+            check: SequenceCheck::new(link_key.run_tag()),
+            on_taken: Box::new(on_taken),
+            progress: Progress::default(),
+        }));
+        let shared = state.clone();
+        let subscriber = session
+            .declare_subscriber(key_expr)
+            .callback(move |sample| {
+                let Ok(mut guard) = shared.lock() else {
+                    return;
+                };
+                let ForwardState {
+                    publisher,
+                    notifier,
+                    check,
+                    on_taken,
+                    progress,
+                } = &mut *guard;
+                if progress.failure.is_some() {
+                    return;
+                }
+                let bytes = sample.payload().to_bytes();
+                let (header, message) = match frame::decode::<T>(&link_key, &bytes) {
+                    Ok(decoded) => decoded,
+                    Err(why) => {
+                        check.refuse(why);
+                        return;
+                    }
+                };
+                if checked == Checked::Yes
+                    && !check.admit(header.run_tag, header.sequence).is_taken()
+                {
+                    return;
+                }
+                let message = on_taken(message);
+                if let Err(e) = publisher.send_copy(message) {
+                    progress.failure = Some(transfer("send")(e.into()));
+                    return;
+                }
+                if let Some(notifier) = notifier {
+                    let _ = notifier.notify();
+                }
+                progress.forwarded += 1;
+                progress.last_taken = Some(Instant::now());
+                progress.ended |= ends(&message);
+            })
+            .wait()
+            .map_err(link_error)?;
+        Ok(Self {
+            state,
+            _subscriber: subscriber,
+        })
+    }
+
+    /// What it has done so far (a failure is handed over once).
+    fn progress(&self) -> Progress {
+        let Ok(mut guard) = self.state.lock() else {
+            return Progress {
+                failure: Some(link_error("a forwarder panicked")),
+                ..Progress::default()
+            };
+        };
+        let ForwardState {
+            check, progress, ..
+        } = &mut *guard;
+        Progress {
+            counts: check.counts(),
+            forwarded: progress.forwarded,
+            last_taken: progress.last_taken,
+            ended: progress.ended,
+            failure: progress.failure.take(),
+        }
+    }
+}
+
 /// The identity the controller host answers with: this build's
 /// ([`handshake::own_identity`]). The fault tests make a host claim another build
 /// (`ANPID_TEST_FAULT`: `other_version=N` appends `+N` to the version, `other_layout=N` flips
@@ -126,48 +262,21 @@ fn host_identity() -> handshake::Identity {
 /// 1.10 sends its opening once); a new session is a new socket and a new opening.
 const SESSION_TRY: Duration = Duration::from_secs(3);
 
-/// The workstation's end of a run's link: the session and what the bridge declared on it.
+/// The workstation's end of a run's link: the session and the states' publisher.
 struct WorkstationLink {
     session: zenoh::Session,
-    commands: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
-    hellos: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
-    snapshots:
-        zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
     states: zenoh::pubsub::Publisher<'static>,
 }
 
 impl WorkstationLink {
     fn open(remote: &crate::config::RemoteController, key: &LinkKey) -> Result<Self, RemoteError> {
-        let tag = key.run_tag();
         let session = session::open(
             &Endpoint::Connect(remote.endpoint.clone()),
             remote.zenoh_config.as_deref(),
         )?;
-        let commands = session
-            .declare_subscriber(keys::data(tag, "command"))
-            .with(zenoh::handlers::FifoChannel::new(4096))
-            .wait()
+        let states = session::loop_publisher(&session, keys::data(key.run_tag(), "state"))
             .map_err(link_error)?;
-        let hellos = session
-            .declare_subscriber(keys::data(tag, "hello"))
-            .wait()
-            .map_err(link_error)?;
-        let snapshots = session
-            .declare_subscriber(keys::data(tag, "snapshot"))
-            .with(zenoh::handlers::FifoChannel::new(
-                crate::ipc::SNAPSHOT_BUFFER,
-            ))
-            .wait()
-            .map_err(link_error)?;
-        let states =
-            session::loop_publisher(&session, keys::data(tag, "state")).map_err(link_error)?;
-        Ok(Self {
-            session,
-            commands,
-            hellos,
-            snapshots,
-            states,
-        })
+        Ok(Self { session, states })
     }
 }
 
@@ -178,6 +287,7 @@ fn ask(
     payload: Vec<u8>,
     endpoint: &str,
     timeout: Duration,
+    stop: &dyn StopToken,
 ) -> Result<Vec<u8>, RemoteError> {
     let no_answer = || RemoteError::NoAnswer {
         endpoint: endpoint.to_owned(),
@@ -186,6 +296,9 @@ fn ask(
     let started = Instant::now();
     // The session connects in the background: ask again until the host's queryable answers.
     while started.elapsed() < timeout {
+        if stop.stop_requested() {
+            return Err(RemoteError::Interrupted);
+        }
         let replies = session
             .get(key)
             .payload(payload.clone())
@@ -233,6 +346,7 @@ pub fn connect(
     host: &HostAddress<'_>,
     timeout: Duration,
     clock: &impl Clock,
+    stop: &dyn StopToken,
 ) -> Result<RemoteController, RemoteError> {
     let endpoint = host.endpoint;
     // The first answer also proves that the session is up; a session that gets none within a
@@ -247,6 +361,7 @@ pub fn connect(
             Vec::new(),
             endpoint,
             left.min(SESSION_TRY),
+            stop,
         ) {
             Ok(_) => break session,
             Err(RemoteError::NoAnswer { .. }) if started.elapsed() < timeout => {}
@@ -269,7 +384,7 @@ pub fn connect(
     let workstation_nonce = side.nonce;
     for _ in 0..CLOCK_EXCHANGES {
         let sent_ns = clock.now_ns();
-        let answer = ask(&session, keys::CLOCK, Vec::new(), endpoint, timeout)?;
+        let answer = ask(&session, keys::CLOCK, Vec::new(), endpoint, timeout, stop)?;
         let received_ns = clock.now_ns();
         if let Some((remote_received_ns, remote_sent_ns)) = decode_clock(&answer) {
             exchanges.push(Exchange {
@@ -285,7 +400,7 @@ pub fn connect(
         config_toml,
         ..side.offer()
     };
-    let answer = ask(&session, keys::OFFER, json(&offer), endpoint, timeout)?;
+    let answer = ask(&session, keys::OFFER, json(&offer), endpoint, timeout, stop)?;
     let answer: HostAnswer = serde_json::from_slice(&answer).map_err(link_error)?;
     let proof = match side.on_answer(&answer) {
         Ok(proof) => proof,
@@ -298,7 +413,14 @@ pub fn connect(
                         refusal: refusal.clone(),
                     }),
                 };
-                let _ = ask(&session, keys::PROOF, json(&refused), endpoint, timeout);
+                let _ = ask(
+                    &session,
+                    keys::PROOF,
+                    json(&refused),
+                    endpoint,
+                    timeout,
+                    stop,
+                );
             }
             return Err(RemoteError::Refused(refusal));
         }
@@ -315,6 +437,7 @@ pub fn connect(
         }),
         endpoint,
         timeout,
+        stop,
     )?;
     match serde_json::from_slice::<HostVerdict>(&verdict).map_err(link_error)? {
         HostVerdict::Serving => {}
@@ -403,13 +526,7 @@ pub fn serve_workstation(
     // that shows no such subscriber within a try is given up for a new one.
     let connect = Duration::from_millis(config.loop_.connect_timeout_ms.max(1000));
     let started = Instant::now();
-    let WorkstationLink {
-        session: _session,
-        commands,
-        hellos,
-        snapshots,
-        states,
-    } = loop {
+    let WorkstationLink { session, states } = loop {
         let link = WorkstationLink::open(remote, &key)?;
         let try_started = Instant::now();
         let matched = loop {
@@ -439,77 +556,47 @@ pub fn serve_workstation(
         }
     };
 
-    // The bridge. States: this thread's iceoryx2 ports → the link. Commands and the handshake:
-    // the link → a thread of their own with its own node (iceoryx2 ports stay in the thread
-    // that made them).
-    let done = Arc::new(AtomicBool::new(false));
-    let back = {
-        let (names, done, key) = (names.clone(), done.clone(), key.clone());
-        let connect = Duration::from_millis(config.loop_.connect_timeout_ms);
-        std::thread::spawn(move || -> Result<SequenceCounts, RemoteError> {
-            let node = ipc::create_node(&names, "link-back")?;
-            let services = Services::open(&node, &names, connect)?;
-            let command_publisher = ipc::publisher(&services.command)?;
-            let command_notifier = ipc::notifier(&services.command_event)?;
-            let hello_publisher = ipc::publisher(&services.hello)?;
-            let snapshot_publisher = ipc::publisher(&services.snapshot)?;
-            let mut snapshot_check = SequenceCheck::new(tag);
-            let mut check = SequenceCheck::new(tag);
-            // The host repeats the controller's hello until the first state reaches it, and
-            // each repetition is forwarded: the plant's hello subscriber may connect after the
-            // first one went out, and a publisher that sends nothing more never hands its
-            // history to a subscriber that came later (the local controller resends too).
-            while !done.load(Ordering::SeqCst) {
-                while let Ok(Some(sample)) = hellos.try_recv() {
-                    let bytes = sample.payload().to_bytes();
-                    if let Ok((_, hello)) = frame::decode::<HelloMsg>(&key, &bytes) {
-                        hello_publisher
-                            .send_copy(hello)
-                            .map_err(|e| transfer("send(hello)")(e.into()))?;
-                    }
-                }
-                while let Ok(Some(sample)) = snapshots.try_recv() {
-                    let bytes = sample.payload().to_bytes();
-                    let (header, snapshot) = match frame::decode::<SnapshotMsg>(&key, &bytes) {
-                        Ok(decoded) => decoded,
-                        Err(why) => {
-                            snapshot_check.refuse(why);
-                            continue;
-                        }
-                    };
-                    if snapshot_check
-                        .admit(header.run_tag, header.sequence)
-                        .is_taken()
-                    {
-                        snapshot_publisher
-                            .send_copy(snapshot)
-                            .map_err(|e| transfer("send(snapshot)")(e.into()))?;
-                    }
-                }
-                let Ok(sample) = commands.recv_timeout(Duration::from_millis(10)) else {
-                    continue;
-                };
-                let Some(sample) = sample else { continue };
-                let bytes = sample.payload().to_bytes();
-                let (header, command) = match frame::decode::<CommandMsg>(&key, &bytes) {
-                    Ok(decoded) => decoded,
-                    Err(why) => {
-                        check.refuse(why);
-                        continue;
-                    }
-                };
-                if !check.admit(header.run_tag, header.sequence).is_taken() {
-                    continue;
-                }
-                let command = on_plant_clock(command, &offset);
-                command_publisher
-                    .send_copy(command)
-                    .map_err(|e| transfer("send(command)")(e.into()))?;
-                let _ = command_notifier.notify();
-            }
-            Ok(check.counts())
-        })
-    };
+    // Back from the link: commands, the controller's hello and its snapshots, each forwarded
+    // into the run's services as it arrives. The host repeats the hello until the first state
+    // reaches it, and each repetition is forwarded: the plant's hello subscriber may connect
+    // after the first one went out, and a publisher that sends nothing more never hands its
+    // history to a subscriber that came later (the local controller resends too).
+    let back_node = ipc::create_node_as::<IpcThreadsafe>(names, "link-back")?;
+    let back = Services::open(
+        &back_node,
+        names,
+        Duration::from_millis(config.loop_.connect_timeout_ms),
+    )?;
+    let commands = Forwarder::on_arrival(
+        &session,
+        keys::data(tag, "command"),
+        key.clone(),
+        ipc::publisher(&back.command)?,
+        Some(ipc::notifier(&back.command_event)?),
+        Checked::Yes,
+        move |command| on_plant_clock(command, &offset),
+        |_| false,
+    )?;
+    let hellos = Forwarder::on_arrival(
+        &session,
+        keys::data(tag, "hello"),
+        key.clone(),
+        ipc::publisher(&back.hello)?,
+        None,
+        Checked::EveryCopy,
+        |hello: HelloMsg| hello,
+        |_| false,
+    )?;
+    let snapshots = Forwarder::on_arrival(
+        &session,
+        keys::data(tag, "snapshot"),
+        key.clone(),
+        ipc::publisher(&back.snapshot)?,
+        None,
+        Checked::Yes,
+        |snapshot: SnapshotMsg| snapshot,
+        |_| false,
+    )?;
     let node = ipc::create_node(names, "link")?;
     let services = Services::open(
         &node,
@@ -547,14 +634,15 @@ pub fn serve_workstation(
     };
     // The controller's last commands may still be on their way.
     std::thread::sleep(Duration::from_millis(200));
-    done.store(true, Ordering::SeqCst);
-    let commands = back
-        .join()
-        .map_err(|_| link_error("the command thread panicked"))??;
+    for forwarder in [commands.progress(), hellos.progress(), snapshots.progress()] {
+        if let Some(failure) = forwarder.failure {
+            return Err(failure);
+        }
+    }
     result?;
     Ok(WorkstationOutcome {
         states_sent: sequence,
-        commands,
+        commands: commands.progress().counts,
     })
 }
 
@@ -878,15 +966,25 @@ fn serve_run(run: &ServedRun) -> Result<u64, RemoteError> {
         config.run.controller = kind;
     }
     std::fs::write(&config_path, config.to_toml()).map_err(RemoteError::Prepare)?;
-    let node = ipc::create_node(local, "host")?;
+    let node = ipc::create_node_as::<IpcThreadsafe>(local, "host")?;
     let services = Services::create(&node, local, ipc::Qos::for_config(&config))?;
-    let state_publisher = ipc::publisher(&services.state)?;
-    let state_notifier = ipc::notifier(&services.state_event)?;
-    let states = session
-        .declare_subscriber(keys::data(tag, "state"))
-        .with(zenoh::handlers::FifoChannel::new(4096))
-        .wait()
-        .map_err(link_error)?;
+    let first_state = Arc::new(AtomicBool::new(false));
+    let states = {
+        let first_state = first_state.clone();
+        Forwarder::on_arrival(
+            session,
+            keys::data(tag, "state"),
+            key.clone(),
+            ipc::publisher(&services.state)?,
+            Some(ipc::notifier(&services.state_event)?),
+            Checked::Yes,
+            move |state: StateMsg| {
+                first_state.store(true, Ordering::SeqCst);
+                state
+            },
+            |state| state.kind != kind::SAMPLE,
+        )?
+    };
     let mut controller = crate::process::launcher::spawn_remote_controller(
         local,
         &dir,
@@ -894,7 +992,6 @@ fn serve_run(run: &ServedRun) -> Result<u64, RemoteError> {
         run.controller_cmd.as_deref(),
     )
     .map_err(RemoteError::Spawn)?;
-    let first_state = Arc::new(AtomicBool::new(false));
     // The fault tests' forger (`ANPID_TEST_FAULT=forge_commands=1`): every command goes out a
     // second time, altered.
     let forge = crate::process::test_fault("forge_commands").is_some();
@@ -970,13 +1067,11 @@ fn serve_run(run: &ServedRun) -> Result<u64, RemoteError> {
             Ok(())
         })
     };
-    let mut check = SequenceCheck::new(tag);
-    let mut forwarded = 0u64;
     // Without a state for this long the workstation is gone (its watchdog is the plant's);
     // the first state may take the run's start-up as well.
     let silence = Duration::from_millis(config.loop_.watchdog_ms.max(2000));
     let start_up = silence + Duration::from_millis(config.loop_.connect_timeout_ms.max(5000));
-    let mut last = Instant::now();
+    let started = Instant::now();
     let result = loop {
         if run.stopping.load(Ordering::SeqCst) {
             // SIGTERM: the controller ends its loop with an abort, which goes back as any
@@ -984,44 +1079,36 @@ fn serve_run(run: &ServedRun) -> Result<u64, RemoteError> {
             crate::process::launcher::signal_group(&controller, rustix::process::Signal::TERM);
             break Err(RemoteError::HostStopped);
         }
-        let sample = match states.recv_timeout(Duration::from_millis(20)) {
-            Ok(Some(sample)) => sample,
-            _ if last.elapsed() > if forwarded == 0 { start_up } else { silence } => {
-                let c = check.counts();
-                break Err(link_error(format!(
-                    "no state from the workstation for {} ms ({forwarded} forwarded; {} missing, {} duplicates, {} too old, {} from another run, {} forged)",
-                    last.elapsed().as_millis(),
-                    c.missing,
-                    c.duplicates,
-                    c.too_old,
-                    c.foreign,
-                    c.forged
-                )));
-            }
-            _ => continue,
-        };
-        last = Instant::now();
-        first_state.store(true, Ordering::SeqCst);
-        let bytes = sample.payload().to_bytes();
-        let (header, state) = match frame::decode::<StateMsg>(key, &bytes) {
-            Ok(decoded) => decoded,
-            Err(why) => {
-                check.refuse(why);
-                continue;
-            }
-        };
-        if !check.admit(header.run_tag, header.sequence).is_taken() {
-            continue;
+        std::thread::sleep(Duration::from_millis(20));
+        let progress = states.progress();
+        if let Some(failure) = progress.failure {
+            break Err(failure);
         }
-        if let Err(e) = state_publisher.send_copy(state) {
-            break Err(transfer("send(state)")(e.into()));
-        }
-        let _ = state_notifier.notify();
-        forwarded += 1;
-        if state.kind != kind::SAMPLE {
+        if progress.ended {
             break Ok(());
         }
+        let quiet = progress.last_taken.unwrap_or(started).elapsed();
+        if quiet
+            > if progress.forwarded == 0 {
+                start_up
+            } else {
+                silence
+            }
+        {
+            let c = progress.counts;
+            break Err(link_error(format!(
+                "no state from the workstation for {} ms ({} forwarded; {} missing, {} duplicates, {} too old, {} from another run, {} forged)",
+                quiet.as_millis(),
+                progress.forwarded,
+                c.missing,
+                c.duplicates,
+                c.too_old,
+                c.foreign,
+                c.forged
+            )));
+        }
     };
+    let forwarded = states.progress().forwarded;
     // The controller ends on the end marker; its last command goes back before the bridge.
     let ended = Instant::now();
     while ended.elapsed() < Duration::from_secs(2) {

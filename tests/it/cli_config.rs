@@ -706,3 +706,42 @@ fn an_error_caused_by_a_set_names_that_set() {
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(!stderr.contains("--set"), "{stderr}");
 }
+
+#[test]
+fn a_tls_or_unknown_transport_is_refused_on_every_end_of_the_link_before_anything_runs() {
+    let secret = common::scratch_dir("configs").join("link-secret");
+    std::fs::write(&secret, "a secret of this test, 32 bytes!\n").unwrap();
+    {
+        use std::os::unix::fs::PermissionsExt as _;
+        std::fs::set_permissions(&secret, std::fs::Permissions::from_mode(0o600)).unwrap();
+    }
+    let secret = secret.to_str().unwrap();
+    let tls = "the Zenoh endpoint `tls/127.0.0.1:7447`: the tls/ transport of Zenoh 1.10 is refused, it reads and writes one TLS connection from two threads at once (eclipse-zenoh/zenoh#2557) and lost samples under load; use quic/ with the same certificates";
+    let ws = "the Zenoh endpoint `ws/127.0.0.1:7447`: protocol `ws` is not one of tcp, quic";
+    for (endpoint, sentence) in [("tls/127.0.0.1:7447", tls), ("ws/127.0.0.1:7447", ws)] {
+        let host = anpid(&[
+            "controller-host",
+            "--listen",
+            endpoint,
+            "--secret-file",
+            secret,
+        ]);
+        assert_rejected(&host, &[sentence]);
+        let run = anpid(&[
+            "run",
+            "--controller-at",
+            endpoint,
+            "--secret-file",
+            secret,
+            "--out",
+            common::scratch_dir("configs")
+                .join("no-run")
+                .to_str()
+                .unwrap(),
+        ]);
+        assert_rejected(&run, &[sentence]);
+        assert!(!common::scratch_dir("configs").join("no-run").exists());
+        let floor = anpid(&["baseline", "--zenoh", endpoint, "--secret-file", secret]);
+        assert_rejected(&floor, &[sentence]);
+    }
+}

@@ -934,11 +934,14 @@ fn certificates(dir: &Path, host_ips: [std::net::Ipv4Addr; 2]) -> [PathBuf; 3] {
     [host, client("workstation"), client("stray")]
 }
 
+/// Mutual TLS is Zenoh's `quic/` transport (TLS 1.3), through the relay's UDP: its `tls/`
+/// is refused (src/link/session.rs, zenoh#2557).
 #[test]
 fn over_mutual_tls_a_run_is_served_and_a_client_without_the_right_certificate_cannot_attach() {
-    let mut remote = Remote::new(
+    let mut remote = Remote::with_relay(
         "remote-mtls",
         Impairment::delay(Duration::ZERO, Duration::ZERO),
+        Relay::udp,
     );
     let tls = remote.dir.join("tls");
     std::fs::create_dir_all(&tls).unwrap();
@@ -950,11 +953,11 @@ fn over_mutual_tls_a_run_is_served_and_a_client_without_the_right_certificate_ca
             remote.pair.relay_ip_for_workstation(),
         ],
     );
-    let host = remote.start_host("tls", &["--zenoh-config", host_config.to_str().unwrap()]);
+    let host = remote.start_host("quic", &["--zenoh-config", host_config.to_str().unwrap()]);
     let zenoh = |config: &Path| ["--zenoh-config".to_owned(), config.display().to_string()];
     let served = remote
         .run_command(
-            "tls",
+            "quic",
             &remote.secret,
             "served",
             &["--mode", "lockstep", "--duration", "1"],
@@ -972,8 +975,8 @@ fn over_mutual_tls_a_run_is_served_and_a_client_without_the_right_certificate_ca
         );
     }
     host.wait_for("served run ");
-    // A certificate from another CA, and plain TCP: neither gets an answer.
-    for (protocol, extra) in [("tls", zenoh(&stray_config).to_vec()), ("tcp", Vec::new())] {
+    // A certificate from another CA, and plain UDP: neither gets an answer.
+    for (protocol, extra) in [("quic", zenoh(&stray_config).to_vec()), ("udp", Vec::new())] {
         let stray = remote
             .run_command(
                 protocol,

@@ -10,7 +10,8 @@ use std::process::Command;
 use std::time::Duration;
 
 use common::{
-    ANPID, anpid, child_pid, finish, kill, out_dir, run, run_dir, sibling, start_long_run, text,
+    ANPID, anpid, child_pid, finish, kill, out_dir, output_text, run, run_dir, sibling,
+    start_long_run, text,
 };
 use rustix::process::Signal;
 use serde_json::Value;
@@ -359,9 +360,22 @@ fn sigterm_while_waiting_to_connect_exits_143_without_an_error() {
     }
 }
 
+/// Waits (20 s at most) until `anpid run` has made its run directory in `out`: it installs its
+/// signal handler before.
+fn wait_for_a_run_directory(out: &Path) {
+    let started = std::time::Instant::now();
+    while !std::fs::read_dir(out).is_ok_and(|mut entries| entries.next().is_some()) {
+        assert!(
+            started.elapsed() < Duration::from_secs(20),
+            "`anpid run` made no run directory in 20 s"
+        );
+        std::thread::sleep(Duration::from_millis(1));
+    }
+}
+
 #[test]
 fn a_signal_right_after_the_start_ends_the_run_at_once_with_no_false_error() {
-    for (attempt, delay_ms) in [20u64, 50, 200].into_iter().enumerate() {
+    for (attempt, delay_ms) in [0u64, 20, 200].into_iter().enumerate() {
         let out = out_dir(&format!("early-term-{attempt}"));
         let child = Command::new(ANPID)
             .args(["run", "--json", "--duration", "3", "--out"])
@@ -370,6 +384,10 @@ fn a_signal_right_after_the_start_ends_the_run_at_once_with_no_false_error() {
             .stderr(std::process::Stdio::piped())
             .spawn()
             .unwrap();
+        // Timed from the run directory, which `anpid run` makes once its handler is in place
+        // (a signal before its `main` kills it, as it kills any program). Then the signal
+        // lands while the processes start.
+        wait_for_a_run_directory(&out);
         std::thread::sleep(Duration::from_millis(delay_ms));
         kill(child.id() as i32, Signal::TERM);
         let (output, report) = finish(child);
@@ -383,17 +401,33 @@ fn a_signal_right_after_the_start_ends_the_run_at_once_with_no_false_error() {
         // Every process stopped because it was asked to, none by the 2 s escalation: their
         // summaries say interrupted, with no error of their own.
         for peer in ["plant", "controller", "logger"] {
-            if let Some(code) = report["exits"][peer]["code"].as_i64() {
-                assert!(code == 0 || code == 143, "{peer}: {report:#}");
+            let exit = &report["exits"][peer];
+            if exit.is_null() {
+                continue; // not started yet
             }
+            assert_eq!(exit["signal"], Value::Null, "{peer} was killed: {report:#}");
+            let code = exit["code"].as_i64();
+            assert!(code == Some(0) || code == Some(143), "{peer}: {report:#}");
         }
         let dir = run_dir(&out);
         if dir.join("run.mcap").exists() && report["cycles_completed"] == 0 {
-            let replay = anpid(&["replay", dir.join("run.mcap").to_str().unwrap()]);
+            let log = dir.join("run.mcap");
+            let replay = anpid(&["replay", log.to_str().unwrap()]);
             let stdout = text(&replay.stdout);
             assert!(
                 !stdout.contains("3001 of the 3001"),
                 "the log claims cycles the run never ran: {stdout}"
+            );
+            // The logger finished its log: what it holds is counted from the plant's end
+            // marker, or without it up to its last record (the plant stopped before it had
+            // services to send it on, or before the logger had subscribed); never from the
+            // plan, since every process was stopped.
+            let replay = anpid(&["replay", log.to_str().unwrap(), "--json"]);
+            let checked: Value = serde_json::from_slice(&replay.stdout)
+                .unwrap_or_else(|e| panic!("{e}: {}", output_text(&replay)));
+            assert!(
+                ["plant", "last_record"].contains(&checked["expected_from"].as_str().unwrap()),
+                "{checked:#}"
             );
         }
     }
@@ -435,4 +469,44 @@ fn a_logger_stopped_500_ms_leaves_a_gap_that_is_lost_records_and_nothing_else() 
     assert!(!text_report.contains("MISMATCH"), "{text_report}");
     assert!(!text_report.contains("cut short"), "{text_report}");
     assert!(text_report.contains("INCOMPLETE"), "{text_report}");
+}
+
+#[test]
+fn a_ctrl_c_while_the_controller_host_is_asked_ends_at_once_with_nothing_run() {
+    let out = out_dir("interrupted-connect");
+    let secret = out.join("secret");
+    std::fs::write(&secret, "a secret of this test, 32 bytes!\n").unwrap();
+    {
+        use std::os::unix::fs::PermissionsExt as _;
+        std::fs::set_permissions(&secret, std::fs::Permissions::from_mode(0o600)).unwrap();
+    }
+    // Nothing listens there: without the signal the run would wait for its connect timeout.
+    let runs = out.join("runs");
+    let child = Command::new(ANPID)
+        .args(["run", "--controller-at", "tcp/127.0.0.1:9", "--secret-file"])
+        .arg(&secret)
+        .args(["--set", "loop.connect_timeout_ms=60000", "--out"])
+        .arg(&runs)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    wait_for_a_run_directory(&runs);
+    kill(child.id() as i32, Signal::INT);
+    let signalled = std::time::Instant::now();
+    let output = child.wait_with_output().unwrap();
+    assert_eq!(output.status.code(), Some(130), "{}", output_text(&output));
+    assert!(
+        text(&output.stderr)
+            .contains("anpid: interrupted while connecting to the controller host; nothing ran"),
+        "{}",
+        output_text(&output)
+    );
+    // Not the 60 s connect timeout (a query in flight takes up to 0.5 s to give up).
+    assert!(signalled.elapsed() < Duration::from_secs(30));
+    assert_eq!(
+        std::fs::read_dir(&runs).unwrap().count(),
+        0,
+        "a run directory is left"
+    );
 }
