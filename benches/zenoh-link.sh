@@ -7,6 +7,8 @@
 #
 # PREVIOUS=path/to/an/older/anpid adds that build's loop over the same pair to every round (its
 # own controller-host on port 7448: both ends must run one version), the previous-build anchor.
+# LOOP_ONLY=1 runs the loop over Zenoh alone (no ping-pong, no shared-memory loop): the sweep
+# for the highest rate within 0.1 % misses, e.g. LOOP_ONLY=1 WAITS="event spin" … 1 60 200 500.
 #
 # Prints one JSON line per measurement (round, what, rate, wait, p50/p99 of the round trip in
 # µs, misses, cycles); BENCHMARKS.md holds the figures and the ratios.
@@ -73,9 +75,11 @@ for round in $(seq 1 "$rounds"); do
             set_wait=()
             # A spinning plant needs the controller on the other CPU (on one machine).
             [ "$wait" = spin ] && set_wait=(--set loop.plant_wait=\"spin\" --set rt.controller.cpu=1)
-            ip netns exec "$ws" "$anpid" baseline --json --rate "$rate" --duration "$seconds" \
-                --zenoh "$endpoint" --secret-file "$out/secret" > "$out/floor.json"
-            summary zenoh_pingpong "$rate" "$wait" "$out/floor.json" "$round"
+            if [ -z "${LOOP_ONLY:-}" ]; then
+                ip netns exec "$ws" "$anpid" baseline --json --rate "$rate" --duration "$seconds" \
+                    --zenoh "$endpoint" --secret-file "$out/secret" > "$out/floor.json"
+                summary zenoh_pingpong "$rate" "$wait" "$out/floor.json" "$round"
+            fi
             ip netns exec "$ws" "$anpid" run --json --mode deadline --rate "$rate" \
                 --duration "$seconds" "${set_wait[@]}" --controller-at "$endpoint" \
                 --secret-file "$out/secret" --out "$out/runs" > "$out/remote.json" || true
@@ -86,6 +90,7 @@ for round in $(seq 1 "$rounds"); do
                     --secret-file "$out/secret" --out "$out/runs" > "$out/previous.json" || true
                 summary zenoh_loop_previous "$rate" "$wait" "$out/previous.json" "$round"
             fi
+            [ -n "${LOOP_ONLY:-}" ] && continue
             "$anpid" run --json --mode deadline --rate "$rate" --duration "$seconds" \
                 "${set_wait[@]}" --out "$out/runs" > "$out/local.json" || true
             summary shm_loop "$rate" "$wait" "$out/local.json" "$round"
