@@ -42,6 +42,10 @@ pub enum SessionError {
         "the Zenoh endpoint `{0}`: the tls/ transport of Zenoh 1.10 is refused, it reads and writes one TLS connection from two threads at once (eclipse-zenoh/zenoh#2557) and lost samples under load; use quic/ with the same certificates"
     )]
     UnsoundTls(String),
+    #[error(
+        "the Zenoh endpoint `{0}` needs this host's TLS certificate: give --zenoh-config with transport.link.tls.listen_private_key and listen_certificate (docs/remote-controller.md, Mutual TLS)"
+    )]
+    QuicWithoutCertificate(String),
     #[error("--zenoh-config {path}: {reason}")]
     ConfigFile { path: String, reason: String },
     #[error("the Zenoh configuration refused `{key}`: {reason}")]
@@ -108,6 +112,21 @@ pub fn config(endpoint: &Endpoint, file: Option<&Path>) -> Result<zenoh::Config,
             set("connect/endpoints", &endpoints)?;
             set("listen/endpoints", "[]")?;
         }
+    }
+    // Zenoh would refuse a QUIC listener without its key at open, in a sentence of its
+    // internals: say what is missing, before anything runs.
+    let given = |key: &str| {
+        [key.to_owned(), format!("{key}_base64")].iter().any(|key| {
+            config
+                .get_json(&format!("transport/link/tls/{key}"))
+                .is_ok_and(|value| value != "null")
+        })
+    };
+    if let Endpoint::Listen(address) = endpoint
+        && address.starts_with("quic/")
+        && !(given("listen_private_key") && given("listen_certificate"))
+    {
+        return Err(SessionError::QuicWithoutCertificate(address.clone()));
     }
     Ok(config)
 }
@@ -227,6 +246,27 @@ mod tests {
         assert!(!text.contains("1.2.3.4"), "{text}");
         std::fs::write(&file, "{ not json5").unwrap();
         assert!(config_error(&file).starts_with(&format!("--zenoh-config {}: ", file.display())));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_quic_listener_needs_its_certificate() {
+        let listen = Endpoint::Listen("quic/127.0.0.1:7447".into());
+        assert_eq!(
+            config(&listen, None).unwrap_err().to_string(),
+            "the Zenoh endpoint `quic/127.0.0.1:7447` needs this host's TLS certificate: give --zenoh-config with transport.link.tls.listen_private_key and listen_certificate (docs/remote-controller.md, Mutual TLS)"
+        );
+        let dir = std::env::temp_dir().join(format!("anpid-quic-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("z.json5");
+        std::fs::write(
+            &file,
+            r#"{ transport: { link: { tls: { listen_private_key: "/k.pem", listen_certificate: "/c.pem" } } } }"#,
+        )
+        .unwrap();
+        assert!(config(&listen, Some(&file)).is_ok());
+        // A client may verify the host against the system's roots: no file needed to dial.
+        assert!(config(&Endpoint::Connect("quic/127.0.0.1:7447".into()), None).is_ok());
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

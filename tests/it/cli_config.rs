@@ -744,4 +744,18 @@ fn a_tls_or_unknown_transport_is_refused_on_every_end_of_the_link_before_anythin
         let floor = anpid(&["baseline", "--zenoh", endpoint, "--secret-file", secret]);
         assert_rejected(&floor, &[sentence]);
     }
+    // QUIC is TLS: a host without its certificate is told so, not in Zenoh's words at open.
+    let host = anpid(&[
+        "controller-host",
+        "--listen",
+        "quic/127.0.0.1:7447",
+        "--secret-file",
+        secret,
+    ]);
+    assert_rejected(
+        &host,
+        &[
+            "the Zenoh endpoint `quic/127.0.0.1:7447` needs this host's TLS certificate: give --zenoh-config with transport.link.tls.listen_private_key and listen_certificate",
+        ],
+    );
 }
