@@ -142,15 +142,13 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
         Some(secret) => match connect_remote(args, config, &names, &dir, secret) {
             Ok(config) => config,
             // A Ctrl-C while the host is asked: nothing ran, and the run directory is gone.
-            Err(error)
-                if matches!(
-                    error.downcast_ref::<anpid::process::remote::RemoteError>(),
-                    Some(anpid::process::remote::RemoteError::Interrupted)
-                ) =>
+            Err(ref error)
+                if let Some(interrupted @ anpid::process::remote::RemoteError::Interrupted) =
+                    error.downcast_ref::<anpid::process::remote::RemoteError>() =>
             {
                 let signal =
                     signals::termination_signal().unwrap_or(rustix::process::Signal::INT.as_raw());
-                eprintln!("anpid: {error:#}");
+                eprintln!("anpid: {interrupted}");
                 return Ok(ExitCode::from(signals::interrupted_exit_code(signal)));
             }
             Err(error) => return Err(error),
@@ -314,9 +312,6 @@ fn connect_remote(
                     anyhow::Error::new(anpid::cli::BadInput(format!(
                         "the controller host at {endpoint} refused the run: {refusal}"
                     )))
-                }
-                interrupted @ anpid::process::remote::RemoteError::Interrupted => {
-                    anyhow::Error::new(interrupted)
                 }
                 other => anyhow::Error::new(other)
                     .context(format!("cannot reach the controller host at {endpoint}")),

@@ -710,11 +710,7 @@ fn an_error_caused_by_a_set_names_that_set() {
 #[test]
 fn a_tls_or_unknown_transport_is_refused_on_every_end_of_the_link_before_anything_runs() {
     let secret = common::scratch_dir("configs").join("link-secret");
-    std::fs::write(&secret, "a secret of this test, 32 bytes!\n").unwrap();
-    {
-        use std::os::unix::fs::PermissionsExt as _;
-        std::fs::set_permissions(&secret, std::fs::Permissions::from_mode(0o600)).unwrap();
-    }
+    common::write_secret(&secret, "a secret of this test, 32 bytes!\n");
     let secret = secret.to_str().unwrap();
     let tls = "the Zenoh endpoint `tls/127.0.0.1:7447`: the tls/ transport of Zenoh 1.10 is refused, it reads and writes one TLS connection from two threads at once (eclipse-zenoh/zenoh#2557) and lost samples under load; use quic/ with the same certificates";
     let ws = "the Zenoh endpoint `ws/127.0.0.1:7447`: protocol `ws` is not one of tcp, quic";

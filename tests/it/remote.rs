@@ -6,7 +6,7 @@
 
 use crate::common::net::NamespacePair;
 use crate::common::relay::{Impairment, Relay};
-use crate::common::{self, ANPID, output_text, report_of, text};
+use crate::common::{self, ANPID, output_text, report_of, text, write_secret};
 
 use serde_json::Value;
 use std::net::SocketAddr;
@@ -61,12 +61,6 @@ struct Remote {
     secret: PathBuf,
     relay: Relay,
     hosts: u32,
-}
-
-fn write_secret(path: &Path, text: &str) {
-    use std::os::unix::fs::PermissionsExt as _;
-    std::fs::write(path, text).unwrap();
-    std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o600)).unwrap();
 }
 
 impl Remote {

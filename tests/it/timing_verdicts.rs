@@ -475,11 +475,7 @@ fn a_logger_stopped_500_ms_leaves_a_gap_that_is_lost_records_and_nothing_else() 
 fn a_ctrl_c_while_the_controller_host_is_asked_ends_at_once_with_nothing_run() {
     let out = out_dir("interrupted-connect");
     let secret = out.join("secret");
-    std::fs::write(&secret, "a secret of this test, 32 bytes!\n").unwrap();
-    {
-        use std::os::unix::fs::PermissionsExt as _;
-        std::fs::set_permissions(&secret, std::fs::Permissions::from_mode(0o600)).unwrap();
-    }
+    common::write_secret(&secret, "a secret of this test, 32 bytes!\n");
     // Nothing listens there: without the signal the run would wait for its connect timeout.
     let runs = out.join("runs");
     let child = Command::new(ANPID)

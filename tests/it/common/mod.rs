@@ -336,3 +336,10 @@ pub fn observed<T>(what: &str, mut attempt: impl FnMut(u32) -> Result<T, String>
         reasons.join("; then ")
     )
 }
+
+/// Writes a link secret to `path`, owner-only as `--secret-file` requires.
+pub fn write_secret(path: &Path, text: &str) {
+    use std::os::unix::fs::PermissionsExt as _;
+    std::fs::write(path, text).unwrap();
+    std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o600)).unwrap();
+}
