@@ -76,6 +76,12 @@ const RUNTIME_STACK_BYTES: usize = 1024 * 1024;
 const START_TIMEOUT: Duration = Duration::from_secs(10);
 /// How long a stopping server waits for its clients to take the close before it drops them.
 const STOP_GRACE: Duration = Duration::from_millis(500);
+/// How long the server lets its clients' queues drain after the last sample before it closes:
+/// the SDK's close is sent at once and whatever is still queued for the client is dropped, so
+/// without this the run's last cycle reached a client cut short (its state without its scene).
+/// The SDK does not expose its queues, so this is a time and not a condition; a client that
+/// reads takes four messages in microseconds, and this wait only happens with a client.
+const DRAIN_BEFORE_CLOSE: Duration = Duration::from_millis(500);
 const PUBLISHER_THREAD: &str = "anpid-live";
 const RUNTIME_THREAD: &str = "anpid-live-io";
 
@@ -331,6 +337,9 @@ fn publish(
                 stages,
             } => publisher.latency(log_time_ns, &stages),
         }
+    }
+    if server.handle.client_count() > 0 {
+        std::thread::sleep(DRAIN_BEFORE_CLOSE);
     }
     server.stop();
     tally
