@@ -11,6 +11,7 @@ use crate::platform::latency::{
     LatencyHistograms, PercentileSummary, PreviousWake, Stage, StageSample, add_clamped,
     decode_v2_deflate, late_arrival_samples, new_latency_histogram, stage_sample,
 };
+use crate::timing::clock_drift::{self, ClockCheck, ResidualTrack};
 use crate::timing::cycle::TorqueSource;
 use crate::wire::CycleStamps;
 
@@ -359,6 +360,9 @@ pub struct LogReport {
     /// Every cycle whose wake-up dropped grid ticks, from its stamps (what the RT throttle may
     /// explain, [`crate::config::layout::attribute_to_throttle`]).
     pub stalls: Vec<crate::config::layout::Stall>,
+    /// A networked run's clock check: the connect offset held against the run's own cycles
+    /// ([`crate::timing::clock_drift`]). None when the controller ran on the plant's machine.
+    pub clock_check: Option<ClockCheck>,
 }
 
 impl LogReport {
@@ -453,6 +457,9 @@ pub fn analyse(
     let mut window = crate::sim::tracking_window(&config);
     let mut snapshots = (stream.channel_messages(topic::CONTROLLER_SNAPSHOT) > 0)
         .then(|| GapCounter::new(topic::CONTROLLER_SNAPSHOT, range.first).gaps);
+    let mut clock_track = config.run.remote.as_ref().map(|remote| {
+        ResidualTrack::new(clock_drift::WINDOW_NS, remote.clock_offset_uncertainty_ns)
+    });
     let mut any_cycle = false;
     let mut records = stream.records(range);
     for group in records.by_ref() {
@@ -508,6 +515,15 @@ pub fn analyse(
             since_summary.record_cycle(timing.cycle, &timing.stamps);
 
             worst.record(timing.cycle, &timing.stamps);
+            if let Some(track) = clock_track.as_mut() {
+                let stamps = &timing.stamps;
+                track.cycle(
+                    stamps.state_published_ns,
+                    stamps.state_received_ns,
+                    stamps.torque_published_ns,
+                    stamps.torque_received_ns,
+                );
+            }
             last_timing_cycle = Some(timing.cycle);
             logged.count(&timing.verdict);
             if timing.verdict.skipped_ticks > 0 {
@@ -527,6 +543,13 @@ pub fn analyse(
             recomputed.record_late_arrival(late);
             since_summary.record_late_arrival(late);
             worst.record_late(late);
+            if let (Some(track), Some(first)) = (clock_track.as_mut(), late.first_arrival) {
+                track.torque(
+                    first.state_published_ns,
+                    first.torque_published_ns,
+                    late.received_ns,
+                );
+            }
         }
         if let Some(gaps) = snapshots.as_mut() {
             let commanded = group
@@ -653,6 +676,7 @@ pub fn analyse(
         messages,
         recomputed_latency: recomputed,
         stalls,
+        clock_check: clock_track.map(ResidualTrack::finish),
     })
 }
 

@@ -181,6 +181,11 @@ impl fmt::Display for ReportText<'_> {
                 crate::analysis::run_report::remote_clock_note(remote)
             )?;
         }
+        if let Some(check) = &report.clock_check {
+            for line in crate::analysis::run_report::clock_check_lines(check) {
+                writeln!(f, "{line}")?;
+            }
+        }
         latency(f, report)?;
         verdicts(f, report)?;
         ending(f, report)

@@ -173,6 +173,9 @@ pub struct LogCheck {
     /// the log has them).
     #[serde(skip)]
     pub stalls: Vec<crate::config::layout::Stall>,
+    /// A networked run's clock check, from the log ([`crate::timing::clock_drift`]).
+    #[serde(default)]
+    pub clock_check: Option<crate::timing::clock_drift::ClockCheck>,
 }
 
 impl LogCheck {
@@ -681,6 +684,12 @@ impl RunReport {
             out.push_str(&remote_clock_note(remote));
             out.push('\n');
         }
+        if let Some(check) = self.log_check.as_ref().and_then(|c| c.clock_check.as_ref()) {
+            for line in clock_check_lines(check) {
+                out.push_str(&line);
+                out.push('\n');
+            }
+        }
         if let Some(floor) = &self.baseline {
             out.push_str(&crate::analysis::floor::compare_text(
                 floor,
@@ -857,6 +866,63 @@ impl RunReport {
         let _ = writeln!(out, "status: {}", self.status.name());
         out
     }
+}
+
+/// The clock check of a networked run ([`crate::timing::clock_drift`]), as lines: what the
+/// run's own cycles allow the host's moved stamps to be off by, and a `warning:` line for each
+/// way in which they contradict the connect offset's stated uncertainty.
+pub fn clock_check_lines(check: &crate::timing::clock_drift::ClockCheck) -> Vec<String> {
+    use crate::timing::clock_drift::ResidualWindow;
+    let us = |ns: i64| ns as f64 / 1e3;
+    let at = |window: &ResidualWindow| window.index as f64 * check.window_ns as f64 / 1e9;
+    let interval = |window: &ResidualWindow| match (window.low_ns, window.high_ns) {
+        (Some(low), Some(high)) => format!("[{:.1}, {:.1}] µs", us(low), us(high)),
+        (Some(low), None) => format!("≥ {:.1} µs", us(low)),
+        (None, Some(high)) => format!("≤ {:.1} µs", us(high)),
+        (None, None) => "unbounded".to_owned(),
+    };
+    let window_ms = check.window_ns as f64 / 1e6;
+    let u = check.uncertainty_ns as f64 / 1e3;
+    let mut lines = Vec::new();
+    match (check.first, check.last) {
+        (Some(first), Some(last)) => {
+            let drift = check.drift_ppm().map_or(String::new(), |(low, high)| {
+                format!(", so the clocks' rates differ by {low:.1} to {high:.1} ppm")
+            });
+            lines.push(format!(
+                "clock check from the run's own stamps ({} windows of {window_ms:.0} ms): after the connect offset the host's stamps are off the plant's clock by {} in the first window and {} in the last{drift}; {}",
+                check.windows,
+                interval(&first),
+                interval(&last),
+                if check.agrees() {
+                    format!("every window is within the connect offset's ± {u:.1} µs")
+                } else {
+                    "not every window agrees with the connect offset (below)".to_owned()
+                }
+            ));
+        }
+        _ => lines.push(format!(
+            "clock check from the run's own stamps: no window of {window_ms:.0} ms had both a state's and a torque's transfer stamped, so the connect offset could not be checked"
+        )),
+    }
+    if let Some(first) = check.first_beyond {
+        lines.push(format!(
+            "warning: in {} windows the run's own stamps put the host's clock beyond the connect offset's ± {u:.1} µs (the first at {:.2} s: {}; by up to {:.1} µs more): the one-way figures there are off by more than stated",
+            check.beyond,
+            at(&first),
+            interval(&first),
+            check.worst_excess_ns as f64 / 1e3,
+        ));
+    }
+    if let Some(first) = check.first_contradictory {
+        lines.push(format!(
+            "warning: in {} windows the host's stamps fit no constant offset (the first at {:.2} s: {}): its clock stepped, or drifted more than the transfers' width within {window_ms:.0} ms",
+            check.contradictory,
+            at(&first),
+            interval(&first),
+        ));
+    }
+    lines
 }
 
 /// How a run whose controller ran on another host reads (`anpid run` and `anpid report`): where

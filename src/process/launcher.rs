@@ -510,6 +510,7 @@ pub fn check_log(path: &Path, plant: Option<&crate::log::summaries::PlantSummary
         recomputed: Default::default(),
         unreadable: Some(why),
         stalls: Vec::new(),
+        clock_check: None,
     };
     let mut log = match crate::log::LogStream::open(path) {
         Ok(log) => log,
@@ -580,6 +581,7 @@ pub fn check_log(path: &Path, plant: Option<&crate::log::summaries::PlantSummary
         recomputed,
         unreadable: None,
         stalls: report.stalls,
+        clock_check: report.clock_check,
     }
 }
 

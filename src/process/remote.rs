@@ -661,6 +661,23 @@ fn on_plant_clock(mut command: CommandMsg, offset: &OffsetEstimate) -> CommandMs
     command
 }
 
+/// A stamp of this host's clock as the fault tests' drifting clock reads it
+/// (`ANPID_TEST_FAULT=clock_drift_ppm=N`: N ppm fast from the first stamp taken, as a host
+/// whose crystal is off); without the fault, the stamp itself. 0 (missing) stays 0.
+fn drifted(ns: u64) -> u64 {
+    static DRIFT: std::sync::OnceLock<Option<(u64, u64)>> = std::sync::OnceLock::new();
+    let Some((ppm, origin)) =
+        *DRIFT.get_or_init(|| crate::process::test_fault("clock_drift_ppm").map(|ppm| (ppm, ns)))
+    else {
+        return ns;
+    };
+    if ns == 0 {
+        return 0;
+    }
+    let gained = u128::from(ns.saturating_sub(origin)) * u128::from(ppm) / 1_000_000;
+    ns.saturating_add(u64::try_from(gained).unwrap_or(u64::MAX))
+}
+
 /// A handshake message as the JSON that crosses (these types always serialize).
 fn json(value: &impl serde::Serialize) -> Vec<u8> {
     serde_json::to_vec(value).unwrap_or_default()
@@ -759,9 +776,12 @@ impl ControllerHost<'_> {
             .declare_queryable(keys::CLOCK)
             .callback(|query| {
                 let clock = crate::platform::clock::MonotonicClock;
-                let received_ns = clock.now_ns();
+                let received_ns = drifted(clock.now_ns());
                 let _ = query
-                    .reply(keys::CLOCK, encode_clock(received_ns, clock.now_ns()))
+                    .reply(
+                        keys::CLOCK,
+                        encode_clock(received_ns, drifted(clock.now_ns())),
+                    )
                     .wait();
             })
             .wait()
@@ -1052,7 +1072,9 @@ fn serve_run(run: &ServedRun) -> Result<u64, RemoteError> {
                     &never,
                 )
                 .map_err(|e| transfer("receive(command)")(e.into()))?;
-                if let Some(command) = received {
+                if let Some(mut command) = received {
+                    command.state_received_ns = drifted(command.state_received_ns);
+                    command.published_ns = drifted(command.published_ns);
                     frame::encode(&key, sequence, &command, &mut bytes);
                     sequence += 1;
                     command_out.put(bytes.clone()).wait().map_err(link_error)?;

@@ -305,6 +305,17 @@ fn a_lockstep_run_across_namespaces_equals_sim_bit_for_bit_and_its_log_says_wher
     assert!(uncertainty > 0, "{recorded:#?}");
     assert!(offset.abs() <= uncertainty, "{recorded:#?}");
     assert_eq!(recorded["clock_exchanges"].as_integer(), Some(16));
+    // The run's own cycles check that offset: on one machine's clock the moved stamps read
+    // exactly −offset off the plant's, which every window's interval must hold.
+    let clock = &report["log_check"]["clock_check"];
+    assert_eq!(clock["beyond"], 0, "{clock:#}");
+    assert_eq!(clock["contradictory"], 0, "{clock:#}");
+    assert!(clock["windows"].as_u64().unwrap() >= 1, "{clock:#}");
+    for window in [&clock["first"], &clock["last"]] {
+        let low = window["low_ns"].as_i64().unwrap();
+        let high = window["high_ns"].as_i64().unwrap();
+        assert!(low <= -offset && -offset <= high, "{clock:#}");
+    }
 
     // The link's own floor: a raw Zenoh ping-pong with the loop's payloads to that host.
     let relayed = remote.relay.to_target.get().0;
@@ -356,6 +367,73 @@ fn a_lockstep_run_across_namespaces_equals_sim_bit_for_bit_and_its_log_says_wher
         "{shown}"
     );
     assert!(shown.contains("offset-corrected ± "), "{shown}");
+    assert!(
+        shown.contains("clock check from the run's own stamps")
+            && shown.contains("every window is within the connect offset's ± "),
+        "{shown}"
+    );
+}
+
+#[test]
+fn a_controller_host_whose_clock_drifts_is_caught_by_the_run_s_own_stamps_and_no_verdict_moves() {
+    let mut remote = Remote::new(
+        "remote-drift",
+        Impairment::delay(Duration::ZERO, Duration::ZERO),
+    );
+    // The host's stamps run 500 ppm fast from its first clock exchange: 1.5 ms after 3 s, far
+    // beyond the connect offset's uncertainty (half a round trip over the relay), and 125 µs
+    // within one 250 ms window.
+    let ppm = 500.0;
+    let _host = remote.start_host_with_fault("tcp", &[], "clock_drift_ppm=500");
+    let (report, out) = common::observed("a drift beyond the connect offset", |attempt| {
+        let out = format!("runs-{attempt}");
+        let run = remote.run(&out, &["--mode", "lockstep", "--duration", "3"]);
+        let report = report_of(&run);
+        if let Some(why) = never_started(&report) {
+            return Err(why);
+        }
+        // The verdicts use the plant's clock alone: the host's drift moves none of them.
+        assert_eq!(report["status"], "ok", "{}", output_text(&run));
+        assert_eq!(run.status.code(), Some(0), "{report:#}");
+        assert_eq!(
+            report["log_check"]["verdict_disagreements"], 0,
+            "{report:#}"
+        );
+        if report["log_check"]["clock_check"]["beyond"] == 0 {
+            // Causality bounds the residual only as tightly as the shortest transfers of a
+            // window: none came within 1.3 ms (a host stalled for the whole last second).
+            return Err(format!(
+                "no window's transfers were short enough to show the drift: {:#}",
+                report["log_check"]["clock_check"]
+            ));
+        }
+        Ok((report, out))
+    });
+    let clock = &report["log_check"]["clock_check"];
+    assert!(clock["worst_excess_ns"].as_u64().unwrap() > 0, "{clock:#}");
+    // The drift between the first and the last window holds the true one, widened by the
+    // drift within a window (neglected by the bounds): 125 µs over the windows between them.
+    let apart =
+        clock["last"]["index"].as_u64().unwrap() - clock["first"]["index"].as_u64().unwrap();
+    assert!(apart >= 4, "{clock:#}");
+    let slack = 125_000.0 / (apart as f64 * 0.25e9) * 1e6;
+    let ns = |window: &Value, side: &str| window[side].as_i64().unwrap() as f64;
+    let span = apart as f64 * 0.25e9;
+    let low = (ns(&clock["last"], "low_ns") - ns(&clock["first"], "high_ns")) / span * 1e6;
+    let high = (ns(&clock["last"], "high_ns") - ns(&clock["first"], "low_ns")) / span * 1e6;
+    assert!(
+        low - slack <= ppm && ppm <= high + slack,
+        "{low} {high} ± {slack}: {clock:#}"
+    );
+    // Said where the log is read, which recomputes it.
+    let warning = "the run's own stamps put the host's clock beyond the connect offset's ± ";
+    let log = common::run_dir(&remote.dir.join(out)).join("run.mcap");
+    let shown = anpid_ok(&["report", log.to_str().unwrap()]);
+    assert!(
+        text(&shown.stdout).contains(warning),
+        "{}",
+        output_text(&shown)
+    );
 }
 
 #[test]
