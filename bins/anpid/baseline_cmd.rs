@@ -107,6 +107,7 @@ pub fn run(args: &BaselineArgs) -> anyhow::Result<ExitCode> {
             period_ns,
             floor.cycles,
             std::time::Duration::from_millis(config.loop_.connect_timeout_ms),
+            config.loop_.link_wait,
         )
         .map_err(|e| match e {
             // A wrong secret is refused input, as it is for `anpid run --controller-at`.
@@ -119,6 +120,7 @@ pub fn run(args: &BaselineArgs) -> anyhow::Result<ExitCode> {
         })?;
         floor.zenoh = Some(anpid::analysis::floor::ZenohFloor {
             endpoint: endpoint.clone(),
+            wait: config.loop_.link_wait,
             round_trip_us: anpid::platform::latency::PercentileSummary::of(&histogram),
         });
     }

@@ -46,7 +46,15 @@ pub struct Floor {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ZenohFloor {
     pub endpoint: String,
+    /// How the pinger waited for each pong: the run's `loop.link_wait`, as the loop's link
+    /// ends wait for their samples.
+    #[serde(default = "event_wait")]
+    pub wait: crate::config::WaitStrategy,
     pub round_trip_us: PercentileSummary,
+}
+
+fn event_wait() -> crate::config::WaitStrategy {
+    crate::config::WaitStrategy::Event
 }
 
 /// A loop stage and the floor measurement it is compared with.

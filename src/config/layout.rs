@@ -250,12 +250,7 @@ impl Layout {
 }
 
 fn wait_name(wait: Option<WaitStrategy>) -> &'static str {
-    match wait {
-        Some(WaitStrategy::Spin) => "spin",
-        Some(WaitStrategy::Yield) => "yield",
-        Some(WaitStrategy::Event) => "event",
-        None => "none",
-    }
+    wait.map_or("none", WaitStrategy::name)
 }
 
 /// Why a layout cannot make progress: `waiter` busy-waits on `cpu` for `peer`, which it never

@@ -252,6 +252,17 @@ pub enum WaitStrategy {
     Event,
 }
 
+impl WaitStrategy {
+    /// The configuration's spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Spin => "spin",
+            Self::Yield => "yield",
+            Self::Event => "event",
+        }
+    }
+}
+
 /// The three-process loop.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -276,6 +287,13 @@ pub struct LoopSettings {
     pub overrun: Overrun,
     pub plant_wait: WaitStrategy,
     pub controller_wait: WaitStrategy,
+    /// How the two ends of the link to a controller host (`run.remote`) wait for a sample in
+    /// shared memory: the workstation's end for the plant's state, the host's end for the
+    /// controller's command (the host takes the run's value). `event` sleeps; `yield` polls
+    /// and yields, keeping its CPU awake at the cost of that CPU's idle time (waking an idle
+    /// vCPU costs tens of µs on a VM). `spin` is refused: a link end is `SCHED_OTHER`, and a
+    /// spinning one takes its CPU from Zenoh's own threads.
+    pub link_wait: WaitStrategy,
     /// How long the processes wait for each other to connect.
     pub connect_timeout_ms: u64,
     /// Depth of the logger's subscriber buffers, in samples.
@@ -401,6 +419,7 @@ impl Default for LoopSettings {
             overrun: Overrun::Skip,
             plant_wait: WaitStrategy::Event,
             controller_wait: WaitStrategy::Event,
+            link_wait: WaitStrategy::Event,
             connect_timeout_ms: 10_000,
             logger_buffer: 16_384,
             actuation: None,
@@ -1308,6 +1327,14 @@ impl Config {
         LOOP_WATCHDOG_MS.check_integer(l.watchdog_ms.into())?;
         LOOP_SPIN_US.check_integer(l.spin_us.into())?;
         LOOP_CONNECT_TIMEOUT_MS.check_integer(l.connect_timeout_ms.into())?;
+        if l.link_wait == WaitStrategy::Spin {
+            return Err(invalid(
+                "loop.link_wait",
+                "\"spin\" is refused: a link end runs SCHED_OTHER beside Zenoh's own threads, \
+                 which a spinning one starves (a round trip's p99 of 2.8 ms at 200 Hz over a veth \
+                 pair on 2 CPUs, against 0.5 ms yielding); use \"yield\" or \"event\"",
+            ));
+        }
         check_logger_buffer(l.logger_buffer)?;
         if l.actuation == Some(ActuationMode::AtArrival) && !l.deadline_mode() {
             return Err(invalid(

@@ -267,8 +267,9 @@ pub fn floor_text(floor: &Floor) -> String {
     }
     if let Some(zenoh) = &floor.zenoh {
         out.push_str(&format!(
-            "zenoh round trip: to the controller host at {}, a state's frame out and a command's back\n",
-            zenoh.endpoint
+            "zenoh round trip: to the controller host at {}, a state's frame out and a command's back, each pong awaited as loop.link_wait = \"{}\"\n",
+            zenoh.endpoint,
+            zenoh.wait.name()
         ));
     }
     out

@@ -612,7 +612,7 @@ pub fn serve_workstation(
         let received = ipc::receive_until(
             &state_subscriber,
             &state_listener,
-            WaitStrategy::Event,
+            config.loop_.link_wait,
             deadline,
             clock,
             stop,
@@ -1022,6 +1022,7 @@ fn serve_run(run: &ServedRun) -> Result<u64, RemoteError> {
             (local.clone(), done.clone(), session.clone(), key.clone());
         let first_state = first_state.clone();
         let connect = Duration::from_millis(config.loop_.connect_timeout_ms);
+        let link_wait = config.loop_.link_wait;
         std::thread::spawn(move || -> Result<(), RemoteError> {
             let node = ipc::create_node(&local, "host-back")?;
             let services = Services::open(&node, &local, connect)?;
@@ -1066,7 +1067,7 @@ fn serve_run(run: &ServedRun) -> Result<u64, RemoteError> {
                 let received = ipc::receive_until(
                     &commands,
                     &command_listener,
-                    WaitStrategy::Event,
+                    link_wait,
                     deadline,
                     &clock,
                     &never,
@@ -1151,7 +1152,10 @@ fn serve_run(run: &ServedRun) -> Result<u64, RemoteError> {
 /// `anpid baseline --zenoh ENDPOINT`: the floor of the link to a controller host, a raw Zenoh
 /// ping-pong with the loop's payloads (a state's frame out, a command's back) and the loop's
 /// QoS, `cycles` times on a grid of `period_ns` (0: back to back), sealed with `secret` as the
-/// host's echo requires. Round trips in ns.
+/// host's echo requires. The pinger waits for each pong as the link's ends wait for their
+/// samples (`loop.link_wait`): asleep in Zenoh's channel (`event`), or polling it and yielding
+/// (`yield`), so that the floor and the loop are measured with the same CPUs awake. Round trips
+/// in ns.
 pub fn zenoh_ping(
     endpoint: &str,
     zenoh_file: Option<&Path>,
@@ -1159,6 +1163,7 @@ pub fn zenoh_ping(
     period_ns: u64,
     cycles: u64,
     timeout: Duration,
+    wait: WaitStrategy,
 ) -> Result<hdrhistogram::Histogram<u64>, RemoteError> {
     let session = session::open(&Endpoint::Connect(endpoint.to_owned()), zenoh_file)?;
     let nonce = auth::fresh_nonce().map_err(RemoteError::Random)?;
@@ -1201,7 +1206,22 @@ pub fn zenoh_ping(
         pings.put(ping.clone()).wait().map_err(link_error)?;
         // A pong of an earlier ping (answered after its wait) is not this one's.
         loop {
-            match pongs.recv_timeout(timeout) {
+            let pong = match wait {
+                WaitStrategy::Event => pongs.recv_timeout(timeout),
+                // `spin` is refused by the configuration; polled as `yield` were it not.
+                WaitStrategy::Yield | WaitStrategy::Spin => {
+                    let until = Instant::now() + timeout;
+                    loop {
+                        match pongs.try_recv() {
+                            Ok(None) if Instant::now() < until => {
+                                rustix::thread::sched_yield();
+                            }
+                            other => break other,
+                        }
+                    }
+                }
+            };
+            match pong {
                 Ok(Some(pong)) => {
                     let bytes = pong.payload().to_bytes();
                     match frame::decode::<CommandMsg>(&key, &bytes) {

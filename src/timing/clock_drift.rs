@@ -102,10 +102,11 @@ impl ClockCheck {
             .index
             .checked_sub(self.first?.index)
             .filter(|&n| n > 0)?;
-        let ns = (apart * self.window_ns) as f64;
+        // In f64: a log's stamps are not trusted to keep the product within u64.
+        let ns = apart as f64 * self.window_ns as f64;
         Some((
-            (last_low - first_high) as f64 / ns * 1e6,
-            (last_high - first_low) as f64 / ns * 1e6,
+            (last_low as f64 - first_high as f64) / ns * 1e6,
+            (last_high as f64 - first_low as f64) / ns * 1e6,
         ))
     }
 
@@ -178,7 +179,7 @@ impl ResidualTrack {
             return;
         }
         if let Some(transfer) = signed_difference(torque_published_ns, torque_received_ns) {
-            self.bound(state_published_ns, Some(-transfer), None);
+            self.bound(state_published_ns, Some(transfer.saturating_neg()), None);
         }
     }
 
@@ -325,6 +326,19 @@ mod tests {
             check.first.unwrap().bounds(),
             Some((170_000 - 2_500_000, 150_000))
         );
+    }
+
+    #[test]
+    fn absurd_stamps_of_a_damaged_log_neither_panic_nor_overflow() {
+        let mut track = ResidualTrack::new(WINDOW_NS, u64::MAX);
+        track.cycle(1, u64::MAX, u64::MAX, 1);
+        track.cycle(u64::MAX, 1, 1, u64::MAX);
+        track.torque(u64::MAX - 1, u64::MAX, 1);
+        let check = track.finish();
+        assert!(check.windows >= 1, "{check:?}");
+        let (low, high) = check.drift_ppm().unwrap();
+        assert!(low.is_finite() && high.is_finite());
+        assert_eq!(ResidualTrack::new(0, 0).finish().windows, 0);
     }
 
     #[test]

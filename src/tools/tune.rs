@@ -32,11 +32,7 @@ pub const WAITS: [WaitStrategy; 3] = [WaitStrategy::Event, WaitStrategy::Yield, 
 
 /// The configuration's spelling of a wait strategy.
 pub fn wait_name(wait: WaitStrategy) -> &'static str {
-    match wait {
-        WaitStrategy::Spin => "spin",
-        WaitStrategy::Yield => "yield",
-        WaitStrategy::Event => "event",
-    }
+    wait.name()
 }
 
 /// Where the plant and the controller run and how they wait for each other: what the

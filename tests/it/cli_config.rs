@@ -755,3 +755,49 @@ fn a_tls_or_unknown_transport_is_refused_on_every_end_of_the_link_before_anythin
         ],
     );
 }
+
+#[test]
+fn a_spinning_link_wait_is_refused_on_every_end_of_the_link_before_anything_runs() {
+    let secret = common::scratch_dir("configs").join("link-wait-secret");
+    common::write_secret(&secret, "a secret of this test, 32 bytes!\n");
+    let secret = secret.to_str().unwrap();
+    let spin = "loop.link_wait = \"spin\"";
+    let sentence = "\"spin\" is refused: a link end runs SCHED_OTHER beside Zenoh's own threads";
+    let out = common::scratch_dir("configs").join("no-link-run");
+    let run = anpid(&[
+        "run",
+        "--controller-at",
+        "tcp/127.0.0.1:7447",
+        "--secret-file",
+        secret,
+        "--set",
+        spin,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_rejected(&run, &["loop.link_wait", sentence]);
+    assert!(!out.exists());
+    let floor = anpid(&[
+        "baseline",
+        "--zenoh",
+        "tcp/127.0.0.1:7447",
+        "--secret-file",
+        secret,
+        "--set",
+        spin,
+    ]);
+    assert_rejected(&floor, &["loop.link_wait", sentence]);
+    // A host's own file is a configuration like any (the run's, which the host takes, is
+    // checked the same way when it arrives).
+    let host_config = write_config("spinning-link.toml", "[loop]\nlink_wait = \"spin\"\n");
+    let host = anpid(&[
+        "controller-host",
+        "--listen",
+        "tcp/127.0.0.1:7447",
+        "--secret-file",
+        secret,
+        "--config",
+        host_config.to_str().unwrap(),
+    ]);
+    assert_rejected(&host, &["loop.link_wait", sentence]);
+}

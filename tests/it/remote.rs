@@ -385,9 +385,20 @@ fn a_controller_host_whose_clock_drifts_is_caught_by_the_run_s_own_stamps_and_no
     // within one 250 ms window.
     let ppm = 500.0;
     let _host = remote.start_host_with_fault("tcp", &[], "clock_drift_ppm=500");
+    // Both ends of the link poll and yield (`loop.link_wait`): the host takes the run's value.
     let (report, out) = common::observed("a drift beyond the connect offset", |attempt| {
         let out = format!("runs-{attempt}");
-        let run = remote.run(&out, &["--mode", "lockstep", "--duration", "3"]);
+        let run = remote.run(
+            &out,
+            &[
+                "--mode",
+                "lockstep",
+                "--duration",
+                "3",
+                "--set",
+                "loop.link_wait=\"yield\"",
+            ],
+        );
         let report = report_of(&run);
         if let Some(why) = never_started(&report) {
             return Err(why);
@@ -427,13 +438,47 @@ fn a_controller_host_whose_clock_drifts_is_caught_by_the_run_s_own_stamps_and_no
     );
     // Said where the log is read, which recomputes it.
     let warning = "the run's own stamps put the host's clock beyond the connect offset's ± ";
-    let log = common::run_dir(&remote.dir.join(out)).join("run.mcap");
+    let log = common::run_dir(&remote.dir.join(&out)).join("run.mcap");
     let shown = anpid_ok(&["report", log.to_str().unwrap()]);
     assert!(
         text(&shown.stdout).contains(warning),
         "{}",
         output_text(&shown)
     );
+    // The yielding link: still lockstep's bit-exact equal of `sim`, and the host ran it so.
+    let run_dir = common::run_dir(&remote.dir.join(out));
+    let config = run_dir.join("config.toml");
+    let sim = anpid_ok(&["sim", "--config", config.to_str().unwrap(), "--json"]);
+    assert_eq!(report_of(&sim)["final"], report["final"]);
+    let served = std::fs::read_dir(remote.dir.join("served"))
+        .unwrap()
+        .flatten()
+        .map(|entry| std::fs::read_to_string(entry.path().join("config.toml")).unwrap())
+        .collect::<Vec<_>>();
+    assert!(
+        !served.is_empty() && served.iter().all(|c| c.contains("link_wait = \"yield\"")),
+        "{served:?}"
+    );
+    // The floor measured the same way: the pinger polls and yields for each pong.
+    let endpoint = format!("tcp/{}:{PORT}", remote.pair.relay_ip_for_workstation());
+    let baseline = Command::new("ip")
+        .args(["netns", "exec", &remote.pair.workstation, ANPID, "baseline"])
+        .args([
+            "--json",
+            "--rate",
+            "1000",
+            "--duration",
+            "0.3",
+            "--zenoh",
+            &endpoint,
+        ])
+        .args(["--set", "loop.link_wait=\"yield\"", "--secret-file"])
+        .arg(&remote.secret)
+        .output()
+        .unwrap();
+    let floor = report_of(&baseline);
+    assert_eq!(floor["zenoh"]["wait"], "yield", "{floor:#}");
+    assert_eq!(floor["zenoh"]["round_trip_us"]["count"], 300, "{floor:#}");
 }
 
 #[test]
