@@ -73,7 +73,7 @@ impl ResidualWindow {
 }
 
 /// The run's clock check, from [`ResidualTrack::finish`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct ClockCheck {
     pub window_ns: u64,
     /// The connect estimate's stated uncertainty, which every window is held against.
@@ -139,14 +139,7 @@ impl ResidualTrack {
             check: ClockCheck {
                 window_ns,
                 uncertainty_ns,
-                windows: 0,
-                first: None,
-                last: None,
-                beyond: 0,
-                first_beyond: None,
-                worst_excess_ns: 0,
-                contradictory: 0,
-                first_contradictory: None,
+                ..ClockCheck::default()
             },
         }
     }

@@ -30,11 +30,6 @@ use crate::platform::latency::PercentileSummary;
 /// The wait strategies, in the order they are tried.
 pub const WAITS: [WaitStrategy; 3] = [WaitStrategy::Event, WaitStrategy::Yield, WaitStrategy::Spin];
 
-/// The configuration's spelling of a wait strategy.
-pub fn wait_name(wait: WaitStrategy) -> &'static str {
-    wait.name()
-}
-
 /// Where the plant and the controller run and how they wait for each other: what the
 /// ping-pong floor depends on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -61,11 +56,8 @@ impl Pairing {
         vec![
             format!("rt.plant.cpu={}", self.plant_cpu),
             format!("rt.controller.cpu={}", self.controller_cpu),
-            format!("loop.plant_wait=\"{}\"", wait_name(self.plant_wait)),
-            format!(
-                "loop.controller_wait=\"{}\"",
-                wait_name(self.controller_wait)
-            ),
+            format!("loop.plant_wait=\"{}\"", self.plant_wait.name()),
+            format!("loop.controller_wait=\"{}\"", self.controller_wait.name()),
         ]
     }
 
@@ -74,9 +66,9 @@ impl Pairing {
         format!(
             "plant {} {}, controller {} {}",
             self.plant_cpu,
-            wait_name(self.plant_wait),
+            self.plant_wait.name(),
             self.controller_cpu,
-            wait_name(self.controller_wait)
+            self.controller_wait.name()
         )
     }
 }
@@ -628,9 +620,9 @@ impl TuneReport {
             "{:<2}{:<6}{:<7}{:<6}{:<7}{:<4}{:<5}{:<9}{:<18}{:>7} {:>7.3} {:>7} {:>7} {:>8} {:>7} {:>7} {:>6} {:>7}{}",
             if winner { "*" } else { "" },
             c.pairing.plant_cpu,
-            wait_name(c.pairing.plant_wait),
+            c.pairing.plant_wait.name(),
             c.pairing.controller_cpu,
-            wait_name(c.pairing.controller_wait),
+            c.pairing.controller_wait.name(),
             c.logger_cpu,
             c.spin_us,
             if c.lift_throttle { "lifted" } else { "kernel" },
