@@ -9,6 +9,8 @@
 # own controller-host on port 7448: both ends must run one version), the previous-build anchor.
 # LINK_WAITS="event yield" measures each with both ends of the link (and the ping-pong's
 # pinger) waiting that way (`loop.link_wait`; default event).
+# HOST_CONFIG=FILE starts the controller host with `--config FILE` (its own [rt.controller]:
+# where the host's controller runs and at what priority).
 # LOOP_ONLY=1 runs the loop over Zenoh alone (no ping-pong, no shared-memory loop): the sweep
 # for the highest rate within 0.1 % misses, e.g. LOOP_ONLY=1 WAITS="event spin" … 1 60 200 500.
 #
@@ -45,8 +47,10 @@ ip -n "$host" link set bh$$ up
 head -c 32 /dev/urandom | base64 > "$out/secret"
 chmod 600 "$out/secret"
 endpoint=tcp/10.203.0.2:7447
+host_config=()
+[ -n "${HOST_CONFIG:-}" ] && host_config=(--config "$HOST_CONFIG")
 ip netns exec "$host" "$anpid" controller-host --listen "$endpoint" --secret-file "$out/secret" \
-    --out "$out/served" > "$out/host.log" 2>&1 &
+    "${host_config[@]}" --out "$out/served" > "$out/host.log" 2>&1 &
 host_pid=$!
 previous=${PREVIOUS:-}
 if [ -n "$previous" ]; then

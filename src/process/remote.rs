@@ -18,7 +18,7 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use zenoh::Wait as _;
@@ -716,18 +716,18 @@ pub enum HostEvent {
     },
 }
 
+/// The thread that serves one run: the states it forwarded, and how the run ended.
+type RunBridge = std::thread::JoinHandle<(u64, Result<(), RemoteError>)>;
+
 /// The event of a run whose bridge thread `handle` has ended (or is ending): `ended`, or its
 /// error.
-fn served(
-    run_id: String,
-    handle: std::thread::JoinHandle<Result<u64, RemoteError>>,
-) -> Result<HostEvent, RemoteError> {
-    let outcome = handle
+fn served(run_id: String, handle: RunBridge) -> Result<HostEvent, RemoteError> {
+    let (states, outcome) = handle
         .join()
         .map_err(|_| link_error("a run's bridge panicked"))?;
     Ok(HostEvent::Served {
         run_id,
-        states: *outcome.as_ref().unwrap_or(&0),
+        states,
         outcome: match outcome {
             Ok(_) => "ended".to_owned(),
             Err(e) => chain_text(&e),
@@ -844,7 +844,7 @@ impl ControllerHost<'_> {
         };
         let stopping = Arc::new(AtomicBool::new(false));
         let mut handshakes = handshake::HostHandshakes::default();
-        let mut serving: Option<(String, std::thread::JoinHandle<Result<u64, RemoteError>>)> = None;
+        let mut serving: Option<(String, RunBridge)> = None;
         while !stop.stop_requested() {
             if let Some((run_id, handle)) = serving.take_if(|(_, h)| h.is_finished()) {
                 handshakes.run_ended();
@@ -934,7 +934,7 @@ impl ControllerHost<'_> {
         key: LinkKey,
         local: RunNames,
         stopping: &Arc<AtomicBool>,
-    ) -> std::thread::JoinHandle<Result<u64, RemoteError>> {
+    ) -> RunBridge {
         let served = ServedRun {
             session: session.clone(),
             offer,
@@ -946,7 +946,11 @@ impl ControllerHost<'_> {
             rt_controller: self.rt_controller.clone(),
             stopping: stopping.clone(),
         };
-        std::thread::spawn(move || serve_run(&served))
+        std::thread::spawn(move || {
+            let forwarded = AtomicU64::new(0);
+            let outcome = serve_run(&served, &forwarded);
+            (forwarded.load(Ordering::SeqCst), outcome)
+        })
     }
 }
 
@@ -965,8 +969,10 @@ struct ServedRun {
     stopping: Arc<AtomicBool>,
 }
 
-/// One accepted run on the controller host; the states forwarded.
-fn serve_run(run: &ServedRun) -> Result<u64, RemoteError> {
+/// One accepted run on the controller host. `forwarded` ends as the count of states it
+/// forwarded to the controller, whether the run ended or failed (a failed run's line says how
+/// far it got).
+fn serve_run(run: &ServedRun, forwarded: &AtomicU64) -> Result<(), RemoteError> {
     let (session, offer, local) = (&run.session, &run.offer, &run.local);
     let key = &run.key;
     let tag = key.run_tag();
@@ -1131,7 +1137,7 @@ fn serve_run(run: &ServedRun) -> Result<u64, RemoteError> {
             )));
         }
     };
-    let forwarded = states.progress().forwarded;
+    forwarded.store(states.progress().forwarded, Ordering::SeqCst);
     // The controller ends on the end marker; its last command goes back before the bridge.
     let ended = Instant::now();
     while ended.elapsed() < Duration::from_secs(2) {
@@ -1146,7 +1152,7 @@ fn serve_run(run: &ServedRun) -> Result<u64, RemoteError> {
     std::thread::sleep(Duration::from_millis(100));
     done.store(true, Ordering::SeqCst);
     let _ = back.join();
-    result.map(|()| forwarded)
+    result
 }
 
 /// `anpid baseline --zenoh ENDPOINT`: the floor of the link to a controller host, a raw Zenoh

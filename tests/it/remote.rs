@@ -838,6 +838,23 @@ fn the_link_going_down_mid_run_loses_the_controller_with_the_log_complete_and_th
         )),
         "{replayed}"
     );
+    // The host's line for the failed run says how far it got: the states it forwarded before
+    // the link went, the same count as in its reason (a failed run is not "0 states").
+    let host_log = host.log_text();
+    let served = host_log
+        .lines()
+        .rfind(|line| line.starts_with("served run "))
+        .unwrap_or_default();
+    let states: u64 = served
+        .split(": ")
+        .nth(1)
+        .and_then(|rest| rest.split(" states").next()?.parse().ok())
+        .unwrap_or_else(|| panic!("no state count in `{served}`"));
+    assert!(states > 1000 && states <= cycles, "{served}");
+    assert!(
+        served.contains(&format!("({states} forwarded;")),
+        "{served}"
+    );
     // The host gave the run up and waits again; the next run goes through.
     let next = remote.run("next", &["--mode", "lockstep", "--duration", "1"]);
     assert_eq!(report_of(&next)["status"], "ok", "{}", output_text(&next));
