@@ -70,6 +70,10 @@ pub enum RemoteError {
     Clock(#[source] crate::timing::clock_offset::OffsetError),
     #[error("the controller host was stopped")]
     HostStopped,
+    /// The host's controller did not end as a run's controller should (its log is in the
+    /// served run's directory).
+    #[error("the controller {how}")]
+    ControllerEnded { how: String },
     #[error("interrupted while connecting to the controller host; nothing ran")]
     Interrupted,
     #[error(transparent)]
@@ -1140,8 +1144,10 @@ fn serve_run(run: &ServedRun, forwarded: &AtomicU64) -> Result<(), RemoteError> 
     forwarded.store(states.progress().forwarded, Ordering::SeqCst);
     // The controller ends on the end marker; its last command goes back before the bridge.
     let ended = Instant::now();
-    while ended.elapsed() < Duration::from_secs(2) {
-        if matches!(controller.try_wait(), Ok(Some(_))) {
+    let mut exit = None;
+    while ended.elapsed() < CONTROLLER_END {
+        if let Ok(Some(status)) = controller.try_wait() {
+            exit = Some(status);
             break;
         }
         std::thread::sleep(Duration::from_millis(10));
@@ -1152,7 +1158,33 @@ fn serve_run(run: &ServedRun, forwarded: &AtomicU64) -> Result<(), RemoteError> 
     std::thread::sleep(Duration::from_millis(100));
     done.store(true, Ordering::SeqCst);
     let _ = back.join();
-    result
+    // A run that ended is "ended" only if its controller did too; one that failed says why
+    // it failed (its controller was then ended here).
+    result.and_then(|()| match exit {
+        Some(status) if status.success() => Ok(()),
+        Some(status) => Err(RemoteError::ControllerEnded {
+            how: exit_text(status),
+        }),
+        None => Err(RemoteError::ControllerEnded {
+            how: format!(
+                "was still running {} ms after the run's end and was killed",
+                CONTROLLER_END.as_millis()
+            ),
+        }),
+    })
+}
+
+/// How long the host's controller has, after the run's end reached it, to end by itself.
+const CONTROLLER_END: Duration = Duration::from_secs(2);
+
+/// How a process ended, as the end of a sentence about it.
+fn exit_text(status: std::process::ExitStatus) -> String {
+    use std::os::unix::process::ExitStatusExt as _;
+    match (status.code(), status.signal()) {
+        (Some(code), _) => format!("exited with code {code}"),
+        (None, Some(signal)) => format!("was killed by signal {signal}"),
+        (None, None) => format!("ended as {status}"),
+    }
 }
 
 /// `anpid baseline --zenoh ENDPOINT`: the floor of the link to a controller host, a raw Zenoh

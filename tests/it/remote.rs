@@ -957,6 +957,101 @@ fn a_controller_host_killed_mid_run_ends_that_run_and_a_restarted_one_serves_the
     host.wait_for("served run ");
 }
 
+/// Kills (SIGKILL) the controllers the host runs for `remote`'s runs, found by their
+/// configuration under its `served` directory; how many.
+fn kill_served_controllers(remote: &Remote) -> usize {
+    let served = remote.dir.join("served");
+    let served = served.to_str().unwrap();
+    let mut killed = 0;
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Some(pid) = entry
+            .file_name()
+            .to_str()
+            .and_then(|n| n.parse::<i32>().ok())
+        else {
+            continue;
+        };
+        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else {
+            continue;
+        };
+        let args: Vec<&[u8]> = cmdline.split(|&b| b == 0).collect();
+        let is_controller = args.get(1) == Some(&&b"controller"[..])
+            && args
+                .iter()
+                .any(|arg| arg.starts_with(served.as_bytes()) && arg.ends_with(b"config.toml"));
+        if is_controller
+            && let Some(pid) = rustix::process::Pid::from_raw(pid)
+            && rustix::process::kill_process(pid, rustix::process::Signal::KILL).is_ok()
+        {
+            killed += 1;
+        }
+    }
+    killed
+}
+
+#[test]
+fn a_host_whose_controller_is_killed_mid_run_says_so_and_serves_the_next() {
+    let mut remote = Remote::new(
+        "remote-controller-killed",
+        Impairment::delay(Duration::from_micros(200), Duration::ZERO),
+    );
+    let host = remote.start_host("tcp", &[]);
+    common::observed(
+        "a deadline run whose host's controller is killed",
+        |attempt| {
+            let out = format!("killed-{attempt}");
+            let run = remote.spawn_run(
+                &out,
+                &["--mode", "deadline", "--rate", "1000", "--duration", "20"],
+            );
+            host.wait_for_count("serving run ", attempt as usize);
+            std::thread::sleep(Duration::from_secs(2));
+            assert_eq!(kill_served_controllers(&remote), 1, "{}", host.log_text());
+            let output = run.wait_with_output().unwrap();
+            host.wait_for_count("served run ", attempt as usize);
+            let report = report_of(&output);
+            if let Some(why) = never_started(&report) {
+                return Err(why);
+            }
+            if report["status"] == "diverged" {
+                return Err(format!("the arm diverged: {}", report["errors"]));
+            }
+            // The workstation sees what a lost link looks like: no command for the limit.
+            assert_eq!(
+                report["status"],
+                "controller_lost",
+                "{}",
+                output_text(&output)
+            );
+            assert_eq!(output.status.code(), Some(1), "{report:#}");
+            assert_eq!(count(&report, "lost_records"), 0, "{report:#}");
+            Ok(())
+        },
+    );
+    // The host says what happened to its controller, not that the run "ended".
+    let host_log = host.log_text();
+    let served = host_log
+        .lines()
+        .rfind(|line| line.starts_with("served run "))
+        .unwrap_or_default();
+    assert!(
+        served.ends_with(" states, the controller was killed by signal 9"),
+        "{host_log}"
+    );
+    // It waits again, and the next run's controller ends as a controller should.
+    let before = host_log.matches("served run ").count();
+    let next = remote.run("next", &["--mode", "lockstep", "--duration", "1"]);
+    assert_eq!(report_of(&next)["status"], "ok", "{}", output_text(&next));
+    host.wait_for_count("served run ", before + 1);
+    let last = host.log_text();
+    assert!(
+        last.lines()
+            .rfind(|line| line.starts_with("served run "))
+            .is_some_and(|line| line.ends_with(" states, ended")),
+        "{last}"
+    );
+}
+
 /// A CA, the host's certificate (for both of its addresses), a workstation's from the same CA
 /// and a stray one from another CA, and the Zenoh configurations of each (openssl, as a user
 /// would make them).
