@@ -81,8 +81,8 @@ pub fn run(args: &BaselineArgs) -> anyhow::Result<ExitCode> {
                 &anpid::link::session::Endpoint::Connect(endpoint.clone()),
                 args.zenoh_config.as_deref(),
             )
-            .map_err(|e| BadInput(e.to_string()))?;
-            Some(anpid::link::auth::read_secret_file(file).map_err(|e| BadInput(e.to_string()))?)
+            .map_err(|e| BadInput::of(&e))?;
+            Some(anpid::link::auth::read_secret_file(file).map_err(|e| BadInput::of(&e))?)
         }
         (Some(_), None) => {
             return Err(BadInput(
@@ -112,7 +112,7 @@ pub fn run(args: &BaselineArgs) -> anyhow::Result<ExitCode> {
         .map_err(|e| match e {
             // A wrong secret is refused input, as it is for `anpid run --controller-at`.
             anpid::process::remote::RemoteError::PingRefused { .. } => {
-                anyhow::Error::new(BadInput(e.to_string()))
+                anyhow::Error::new(BadInput::of(&e))
             }
             other => {
                 anyhow::Error::new(other).context(format!("the Zenoh ping-pong to {endpoint}"))

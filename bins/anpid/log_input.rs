@@ -71,5 +71,5 @@ pub fn check_trace_controller(
         ControllerChoice::Logged
     };
     check_controller_source(path, &log.config, tool, choice, remedy)
-        .map_err(|e| anyhow::Error::new(BadInput(e.to_string())))
+        .map_err(|e| anyhow::Error::new(BadInput::of(&e)))
 }

@@ -46,9 +46,9 @@ pub fn controller_host(args: &ControllerHostArgs) -> anyhow::Result<ExitCode> {
         &anpid::link::session::Endpoint::Listen(args.listen.clone()),
         args.zenoh_config.as_deref(),
     )
-    .map_err(|e| anpid::cli::BadInput(e.to_string()))?;
-    let secret = auth::read_secret_file(&args.secret_file)
-        .map_err(|e| anpid::cli::BadInput(e.to_string()))?;
+    .map_err(|e| anpid::cli::BadInput::of(&e))?;
+    let secret =
+        auth::read_secret_file(&args.secret_file).map_err(|e| anpid::cli::BadInput::of(&e))?;
     let rt_controller = match &args.config {
         Some(path) => Some(anpid::config::Config::load(Some(path), &[])?.rt.controller),
         None => None,

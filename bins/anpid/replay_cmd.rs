@@ -99,7 +99,7 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<ExitCode> {
             "`replay`"
         };
         replay::check_controller_source(&args.log, &log.config, tool, choice, remedy)
-            .map_err(|e| anpid::cli::BadInput(e.to_string()))?;
+            .map_err(|e| anpid::cli::BadInput::of(&e))?;
         if let Some(kind) = args.controller {
             log.config.run.controller = kind;
             log.config.run.controller_cmd = None;
@@ -110,8 +110,8 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<ExitCode> {
         if let Some(kind) = args.controller {
             overrides.push(format!("run.controller={kind}"));
         }
-        let config = replay::changed_config(&log, &overrides)
-            .map_err(|e| anpid::cli::BadInput(e.to_string()))?;
+        let config =
+            replay::changed_config(&log, &overrides).map_err(|e| anpid::cli::BadInput::of(&e))?;
         replay_report::check_what_if_windows(&args.log, &log.config, &config, &overrides)?;
         let logged = replay::logged_tracking(&mut log).map_err(read_error)?;
         let changed = replay::what_if(&config).context("what-if re-simulation")?;

@@ -262,10 +262,10 @@ fn remote_secret(
                 &anpid::link::session::Endpoint::Connect(endpoint.clone()),
                 args.zenoh_config.as_deref(),
             )
-            .map_err(|e| bad(e.to_string()))?;
+            .map_err(|e| bad(anpid::model::errors::error_chain_sentence(&e)))?;
             anpid::link::auth::read_secret_file(file)
                 .map(Some)
-                .map_err(|e| bad(e.to_string()))
+                .map_err(|e| bad(anpid::model::errors::error_chain_sentence(&e)))
         }
     }
 }

@@ -10,6 +10,14 @@ use std::path::PathBuf;
 #[error("{0}")]
 pub struct BadInput(pub String);
 
+impl BadInput {
+    /// `error` refused as input: its sentence with every cause (`to_string` alone would drop
+    /// them, e.g. why a file could not be opened).
+    pub fn of(error: &dyn std::error::Error) -> Self {
+        Self(crate::model::errors::error_chain_sentence(error))
+    }
+}
+
 /// Checks that `path`, named on the command line as `what` (e.g. "log"), is a regular file this
 /// process can open for reading ([`crate::config::input_file::open`], the check every reader of an
 /// input makes): a missing file, a directory, a FIFO, a device, a /proc file or a refused

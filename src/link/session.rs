@@ -85,10 +85,17 @@ pub fn config(endpoint: &Endpoint, file: Option<&Path>) -> Result<zenoh::Config,
     };
     check_endpoint(address)?;
     let mut config = match file {
-        Some(path) => zenoh::Config::from_file(path).map_err(|e| SessionError::ConfigFile {
-            path: path.display().to_string(),
-            reason: e.to_string(),
-        })?,
+        Some(path) => {
+            // Missing, a directory, unreadable: said as for every input file, before Zenoh.
+            crate::config::input_file::open(path).map_err(|e| SessionError::ConfigFile {
+                path: path.display().to_string(),
+                reason: crate::model::errors::error_chain_sentence(&e),
+            })?;
+            zenoh::Config::from_file(path).map_err(|e| SessionError::ConfigFile {
+                path: path.display().to_string(),
+                reason: zenoh_reason(&e),
+            })?
+        }
         None => zenoh::Config::default(),
     };
     let endpoints = serde_json::to_string(&[address]).unwrap_or_default();
@@ -97,7 +104,7 @@ pub fn config(endpoint: &Endpoint, file: Option<&Path>) -> Result<zenoh::Config,
             .insert_json5(key, value)
             .map_err(|e| SessionError::ConfigKey {
                 key,
-                reason: e.to_string(),
+                reason: zenoh_reason(&e),
             })
     };
     set("mode", "\"peer\"")?;
@@ -131,6 +138,28 @@ pub fn config(endpoint: &Endpoint, file: Option<&Path>) -> Result<zenoh::Config,
     Ok(config)
 }
 
+/// A Zenoh error's text without the places in Zenoh's source it names
+/// (" at /…/zenoh-config-1.10.2/src/lib.rs:1507."): the user's input is what is wrong.
+fn zenoh_reason(error: &impl std::fmt::Display) -> String {
+    let text = error.to_string();
+    let mut reason = String::with_capacity(text.len());
+    let mut rest = text.as_str();
+    while let Some(at) = rest.find(" at ") {
+        let after = &rest[at + 4..];
+        let place = after
+            .find(|c: char| c.is_whitespace() || c == ']')
+            .unwrap_or(after.len());
+        if after[..place].contains(".rs:") {
+            reason.push_str(&rest[..at]);
+        } else {
+            reason.push_str(&rest[..at + 4 + place]);
+        }
+        rest = &after[place..];
+    }
+    reason.push_str(rest);
+    reason
+}
+
 /// Opens the session of `endpoint`.
 pub fn open(endpoint: &Endpoint, file: Option<&Path>) -> Result<zenoh::Session, SessionError> {
     let config = config(endpoint, file)?;
@@ -138,7 +167,7 @@ pub fn open(endpoint: &Endpoint, file: Option<&Path>) -> Result<zenoh::Session, 
         endpoint: match endpoint {
             Endpoint::Listen(a) | Endpoint::Connect(a) => a.clone(),
         },
-        reason: e.to_string(),
+        reason: zenoh_reason(&e),
     })
 }
 
@@ -191,6 +220,19 @@ pub fn snapshot_publisher(
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn a_zenoh_reason_loses_zenoh_s_source_location_and_keeps_the_rest() {
+        assert_eq!(
+            zenoh_reason(&"No such file (os error 2) at /r/zenoh-config-1.10.2/src/lib.rs:1507."),
+            "No such file (os error 2)"
+        );
+        assert_eq!(zenoh_reason(&"meet at noon"), "meet at noon");
+        assert_eq!(
+            zenoh_reason(&"bound to tcp/a:1: [a:1: refused (os error 99) at /r/src/tcp.rs:61.]"),
+            "bound to tcp/a:1: [a:1: refused (os error 99)]"
+        );
+    }
+
     use super::*;
 
     #[test]

@@ -757,6 +757,59 @@ fn a_tls_or_unknown_transport_is_refused_on_every_end_of_the_link_before_anythin
 }
 
 #[test]
+fn a_missing_secret_or_a_broken_zenoh_file_is_refused_with_its_cause_on_every_end_of_the_link() {
+    let dir = common::scratch_dir("configs");
+    let secret = dir.join("link-files-secret");
+    common::write_secret(&secret, "a secret of this test, 32 bytes!\n");
+    let secret = secret.to_str().unwrap();
+    let missing = dir.join("no-such-secret");
+    let missing = missing.to_str().unwrap();
+    let broken = write_config("broken-zenoh.json5", "{bad");
+    let broken = broken.to_str().unwrap();
+    let endpoint = "tcp/127.0.0.1:7447";
+    let out = dir.join("no-link-files-run");
+    let out = out.to_str().unwrap();
+    let ends = |secret: &str, zenoh: &[&str]| {
+        [
+            [&["controller-host", "--listen", endpoint][..], zenoh].concat(),
+            [
+                &["run", "--controller-at", endpoint, "--out", out][..],
+                zenoh,
+            ]
+            .concat(),
+            [&["baseline", "--zenoh", endpoint][..], zenoh].concat(),
+        ]
+        .map(|args| anpid(&[&args[..], &["--secret-file", secret]].concat()))
+    };
+    // Why the file could not be opened, not only that it could not.
+    for output in ends(missing, &[]) {
+        assert_rejected(
+            &output,
+            &[&format!(
+                "the secret file cannot open {missing}: No such file or directory"
+            )],
+        );
+    }
+    let missing_zenoh = dir.join("no-such-zenoh.json5");
+    let missing_zenoh = missing_zenoh.to_str().unwrap();
+    for output in ends(secret, &["--zenoh-config", missing_zenoh]) {
+        assert_rejected(
+            &output,
+            &[&format!(
+                "--zenoh-config {missing_zenoh}: cannot open {missing_zenoh}: No such file or directory"
+            )],
+        );
+    }
+    // Zenoh's parser says where in the file; the place in Zenoh's own source is left out.
+    for output in ends(secret, &["--zenoh-config", broken]) {
+        assert_rejected(&output, &[&format!("--zenoh-config {broken}: "), "1:1"]);
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(!stderr.contains(".rs:"), "{stderr}");
+    }
+    assert!(!std::path::Path::new(out).exists());
+}
+
+#[test]
 fn a_spinning_link_wait_is_refused_on_every_end_of_the_link_before_anything_runs() {
     let secret = common::scratch_dir("configs").join("link-wait-secret");
     common::write_secret(&secret, "a secret of this test, 32 bytes!\n");
