@@ -468,11 +468,28 @@ fn external_summary(
         snapshots: Default::default(),
         interrupted: false,
         signal: status.and_then(|s| s.signal()),
-        error: status.filter(|s| !s.success()).map(|s| match s.code() {
-            Some(code) => format!("the external controller `{shell_command}` exited with code {code} (its output is in controller.log)"),
-            None => format!("the external controller `{shell_command}` was killed by signal {}", s.signal().unwrap_or(0)),
+        error: status.filter(|s| !s.success()).map(|s| {
+            let output = if s.code().is_some() {
+                " (its output is in controller.log)"
+            } else {
+                ""
+            };
+            format!(
+                "the external controller `{shell_command}` {}{output}",
+                exit_text(s)
+            )
         }),
         external_command: Some(shell_command.to_owned()),
+    }
+}
+
+/// How a process ended, as the end of a sentence about it: "exited with code 3", "was killed
+/// by signal 9".
+pub fn exit_text(status: std::process::ExitStatus) -> String {
+    match (status.code(), status.signal()) {
+        (Some(code), _) => format!("exited with code {code}"),
+        (None, Some(signal)) => format!("was killed by signal {signal}"),
+        (None, None) => format!("ended as {status}"),
     }
 }
 

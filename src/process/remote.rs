@@ -18,7 +18,7 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use zenoh::Wait as _;
@@ -951,9 +951,9 @@ impl ControllerHost<'_> {
             stopping: stopping.clone(),
         };
         std::thread::spawn(move || {
-            let forwarded = AtomicU64::new(0);
-            let outcome = serve_run(&served, &forwarded);
-            (forwarded.load(Ordering::SeqCst), outcome)
+            let mut forwarded = 0;
+            let outcome = serve_run(&served, &mut forwarded);
+            (forwarded, outcome)
         })
     }
 }
@@ -976,7 +976,7 @@ struct ServedRun {
 /// One accepted run on the controller host. `forwarded` ends as the count of states it
 /// forwarded to the controller, whether the run ended or failed (a failed run's line says how
 /// far it got).
-fn serve_run(run: &ServedRun, forwarded: &AtomicU64) -> Result<(), RemoteError> {
+fn serve_run(run: &ServedRun, forwarded: &mut u64) -> Result<(), RemoteError> {
     let (session, offer, local) = (&run.session, &run.offer, &run.local);
     let key = &run.key;
     let tag = key.run_tag();
@@ -1141,7 +1141,7 @@ fn serve_run(run: &ServedRun, forwarded: &AtomicU64) -> Result<(), RemoteError> 
             )));
         }
     };
-    forwarded.store(states.progress().forwarded, Ordering::SeqCst);
+    *forwarded = states.progress().forwarded;
     // The controller ends on the end marker; its last command goes back before the bridge.
     let ended = Instant::now();
     let mut exit = None;
@@ -1163,7 +1163,7 @@ fn serve_run(run: &ServedRun, forwarded: &AtomicU64) -> Result<(), RemoteError> 
     result.and_then(|()| match exit {
         Some(status) if status.success() => Ok(()),
         Some(status) => Err(RemoteError::ControllerEnded {
-            how: exit_text(status),
+            how: crate::process::launcher::exit_text(status),
         }),
         None => Err(RemoteError::ControllerEnded {
             how: format!(
@@ -1176,16 +1176,6 @@ fn serve_run(run: &ServedRun, forwarded: &AtomicU64) -> Result<(), RemoteError> 
 
 /// How long the host's controller has, after the run's end reached it, to end by itself.
 const CONTROLLER_END: Duration = Duration::from_secs(2);
-
-/// How a process ended, as the end of a sentence about it.
-fn exit_text(status: std::process::ExitStatus) -> String {
-    use std::os::unix::process::ExitStatusExt as _;
-    match (status.code(), status.signal()) {
-        (Some(code), _) => format!("exited with code {code}"),
-        (None, Some(signal)) => format!("was killed by signal {signal}"),
-        (None, None) => format!("ended as {status}"),
-    }
-}
 
 /// `anpid baseline --zenoh ENDPOINT`: the floor of the link to a controller host, a raw Zenoh
 /// ping-pong with the loop's payloads (a state's frame out, a command's back) and the loop's

@@ -28,6 +28,15 @@ impl Host {
         std::fs::read_to_string(&self.log).unwrap_or_default()
     }
 
+    /// The host's line for the last run it served (empty if none).
+    fn last_served(&self) -> String {
+        self.log_text()
+            .lines()
+            .rfind(|line| line.starts_with("served run "))
+            .unwrap_or_default()
+            .to_owned()
+    }
+
     /// Waits until the host's output holds `line` (20 s at most).
     fn wait_for(&self, line: &str) {
         self.wait_for_count(line, 1);
@@ -181,6 +190,26 @@ impl Remote {
 fn never_started(report: &Value) -> Option<String> {
     (report["status"] == "log_incomplete" && report["cycles_completed"] == 0)
         .then(|| format!("the run never started: {}", report["errors"]))
+}
+
+/// A deadline run that lost its controller mid-run: `controller_lost`, exit code 1. A run that
+/// never started or whose arm diverged first (a loaded host can hold torques that long) is
+/// not the run a test is about: retried.
+fn lost_its_controller(report: &Value, output: &Output) -> Result<(), String> {
+    if let Some(why) = never_started(report) {
+        return Err(why);
+    }
+    if report["status"] == "diverged" {
+        return Err(format!("the arm diverged: {}", report["errors"]));
+    }
+    assert_eq!(
+        report["status"],
+        "controller_lost",
+        "{}",
+        output_text(output)
+    );
+    assert_eq!(output.status.code(), Some(1), "{report:#}");
+    Ok(())
 }
 
 fn count(report: &Value, key: &str) -> u64 {
@@ -798,21 +827,7 @@ fn the_link_going_down_mid_run_loses_the_controller_with_the_log_complete_and_th
         );
         let output = lose_the_link_mid_run(&remote, &host, run, attempt);
         let report = report_of(&output);
-        // A loaded host can hold torques long enough for the arm to diverge before the link
-        // goes: physics, but not the run this test is about.
-        if let Some(why) = never_started(&report) {
-            return Err(why);
-        }
-        if report["status"] == "diverged" {
-            return Err(format!("the arm diverged: {}", report["errors"]));
-        }
-        assert_eq!(
-            report["status"],
-            "controller_lost",
-            "{}",
-            output_text(&output)
-        );
-        assert_eq!(output.status.code(), Some(1), "{report:#}");
+        lost_its_controller(&report, &output)?;
         Ok((report, common::run_dir(&remote.dir.join(&out))))
     });
     let cycles = count(&report, "cycles_completed");
@@ -840,11 +855,7 @@ fn the_link_going_down_mid_run_loses_the_controller_with_the_log_complete_and_th
     );
     // The host's line for the failed run says how far it got: the states it forwarded before
     // the link went, the same count as in its reason (a failed run is not "0 states").
-    let host_log = host.log_text();
-    let served = host_log
-        .lines()
-        .rfind(|line| line.starts_with("served run "))
-        .unwrap_or_default();
+    let served = host.last_served();
     let states: u64 = served
         .split(": ")
         .nth(1)
@@ -1010,46 +1021,26 @@ fn a_host_whose_controller_is_killed_mid_run_says_so_and_serves_the_next() {
             let output = run.wait_with_output().unwrap();
             host.wait_for_count("served run ", attempt as usize);
             let report = report_of(&output);
-            if let Some(why) = never_started(&report) {
-                return Err(why);
-            }
-            if report["status"] == "diverged" {
-                return Err(format!("the arm diverged: {}", report["errors"]));
-            }
             // The workstation sees what a lost link looks like: no command for the limit.
-            assert_eq!(
-                report["status"],
-                "controller_lost",
-                "{}",
-                output_text(&output)
-            );
-            assert_eq!(output.status.code(), Some(1), "{report:#}");
+            lost_its_controller(&report, &output)?;
             assert_eq!(count(&report, "lost_records"), 0, "{report:#}");
             Ok(())
         },
     );
     // The host says what happened to its controller, not that the run "ended".
-    let host_log = host.log_text();
-    let served = host_log
-        .lines()
-        .rfind(|line| line.starts_with("served run "))
-        .unwrap_or_default();
+    let served = host.last_served();
     assert!(
         served.ends_with(" states, the controller was killed by signal 9"),
-        "{host_log}"
+        "{}",
+        host.log_text()
     );
     // It waits again, and the next run's controller ends as a controller should.
-    let before = host_log.matches("served run ").count();
+    let before = host.log_text().matches("served run ").count();
     let next = remote.run("next", &["--mode", "lockstep", "--duration", "1"]);
     assert_eq!(report_of(&next)["status"], "ok", "{}", output_text(&next));
     host.wait_for_count("served run ", before + 1);
-    let last = host.log_text();
-    assert!(
-        last.lines()
-            .rfind(|line| line.starts_with("served run "))
-            .is_some_and(|line| line.ends_with(" states, ended")),
-        "{last}"
-    );
+    let last = host.last_served();
+    assert!(last.ends_with(" states, ended"), "{}", host.log_text());
 }
 
 /// A CA, the host's certificate (for both of its addresses), a workstation's from the same CA
